@@ -1,0 +1,1 @@
+"""Synthetic data with known truth: ``panel`` (fuel-model panels) and ``traffic`` (car-following traces)."""
