@@ -1,0 +1,33 @@
+"""SQLAlchemy 2 typed ORM tables, one module per aggregate; importing this package registers them all."""
+
+from app.models.acc import AccCalibration, EcoLibraryEntry
+from app.models.base import Base, UtcDateTime, utcnow
+from app.models.fuel_model import DriverEffects, DriverStats, FuelModelVersion
+from app.models.job import JOB_STATUSES, Job
+from app.models.pems import PemsValidation
+from app.models.tenancy import ROLES, ApiToken, Driver, Fleet, User, Vehicle
+from app.models.trip import LEAVES, TRIP_STATUSES, MinuteScore, Trip
+
+__all__ = [
+    "JOB_STATUSES",
+    "LEAVES",
+    "ROLES",
+    "TRIP_STATUSES",
+    "AccCalibration",
+    "ApiToken",
+    "Base",
+    "Driver",
+    "DriverEffects",
+    "DriverStats",
+    "EcoLibraryEntry",
+    "Fleet",
+    "FuelModelVersion",
+    "Job",
+    "MinuteScore",
+    "PemsValidation",
+    "Trip",
+    "User",
+    "UtcDateTime",
+    "Vehicle",
+    "utcnow",
+]

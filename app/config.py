@@ -1,0 +1,77 @@
+"""Service configuration: every setting is an ``ECOLEAF_*`` environment variable (or a ``.env`` entry).
+
+Nothing is read at import time; call :func:`get_settings` (cached) where a setting is needed, and
+``get_settings.cache_clear()`` in tests after changing the environment.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_SECRET_KEY = "change-me-development-only"
+MIB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Runtime settings of the ecoleaf service (env prefix ``ECOLEAF_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="ECOLEAF_", env_file=".env", extra="ignore")
+
+    env: Literal["development", "production"] = Field(
+        "development", description="development allows the default secret; production refuses it."
+    )
+    data_dir: Path = Field(Path("./var"), description="Root of the SQLite file, the blob store and Parquet traces.")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL; default sqlite:///<data_dir>/ecoleaf.db (WAL mode)."
+    )
+    secret_key: str = Field(DEFAULT_SECRET_KEY, description="Secret for signing sessions; must be set in production.")
+    max_upload_bytes: int = Field(200 * MIB, gt=0, description="Largest accepted request body [bytes].")
+    max_inflated_bytes: int = Field(
+        1024 * MIB, gt=0, description="Largest accepted size of a gzip upload once decompressed [bytes]."
+    )
+    rate_limit_per_minute: int = Field(
+        120, ge=0, description="Requests per minute allowed for one API token (0 disables the limit)."
+    )
+    workers: int = Field(1, ge=0, description="In-process job threads of the local executor (0: none).")
+    job_backend: Literal["local", "celery"] = Field("local", description="Where jobs run: threads or Celery.")
+    jobs_inline: bool = Field(
+        False, description="Run each job synchronously when it is enqueued (tests, single-shot scripts)."
+    )
+    redis_url: str = Field("redis://127.0.0.1:6379/0", description="Celery broker and result backend.")
+    job_max_attempts: int = Field(3, ge=1, description="A job failing this many times stays failed.")
+
+    @model_validator(mode="after")
+    def _refuse_default_secret_in_production(self) -> Settings:
+        if self.env == "production" and self.secret_key == DEFAULT_SECRET_KEY:
+            raise ValueError("ECOLEAF_SECRET_KEY must be set to a non-default value when ECOLEAF_ENV=production")
+        if self.env == "production" and len(self.secret_key) < 16:
+            raise ValueError("ECOLEAF_SECRET_KEY must be at least 16 characters in production")
+        return self
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        """The database URL actually used (the SQLite default resolved under ``data_dir``)."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'ecoleaf.db').resolve()}"
+
+    @property
+    def blob_dir(self) -> Path:
+        """Content-addressed store of raw uploads."""
+        return self.data_dir / "blobs"
+
+    @property
+    def trace_dir(self) -> Path:
+        """Canonical traces as Parquet, one file per trip."""
+        return self.data_dir / "traces"
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings, read from the environment once."""
+    return Settings()

@@ -1,0 +1,18 @@
+"""OBD fuel validations against a portable emission measurement system (PEMS)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import JSON, ForeignKey
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.models.base import Base, CreatedMixin
+
+
+class PemsValidation(CreatedMixin, Base):
+    __tablename__ = "pems_validations"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
+    results: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

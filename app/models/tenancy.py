@@ -1,0 +1,71 @@
+"""Fleets and what belongs to them: users, vehicles, drivers and API tokens."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import CheckConstraint, ForeignKey, Index, String, UniqueConstraint
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.models.base import Base, CreatedMixin, UtcDateTime
+
+ROLES = ("admin", "manager", "viewer", "driver")
+
+
+class Fleet(CreatedMixin, Base):
+    __tablename__ = "fleets"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+
+
+class Driver(CreatedMixin, Base):
+    __tablename__ = "drivers"
+    __table_args__ = (UniqueConstraint("fleet_id", "name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    fleet_id: Mapped[int] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+
+
+class Vehicle(CreatedMixin, Base):
+    __tablename__ = "vehicles"
+    __table_args__ = (UniqueConstraint("fleet_id", "name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    fleet_id: Mapped[int] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    profile: Mapped[str] = mapped_column(String(100), default="diesel_mpv")
+    vehicle_class: Mapped[str] = mapped_column(String(100), default="diesel_mpv")
+
+
+class User(CreatedMixin, Base):
+    __tablename__ = "users"
+    __table_args__ = (
+        CheckConstraint("role IN ('admin', 'manager', 'viewer', 'driver')", name="role"),
+        CheckConstraint("role <> 'driver' OR driver_id IS NOT NULL", name="driver_has_driver_id"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    fleet_id: Mapped[int] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"), index=True)
+    email: Mapped[str] = mapped_column(String(320), unique=True)
+    role: Mapped[str] = mapped_column(String(16))
+    driver_id: Mapped[int | None] = mapped_column(ForeignKey("drivers.id", ondelete="SET NULL"))
+    password_hash: Mapped[str | None] = mapped_column(String(300))
+
+
+class ApiToken(CreatedMixin, Base):
+    __tablename__ = "api_tokens"
+    __table_args__ = (
+        CheckConstraint("(user_id IS NULL) <> (vehicle_id IS NULL)", name="one_owner"),
+        Index("ix_api_tokens_fleet_id", "fleet_id"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    fleet_id: Mapped[int] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(String(16))
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"))
+    vehicle_id: Mapped[int | None] = mapped_column(ForeignKey("vehicles.id", ondelete="CASCADE"))
+    last_used_at: Mapped[datetime | None] = mapped_column(UtcDateTime())
+    revoked_at: Mapped[datetime | None] = mapped_column(UtcDateTime())

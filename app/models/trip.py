@@ -1,0 +1,64 @@
+"""Trips (one uploaded trace each) and their per-minute scores."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, CheckConstraint, Float, ForeignKey, Index, String, Text, UniqueConstraint
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.models.base import Base, CreatedMixin, TimestampMixin, UtcDateTime
+
+TRIP_STATUSES = ("queued", "processing", "scored", "failed", "rejected")
+LEAVES = ("green", "yellow", "red", "unscored")
+
+
+class Trip(TimestampMixin, Base):
+    __tablename__ = "trips"
+    __table_args__ = (
+        CheckConstraint(
+            "status IN ('queued', 'processing', 'scored', 'failed', 'rejected')", name="status"
+        ),
+        UniqueConstraint("vehicle_id", "idempotency_key"),
+        UniqueConstraint("vehicle_id", "blob_sha256"),
+        Index("ix_trips_fleet_id_started_at", "fleet_id", "started_at"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    fleet_id: Mapped[int] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"))
+    vehicle_id: Mapped[int] = mapped_column(ForeignKey("vehicles.id", ondelete="CASCADE"), index=True)
+    driver_id: Mapped[int | None] = mapped_column(ForeignKey("drivers.id", ondelete="SET NULL"), index=True)
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    source_format: Mapped[str] = mapped_column(String(40))
+    filename: Mapped[str] = mapped_column(String(255))
+    blob_sha256: Mapped[str] = mapped_column(String(64), index=True)
+    size_bytes: Mapped[int]
+    idempotency_key: Mapped[str | None] = mapped_column(String(255))
+    started_at: Mapped[datetime | None] = mapped_column(UtcDateTime())
+    duration_s: Mapped[float] = mapped_column(Float)
+    distance_km: Mapped[float | None] = mapped_column(Float)
+    fuel_l: Mapped[float | None] = mapped_column(Float)
+    signals: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    problems: Mapped[list[str]] = mapped_column(JSON, default=list)
+    error: Mapped[str | None] = mapped_column(Text)
+
+
+class MinuteScore(CreatedMixin, Base):
+    __tablename__ = "minute_scores"
+    __table_args__ = (
+        UniqueConstraint("trip_id", "minute_index"),
+        CheckConstraint("leaf IN ('green', 'yellow', 'red', 'unscored')", name="leaf"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"))
+    minute_index: Mapped[int]
+    t_start_s: Mapped[float] = mapped_column(Float)
+    observed_l: Mapped[float | None] = mapped_column(Float)
+    eco_l: Mapped[float | None] = mapped_column(Float)
+    model_ratio: Mapped[float | None] = mapped_column(Float)
+    ratio: Mapped[float | None] = mapped_column(Float)
+    leaf: Mapped[str] = mapped_column(String(16))
+    reason: Mapped[str | None] = mapped_column(Text)
+    explanation: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

@@ -1,0 +1,193 @@
+"""Shared fixtures: a migrated database on SQLite (always) and PostgreSQL (when reachable), the real app.
+
+PostgreSQL is used when ``ECOLEAF_TEST_POSTGRES_URL`` names a reachable server (e.g.
+``postgresql+psycopg://postgres@127.0.0.1:54329/ecoleaf_test``); each test session works in its own
+schema, dropped at the end, so concurrent runs against one server do not collide.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
+
+from app.config import Settings
+from app.db import make_engine, make_session_factory, migrate
+from app.models import Base
+
+POSTGRES_ENV = "ECOLEAF_TEST_POSTGRES_URL"
+
+
+def _postgres_url() -> str | None:
+    url = os.environ.get(POSTGRES_ENV)
+    if not url:
+        return None
+    engine = create_engine(url, connect_args={"connect_timeout": 3})
+    try:
+        with engine.connect():
+            return url
+    except OperationalError:
+        return None
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> str:
+    """The reachable PostgreSQL server's URL, or a clean skip naming the reason."""
+    url = _postgres_url()
+    if url is None:
+        reason = f"{POSTGRES_ENV} unset" if not os.environ.get(POSTGRES_ENV) else f"{POSTGRES_ENV} unreachable"
+        pytest.skip(f"PostgreSQL tests need a server: {reason}")
+    return url
+
+
+@pytest.fixture(scope="session")
+def postgres_schema_factory(postgres_url: str) -> Iterator:
+    """Make fresh schemas on the test server; each gets its own URL whose search_path points at it."""
+    admin = create_engine(postgres_url, isolation_level="AUTOCOMMIT")
+    made: list[str] = []
+
+    def make() -> str:
+        name = f"t_{uuid.uuid4().hex[:12]}"
+        with admin.connect() as conn:
+            conn.execute(text(f'CREATE SCHEMA "{name}"'))
+        made.append(name)
+        url = make_url(postgres_url).update_query_dict({"options": f"-csearch_path={name}"})
+        return url.render_as_string(hide_password=False)
+
+    yield make
+    with admin.connect() as conn:
+        for name in made:
+            conn.execute(text(f'DROP SCHEMA IF EXISTS "{name}" CASCADE'))
+    admin.dispose()
+
+
+def empty_database_url(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> str:
+    """A URL of an empty database on ``backend`` ("sqlite" or "postgresql")."""
+    if backend == "sqlite":
+        return f"sqlite:///{tmp_path / f'test-{secrets.token_hex(4)}.db'}"
+    return request.getfixturevalue("postgres_schema_factory")()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
+def backend(request: pytest.FixtureRequest) -> str:
+    return request.param
+
+
+@pytest.fixture(scope="session", params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
+def migrated_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """One database per backend per session, built by running the migrations to head."""
+    url = empty_database_url(request.param, tmp_path_factory.mktemp("db"), request)
+    migrate(url)
+    return url
+
+
+def _truncate(url: str) -> None:
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            if conn.dialect.name == "postgresql":
+                names = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
+                conn.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
+            else:
+                for table in reversed(Base.metadata.sorted_tables):
+                    conn.execute(table.delete())
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture
+def database_url(migrated_url: str) -> Iterator[str]:
+    """The session's migrated database, emptied after each test."""
+    yield migrated_url
+    _truncate(migrated_url)
+
+
+@pytest.fixture
+def settings(database_url: str, tmp_path: Path) -> Settings:
+    """Settings for one test: its own data folder, the migrated database, jobs run inline, no threads."""
+    return Settings(
+        _env_file=None,
+        data_dir=tmp_path / "var",
+        database_url=database_url,
+        workers=0,
+        jobs_inline=False,
+        rate_limit_per_minute=0,
+    )
+
+
+@pytest.fixture
+def session_factory(settings: Settings) -> Iterator:
+    engine = make_engine(settings.sqlalchemy_url)
+    yield make_session_factory(engine)
+    engine.dispose()
+
+
+@dataclass(frozen=True)
+class Tenant:
+    """One fleet with a vehicle, two drivers and a token per role (plaintext tokens for requests)."""
+
+    fleet_id: int
+    vehicle_id: int
+    other_vehicle_id: int
+    driver_id: int
+    other_driver_id: int
+    tokens: dict[str, str]
+
+    def auth(self, who: str) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.tokens[who]}"}
+
+
+def make_tenant(session_factory, name: str) -> Tenant:
+    """Create a fleet through the services, commit it, and return its ids and tokens."""
+    from app.db import unit_of_work
+    from app.services import tenancy
+
+    with unit_of_work(session_factory) as session:
+        fleet = tenancy.create_fleet(session, name)
+        vehicle = tenancy.create_vehicle(session, fleet, f"{name} van", profile="diesel_mpv")
+        other_vehicle = tenancy.create_vehicle(session, fleet, f"{name} car", profile="petrol_compact")
+        driver = tenancy.create_driver(session, fleet, f"{name} Ann")
+        other_driver = tenancy.create_driver(session, fleet, f"{name} Bob")
+        tokens: dict[str, str] = {}
+        slug = name.lower().replace(" ", "-")
+        for role in ("admin", "manager", "viewer"):
+            user = tenancy.create_user(session, fleet, f"{role}@{slug}.test", role, password=f"pw-{role}-123456")
+            tokens[role] = tenancy.create_token(session, user=user).plaintext
+        driver_user = tenancy.create_user(
+            session, fleet, f"driver@{slug}.test", "driver", password="pw-driver-123456", driver_id=driver.id
+        )
+        tokens["driver"] = tenancy.create_token(session, user=driver_user).plaintext
+        tokens["vehicle"] = tenancy.create_token(session, vehicle=vehicle).plaintext
+        tokens["other_vehicle"] = tenancy.create_token(session, vehicle=other_vehicle).plaintext
+        return Tenant(fleet.id, vehicle.id, other_vehicle.id, driver.id, other_driver.id, tokens)
+
+
+@pytest.fixture
+def tenant(session_factory) -> Tenant:
+    return make_tenant(session_factory, "Alpha Fleet")
+
+
+@pytest.fixture
+def other_tenant(session_factory) -> Tenant:
+    return make_tenant(session_factory, "Beta Fleet")
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator:
+    """The real application (lifespan run) on the migrated database, through a TestClient."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
