@@ -1,0 +1,490 @@
+"""Kinematic smoothing: linear Kalman filter and Rauch–Tung–Striebel smoother (thesis §3.3, issue 4 item 1).
+
+DESIGN.md places this under ``signals.py``; it lives in its own module so that the preprocessing of the
+fuel dataset stays readable. ``signals`` uses it to derive acceleration from speed.
+
+State (constant-acceleration model of both vehicles, white jerk)::
+
+    x = [s, v_F, a_F, v_L, a_L]        s gap [m], v speed [m/s], a acceleration [m/s²], F follower, L leader
+    s' = v_L − v_F,   v_F' = a_F,   a_F' = j_F,   v_L' = a_L,   a_L' = j_L,   j ~ white noise
+
+Over a step Δt the transition is exact (``s += (v_L − v_F)Δt + (a_L − a_F)Δt²/2`` …) and the process
+noise is ``Q = T·blockdiag(Q_F, Q_L)·Tᵀ`` with the white-jerk covariance of each vehicle
+``Q_i = q_i [[Δt⁵/20, Δt⁴/8, Δt³/6], [Δt⁴/8, Δt³/3, Δt²/2], [Δt³/6, Δt²/2, Δt]]`` in (position, speed,
+acceleration) and ``T`` mapping (p_F, v_F, a_F, p_L, v_L, a_L) to the state (s = p_L − p_F).
+
+Measurements (each optional per sample, NaN = missing; independent Gaussian errors, processed as
+sequential scalar updates so any subset works and the innovation log-likelihood is exact)::
+
+    radar gap            z = s             + e,  sd_gap_m
+    radar relative speed z = v_L − v_F     + e,  sd_rel_speed_mps
+    OBD/GPS speed        z = v_F           + e,  sd_speed_mps
+    IMU acceleration     z = a_F           + e,  sd_acc_mps2
+
+Leader segments: where no gap and no relative speed is measured for longer than ``leader_hold_s`` the
+leader part (s, v_L, a_L) is reset to a diffuse prior at every such sample (this decouples it from the
+follower exactly, so a trace without any leader runs the 3-state follower filter by masking) and its
+outputs are NaN there. A leader that changes without a NaN gap in between (cut-in) is not detected.
+
+One implementation of the recursion (:func:`_kalman_pass`, numba) serves the causal filter
+(:func:`filter_kinematics`), the RTS smoother (:func:`smooth_kinematics`) and the likelihood that
+:func:`tune_noise` maximises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+import numpy as np
+from numba import njit
+from scipy import optimize
+
+__all__ = ["DEFAULT_NOISE", "KalmanNoise", "Kinematics", "NoiseTuning", "filter_kinematics",
+           "innovation_loglik", "smooth_kinematics", "tune_noise"]
+
+_N = 5
+_DIFFUSE = np.array([1.0e6, 1.0e4, 1.0e2, 1.0e4, 1.0e2])
+
+
+@dataclass(frozen=True)
+class KalmanNoise:
+    """Process and measurement noise of the kinematic filter.
+
+    Parameters
+    ----------
+    jerk_psd_follower : float
+        Power spectral density of the follower's jerk [m²/s⁵].
+    jerk_psd_leader : float
+        Power spectral density of the leader's jerk [m²/s⁵].
+    sd_gap_m : float
+        Radar gap error SD [m].
+    sd_rel_speed_mps : float
+        Radar relative-speed error SD [m/s].
+    sd_speed_mps : float
+        OBD/GPS speed error SD [m/s].
+    sd_acc_mps2 : float
+        IMU longitudinal acceleration error SD [m/s²].
+    """
+
+    jerk_psd_follower: float = 1.0
+    jerk_psd_leader: float = 1.0
+    sd_gap_m: float = 0.3
+    sd_rel_speed_mps: float = 0.2
+    sd_speed_mps: float = 0.15
+    sd_acc_mps2: float = 0.1
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not np.isfinite(value) or value <= 0.0:
+                raise ValueError(f"{f.name} must be a positive finite number, got {value!r}")
+
+    def measurement_sd(self) -> np.ndarray:
+        """SDs in measurement order (gap, relative speed, speed, acceleration) [m, m/s, m/s, m/s²]."""
+        return np.array([self.sd_gap_m, self.sd_rel_speed_mps, self.sd_speed_mps, self.sd_acc_mps2])
+
+
+#: Defaults tuned by :func:`tune_noise` on JRC OpenACC ZalaZone ``dynamic_part8.csv`` (leader = position 2,
+#: follower = position 3: GPS speeds, GPS-derived gap and relative speed); there is no IMU in OpenACC, so
+#: ``sd_acc_mps2`` keeps the typical automotive-IMU value. Reproduced by ``tests/engine/test_kalman.py``.
+DEFAULT_NOISE = KalmanNoise()
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Filtered or smoothed kinematics (read-only arrays, one value per input sample).
+
+    Attributes: ``t_s`` [s]; ``gap_m`` [m], ``v_f_mps``, ``v_l_mps`` [m/s], ``a_f_mps2``, ``a_l_mps2``
+    [m/s²] and their posterior SDs ``*_sd``; leader quantities are NaN outside leader segments.
+    ``loglik`` is the innovation log-likelihood of the measurements; ``smoothed`` tells RTS from filter.
+    """
+
+    t_s: np.ndarray
+    gap_m: np.ndarray
+    v_f_mps: np.ndarray
+    a_f_mps2: np.ndarray
+    v_l_mps: np.ndarray
+    a_l_mps2: np.ndarray
+    gap_sd_m: np.ndarray
+    v_f_sd_mps: np.ndarray
+    a_f_sd_mps2: np.ndarray
+    v_l_sd_mps: np.ndarray
+    a_l_sd_mps2: np.ndarray
+    loglik: float
+    smoothed: bool
+
+
+@dataclass(frozen=True)
+class NoiseTuning:
+    """Result of :func:`tune_noise`: the noise maximising the innovation log-likelihood."""
+
+    noise: KalmanNoise
+    loglik: float
+    converged: bool
+    message: str
+    nit: int
+    warnings: tuple[str, ...] = ()
+
+
+@njit(cache=True)
+def _fill_transition(f, dt, reset):
+    for i in range(_N):
+        for j in range(_N):
+            f[i, j] = 1.0 if i == j else 0.0
+    f[1, 2] = dt
+    f[3, 4] = dt
+    if reset:
+        for i in (0, 3, 4):
+            for j in range(_N):
+                f[i, j] = 0.0
+    else:
+        f[0, 1] = -dt
+        f[0, 2] = -0.5 * dt * dt
+        f[0, 3] = dt
+        f[0, 4] = 0.5 * dt * dt
+
+
+@njit(cache=True)
+def _fill_process_noise(q, dt, q_f, q_l, reset, diffuse):
+    """Q = T·blockdiag(q_F·B, q_L·B)·Tᵀ written out (B the white-jerk block, T: s = p_L − p_F)."""
+    b00 = dt ** 5 / 20.0
+    b01 = dt ** 4 / 8.0
+    b02 = dt ** 3 / 6.0
+    b11 = dt ** 3 / 3.0
+    b12 = dt ** 2 / 2.0
+    b22 = dt
+    for i in range(_N):
+        for j in range(_N):
+            q[i, j] = 0.0
+    q[1, 1] = q_f * b11
+    q[1, 2] = q[2, 1] = q_f * b12
+    q[2, 2] = q_f * b22
+    if reset:
+        q[0, 0] = diffuse[0]
+        q[3, 3] = diffuse[3]
+        q[4, 4] = diffuse[4]
+        return
+    q[0, 0] = (q_f + q_l) * b00
+    q[0, 1] = q[1, 0] = -q_f * b01
+    q[0, 2] = q[2, 0] = -q_f * b02
+    q[0, 3] = q[3, 0] = q_l * b01
+    q[0, 4] = q[4, 0] = q_l * b02
+    q[3, 3] = q_l * b11
+    q[3, 4] = q[4, 3] = q_l * b12
+    q[4, 4] = q_l * b22
+
+
+@njit(cache=True)
+def _matmul(a, b, out):
+    for i in range(_N):
+        for j in range(_N):
+            acc = 0.0
+            for k in range(_N):
+                acc += a[i, k] * b[k, j]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def _matmul_bt(a, b, out):
+    """out = a·bᵀ."""
+    for i in range(_N):
+        for j in range(_N):
+            acc = 0.0
+            for k in range(_N):
+                acc += a[i, k] * b[j, k]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def _cholesky_solve(a, b, chol, out):
+    """Solve a·out = b for symmetric positive-definite 5×5 ``a`` (b and out 5×5)."""
+    for j in range(_N):
+        d = a[j, j]
+        for k in range(j):
+            d -= chol[j, k] * chol[j, k]
+        chol[j, j] = np.sqrt(d)
+        for i in range(j + 1, _N):
+            v = a[i, j]
+            for k in range(j):
+                v -= chol[i, k] * chol[j, k]
+            chol[i, j] = v / chol[j, j]
+    for c in range(_N):
+        for i in range(_N):
+            v = b[i, c]
+            for k in range(i):
+                v -= chol[i, k] * out[k, c]
+            out[i, c] = v / chol[i, i]
+        for i in range(_N - 1, -1, -1):
+            v = out[i, c]
+            for k in range(i + 1, _N):
+                v -= chol[k, i] * out[k, c]
+            out[i, c] = v / chol[i, i]
+
+
+@njit(cache=True)
+def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
+    """Filter (and, if ``smooth``, RTS-smooth) ``z`` (n×4: gap, rel speed, speed, acc; NaN = missing).
+
+    Returns the state means (n×5), their variances (n×5) and the innovation log-likelihood.
+    """
+    n = t_s.shape[0]
+    xf = np.zeros((n, _N))
+    pf = np.zeros((n, _N, _N))
+    xp = np.zeros((n, _N))
+    pp = np.zeros((n, _N, _N))
+    # measurement rows: gap = s, rel = v_L - v_F, speed = v_F, acc = a_F
+    h = np.zeros((4, _N))
+    h[0, 0] = 1.0
+    h[1, 1] = -1.0
+    h[1, 3] = 1.0
+    h[2, 1] = 1.0
+    h[3, 2] = 1.0
+    r = sd * sd
+    loglik = 0.0
+    x = np.zeros(_N)
+    xn = np.zeros(_N)
+    p = np.zeros((_N, _N))
+    for i in range(_N):
+        p[i, i] = diffuse[i]
+    f = np.zeros((_N, _N))
+    q = np.zeros((_N, _N))
+    tmp = np.zeros((_N, _N))
+    ph = np.zeros(_N)
+    for k in range(n):
+        if k > 0:
+            dt = t_s[k] - t_s[k - 1]
+            _fill_transition(f, dt, reset[k])
+            _fill_process_noise(q, dt, q_f, q_l, reset[k], diffuse)
+            for i in range(_N):
+                acc = 0.0
+                for j in range(_N):
+                    acc += f[i, j] * x[j]
+                xn[i] = acc
+            x[:] = xn
+            _matmul(f, p, tmp)
+            _matmul_bt(tmp, f, p)
+            for i in range(_N):
+                for j in range(_N):
+                    p[i, j] += q[i, j]
+        xp[k] = x
+        pp[k] = p
+        for m in range(4):
+            zm = z[k, m]
+            if np.isnan(zm):
+                continue
+            s = r[m]
+            pred = 0.0
+            for i in range(_N):
+                acc = 0.0
+                for j in range(_N):
+                    acc += p[i, j] * h[m, j]
+                ph[i] = acc
+                s += h[m, i] * acc
+                pred += h[m, i] * x[i]
+            nu = zm - pred
+            for i in range(_N):
+                x[i] += ph[i] * nu / s
+            for i in range(_N):
+                for j in range(i, _N):
+                    v = p[i, j] - ph[i] * ph[j] / s
+                    p[i, j] = v
+                    p[j, i] = v
+            loglik += -0.5 * (np.log(2.0 * np.pi * s) + nu * nu / s)
+        xf[k] = x
+        pf[k] = p
+    if smooth:
+        fp = np.zeros((_N, _N))
+        gt = np.zeros((_N, _N))
+        chol = np.zeros((_N, _N))
+        dp = np.zeros((_N, _N))
+        for k in range(n - 2, -1, -1):
+            _fill_transition(f, t_s[k + 1] - t_s[k], reset[k + 1])
+            # G = P_f Fᵀ P_p⁻¹  <=>  Gᵀ = P_p⁻¹ (F P_f)
+            _matmul(f, pf[k], fp)
+            _cholesky_solve(pp[k + 1], fp, chol, gt)
+            for i in range(_N):
+                acc = 0.0
+                for j in range(_N):
+                    acc += gt[j, i] * (xf[k + 1, j] - xp[k + 1, j])
+                xf[k, i] += acc
+            for i in range(_N):
+                for j in range(_N):
+                    dp[i, j] = pf[k + 1, i, j] - pp[k + 1, i, j]
+            _matmul(dp, gt, tmp)  # (P_s - P_p) Gᵀ
+            for i in range(_N):
+                for j in range(_N):
+                    acc = 0.0
+                    for m in range(_N):
+                        acc += gt[m, i] * tmp[m, j]
+                    fp[i, j] = acc
+            for i in range(_N):
+                for j in range(_N):
+                    pf[k, i, j] += 0.5 * (fp[i, j] + fp[j, i])
+    var = np.zeros((n, _N))
+    for k in range(n):
+        for i in range(_N):
+            var[k, i] = pf[k, i, i]
+    return xf, var, loglik
+
+
+def _as_series(name: str, values, n: int) -> np.ndarray:
+    if values is None:
+        return np.full(n, np.nan)
+    arr = np.asarray(values, dtype=float)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},) like t_s, got {arr.shape}")
+    if np.isinf(arr).any():
+        raise ValueError(f"{name} must not contain infinite values (use NaN for missing)")
+    return arr
+
+
+def _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s):
+    t = np.asarray(t_s, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t_s must be 1-D with at least 2 samples, got shape {t.shape}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0.0):
+        raise ValueError("t_s must be finite and strictly increasing")
+    if not np.isfinite(leader_hold_s) or leader_hold_s < 0.0:
+        raise ValueError(f"leader_hold_s must be a finite non-negative number, got {leader_hold_s!r}")
+    n = t.size
+    z = np.column_stack([_as_series("gap_m", gap_m, n), _as_series("rel_speed_mps", rel_speed_mps, n),
+                         _as_series("speed_mps", speed_mps, n), _as_series("acc_mps2", acc_mps2, n)])
+    if np.isnan(z[:, 2:]).all():
+        raise ValueError("speed_mps or acc_mps2 must hold at least one measurement")
+    seen = ~np.isnan(z[:, 0]) | ~np.isnan(z[:, 1])
+    leader = _near_measurement(t, seen, leader_hold_s)
+    return t, np.ascontiguousarray(z), leader
+
+
+def _near_measurement(t: np.ndarray, seen: np.ndarray, hold_s: float) -> np.ndarray:
+    """Samples within a leader segment: between two leader measurements at most ``hold_s`` apart, or on one."""
+    if not seen.any():
+        return np.zeros(t.size, dtype=bool)
+    idx = np.flatnonzero(seen)
+    pos = np.searchsorted(idx, np.arange(t.size))
+    prev_i = idx[np.clip(pos - 1, 0, idx.size - 1)]
+    next_i = idx[np.clip(pos, 0, idx.size - 1)]
+    on = seen.copy()
+    between = (pos > 0) & (pos < idx.size) & (t[next_i] - t[prev_i] <= hold_s)
+    return on | between
+
+
+def _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, smooth):
+    if not isinstance(noise, KalmanNoise):
+        raise ValueError(f"noise must be a KalmanNoise, got {type(noise).__name__}")
+    t, z, leader = _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s)
+    reset = ~leader
+    x, var, loglik = _kalman_pass(t, z, noise.measurement_sd(), noise.jerk_psd_follower,
+                                  noise.jerk_psd_leader, reset, _DIFFUSE, smooth)
+    sd = np.sqrt(np.maximum(var, 0.0))
+    for col in (0, 3, 4):
+        x[~leader, col] = np.nan
+        sd[~leader, col] = np.nan
+    arrays = [t.copy(), *(x[:, i].copy() for i in range(_N)), *(sd[:, i].copy() for i in range(_N))]
+    for a in arrays:
+        a.flags.writeable = False
+    return Kinematics(*arrays, loglik=float(loglik), smoothed=smooth)
+
+
+def smooth_kinematics(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
+                      noise: KalmanNoise = DEFAULT_NOISE, leader_hold_s: float = 2.0) -> Kinematics:
+    """Offline RTS-smoothed gap, speeds and accelerations (uses past and future samples).
+
+    Parameters
+    ----------
+    t_s : array_like
+        Sample times [s], strictly increasing (any, possibly irregular, rate).
+    gap_m : array_like, optional
+        Radar bumper-to-bumper gap [m], NaN where missing.
+    rel_speed_mps : array_like, optional
+        Radar relative speed v_L − v_F [m/s], NaN where missing.
+    speed_mps : array_like, optional
+        Own speed from OBD/GPS [m/s], NaN where missing.
+    acc_mps2 : array_like, optional
+        IMU longitudinal acceleration [m/s²], NaN where missing.
+    noise : KalmanNoise
+        Process and measurement noise.
+    leader_hold_s : float
+        Longest stretch without leader measurements bridged by the filter [s].
+
+    Returns
+    -------
+    Kinematics
+        Smoothed states and SDs.
+    """
+    return _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, True)
+
+
+def filter_kinematics(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
+                      noise: KalmanNoise = DEFAULT_NOISE, leader_hold_s: float = 2.0) -> Kinematics:
+    """Causal Kalman-filtered kinematics for live data (sample k uses samples ≤ k only).
+
+    Parameters are those of :func:`smooth_kinematics`. The leader segmentation looks ahead at most
+    ``leader_hold_s`` to decide whether a stretch without leader measurements is bridged; with
+    ``leader_hold_s=0`` the filter is strictly causal.
+    """
+    return _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, False)
+
+
+def innovation_loglik(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
+                      noise: KalmanNoise = DEFAULT_NOISE, leader_hold_s: float = 2.0) -> float:
+    """Innovation (prediction-error) log-likelihood of the measurements under ``noise`` [-]."""
+    return filter_kinematics(t_s, gap_m=gap_m, rel_speed_mps=rel_speed_mps, speed_mps=speed_mps,
+                             acc_mps2=acc_mps2, noise=noise, leader_hold_s=leader_hold_s).loglik
+
+
+def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
+               initial: KalmanNoise = DEFAULT_NOISE, tune: tuple[str, ...] | None = None,
+               leader_hold_s: float = 2.0, maxiter: int = 400) -> NoiseTuning:
+    """Pick the noise maximising the innovation log-likelihood (Nelder–Mead on log parameters).
+
+    Parameters
+    ----------
+    t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2 :
+        As in :func:`smooth_kinematics` ([s], [m], [m/s], [m/s], [m/s²]).
+    initial : KalmanNoise
+        Start values; parameters not tuned keep these values.
+    tune : tuple of str, optional
+        Names of :class:`KalmanNoise` fields to tune. Default: the jerk intensities plus the SD of every
+        measurement present in the data (a measurement that is absent carries no information on its SD).
+    leader_hold_s : float
+        As in :func:`smooth_kinematics` [s].
+    maxiter : int
+        Iteration limit of the optimiser.
+
+    Returns
+    -------
+    NoiseTuning
+        Tuned noise, its log-likelihood and the optimiser's status.
+    """
+    t, z, leader = _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s)
+    names = [f.name for f in fields(KalmanNoise)]
+    if tune is None:
+        present = ~np.isnan(z).all(axis=0)
+        tune = ("jerk_psd_follower",)
+        if present[0] or present[1]:
+            tune += ("jerk_psd_leader",)
+        tune += tuple(n for n, p in zip(names[2:], present) if p)
+    unknown = [n for n in tune if n not in names]
+    if unknown or not tune:
+        raise ValueError(f"tune must name KalmanNoise fields {names}, got {tune!r}")
+    reset = ~leader
+    start = asdict(initial)
+
+    def noise_of(theta):
+        return replace(initial, **{n: float(np.exp(v)) for n, v in zip(tune, theta)})
+
+    def objective(theta):
+        if np.any(np.abs(theta) > 30.0):
+            return np.inf
+        nz = noise_of(theta)
+        ll = _kalman_pass(t, z, nz.measurement_sd(), nz.jerk_psd_follower, nz.jerk_psd_leader,
+                          reset, _DIFFUSE, False)[2]
+        return -ll if np.isfinite(ll) else np.inf
+
+    theta0 = np.log([start[n] for n in tune])
+    res = optimize.minimize(objective, theta0, method="Nelder-Mead",
+                            options={"maxiter": int(maxiter), "xatol": 1e-4, "fatol": 1e-3})
+    warns = () if res.success else (f"optimizer stopped: {res.message}",)
+    return NoiseTuning(noise=noise_of(res.x), loglik=float(-res.fun), converged=bool(res.success),
+                       message=str(res.message), nit=int(res.nit), warnings=warns)
