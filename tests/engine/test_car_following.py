@@ -1,0 +1,200 @@
+"""Human-like linear ACC: running-mode kernels, the tutor's no-collision guarantee, learning-mode recovery."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from app.engine import car_following as cf
+
+DT = 0.1
+LIM = cf.AccLimits()
+LIM_ARR = LIM.as_array()
+
+
+def _d0(s, v_l, v_f, lim=LIM):
+    """The tutor's invariant D = L − F − s_min (module docstring)."""
+    b_f = min(lim.b_safe_mps2, lim.b_lead_mps2)
+    return s + v_l**2 / (2 * lim.b_lead_mps2) - v_f**2 / (2 * b_f) - lim.s_min_m
+
+
+def _min_gap_between_samples(run: cf.FollowerRun, v_l: np.ndarray) -> float:
+    """Minimum gap including the inside of each step: both cars move at constant acceleration within a step, and
+    a follower that stops inside a step (speed 0 at its end) braked at v²/(2·dx) and then stood still."""
+    a_l = np.diff(v_l) / DT
+    tau = np.linspace(0.0, DT, 21)[None, :]
+    v0 = run.speed_mps[:-1, None]
+    dx = np.diff(run.x_m)[:, None]
+    a_f = run.acc_mps2[:-1, None].copy()
+    stops = (run.speed_mps[1:, None] == 0.0) & (v0 > 0.0) & (dx > 0.0)
+    a_f[stops] = -(v0[stops] ** 2) / (2.0 * dx[stops])
+    moving_for = np.where(stops, v0 / np.where(stops, -a_f, 1.0), DT)
+    tf = np.minimum(tau, moving_for)
+    x_f = v0 * tf + 0.5 * a_f * tf**2
+    x_l = v_l[:-1, None] * tau + 0.5 * a_l[:, None] * tau**2
+    gap = run.gap_m[:-1, None] + x_l - x_f
+    return float(min(gap.min(), run.gap_m.min()))
+
+
+# --- conversions ------------------------------------------------------------------------------------------
+
+
+def test_physical_parameters_round_trip_through_beta():
+    beta = cf.beta_from_physical(1.4, 2.5, gap_gain_per_s2=0.12, speed_gain_per_s=0.5, dt_s=DT)
+    t_gap, s0 = cf.implied_equilibrium(beta)
+    assert_allclose([t_gap, s0], [1.4, 2.5], rtol=1e-12)
+    gains = cf.gains_from_beta(beta, DT)
+    assert_allclose(gains, [-0.12 * 2.5, 0.5, -0.5 - 0.12 * 1.4, 0.12], rtol=1e-12)
+    assert_allclose(cf.beta_from_gains(gains, DT), beta, rtol=1e-12)
+    # β1 ≈ Δt and β2 ≈ −Δt: the informative part is O(Δt²)
+    assert abs(beta[1] - DT) < 0.01 and abs(beta[2] + DT) < 0.01
+
+
+def test_sampler_realises_the_desired_gap_change_in_one_step():
+    beta = cf.beta_from_physical(1.5, 3.0)
+    s, v_l, v_f = 40.0, 21.0, 20.0
+    a = cf.acc_command(beta, LIM_ARR, s, v_l, v_f, 0.0, 1.2, DT)  # within the jerk band of a_prev
+    desired = beta[0] + beta[1] * v_l + beta[2] * v_f + beta[3] * s
+    # kinematics over one step with the leader at constant speed
+    realised = DT * (v_l - v_f) - 0.5 * a * DT**2
+    assert_allclose(realised, desired, rtol=1e-10)
+    assert_allclose(a, 0.1 * (s - 3.0 - 1.5 * v_f) + 0.6 * (v_l - v_f), rtol=1e-10)
+
+
+def test_profiler_clips_acceleration_and_jerk():
+    beta = cf.beta_from_physical(1.5, 3.0)
+    # far behind: sampler wants 0.1*(100-3-30)+0 = 6.7 m/s² > a_max, and jerk allows only +0.5 from 0
+    assert_allclose(cf.acc_command(beta, LIM_ARR, 100.0, 20.0, 20.0, 0.0, 0.0, DT), 0.5, rtol=1e-12)
+    assert_allclose(cf.acc_command(beta, LIM_ARR, 100.0, 20.0, 20.0, 0.0, 2.3, DT), LIM.a_max_mps2, rtol=1e-12)
+    assert_allclose(cf.cruise_command(30.0, LIM_ARR, 20.0, 0.0, DT), 0.5, rtol=1e-12)
+    assert_allclose(cf.cruise_command(21.0, LIM_ARR, 20.0, 0.0, DT), 0.25, rtol=1e-12)
+    assert_allclose(cf.cruise_command(0.0, LIM_ARR, 20.0, -3.4, DT), LIM.a_min_mps2, rtol=1e-12)
+
+
+def test_safe_speed_binds_with_the_gipps_equality():
+    beta = cf.beta_from_physical(0.3, 1.0, gap_gain_per_s2=0.3)  # a reckless driver
+    s, v_l, v_f = 28.1, 25.0, 30.0  # D >= 0, but the reaction margin asks for about -5 m/s²
+    a = cf.acc_command(beta, LIM_ARR, s, v_l, v_f, 0.0, 0.0, DT)
+    w = v_f + a * DT
+    b_f = min(LIM.b_safe_mps2, LIM.b_lead_mps2)
+    room = s + v_l**2 / (2 * LIM.b_lead_mps2) - LIM.s_min_m
+    assert w > 0
+    assert_allclose((v_f + w) * DT / 2 + w * LIM.reaction_s + w**2 / (2 * b_f), room, rtol=1e-10)
+    assert -LIM.b_safe_mps2 < a < LIM.a_min_mps2
+
+
+def test_limits_validate_and_pack():
+    arr = LIM.as_array()
+    assert arr[cf.L_A_MIN] == LIM.a_min_mps2 and arr[cf.L_B_LEAD] == LIM.b_lead_mps2
+    with pytest.raises(ValueError, match="a_min_mps2"):
+        cf.AccLimits(a_min_mps2=1.0)
+    with pytest.raises(ValueError, match="b_safe_mps2"):
+        cf.AccLimits(b_safe_mps2=2.0)
+    with pytest.raises(ValueError, match="beta"):
+        cf.gains_from_beta([1.0, 2.0])
+
+
+# --- tutor: no collision on adversarial leaders -----------------------------------------------------------
+
+
+def _leader_from_acc(v0: float, acc: np.ndarray) -> np.ndarray:
+    v = np.empty(acc.size + 1)
+    v[0] = v0
+    for k, a in enumerate(acc):
+        v[k + 1] = max(0.0, v[k] + a * DT)
+    return v
+
+
+def _assert_safe(beta, v_l, gap0, v_f0, lim=LIM):
+    t = np.arange(v_l.size) * DT
+    run = cf.simulate_follower(beta, lim, t, v_l, v_f0_mps=v_f0, gap0_m=gap0, dt_s=DT)
+    assert np.all(run.speed_mps >= 0.0)
+    assert not run.collided
+    if _d0(gap0, v_l[0], v_f0, lim) >= 0.0:
+        assert _min_gap_between_samples(run, v_l) >= lim.s_min_m - 1e-9
+    return run
+
+
+AGGRESSIVE = cf.beta_from_physical(0.4, 1.0, gap_gain_per_s2=0.25, speed_gain_per_s=0.9)
+HUMAN = cf.beta_from_physical(1.5, 3.0)
+
+
+@pytest.mark.parametrize("beta", [HUMAN, AGGRESSIVE], ids=["human", "aggressive"])
+def test_emergency_stop_of_the_leader(beta):
+    acc = np.r_[np.zeros(50), np.full(50, -LIM.b_lead_mps2), np.zeros(200)]
+    v_l = _leader_from_acc(30.0, acc)
+    run = _assert_safe(beta, v_l, gap0=30.0 * 0.8 + 2.0, v_f0=30.0)
+    assert run.speed_mps[-1] < 0.05  # stopped (at most creeping towards its stand-still gap)
+
+
+def _naive_collides(beta, v_l, gap0, v_f0):
+    """Sampler and profiler only, no tutor (plain Python reference)."""
+    g = cf.gains_from_beta(beta, DT)
+    x_l = gap0 + np.r_[0.0, np.cumsum(0.5 * (v_l[1:] + v_l[:-1]) * DT)]
+    x, v, a_prev = 0.0, v_f0, 0.0
+    for k in range(v_l.size - 1):
+        a = g[0] + g[1] * v_l[k] + g[2] * v + g[3] * (x_l[k] - x)
+        a = min(max(a, LIM.a_min_mps2, a_prev - LIM.jerk_max_mps3 * DT), LIM.a_max_mps2, a_prev + LIM.jerk_max_mps3 * DT)
+        v_new = max(0.0, v + a * DT)
+        x += 0.5 * (v + v_new) * DT
+        a_prev, v = (v_new - v) / DT, v_new
+        if x_l[k + 1] - x <= 0.0:
+            return True
+    return False
+
+
+def test_tutor_is_what_prevents_the_collision():
+    acc = np.r_[np.zeros(50), np.full(50, -LIM.b_lead_mps2), np.zeros(200)]
+    v_l = _leader_from_acc(30.0, acc)
+    assert _naive_collides(AGGRESSIVE, v_l, 14.0, 30.0)
+    run = _assert_safe(AGGRESSIVE, v_l, 14.0, 30.0)
+    assert run.stage_share["safe speed"] + run.stage_share["emergency braking"] > 0.0
+
+
+@pytest.mark.parametrize("beta", [HUMAN, AGGRESSIVE], ids=["human", "aggressive"])
+def test_cut_in_with_a_short_gap_then_hard_braking(beta):
+    # a car cuts in 20 m ahead, 5 m/s slower, and then brakes at the physical limit: D(0) >= 0
+    acc = np.r_[np.zeros(10), np.full(30, -LIM.b_lead_mps2), np.zeros(100)]
+    v_l = _leader_from_acc(20.0, acc)
+    assert _d0(20.0, 20.0, 25.0) >= 0.0
+    _assert_safe(beta, v_l, 20.0, 25.0)
+
+
+def test_cut_in_closer_than_the_invariant_still_avoids_the_collision():
+    v_l = np.full(200, 15.0)
+    assert _d0(8.0, 15.0, 25.0) < 0.0
+    run = _assert_safe(HUMAN, v_l, 8.0, 25.0)
+    assert run.acc_mps2[0] == -LIM.b_safe_mps2
+    assert run.min_gap_m > 0.0
+
+
+@pytest.mark.parametrize("period_s", [10.0, 30.0])
+def test_oscillating_leader(period_s):
+    t = np.arange(1200) * DT
+    # stop-and-go oscillation with decelerations up to 2π·12/period (≤ b_lead for period ≥ 9.5 s), clipped at 0
+    v_l = np.clip(12.0 + 12.0 * np.sin(2 * np.pi * t / period_s), 0.0, None)
+    assert np.max(-np.diff(v_l) / DT) <= LIM.b_lead_mps2  # the leader respects the physical limit
+    for beta in (HUMAN, AGGRESSIVE):
+        _assert_safe(beta, v_l, 20.0, 12.0)
+
+
+def test_random_leaders_never_lead_to_a_collision():
+    rng = np.random.default_rng(20261213)
+    lim_variants = [LIM, cf.AccLimits(reaction_s=0.0, s_min_m=0.5, ttc_min_s=0.0),
+                    cf.AccLimits(b_safe_mps2=6.0, b_lead_mps2=9.0, jerk_max_mps3=2.0)]
+    for case in range(60):
+        lim = lim_variants[case % len(lim_variants)]
+        n_seg = 30
+        seg_acc = rng.uniform(-lim.b_lead_mps2, 3.0, n_seg) * (rng.random(n_seg) < 0.7)
+        seg_len = rng.integers(3, 40, n_seg)
+        acc = np.repeat(seg_acc, seg_len)
+        v_l = _leader_from_acc(rng.uniform(0.0, 35.0), acc)
+        v_f0 = rng.uniform(0.0, 35.0)
+        # an initial state the invariant admits (D >= 0), sometimes right at its edge
+        b_f = min(lim.b_safe_mps2, lim.b_lead_mps2)
+        s_edge = lim.s_min_m + v_f0**2 / (2 * b_f) - v_l[0] ** 2 / (2 * lim.b_lead_mps2)
+        gap0 = max(s_edge, lim.s_min_m) + rng.choice([0.0, rng.uniform(0.0, 40.0)])
+        beta = cf.beta_from_physical(rng.uniform(0.3, 2.5), rng.uniform(0.5, 5.0),
+                                     gap_gain_per_s2=rng.uniform(0.02, 0.4), speed_gain_per_s=rng.uniform(0.0, 1.2))
+        _assert_safe(beta, v_l, gap0, v_f0, lim)
