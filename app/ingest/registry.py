@@ -9,7 +9,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.ingest import openacc
+from app.ingest import canlog, carscanner, openacc, tabular
 from app.ingest.errors import IngestError
 from app.ingest.trace import RawSignals, Trace, canonicalise
 
@@ -34,9 +34,18 @@ def _text_head(data: bytes) -> str:
 
 READERS: dict[str, ReaderSpec] = {
     "openacc": ReaderSpec(openacc.read, (".csv",), lambda d: openacc.sniff(_text_head(d))),
+    "carscanner": ReaderSpec(carscanner.read, (".csv",), carscanner.sniff),
+    "candump": ReaderSpec(canlog.read_candump, (".log",), canlog.sniff_candump),
+    "asc": ReaderSpec(canlog.read_asc, (".asc",), canlog.sniff_asc),
+    "blf": ReaderSpec(canlog.read_blf, (".blf",), canlog.sniff_blf),
+    "trc": ReaderSpec(canlog.read_trc, (".trc",), canlog.sniff_trc),
+    "can-csv": ReaderSpec(canlog.read_can_csv, (".csv",), canlog.sniff_can_csv),
+    "parquet": ReaderSpec(tabular.read_parquet, (".parquet", ".pq"), tabular.sniff_parquet),
+    "ndjson": ReaderSpec(tabular.read_ndjson, (".ndjson", ".jsonl", ".json"), None),
+    "csv": ReaderSpec(tabular.read_csv, (".csv", ".txt"), None),
 }
 #: Sniffing order for content that more than one reader could claim (specific before generic).
-_SNIFF_ORDER: list[str] = ["openacc"]
+_SNIFF_ORDER: list[str] = ["parquet", "blf", "carscanner", "openacc", "can-csv", "candump", "asc", "trc"]
 
 
 def detect_format(data: bytes, filename: str | None) -> str:
