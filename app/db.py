@@ -78,3 +78,13 @@ def migrate(url: str, revision: str = "head") -> None:
     if make_url(url).get_backend_name() == "sqlite" and make_url(url).database not in (None, "", ":memory:"):
         Path(make_url(url).database).parent.mkdir(parents=True, exist_ok=True)
     command.upgrade(alembic_config(url), revision)
+
+
+def after_commit(session: Session, callback) -> None:  # noqa: ANN001 - Callable[[], None]
+    """Run ``callback()`` once the session's current transaction has committed (files, job dispatch)."""
+    event.listen(session, "after_commit", lambda _s: callback(), once=True)
+
+
+def after_rollback(session: Session, callback) -> None:  # noqa: ANN001 - Callable[[], None]
+    """Run ``callback()`` if the session's current transaction rolls back (undo file writes)."""
+    event.listen(session, "after_soft_rollback", lambda _s, _t: callback(), once=True)

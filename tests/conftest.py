@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import secrets
 import uuid
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,12 @@ from sqlalchemy.exc import OperationalError
 from app.config import Settings
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Base
+
+with warnings.catch_warnings():
+    # Starlette's TestClient warns at import that httpx is deprecated in favour of httpx2; the
+    # project's HTTP client is httpx (pyproject), so the test client is imported once here, quietly.
+    warnings.filterwarnings("ignore", message=".*httpx2.*")
+    from fastapi.testclient import TestClient
 
 POSTGRES_ENV = "ECOLEAF_TEST_POSTGRES_URL"
 
@@ -185,8 +192,6 @@ def other_tenant(session_factory) -> Tenant:
 @pytest.fixture
 def client(settings: Settings) -> Iterator:
     """The real application (lifespan run) on the migrated database, through a TestClient."""
-    from fastapi.testclient import TestClient
-
     from app.main import create_app
 
     with TestClient(create_app(settings)) as test_client:

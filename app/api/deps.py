@@ -1,0 +1,88 @@
+"""Request dependencies as ``Annotated`` aliases: settings, session (one transaction per request),
+the authenticated principal, role guards and the job dispatcher."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy.orm import Session
+
+from app.api.errors import Forbidden, TooManyRequests, Unauthorized
+from app.blobstore import BlobStore
+from app.config import Settings
+from app.jobs.executor import Executor
+from app.services.auth import Principal, authenticate_token
+from app.services.trips import Storage
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """One request = one transaction: commit when the handler returns, roll back on error."""
+    session = request.app.state.session_factory()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+# scope="function": the commit happens before the response is sent, so a 202 means committed.
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+
+
+def get_principal(request: Request, session: SessionDep) -> Principal:
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise Unauthorized()
+    principal = authenticate_token(session, token.strip())
+    if principal is None:
+        raise Unauthorized("The bearer token is unknown or revoked.")
+    wait_s = request.app.state.rate_limiter.check(principal.token_id)
+    if wait_s is not None:
+        raise TooManyRequests(
+            "Too many requests for this token; slow down.", headers={"Retry-After": str(int(wait_s))}
+        )
+    return principal
+
+
+CurrentPrincipal = Annotated[Principal, Depends(get_principal)]
+
+
+def require_roles(*roles: str):  # noqa: ANN201 - a dependency callable
+    """A dependency admitting only users with one of ``roles`` (vehicles never)."""
+
+    def check(principal: CurrentPrincipal) -> Principal:
+        if not principal.has_role(*roles):
+            raise Forbidden(f"This action needs one of the roles: {', '.join(roles)}.")
+        return principal
+
+    return check
+
+
+AdminPrincipal = Annotated[Principal, Depends(require_roles("admin"))]
+
+
+def get_storage(settings: SettingsDep) -> Storage:
+    return Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+
+
+StorageDep = Annotated[Storage, Depends(get_storage)]
+
+
+def get_executor(request: Request) -> Executor:
+    return request.app.state.executor
+
+
+ExecutorDep = Annotated[Executor, Depends(get_executor)]

@@ -1,0 +1,159 @@
+"""Reading an upload body with limits: size of the request, size once decompressed.
+
+Accepts ``multipart/form-data`` (file in field ``file``, other fields as form fields) or a raw body
+(``?filename=`` and the other fields as query parameters). ``Content-Encoding: gzip``, ``.gz`` files
+and single-file ``.zip`` archives are inflated through a bounded reader: past ``max_inflated_bytes``
+the upload is refused with 413 before the whole output is produced.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+import zlib
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from starlette.datastructures import UploadFile
+
+from app.api.deps import SettingsDep
+from app.api.errors import PayloadTooLarge, UnprocessableContent
+
+CHUNK = 1024 * 1024
+MULTIPART_OVERHEAD = 64 * 1024
+GZIP_MAGIC = b"\x1f\x8b"
+ZIP_MAGIC = b"PK\x03\x04"
+
+
+@dataclass(frozen=True)
+class UploadBody:
+    """The decoded file, its name as uploaded, the name its format is read from (inside a .gz or
+    .zip), and the upload's optional fields (raw strings, validated by the route)."""
+
+    data: bytes
+    filename: str
+    parse_name: str
+    fields: dict[str, str]
+
+
+def _too_large(limit: int, what: str) -> PayloadTooLarge:
+    return PayloadTooLarge(f"The {what} exceeds the limit of {limit} bytes.", limit_bytes=limit)
+
+
+def inflate_gzip(data: bytes, limit: int) -> bytes:
+    """Decompress gzip ``data`` (all members), refusing output larger than ``limit`` bytes."""
+    out = bytearray()
+    pending = data
+    while pending:
+        inflater = zlib.decompressobj(16 + zlib.MAX_WBITS)
+        try:
+            while pending:
+                chunk = inflater.decompress(pending, CHUNK)
+                out += chunk
+                if len(out) > limit:
+                    raise _too_large(limit, "decompressed upload")
+                pending = inflater.unconsumed_tail
+                if inflater.eof:
+                    break
+            if not inflater.eof:
+                raise UnprocessableContent("The gzip stream is truncated.", code="bad-compression")
+        except zlib.error as exc:
+            raise UnprocessableContent(f"The gzip stream is corrupt: {exc}.", code="bad-compression") from exc
+        pending = inflater.unused_data
+    return bytes(out)
+
+
+def inflate_zip(data: bytes, limit: int) -> tuple[bytes, str]:
+    """The one file inside a zip archive, read with a bounded reader; returns (bytes, member name)."""
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+        members = [m for m in archive.infolist() if not m.is_dir()]
+        if len(members) != 1:
+            raise UnprocessableContent(
+                f"A zip upload must hold exactly one file, this one holds {len(members)}.", code="bad-compression"
+            )
+        out = bytearray()
+        with archive.open(members[0]) as fh:
+            while chunk := fh.read(CHUNK):
+                out += chunk
+                if len(out) > limit:
+                    raise _too_large(limit, "decompressed upload")
+        return bytes(out), members[0].filename.rsplit("/", 1)[-1]
+    except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
+        raise UnprocessableContent(f"The zip archive is corrupt: {exc}.", code="bad-compression") from exc
+
+
+def decode(data: bytes, filename: str, content_encoding: str | None, limit: int) -> tuple[bytes, str]:
+    """Undo transport and file compression; returns the log's bytes and the name to detect its format."""
+    if content_encoding and content_encoding.strip().lower() not in ("identity", "gzip", "x-gzip"):
+        raise UnprocessableContent(
+            f"Content-Encoding {content_encoding!r} is not supported (use gzip).", code="bad-compression"
+        )
+    if content_encoding and content_encoding.strip().lower() in ("gzip", "x-gzip"):
+        data = inflate_gzip(data, limit)
+    lower = filename.lower()
+    if lower.endswith(".gz"):
+        if data[:2] != GZIP_MAGIC:
+            raise UnprocessableContent(f"{filename} is named .gz but is not gzip data.", code="bad-compression")
+        data, filename = inflate_gzip(data, limit), filename[:-3]
+    elif lower.endswith(".zip"):
+        if data[:4] != ZIP_MAGIC:
+            raise UnprocessableContent(f"{filename} is named .zip but is not a zip archive.", code="bad-compression")
+        data, filename = inflate_zip(data, limit)
+    if len(data) > limit:
+        raise _too_large(limit, "decompressed upload")
+    return data, filename
+
+
+async def _read_limited(stream, limit: int) -> bytes:  # noqa: ANN001 - async byte iterator
+    out = bytearray()
+    async for chunk in stream:
+        out += chunk
+        if len(out) > limit:
+            raise _too_large(limit, "upload")
+    return bytes(out)
+
+
+async def read_upload(request: Request, settings: SettingsDep) -> UploadBody:
+    """Dependency: the upload's bytes (decompressed, within limits), file name and fields."""
+    limit = settings.max_upload_bytes
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > limit + MULTIPART_OVERHEAD:
+        raise _too_large(limit, "upload")
+    content_type = request.headers.get("content-type", "")
+    if content_type.startswith("multipart/form-data"):
+        form = await request.form(max_files=1, max_fields=20)
+        try:
+            upload = form.get("file")
+            if not isinstance(upload, UploadFile):
+                raise UnprocessableContent(
+                    "A multipart upload needs the file in the form field 'file'.", code="missing-file"
+                )
+            raw = bytearray()
+            while chunk := await upload.read(CHUNK):
+                raw += chunk
+                if len(raw) > limit:
+                    raise _too_large(limit, "upload")
+            filename = upload.filename or ""
+            fields = {k: v for k, v in form.items() if isinstance(v, str)}
+        finally:
+            await form.close()
+        data = bytes(raw)
+    else:
+        data = await _read_limited(request.stream(), limit)
+        fields = dict(request.query_params)
+        filename = fields.pop("filename", "")
+    filename = filename.replace("\\", "/").rsplit("/", 1)[-1].strip()
+    if not filename:
+        raise UnprocessableContent(
+            "The upload needs a file name (multipart filename or ?filename=) to tell its format.",
+            code="missing-filename",
+        )
+    if not data:
+        raise UnprocessableContent("The uploaded file is empty.", code="empty-file", filename=filename)
+    data, inner_name = decode(data, filename, request.headers.get("content-encoding"), settings.max_inflated_bytes)
+    return UploadBody(data=data, filename=filename, parse_name=inner_name, fields=fields)
+
+
+UploadDep = Annotated[UploadBody, Depends(read_upload)]

@@ -1,0 +1,40 @@
+"""Job kinds and their handlers.
+
+A service registers the function that does a kind of work: ``JOB_HANDLERS["score_trip"] = fn`` where
+``fn(session, trip_id)`` runs inside one transaction (it only flushes; the runner commits). The runner
+looks the handler up when a job runs, so the job machinery does not import the services.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from sqlalchemy.orm import Session
+
+JobHandler = Callable[[Session, int], None]
+
+SCORE_TRIP = "score_trip"
+
+JOB_HANDLERS: dict[str, JobHandler] = {}
+
+
+def register_handler(kind: str) -> Callable[[JobHandler], JobHandler]:
+    """Decorator: ``@register_handler("score_trip")`` makes the function the handler of that kind."""
+
+    def decorate(fn: JobHandler) -> JobHandler:
+        JOB_HANDLERS[kind] = fn
+        return fn
+
+    return decorate
+
+
+def load_handlers() -> None:
+    """Import the service modules that register handlers (a missing optional module is skipped)."""
+    import importlib
+
+    for module in ("app.services.scoring",):
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise

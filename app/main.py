@@ -1,0 +1,46 @@
+"""Application assembly: settings, database, job executor (in the lifespan), routers, error handler."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from app.api.errors import install_error_handlers
+from app.api.ratelimit import RateLimiter
+from app.api.routes import fleets, health, trips
+from app.config import Settings, get_settings
+from app.db import make_engine, make_session_factory
+from app.jobs import load_handlers, make_executor
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the ASGI app; nothing touches the database until the lifespan starts."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        resolved = settings or get_settings()
+        engine = make_engine(resolved.sqlalchemy_url)
+        app.state.settings = resolved
+        app.state.session_factory = make_session_factory(engine)
+        app.state.rate_limiter = RateLimiter(resolved.rate_limit_per_minute)
+        load_handlers()
+        app.state.executor = make_executor(resolved, app.state.session_factory)
+        app.state.executor.start()
+        try:
+            yield
+        finally:
+            app.state.executor.shutdown()
+            engine.dispose()
+
+    app = FastAPI(
+        title="ecoleaf",
+        version="0.1.0",
+        summary="Per-minute fuel leaves for fleet drivers against a simulated eco-driver.",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    for module in (health, fleets, trips):
+        app.include_router(module.router)
+    return app
