@@ -179,12 +179,14 @@ def _stats(t: np.ndarray, v: np.ndarray) -> dict[str, float]:
     }
 
 
-def _integral(t: np.ndarray, v: np.ndarray) -> float:
-    """Trapezoidal integral over consecutive samples that are both finite."""
+def _integral(t: np.ndarray, v: np.ndarray, max_gap_s: float = np.inf) -> float:
+    """Trapezoidal integral over consecutive samples both finite and at most ``max_gap_s`` apart."""
     if t.size < 2:
         return 0.0
-    seg = 0.5 * (v[1:] + v[:-1]) * np.diff(t)
-    return float(seg[np.isfinite(seg)].sum())
+    step = np.diff(t)
+    seg = 0.5 * (v[1:] + v[:-1]) * step
+    ok = np.isfinite(seg) & (step <= max_gap_s)
+    return float(seg[ok].sum())
 
 
 def resample(
@@ -328,10 +330,15 @@ def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mappi
     }
     problems += [words[m] for m in missing]
 
-    speed = data["speed_mps"].to_numpy(np.float64) if "speed_mps" in present else None
+    def source_integral(name: str) -> float:
+        # integrate the source samples, not the grid: exact at the edges and for any grid rate
+        sig = signals[name]
+        gap = np.inf if grid_desc["max_gap_s"] is None else grid_desc["max_gap_s"][name]
+        return _integral(sig.t_s, sig.values.astype(np.float64, copy=False), gap)
+
     fuel_l = None
     if "fuel_rate_lps" in present:
-        fuel_l = _integral(t_rel, data["fuel_rate_lps"].to_numpy(np.float64))
+        fuel_l = source_integral("fuel_rate_lps")
     elif "fuel_mg_per_injection" in present:
         problems.append("fuel given as mg per injection only: litres need the vehicle's cylinders and fuel density")
 
@@ -342,7 +349,7 @@ def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mappi
         signals=stats,
         missing=missing,
         duration_s=float(t_rel[-1]),
-        distance_km=_integral(t_rel, speed) / 1000.0 if speed is not None else None,
+        distance_km=source_integral("speed_mps") / 1000.0 if "speed_mps" in present else None,
         fuel_l=fuel_l,
         problems=problems,
         grid=grid_desc,
