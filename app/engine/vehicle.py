@@ -102,7 +102,9 @@ S_E_SLIP_J = 23  # ∫ F_x (ω r - v) dt [J]
 S_E_CLAMP_J = 24  # kinetic energy removed by the v ≥ 0, ω ≥ 0 standstill constraint [J]
 S_E_ENGINE_J = 25  # ∫ T_e ω_e dt, crankshaft work (negative when motoring) [J]
 S_N_SHIFTS = 26  # number of gear changes
-N_STATE = 27
+S_TCS_ACTIVE = 27  # 1 while traction control trims the engine torque
+S_TCS_INT = 28  # traction-control integral term [-]
+N_STATE = 29
 
 # ---- scalar parameter indices (params[0]) ---------------------------------------------------------------
 P_MASS_KG = 0
@@ -404,7 +406,7 @@ def _gearbox(state: np.ndarray, params, throttle: float) -> None:
         state[S_N_SHIFTS] += 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_rad: float, n_sub: int,
               dt: float) -> None:
     """Integrate ``n_sub`` steps of ``dt`` [s] with fixed pedals (throttle, brake in [0, 1])."""
@@ -418,7 +420,12 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
     ee = p[P_PAC_E]
     v_eps = p[P_V_EPS_MPS]
     idle = p[P_IDLE_RPM]
+    target = p[P_ABS_TARGET]
+    threshold = p[P_ABS_THRESHOLD]
+    kp_slip = p[P_ABS_KP]
+    ki_slip = p[P_ABS_KI]
     rad_to_rpm = 30.0 / math.pi
+    half_pi = 0.5 * math.pi
     cos_t = math.cos(grade_rad)
     f_grade = m * G_MPS2 * math.sin(grade_rad)
     f_roll0 = m * G_MPS2 * p[P_CR] * cos_t
@@ -442,15 +449,72 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
     f_bu_cmd = min(t_brake * (1.0 - p[P_BRAKE_DRIVEN_FRAC]) / r, fu_cap)
     v = state[S_V_MPS]
     w = state[S_OMEGA_RADPS]
+    x_m = state[S_X_M]
     v_start = v
     locked = state[S_CLUTCH_LOCKED] > 0.5
     abs_on = state[S_ABS_ACTIVE] > 0.5
     abs_int = state[S_ABS_INT]
+    tcs_on = state[S_TCS_ACTIVE] > 0.5
+    tcs_int = state[S_TCS_INT]
+    e_drive = 0.0
+    e_aero = 0.0
+    e_roll = 0.0
+    e_grade = 0.0
+    e_brake = 0.0
+    e_slip = 0.0
+    e_clamp = 0.0
+    e_engine = 0.0
     kappa = 0.0
     f_eff = 0.0
     t_e = 0.0
     n_e = idle
     for _ in range(n_sub):
+        # tyre: magic formula and its slope
+        d = max(abs(v), v_eps)
+        kappa = (w * r - v) / d
+        x = bb * kappa
+        phi = x - ee * (x - math.atan(x))
+        c_at = cc * math.atan(phi)
+        s_mf = math.sin(c_at)
+        f_x = d_max * s_mf
+        k = 0.0
+        if abs(c_at) < half_pi:  # rising branch: dF/dκ > 0
+            dphi = bb * (1.0 - ee + ee / (1.0 + x * x))
+            k = d_max * math.sqrt(max(1.0 - s_mf * s_mf, 0.0)) * cc / (1.0 + phi * phi) * dphi / d
+        # ABS on the driven axle: PI on slip toward -target once |κ| exceeded the threshold
+        u_abs = 1.0
+        if brake > 0.0 and v > p[P_ABS_V_MIN_MPS]:
+            if not abs_on and kappa < -threshold:
+                abs_on = True
+                abs_int = 0.0
+            if abs_on:
+                err = kappa + target
+                u_raw = 1.0 + kp_slip * err + abs_int
+                if (u_raw > 0.0 or err > 0.0) and (u_raw < 1.0 or err < 0.0):
+                    abs_int = min(max(abs_int + ki_slip * err * dt, -1.0), 0.0)
+                u_abs = min(max(1.0 + kp_slip * err + abs_int, 0.0), 1.0)
+                if abs_int >= 0.0 and err > 0.0:
+                    abs_on = False
+        else:
+            abs_on = False
+            abs_int = 0.0
+        # traction control: the same PI law trims the throttle toward +target
+        u_tcs = 1.0
+        if throttle > 0.0 and gear >= 1:
+            if not tcs_on and kappa > threshold:
+                tcs_on = True
+                tcs_int = 0.0
+            if tcs_on:
+                err = target - kappa
+                u_raw = 1.0 + kp_slip * err + tcs_int
+                if (u_raw > 0.0 or err > 0.0) and (u_raw < 1.0 or err < 0.0):
+                    tcs_int = min(max(tcs_int + ki_slip * err * dt, -1.0), 0.0)
+                u_tcs = min(max(1.0 + kp_slip * err + tcs_int, 0.0), 1.0)
+                if tcs_int >= 0.0 and err > 0.0:
+                    tcs_on = False
+        else:
+            tcs_on = False
+            tcs_int = 0.0
         # clutch and engine
         n_ws = w * i_tot * rad_to_rpm
         if gear < 1 or abs_on:
@@ -467,44 +531,15 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
             j_refl = 0.0
         elif locked:
             n_e = n_ws
-            t_e = _engine_torque(params, n_e, throttle)
+            t_e = _engine_torque(params, n_e, throttle * u_tcs)
             t_in = i_tot * (t_e * eta if t_e >= 0.0 else t_e / eta)
             j_refl = j_refl_locked
         else:
             n_e = n_launch
-            t_e = max(_engine_torque(params, n_e, throttle), 0.0)
+            t_e = max(_engine_torque(params, n_e, throttle * u_tcs), 0.0)
             t_in = i_tot * t_e * eta
             j_refl = 0.0
         j = j_d + j_refl
-        # tyre
-        d = max(abs(v), v_eps)
-        kappa = (w * r - v) / d
-        x = bb * kappa
-        at_x = math.atan(x)
-        phi = x - ee * (x - at_x)
-        at_phi = math.atan(phi)
-        f_x = d_max * math.sin(cc * at_phi)
-        dphi = bb * (1.0 - ee + ee / (1.0 + x * x))
-        slope = d_max * math.cos(cc * at_phi) * cc / (1.0 + phi * phi) * dphi
-        k = max(slope, 0.0) / d
-        # ABS on the driven axle (PI on slip toward -target)
-        u_abs = 1.0
-        if brake > 0.0 and v > p[P_ABS_V_MIN_MPS]:
-            if not abs_on and kappa < -p[P_ABS_THRESHOLD]:
-                abs_on = True
-                abs_int = 0.0
-            if abs_on:
-                err = kappa + p[P_ABS_TARGET]
-                u_raw = 1.0 + p[P_ABS_KP] * err + abs_int
-                if (u_raw > 0.0 or err > 0.0) and (u_raw < 1.0 or err < 0.0):
-                    abs_int += p[P_ABS_KI] * err * dt
-                abs_int = min(max(abs_int, -1.0), 0.0)
-                u_abs = min(max(1.0 + p[P_ABS_KP] * err + abs_int, 0.0), 1.0)
-                if abs_int >= 0.0 and err > 0.0:
-                    abs_on = False
-        else:
-            abs_on = False
-            abs_int = 0.0
         t_bd = t_bd_cmd * u_abs if w > 0.0 else 0.0
         f_bu = f_bu_cmd if v > 0.0 else 0.0
         f_aero = half_rho_cda * v * abs(v)
@@ -520,22 +555,23 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
         t_shaft = t_in - j_refl * dw / dt
         v_mid = v + 0.5 * dv
         w_mid = w + 0.5 * dw
-        state[S_E_DRIVE_J] += t_shaft * w_mid * dt
-        state[S_E_AERO_J] += f_aero * v_mid * dt
-        state[S_E_ROLL_J] += f_roll * v_mid * dt
-        state[S_E_GRADE_J] += f_grade * v_mid * dt
-        state[S_E_BRAKE_J] += (t_bd * w_mid + f_bu * v_mid) * dt
-        state[S_E_SLIP_J] += f_eff * (w_mid * r - v_mid) * dt
-        state[S_E_ENGINE_J] += t_e * n_e / rad_to_rpm * dt
-        state[S_X_M] += v_mid * dt
+        e_drive += t_shaft * w_mid * dt
+        e_aero += f_aero * v_mid * dt
+        e_roll += f_roll * v_mid * dt
+        e_grade += f_grade * v_mid * dt
+        e_brake += (t_bd * w_mid + f_bu * v_mid) * dt
+        e_slip += f_eff * (w_mid * r - v_mid) * dt
+        e_engine += t_e * n_e / rad_to_rpm * dt
+        x_m += max(v_mid, 0.0) * dt  # a stopping step ends at v = 0: no backward travel
         v += dv
         w += dw
         if v < 0.0:
-            state[S_E_CLAMP_J] += 0.5 * m_eq * v * v
+            e_clamp += 0.5 * m_eq * v * v
             v = 0.0
         if w < 0.0:
-            state[S_E_CLAMP_J] += 0.5 * j_d * w * w
+            e_clamp += 0.5 * j_d * w * w
             w = 0.0
+    state[S_X_M] = x_m
     state[S_V_MPS] = v
     state[S_OMEGA_RADPS] = w
     state[S_A_MPS2] = (v - v_start) / (n_sub * dt)
@@ -547,10 +583,20 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
     state[S_CLUTCH_LOCKED] = 1.0 if locked else 0.0
     state[S_ABS_ACTIVE] = 1.0 if abs_on else 0.0
     state[S_ABS_INT] = abs_int
+    state[S_TCS_ACTIVE] = 1.0 if tcs_on else 0.0
+    state[S_TCS_INT] = tcs_int
     state[S_THROTTLE_PCT] = 100.0 * throttle
     state[S_BRAKE_PCT] = 100.0 * brake
     state[S_T_S] += n_sub * dt
     state[S_T_IN_GEAR_S] += n_sub * dt
+    state[S_E_DRIVE_J] += e_drive
+    state[S_E_AERO_J] += e_aero
+    state[S_E_ROLL_J] += e_roll
+    state[S_E_GRADE_J] += e_grade
+    state[S_E_BRAKE_J] += e_brake
+    state[S_E_SLIP_J] += e_slip
+    state[S_E_CLAMP_J] += e_clamp
+    state[S_E_ENGINE_J] += e_engine
 
 
 @njit(cache=True)

@@ -1,0 +1,248 @@
+"""Physics tests of the longitudinal vehicle kernel (app/engine/vehicle.py) with real numbers."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numba import njit
+from numpy.testing import assert_allclose
+
+from app.engine import vehicle as V
+
+G = 9.80665
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module", params=V.PROFILES)
+def profile(request):
+    return V.load_profile(request.param)
+
+
+@pytest.fixture(scope="module")
+def mpv():
+    return V.load_profile("diesel_mpv")
+
+
+def _profile_with(base: V.VehicleProfile, **changes) -> V.VehicleProfile:
+    data = {f.name: getattr(base, f.name) for f in dataclasses.fields(base) if not f.name.startswith("_")}
+    data.update(changes)
+    data = {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
+    return V.VehicleProfile.from_dict(data)
+
+
+def _balance_residual_j(e) -> float:
+    losses = e["aero"] + e["rolling"] + e["grade"] + e["brake"] + e["tyre_slip"] + e["standstill"]
+    return e["drive"] - (e["kinetic_end"] - e["kinetic_start"] + losses)
+
+
+# ---- profiles -------------------------------------------------------------------------------------------
+def test_profiles_are_data_with_required_fields():
+    assert {"diesel_mpv", "petrol_compact"} <= set(V.PROFILES)
+    mpv = V.load_profile()
+    assert mpv.name == "diesel_mpv"
+    assert (mpv.cylinders, mpv.displacement_l, len(mpv.gear_ratios)) == (4, 1.91, 5)
+    assert 832 <= mpv.fuel_density_g_per_l <= 835
+    assert V.load_profile("petrol_compact").fuel_density_g_per_l == pytest.approx(745.0)
+    # peak torque ~200 Nm and peak power ~85 kW from the full-load map
+    rpm = np.linspace(mpv.map_rpm[0], mpv.max_rpm, 2000)
+    torque = np.interp(rpm, mpv.map_rpm, mpv.full_load_torque_nm)
+    assert torque.max() == pytest.approx(203.0)
+    assert (torque * rpm * math.pi / 30).max() / 1e3 == pytest.approx(mpv.rated_power_kw, rel=0.05)
+    p = mpv.kernel_params()
+    assert isinstance(p, tuple) and all(a.dtype == np.float64 and a.flags.c_contiguous for a in p)
+
+
+def test_profile_validation_names_the_field(mpv):
+    with pytest.raises(ValueError, match="name must be one of"):
+        V.load_profile("tractor")
+    with pytest.raises(ValueError, match="gear_ratios"):
+        _profile_with(mpv, gear_ratios=[3.8, 4.0, 1.36, 0.971, 0.763])
+    with pytest.raises(ValueError, match="shift lines"):  # downshift line above the upshift image: hunting
+        _profile_with(mpv, downshift_rpm=[1500.0, 2400.0])
+    with pytest.raises(ValueError, match="mass_kg"):
+        _profile_with(mpv, mass_kg=-1.0)
+    raw = json.loads((V.DATA_DIR / "diesel_mpv.json").read_text())
+    raw["spoiler"] = 1
+    with pytest.raises(ValueError, match="unknown fields"):
+        V.VehicleProfile.from_dict(raw)
+    with pytest.raises(ValueError, match="dt_s"):
+        V.simulate(mpv, np.zeros(3), 10.0, dt_s=0.0)
+    with pytest.raises(ValueError, match="v0_mps"):
+        V.simulate(mpv, np.zeros(3), -1.0)
+    with pytest.raises(ValueError, match="whole multiple"):
+        V.simulate(mpv, np.zeros(3), 10.0, dt_control_s=0.1005)
+
+
+# ---- physics --------------------------------------------------------------------------------------------
+def test_coast_down_matches_analytic_resistance_curve(profile):
+    """Neutral, no brake: M dv/dt = -(½ρCdA v² + m g Cr), M = m + 4 J_wheel / r² (both axles roll)."""
+    v0 = 120 / 3.6
+    run = V.simulate_pedals(profile, np.zeros(600), 0.0, v0, neutral=True)
+    a = 0.5 * profile.air_density_kgpm3 * profile.cd * profile.frontal_area_m2
+    b = profile.mass_kg * G * profile.cr
+    m_total = profile.mass_kg + 4 * profile.wheel_inertia_kgm2 / profile.wheel_radius_m**2
+    t = run.t_s
+    v_ref = math.sqrt(b / a) * np.tan(math.atan(v0 * math.sqrt(a / b)) - math.sqrt(a * b) * t / m_total)
+    moving = v_ref > 1.0
+    assert moving.sum() > 300  # a long coast, still rolling after 30 s
+    assert_allclose(run.speed_mps[moving], v_ref[moving], rtol=2e-3, atol=0.01)
+    assert np.all(run.gear == 0) and np.all(run.brake_pct == 0)
+
+
+# Quoted manufacturer 0-100 km/h figures of the real cars (manual gearboxes, with shift pauses that this
+# automatic with instantaneous shifts does not have, so the model may be up to ~1 s quicker):
+#   Fiat Multipla 1.9 JTD 115 hp (85 kW, 203 Nm): 12.3 s;  Fiat Grande Punto 1.4 16V 95 hp (70 kW): 11.9 s.
+@pytest.mark.parametrize("name, lo_s, hi_s", [("diesel_mpv", 11.0, 15.0), ("petrol_compact", 10.5, 14.0)])
+def test_full_throttle_0_100_time_is_plausible(name, lo_s, hi_s):
+    prof = V.load_profile(name)
+    run = V.simulate_pedals(prof, np.full(300, 100.0), 0.0, 0.0)
+    reached = np.flatnonzero(run.speed_mps >= 100 / 3.6)
+    assert reached.size, "never reached 100 km/h"
+    t100 = run.t_s[reached[0]]
+    assert lo_s <= t100 <= hi_s
+    assert abs(t100 - prof.reference_0_100_kmh_s) < 1.5
+    # the automatic uses every gear, never over-revs past the limiter band, tyre slip stays bounded
+    assert set(np.unique(run.gear)) == set(range(1, len(prof.gear_ratios) + 1))
+    assert run.rpm.max() <= prof.max_rpm + 1.0
+    assert np.all(np.isfinite(run.wheel_slip)) and np.abs(run.wheel_slip).max() < 0.2
+
+
+def test_hard_launch_slip_bounded_and_traction_control_matters(mpv):
+    """A hard launch on a low-grip road: traction control keeps slip near target; without it the wheel spins."""
+    wet = _profile_with(mpv, tyre_mu=0.5)
+    run = V.simulate_pedals(wet, np.full(80, 100.0), 0.0, 0.0)
+    assert np.all(np.isfinite(run.speed_mps)) and np.all(np.isfinite(run.wheel_slip))
+    assert np.abs(run.wheel_slip).max() < 0.25
+    no_tcs = _profile_with(wet, abs_kp=0.0, abs_ki=0.0)  # PI gains 0: no slip control
+    spin = V.simulate_pedals(no_tcs, np.full(80, 100.0), 0.0, 0.0)
+    assert np.all(np.isfinite(spin.wheel_slip)) and spin.wheel_slip.max() > 0.5  # spinning, but finite
+    # grip-limited acceleration on μ = 0.5 cannot exceed μ g × driven-axle share (with load transfer away)
+    assert run.acc_mps2[1:].max() < 0.5 * G * mpv.static_front_fraction * 1.02
+    assert run.speed_mps[-1] > spin.speed_mps[-1]  # controlled slip near the peak beats wheelspin
+
+
+def test_full_braking_from_130_abs_holds_target_slip(mpv):
+    v0 = 130 / 3.6
+    run = V.simulate_pedals(mpv, np.zeros(80), 100.0, v0)
+    assert np.all(np.isfinite(run.wheel_slip))
+    stopped = np.flatnonzero(run.speed_mps <= 0.0)
+    assert stopped.size
+    distance_m = run.x_m[stopped[0]]
+    ideal_m = v0**2 / (2 * mpv.tyre_mu * G)  # 66.5 m at μ = 1
+    assert 0.95 * ideal_m <= distance_m <= 1.15 * ideal_m
+    abs_phase = (run.t_s > 0.3) & (run.speed_mps > mpv.abs_min_speed_mps + 1.0)
+    assert abs_phase.sum() > 20
+    assert_allclose(run.wheel_slip[abs_phase], -mpv.abs_slip_target, atol=0.02)
+    # without ABS the wheels lock (κ = -1) and the stop is longer
+    locked = V.simulate_pedals(_profile_with(mpv, abs_kp=0.0, abs_ki=0.0), np.zeros(80), 100.0, v0)
+    d_locked = locked.x_m[np.flatnonzero(locked.speed_mps <= 0.0)[0]]
+    assert locked.wheel_slip[5:20].min() < -0.9
+    assert d_locked > 1.05 * distance_m
+
+
+def _mixed_cycle(rng, n=1200):
+    segments = [(20, 1.5), (80, 0.0), (30, -1.0), (40, 0.6), (60, 0.0), (25, -2.5), (30, 0.0), (40, 2.0)]
+    a = np.concatenate([np.full(k, val) for k, val in segments])
+    a = np.resize(a, n) + 0.3 * rng.standard_normal(n)
+    return a
+
+
+def test_energy_balance_closes_with_grade_and_braking(profile):
+    rng = np.random.default_rng(7)
+    a = _mixed_cycle(rng)
+    grade = 0.04 * np.sin(np.arange(a.size) / 150.0)
+    run = V.simulate(profile, a, 15.0, grade_rad=grade)
+    e = run.energy_j
+    assert e["brake"] > 0.05 * e["drive"] and abs(e["grade"]) > 0.01 * e["drive"]
+    assert abs(_balance_residual_j(e)) < 1e-6 * e["drive"]
+    # independent checks from the 10 Hz samples: aero work and kinetic energy
+    v = run.speed_mps
+    aero_ref = np.trapezoid(0.5 * profile.air_density_kgpm3 * profile.cd * profile.frontal_area_m2 * v**3,
+                            run.t_s)
+    assert e["aero"] == pytest.approx(aero_ref, rel=0.01)
+    p = profile.kernel_params()[0]
+    assert e["kinetic_end"] == pytest.approx(0.5 * p[V.P_M_EQ_KG] * v[-1] ** 2
+                                             + 0.5 * p[V.P_J_DRIVEN_KGM2] * run.wheel_speed_radps[-1] ** 2)
+    # the wheels receive less than the crankshaft delivers (gear efficiency, clutch slip)
+    assert e["drive"] < e["engine"]
+
+
+def test_speed_never_negative_and_standstill_is_held():
+    prof = V.load_profile("diesel_mpv")
+    rng = np.random.default_rng(3)
+    a = np.clip(1.5 * rng.standard_normal(3000), -6, 3)
+    grade = np.repeat(rng.uniform(-0.08, 0.08, 30), 100)
+    run = V.simulate(prof, a, 5.0, grade_rad=grade)
+    assert np.all(run.speed_mps >= 0.0) and np.all(run.wheel_speed_radps >= 0.0)
+    assert np.all(np.isfinite(run.x_m)) and np.all(np.diff(run.x_m) >= -1e-12)
+    # stopped on an 8 % uphill with a* = 0: the brake hold keeps it still at idle
+    hold = V.simulate(prof, np.zeros(50), 0.0, grade_rad=0.08)
+    assert np.all(hold.speed_mps == 0.0) and hold.x_m[-1] == 0.0
+    assert np.all(hold.rpm[1:] == prof.idle_rpm) and np.all(hold.brake_pct[1:] > 0)
+
+
+@pytest.mark.parametrize("v0_kmh, a_step", [(50.0, 1.0), (80.0, -2.0), (0.0, 1.5)])
+def test_controller_tracks_acceleration_step(mpv, v0_kmh, a_step):
+    a = np.r_[np.zeros(30), np.full(40, a_step)]
+    run = V.simulate(mpv, a, v0_kmh / 3.6)
+    settled = slice(31 + 10, 71)  # from 1.0 s after the step until the end
+    assert_allclose(run.acc_mps2[settled], a_step, atol=0.15)
+    if v0_kmh > 0:
+        assert_allclose(run.acc_mps2[5:31], 0.0, atol=0.05)  # cruise holds speed
+
+
+def test_gear_changes_respect_minimum_time_in_gear(profile):
+    rng = np.random.default_rng(11)
+    run = V.simulate(profile, _mixed_cycle(rng, 3000), 0.0)
+    changes = np.flatnonzero(np.diff(run.gear) != 0) + 1
+    assert changes.size >= 8 and run.n_gear_changes == changes.size
+    assert np.diff(run.t_s[changes]).min() >= profile.min_time_in_gear_s - 1e-9
+    assert run.gear.min() >= 1 and run.gear.max() <= len(profile.gear_ratios)
+
+
+def test_rpm_follows_wheel_speed_when_clutch_locked(mpv):
+    run = V.simulate(mpv, np.zeros(100), 90 / 3.6)
+    ratios = np.asarray(mpv.gear_ratios)[run.gear - 1] * mpv.final_drive
+    assert_allclose(run.rpm[1:], (run.wheel_speed_radps * ratios * 30 / math.pi)[1:], rtol=1e-5)  # rpm of the last 1 ms substep
+    assert run.gear[-1] == 5 and 1900 < run.rpm[-1] < 2200  # 90 km/h in top gear ≈ 2000 rpm
+    assert np.all(run.wheel_slip[1:] > 0) and np.all(run.wheel_slip[1:] < 0.01)  # small driving slip
+
+
+@njit(cache=True)
+def _closed_loop_caller(params, a, dt_c, dt):
+    state = V.init_state(params, 10.0)
+    out = np.empty(a.shape[0])
+    for k in range(a.shape[0]):
+        V.step_control(state, params, a[k], 0.0, dt_c, dt)
+        out[k] = state[V.S_V_MPS]
+    return out
+
+
+def test_step_control_is_callable_from_njit_and_matches_simulate(mpv):
+    a = np.r_[np.full(50, 0.8), np.full(50, -0.8)]
+    v_njit = _closed_loop_caller(mpv.kernel_params(), a, 0.1, 0.001)
+    run = V.simulate(mpv, a, 10.0)
+    assert_allclose(v_njit, run.speed_mps[1:], rtol=0, atol=1e-12)
+    assert run.speed_mps[50] == pytest.approx(10.0 + 0.8 * 5.0, abs=0.25)
+
+
+def test_numba_cache_is_written_and_reused():
+    code = (
+        "import numpy as np\n"
+        "from app.engine import vehicle as V\n"
+        "V.simulate(V.load_profile(), np.zeros(3), 10.0)\n"
+        "print(sum(V._run.stats.cache_misses.values()), sum(V._run.stats.cache_hits.values()))\n"
+    )
+    for _ in range(2):  # the first may compile if the cache is stale; the second must hit the cache
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    misses, hits = (int(x) for x in out.stdout.split())
+    assert (misses, hits) == (0, 1)
+    cache_dir = ROOT / "app" / "engine" / "__pycache__"
+    assert list(cache_dir.glob("vehicle.*.nbi")) and list(cache_dir.glob("vehicle.*.nbc"))
