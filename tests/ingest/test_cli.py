@@ -1,0 +1,56 @@
+"""``ecoleaf ingest`` through the real command-line entry point."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from app.cli import main
+
+OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+
+
+def test_json_summary(tmp_path, capsys):
+    t = 0.1 * np.arange(101)
+    df = pd.DataFrame({"t_s": t, "speed_kmh": 36.0, "rpm": 1800.0, "fuel_rate_lph": 3.6})
+    path = tmp_path / "trip.csv"
+    df.to_csv(path, index=False)
+    assert main(["ingest", str(path), "--json"]) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["format"] == "csv"
+    assert body["duration_s"] == pytest.approx(10.0)
+    assert body["distance_km"] == pytest.approx(0.1)  # 10 m/s for 10 s
+    assert body["fuel_l"] == pytest.approx(0.01)  # 1 ml/s for 10 s
+    assert body["signals"]["rpm"] == {"n": 101, "rate_hz": pytest.approx(10.0), "min": 1800.0, "max": 1800.0}
+    assert "no accelerator pedal position (gas_pedal_pct)" in body["problems"]
+
+
+def test_fuel_null_without_fuel_signal(tmp_path, capsys):
+    path = tmp_path / "trip.csv"
+    path.write_text("t_s,speed_mps\n0,1\n1,1\n")
+    assert main(["ingest", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["fuel_l"] is None
+
+
+def test_rejected_file_exits_2_with_problem_json(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("t_s,speed_mps,rpm\n0,10,1000\n0.1,10,20000\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "ingest", str(path), "--json"], capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    problem = json.loads(proc.stdout)
+    assert problem["status"] == 422 and problem["code"] == "rpm-out-of-range"
+    assert problem["location"] == "bad.csv line 3" and problem["filename"] == "bad.csv"
+
+
+@pytest.mark.skipif(not OPENACC.exists(), reason="shared OpenACC data not present")
+def test_format_and_follower_options(capsys):
+    assert main(["ingest", str(OPENACC), "--format", "openacc", "--follower", "4", "--json"]) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["format"] == "openacc" and body["rows"] == 4448
+    assert "leader_gap_m" in body["signals"]
