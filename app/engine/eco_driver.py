@@ -1,0 +1,843 @@
+"""The simulated eco-driver and the per-minute comparison block (thesis §4.1–4.2, Figs. 22–24, 34–35).
+
+For each minute m of a trip on the uniform control grid t_k = t_0 + k·Δt (Δt = 0.1 s):
+
+1. *Initial state* = the observed follower at the minute's first sample: position x_F, speed v_F,
+   acceleration a_F (``vehicle.init_state``; the gearbox picks the gear for that speed).
+2. *Leader* = the observed leader: v_L = v_F + Δv (radar relative speed), x_L = x_F + s (radar gap), with
+   x_F = ∫ v_F dt. The simulated gap is s_sim = x_L − x_sim.
+3. *Closed loop* at each 10 Hz step k (one numba kernel, :func:`_closed_loop`): the eco ACC command
+   ``car_following.acc_command`` (sampler → profiler → tutor) while a leader is seen, else
+   ``car_following.cruise_command`` towards the free-flow eco cruise speed v_set (the observed speed
+   smoothed over ``cruise_window_s`` and capped at ``cruise_cap_mps``: the speed the traffic allowed);
+   then ``vehicle.step_control`` integrates the powertrain at 1 ms for one control step.
+4. *Fuel*: the simulated speed, acceleration, RPM and throttle (= the fuel model's GasPedal) form the
+   design frame (``signals.design_frame``); FM [mg/injection] = fuel_model.predict(X, b) with b holding
+   only the driver's random intercept (the offset of this car and driver; DESIGN.md), clipped at 0
+   (over-run fuel cut-off: the linear model goes negative under hard deceleration); the fuel rate is
+   eq. 34, q = cylinders·RPM·FM / (2·1000·60·ρ_fuel) [l/s], and litres are Σ_k q_k·Δt over the minute.
+5. *Observed fuel*: the OBD fuel rate (PID 0x5E or FM through eq. 34) integrated the same way;
+   *predicted observed fuel*: the same fuel model and b on the observed speed/acceleration/pedal/RPM.
+6. ratio = observed / eco; model_ratio = predicted(observed) / eco (free of OBD sensor bias).
+   Leaf (thesis §4.2): ratio < 1.1 green, 1.1 ≤ ratio ≤ 1.5 yellow, ratio > 1.5 red. A minute with
+   ratio < 1.0 makes the driver's calibrated ACC parameters of that minute an eco-library candidate.
+7. *Unscored* minutes (reason given): too few valid samples, sensor gaps, mean speed below 10 km/h
+   (stop-and-go), no fuel signal (the simulation and model_ratio are still produced then).
+
+Explanation (``explain_minute``)
+--------------------------------
+From the two trajectories of the minute, four measured features, each turned into an estimated fuel
+contribution [l] (per-mass energies E [J/kg] → litres by m·E/(η·LHV), η = 0.30 tank-to-wheel, LHV per
+litre from ``fuel_lhv_j_per_l``):
+
+- positive-acceleration energy E⁺ = Σ max(a, 0)·v·Δt, observed minus eco;
+- braking energy E⁻ = Σ max(−a, 0)·v·Δt, observed minus eco, attributed to the gap when the observed mean
+  gap is shorter than ``short_gap_share`` of the eco mean gap ("kept a short gap and braked often"); the
+  rest of the excess E⁺ is "accelerated harder than needed (after the car ahead sped up)";
+- speed excess: the extra aerodynamic and rolling energy Σ (c_a·(v_o³ − v_r³) + g·C_r·(v_o − v_r))·Δt
+  over the traffic's speed v_r = max(v_eco, v_leader) (v_eco in free flow), counted when the observed
+  speed stayed above it on average ("cruised above the speed the traffic allowed");
+- idling / stop-and-go: extra time below ``idle_speed_mps`` times the model's idle fuel rate.
+
+The minute's fuel difference (observed − eco) is split across the features in proportion to these
+contributions; features below 10 % of the difference are dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+from numba import njit
+
+from app.engine import car_following, signals, vehicle
+from app.engine.eco_library import (
+    DEFAULT_ECO_LIBRARY,
+    ECO_LIMITS,
+    EcoEntry,
+    EcoLibrary,
+)
+
+__all__ = [
+    "EcoTrajectory",
+    "FuelModel",
+    "Kinematics",
+    "LEAVES",
+    "MinuteScore",
+    "ScoreConfig",
+    "SimRun",
+    "TripScore",
+    "explain_minute",
+    "intercept_only",
+    "leaf_for",
+    "observed_gear",
+    "predict_fuel_rate_lps",
+    "score_minutes",
+    "simulate_closed_loop",
+]
+
+LEAVES = ("green", "yellow", "red", "unscored")
+
+MSG_ACC_LEADER = "accelerated harder than needed after the car ahead sped up"
+MSG_ACC_FREE = "accelerated harder than needed"
+MSG_BRAKE = "kept a short gap and braked often"
+MSG_SPEED = "cruised above the speed the traffic allowed"
+MSG_IDLE = "idled / stop-and-go"
+MSG_ECO = "drove as economically as the eco-driver in this traffic"
+
+REASON_FEW = "too few valid samples"
+REASON_GAPS = "sensor gaps"
+REASON_SLOW = "stop-and-go below 10 km/h"
+REASON_NO_FUEL = "no fuel signal"
+
+_G_MPS2 = 9.80665
+_RHO_AIR_KG_M3 = 1.2
+_ETA_TANK_TO_WHEEL = 0.30
+
+
+class FuelModel(Protocol):
+    """What the eco-driver needs from a fuel model (contracts.md)."""
+
+    response: str
+    random_terms: tuple[str, ...]
+
+    def predict(self, data: pd.DataFrame, random_effects: np.ndarray | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """Thresholds and settings of the per-minute comparison.
+
+    Attributes
+    ----------
+    minute_s : float
+        Length of a scored slot [s] (the thesis's one minute).
+    dt_s : float
+        Control / sample step of the closed loop [s] (10 Hz).
+    vehicle_dt_s : float
+        Integration step of the vehicle model [s] (1 ms).
+    green_below, red_above : float
+        Leaf thresholds on the ratio [-]: < green_below green, > red_above red, else yellow.
+    candidate_below : float
+        A minute with ratio below this makes an eco-library candidate [-].
+    min_mean_speed_kmh : float
+        Minutes with a lower mean observed speed are unscored as stop-and-go [km/h].
+    min_valid_fraction : float
+        Share of a full minute's samples that must be valid [-].
+    max_sample_gap_s : float
+        A grid sample further than this from a measured sample is invalid (sensor gap) [s].
+    max_leader_gap_m : float
+        Radar gaps above this are treated as "no leader" (free flow) [m].
+    cruise_window_s : float
+        Smoothing window of the observed speed that sets the free-flow eco cruise speed [s].
+    cruise_cap_mps : float
+        Upper bound of the eco cruise speed [m/s] (130 km/h: the speed limit when none is known).
+    limits : car_following.AccLimits or None
+        Profiler/tutor limits of the eco ACC (``eco_library.ECO_LIMITS``; None → ``car_following.AccLimits()``).
+    idle_speed_mps : float
+        Below this speed a sample counts as idling / stop-and-go for the explanation [m/s].
+    short_gap_share : float
+        The observed mean gap is "short" below this share of the eco mean gap [-].
+    calibrate : bool
+        Calibrate the driver's ACC per minute (needed for library candidates).
+    """
+
+    minute_s: float = 60.0
+    dt_s: float = 0.1
+    vehicle_dt_s: float = 0.001
+    green_below: float = 1.1
+    red_above: float = 1.5
+    candidate_below: float = 1.0
+    min_mean_speed_kmh: float = 10.0
+    min_valid_fraction: float = 0.8
+    max_sample_gap_s: float = 1.0
+    max_leader_gap_m: float = 150.0
+    cruise_window_s: float = 10.0
+    cruise_cap_mps: float = 130.0 / 3.6
+    limits: Any = ECO_LIMITS
+    idle_speed_mps: float = 0.5
+    short_gap_share: float = 0.85
+    calibrate: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("minute_s", "dt_s", "vehicle_dt_s", "green_below", "red_above", "max_sample_gap_s",
+                     "max_leader_gap_m", "cruise_window_s", "cruise_cap_mps"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if self.red_above < self.green_below:
+            raise ValueError(f"red_above ({self.red_above!r}) must be >= green_below ({self.green_below!r})")
+        if not 0.0 < self.min_valid_fraction <= 1.0:
+            raise ValueError(f"min_valid_fraction must be in (0, 1], got {self.min_valid_fraction!r}")
+        if self.minute_s < 10 * self.dt_s:
+            raise ValueError(f"minute_s must hold at least 10 control steps, got {self.minute_s!r}")
+        n_sub = self.dt_s / self.vehicle_dt_s
+        if abs(n_sub - round(n_sub)) > 1e-6:
+            raise ValueError(f"dt_s/vehicle_dt_s must be an integer, got {self.dt_s!r}/{self.vehicle_dt_s!r}")
+
+    def limits_array(self) -> np.ndarray:
+        """The eco ACC limits as the float64 array the kernels take."""
+        limits = self.limits if self.limits is not None else car_following.AccLimits()
+        return np.ascontiguousarray(limits.as_array(), dtype=np.float64)
+
+
+def leaf_for(ratio: float, config: ScoreConfig = ScoreConfig()) -> str:
+    """Leaf colour of a ratio [-]: ``green`` < 1.1 ≤ ``yellow`` ≤ 1.5 < ``red`` (configurable)."""
+    if not math.isfinite(ratio):
+        raise ValueError(f"ratio must be finite, got {ratio!r}")
+    if ratio < config.green_below:
+        return "green"
+    if ratio > config.red_above:
+        return "red"
+    return "yellow"
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """A preprocessed trip on the uniform control grid (what ``pipeline.score_trip`` builds).
+
+    All arrays have the length of ``t_s``; NaN marks a missing value.
+
+    Attributes
+    ----------
+    t_s : time [s], uniform step ``dt_s``.
+    speed_mps, acc_mps2, x_m : follower speed [m/s], acceleration [m/s²], position ∫v dt [m].
+    gap_m, v_leader_mps, a_leader_mps2 : radar gap [m], leader speed [m/s] and acceleration [m/s²]
+        (NaN when no leader).
+    gas_pedal_pct, rpm : observed pedal [%] and engine speed [1/min] (NaN when absent).
+    fuel_rate_lps : observed fuel rate [l/s] (NaN when absent).
+    grade_rad : road grade [rad] (0 when unknown).
+    valid : bool, the sample is backed by a measurement within ``max_sample_gap_s``.
+    """
+
+    t_s: np.ndarray
+    speed_mps: np.ndarray
+    acc_mps2: np.ndarray
+    x_m: np.ndarray
+    gap_m: np.ndarray
+    v_leader_mps: np.ndarray
+    a_leader_mps2: np.ndarray
+    gas_pedal_pct: np.ndarray
+    rpm: np.ndarray
+    fuel_rate_lps: np.ndarray
+    grade_rad: np.ndarray
+    valid: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.t_s)
+        for name in ("speed_mps", "acc_mps2", "x_m", "gap_m", "v_leader_mps", "a_leader_mps2",
+                     "gas_pedal_pct", "rpm", "fuel_rate_lps", "grade_rad", "valid"):
+            arr = getattr(self, name)
+            if np.shape(arr) != (n,):
+                raise ValueError(f"{name} must have shape ({n},) like t_s, got {np.shape(arr)}")
+
+
+@dataclass(frozen=True)
+class SimRun:
+    """Closed-loop simulation output, one row per control step (state at the start of the step).
+
+    Attributes: x_m [m], speed_mps [m/s], acc_mps2 [m/s²], rpm [1/min], throttle_pct [%], brake_pct [%],
+    gear [-], gap_m [m] (NaN without leader), a_cmd_mps2 [m/s²] (the ACC command of the step).
+    """
+
+    x_m: np.ndarray
+    speed_mps: np.ndarray
+    acc_mps2: np.ndarray
+    rpm: np.ndarray
+    throttle_pct: np.ndarray
+    brake_pct: np.ndarray
+    gear: np.ndarray
+    gap_m: np.ndarray
+    a_cmd_mps2: np.ndarray
+
+
+@njit(cache=True)
+def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out):
+    """Eco ACC → vehicle closed loop over len(x_l) control steps; writes rows of ``out`` (see SimRun)."""
+    a_prev = state[vehicle.S_A_MPS2]
+    for k in range(x_l.shape[0]):
+        x = state[vehicle.S_X_M]
+        v = state[vehicle.S_V_MPS]
+        out[k, 0] = x
+        out[k, 1] = v
+        out[k, 2] = state[vehicle.S_A_MPS2]
+        out[k, 3] = state[vehicle.S_RPM]
+        out[k, 4] = state[vehicle.S_THROTTLE_PCT]
+        out[k, 5] = state[vehicle.S_BRAKE_PCT]
+        out[k, 6] = state[vehicle.S_GEAR]
+        if leader[k]:
+            s = x_l[k] - x
+            out[k, 7] = s
+            a_cmd = car_following.acc_command(beta, limits, s, v_l[k], v, a_l[k], a_prev, dt_control_s)
+        else:
+            out[k, 7] = np.nan
+            a_cmd = car_following.cruise_command(v_set[k], limits, v, a_prev, dt_control_s)
+        out[k, 8] = a_cmd
+        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s)
+        a_prev = a_cmd
+
+
+def simulate_closed_loop(
+    profile,
+    beta,
+    x_leader_m,
+    v_leader_mps,
+    a_leader_mps2,
+    v_set_mps,
+    *,
+    x0_m: float,
+    v0_mps: float,
+    a0_mps2: float = 0.0,
+    grade_rad=None,
+    limits_arr=None,
+    dt_control_s: float = 0.1,
+    dt_s: float = 0.001,
+    params=None,
+    rpm0_rpm: float = math.nan,
+    throttle0_pct: float = math.nan,
+) -> SimRun:
+    """Drive the vehicle model with the linear ACC behind a given leader (the one closed loop).
+
+    Parameters
+    ----------
+    profile : vehicle.VehicleProfile
+        The simulated car.
+    beta : array_like
+        (4,) ACC parameters β [m, s, s, -].
+    x_leader_m, v_leader_mps, a_leader_mps2 : array_like
+        Leader position [m], speed [m/s] and acceleration [m/s²] per control step; NaN position = no leader.
+    v_set_mps : array_like
+        Free-flow cruise speed per control step [m/s] (used where there is no leader).
+    x0_m, v0_mps, a0_mps2 : float
+        Initial position [m], speed [m/s] and acceleration [m/s²] of the simulated car.
+    grade_rad : array_like, optional
+        Road grade per step [rad] (0 when omitted).
+    limits_arr : numpy.ndarray, optional
+        ``AccLimits.as_array()`` (default limits when omitted).
+    dt_control_s, dt_s : float
+        Control step [s] and vehicle integration step [s].
+    params : tuple, optional
+        ``profile.kernel_params()`` when already computed.
+    rpm0_rpm : float, optional
+        Observed engine speed at the start [1/min]: selects the gear whose engine speed at ``v0_mps`` is
+        nearest (otherwise the gearbox's own choice for that speed).
+    throttle0_pct : float, optional
+        Observed pedal at the start [%] (the throttle before the first control step).
+
+    Returns
+    -------
+    SimRun
+    """
+    x_l = np.ascontiguousarray(x_leader_m, dtype=np.float64)
+    n = x_l.shape[0]
+    arrays = {"v_leader_mps": v_leader_mps, "a_leader_mps2": a_leader_mps2, "v_set_mps": v_set_mps}
+    conv = {k: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,))) for k, a in arrays.items()}
+    grade = np.zeros(n) if grade_rad is None else np.ascontiguousarray(
+        np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,)))
+    b = np.ascontiguousarray(beta, dtype=np.float64)
+    if b.shape != (4,):
+        raise ValueError(f"beta must have 4 elements, got shape {b.shape}")
+    if not (math.isfinite(v0_mps) and v0_mps >= 0.0):
+        raise ValueError(f"v0_mps must be finite and >= 0, got {v0_mps!r}")
+    if not math.isfinite(x0_m):
+        raise ValueError(f"x0_m must be finite, got {x0_m!r}")
+    leader = np.isfinite(x_l) & np.isfinite(conv["v_leader_mps"])
+    v_l = np.where(leader, conv["v_leader_mps"], 0.0)
+    a_l = np.where(leader & np.isfinite(conv["a_leader_mps2"]), conv["a_leader_mps2"], 0.0)
+    x_l = np.where(leader, x_l, 0.0)
+    v_set = np.nan_to_num(conv["v_set_mps"], nan=0.0)
+    if params is None:
+        params = profile.kernel_params()
+    limits = (car_following.AccLimits().as_array() if limits_arr is None else limits_arr)
+    limits = np.ascontiguousarray(limits, dtype=np.float64)
+    state = vehicle.init_state(params, float(v0_mps), float(a0_mps2) if math.isfinite(a0_mps2) else 0.0)
+    state[vehicle.S_X_M] = x0_m
+    gear = observed_gear(profile, v0_mps, rpm0_rpm)
+    if gear:
+        n_ws = v0_mps / profile.wheel_radius_m * profile.gear_ratios[gear - 1] * profile.final_drive * 30 / math.pi
+        state[vehicle.S_GEAR] = gear
+        state[vehicle.S_RPM] = n_ws
+        state[vehicle.S_CLUTCH_LOCKED] = 1.0
+    if math.isfinite(throttle0_pct):
+        state[vehicle.S_THROTTLE_PCT] = min(max(throttle0_pct, 0.0), 100.0)
+    out = np.empty((n, 9))
+    _closed_loop(state, params, b, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out)
+    gap = out[:, 7].copy()
+    return SimRun(x_m=out[:, 0].copy(), speed_mps=out[:, 1].copy(), acc_mps2=out[:, 2].copy(),
+                  rpm=out[:, 3].copy(), throttle_pct=out[:, 4].copy(), brake_pct=out[:, 5].copy(),
+                  gear=out[:, 6].copy(), gap_m=gap, a_cmd_mps2=out[:, 8].copy())
+
+
+def observed_gear(profile, speed_mps: float, rpm_rpm: float) -> int:
+    """The gear (1..n) whose engine speed at ``speed_mps`` [m/s] is nearest the observed ``rpm_rpm`` [1/min].
+
+    0 when the engine speed is unknown, the car is slower than 2 m/s, or no gear puts the engine within
+    15 % of the observed speed at or above idle (clutch slipping, neutral).
+    """
+    if not (math.isfinite(rpm_rpm) and math.isfinite(speed_mps)) or speed_mps < 2.0 or rpm_rpm <= 0.0:
+        return 0
+    w = speed_mps / profile.wheel_radius_m * profile.final_drive * 30.0 / math.pi
+    n_gear = np.array([w * g for g in profile.gear_ratios])
+    best = int(np.argmin(np.abs(n_gear - rpm_rpm)))
+    if abs(n_gear[best] - rpm_rpm) > 0.15 * rpm_rpm or n_gear[best] < profile.idle_rpm:
+        return 0
+    return best + 1
+
+
+def intercept_only(fuel_model: FuelModel, random_effects) -> np.ndarray | None:
+    """The random-effects vector with only the ``(Intercept)`` term kept (None when the model has none)."""
+    terms = tuple(getattr(fuel_model, "random_terms", ()))
+    if not terms:
+        return None
+    b = np.zeros(len(terms))
+    if random_effects is None:
+        return b
+    full = np.asarray(random_effects, dtype=float)
+    if full.shape != (len(terms),):
+        raise ValueError(f"random_effects must have shape ({len(terms)},) like random_terms, got {full.shape}")
+    if "(Intercept)" in terms:
+        i = terms.index("(Intercept)")
+        b[i] = full[i]
+    return b
+
+
+def predict_fuel_rate_lps(
+    fuel_model: FuelModel, speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm, random_effects, *, cylinders: int,
+    fuel_density_g_per_l: float,
+) -> np.ndarray:
+    """Fuel rate [l/s] the model predicts for a driving trace (FM clipped at 0, then eq. 34).
+
+    Parameters
+    ----------
+    fuel_model : FuelModel
+        Predicts ``FM`` [mg/injection] from the design frame.
+    speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm : array_like
+        Speed [m/s], acceleration [m/s²], pedal/throttle [%], engine speed [1/min].
+    random_effects : numpy.ndarray or None
+        b ordered as ``fuel_model.random_terms``.
+    cylinders : int
+        Number of cylinders [-].
+    fuel_density_g_per_l : float
+        Fuel density [g/l].
+    """
+    response = getattr(fuel_model, "response", "FM")
+    if response != "FM":
+        raise ValueError(f"fuel_model.response must be 'FM' [mg/injection], got {response!r}")
+    frame = signals.design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm)
+    fm = np.asarray(fuel_model.predict(frame, random_effects), dtype=float)
+    fm = np.maximum(fm, 0.0)
+    return np.asarray(signals.fuel_rate_lps_from_fm(fm, np.asarray(rpm_rpm, dtype=float), cylinders,
+                                                    fuel_density_g_per_l), dtype=float)
+
+
+def explain_minute(
+    dt_s: float,
+    obs_speed_mps,
+    obs_acc_mps2,
+    obs_gap_m,
+    eco_speed_mps,
+    eco_acc_mps2,
+    eco_gap_m,
+    excess_l: float,
+    *,
+    eco_l: float,
+    mass_kg: float,
+    cd_a_m2: float,
+    cr: float,
+    idle_fuel_lps: float,
+    fuel_lhv_j_per_l: float = 35.9e6,
+    idle_speed_mps: float = 0.5,
+    short_gap_share: float = 0.85,
+    min_share: float = 0.10,
+    leader_speed_mps=None,
+) -> tuple[tuple[str, float], ...]:
+    """Plain-words reasons for a minute's extra fuel, each with the litres it cost (module docstring).
+
+    Parameters
+    ----------
+    dt_s : float
+        Sample step [s].
+    obs_speed_mps, obs_acc_mps2, obs_gap_m : array_like
+        Observed speed [m/s], acceleration [m/s²] and gap [m] (NaN without leader).
+    eco_speed_mps, eco_acc_mps2, eco_gap_m : array_like
+        The eco-driver's, same length.
+    excess_l : float
+        Observed minus eco litres of the minute [l].
+    eco_l : float
+        Eco litres of the minute [l] (a difference within 2 % of it counts as "like the eco-driver").
+    mass_kg, cd_a_m2, cr : float
+        Vehicle mass [kg], drag area C_d·A [m²], rolling-resistance coefficient [-].
+    idle_fuel_lps : float
+        Fuel rate at idle [l/s].
+    fuel_lhv_j_per_l : float
+        Lower heating value of the fuel per litre [J/l].
+    idle_speed_mps : float
+        Below this speed a sample is idling [m/s].
+    short_gap_share : float
+        The observed gap is short below this share of the eco gap [-].
+    min_share : float
+        Reasons with a smaller share of the difference are dropped [-].
+    leader_speed_mps : array_like, optional
+        Leader speed [m/s] (NaN without leader): the traffic's speed is max(eco, leader) where known.
+
+    Returns
+    -------
+    tuple of (message, litres)
+        Sorted by litres, largest first; ``(MSG_ECO, excess_l)`` when the minute was as good as eco.
+    """
+    vo = np.nan_to_num(np.asarray(obs_speed_mps, dtype=float))
+    ao = np.nan_to_num(np.asarray(obs_acc_mps2, dtype=float))
+    go = np.asarray(obs_gap_m, dtype=float)
+    ve = np.nan_to_num(np.asarray(eco_speed_mps, dtype=float))
+    ae = np.nan_to_num(np.asarray(eco_acc_mps2, dtype=float))
+    ge = np.asarray(eco_gap_m, dtype=float)
+    if not math.isfinite(excess_l) or excess_l <= max(0.02 * eco_l, 1e-6):
+        return ((MSG_ECO, float(excess_l) if math.isfinite(excess_l) else 0.0),)
+    j_to_l = mass_kg / (_ETA_TANK_TO_WHEEL * fuel_lhv_j_per_l)
+    e_pos = float(np.sum(np.maximum(ao, 0) * vo) - np.sum(np.maximum(ae, 0) * ve)) * dt_s
+    e_neg = float(np.sum(np.maximum(-ao, 0) * vo) - np.sum(np.maximum(-ae, 0) * ve)) * dt_s
+    w_dyn = max(e_pos, 0.0)
+    both = np.isfinite(go) & np.isfinite(ge)
+    has_leader = bool(both.mean() > 0.5) if both.size else False
+    short_gap = has_leader and float(np.mean(go[both])) < short_gap_share * float(np.mean(ge[both]))
+    w_brake = min(max(e_neg, 0.0), w_dyn) if short_gap else 0.0
+    w_acc = w_dyn - w_brake
+    c_aero = 0.5 * _RHO_AIR_KG_M3 * cd_a_m2 / mass_kg
+    vl = np.asarray(leader_speed_mps, dtype=float) if leader_speed_mps is not None else np.full(vo.shape, np.nan)
+    v_ref = np.where(np.isfinite(vl), np.maximum(ve, vl), ve)
+    speed_energy = float(np.sum(c_aero * (vo ** 3 - v_ref ** 3) + _G_MPS2 * cr * (vo - v_ref))) * dt_s
+    w_speed = max(speed_energy, 0.0) if float(np.mean(vo - v_ref)) > 0.0 else 0.0
+    idle_s = float(np.sum(vo < idle_speed_mps) - np.sum(ve < idle_speed_mps)) * dt_s
+    contributions = {
+        MSG_ACC_LEADER if has_leader else MSG_ACC_FREE: w_acc * j_to_l,
+        MSG_BRAKE: w_brake * j_to_l,
+        MSG_SPEED: w_speed * j_to_l,
+        MSG_IDLE: max(idle_s, 0.0) * idle_fuel_lps,
+    }
+    total = sum(contributions.values())
+    if total <= 0.0:
+        return ()
+    shares = {k: excess_l * c / total for k, c in contributions.items() if c / total >= min_share}
+    norm = sum(shares.values())
+    shares = {k: excess_l * v / norm for k, v in shares.items()}
+    return tuple(sorted(((k, float(v)) for k, v in shares.items()), key=lambda kv: -kv[1]))
+
+
+@dataclass(frozen=True)
+class MinuteScore:
+    """The comparison of one minute (thesis §4.2 comparison block).
+
+    Attributes
+    ----------
+    index : int
+        Minute number from the trip start.
+    t_start_s, t_end_s : float
+        Time span [s] (end exclusive).
+    observed_l, eco_l, predicted_observed_l : float
+        Observed (OBD), eco-driver and model-predicted-observed fuel over the minute [l] (NaN if unknown).
+    ratio, model_ratio : float
+        observed/eco and predicted_observed/eco [-] (NaN if unknown).
+    leaf : str
+        ``green``, ``yellow``, ``red`` or ``unscored``.
+    reason : str or None
+        Why a minute is unscored.
+    explanation : tuple of (str, float)
+        Plain-words reasons with the litres each cost [l].
+    eco_entry : EcoEntry or None
+        The eco parameters used.
+    calibration : AccCalibration or None
+        The driver's ACC calibration of the minute.
+    candidate : EcoEntry or None
+        The eco-library candidate made from this minute (ratio < 1.0).
+    distance_m, eco_distance_m : float
+        Distance driven by the observed and the simulated car [m].
+    mean_speed_kmh : float
+        Mean observed speed [km/h].
+    min_eco_gap_m : float
+        Smallest simulated gap to the leader [m] (NaN without leader): > 0 means no collision.
+    """
+
+    index: int
+    t_start_s: float
+    t_end_s: float
+    observed_l: float
+    eco_l: float
+    predicted_observed_l: float
+    ratio: float
+    model_ratio: float
+    leaf: str
+    reason: str | None
+    explanation: tuple[tuple[str, float], ...]
+    eco_entry: EcoEntry | None
+    calibration: Any
+    candidate: EcoEntry | None
+    distance_m: float = math.nan
+    eco_distance_m: float = math.nan
+    mean_speed_kmh: float = math.nan
+    min_eco_gap_m: float = math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly summary (NaN → None)."""
+        def num(x: float) -> float | None:
+            return None if x is None or not math.isfinite(x) else float(x)
+        return {
+            "index": self.index, "t_start_s": self.t_start_s, "t_end_s": self.t_end_s,
+            "observed_l": num(self.observed_l), "eco_l": num(self.eco_l),
+            "predicted_observed_l": num(self.predicted_observed_l), "ratio": num(self.ratio),
+            "model_ratio": num(self.model_ratio), "leaf": self.leaf, "reason": self.reason,
+            "explanation": [{"message": m, "litres": num(v)} for m, v in self.explanation],
+            "eco_entry": None if self.eco_entry is None else self.eco_entry.to_dict(),
+            "candidate": None if self.candidate is None else self.candidate.to_dict(),
+            "distance_m": num(self.distance_m), "eco_distance_m": num(self.eco_distance_m),
+            "mean_speed_kmh": num(self.mean_speed_kmh), "min_eco_gap_m": num(self.min_eco_gap_m),
+        }
+
+
+@dataclass(frozen=True)
+class EcoTrajectory:
+    """The eco-driver's simulated signals on the trip grid (NaN where no minute was simulated)."""
+
+    t_s: np.ndarray
+    x_m: np.ndarray
+    speed_mps: np.ndarray
+    acc_mps2: np.ndarray
+    rpm: np.ndarray
+    throttle_pct: np.ndarray
+    gear: np.ndarray
+    gap_m: np.ndarray
+    fuel_rate_lps: np.ndarray
+
+
+@dataclass(frozen=True)
+class TripScore:
+    """Scores of every minute of a trip.
+
+    Attributes
+    ----------
+    minutes : tuple of MinuteScore
+    totals : dict
+        ``observed_l`` and ``eco_l`` over the scored minutes [l], ``distance_km`` of the trip [km], and
+        counts ``green``, ``yellow``, ``red``, ``unscored``.
+    warnings : tuple of str
+    eco : EcoTrajectory
+        The simulated eco-driver.
+    candidates : tuple of EcoEntry
+        Eco-library candidates of the trip.
+    random_effects : numpy.ndarray or None
+        The driver's random effects used (full vector, ordered as the model's random_terms).
+    driver_stats : object or None
+        The driver's accumulated fuel-model statistics after this trip (``lmm.GroupStats``), if any.
+    """
+
+    minutes: tuple[MinuteScore, ...]
+    totals: dict[str, float]
+    warnings: tuple[str, ...]
+    eco: EcoTrajectory
+    candidates: tuple[EcoEntry, ...] = ()
+    random_effects: np.ndarray | None = None
+    driver_stats: Any = None
+    calibrations: tuple[Any, ...] = field(default=())
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly summary: ``minutes`` and ``totals`` (the CLI's output)."""
+        return {"minutes": [m.to_dict() for m in self.minutes], "totals": dict(self.totals),
+                "warnings": list(self.warnings)}
+
+
+def _cruise_speed(speed_mps: np.ndarray, window_n: int, cap_mps: float) -> np.ndarray:
+    """Observed speed smoothed by a centred moving average of ``window_n`` samples, capped at ``cap_mps``."""
+    v = pd.Series(speed_mps).interpolate(limit_direction="both").to_numpy(dtype=float)
+    v = np.nan_to_num(v)
+    smooth = pd.Series(v).rolling(max(window_n, 1), center=True, min_periods=1).mean().to_numpy()
+    return np.minimum(smooth, cap_mps)
+
+
+def _minute_slices(n: int, per_minute: int) -> list[slice]:
+    return [slice(i, min(i + per_minute, n)) for i in range(0, n, per_minute)]
+
+
+def score_minutes(
+    kin: Kinematics,
+    profile,
+    fuel_model: FuelModel,
+    *,
+    random_effects=None,
+    eco_library: EcoLibrary | None = None,
+    calibrations=None,
+    source: str = "driver",
+    config: ScoreConfig = ScoreConfig(),
+) -> TripScore:
+    """Simulate the eco-driver minute by minute and compare its fuel with the observed (module docstring).
+
+    Parameters
+    ----------
+    kin : Kinematics
+        Preprocessed trip on a uniform grid of step ``config.dt_s``.
+    profile : vehicle.VehicleProfile
+        The car (simulated and observed).
+    fuel_model : FuelModel
+        Fuel model predicting FM [mg/injection].
+    random_effects : array_like, optional
+        The driver's random effects ordered as ``fuel_model.random_terms`` (only the intercept is used).
+    eco_library : EcoLibrary, optional
+        Eco parameters (``DEFAULT_ECO_LIBRARY`` when omitted).
+    calibrations : sequence of AccCalibration or None, optional
+        The driver's ACC calibration per minute (for library candidates).
+    source : str
+        Label of the driver in library candidates.
+    config : ScoreConfig
+    """
+    library = DEFAULT_ECO_LIBRARY if eco_library is None else eco_library
+    n = len(kin.t_s)
+    if n < 2:
+        raise ValueError(f"kin must hold at least 2 samples, got {n}")
+    dt = config.dt_s
+    steps = np.diff(kin.t_s)
+    if np.max(np.abs(steps - dt)) > 1e-6:
+        raise ValueError(f"kin.t_s must be a uniform grid of step {dt} s")
+    per_minute = int(round(config.minute_s / dt))
+    slots = _minute_slices(n, per_minute)
+    if calibrations is not None and len(calibrations) != len(slots):
+        raise ValueError(f"calibrations must have one entry per minute ({len(slots)}), got {len(calibrations)}")
+    params = profile.kernel_params()
+    limits = config.limits_array()
+    b_eco = intercept_only(fuel_model, random_effects)
+    cyl, rho = int(profile.cylinders), float(profile.fuel_density_g_per_l)
+    cd_a = float(profile.cd) * float(profile.frontal_area_m2)
+    sub_dt = config.vehicle_dt_s
+
+    leader_ok = np.isfinite(kin.gap_m) & np.isfinite(kin.v_leader_mps) & (kin.gap_m <= config.max_leader_gap_m)
+    x_leader = np.where(leader_ok, kin.x_m + kin.gap_m, np.nan)
+    v_set = _cruise_speed(kin.speed_mps, int(round(config.cruise_window_s / dt)), config.cruise_cap_mps)
+    have_pedal_rpm = np.isfinite(kin.gas_pedal_pct) & np.isfinite(kin.rpm)
+
+    eco_cols = {k: np.full(n, np.nan) for k in ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear",
+                                                 "gap_m", "fuel_rate_lps")}
+    # Observed predicted fuel for the whole trip in one call.
+    pred_obs = np.full(n, np.nan)
+    if have_pedal_rpm.any():
+        idx = np.flatnonzero(have_pedal_rpm & np.isfinite(kin.speed_mps))
+        acc_obs = np.nan_to_num(kin.acc_mps2[idx])
+        pred_obs[idx] = predict_fuel_rate_lps(fuel_model, kin.speed_mps[idx], acc_obs, kin.gas_pedal_pct[idx],
+                                              kin.rpm[idx], b_eco, cylinders=cyl, fuel_density_g_per_l=rho)
+    idle_fuel_lps = float(predict_fuel_rate_lps(fuel_model, [0.0], [0.0], [0.0], [float(profile.idle_rpm)],
+                                                b_eco, cylinders=cyl, fuel_density_g_per_l=rho)[0])
+
+    plans: list[dict[str, Any]] = []
+    sim_idx: list[np.ndarray] = []
+    for m, sl in enumerate(slots):
+        t0 = float(kin.t_s[sl.start])
+        t1 = t0 + config.minute_s
+        seg_n = sl.stop - sl.start
+        valid = kin.valid[sl] & np.isfinite(kin.speed_mps[sl])
+        plan: dict[str, Any] = {"index": m, "sl": sl, "t0": t0, "t1": t1, "reason": None, "entry": None}
+        mean_v = float(np.nanmean(kin.speed_mps[sl])) if np.isfinite(kin.speed_mps[sl]).any() else math.nan
+        plan["mean_speed_kmh"] = mean_v * 3.6
+        if int(valid.sum()) < config.min_valid_fraction * per_minute:
+            plan["reason"] = REASON_GAPS if seg_n >= config.min_valid_fraction * per_minute else REASON_FEW
+        elif not mean_v * 3.6 >= config.min_mean_speed_kmh:
+            plan["reason"] = REASON_SLOW
+        plans.append(plan)
+        if plan["reason"] is not None:
+            continue
+        lead = leader_ok[sl]
+        regime_mps = float(np.mean(kin.v_leader_mps[sl][lead])) if lead.any() else mean_v
+        entry = library.select(max(regime_mps, 0.0) * 3.6)
+        plan["entry"] = entry
+        first = sl.start
+        run = simulate_closed_loop(
+            profile, entry.beta_array(), x_leader[sl], kin.v_leader_mps[sl], kin.a_leader_mps2[sl], v_set[sl],
+            x0_m=float(kin.x_m[first]), v0_mps=max(float(kin.speed_mps[first]), 0.0),
+            a0_mps2=float(np.nan_to_num(kin.acc_mps2[first])), grade_rad=kin.grade_rad[sl], limits_arr=limits,
+            dt_control_s=dt, dt_s=sub_dt, params=params, rpm0_rpm=float(kin.rpm[first]),
+            throttle0_pct=float(kin.gas_pedal_pct[first]))
+        eco_cols["x_m"][sl] = run.x_m
+        eco_cols["speed_mps"][sl] = run.speed_mps
+        eco_cols["acc_mps2"][sl] = run.acc_mps2
+        eco_cols["rpm"][sl] = run.rpm
+        eco_cols["throttle_pct"][sl] = run.throttle_pct
+        eco_cols["gear"][sl] = run.gear
+        eco_cols["gap_m"][sl] = run.gap_m
+        sim_idx.append(np.arange(sl.start, sl.stop))
+
+    if sim_idx:
+        idx = np.concatenate(sim_idx)
+        eco_cols["fuel_rate_lps"][idx] = predict_fuel_rate_lps(
+            fuel_model, eco_cols["speed_mps"][idx], eco_cols["acc_mps2"][idx], eco_cols["throttle_pct"][idx],
+            eco_cols["rpm"][idx], b_eco, cylinders=cyl, fuel_density_g_per_l=rho)
+
+    minutes: list[MinuteScore] = []
+    candidates: list[EcoEntry] = []
+    warnings: list[str] = []
+    counts = {"green": 0, "yellow": 0, "red": 0, "unscored": 0}
+    tot_obs = tot_eco = 0.0
+    for plan in plans:
+        sl = plan["sl"]
+        calib = None if calibrations is None else calibrations[plan["index"]]
+        dist = float(kin.x_m[sl.stop - 1] - kin.x_m[sl.start]) + float(np.nan_to_num(kin.speed_mps[sl.stop - 1])) * dt
+        common = {"index": plan["index"], "t_start_s": plan["t0"], "t_end_s": plan["t1"],
+                  "calibration": calib, "distance_m": dist, "mean_speed_kmh": plan["mean_speed_kmh"]}
+        if plan["reason"] is not None:
+            counts["unscored"] += 1
+            minutes.append(MinuteScore(observed_l=math.nan, eco_l=math.nan, predicted_observed_l=math.nan,
+                                       ratio=math.nan, model_ratio=math.nan, leaf="unscored",
+                                       reason=plan["reason"], explanation=(), eco_entry=None, candidate=None,
+                                       **common))
+            continue
+        eco_dist = float(eco_cols["x_m"][sl.stop - 1] - eco_cols["x_m"][sl.start]) + \
+            float(eco_cols["speed_mps"][sl.stop - 1]) * dt
+        eco_q = eco_cols["fuel_rate_lps"][sl]
+        eco_l = float(np.sum(eco_q) * dt)
+        if eco_dist > 1.0 and dist > 1.0:
+            eco_l *= dist / eco_dist
+        obs_q = kin.fuel_rate_lps[sl]
+        has_fuel = np.isfinite(obs_q)
+        observed_l = float(np.sum(obs_q[has_fuel]) * dt * len(obs_q) / has_fuel.sum()) if has_fuel.mean() >= \
+            config.min_valid_fraction else math.nan
+        p = pred_obs[sl]
+        pred_l = float(np.sum(p) * dt) if np.isfinite(p).all() else math.nan
+        ratio = observed_l / eco_l if math.isfinite(observed_l) and eco_l > 0 else math.nan
+        model_ratio = pred_l / eco_l if math.isfinite(pred_l) and eco_l > 0 else math.nan
+        gaps = eco_cols["gap_m"][sl]
+        min_gap = float(np.nanmin(gaps)) if np.isfinite(gaps).any() else math.nan
+        if math.isfinite(min_gap) and min_gap <= 0.0:
+            warnings.append(f"minute {plan['index']}: simulated gap reached {min_gap:.2f} m")
+        if math.isfinite(ratio):
+            leaf, reason = leaf_for(ratio, config), None
+            counts[leaf] += 1
+            tot_obs += observed_l
+            tot_eco += eco_l
+        else:
+            leaf, reason = "unscored", REASON_NO_FUEL
+            counts["unscored"] += 1
+        excess = (observed_l if math.isfinite(observed_l) else pred_l) - eco_l
+        explanation = explain_minute(
+            dt, kin.speed_mps[sl], kin.acc_mps2[sl], np.where(leader_ok[sl], kin.gap_m[sl], np.nan),
+            eco_cols["speed_mps"][sl], eco_cols["acc_mps2"][sl], gaps, excess, eco_l=eco_l,
+            mass_kg=float(profile.mass_kg), cd_a_m2=cd_a, cr=float(profile.cr), idle_fuel_lps=idle_fuel_lps,
+            idle_speed_mps=config.idle_speed_mps, short_gap_share=config.short_gap_share,
+            leader_speed_mps=np.where(leader_ok[sl], kin.v_leader_mps[sl], np.nan),
+        ) if math.isfinite(excess) else ()
+        candidate = None
+        if (leaf != "unscored" and ratio < config.candidate_below and calib is not None
+                and getattr(calib, "refused", None) is None and getattr(calib, "converged", False)
+                and calib.time_gap_s > 0):
+            candidate = EcoEntry(beta=tuple(np.asarray(calib.beta, dtype=float)), band=plan["entry"].band,
+                                 time_gap_s=float(calib.time_gap_s),
+                                 standstill_gap_m=max(float(calib.standstill_gap_m), 0.0),
+                                 source=source, ratio=ratio, n_minutes=1)
+            candidates.append(candidate)
+        minutes.append(MinuteScore(observed_l=observed_l, eco_l=eco_l, predicted_observed_l=pred_l, ratio=ratio,
+                                   model_ratio=model_ratio, leaf=leaf, reason=reason, explanation=explanation,
+                                   eco_entry=plan["entry"], candidate=candidate, eco_distance_m=eco_dist,
+                                   min_eco_gap_m=min_gap, **common))
+    dist_km = float(np.nanmax(kin.x_m) - np.nanmin(kin.x_m)) / 1000.0 if np.isfinite(kin.x_m).any() else 0.0
+    totals: dict[str, float] = {"observed_l": tot_obs, "eco_l": tot_eco, "distance_km": dist_km, **counts}
+    eco = EcoTrajectory(t_s=np.asarray(kin.t_s, dtype=float).copy(), **eco_cols)
+    return TripScore(minutes=tuple(minutes), totals=totals, warnings=tuple(warnings), eco=eco,
+                     candidates=tuple(candidates), random_effects=None if random_effects is None else
+                     np.asarray(random_effects, dtype=float), calibrations=tuple(calibrations or ()))
+

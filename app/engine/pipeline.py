@@ -1,0 +1,229 @@
+"""The scoring orchestrator (DESIGN.md "Data flow"; thesis §4.1 Fig. 22–24), like pvlib's ModelChain.
+
+``score_trip(trace, vehicle, fuel_model, driver_stats, eco_library)`` is pure (no I/O):
+
+1. *Grid*: the canonical trace (indexed by ``t_s``) is put on the uniform control grid t_k = t_0 + k·Δt
+   (Δt = 0.1 s) by linear interpolation of each signal between its own measured samples; a grid point
+   farther than ``max_sample_gap_s`` from a measurement of that signal is NaN (speed: the sample is
+   invalid — "sensor gaps").
+2. *Kinematic smoothing*: ``kalman.smooth_kinematics`` (RTS) fuses radar gap, relative speed, OBD/GPS speed
+   and IMU acceleration into consistent gap, follower and leader speed/acceleration (constant-acceleration
+   model; with no radar it smooths the follower alone). Position x_F = ∫ v_F dt (trapezoid).
+3. *Fuel signal*: ``fuel_rate_lps`` when present, else eq. 34 from ``fuel_mg_per_injection`` and RPM.
+4. *Driver random effects*: with an LMM fit (``lmm.LmmFit``) the driver's BLUP from the accumulated
+   statistics ``driver_stats`` plus this trip's (``lmm.group_stats`` of ``signals.build_fuel_dataset``);
+   with any other fuel model zero (the population model).
+5. *ACC calibration* of the driver per minute (``car_following.calibrate_window``) on genuine
+   car-following samples.
+6. *Eco-driver simulation, fuel, ratio, leaf, library candidates*: ``eco_driver.score_minutes``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from app.engine import car_following, fuel_models, kalman, lmm, signals, vehicle
+from app.engine.eco_driver import FuelModel, Kinematics, ScoreConfig, TripScore, score_minutes
+from app.engine.eco_library import EcoLibrary
+
+__all__ = ["ScoreConfig", "TripScore", "driver_random_effects", "preprocess", "score_trip"]
+
+_REQUIRED = ("speed_mps",)
+
+
+def _grid_signal(t: np.ndarray, values: np.ndarray, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Linear interpolation of the measured samples onto ``grid``; NaN farther than ``max_gap_s`` from them."""
+    ok = np.isfinite(values)
+    if not ok.any():
+        return np.full(grid.shape, np.nan)
+    ts, vs = t[ok], values[ok]
+    out = np.interp(grid, ts, vs)
+    pos = np.searchsorted(ts, grid)
+    prev_t = ts[np.clip(pos - 1, 0, ts.size - 1)]
+    next_t = ts[np.clip(pos, 0, ts.size - 1)]
+    near = np.minimum(np.abs(grid - prev_t), np.abs(next_t - grid))
+    out[near > max_gap_s] = np.nan
+    return out
+
+
+def _column(trace_df: pd.DataFrame, name: str) -> np.ndarray | None:
+    if name not in trace_df.columns:
+        return None
+    return pd.to_numeric(trace_df[name], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+
+
+def preprocess(trace_df: pd.DataFrame, profile, config: ScoreConfig = ScoreConfig()) -> tuple[Kinematics, list[str]]:
+    """Canonical trace → :class:`eco_driver.Kinematics` on the control grid (steps 1–3 of the module docstring).
+
+    Parameters
+    ----------
+    trace_df : pandas.DataFrame
+        Canonical trace indexed by ``t_s`` [s] with at least ``speed_mps`` [m/s].
+    profile : vehicle.VehicleProfile
+        The car (cylinders and fuel density for eq. 34).
+    config : ScoreConfig
+    """
+    if not isinstance(trace_df, pd.DataFrame):
+        raise ValueError(f"trace_df must be a pandas DataFrame, got {type(trace_df).__name__}")
+    missing = [c for c in _REQUIRED if c not in trace_df.columns]
+    if missing:
+        raise ValueError(f"trace_df lacks required column(s) {missing}; has {list(trace_df.columns)}")
+    t = np.asarray(trace_df.index, dtype=float)
+    if t.size < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError("trace_df must be indexed by t_s [s]: finite, strictly increasing, >= 2 samples")
+    warnings: list[str] = []
+    dt = config.dt_s
+    n = int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
+    grid = t[0] + np.arange(n) * dt
+    gmax = config.max_sample_gap_s
+
+    def on_grid(name: str) -> np.ndarray:
+        col = _column(trace_df, name)
+        return np.full(n, np.nan) if col is None else _grid_signal(t, col, grid, gmax)
+
+    speed = on_grid("speed_mps")
+    if np.isfinite(speed).sum() < 2:
+        raise ValueError("trace_df.speed_mps must hold at least 2 valid samples")
+    speed_raw_ok = np.isfinite(speed)
+    gap_raw = on_grid("leader_gap_m")
+    rel_raw = on_grid("leader_rel_speed_mps")
+    gap_raw[gap_raw > config.max_leader_gap_m] = np.nan
+    rel_raw[~np.isfinite(gap_raw)] = np.nan
+    acc_raw = on_grid("acc_mps2")
+    has_leader = bool(np.isfinite(gap_raw).any())
+    smooth = kalman.smooth_kinematics(
+        grid, gap_m=gap_raw if has_leader else None, rel_speed_mps=rel_raw if has_leader else None,
+        speed_mps=speed, acc_mps2=acc_raw if np.isfinite(acc_raw).any() else None)
+    v_f = np.maximum(np.asarray(smooth.v_f_mps, dtype=float), 0.0)
+    a_f = np.asarray(smooth.a_f_mps2, dtype=float)
+    x_f = np.concatenate([[0.0], np.cumsum(0.5 * (v_f[1:] + v_f[:-1]) * dt)])
+    if has_leader:
+        leader_seen = np.isfinite(gap_raw)
+        gap = np.where(leader_seen, np.asarray(smooth.gap_m, dtype=float), np.nan)
+        v_l = np.where(leader_seen, np.maximum(np.asarray(smooth.v_l_mps, dtype=float), 0.0), np.nan)
+        a_l = np.where(leader_seen, np.asarray(smooth.a_l_mps2, dtype=float), np.nan)
+    else:
+        gap = v_l = a_l = np.full(n, np.nan)
+    rpm = on_grid("rpm")
+    pedal = on_grid("gas_pedal_pct")
+    fuel = on_grid("fuel_rate_lps")
+    if not np.isfinite(fuel).any():
+        fm = on_grid("fuel_mg_per_injection")
+        if np.isfinite(fm).any() and np.isfinite(rpm).any():
+            fuel = np.asarray(signals.fuel_rate_lps_from_fm(fm, rpm, int(profile.cylinders),
+                                                            float(profile.fuel_density_g_per_l)), dtype=float)
+            warnings.append("observed fuel from fuel metering via eq. 34")
+    if not np.isfinite(fuel).any():
+        warnings.append("no fuel signal: minutes are unscored, model_ratio only")
+    if not np.isfinite(pedal).any():
+        warnings.append("no gas pedal signal: model_ratio unavailable")
+    grade = np.nan_to_num(on_grid("grade_rad"))
+    kin = Kinematics(t_s=grid, speed_mps=np.where(speed_raw_ok, v_f, np.nan), acc_mps2=a_f, x_m=x_f, gap_m=gap,
+                     v_leader_mps=v_l, a_leader_mps2=a_l, gas_pedal_pct=pedal, rpm=rpm, fuel_rate_lps=fuel,
+                     grade_rad=grade, valid=speed_raw_ok)
+    return kin, warnings
+
+
+def driver_random_effects(fuel_model: FuelModel, trace_df: pd.DataFrame, profile, driver: str,
+                          driver_stats=None) -> tuple[np.ndarray | None, Any, list[str]]:
+    """The driver's random effects for the fuel model, and the driver's updated statistics.
+
+    With an ``lmm.LmmFit``: BLUP from ``driver_stats`` + this trip's ``lmm.group_stats`` (step 4); with any
+    other model: zeros (or None when the model has no random terms).
+
+    Returns
+    -------
+    (b, updated_stats, warnings)
+    """
+    terms = tuple(getattr(fuel_model, "random_terms", ()))
+    if not terms:
+        return None, driver_stats, []
+    if not isinstance(fuel_model, lmm.LmmFit):
+        return np.zeros(len(terms)), driver_stats, []
+    warnings: list[str] = []
+    stats = driver_stats
+    try:
+        dataset = signals.build_fuel_dataset(trace_df, cylinders=int(profile.cylinders),
+                                             fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+                                             driver=driver)
+        if dataset.n_out > 0:
+            trip = lmm.group_stats(dataset.data, fuel_model.formula).get(str(driver))
+            if trip is not None:
+                stats = trip if stats is None else stats + trip
+    except ValueError as exc:
+        warnings.append(f"driver statistics not updated: {exc}")
+    if stats is None:
+        return np.zeros(len(terms)), None, warnings
+    return np.asarray(lmm.blup(fuel_model, stats), dtype=float), stats, warnings
+
+
+def _calibrations(kin: Kinematics, config: ScoreConfig) -> list[Any]:
+    per_minute = int(round(config.minute_s / config.dt_s))
+    out: list[Any] = []
+    for start in range(0, len(kin.t_s), per_minute):
+        sl = slice(start, min(start + per_minute, len(kin.t_s)))
+        lead = np.isfinite(kin.gap_m[sl]) & np.isfinite(kin.v_leader_mps[sl]) & np.isfinite(kin.speed_mps[sl])
+        if lead.sum() < 0.5 * per_minute:
+            out.append(None)
+            continue
+        out.append(car_following.calibrate_window(kin.t_s[sl], kin.gap_m[sl], kin.v_leader_mps[sl],
+                                                  kin.speed_mps[sl], dt_s=config.dt_s))
+    return out
+
+
+def score_trip(
+    trace_df: pd.DataFrame,
+    vehicle_profile=None,
+    fuel_model: FuelModel | None = None,
+    driver_stats=None,
+    eco_library: EcoLibrary | None = None,
+    *,
+    driver: str = "driver",
+    random_effects=None,
+    config: ScoreConfig = ScoreConfig(),
+) -> TripScore:
+    """Score a trip minute by minute against the eco-driver (module docstring).
+
+    Parameters
+    ----------
+    trace_df : pandas.DataFrame
+        Canonical trace indexed by ``t_s`` [s] (DESIGN.md "Canonical trace").
+    vehicle_profile : vehicle.VehicleProfile or str, optional
+        The car or a profile name (default ``"diesel_mpv"``).
+    fuel_model : FuelModel, optional
+        FM [mg/injection] predictor (default ``fuel_models.thesis_default_model()``).
+    driver_stats : lmm.GroupStats, optional
+        The driver's accumulated fuel-model statistics before this trip (LMM fits only).
+    eco_library : EcoLibrary, optional
+        Eco parameters by speed band (default ``DEFAULT_ECO_LIBRARY``).
+    driver : str
+        Driver label (statistics group and library-candidate source).
+    random_effects : array_like, optional
+        Use these random effects instead of estimating them.
+    config : ScoreConfig
+
+    Returns
+    -------
+    TripScore
+        With ``driver_stats`` = the driver's statistics after this trip.
+    """
+    if vehicle_profile is None or isinstance(vehicle_profile, str):
+        profile = vehicle.load_profile(vehicle_profile or vehicle.DEFAULT_PROFILE)
+    else:
+        profile = vehicle_profile
+    model = fuel_models.thesis_default_model() if fuel_model is None else fuel_model
+    kin, warnings = preprocess(trace_df, profile, config)
+    if random_effects is None:
+        b, stats, w = driver_random_effects(model, trace_df, profile, driver, driver_stats)
+        warnings += w
+    else:
+        b, stats = np.asarray(random_effects, dtype=float), driver_stats
+    calibrations = _calibrations(kin, config) if config.calibrate else None
+    result = score_minutes(kin, profile, model, random_effects=b, eco_library=eco_library,
+                           calibrations=calibrations, source=str(driver), config=config)
+    return replace(result, warnings=tuple(warnings) + result.warnings, driver_stats=stats)
