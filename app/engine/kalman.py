@@ -66,8 +66,8 @@ class KalmanNoise:
         IMU longitudinal acceleration error SD [m/s²].
     """
 
-    jerk_psd_follower: float = 1.0
-    jerk_psd_leader: float = 1.0
+    jerk_psd_follower: float = 0.03
+    jerk_psd_leader: float = 0.08
     sd_gap_m: float = 0.3
     sd_rel_speed_mps: float = 0.2
     sd_speed_mps: float = 0.15
@@ -84,9 +84,15 @@ class KalmanNoise:
         return np.array([self.sd_gap_m, self.sd_rel_speed_mps, self.sd_speed_mps, self.sd_acc_mps2])
 
 
-#: Defaults tuned by :func:`tune_noise` on JRC OpenACC ZalaZone ``dynamic_part8.csv`` (leader = position 2,
-#: follower = position 3: GPS speeds, GPS-derived gap and relative speed); there is no IMU in OpenACC, so
-#: ``sd_acc_mps2`` keeps the typical automotive-IMU value. Reproduced by ``tests/engine/test_kalman.py``.
+#: Defaults from :func:`tune_noise` on JRC OpenACC ZalaZone ``dynamic_part8.csv`` (followers 2–5 with their
+#: leaders; GPS speeds, gap and relative speed Speed{i-1} − Speed{i}). Tuned per follower:
+#: jerk_psd_follower 0.035, 0.020, 0.046, 0.0098; jerk_psd_leader 0.073, 0.083, 0.087, 0.024;
+#: sd_rel_speed_mps 0.16, 0.28, 0.24, 0.069 — the defaults are the rounded medians (0.03, 0.08, 0.2).
+#: OpenACC's gaps and speeds are post-processed and nearly free of white noise (their SDs go to the
+#: 0.01 floor), and it has no IMU, so ``sd_gap_m`` (0.3 m, automotive radar), ``sd_speed_mps`` (0.15 m/s,
+#: OBD's 1 km/h resolution plus jitter) and ``sd_acc_mps2`` (0.1 m/s², MEMS IMU) are sensor-typical
+#: values, not tuned. The jerk intensities are those of ACC-driven cars; human drivers jerk more —
+#: run :func:`tune_noise` on a fleet's own data. ``tests/engine/test_kalman.py`` re-tunes follower 2.
 DEFAULT_NOISE = KalmanNoise()
 
 
@@ -435,8 +441,8 @@ def innovation_loglik(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, ac
 
 def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
                initial: KalmanNoise = DEFAULT_NOISE, tune: tuple[str, ...] | None = None,
-               leader_hold_s: float = 2.0, maxiter: int = 400) -> NoiseTuning:
-    """Pick the noise maximising the innovation log-likelihood (Nelder–Mead on log parameters).
+               leader_hold_s: float = 2.0, sd_floor: float = 0.01, maxiter: int = 400) -> NoiseTuning:
+    """Pick the noise maximising the innovation log-likelihood (L-BFGS-B on bounded log parameters).
 
     Parameters
     ----------
@@ -449,6 +455,11 @@ def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=
         measurement present in the data (a measurement that is absent carries no information on its SD).
     leader_hold_s : float
         As in :func:`smooth_kinematics` [s].
+    sd_floor : float
+        Lower bound of every measurement SD [m, m/s, m/s²]. Pre-processed logs (OpenACC's GPS-derived
+        speeds and gaps) carry almost no white noise, and without a floor the likelihood drives the
+        SDs to zero; the floor stands for the sensors' resolution. Jerk intensities are bounded to
+        [1e-4, 1e3] m²/s⁵ and SDs above by 10.
     maxiter : int
         Iteration limit of the optimiser.
 
@@ -474,17 +485,20 @@ def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=
     def noise_of(theta):
         return replace(initial, **{n: float(np.exp(v)) for n, v in zip(tune, theta)})
 
+    if not np.isfinite(sd_floor) or sd_floor <= 0.0:
+        raise ValueError(f"sd_floor must be a positive finite number, got {sd_floor!r}")
+    bounds = [(np.log(1e-4), np.log(1e3)) if n.startswith("jerk") else (np.log(sd_floor), np.log(10.0))
+              for n in tune]
+
     def objective(theta):
-        if np.any(np.abs(theta) > 30.0):
-            return np.inf
         nz = noise_of(theta)
         ll = _kalman_pass(t, z, nz.measurement_sd(), nz.jerk_psd_follower, nz.jerk_psd_leader,
                           reset, _DIFFUSE, False)[2]
         return -ll if np.isfinite(ll) else np.inf
 
-    theta0 = np.log([start[n] for n in tune])
-    res = optimize.minimize(objective, theta0, method="Nelder-Mead",
-                            options={"maxiter": int(maxiter), "xatol": 1e-4, "fatol": 1e-3})
+    theta0 = np.clip(np.log([start[n] for n in tune]), [b[0] for b in bounds], [b[1] for b in bounds])
+    res = optimize.minimize(objective, theta0, method="L-BFGS-B", bounds=bounds,
+                            options={"maxiter": int(maxiter), "ftol": 1e-10, "gtol": 1e-5})
     warns = () if res.success else (f"optimizer stopped: {res.message}",)
     return NoiseTuning(noise=noise_of(res.x), loglik=float(-res.fun), converged=bool(res.success),
                        message=str(res.message), nit=int(res.nit), warnings=warns)
