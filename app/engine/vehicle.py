@@ -363,12 +363,22 @@ def _map(table: np.ndarray, rpm0: float, drpm: float, rpm: float) -> float:
 
 @njit(cache=True, inline="always")
 def _engine_torque(params, rpm: float, throttle: float) -> float:
-    """Engine torque [N m] at ``rpm`` [1/min] and throttle [0..1] with the rev limiter."""
+    """Engine torque [N m] at ``rpm`` [1/min] and throttle [0..1] with the rev limiter (one grid lookup)."""
     p = params[0]
-    cut = (p[P_MAX_RPM] - rpm) / p[P_REV_BAND_RPM]
+    t_fl_grid = params[3]
+    t_ct_grid = params[4]
+    cut = (p[P_MAX_RPM] - rpm) * (1.0 / p[P_REV_BAND_RPM])
     u = throttle * min(max(cut, 0.0), 1.0)
-    t_ct = _map(params[4], p[P_MAP_RPM0], p[P_MAP_DRPM], rpm)
-    t_fl = _map(params[3], p[P_MAP_RPM0], p[P_MAP_DRPM], rpm)
+    f = (rpm - p[P_MAP_RPM0]) * (1.0 / p[P_MAP_DRPM])
+    n_last = t_fl_grid.shape[0] - 1
+    if f <= 0.0:
+        return t_ct_grid[0] + u * (t_fl_grid[0] - t_ct_grid[0])
+    if f >= n_last:
+        return t_ct_grid[n_last] + u * (t_fl_grid[n_last] - t_ct_grid[n_last])
+    i = int(f)
+    w = f - i
+    t_ct = t_ct_grid[i] + w * (t_ct_grid[i + 1] - t_ct_grid[i])
+    t_fl = t_fl_grid[i] + w * (t_fl_grid[i + 1] - t_fl_grid[i])
     return t_ct + u * (t_fl - t_ct)
 
 
@@ -426,6 +436,7 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
     ki_slip = p[P_ABS_KI]
     rad_to_rpm = 30.0 / math.pi
     half_pi = 0.5 * math.pi
+    dt_rpm_to_rad = dt * math.pi / 30.0
     cos_t = math.cos(grade_rad)
     f_grade = m * G_MPS2 * math.sin(grade_rad)
     f_roll0 = m * G_MPS2 * p[P_CR] * cos_t
@@ -456,6 +467,9 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
     abs_int = state[S_ABS_INT]
     tcs_on = state[S_TCS_ACTIVE] > 0.5
     tcs_int = state[S_TCS_INT]
+    inv_m_eq = 1.0 / m_eq
+    inv_j_open = 1.0 / j_d
+    inv_j_lock = 1.0 / (j_d + j_refl_locked)
     e_drive = 0.0
     e_aero = 0.0
     e_roll = 0.0
@@ -470,8 +484,8 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
     n_e = idle
     for _ in range(n_sub):
         # tyre: magic formula and its slope
-        d = max(abs(v), v_eps)
-        kappa = (w * r - v) / d
+        inv_d = 1.0 / max(abs(v), v_eps)
+        kappa = (w * r - v) * inv_d
         x = bb * kappa
         phi = x - ee * (x - math.atan(x))
         c_at = cc * math.atan(phi)
@@ -480,7 +494,7 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
         k = 0.0
         if abs(c_at) < half_pi:  # rising branch: dF/dκ > 0
             dphi = bb * (1.0 - ee + ee / (1.0 + x * x))
-            k = d_max * math.sqrt(max(1.0 - s_mf * s_mf, 0.0)) * cc / (1.0 + phi * phi) * dphi / d
+            k = d_max * math.sqrt(max(1.0 - s_mf * s_mf, 0.0)) * cc / (1.0 + phi * phi) * dphi * inv_d
         # ABS on the driven axle: PI on slip toward -target once |κ| exceeded the threshold
         u_abs = 1.0
         if brake > 0.0 and v > p[P_ABS_V_MIN_MPS]:
@@ -529,17 +543,19 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
             t_e = 0.0
             t_in = 0.0
             j_refl = 0.0
+            inv_j = inv_j_open
         elif locked:
             n_e = n_ws
             t_e = _engine_torque(params, n_e, throttle * u_tcs)
             t_in = i_tot * (t_e * eta if t_e >= 0.0 else t_e / eta)
             j_refl = j_refl_locked
+            inv_j = inv_j_lock
         else:
             n_e = n_launch
             t_e = max(_engine_torque(params, n_e, throttle * u_tcs), 0.0)
             t_in = i_tot * t_e * eta
             j_refl = 0.0
-        j = j_d + j_refl
+            inv_j = inv_j_open
         t_bd = t_bd_cmd * u_abs if w > 0.0 else 0.0
         f_bu = f_bu_cmd if v > 0.0 else 0.0
         f_aero = half_rho_cda * v * abs(v)
@@ -547,12 +563,13 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
         f_res = f_aero + f_roll + f_grade
         t_net = t_in - t_bd
         # linearly implicit step in the slip velocity s = w r - v
-        s_num = dt * r / j * (t_net - r * f_x) - dt / m_eq * (f_x - f_bu - f_res)
-        ds = s_num / (1.0 + k * dt * (r * r / j + 1.0 / m_eq))
+        s_num = dt * (r * inv_j * (t_net - r * f_x) - inv_m_eq * (f_x - f_bu - f_res))
+        ds = s_num / (1.0 + k * dt * (r * r * inv_j + inv_m_eq))
         f_eff = f_x + k * ds
-        dv = dt / m_eq * (f_eff - f_bu - f_res)
-        dw = dt / j * (t_net - r * f_eff)
-        t_shaft = t_in - j_refl * dw / dt
+        dv = dt * inv_m_eq * (f_eff - f_bu - f_res)
+        dw_dt = inv_j * (t_net - r * f_eff)
+        dw = dt * dw_dt
+        t_shaft = t_in - j_refl * dw_dt
         v_mid = v + 0.5 * dv
         w_mid = w + 0.5 * dw
         e_drive += t_shaft * w_mid * dt
@@ -561,7 +578,7 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
         e_grade += f_grade * v_mid * dt
         e_brake += (t_bd * w_mid + f_bu * v_mid) * dt
         e_slip += f_eff * (w_mid * r - v_mid) * dt
-        e_engine += t_e * n_e / rad_to_rpm * dt
+        e_engine += t_e * n_e * dt_rpm_to_rad
         x_m += max(v_mid, 0.0) * dt  # a stopping step ends at v = 0: no backward travel
         v += dv
         w += dw
