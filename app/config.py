@@ -25,11 +25,15 @@ class Settings(BaseSettings):
     env: Literal["development", "production"] = Field(
         "development", description="development allows the default secret; production refuses it."
     )
-    data_dir: Path = Field(Path("./var"), description="Root of the SQLite file, the blob store and Parquet traces.")
+    data_dir: Path = Field(
+        Path("./var"), description="Root of the SQLite file, the blob store and Parquet traces."
+    )
     database_url: str | None = Field(
         None, description="SQLAlchemy URL; default sqlite:///<data_dir>/ecoleaf.db (WAL mode)."
     )
-    secret_key: str = Field(DEFAULT_SECRET_KEY, description="Secret for signing sessions; must be set in production.")
+    secret_key: str = Field(
+        DEFAULT_SECRET_KEY, description="Secret for signing sessions; must be set in production."
+    )
     max_upload_bytes: int = Field(200 * MIB, gt=0, description="Largest accepted request body [bytes].")
     max_inflated_bytes: int = Field(
         1024 * MIB, gt=0, description="Largest accepted size of a gzip upload once decompressed [bytes]."
@@ -48,7 +52,9 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _refuse_default_secret_in_production(self) -> Settings:
         if self.env == "production" and self.secret_key == DEFAULT_SECRET_KEY:
-            raise ValueError("ECOLEAF_SECRET_KEY must be set to a non-default value when ECOLEAF_ENV=production")
+            raise ValueError(
+                "ECOLEAF_SECRET_KEY must be set to a non-default value when ECOLEAF_ENV=production"
+            )
         if self.env == "production" and len(self.secret_key) < 16:
             raise ValueError("ECOLEAF_SECRET_KEY must be at least 16 characters in production")
         return self

@@ -16,7 +16,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 
-def _sqlite_pragmas(dbapi_connection, _record) -> None:  # noqa: ANN001 - DB-API connection
+def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute("PRAGMA foreign_keys=ON")
@@ -60,7 +60,7 @@ def migrations_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "migrations"
 
 
-def alembic_config(url: str):  # noqa: ANN201 - alembic.config.Config, imported lazily
+def alembic_config(url: str):
     """An Alembic configuration for ``url`` that does not depend on the current directory."""
     from alembic.config import Config
 
@@ -80,11 +80,11 @@ def migrate(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
-def after_commit(session: Session, callback) -> None:  # noqa: ANN001 - Callable[[], None]
+def after_commit(session: Session, callback) -> None:
     """Run ``callback()`` once the session's current transaction has committed (files, job dispatch)."""
     event.listen(session, "after_commit", lambda _s: callback(), once=True)
 
 
-def after_rollback(session: Session, callback) -> None:  # noqa: ANN001 - Callable[[], None]
+def after_rollback(session: Session, callback) -> None:
     """Run ``callback()`` if the session's current transaction rolls back (undo file writes)."""
     event.listen(session, "after_soft_rollback", lambda _s, _t: callback(), once=True)

@@ -52,7 +52,9 @@ def postgres_url() -> str:
     """The reachable PostgreSQL server's URL, or a clean skip naming the reason."""
     url = _postgres_url()
     if url is None:
-        reason = f"{POSTGRES_ENV} unset" if not os.environ.get(POSTGRES_ENV) else f"{POSTGRES_ENV} unreachable"
+        reason = (
+            f"{POSTGRES_ENV} unset" if not os.environ.get(POSTGRES_ENV) else f"{POSTGRES_ENV} unreachable"
+        )
         pytest.skip(f"PostgreSQL tests need a server: {reason}")
     return url
 
@@ -168,10 +170,11 @@ def make_tenant(session_factory, name: str) -> Tenant:
         tokens: dict[str, str] = {}
         slug = name.lower().replace(" ", "-")
         for role in ("admin", "manager", "viewer"):
-            user = tenancy.create_user(session, fleet, f"{role}@{slug}.test", role, password=f"pw-{role}-123456")
+            # no password: these users only use tokens (scrypt per user would slow every test)
+            user = tenancy.create_user(session, fleet, f"{role}@{slug}.test", role, password=None)
             tokens[role] = tenancy.create_token(session, user=user).plaintext
         driver_user = tenancy.create_user(
-            session, fleet, f"driver@{slug}.test", "driver", password="pw-driver-123456", driver_id=driver.id
+            session, fleet, f"driver@{slug}.test", "driver", password=None, driver_id=driver.id
         )
         tokens["driver"] = tenancy.create_token(session, user=driver_user).plaintext
         tokens["vehicle"] = tenancy.create_token(session, vehicle=vehicle).plaintext

@@ -60,7 +60,7 @@ def get_principal(request: Request, session: SessionDep) -> Principal:
 CurrentPrincipal = Annotated[Principal, Depends(get_principal)]
 
 
-def require_roles(*roles: str):  # noqa: ANN201 - a dependency callable
+def require_roles(*roles: str):
     """A dependency admitting only users with one of ``roles`` (vehicles never)."""
 
     def check(principal: CurrentPrincipal) -> Principal:

@@ -105,7 +105,9 @@ class TooManyRequests(AppError):
 
 
 def problem_response(problem: dict[str, Any], headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse(problem, status_code=problem["status"], media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+    return JSONResponse(
+        problem, status_code=problem["status"], media_type=PROBLEM_MEDIA_TYPE, headers=headers
+    )
 
 
 async def _handle(request: Request, exc: Exception) -> JSONResponse:
@@ -114,11 +116,17 @@ async def _handle(request: Request, exc: Exception) -> JSONResponse:
         return problem_response(exc.to_problem(instance), exc.headers)
     if isinstance(exc, RequestValidationError):
         errors = [
-            {"loc": [str(part) for part in err.get("loc", ())], "msg": err.get("msg", ""), "type": err.get("type", "")}
+            {
+                "loc": [str(part) for part in err.get("loc", ())],
+                "msg": err.get("msg", ""),
+                "type": err.get("type", ""),
+            }
             for err in exc.errors()
         ]
         where = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors)
-        error = AppError(f"The request is malformed: {where}", status=422, code="validation-error", errors=errors)
+        error = AppError(
+            f"The request is malformed: {where}", status=422, code="validation-error", errors=errors
+        )
         return problem_response(error.to_problem(instance))
     if isinstance(exc, StarletteHTTPException):
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase

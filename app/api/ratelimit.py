@@ -11,7 +11,7 @@ from collections import deque
 class RateLimiter:
     """Allow ``per_minute`` requests per key in any 60 s window (0 disables the limit)."""
 
-    def __init__(self, per_minute: int, *, clock=time.monotonic) -> None:  # noqa: ANN001 - () -> float
+    def __init__(self, per_minute: int, *, clock=time.monotonic) -> None:
         self.per_minute = per_minute
         self.clock = clock
         self._hits: dict[object, deque[float]] = {}

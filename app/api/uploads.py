@@ -71,7 +71,8 @@ def inflate_zip(data: bytes, limit: int) -> tuple[bytes, str]:
         members = [m for m in archive.infolist() if not m.is_dir()]
         if len(members) != 1:
             raise UnprocessableContent(
-                f"A zip upload must hold exactly one file, this one holds {len(members)}.", code="bad-compression"
+                f"A zip upload must hold exactly one file, this one holds {len(members)}.",
+                code="bad-compression",
             )
         out = bytearray()
         with archive.open(members[0]) as fh:
@@ -95,18 +96,22 @@ def decode(data: bytes, filename: str, content_encoding: str | None, limit: int)
     lower = filename.lower()
     if lower.endswith(".gz"):
         if data[:2] != GZIP_MAGIC:
-            raise UnprocessableContent(f"{filename} is named .gz but is not gzip data.", code="bad-compression")
+            raise UnprocessableContent(
+                f"{filename} is named .gz but is not gzip data.", code="bad-compression"
+            )
         data, filename = inflate_gzip(data, limit), filename[:-3]
     elif lower.endswith(".zip"):
         if data[:4] != ZIP_MAGIC:
-            raise UnprocessableContent(f"{filename} is named .zip but is not a zip archive.", code="bad-compression")
+            raise UnprocessableContent(
+                f"{filename} is named .zip but is not a zip archive.", code="bad-compression"
+            )
         data, filename = inflate_zip(data, limit)
     if len(data) > limit:
         raise _too_large(limit, "decompressed upload")
     return data, filename
 
 
-async def _read_limited(stream, limit: int) -> bytes:  # noqa: ANN001 - async byte iterator
+async def _read_limited(stream, limit: int) -> bytes:
     out = bytearray()
     async for chunk in stream:
         out += chunk
@@ -152,7 +157,9 @@ async def read_upload(request: Request, settings: SettingsDep) -> UploadBody:
         )
     if not data:
         raise UnprocessableContent("The uploaded file is empty.", code="empty-file", filename=filename)
-    data, inner_name = decode(data, filename, request.headers.get("content-encoding"), settings.max_inflated_bytes)
+    data, inner_name = decode(
+        data, filename, request.headers.get("content-encoding"), settings.max_inflated_bytes
+    )
     return UploadBody(data=data, filename=filename, parse_name=inner_name, fields=fields)
 
 

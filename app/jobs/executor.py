@@ -96,7 +96,7 @@ class LocalExecutor:
                 continue
             try:
                 run_job(self.factory, job_id)
-            except Exception:  # noqa: BLE001 - a broken database must not kill the worker thread
+            except Exception:
                 log.exception("worker could not run job %s", job_id)
 
     def shutdown(self) -> None:

@@ -46,7 +46,9 @@ def _claim(factory: sessionmaker[Session], job_id: int) -> Job | None:
         job = session.get(Job, job_id)
         if job is not None and job.trip_id is not None:
             session.execute(
-                update(Trip).where(Trip.id == job.trip_id, Trip.status == "queued").values(status="processing")
+                update(Trip)
+                .where(Trip.id == job.trip_id, Trip.status == "queued")
+                .values(status="processing")
             )
         return job
 
@@ -62,7 +64,9 @@ def run_job(factory: sessionmaker[Session], job_id: int) -> str:
             return job.status
         handler = JOB_HANDLERS.get(job.kind)
         if handler is None:
-            log.warning("job %s of kind %r stays queued: no handler registered for that kind", job_id, job.kind)
+            log.warning(
+                "job %s of kind %r stays queued: no handler registered for that kind", job_id, job.kind
+            )
             return "queued"
     job = _claim(factory, job_id)
     if job is None:
@@ -73,21 +77,25 @@ def run_job(factory: sessionmaker[Session], job_id: int) -> str:
             session.execute(
                 update(Job).where(Job.id == job_id).values(status="done", finished_at=utcnow(), error=None)
             )
-    except Exception as exc:  # noqa: BLE001 - any handler failure is recorded on the job
+    except Exception as exc:
         message = f"{type(exc).__name__}: {exc}"[:2000]
         log.exception("job %s (%s) failed", job_id, job.kind)
         with unit_of_work(factory) as session:
             session.execute(
-                update(Job).where(Job.id == job_id).values(status="failed", finished_at=utcnow(), error=message)
+                update(Job)
+                .where(Job.id == job_id)
+                .values(status="failed", finished_at=utcnow(), error=message)
             )
             if job.trip_id is not None:
-                session.execute(update(Trip).where(Trip.id == job.trip_id).values(status="failed", error=message))
+                session.execute(
+                    update(Trip).where(Trip.id == job.trip_id).values(status="failed", error=message)
+                )
         return "failed"
     return "done"
 
 
 def reconcile(factory: sessionmaker[Session]) -> list[int]:
-    """At start-up: interrupted (running) jobs go back to queued; returns every queued job id, oldest first."""
+    """At start-up: interrupted (running) jobs go back to queued; returns all queued job ids, oldest first."""
     with unit_of_work(factory) as session:
         interrupted = session.execute(
             update(Job).where(Job.status == "running").values(status="queued", updated_at=utcnow())

@@ -17,9 +17,7 @@ LEAVES = ("green", "yellow", "red", "unscored")
 class Trip(TimestampMixin, Base):
     __tablename__ = "trips"
     __table_args__ = (
-        CheckConstraint(
-            "status IN ('queued', 'processing', 'scored', 'failed', 'rejected')", name="status"
-        ),
+        CheckConstraint("status IN ('queued', 'processing', 'scored', 'failed', 'rejected')", name="status"),
         UniqueConstraint("vehicle_id", "idempotency_key"),
         UniqueConstraint("vehicle_id", "blob_sha256"),
         Index("ix_trips_fleet_id_started_at", "fleet_id", "started_at"),

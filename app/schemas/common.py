@@ -16,7 +16,9 @@ class Problem(BaseModel):
     detail: str = Field(description="Plain-words explanation for the person who sent the request.")
     code: str = Field(description="Stable machine-readable slug, e.g. negative-speed, rate-limited.")
     instance: str | None = Field(None, description="Path of the request that failed.")
-    location: str | None = Field(None, description="Where in the uploaded file it went wrong (line, frame, column).")
+    location: str | None = Field(
+        None, description="Where in the uploaded file it went wrong (line, frame, column)."
+    )
     filename: str | None = Field(None, description="Name of the rejected file.")
 
 

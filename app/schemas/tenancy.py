@@ -19,7 +19,9 @@ class MeRead(BaseModel):
     """The caller and their fleet."""
 
     kind: str = Field(description='"user" or "vehicle": who owns the token.')
-    role: str | None = Field(description="Role of a user token: admin, manager, viewer or driver; null for vehicles.")
+    role: str | None = Field(
+        description="Role of a user token: admin, manager, viewer or driver; null for vehicles."
+    )
     user_id: int | None = Field(description="Id of the user owning the token, if a user.")
     vehicle_id: int | None = Field(description="Id of the vehicle owning the token, if a vehicle.")
     driver_id: int | None = Field(description="Driver record of a user with role driver.")
@@ -32,7 +34,9 @@ class VehicleRead(BaseModel):
     id: int = Field(description="Vehicle id (use it for uploads by user tokens and for trip filters).")
     fleet_id: int = Field(description="Owning fleet.")
     name: str = Field(description="Vehicle name, unique within the fleet.")
-    profile: str = Field(description="Vehicle-dynamics profile used by the eco-driver simulation, e.g. diesel_mpv.")
+    profile: str = Field(
+        description="Vehicle-dynamics profile used by the eco-driver simulation, e.g. diesel_mpv."
+    )
     vehicle_class: str = Field(description="Class whose eco library entries this vehicle shares.")
     created_at: datetime = Field(description="When the vehicle was registered (UTC).")
 

@@ -40,9 +40,13 @@ class TripRead(BaseModel):
     started_at: datetime | None = Field(description="Trip start (UTC), from the upload field or the file.")
     duration_s: float = Field(description="Duration of the canonical trace [s].")
     distance_km: float | None = Field(description="Distance, integral of speed [km].")
-    fuel_l: float | None = Field(description="Fuel used, integral of the fuel rate [l]; null without a fuel signal.")
+    fuel_l: float | None = Field(
+        description="Fuel used, integral of the fuel rate [l]; null without a fuel signal."
+    )
     signals: dict[str, SignalStats] = Field(description="Canonical signals found, with source statistics.")
-    problems: list[str] = Field(description="Repairs and gaps the reader reported (the file was still accepted).")
+    problems: list[str] = Field(
+        description="Repairs and gaps the reader reported (the file was still accepted)."
+    )
     error: str | None = Field(description="Why scoring failed, when status is failed.")
     created_at: datetime = Field(description="When the upload was accepted (UTC).")
     updated_at: datetime = Field(description="Last status change (UTC).")

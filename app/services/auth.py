@@ -62,6 +62,10 @@ def authenticate_token(session: Session, token: str) -> Principal | None:
     if user is None:
         return None
     return Principal(
-        kind="user", fleet_id=user.fleet_id, token_id=row.id, user_id=user.id, role=user.role,
+        kind="user",
+        fleet_id=user.fleet_id,
+        token_id=row.id,
+        user_id=user.id,
+        role=user.role,
         driver_id=user.driver_id,
     )

@@ -44,7 +44,12 @@ def fleet_by_name(session: Session, name: str) -> Fleet:
 
 
 def create_vehicle(
-    session: Session, fleet: Fleet, name: str, *, profile: str = DEFAULT_PROFILE, vehicle_class: str | None = None
+    session: Session,
+    fleet: Fleet,
+    name: str,
+    *,
+    profile: str = DEFAULT_PROFILE,
+    vehicle_class: str | None = None,
 ) -> Vehicle:
     if session.scalars(select(Vehicle).where(Vehicle.fleet_id == fleet.id, Vehicle.name == name)).first():
         raise Conflict(f"Fleet {fleet.name!r} already has a vehicle named {name!r}.", code="vehicle-exists")
@@ -64,7 +69,13 @@ def create_driver(session: Session, fleet: Fleet, name: str) -> Driver:
 
 
 def create_user(
-    session: Session, fleet: Fleet, email: str, role: str, *, password: str | None, driver_id: int | None = None
+    session: Session,
+    fleet: Fleet,
+    email: str,
+    role: str,
+    *,
+    password: str | None,
+    driver_id: int | None = None,
 ) -> User:
     email = email.strip().lower()
     if "@" not in email:
@@ -74,7 +85,9 @@ def create_user(
     if role == "driver":
         driver = session.get(Driver, driver_id) if driver_id is not None else None
         if driver is None or driver.fleet_id != fleet.id:
-            raise BadRequest("A user with role driver needs a driver of the same fleet.", code="invalid-driver")
+            raise BadRequest(
+                "A user with role driver needs a driver of the same fleet.", code="invalid-driver"
+            )
     elif driver_id is not None:
         raise BadRequest("Only users with role driver are linked to a driver.", code="invalid-driver")
     if session.scalars(select(User).where(User.email == email)).first() is not None:
@@ -96,7 +109,9 @@ def user_by_email(session: Session, email: str) -> User:
     return user
 
 
-def create_token(session: Session, *, user: User | None = None, vehicle: Vehicle | None = None) -> IssuedToken:
+def create_token(
+    session: Session, *, user: User | None = None, vehicle: Vehicle | None = None
+) -> IssuedToken:
     """A new token owned by exactly one of ``user`` or ``vehicle``."""
     if (user is None) == (vehicle is None):
         raise ValueError("create_token needs exactly one of user= or vehicle=")
@@ -135,7 +150,9 @@ def get_fleet(session: Session, principal: Principal) -> Fleet:
     return fleet
 
 
-def list_vehicles(session: Session, principal: Principal, *, limit: int, offset: int) -> tuple[Sequence[Vehicle], int]:
+def list_vehicles(
+    session: Session, principal: Principal, *, limit: int, offset: int
+) -> tuple[Sequence[Vehicle], int]:
     query = select(Vehicle).where(Vehicle.fleet_id == principal.fleet_id)
     if principal.is_vehicle:
         query = query.where(Vehicle.id == principal.vehicle_id)
@@ -152,7 +169,9 @@ def get_vehicle(session: Session, principal: Principal, vehicle_id: int) -> Vehi
     return vehicle
 
 
-def list_drivers(session: Session, principal: Principal, *, limit: int, offset: int) -> tuple[Sequence[Driver], int]:
+def list_drivers(
+    session: Session, principal: Principal, *, limit: int, offset: int
+) -> tuple[Sequence[Driver], int]:
     query = select(Driver).where(Driver.fleet_id == principal.fleet_id)
     if principal.has_role("driver"):
         query = query.where(Driver.id == principal.driver_id)

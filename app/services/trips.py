@@ -59,7 +59,9 @@ def _existing(session: Session, vehicle_id: int, sha256: str, idempotency_key: s
                     code="idempotency-key-reused",
                 )
             return trip
-    return session.scalars(select(Trip).where(Trip.vehicle_id == vehicle_id, Trip.blob_sha256 == sha256)).first()
+    return session.scalars(
+        select(Trip).where(Trip.vehicle_id == vehicle_id, Trip.blob_sha256 == sha256)
+    ).first()
 
 
 def _parse(data: bytes, filename: str, source_format: str | None, max_bytes: int | None) -> Trace:
@@ -68,7 +70,11 @@ def _parse(data: bytes, filename: str, source_format: str | None, max_bytes: int
         return read_trace(data, filename, source_format, options=options)
     except IngestError as exc:
         raise AppError(
-            exc.detail, status=exc.status, code=exc.code, location=exc.location, filename=exc.filename or filename
+            exc.detail,
+            status=exc.status,
+            code=exc.code,
+            location=exc.location,
+            filename=exc.filename or filename,
         ) from exc
 
 
@@ -140,7 +146,7 @@ def _blob_referenced(session: Session, sha256: str) -> bool:
     return bool(session.scalar(select(func.count()).select_from(Trip).where(Trip.blob_sha256 == sha256)))
 
 
-def _visible(query, principal: Principal):  # noqa: ANN001, ANN202 - a Select over Trip
+def _visible(query, principal: Principal):
     query = query.where(Trip.fleet_id == principal.fleet_id)
     if principal.is_vehicle:
         query = query.where(Trip.vehicle_id == principal.vehicle_id)

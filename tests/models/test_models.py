@@ -12,10 +12,16 @@ from app.models import ApiToken, Fleet, Trip, User, Vehicle
 
 
 def _trip(fleet: Fleet, vehicle: Vehicle, **kw) -> Trip:
-    values = dict(
-        fleet_id=fleet.id, vehicle_id=vehicle.id, status="queued", source_format="csv", filename="a.csv",
-        blob_sha256="a" * 64, size_bytes=10, duration_s=1.0,
-    )
+    values = {
+        "fleet_id": fleet.id,
+        "vehicle_id": vehicle.id,
+        "status": "queued",
+        "source_format": "csv",
+        "filename": "a.csv",
+        "blob_sha256": "a" * 64,
+        "size_bytes": 10,
+        "duration_s": 1.0,
+    }
     values.update(kw)
     return Trip(**values)
 
@@ -80,7 +86,9 @@ def test_idempotency_key_and_blob_unique_per_vehicle(session_factory, fleet_vehi
     [
         lambda f, v: User(fleet_id=f.id, email="x@y.z", role="root"),
         lambda f, v: User(fleet_id=f.id, email="x@y.z", role="driver", driver_id=None),
-        lambda f, v: ApiToken(fleet_id=f.id, token_hash="h" * 64, prefix="ecl_x", user_id=None, vehicle_id=None),
+        lambda f, v: ApiToken(
+            fleet_id=f.id, token_hash="h" * 64, prefix="ecl_x", user_id=None, vehicle_id=None
+        ),
         lambda f, v: _trip(f, v, status="done"),
     ],
     ids=["unknown-role", "driver-without-driver", "token-without-owner", "bad-trip-status"],

@@ -22,8 +22,12 @@ def me(session: SessionDep, principal: CurrentPrincipal) -> MeRead:
     """The token's owner and fleet."""
     fleet = tenancy.get_fleet(session, principal)
     return MeRead(
-        kind=principal.kind, role=principal.role, user_id=principal.user_id, vehicle_id=principal.vehicle_id,
-        driver_id=principal.driver_id, fleet=FleetRead.model_validate(fleet),
+        kind=principal.kind,
+        role=principal.role,
+        user_id=principal.user_id,
+        vehicle_id=principal.vehicle_id,
+        driver_id=principal.driver_id,
+        fleet=FleetRead.model_validate(fleet),
     )
 
 
@@ -34,24 +38,32 @@ def my_fleet(session: SessionDep, principal: CurrentPrincipal) -> FleetRead:
 
 
 @router.get("/vehicles", response_model=VehicleList, responses=PROBLEM_RESPONSES, summary="List vehicles")
-def list_vehicles(session: SessionDep, principal: CurrentPrincipal, limit: Limit = 100, offset: Offset = 0) -> VehicleList:
+def list_vehicles(
+    session: SessionDep, principal: CurrentPrincipal, limit: Limit = 100, offset: Offset = 0
+) -> VehicleList:
     """The fleet's vehicles (a vehicle token sees only itself)."""
     rows, total = tenancy.list_vehicles(session, principal, limit=limit, offset=offset)
     return VehicleList(items=[VehicleRead.model_validate(r) for r in rows], total=total)
 
 
-@router.get("/vehicles/{vehicle_id}", response_model=VehicleRead, responses=PROBLEM_RESPONSES, summary="Get a vehicle")
+@router.get(
+    "/vehicles/{vehicle_id}", response_model=VehicleRead, responses=PROBLEM_RESPONSES, summary="Get a vehicle"
+)
 def get_vehicle(vehicle_id: int, session: SessionDep, principal: CurrentPrincipal) -> VehicleRead:
     return VehicleRead.model_validate(tenancy.get_vehicle(session, principal, vehicle_id))
 
 
 @router.get("/drivers", response_model=DriverList, responses=PROBLEM_RESPONSES, summary="List drivers")
-def list_drivers(session: SessionDep, principal: CurrentPrincipal, limit: Limit = 100, offset: Offset = 0) -> DriverList:
+def list_drivers(
+    session: SessionDep, principal: CurrentPrincipal, limit: Limit = 100, offset: Offset = 0
+) -> DriverList:
     """The fleet's drivers (a driver user sees only their own record)."""
     rows, total = tenancy.list_drivers(session, principal, limit=limit, offset=offset)
     return DriverList(items=[DriverRead.model_validate(r) for r in rows], total=total)
 
 
-@router.get("/drivers/{driver_id}", response_model=DriverRead, responses=PROBLEM_RESPONSES, summary="Get a driver")
+@router.get(
+    "/drivers/{driver_id}", response_model=DriverRead, responses=PROBLEM_RESPONSES, summary="Get a driver"
+)
 def get_driver(driver_id: int, session: SessionDep, principal: CurrentPrincipal) -> DriverRead:
     return DriverRead.model_validate(tenancy.get_driver(session, principal, driver_id))

@@ -35,11 +35,13 @@ UPLOAD_BODY = {
                         "file": {"type": "string", "format": "binary", "description": "The log file."},
                         "driver_id": {"type": "integer", "description": "Driver of the trip (same fleet)."},
                         "started_at": {
-                            "type": "string", "format": "date-time",
+                            "type": "string",
+                            "format": "date-time",
                             "description": "Trip start with a UTC offset; overrides the file's own.",
                         },
                         "vehicle_id": {
-                            "type": "integer", "description": "Vehicle, for admin/manager tokens (implied by a vehicle token).",
+                            "type": "integer",
+                            "description": "Vehicle, for admin/manager tokens (implied by a vehicle token).",
                         },
                         "format": {"type": "string", "description": "Reader to use instead of detecting it."},
                     },
@@ -52,12 +54,18 @@ UPLOAD_BODY = {
 
 UPLOAD_RESPONSES = {
     **PROBLEM_RESPONSES,
-    200: {"model": TripCreated, "description": "The same bytes or Idempotency-Key were already accepted: same trip."},
+    200: {
+        "model": TripCreated,
+        "description": "The same bytes or Idempotency-Key were already accepted: same trip.",
+    },
     403: {"model": Problem, "description": "This token may not upload (viewers, drivers)."},
     409: {"model": Problem, "description": "Idempotency-Key reused for different bytes."},
     413: {"model": Problem, "description": "Upload, or its decompressed content, exceeds the size limits."},
     415: {"model": Problem, "description": "Unknown file format."},
-    422: {"model": Problem, "description": "Unparseable or physically impossible content; names file, line/frame, rule."},
+    422: {
+        "model": Problem,
+        "description": "Unparseable or physically impossible content; names file, line/frame, rule.",
+    },
 }
 
 
@@ -68,7 +76,9 @@ def _int_field(fields: dict[str, str], name: str) -> int | None:
     try:
         return int(raw)
     except ValueError:
-        raise UnprocessableContent(f"{name} must be an integer id.", code="validation-error", field=name) from None
+        raise UnprocessableContent(
+            f"{name} must be an integer id.", code="validation-error", field=name
+        ) from None
 
 
 def _started_at(fields: dict[str, str]) -> datetime | None:
@@ -76,19 +86,21 @@ def _started_at(fields: dict[str, str]) -> datetime | None:
     if not raw:
         return None
     try:
-        value = datetime.fromisoformat(raw.replace("Z", "+00:00"))
+        value = datetime.fromisoformat(raw)
     except ValueError:
         raise UnprocessableContent(
             "started_at must be an ISO 8601 date-time.", code="validation-error", field="started_at"
         ) from None
     if value.tzinfo is None:
         raise UnprocessableContent(
-            "started_at needs a UTC offset (e.g. 2026-03-06T07:14:35Z).", code="validation-error", field="started_at"
+            "started_at needs a UTC offset (e.g. 2026-03-06T07:14:35Z).",
+            code="validation-error",
+            field="started_at",
         )
     return value
 
 
-def _upload_vehicle(session, principal: Principal, vehicle_id: int | None):  # noqa: ANN001, ANN202
+def _upload_vehicle(session, principal: Principal, vehicle_id: int | None):
     if principal.is_vehicle:
         if vehicle_id is not None and vehicle_id != principal.vehicle_id:
             raise UnprocessableContent(
@@ -157,7 +169,9 @@ def list_trips(
     date_from: Annotated[
         datetime | None, Query(alias="from", description="Trips starting at or after this time (ISO 8601).")
     ] = None,
-    date_to: Annotated[datetime | None, Query(alias="to", description="Trips starting before this time.")] = None,
+    date_to: Annotated[
+        datetime | None, Query(alias="to", description="Trips starting before this time.")
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=500, description="Page size.")] = 50,
     offset: Annotated[int, Query(ge=0, description="Items to skip.")] = 0,
 ) -> TripList:
@@ -166,8 +180,14 @@ def list_trips(
         if value is not None and value.tzinfo is None:
             raise UnprocessableContent(f"{name} needs a UTC offset.", code="validation-error", field=name)
     rows, total = trips.list_trips(
-        session, principal, vehicle_id=vehicle_id, driver_id=driver_id, date_from=date_from, date_to=date_to,
-        limit=limit, offset=offset,
+        session,
+        principal,
+        vehicle_id=vehicle_id,
+        driver_id=driver_id,
+        date_from=date_from,
+        date_to=date_to,
+        limit=limit,
+        offset=offset,
     )
     return TripList(items=[TripRead.model_validate(r) for r in rows], total=total)
 
@@ -184,7 +204,9 @@ def get_trip(trip_id: int, session: SessionDep, principal: CurrentPrincipal) -> 
     responses={**PROBLEM_RESPONSES, 403: {"model": Problem, "description": "Only admins delete trips."}},
     summary="Delete a trip (admin)",
 )
-def delete_trip(trip_id: int, session: SessionDep, principal: AdminPrincipal, storage: StorageDep) -> Response:
+def delete_trip(
+    trip_id: int, session: SessionDep, principal: AdminPrincipal, storage: StorageDep
+) -> Response:
     """Remove the trip and its results; the raw blob is kept only if another trip has the same bytes."""
     trips.delete_trip(session, storage, principal, trip_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,163 @@
+"""Job runner and executors with test-registered handlers: success, failure, no handler, restart."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from sqlalchemy import select
+
+from app.db import unit_of_work
+from app.jobs import JOB_HANDLERS, InlineExecutor, LocalExecutor, enqueue, reconcile, run_job
+from app.models import Fleet, Job, Trip, Vehicle
+
+
+@pytest.fixture
+def handlers():
+    saved = dict(JOB_HANDLERS)
+    JOB_HANDLERS.clear()
+    yield JOB_HANDLERS
+    JOB_HANDLERS.clear()
+    JOB_HANDLERS.update(saved)
+
+
+@pytest.fixture
+def trip_id(session_factory) -> int:
+    with unit_of_work(session_factory) as session:
+        fleet = Fleet(name="F")
+        session.add(fleet)
+        session.flush()
+        vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
+        session.add(vehicle)
+        session.flush()
+        trip = Trip(
+            fleet_id=fleet.id,
+            vehicle_id=vehicle.id,
+            source_format="csv",
+            filename="t.csv",
+            blob_sha256="0" * 64,
+            size_bytes=1,
+            duration_s=60.0,
+        )
+        session.add(trip)
+        session.flush()
+        return trip.id
+
+
+def _queue(session_factory, kind: str, trip_id: int) -> int:
+    with unit_of_work(session_factory) as session:
+        return enqueue(session, kind, trip_id).id
+
+
+def _state(session_factory, job_id: int) -> tuple[str, int, str | None, str]:
+    with session_factory() as session:
+        job = session.get(Job, job_id)
+        trip = session.get(Trip, job.trip_id)
+        return job.status, job.attempts, job.error, trip.status
+
+
+def _mark_scored(session, trip_id: int) -> None:
+    session.get(Trip, trip_id).status = "scored"
+    session.flush()
+
+
+def test_success(session_factory, trip_id, handlers) -> None:
+    handlers["score_trip"] = _mark_scored
+    job_id = _queue(session_factory, "score_trip", trip_id)
+    assert run_job(session_factory, job_id) == "done"
+    assert _state(session_factory, job_id) == ("done", 1, None, "scored")
+    assert run_job(session_factory, job_id) == "done"  # a finished job is not run again
+    assert _state(session_factory, job_id)[1] == 1
+
+
+def test_failure_is_recorded_and_rolled_back(session_factory, trip_id, handlers) -> None:
+    def broken(session, tid: int) -> None:
+        session.get(Trip, tid).filename = "changed.csv"
+        session.flush()
+        raise RuntimeError("fuel model missing")
+
+    handlers["score_trip"] = broken
+    job_id = _queue(session_factory, "score_trip", trip_id)
+    assert run_job(session_factory, job_id) == "failed"
+    status, attempts, error, trip_status = _state(session_factory, job_id)
+    assert (status, attempts, trip_status) == ("failed", 1, "failed")
+    assert error == "RuntimeError: fuel model missing"
+    with session_factory() as session:
+        trip = session.get(Trip, trip_id)
+        assert trip.filename == "t.csv"  # the handler's own changes were rolled back
+        assert trip.error == "RuntimeError: fuel model missing"
+
+
+def test_kind_without_handler_stays_queued(session_factory, trip_id, handlers, caplog) -> None:
+    job_id = _queue(session_factory, "score_trip", trip_id)
+    with caplog.at_level("WARNING", logger="app.jobs.runner"):
+        assert run_job(session_factory, job_id) == "queued"
+    assert _state(session_factory, job_id) == ("queued", 0, None, "queued")
+    assert "no handler registered" in caplog.text and "score_trip" in caplog.text
+
+
+def test_interrupted_job_reruns_on_restart(session_factory, trip_id, handlers) -> None:
+    job_id = _queue(session_factory, "score_trip", trip_id)
+    with unit_of_work(session_factory) as session:  # a worker died while running it
+        job = session.get(Job, job_id)
+        job.status, job.attempts = "running", 1
+    assert reconcile(session_factory) == [job_id]
+    assert _state(session_factory, job_id)[0] == "queued"
+    handlers["score_trip"] = _mark_scored
+    InlineExecutor(session_factory).start()  # start-up reconciliation runs it
+    assert _state(session_factory, job_id) == ("done", 2, None, "scored")
+
+
+def test_dispatch_after_commit_only(session_factory, trip_id, handlers) -> None:
+    dispatched: list[int] = []
+    with pytest.raises(RuntimeError), unit_of_work(session_factory) as session:
+        enqueue(session, "score_trip", trip_id, dispatched.append)
+        raise RuntimeError("request failed")
+    assert dispatched == []
+    with session_factory() as session:
+        assert session.scalars(select(Job)).all() == []
+    with unit_of_work(session_factory) as session:
+        job_id = enqueue(session, "score_trip", trip_id, dispatched.append).id
+        assert dispatched == []
+    assert dispatched == [job_id]
+
+
+def test_local_pool_runs_dispatched_and_polled_jobs(session_factory, trip_id, handlers) -> None:
+    handlers["score_trip"] = _mark_scored
+    queued_before = _queue(session_factory, "score_trip", trip_id)  # picked up by start-up reconciliation
+    executor = LocalExecutor(session_factory, workers=2, poll_s=0.05)
+    executor.start()
+    try:
+        polled = _queue(session_factory, "score_trip", trip_id)  # nobody dispatches it: the poll finds it
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            if all(_state(session_factory, j)[0] == "done" for j in (queued_before, polled)):
+                break
+            time.sleep(0.05)
+    finally:
+        executor.shutdown()
+    assert [_state(session_factory, j)[:2] for j in (queued_before, polled)] == [("done", 1), ("done", 1)]
+
+
+def test_upload_runs_registered_handler_inline(settings, tenant, handlers) -> None:
+    """End to end: an upload with an inline executor runs the registered score_trip handler."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from tests.api.helpers import canonical_csv
+
+    seen: list[int] = []
+
+    def handler(session, tid: int) -> None:
+        seen.append(tid)
+        _mark_scored(session, tid)
+
+    handlers["score_trip"] = handler
+    with TestClient(create_app(settings.model_copy(update={"jobs_inline": True}))) as client:
+        r = client.post(
+            "/api/v1/trips", files={"file": ("t.csv", canonical_csv())}, headers=tenant.auth("vehicle")
+        )
+        assert r.status_code == 202
+        trip = client.get(r.headers["location"], headers=tenant.auth("vehicle")).json()
+    assert seen == [r.json()["id"]]
+    assert trip["status"] == "scored"
