@@ -215,7 +215,7 @@ def default_entry(
 # (time gap [s], stand-still gap [m], k_s [1/s²], k_v [1/s]) per band; 2·k_v·T + k_s·T² >= 2 in each.
 DEFAULT_ECO_GAINS: tuple[tuple[float, float, float, float], ...] = (
     (1.8, 3.0, 0.10, 0.50),  # [0, 30) km/h: urban, stop-and-go edge
-    (1.9, 3.0, 0.08, 0.45),  # [30, 60) km/h
+    (1.9, 3.0, 0.08, 0.46),  # [30, 60) km/h
     (2.0, 3.0, 0.07, 0.45),  # [60, 90) km/h
     (2.2, 3.0, 0.06, 0.40),  # [90, inf) km/h: motorway
 )

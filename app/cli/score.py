@@ -1,0 +1,115 @@
+"""``ecoleaf score DATA [--vehicle PROFILE] [--fuel-model FILE] [--format F] [--json]``: score a trace offline.
+
+DATA is any format ``app.ingest`` reads. ``--fuel-model`` is the JSON of a fitted model as printed by
+``ecoleaf fit-model --json`` (``formula``, ``fixed_effects``, ``random_sd`` and optionally ``random_cor``
+and ``sigma``); without it the thesis default model (42) is used. The JSON output has ``minutes``
+[{index, t_start_s, observed_l, eco_l, ratio, leaf, reason}] and ``totals`` {observed_l, eco_l,
+distance_km, green, yellow, red, unscored}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from app.engine import fuel_models, vehicle
+from app.engine.pipeline import score_trip
+from app.ingest import READERS, IngestError, read_trace
+
+MINUTE_KEYS = ("index", "t_start_s", "observed_l", "eco_l", "ratio", "leaf", "reason")
+
+
+def _num(x):
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
+
+
+def load_fuel_model(path: str | Path) -> fuel_models.LinearFuelModel:
+    """A fuel model from the JSON of ``ecoleaf fit-model --json`` (fixed effects, random SDs/correlations).
+
+    Raises ValueError naming what is missing or malformed.
+    """
+    try:
+        body = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--fuel-model {path}: not JSON ({exc})") from exc
+    if not isinstance(body, dict) or not isinstance(body.get("fixed_effects"), dict) or not body["fixed_effects"]:
+        raise ValueError(f"--fuel-model {path}: needs a non-empty 'fixed_effects' object {{term: value}}")
+    formula = str(body.get("formula", "FM ~"))
+    response = formula.split("~", 1)[0].strip() or "FM"
+    fixed = {str(k): float(v) for k, v in body["fixed_effects"].items()}
+    random_sd = {str(k): float(v) for k, v in (body.get("random_sd") or {}).items()}
+    terms = tuple(random_sd)
+    sd = np.array([random_sd[t] for t in terms])
+    cor = np.asarray(body.get("random_cor") or np.eye(len(terms)), dtype=float)
+    if cor.shape != (len(terms), len(terms)):
+        cor = np.eye(len(terms))
+    cov = (sd[:, None] * sd[None, :] * cor) if terms else np.zeros((0, 0))
+    sigma = body.get("sigma")
+    return fuel_models.LinearFuelModel(
+        response=response, fixed_terms=tuple(fixed), beta=tuple(fixed.values()), random_terms=terms,
+        random_cov=tuple(tuple(float(x) for x in row) for row in cov),
+        sigma=float(sigma) if sigma is not None else float("nan"), label=f"from {Path(path).name}")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        profile = vehicle.load_profile(args.vehicle)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        print(f"ecoleaf score: --vehicle {args.vehicle!r}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        model = load_fuel_model(args.fuel_model) if args.fuel_model else fuel_models.thesis_default_model()
+    except (OSError, ValueError) as exc:
+        print(f"ecoleaf score: {exc}", file=sys.stderr)
+        return 2
+    options = {"follower": args.follower} if args.follower is not None else None
+    try:
+        trace = read_trace(args.data, format=args.format, options=options)
+    except IngestError as exc:
+        print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"ecoleaf score: {exc}", file=sys.stderr)
+        return 2
+    try:
+        result = score_trip(trace.data, profile, model)
+    except ValueError as exc:
+        print(f"ecoleaf score: {exc}", file=sys.stderr)
+        return 2
+    minutes = [{k: _num(m.to_dict()[k]) for k in MINUTE_KEYS} for m in result.minutes]
+    totals = {k: _num(v) for k, v in result.totals.items()}
+    if args.json:
+        print(json.dumps({"minutes": minutes, "totals": totals, "warnings": list(result.warnings)}, indent=2))
+        return 0
+    print(f"{args.data}: {len(minutes)} minutes, {totals['distance_km']:.2f} km, vehicle {profile.name}")
+    print(f"{'min':>4} {'t_start_s':>9} {'observed_l':>10} {'eco_l':>8} {'ratio':>6}  leaf      reason / explanation")
+    for m, full in zip(minutes, result.minutes):
+        def f(x, w, p):
+            return f"{x:{w}.{p}f}" if x is not None else " " * (w - 1) + "-"
+        why = m["reason"] or "; ".join(f"{msg} ({litres:+.3f} l)" for msg, litres in full.explanation)
+        print(f"{m['index']:>4} {m['t_start_s']:9.1f} {f(m['observed_l'], 10, 4)} {f(m['eco_l'], 8, 4)} "
+              f"{f(m['ratio'], 6, 2)}  {m['leaf']:<9} {why}")
+    print(f"total observed {totals['observed_l']:.3f} l, eco {totals['eco_l']:.3f} l; green {totals['green']}, "
+          f"yellow {totals['yellow']}, red {totals['red']}, unscored {totals['unscored']}")
+    for w in result.warnings:
+        print(f"warning: {w}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("score", help="score a trace minute by minute against the eco-driver",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("data", help="trace file (any format app.ingest reads)")
+    p.add_argument("--vehicle", default=vehicle.DEFAULT_PROFILE, choices=vehicle.PROFILES,
+                   help="vehicle profile (default %(default)s)")
+    p.add_argument("--fuel-model", dest="fuel_model", default=None,
+                   help="JSON of a fitted fuel model (ecoleaf fit-model --json); default the thesis model (42)")
+    p.add_argument("--format", default=None, choices=sorted(READERS), help="skip format detection")
+    p.add_argument("--follower", type=int, default=None, help="OpenACC: position of the follower (2..n)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run)
