@@ -241,7 +241,7 @@ def step_control(state, params, a_desired_mps2, grade_rad, dt_control_s, dt_s):
     if gear >= 1:
         i_tot, eta = _ratio(params, gear), params[2][gear - 1]
         if locked:
-            rpm = state[P.S_RPM]
+            rpm = state[P.S_OMEGA_RADPS] * i_tot * 30.0 / np.pi
             t_ct, t_fl = np.interp(rpm, grid, params[4]), np.interp(rpm, grid, params[3])
             f_zero = i_tot * t_ct / eta / r
             if f_cmd > f_zero:

@@ -638,7 +638,7 @@ def _pedals_for_force(state: np.ndarray, params, f_cmd: float) -> tuple:
         i_tot = _overall_ratio(params, gear)
         eta = params[2][gear - 1]
         if state[S_CLUTCH_LOCKED] > 0.5:
-            rpm = state[S_RPM]
+            rpm = state[S_OMEGA_RADPS] * i_tot * 30.0 / math.pi  # engine speed in the (possibly new) gear
             t_ct = _map(params[4], p[P_MAP_RPM0], p[P_MAP_DRPM], rpm)
             t_fl = _map(params[3], p[P_MAP_RPM0], p[P_MAP_DRPM], rpm)
             f_zero = i_tot * t_ct / eta / r

@@ -246,3 +246,18 @@ def test_numba_cache_is_written_and_reused():
     assert (misses, hits) == (0, 1)
     cache_dir = ROOT / "app" / "engine" / "__pycache__"
     assert list(cache_dir.glob("vehicle.*.nbi")) and list(cache_dir.glob("vehicle.*.nbc"))
+
+
+def test_stop_and_go_hill_start(profile):
+    """Stop from 50 km/h, wait at idle in first gear, then pull away on a 10 % grade without rolling back."""
+    a = np.r_[np.full(100, -1.5), np.zeros(50), np.full(60, 1.0)]  # 13.9 m/s at -1.5 m/s²: stops at 9.3 s
+    grade = np.r_[np.zeros(100), np.full(110, math.atan(0.10))]
+    run = V.simulate(profile, a, 50 / 3.6, grade_rad=grade)
+    waiting = slice(100, 151)
+    assert np.all(run.speed_mps[waiting] == 0.0)
+    assert np.all(run.rpm[waiting] == profile.idle_rpm) and np.all(run.gear[waiting] == 1)
+    assert np.all(np.diff(run.x_m) >= 0.0)
+    # pulling away: the slipping clutch launches it and the clutch locks within a few seconds
+    assert run.speed_mps[-1] > 4.0
+    assert_allclose(run.acc_mps2[-20:], 1.0, atol=0.15)
+    assert run.rpm[-1] > profile.idle_rpm
