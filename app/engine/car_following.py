@@ -56,10 +56,12 @@ acceleration on (1, v_L, v_F, s) in γ — gives the start values and the recurs
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
+from scipy.optimize import least_squares
 
 __all__ = [
     "AccLimits",
@@ -87,6 +89,11 @@ __all__ = [
     "implied_equilibrium",
     "FollowerRun",
     "simulate_follower",
+    "DEFAULT_HUMAN_BETA",
+    "AccCalibration",
+    "calibrate_window",
+    "calibrate_trace",
+    "RecursiveAccEstimator",
 ]
 
 # Layout of ``AccLimits.as_array()`` (numba-passable float64 vector).
@@ -494,6 +501,23 @@ def _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_out, v_out, a
     stage_out[n - 1] = stage_out[n - 2] if n > 1 else 0
 
 
+@njit(cache=True)
+def _replay_residuals(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, gap, v_f, w_s, w_v,
+                      x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_out, jac_out):
+    """Closed-loop replay and the weighted residuals [w_s·(s_sim − s), w_v·(v_sim − v_F)] (samples 1..n−1) with
+    their Jacobian with respect to the free gains."""
+    _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_sim, v_sim, a_sim, stage, jac_s, jac_v)
+    n = x_l.shape[0]
+    m = n - 1
+    nf = free.shape[0]
+    for k in range(1, n):
+        res_out[k - 1] = w_s * (x_l[k] - x_sim[k] - gap[k])  # rows beyond 2(n-1) belong to the caller
+        res_out[m + k - 1] = w_v * (v_sim[k] - v_f[k])
+        for j in range(nf):
+            jac_out[k - 1, j] = w_s * jac_s[k, j]
+            jac_out[m + k - 1, j] = w_v * jac_v[k, j]
+
+
 @dataclass(frozen=True)
 class FollowerRun:
     """Trajectory of the point-mass follower (position 0 at the start, leader position in the same frame).
@@ -583,3 +607,498 @@ def simulate_follower(
     share = {name: float(c) / max(n - 1, 1) for name, c in zip(STAGE_NAMES, counts)}
     return FollowerRun(t_s=t, x_m=x, gap_m=gap, speed_mps=v, acc_mps2=a, stage=stage,
                        min_gap_m=float(gap.min()), collided=bool(gap.min() <= 0.0), stage_share=share)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# learning mode
+
+_DEFAULT_LIMITS = AccLimits()
+DEFAULT_HUMAN_BETA = beta_from_physical(1.5, 3.0, gap_gain_per_s2=0.1, speed_gain_per_s=0.6, dt_s=0.1)
+"""β of a comfortable human driver at 10 Hz: T = 1.5 s, s0 = 3 m, k_s = 0.1 1/s², k_v = 0.6 1/s (start value)."""
+
+# typical magnitudes of the gains γ (optimiser scaling) and the plausible ranges used for warnings
+_GAIN_SCALE = np.array([0.3, 0.5, 0.5, 0.1])
+_PLAUSIBLE_TIME_GAP_S = (0.3, 4.0)
+_PLAUSIBLE_STANDSTILL_M = (0.0, 20.0)
+
+
+class _Packing:
+    """Converts between the optimiser vector and the full gain vector γ.
+
+    Free gains are scaled by their typical magnitude (``_GAIN_SCALE``); the gap gain γ3 = k_s, when free, is
+    optimised as log(γ3/scale) so a fitted driver always closes a gap that opens (k_s > 0, a stable equilibrium and
+    a defined time gap). Fixed gains keep their start value.
+    """
+
+    def __init__(self, free, fixed_gains: np.ndarray):
+        mask = np.asarray(free, dtype=bool)
+        if mask.shape != (4,) or not mask.any():
+            raise ValueError(f"free must be 4 booleans with at least one True, got {free!r}")
+        self.mask = mask
+        self.index = np.flatnonzero(mask).astype(np.int64)
+        self.fixed = np.array(fixed_gains, dtype=float)
+        self.scale = _GAIN_SCALE[mask]
+        self.log3 = bool(mask[3])
+        if self.log3 and not self.fixed[3] > 0.0:
+            raise ValueError(f"the start gap gain γ3 must be > 0 when β3 is free, got {self.fixed[3]!r}")
+
+    def pack(self, gains: np.ndarray) -> np.ndarray:
+        x = np.asarray(gains, dtype=float)[self.mask] / self.scale
+        if self.log3:
+            x[-1] = math.log(x[-1])
+        return x
+
+    def unpack(self, x: np.ndarray) -> np.ndarray:
+        gains = self.fixed.copy()
+        y = np.array(x, dtype=float)
+        if self.log3:
+            y[-1] = math.exp(min(y[-1], 50.0))
+        gains[self.mask] = y * self.scale
+        return gains
+
+    def chain(self, gains: np.ndarray) -> np.ndarray:
+        """dγ_free/dx (the optimiser vector maps to the free gains one-to-one)."""
+        d = self.scale.copy()
+        if self.log3:
+            d[-1] = gains[3]
+        return d
+
+
+@dataclass(frozen=True)
+class AccCalibration:
+    """Learning-mode result for one window.
+
+    beta (β0 [m], β1 [s], β2 [s], β3 [-]) at step dt_s and gains γ (see module docstring); time_gap_s [s] and
+    standstill_gap_m [m] are the implied equilibrium; rmse_gap_m [m] and rmse_speed_mps [m/s] compare the
+    closed-loop replay with the observation; n = samples used; refused = reason when the window was not fitted
+    (then the numbers are NaN); tutor_share = share of replay steps where the profiler limits or the tutor set the
+    command; converged, message, nit (Jacobian evaluations) from the optimiser; warnings in plain words.
+    """
+
+    t_start_s: float
+    t_end_s: float
+    beta: np.ndarray
+    gains: np.ndarray
+    time_gap_s: float
+    standstill_gap_m: float
+    rmse_gap_m: float
+    rmse_speed_mps: float
+    n: int
+    refused: str | None
+    converged: bool
+    message: str
+    nit: int
+    warnings: tuple[str, ...] = ()
+    dt_s: float = 0.1
+    tutor_share: float = float("nan")
+
+    def to_dict(self) -> dict:
+        """JSON-ready view (NaN → None)."""
+
+        def num(x: float) -> float | None:
+            return None if not math.isfinite(x) else float(x)
+
+        return {
+            "t_start_s": num(self.t_start_s),
+            "t_end_s": num(self.t_end_s),
+            "beta": None if self.refused else [float(b) for b in self.beta],
+            "time_gap_s": num(self.time_gap_s),
+            "standstill_gap_m": num(self.standstill_gap_m),
+            "rmse_m": num(self.rmse_gap_m),
+            "rmse_speed_mps": num(self.rmse_speed_mps),
+            "n": int(self.n),
+            "refused": self.refused,
+            "converged": bool(self.converged),
+            "message": self.message,
+            "nit": int(self.nit),
+            "warnings": list(self.warnings),
+        }
+
+
+def _refused(t0: float, t1: float, n: int, reason: str, dt_s: float) -> AccCalibration:
+    nan4 = np.full(4, np.nan)
+    return AccCalibration(t_start_s=t0, t_end_s=t1, beta=nan4, gains=nan4.copy(), time_gap_s=float("nan"),
+                          standstill_gap_m=float("nan"), rmse_gap_m=float("nan"), rmse_speed_mps=float("nan"),
+                          n=n, refused=reason, converged=False, message="refused: " + reason, nit=0, dt_s=dt_s)
+
+
+def _longest_run(ok: np.ndarray) -> tuple[int, int]:
+    """[start, stop) of the longest run of True."""
+    if not ok.any():
+        return 0, 0
+    edges = np.diff(np.concatenate(([0], ok.astype(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k])
+
+
+def _acceleration_form_ls(gap, v_l, v_f, dt_s, packing: _Packing) -> np.ndarray | None:
+    """One-step least squares in acceleration form: (v_F[k+1] − v_F[k])/Δt = γ·(1, v_L, v_F, s)[k]."""
+    a_obs = np.diff(v_f) / dt_s
+    phi = np.empty((gap.size - 1, 4))
+    phi[:, 0] = 1.0
+    phi[:, 1] = v_l[:-1]
+    phi[:, 2] = v_f[:-1]
+    phi[:, 3] = gap[:-1]
+    y = a_obs - phi[:, ~packing.mask] @ packing.fixed[~packing.mask]
+    cols = phi[:, packing.mask] / packing.scale
+    gram = cols.T @ cols
+    if np.linalg.cond(gram) > 1e12:
+        return None
+    gains = packing.fixed.copy()
+    gains[packing.mask] = np.linalg.solve(gram, cols.T @ y) / packing.scale
+    return gains
+
+
+def _plausible(gains: np.ndarray) -> bool:
+    if not (gains[3] > 0.0):
+        return False
+    t_gap = -(gains[1] + gains[2]) / gains[3]
+    s0 = -gains[0] / gains[3]
+    return (_PLAUSIBLE_TIME_GAP_S[0] <= t_gap <= _PLAUSIBLE_TIME_GAP_S[1]
+            and _PLAUSIBLE_STANDSTILL_M[0] <= s0 <= _PLAUSIBLE_STANDSTILL_M[1])
+
+
+def calibrate_window(
+    t_s,
+    gap_m,
+    v_l_mps,
+    v_f_mps,
+    *,
+    dt_s: float = 0.1,
+    limits: AccLimits | None = None,
+    free=(True, True, True, True),
+    beta_start=None,
+    beta_warm=None,
+    max_gap_m: float = 120.0,
+    min_speed_mps: float = 2.0,
+    min_valid_s: float = 30.0,
+    min_rel_speed_std_mps: float = 0.15,
+    min_speed_std_mps: float = 0.1,
+    sigma_gap_m: float = 1.0,
+    sigma_speed_mps: float = 0.5,
+    standstill_prior_m: tuple[float, float] | None = (3.0, 2.0),
+    time_gap_prior_s: tuple[float, float] | None = (1.5, 1.0),
+    ftol: float = 1e-4,
+    xtol: float = 1e-4,
+    max_nfev: int = 100,
+) -> AccCalibration:
+    """Learning mode on one window: fit β so the closed-loop replay reproduces the observed gap and speed.
+
+    The longest contiguous run of genuine car-following samples (all finite, 0 < gap < max_gap_m,
+    v_F > min_speed_mps, uniform time step) is used; the follower starts at its first observed state and is driven
+    by the model against the observed leader (leader position = follower odometry + gap, so the observed gap is
+    reproduced exactly by a perfect model). Residuals ``(s_sim − s)/σ_s`` and ``(v_sim − v_F)/σ_v`` are minimised
+    by Levenberg–Marquardt on the gains with forward-sensitivity Jacobians (plus a weak prior on the stand-still
+    gap, see ``standstill_prior_m``); the start is the better of the
+    acceleration-form one-step least squares (when physically plausible) and ``beta_start``.
+
+    Parameters
+    ----------
+    t_s : sample times [s].
+    gap_m : bumper-to-bumper gap to the leader [m] (NaN where no leader).
+    v_l_mps : leader speed [m/s].
+    v_f_mps : own speed [m/s].
+    dt_s : sample step and model step [s].
+    limits : profiler/tutor limits of the replay (default ``AccLimits()``).
+    free : which of β0..β3 are fitted; the others stay at ``beta_start``.
+    beta_start : start (and fixed) β [m, s, s, -]; default ``DEFAULT_HUMAN_BETA`` converted to dt_s.
+    beta_warm : optional further start candidate β [m, s, s, -] (e.g. the previous window's fit).
+    max_gap_m : gap above which the leader does not count as followed [m].
+    min_speed_mps : own speed below which samples are not used [m/s].
+    min_valid_s : minimum contiguous car-following duration [s].
+    min_rel_speed_std_mps : minimum standard deviation of v_L − v_F [m/s].
+    min_speed_std_mps : minimum standard deviation of v_F [m/s].
+    sigma_gap_m : gap residual scale [m].
+    sigma_speed_mps : speed residual scale [m/s].
+    standstill_prior_m : (mean [m], standard deviation [m]) of a weak Gaussian prior on the stand-still gap, added
+        as one pseudo-residual; with ``time_gap_prior_s`` it decides the split between s0 and T only when the
+        window's speed hardly varies (then s ≈ s0 + T·v is one equation in two unknowns) or the driver hardly reacts
+        to the gap (k_s → 0 leaves T undefined); None to drop it.
+    time_gap_prior_s : (mean [s], standard deviation [s]) of the weak prior on the time gap; None to drop it.
+    ftol, xtol : relative tolerances of the optimiser on the cost and on the (scaled) parameters [-].
+    max_nfev : optimiser budget [-].
+    """
+    dt_s = _check_dt(dt_s)
+    t = np.asarray(t_s, dtype=float)
+    arrays = {"gap_m": gap_m, "v_l_mps": v_l_mps, "v_f_mps": v_f_mps}
+    if t.ndim != 1:
+        raise ValueError(f"t_s must be 1-D, got shape {t.shape}")
+    arrs = {}
+    for name, value in arrays.items():
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != t.shape:
+            raise ValueError(f"{name} must be shaped like t_s {t.shape}, got {arr.shape}")
+        arrs[name] = arr
+    for name, value in (("max_gap_m", max_gap_m), ("min_valid_s", min_valid_s), ("sigma_gap_m", sigma_gap_m),
+                        ("sigma_speed_mps", sigma_speed_mps)):
+        if not (np.isfinite(value) and value > 0.0):
+            raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    limits = _DEFAULT_LIMITS if limits is None else limits
+    gap, v_l, v_f = arrs["gap_m"], arrs["v_l_mps"], arrs["v_f_mps"]
+    if t.size == 0:
+        return _refused(float("nan"), float("nan"), 0, "empty window", dt_s)
+    t0, t1 = float(t[0]), float(t[-1])
+    n_all = t.size
+
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(t) & np.isfinite(gap) & np.isfinite(v_l) & np.isfinite(v_f)
+              & (gap > 0.0) & (gap < max_gap_m) & (v_f > min_speed_mps) & (v_l >= 0.0))
+    # a time step other than dt_s breaks contiguity
+    step_ok = np.abs(np.diff(t) - dt_s) <= 1e-6 + 1e-3 * dt_s
+    ok_pairs = np.zeros(t.size, dtype=bool)
+    ok_pairs[:-1] = ok[:-1] & ok[1:] & step_ok
+    i0, i1 = _longest_run(ok_pairs)
+    i1 = i1 + 1 if i1 > i0 else i0  # pairs [i0, i1) cover samples [i0, i1]
+    n = i1 - i0
+    need = int(math.ceil(min_valid_s / dt_s))
+    if n < need:
+        return _refused(t0, t1, n, f"too few contiguous car-following samples: {n} ({n * dt_s:.1f} s) < "
+                        f"{need} ({min_valid_s:g} s; leader within {max_gap_m:g} m, own speed > {min_speed_mps:g} m/s)",
+                        dt_s)
+    t, gap, v_l, v_f = t[i0:i1], gap[i0:i1], v_l[i0:i1], v_f[i0:i1]
+    rel_std = float(np.std(v_l - v_f))
+    speed_std = float(np.std(v_f))
+    if rel_std < min_rel_speed_std_mps:
+        return _refused(t0, t1, n, f"too little excitation: std of relative speed {rel_std:.3f} m/s < "
+                        f"{min_rel_speed_std_mps:g} m/s", dt_s)
+    if speed_std < min_speed_std_mps:
+        return _refused(t0, t1, n, f"too little excitation: std of own speed {speed_std:.3f} m/s < "
+                        f"{min_speed_std_mps:g} m/s", dt_s)
+
+    start = DEFAULT_HUMAN_BETA if beta_start is None else _as_vector4("beta_start", beta_start)
+    if beta_start is None and dt_s != 0.1:
+        start = beta_from_physical(1.5, 3.0, 0.1, 0.6, dt_s)
+    packing = _Packing(free, gains_from_beta(start, dt_s))
+    lim = limits.as_array()
+    x_l = gap.copy()
+    x_l[1:] += np.cumsum(0.5 * (v_f[1:] + v_f[:-1]) * dt_s)
+    a_l = np.zeros(n)
+    a_l[1:] = np.diff(v_l) / dt_s
+    a_f0 = float((v_f[1] - v_f[0]) / dt_s)
+    x_sim = np.empty(n)
+    v_sim = np.empty(n)
+    a_sim = np.empty(n)
+    stage = np.empty(n, dtype=np.int64)
+    nf = packing.index.size
+    jac_s = np.empty((n, nf))
+    jac_v = np.empty((n, nf))
+    w_s, w_v = 1.0 / sigma_gap_m, 1.0 / sigma_speed_mps
+    v_f0 = float(v_f[0])
+    last_x = np.full(nf, np.nan)
+    m = 2 * (n - 1)
+    priors = []
+    for name, prior in (("standstill_prior_m", standstill_prior_m), ("time_gap_prior_s", time_gap_prior_s)):
+        if prior is not None:
+            mean, sd = (float(v) for v in prior)
+            if not (np.isfinite(mean) and np.isfinite(sd) and sd > 0.0):
+                raise ValueError(f"{name} must be (finite mean, sd > 0), got {prior!r}")
+        priors.append(None if prior is None else (mean, sd))
+    n_rows = m + sum(p is not None for p in priors)
+    res_buf = np.zeros(n_rows)
+    jac_buf = np.zeros((n_rows, nf), order="F")  # MINPACK's layout: no copy per iteration
+
+    def run(x: np.ndarray) -> np.ndarray:
+        gains = packing.unpack(x)
+        _replay_residuals(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, packing.index, gap, v_f, w_s, w_v,
+                          x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_buf, jac_buf)
+        chain = packing.chain(gains)
+        jac_buf[:m] *= chain
+        row = m
+        k_s = gains[3] if abs(gains[3]) > 1e-12 else 1e-12
+        for prior, value, grad in (
+            (priors[0], -gains[0] / k_s, np.array([-1.0 / k_s, 0.0, 0.0, gains[0] / k_s**2])),
+            (priors[1], -(gains[1] + gains[2]) / k_s,
+             np.array([0.0, -1.0 / k_s, -1.0 / k_s, (gains[1] + gains[2]) / k_s**2])),
+        ):
+            if prior is not None:
+                res_buf[row] = (value - prior[0]) / prior[1]
+                jac_buf[row] = grad[packing.mask] * chain / prior[1]
+                row += 1
+        last_x[:] = x
+        return res_buf.copy()
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        if not np.array_equal(last_x, x):
+            run(x)
+        return jac_buf.copy(order="F")
+
+    candidates = [packing.pack(packing.fixed)]
+    ls_gains = _acceleration_form_ls(gap, v_l, v_f, dt_s, packing)
+    if ls_gains is not None and _plausible(ls_gains):
+        candidates.append(packing.pack(ls_gains))
+    if beta_warm is not None:
+        warm = packing.fixed.copy()
+        warm[packing.mask] = gains_from_beta(beta_warm, dt_s)[packing.mask]
+        if _plausible(warm):
+            candidates.append(packing.pack(warm))
+    costs = [float(np.sum(run(c) ** 2)) for c in candidates]
+    x0 = candidates[int(np.argmin(costs))]
+
+    res = least_squares(run, x0, jac=jac, method="lm", ftol=ftol, xtol=xtol, max_nfev=max_nfev)
+    run(res.x)
+    gains = packing.unpack(res.x)
+    beta = beta_from_gains(gains, dt_s)
+    time_gap, standstill = implied_equilibrium(beta)
+    rmse_gap = float(np.sqrt(np.mean((x_l - x_sim - gap) ** 2)))
+    rmse_speed = float(np.sqrt(np.mean((v_sim - v_f) ** 2)))
+    limited = float(np.mean(stage[:-1] != STAGE_SAMPLER))
+    notes = []
+    if not res.success:
+        notes.append(f"optimiser did not converge: {res.message}")
+    if not (_PLAUSIBLE_TIME_GAP_S[0] <= time_gap <= _PLAUSIBLE_TIME_GAP_S[1]):
+        notes.append(f"implied time gap {time_gap:.2f} s outside the plausible {_PLAUSIBLE_TIME_GAP_S} s")
+    if not (_PLAUSIBLE_STANDSTILL_M[0] <= standstill <= _PLAUSIBLE_STANDSTILL_M[1]):
+        notes.append(f"implied stand-still gap {standstill:.2f} m outside the plausible {_PLAUSIBLE_STANDSTILL_M} m")
+    if limited > 0.2:
+        counts = np.bincount(stage[:-1], minlength=len(STAGE_NAMES))[1:]
+        top = STAGE_NAMES[1 + int(np.argmax(counts))]
+        notes.append(f"profiler limits or tutor set the replay's command in {100 * limited:.0f}% of steps "
+                     f"(mostly {top})")
+    if n < n_all:
+        notes.append(f"used the longest contiguous car-following stretch: {n} of {n_all} samples")
+    return AccCalibration(t_start_s=t0, t_end_s=t1, beta=beta, gains=gains, time_gap_s=time_gap,
+                          standstill_gap_m=standstill, rmse_gap_m=rmse_gap, rmse_speed_mps=rmse_speed, n=n,
+                          refused=None, converged=bool(res.success), message=str(res.message), nit=int(res.njev or 0),
+                          warnings=tuple(notes), dt_s=dt_s, tutor_share=limited)
+
+
+def calibrate_trace(
+    t_s,
+    gap_m,
+    v_l_mps,
+    v_f_mps,
+    *,
+    window_s: float = 60.0,
+    step_s: float | None = None,
+    dt_s: float | None = None,
+    **options,
+) -> list[AccCalibration]:
+    """Learning mode over a whole trace: :func:`calibrate_window` on windows [t0 + k·step, t0 + k·step + window).
+
+    Parameters
+    ----------
+    t_s : sample times [s], increasing.
+    gap_m : gap to the leader [m] (NaN without leader).
+    v_l_mps : leader speed [m/s].
+    v_f_mps : own speed [m/s].
+    window_s : window length [s] (thesis: one minute = 600 samples at 10 Hz).
+    step_s : window step [s]; default = window_s (one calibration per minute).
+    dt_s : sample step [s]; default the median step of t_s.
+    options : passed to :func:`calibrate_window`; each window also tries the previous converged window's β as a
+        start.
+    """
+    t = np.asarray(t_s, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t_s must be a 1-D array of at least 2 samples, got shape {t.shape}")
+    if not np.all(np.diff(t) > 0.0):
+        raise ValueError("t_s must be strictly increasing")
+    if not (np.isfinite(window_s) and window_s > 0.0):
+        raise ValueError(f"window_s must be finite and > 0, got {window_s!r}")
+    step_s = window_s if step_s is None else step_s
+    if not (np.isfinite(step_s) and step_s > 0.0):
+        raise ValueError(f"step_s must be finite and > 0, got {step_s!r}")
+    dt_s = float(np.median(np.diff(t))) if dt_s is None else _check_dt(dt_s)
+    gap = np.asarray(gap_m, dtype=float)
+    v_l = np.asarray(v_l_mps, dtype=float)
+    v_f = np.asarray(v_f_mps, dtype=float)
+    for name, arr in (("gap_m", gap), ("v_l_mps", v_l), ("v_f_mps", v_f)):
+        if arr.shape != t.shape:
+            raise ValueError(f"{name} must be shaped like t_s {t.shape}, got {arr.shape}")
+    out: list[AccCalibration] = []
+    warm = None
+    half = 0.5 * dt_s
+    n_windows = int(math.floor((t[-1] - t[0] + half) / step_s)) + 1
+    for k in range(n_windows):
+        start = t[0] + k * step_s
+        lo = int(np.searchsorted(t, start - half))
+        hi = int(np.searchsorted(t, start + window_s - half))
+        if hi - lo < 1:
+            continue
+        cal = calibrate_window(t[lo:hi], gap[lo:hi], v_l[lo:hi], v_f[lo:hi], dt_s=dt_s, beta_warm=warm, **options)
+        if cal.refused is None and cal.converged:
+            warm = cal.beta
+        out.append(cal)
+    return out
+
+
+class RecursiveAccEstimator:
+    """Live (sample-by-sample) estimate of β: recursive least squares with exponential forgetting.
+
+    The regression is the acceleration form of the one-step model, ``(v_F(t+Δt) − v_F(t))/Δt = γ·(1, v_L, v_F, s)(t)``,
+    i.e. one-step least squares on a kinematically consistent Δs (double-differencing the radar gap instead is
+    hopeless at 10 Hz). It costs O(1) per sample and is the start value / live display of learning mode.
+    Limitation: it is an equation-error (open-loop) estimator — it ignores the profiler and tutor, is biased by
+    noise in the regressors and by the noise of differentiated speed, and its time gap wanders when the traffic
+    does not excite the driver. The closed-loop window fit :func:`calibrate_window` is the estimate to store.
+
+    Parameters
+    ----------
+    dt_s : sample step [s].
+    forgetting : forgetting factor λ per sample (0 < λ ≤ 1; 0.998 ≈ a 50 s memory at 10 Hz) [-].
+    beta_prior : prior β [m, s, s, -]; default ``DEFAULT_HUMAN_BETA``.
+    prior_weight : precision of the prior on the scaled gains (one sample at 20 m/s carries ~200) [-]; it only
+        matters along directions the traffic does not excite.
+    max_gap_m, min_speed_mps : samples outside (leader within max_gap_m [m], v_F > min_speed_mps [m/s]) are skipped
+        and break the chain.
+    """
+
+    def __init__(self, dt_s: float = 0.1, *, forgetting: float = 0.998, beta_prior=None, prior_weight: float = 0.1,
+                 max_gap_m: float = 120.0, min_speed_mps: float = 2.0):
+        self.dt_s = _check_dt(dt_s)
+        if not (0.0 < forgetting <= 1.0):
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        if not (np.isfinite(prior_weight) and prior_weight > 0.0):
+            raise ValueError(f"prior_weight must be finite and > 0, got {prior_weight!r}")
+        prior = DEFAULT_HUMAN_BETA if beta_prior is None else _as_vector4("beta_prior", beta_prior)
+        self.forgetting = float(forgetting)
+        self.max_gap_m = float(max_gap_m)
+        self.min_speed_mps = float(min_speed_mps)
+        self._theta = gains_from_beta(prior, self.dt_s) / _GAIN_SCALE  # scaled gains
+        self._p = np.eye(4) / prior_weight
+        self._last: tuple[float, float, float] | None = None
+        self.n = 0
+
+    def update(self, gap_m: float, v_l_mps: float, v_f_mps: float) -> None:
+        """Feed the next sample (gap [m], leader speed [m/s], own speed [m/s]), one every dt_s."""
+        usable = (math.isfinite(gap_m) and math.isfinite(v_l_mps) and math.isfinite(v_f_mps)
+                  and 0.0 < gap_m < self.max_gap_m and v_f_mps > self.min_speed_mps)
+        if not usable:
+            self._last = None
+            return
+        if self._last is not None:
+            s0, vl0, vf0 = self._last
+            phi = np.array([1.0, vl0, vf0, s0]) * _GAIN_SCALE
+            y = (v_f_mps - vf0) / self.dt_s
+            p_phi = self._p @ phi
+            k = p_phi / (self.forgetting + phi @ p_phi)
+            self._theta = self._theta + k * (y - phi @ self._theta)
+            self._p = (self._p - np.outer(k, p_phi)) / self.forgetting
+            self.n += 1
+        self._last = (float(gap_m), float(v_l_mps), float(v_f_mps))
+
+    def update_many(self, gap_m, v_l_mps, v_f_mps) -> None:
+        """Feed consecutive samples (arrays of gap [m], leader speed [m/s], own speed [m/s])."""
+        for s, vl, vf in zip(np.asarray(gap_m, float), np.asarray(v_l_mps, float), np.asarray(v_f_mps, float)):
+            self.update(float(s), float(vl), float(vf))
+
+    @property
+    def gains(self) -> np.ndarray:
+        """Current gains γ (see module docstring)."""
+        return self._theta * _GAIN_SCALE
+
+    @property
+    def beta(self) -> np.ndarray:
+        """Current β [m, s, s, -]."""
+        return beta_from_gains(self.gains, self.dt_s)
+
+    @property
+    def time_gap_s(self) -> float:
+        """Implied time gap [s]."""
+        return implied_equilibrium(self.beta)[0]
+
+    @property
+    def standstill_gap_m(self) -> float:
+        """Implied stand-still gap [m]."""
+        return implied_equilibrium(self.beta)[1]

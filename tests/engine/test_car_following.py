@@ -198,3 +198,161 @@ def test_random_leaders_never_lead_to_a_collision():
         beta = cf.beta_from_physical(rng.uniform(0.3, 2.5), rng.uniform(0.5, 5.0),
                                      gap_gain_per_s2=rng.uniform(0.02, 0.4), speed_gain_per_s=rng.uniform(0.0, 1.2))
         _assert_safe(beta, v_l, gap0, v_f0, lim)
+
+
+# --- learning mode ------------------------------------------------------------------------------------------
+
+
+def _synthetic_leader(n: int, rng: np.random.Generator, v0: float = 18.0) -> np.ndarray:
+    """Smooth leader: two sinusoids plus acceleration ramps to random speed steps, within comfort limits."""
+    t = np.arange(n) * DT
+    base = v0 + 2.5 * np.sin(2 * np.pi * t / rng.uniform(20.0, 35.0) + rng.uniform(0, 6.3))
+    base += 1.2 * np.sin(2 * np.pi * t / rng.uniform(7.0, 11.0) + rng.uniform(0, 6.3))
+    target = np.repeat(rng.uniform(-4.0, 4.0, n // 150 + 1), 150)[:n]
+    steps = np.empty(n)
+    steps[0] = target[0]
+    for k in range(1, n):  # ramp towards each step at 1 m/s²
+        steps[k] = steps[k - 1] + np.clip(target[k] - steps[k - 1], -DT, DT)
+    return np.clip(base + steps, 1.0, None)
+
+
+def _synthetic_follower(beta, n=600, seed=0, noise=True):
+    rng = np.random.default_rng(seed)
+    v_l = _synthetic_leader(n, rng)
+    t = np.arange(n) * DT
+    t_gap, s0 = cf.implied_equilibrium(beta)
+    run = cf.simulate_follower(beta, LIM, t, v_l, v_f0_mps=v_l[0], gap0_m=s0 + t_gap * v_l[0] + 3.0, dt_s=DT)
+    gap, v_f, v_l_obs = run.gap_m, run.speed_mps, v_l
+    if noise:
+        gap = gap + rng.normal(0.0, 0.2, n)
+        v_f = v_f + rng.normal(0.0, 0.05, n)
+        v_l_obs = v_l + rng.normal(0.0, 0.05, n)
+    return t, gap, v_l_obs, v_f, run
+
+
+DRIVERS = [
+    (1.2, 4.0, 0.15, 0.4),
+    (1.0, 2.0, 0.2, 0.8),
+    (2.0, 5.0, 0.08, 0.3),
+]
+
+
+def test_replay_jacobian_matches_finite_differences():
+    beta = cf.beta_from_physical(1.2, 4.0, 0.15, 0.4)
+    t, gap, v_l, v_f, run = _synthetic_follower(beta, n=300, seed=3, noise=False)
+    assert run.stage_share["sampler"] == 1.0  # smooth loop: the sensitivities are exact
+    x_l = gap + run.x_m
+    a_l = np.r_[0.0, np.diff(v_l) / DT]
+    free = np.arange(4, dtype=np.int64)
+    lim = LIM_ARR
+    n = t.size
+
+    def residuals(gains):
+        bufs = [np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, 4)),
+                np.empty((n, 4)), np.empty(2 * (n - 1)), np.empty((2 * (n - 1), 4))]
+        cf._replay_residuals(gains, lim, x_l, v_l, a_l, v_f[0], 0.0, DT, free, gap + 0.5, v_f, 1.0, 2.0, *bufs)
+        return bufs[6], bufs[7]
+
+    g0 = cf.gains_from_beta(beta, DT) * np.array([1.1, 0.9, 1.05, 1.2])
+    _, jac = residuals(g0)
+    numeric = np.empty_like(jac)
+    for j in range(4):
+        h = 1e-6 * max(abs(g0[j]), 0.1)
+        up, down = g0.copy(), g0.copy()
+        up[j] += h
+        down[j] -= h
+        numeric[:, j] = (residuals(up)[0] - residuals(down)[0]) / (2 * h)
+    assert_allclose(jac, numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
+
+
+@pytest.mark.parametrize("truth", DRIVERS, ids=lambda d: f"T{d[0]}_s{d[1]}")
+def test_calibration_recovers_the_generating_driver(truth):
+    beta = cf.beta_from_physical(*truth)
+    t, gap, v_l, v_f, _ = _synthetic_follower(beta, seed=int(10 * truth[0]))
+    cal = cf.calibrate_window(t, gap, v_l, v_f)
+    assert cal.refused is None and cal.converged, cal.message
+    assert cal.n == 600
+    assert abs(cal.time_gap_s - truth[0]) < 0.1
+    assert abs(cal.standstill_gap_m - truth[1]) < 0.8
+    assert_allclose(cal.gains[3], truth[2], rtol=0.15)  # k_s
+    assert_allclose(cal.gains[1], truth[3], rtol=0.15)  # k_v
+    assert_allclose(cal.beta, beta, rtol=0.0, atol=1e-4)  # β itself is O(Δt) with an O(Δt²) informative part
+    assert cal.rmse_gap_m < 0.3 and cal.rmse_speed_mps < 0.1
+    assert cal.warnings == ()
+
+
+def test_calibration_with_a_fixed_beta0():
+    truth = DRIVERS[0]
+    beta = cf.beta_from_physical(*truth)
+    t, gap, v_l, v_f, _ = _synthetic_follower(beta, seed=5)
+    cal = cf.calibrate_window(t, gap, v_l, v_f, free=(False, True, True, True), beta_start=beta,
+                              standstill_prior_m=None, time_gap_prior_s=None)
+    assert cal.beta[0] == beta[0]
+    assert abs(cal.time_gap_s - truth[0]) < 0.1
+    with pytest.raises(ValueError, match="free"):
+        cf.calibrate_window(t, gap, v_l, v_f, free=(False, False, False, False))
+
+
+def test_calibrate_trace_windows_and_recovery():
+    truth = DRIVERS[1]
+    beta = cf.beta_from_physical(*truth)
+    t, gap, v_l, v_f, _ = _synthetic_follower(beta, n=3000, seed=11)
+    cals = cf.calibrate_trace(t, gap, v_l, v_f, window_s=60.0)
+    assert [c.t_start_s for c in cals] == pytest.approx([0.0, 60.0, 120.0, 180.0, 240.0])
+    assert all(c.n == 600 and c.refused is None for c in cals)
+    assert np.median([c.time_gap_s for c in cals]) == pytest.approx(truth[0], abs=0.1)
+    half = cf.calibrate_trace(t, gap, v_l, v_f, window_s=60.0, step_s=30.0)
+    assert len(half) == 10 and half[1].t_start_s == pytest.approx(30.0)
+    d = cals[0].to_dict()
+    assert d["refused"] is None and len(d["beta"]) == 4 and d["rmse_m"] == pytest.approx(cals[0].rmse_gap_m)
+
+
+def test_constant_speed_window_is_refused_with_a_reason():
+    t = np.arange(600) * DT
+    rng = np.random.default_rng(2)
+    v = np.full(600, 20.0) + rng.normal(0, 0.02, 600)
+    cal = cf.calibrate_window(t, 32.0 + rng.normal(0, 0.1, 600), np.full(600, 20.0), v)
+    assert cal.refused is not None and "too little excitation" in cal.refused and "relative speed" in cal.refused
+    assert np.isnan(cal.time_gap_s) and not cal.converged
+    assert cal.to_dict()["beta"] is None
+
+
+def test_windows_without_car_following_are_refused():
+    beta = cf.beta_from_physical(*DRIVERS[0])
+    t, gap, v_l, v_f, _ = _synthetic_follower(beta, seed=1)
+    no_leader = np.where(np.arange(600) % 200 < 150, np.nan, gap)  # the leader is seen 5 s out of 20
+    cal = cf.calibrate_window(t, no_leader, v_l, v_f)
+    assert cal.refused is not None and "contiguous car-following" in cal.refused
+    far = cf.calibrate_window(t, gap + 200.0, v_l, v_f)
+    assert "contiguous car-following" in far.refused
+    slow = cf.calibrate_window(t, gap, v_l * 0.05, v_f * 0.05)
+    assert "contiguous car-following" in slow.refused
+    # a leader lost for 6 s: the longest stretch (34 s) is used and says so
+    gapped = gap.copy()
+    gapped[200:260] = np.nan
+    part = cf.calibrate_window(t, gapped, v_l, v_f)
+    assert part.refused is None and part.n == 340 and any("longest contiguous" in w for w in part.warnings)
+    with pytest.raises(ValueError, match="gap_m"):
+        cf.calibrate_window(t, gap[:10], v_l, v_f)
+
+
+def test_recursive_estimator_converges_and_tracks_a_new_driver():
+    first = cf.beta_from_physical(1.2, 4.0, 0.15, 0.4)
+    second = cf.beta_from_physical(2.0, 2.5, 0.1, 0.6)
+    _, gap1, v_l1, v_f1, run1 = _synthetic_follower(first, n=3000, seed=21, noise=False)
+    assert run1.stage_share["sampler"] > 0.99
+    est = cf.RecursiveAccEstimator(forgetting=1.0, prior_weight=1e-6)
+    est.update_many(gap1, v_l1, v_f1)
+    assert est.n == 2999
+    assert_allclose(est.gains, cf.gains_from_beta(first), rtol=0.02)
+    assert est.time_gap_s == pytest.approx(1.2, abs=0.02)
+    # forgetting: after a change of driver the estimate moves to the new one
+    _, gap2, v_l2, v_f2, _ = _synthetic_follower(second, n=3000, seed=22, noise=False)
+    live = cf.RecursiveAccEstimator(forgetting=0.995)
+    live.update_many(gap1, v_l1, v_f1)
+    live.update_many([np.nan], [np.nan], [np.nan])  # leader lost: the chain breaks, nothing is learnt
+    n_before = live.n
+    live.update_many(gap2, v_l2, v_f2)
+    assert live.n == n_before + 2999
+    assert live.time_gap_s == pytest.approx(2.0, abs=0.15)
+    assert live.standstill_gap_m == pytest.approx(2.5, abs=1.0)
