@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -268,10 +269,12 @@ def bench_cycle(hours: float, seed: int = 1) -> np.ndarray:
     return 0.8 * np.sin(2 * np.pi * t / 40.0) + 0.2 * rng.standard_normal(n)
 
 
+@njit(cache=True)
 def _run_kernel(params, a, v0):
+    """The kernel driven as bench/eco_driver.py's closed loop drives it: step_control inside an njit loop."""
     state = V.init_state(params, v0)
     speeds = np.empty(a.size)
-    for k in range(a.size):  # the kernel's public per-control-step entry, as H7's closed loop calls it
+    for k in range(a.size):
         V.step_control(state, params, a[k], 0.0, 0.1, 0.001)
         speeds[k] = state[V.S_V_MPS]
     return state, speeds
@@ -289,7 +292,8 @@ def main(argv=None) -> int:
     a = bench_cycle(args.hours)
     v0 = 15.0
     prof = V.load_profile(args.profile)
-    V.simulate(prof, a[:5], v0)  # load the compiled kernel from the cache
+    V.simulate(prof, a[:5], v0)  # load the compiled kernels from the cache
+    _run_kernel(params, a[:5], v0)
     clock = time.process_time if args.cpu_time else time.perf_counter
     t_kernel = t_sim = math.inf
     for _ in range(args.repeat):  # best of N: the machine is shared
@@ -315,7 +319,7 @@ def main(argv=None) -> int:
     dv = float(np.max(np.abs(v_peer - v_kernel[:n_peer])))
     print(f"machine: nproc={os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, profile={args.profile}, "
           f"simulated {args.hours:g} h at 1 ms, clock={'process CPU' if args.cpu_time else 'wall'}")
-    print(f"numba step_control loop : {t_kernel:.3f} s for {steps_kernel / 1e6:.1f} M steps = "
+    print(f"numba njit step_control loop: {t_kernel:.3f} s for {steps_kernel / 1e6:.1f} M steps = "
           f"{rate_kernel / 1e6:.2f} M steps/s, real-time factor {args.hours * 3600 / t_kernel:,.0f}x")
     print(f"numba simulate()        : {t_sim:.3f} s = {rate_sim / 1e6:.2f} M steps/s "
           f"(target >= 7 M steps/s: {'met' if rate_sim >= 7e6 else 'MISSED'})")
