@@ -57,9 +57,9 @@ import pandas as pd
 
 __all__ = [
     "DATASET_COLUMNS",
+    "RULE_ORDER",
     "FilterRules",
     "FuelDataset",
-    "RULE_ORDER",
     "build_fuel_dataset",
     "design_frame",
     "fc_l_per_km",

@@ -1,12 +1,22 @@
 """Fuel models: the thesis default (model 42) and the baselines."""
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
 from numpy.testing import assert_allclose
 
-from app.engine.fuel_models import thesis_default_model
-from app.engine.signals import design_frame
+from app.engine.fuel_models import (
+    CMEM,
+    VTCPFM1,
+    LeePolynomial,
+    VTMicro,
+    rank_models,
+    thesis_default_model,
+    vt_micro_fuel_mlps,
+)
+from app.engine.signals import design_frame, fuel_rate_lps_from_fm
 
 
 def test_thesis_default_hand_computed_row():
@@ -32,3 +42,128 @@ def test_thesis_default_contract_fields():
         model.predict(design_frame([25.0], [0.4], [30.0]), np.zeros(2))
     with pytest.raises(ValueError, match="GasPedal"):
         model.predict(pd.DataFrame({"v2": [1.0], "acc": [0.0]}))
+
+
+def _kinematic_panel(n=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    speed_mps = rng.uniform(3.0, 35.0, n)
+    acc = rng.normal(0.0, 0.8, n)
+    rpm = 900.0 + 60.0 * speed_mps + rng.normal(0, 150, n)
+    pedal = np.clip(15 + 40 * np.maximum(acc, 0) + 0.5 * speed_mps + rng.normal(0, 5, n), 0, 100)
+    frame = design_frame(speed_mps, acc, pedal, rpm_rpm=rpm)
+    return frame, rng
+
+
+def test_vt_micro_published_hand_computed():
+    model = VTMicro.published()
+    # idle: both regimes share L00 = M00 = -7.73452 -> exp(-7.73452) l/s = 0.43746 ml/s (1.57 l/h)
+    assert_allclose(vt_micro_fuel_mlps(0.0, 0.0, model.l_coef, model.m_coef), 1000 * np.exp(-7.73452))
+    assert_allclose(1000 * np.exp(-7.73452), 0.43746, rtol=1e-4)
+    # cruise 90 km/h: ln F = -7.73452 + 0.02799*90 - 0.0002228*90^2 + 1.09e-6*90^3 = -6.225490
+    ln_f = -7.73452 + 0.02799 * 90 - 0.0002228 * 8100 + 1.09e-6 * 729000
+    assert_allclose(ln_f, -6.22549, atol=1e-5)
+    frame = pd.DataFrame({"speed_kmh": [90.0, 60.0], "acc": [0.0, -1.0 / 3.6]})
+    # 60 km/h decelerating at 1 km/h/s: M column sums, a = -1
+    ln_m = (-7.73452 + 0.02804 * 60 - 0.00021988 * 3600 + 1.08e-6 * 216000
+            - (-0.01799 + 0.00772 * 60 - 0.00005219 * 3600 + 2.47e-7 * 216000)
+            + (-0.00427 + 0.00083744 * 60 - 7.44e-6 * 3600 + 4.87e-8 * 216000)
+            - (0.00018829 - 0.00003387 * 60 + 2.77e-7 * 3600 + 3.79e-10 * 216000))
+    assert_allclose(model.predict(frame), np.exp([ln_f, ln_m]), rtol=1e-12)
+    # 7.1 l/h at 90 km/h = 7.9 l/100 km: a plausible light-duty figure
+    assert 7.0 < model.predict(frame)[0] * 3600 < 7.3
+    assert "Ahn" in model.source
+
+
+def test_vt_micro_fit_recovers_published_coefficients():
+    frame, rng = _kinematic_panel()
+    truth = VTMicro.published()
+    frame["fc_lps"] = truth.predict(frame)
+    fitted = VTMicro().fit(frame)
+    assert_allclose(np.array(fitted.l_coef), np.array(truth.l_coef), rtol=1e-5, atol=1e-12)
+    assert_allclose(np.array(fitted.m_coef), np.array(truth.m_coef), rtol=1e-5, atol=1e-12)
+    assert fitted.info.converged and fitted.info.rmse < 1e-9
+    # with 2 % multiplicative noise the fitted surface stays close to the truth (edges of the data excepted)
+    frame["fc_lps"] = truth.predict(frame) * np.exp(rng.normal(0, 0.02, len(frame)))
+    noisy = VTMicro().fit(frame)
+    rel = np.abs(noisy.predict(frame) / truth.predict(frame) - 1)
+    assert np.median(rel) < 0.003 and rel.max() < 0.03
+    assert noisy.info.rmse / np.mean(frame["fc_lps"]) < 0.03
+
+
+def test_vt_cpfm1_recovers_alpha_and_power_equation():
+    frame, rng = _kinematic_panel(seed=1)
+    base = VTCPFM1(mass_kg=1600.0, cd=0.33, frontal_area_m2=2.5)
+    # eq. 7-8 by hand for one row: 72 km/h, 0.5 m/s^2, flat
+    row = pd.DataFrame({"speed_kmh": [72.0], "acc": [0.5]})
+    r_n = 1.2256 / 25.92 * 0.33 * 1.0 * 2.5 * 72 ** 2 + 1600 * 9.81 * 1.75 / 1000 * (0.0328 * 72 + 4.575)
+    p_kw = (r_n + 1.04 * 1600 * 0.5) / (3600 * 0.92) * 72
+    assert_allclose(base.power_kw(row), [p_kw], rtol=1e-12)
+    # aerodynamic force at 20 m/s: 0.5*rho*Cd*A*v^2 = 0.5*1.2256*0.33*2.5*400 = 202.2 N, same as the km/h form
+    assert_allclose(1.2256 / 25.92 * 0.33 * 2.5 * 72 ** 2, 0.5 * 1.2256 * 0.33 * 2.5 * 20 ** 2, rtol=1e-12)
+    truth = replace(base, alpha=(4.0e-4, 9.0e-5, 4.0e-7))
+    frame["fc_lps"] = truth.predict(frame) + rng.normal(0, 2e-6, len(frame))
+    fitted = base.fit(frame)
+    assert_allclose(fitted.alpha, truth.alpha, rtol=0.02)
+    assert fitted.alpha is not None and base.alpha is None  # fit returns a new object
+    negative = pd.DataFrame({"speed_kmh": [50.0], "acc": [-2.0]})
+    assert_allclose(fitted.predict(negative), [fitted.alpha[0]])
+
+
+def test_cmem_hand_computed_and_recovery():
+    model = CMEM(displacement_l=1.9, mass_kg=1500.0, road_a_n=150.0, road_b_nspm=2.0, road_c_ns2pm2=0.45,
+                 k0_kj_per_rev_l=0.2, eta=0.45, drivetrain_eff=0.9, fuel_density_g_per_l=825.0)
+    row = pd.DataFrame({"speed_kmh": [72.0], "acc": [0.3], "RPM": [2400.0]})
+    v, a, n = 20.0, 0.3, 40.0
+    n0 = 30 * np.sqrt(3.0 / 1.9)
+    p_tract = (150 + 2 * v + 0.45 * v ** 2 + 1500 * a) * v / 1000          # 20.6 kW (eq. 4b, SI)
+    p = p_tract / 0.9
+    k = 0.2 * (1 + 0.00125 * (n - n0))
+    fr = (k * n * 1.9 + p / 0.45) / 43.2 * (1 + 1e-4 * (n - n0) ** 2)
+    assert_allclose(model.tractive_power_kw(row), [p_tract])
+    assert_allclose(model.predict(row), [fr / 825.0], rtol=1e-12)
+    frame, rng = _kinematic_panel(seed=2)
+    frame["fc_lps"] = model.predict(frame) * (1 + rng.normal(0, 0.01, len(frame)))
+    fitted = CMEM(k0_kj_per_rev_l=1.0, eta=0.3).fit(frame)
+    assert_allclose(fitted.k0_kj_per_rev_l, 0.2, rtol=0.02)
+    assert_allclose(fitted.eta, 0.45, rtol=0.02)
+
+
+@pytest.mark.parametrize(("kind", "coef"), [
+    ("rpm", (3.0, 2.0e-3, 1.5e-6)),
+    ("tps", (5.0, 0.4)),
+    ("poly22", (2.0, 3.0e-3, 0.3, 5.0e-7, 2.0e-5, -1.0e-3)),
+])
+def test_lee_polynomials_recover_coefficients(kind, coef):
+    frame, rng = _kinematic_panel(seed=3)
+    truth = LeePolynomial(kind=kind, coef=coef)
+    frame["FM"] = truth.predict(frame) + rng.normal(0, 0.05, len(frame))
+    fitted = LeePolynomial(kind=kind).fit(frame)
+    assert_allclose(fitted.coef, coef, rtol=0.05, atol=1e-9)
+    assert fitted.info.n == len(frame) and fitted.info.rmse == pytest.approx(0.05, rel=0.1)
+
+
+def test_rank_models_puts_the_generating_model_first():
+    frame, rng = _kinematic_panel(n=6000, seed=4)
+    truth = LeePolynomial(kind="poly22", coef=(2.0, 3.0e-3, 0.3, 5.0e-7, 2.0e-5, -1.0e-3))
+    frame["FM"] = truth.predict(frame) + rng.normal(0, 0.5, len(frame))
+    frame["fc_lps"] = fuel_rate_lps_from_fm(frame["FM"], frame["RPM"], 4, 825.0)
+    calibration, control = frame.iloc[:4000], frame.iloc[4000:]
+    table = rank_models({"poly22": LeePolynomial(kind="poly22"), "tps": LeePolynomial(kind="tps"),
+                         "vt-micro": VTMicro(), "thesis": thesis_default_model()}, calibration, control)
+    assert table["model"].iloc[0] == "poly22"
+    assert set(table["model"]) == {"poly22", "tps", "vt-micro", "thesis"}
+    best = table.iloc[0]
+    assert best["rmse"] == pytest.approx(0.5, rel=0.1)
+    assert abs(best["err_aggr_pct"]) < 0.5
+    assert (table["mape_fuel_pct"].diff().dropna() >= 0).all()
+
+
+def test_baselines_refuse_misuse():
+    with pytest.raises(ValueError, match="not fitted"):
+        VTMicro().predict(pd.DataFrame({"speed_kmh": [1.0], "acc": [0.0]}))
+    with pytest.raises(ValueError, match="kind"):
+        LeePolynomial(kind="cubic")
+    with pytest.raises(ValueError, match="response column"):
+        LeePolynomial(kind="tps").fit(pd.DataFrame({"GasPedal": [1.0, 2.0]}))
+    with pytest.raises(ValueError, match="random"):
+        VTMicro.published().predict(pd.DataFrame({"speed_kmh": [1.0], "acc": [0.0]}), np.zeros(1))

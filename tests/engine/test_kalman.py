@@ -75,7 +75,7 @@ def test_smoother_beats_filter():
 
 
 def test_speeds_integrate_to_gaps():
-    t, truth, meas = _truth()
+    t, _, meas = _truth()
     k = smooth_kinematics(t, **meas, noise=NOISE)
     rel = k.v_l_mps - k.v_f_mps
     for start in range(0, 2400, 300):

@@ -153,7 +153,7 @@ def test_phone_rate_trace_4hz():
     df = _synthetic_trace(rate_hz=4, seed=3)
     rules = FilterRules()
     ds = build_fuel_dataset(df, cylinders=4, fuel_density_g_per_l=825.0, rules=rules)
-    seconds, acc_1hz, fm_s, counts, kept = _reference(df, 4, rules)
+    _, acc_1hz, fm_s, counts, kept = _reference(df, 4, rules)
     assert ds.removed == counts
     assert_allclose(ds.data["acc"], acc_1hz[kept], rtol=1e-12)
     assert_allclose(ds.data["FM"], fm_s[kept], rtol=1e-12)
