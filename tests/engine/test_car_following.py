@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -356,3 +358,39 @@ def test_recursive_estimator_converges_and_tracks_a_new_driver():
     assert live.n == n_before + 2999
     assert live.time_gap_s == pytest.approx(2.0, abs=0.15)
     assert live.standstill_gap_m == pytest.approx(2.5, abs=1.0)
+
+
+# --- real data: JRC OpenACC ZalaZone platoon (ACC "medium" distance setting) ------------------------------
+
+OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+
+
+def _openacc_follower(i: int):
+    from app.ingest import read_trace
+
+    d = read_trace(OPENACC, format="openacc", options={"follower": i}).data
+    v_f = d["speed_mps"].to_numpy()
+    return d.index.to_numpy(), d["leader_gap_m"].to_numpy(), v_f + d["leader_rel_speed_mps"].to_numpy(), v_f
+
+
+@pytest.mark.skipif(not OPENACC.exists(), reason="OpenACC sample not present")
+@pytest.mark.parametrize("follower", [2, 3, 4, 5])
+def test_openacc_followers_calibrate_to_plausible_acc_settings(follower):
+    t, gap, v_l, v_f = _openacc_follower(follower)
+    cals = cf.calibrate_trace(t, gap, v_l, v_f)
+    fitted = [c for c in cals if c.refused is None]
+    assert len(fitted) >= 4 and len(cals) == 8  # 445 s: seven full minutes and a 24.8 s tail (refused)
+    assert cals[-1].refused is not None and "contiguous" in cals[-1].refused
+    median_t = float(np.median([c.time_gap_s for c in fitted]))
+    median_rmse = float(np.median([c.rmse_gap_m for c in fitted]))
+    print(f"follower {follower}: median time gap {median_t:.2f} s, median window replay gap RMSE {median_rmse:.2f} m")
+    assert 1.0 <= median_t <= 2.5
+    assert median_rmse < 3.0
+    # the tutor never lets the simulated car collide on these inputs, whatever window's β drives it
+    finite = np.isfinite(gap) & np.isfinite(v_l) & np.isfinite(v_f)
+    stop = int(np.argmin(finite)) if not finite.all() else t.size
+    g, vl, vf = gap[:stop], v_l[:stop], v_f[:stop]
+    x_l = g + np.r_[0.0, np.cumsum(0.5 * (vf[1:] + vf[:-1]) * DT)]
+    for beta in [c.beta for c in fitted] + [AGGRESSIVE]:
+        run = cf.simulate_follower(beta, LIM, t[:stop], vl, v_f0_mps=vf[0], x_l_m=x_l)
+        assert not run.collided and run.min_gap_m > LIM.s_min_m
