@@ -564,8 +564,9 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
     pandas.DataFrame
         One row per model, best first by ``mape_fuel_pct``: ``model``, ``response``, ``n_control``,
         ``rmse`` and ``mape_pct`` on the model's own response, ``rmse_fuel_lps`` and ``mape_fuel_pct`` on
-        the fuel rate [l/s] (comparable across models), ``err_aggr_pct`` (relative error of the total
-        fuel over the control set), ``fit_warnings``.
+        the fuel rate [l/s] (comparable across models), ``err_aggr_pct`` (eq. 51: |C − Ĉ|/C of each
+        control driver's total fuel, averaged over drivers; the whole set when there is no ``driver``
+        column), ``fit_warnings``. Percentages are 100× the thesis's fractions (Table 12).
     """
     from app.engine.signals import fuel_rate_lps_from_fm
 
@@ -573,6 +574,7 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
     if not isinstance(control, pd.DataFrame) or len(control) == 0:
         raise ValueError("control must be a non-empty DataFrame")
     fuel = _term_column(control, "fc_lps")
+    groups = control["driver"].astype(str).to_numpy() if "driver" in control.columns else np.zeros(len(control))
     rows = []
     for name, model in items:
         warns: tuple[str, ...] = ()
@@ -596,11 +598,22 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
             "mape_pct": _mape(pred, y),
             "rmse_fuel_lps": _rmse(pred_fuel, fuel),
             "mape_fuel_pct": _mape(pred_fuel, fuel),
-            "err_aggr_pct": float(100.0 * (np.nansum(pred_fuel) - np.nansum(fuel)) / np.nansum(fuel)),
+            "err_aggr_pct": _err_aggr_pct(pred_fuel, fuel, groups),
             "fit_warnings": "; ".join(warns),
         })
     table = pd.DataFrame(rows)
     return table.sort_values("mape_fuel_pct", kind="stable", na_position="last").reset_index(drop=True)
+
+
+def _err_aggr_pct(pred: np.ndarray, obs: np.ndarray, groups: np.ndarray) -> float:
+    ok = np.isfinite(pred) & np.isfinite(obs)
+    errors = []
+    for g in np.unique(groups[ok]):
+        sel = ok & (groups == g)
+        total = obs[sel].sum()
+        if total > 0.0:
+            errors.append(abs(total - pred[sel].sum()) / total)
+    return float(100.0 * np.mean(errors)) if errors else float("nan")
 
 
 def _rmse(pred: np.ndarray, obs: np.ndarray) -> float:

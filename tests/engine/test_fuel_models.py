@@ -147,6 +147,7 @@ def test_rank_models_puts_the_generating_model_first():
     truth = LeePolynomial(kind="poly22", coef=(2.0, 3.0e-3, 0.3, 5.0e-7, 2.0e-5, -1.0e-3))
     frame["FM"] = truth.predict(frame) + rng.normal(0, 0.5, len(frame))
     frame["fc_lps"] = fuel_rate_lps_from_fm(frame["FM"], frame["RPM"], 4, 825.0)
+    frame["driver"] = np.repeat([f"d{i}" for i in range(12)], 500)
     calibration, control = frame.iloc[:4000], frame.iloc[4000:]
     table = rank_models({"poly22": LeePolynomial(kind="poly22"), "tps": LeePolynomial(kind="tps"),
                          "vt-micro": VTMicro(), "thesis": thesis_default_model()}, calibration, control)
@@ -154,7 +155,21 @@ def test_rank_models_puts_the_generating_model_first():
     assert set(table["model"]) == {"poly22", "tps", "vt-micro", "thesis"}
     best = table.iloc[0]
     assert best["rmse"] == pytest.approx(0.5, rel=0.1)
-    assert abs(best["err_aggr_pct"]) < 0.5
+    assert 0 <= best["err_aggr_pct"] < 0.5
+    # eq. 51 by hand for the worst model: per control driver |C - C_hat| / C, averaged
+    worst = table.iloc[-1]
+    model = {"poly22": LeePolynomial(kind="poly22"), "tps": LeePolynomial(kind="tps"),
+             "vt-micro": VTMicro(), "thesis": thesis_default_model()}[worst["model"]]
+    model = model.fit(calibration) if worst["model"] != "thesis" else model
+    pred = model.predict(control)
+    if model.response == "FM":
+        pred = fuel_rate_lps_from_fm(pred, control["RPM"], 4, 825.0)
+    drivers = control["driver"].to_numpy()
+    obs = control["fc_lps"].to_numpy()
+    errs = [abs(obs[drivers == d].sum() - pred[drivers == d].sum()) / obs[drivers == d].sum()
+            for d in np.unique(drivers)]
+    assert len(errs) == 4
+    assert worst["err_aggr_pct"] == pytest.approx(100 * np.mean(errs), rel=1e-10)
     assert (table["mape_fuel_pct"].diff().dropna() >= 0).all()
 
 
