@@ -852,7 +852,7 @@ def calibrate_window(
     i0, i1 = _longest_run(ok_pairs)
     i1 = i1 + 1 if i1 > i0 else i0  # pairs [i0, i1) cover samples [i0, i1]
     n = i1 - i0
-    need = int(math.ceil(min_valid_s / dt_s))
+    need = int(math.ceil(min_valid_s / dt_s - 1e-9))
     if n < need:
         return _refused(t0, t1, n, f"too few contiguous car-following samples: {n} ({n * dt_s:.1f} s) < "
                         f"{need} ({min_valid_s:g} s; leader within {max_gap_m:g} m, own speed > {min_speed_mps:g} m/s)",

@@ -1,0 +1,113 @@
+"""``ecoleaf calibrate-acc DATA [--window-s 60] [--step-s S] [--format F] [--follower N] [--json]``.
+
+Learning mode of the human-like ACC (app.engine.car_following) over a trace any ingest reader understands: one
+calibration per window (default one minute), with the implied time gap and stand-still gap, the replay's gap RMSE,
+and the reason when a window is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import numpy as np
+
+from app.engine.car_following import AccCalibration, calibrate_trace
+from app.ingest import READERS, IngestError, read_trace
+
+REQUIRED = ("speed_mps", "leader_gap_m", "leader_rel_speed_mps")
+
+
+def _num(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def _median(values: list[float]) -> float | None:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.median(finite)) if finite else None
+
+
+def summarise(cals: list[AccCalibration]) -> dict:
+    """The ``summary`` block: medians over the fitted (not refused) windows."""
+    fitted = [c for c in cals if c.refused is None]
+    return {
+        "median_time_gap_s": _median([c.time_gap_s for c in fitted]),
+        "median_standstill_gap_m": _median([c.standstill_gap_m for c in fitted]),
+        "median_rmse_m": _median([c.rmse_gap_m for c in fitted]),
+        "n_windows": len(cals),
+        "n_refused": len(cals) - len(fitted),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    options = {"follower": args.follower} if args.follower is not None else None
+    try:
+        trace = read_trace(args.data, format=args.format, options=options)
+    except IngestError as exc:
+        print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"ecoleaf calibrate-acc: {exc}", file=sys.stderr)
+        return 2
+    data = trace.data
+    missing = [c for c in REQUIRED if c not in data.columns]
+    if missing:
+        print(f"ecoleaf calibrate-acc: {args.data} has no {', '.join(missing)}: ACC calibration needs the gap and "
+              "relative speed of a leader", file=sys.stderr)
+        return 2
+    t_s = data.index.to_numpy(dtype=float)
+    v_f = data["speed_mps"].to_numpy(dtype=float)
+    gap = data["leader_gap_m"].to_numpy(dtype=float)
+    v_l = v_f + data["leader_rel_speed_mps"].to_numpy(dtype=float)
+    try:
+        cals = calibrate_trace(t_s, gap, v_l, v_f, window_s=args.window_s, step_s=args.step_s)
+    except ValueError as exc:
+        print(f"ecoleaf calibrate-acc: {exc}", file=sys.stderr)
+        return 2
+    summary = summarise(cals)
+    if args.json:
+        windows = []
+        for c in cals:
+            row = c.to_dict()
+            windows.append({"t_start_s": row["t_start_s"], "beta": row["beta"], "time_gap_s": row["time_gap_s"],
+                            "standstill_gap_m": row["standstill_gap_m"], "rmse_m": row["rmse_m"],
+                            "refused": row["refused"], "rmse_speed_mps": row["rmse_speed_mps"], "n": row["n"],
+                            "converged": row["converged"], "warnings": row["warnings"]})
+        print(json.dumps({"windows": windows, "summary": summary}, indent=2))
+        return 0
+    print(f"{'t_start_s':>9}  {'time_gap_s':>10}  {'standstill_m':>12}  {'rmse_m':>7}  {'n':>5}  note")
+    for c in cals:
+        if c.refused is not None:
+            print(f"{c.t_start_s:9.1f}  {'-':>10}  {'-':>12}  {'-':>7}  {c.n:5d}  refused: {c.refused}")
+        else:
+            note = "; ".join(c.warnings)
+            print(f"{c.t_start_s:9.1f}  {c.time_gap_s:10.2f}  {c.standstill_gap_m:12.2f}  {c.rmse_gap_m:7.2f}  "
+                  f"{c.n:5d}  {note}")
+
+    def fmt(value: float | None, unit: str) -> str:
+        return "n/a" if value is None else f"{value:.2f} {unit}"
+
+    print(f"median time gap {fmt(summary['median_time_gap_s'], 's')}, median stand-still gap "
+          f"{fmt(summary['median_standstill_gap_m'], 'm')}, median gap RMSE {fmt(summary['median_rmse_m'], 'm')}; "
+          f"{summary['n_windows']} windows, {summary['n_refused']} refused")
+    return 0
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("calibrate-acc", help="calibrate the human-like ACC per window of a car-following trace")
+    p.add_argument("data", help="trace file in any format `ecoleaf ingest` reads (needs gap and relative speed)")
+    p.add_argument("--window-s", type=_positive, default=60.0, help="window length [s] (default 60)")
+    p.add_argument("--step-s", type=_positive, default=None, help="window step [s] (default = window)")
+    p.add_argument("--format", choices=sorted(READERS), help="skip format detection")
+    p.add_argument("--follower", type=int, help="OpenACC: position of the follower (2..n)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run)
