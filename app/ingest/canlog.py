@@ -11,6 +11,7 @@ give ``started_at``.
 from __future__ import annotations
 
 import io
+import re
 from datetime import UTC, datetime
 
 import numpy as np
@@ -25,6 +26,7 @@ from app.ingest.units import Conversion, column_table, convert_unit, map_column
 
 EPOCH_MIN_S = 1e9
 _CANDUMP_LINE = r"^\s*\(\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]{3,8}#"
+_CANDUMP_STRICT = r"^\(\d+(\.\d+)?\) \S+ [0-9A-Fa-f]{3,8}#"
 CAN_ERR_FLAG = 0x20000000
 
 
@@ -46,15 +48,18 @@ def _hex_matrix(hex_strings: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     """(n, 8) uint8 bytes and DLC from hex payload strings (first 8 bytes, zero padded)."""
     dlc = (pc.utf8_length(hex_strings).to_numpy(zero_copy_only=False) // 2).astype(np.int64)
     padded = pc.utf8_slice_codeunits(pc.utf8_rpad(hex_strings, width=16, padding="0"), 0, 16)
-    joined = "".join(padded.to_pylist())
-    data = np.frombuffer(bytes.fromhex(joined), dtype=np.uint8).reshape(-1, 8) if joined else np.zeros((0, 8), np.uint8)
+    if len(padded) == 0:
+        return np.zeros((0, 8), np.uint8), dlc
+    padded = padded.cast(pa.large_string())
+    # every entry is now exactly 16 characters: the string buffer is their concatenation
+    offsets = np.frombuffer(padded.buffers()[1], dtype=np.int64)[padded.offset : padded.offset + len(padded) + 1]
+    text = padded.buffers()[2].to_pybytes()[offsets[0] : offsets[-1]]
+    data = np.frombuffer(bytes.fromhex(text.decode("ascii")), dtype=np.uint8).reshape(-1, 8)
     return data, np.minimum(dlc, 64)
 
 
 def sniff_candump(data: bytes) -> bool:
     head = data[:2048].decode("utf-8", errors="replace").lstrip().splitlines()
-    import re
-
     return bool(head) and re.match(_CANDUMP_LINE, head[0]) is not None
 
 
@@ -67,18 +72,24 @@ def frames_from_candump(data: bytes, name: str, wanted_ids: frozenset[int]) -> F
         convert_options=pacsv.ConvertOptions(column_types={"line": pa.string()}, strings_can_be_null=False),
     )
     lines = table["line"].combine_chunks()
-    stripped = pc.utf8_trim_whitespace(lines)
+    stripped = pc.ascii_trim_whitespace(lines)
     nonempty = pc.not_equal(stripped, "")
-    good = pc.match_substring_regex(lines, _CANDUMP_LINE)
-    bad = pc.and_(nonempty, pc.invert(good)).to_numpy(zero_copy_only=False)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise bad_content(
-            "bad-candump", f"line is not a candump frame '(time) interface ID#DATA': {lines[i].as_py()[:80]!r}",
-            location=f"{name} line {i + 1}",
-        )
+    strict = pc.match_substring_regex(stripped, _CANDUMP_STRICT)  # single spaces: the fast split works
+    odd = pc.and_(nonempty, pc.invert(strict)).to_numpy(zero_copy_only=False)
+    if odd.any():
+        bad = odd & ~pc.match_substring_regex(stripped, _CANDUMP_LINE).to_numpy(zero_copy_only=False)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise bad_content(
+                "bad-candump", f"line is not a candump frame '(time) interface ID#DATA': {lines[i].as_py()[:80]!r}",
+                location=f"{name} line {i + 1}",
+            )
     keep_lines = np.flatnonzero(nonempty.to_numpy(zero_copy_only=False))
-    parts = pc.split_pattern_regex(stripped.take(pa.array(keep_lines)), r"\s+", max_splits=3)
+    kept = stripped.take(pa.array(keep_lines))
+    if odd.any():
+        parts = pc.split_pattern_regex(kept, r"\s+", max_splits=3)
+    else:
+        parts = pc.split_pattern(kept, " ", max_splits=3)
     ts_text = pc.list_element(parts, 0)
     frame = pc.list_element(parts, 2)
     t_all = pc.cast(pc.utf8_slice_codeunits(ts_text, 1, -1), pa.float64()).to_numpy(zero_copy_only=False)
@@ -103,7 +114,10 @@ def frames_from_candump(data: bytes, name: str, wanted_ids: frozenset[int]) -> F
     fd_take = fd[idx]
     if fd_take.any():  # CAN FD: "ID##<flags><data>"; drop the separator and the flags nibble
         pay = pc.if_else(pa.array(fd_take), pc.utf8_slice_codeunits(pay, 2), pay)
-    data_u8, dlc = _hex_matrix(pay)
+    try:
+        data_u8, dlc = _hex_matrix(pay)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise bad_content("bad-candump", f"a frame's data is not hexadecimal: {exc}", location=name) from exc
     skipped = {k: int(v) for k, v in {"error frames": error.sum(), "remote frames": remote.sum()}.items() if v}
     return Frames(
         t_all[idx], arb_all[idx], ext_all[idx].astype(bool), data_u8, dlc, (keep_lines[idx] + 1).astype(np.int64),

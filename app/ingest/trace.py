@@ -166,17 +166,16 @@ def _validate(name: str, values: np.ndarray, rows: np.ndarray, locate: Callable[
 
 def _stats(t: np.ndarray, v: np.ndarray) -> dict[str, float]:
     ok = np.isfinite(v)
-    n = int(ok.sum())
+    n = int(np.count_nonzero(ok))
     if n == 0:
         return {"n": 0, "rate_hz": 0.0, "min": float("nan"), "max": float("nan")}
-    tt = t[ok]
-    span = float(tt[-1] - tt[0])
-    return {
-        "n": n,
-        "rate_hz": (n - 1) / span if span > 0 else 0.0,
-        "min": float(v[ok].min()),
-        "max": float(v[ok].max()),
-    }
+    if n == v.size:
+        first, last, lo, hi = 0, v.size - 1, v.min(), v.max()
+    else:
+        first, last = int(np.argmax(ok)), v.size - 1 - int(np.argmax(ok[::-1]))
+        lo, hi = np.nanmin(v), np.nanmax(v)
+    span = float(t[last] - t[first])
+    return {"n": n, "rate_hz": (n - 1) / span if span > 0 else 0.0, "min": float(lo), "max": float(hi)}
 
 
 def _integral(t: np.ndarray, v: np.ndarray, max_gap_s: float = np.inf) -> float:
