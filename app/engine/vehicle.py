@@ -17,12 +17,16 @@ Notation (SI; ``_kg _m _mps _radps _nm _n _w`` in names)::
                 F_z,d = m g cos θ f_d -/+ m (a + g sin θ) h / L  (static split + load transfer; - for front drive)
     engine      T_e(n, u) = T_ct(n) + u_eff (T_fl(n) - T_ct(n)),  u_eff = u clip((n_max - n) / band, 0, 1)
     clutch      locked: n_e = n_ws = ω i 30/π;   slipping: n_e = n_idle + u (n_launch - n_idle) ≥ n_ws,
-                transmitted torque max(T_e(n_e, u), 0); locks once n_ws ≥ n_e, opens when n_ws < 0.9 n_idle
+                transmitted torque max(T_e(n_e, u), 0) (quasi-static engine speed: the idle governor holds n_e,
+                engine inertia acts only when locked); locks once n_ws ≥ n_e, opens when n_ws < 0.9 n_idle
     gearbox     up when n_ws > n_up(u), down when n_ws < n_dn(u) (linear in u between the 0 % and 100 %
-                lines, n_dn < step · n_up is checked so there is no hunting), and only after the minimum time in gear
+                lines, n_dn < step · n_up is checked so there is no hunting), and only after the minimum time in gear;
+                decided once per control step, a downshift may skip gears, shifts are instantaneous (no torque gap)
     brakes      T_b = b T_b,max;  driven axle share f_b,d modulated by ABS u_abs = clip(1 + K_p e + ∫K_i e, 0, 1),
                 e = κ - (-κ_target), active while |κ| exceeded the threshold; the undriven axle's force is
-                T_b (1 - f_b,d)/r capped at the tyre force at the target slip (an idealised ABS on that axle)
+                T_b (1 - f_b,d)/r capped at the tyre force at the target slip (an idealised ABS on that axle);
+                ABS is off below abs_min_speed_mps (as real units), so the wheels may lock in the last metres
+    traction    the same PI law trims the throttle (u_eff · u_tcs) when κ exceeds the threshold under drive
     controller  F = M_eff a* + F_aero + F_roll + F_grade + m_eq (K_p (a* - a) + K_i ∫(a* - a) dt)   (10 Hz),
                 M_eff = m_eq + (J_d + J_refl)/r²; F ≥ F(u = 0) -> throttle, else brake; conditional-integration
                 anti-windup; brake hold at standstill.
@@ -46,9 +50,9 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from collections.abc import Mapping
 from pathlib import Path
 from types import MappingProxyType
-from collections.abc import Mapping
 
 import numpy as np
 from numba import njit
@@ -211,7 +215,15 @@ class VehicleProfile:
     hold_brake_pct: float
     reference_0_100_kmh_s: float
     reference_source: str
-    _params: tuple = field(default=(), repr=False, compare=False)
+    _params: tuple = field(default=(), init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for f in self.__dataclass_fields__:
+            v = getattr(self, f)
+            if isinstance(v, list):
+                object.__setattr__(self, f, tuple(float(x) for x in v))
+        self._validate()
+        object.__setattr__(self, "_params", self._build_params())
 
     @classmethod
     def from_dict(cls, data: Mapping[str, object]) -> "VehicleProfile":
@@ -223,15 +235,16 @@ class VehicleProfile:
         unknown = sorted(set(data) - set(names))
         if unknown:
             raise ValueError(f"vehicle profile has unknown fields {unknown}")
-        values = {}
-        for n in names:
-            v = data[n]
-            values[n] = tuple(float(x) for x in v) if isinstance(v, list) else v
-        values["cylinders"] = int(values["cylinders"])
-        profile = cls(**values)
-        profile._validate()
-        object.__setattr__(profile, "_params", profile._build_params())
-        return profile
+        return cls(**{n: data[n] for n in names})
+
+    def to_dict(self) -> dict[str, object]:
+        """The profile as its JSON mapping (lists for the tuples); ``from_dict(p.to_dict()) == p``."""
+        out: dict[str, object] = {}
+        for f in self.__dataclass_fields__:
+            if not f.startswith("_"):
+                v = getattr(self, f)
+                out[f] = list(v) if isinstance(v, tuple) else v
+        return out
 
     def _validate(self) -> None:
         positive = ("mass_kg", "cd", "frontal_area_m2", "cr", "air_density_kgpm3", "wheel_radius_m",
@@ -241,8 +254,10 @@ class VehicleProfile:
                     "abs_slip_threshold", "displacement_l", "fuel_density_g_per_l", "cylinders")
         for n in positive:
             v = getattr(self, n)
-            if not (np.isfinite(v) and v > 0):
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{n} must be positive and finite, got {v!r}")
+        if not isinstance(self.cylinders, int):
+            raise ValueError(f"cylinders must be an int, got {self.cylinders!r}")
         if not self.gear_ratios or any(r <= 0 for r in self.gear_ratios):
             raise ValueError(f"gear_ratios must be positive, got {self.gear_ratios!r}")
         if any(a <= b for a, b in zip(self.gear_ratios, self.gear_ratios[1:])):

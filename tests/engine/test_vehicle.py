@@ -31,10 +31,7 @@ def mpv():
 
 
 def _profile_with(base: V.VehicleProfile, **changes) -> V.VehicleProfile:
-    data = {f.name: getattr(base, f.name) for f in dataclasses.fields(base) if not f.name.startswith("_")}
-    data.update(changes)
-    data = {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
-    return V.VehicleProfile.from_dict(data)
+    return dataclasses.replace(base, **changes)
 
 
 def _balance_residual_j(e) -> float:
@@ -69,6 +66,7 @@ def test_profile_validation_names_the_field(mpv):
     with pytest.raises(ValueError, match="mass_kg"):
         _profile_with(mpv, mass_kg=-1.0)
     raw = json.loads((V.DATA_DIR / "diesel_mpv.json").read_text())
+    assert V.VehicleProfile.from_dict(raw) == mpv and V.VehicleProfile.from_dict(mpv.to_dict()) == mpv
     raw["spoiler"] = 1
     with pytest.raises(ValueError, match="unknown fields"):
         V.VehicleProfile.from_dict(raw)
