@@ -15,7 +15,9 @@ For each minute m of a trip on the uniform control grid t_k = t_0 + k·Δt (Δt 
    design frame (``signals.design_frame``); FM [mg/injection] = fuel_model.predict(X, b) with b holding
    only the driver's random intercept (the offset of this car and driver; DESIGN.md), clipped at 0
    (over-run fuel cut-off: the linear model goes negative under hard deceleration); the fuel rate is
-   eq. 34, q = cylinders·RPM·FM / (2·1000·60·ρ_fuel) [l/s], and litres are Σ_k q_k·Δt over the minute.
+   eq. 34, q = cylinders·RPM·FM / (2·1000·60·ρ_fuel) [l/s], and litres are Σ_k q_k·Δt over the minute,
+   scaled by d_obs/d_eco so that both cars are compared over the same distance (an eco car that opens a
+   longer gap ends the minute some metres behind and would otherwise be credited for driving less).
 5. *Observed fuel*: the OBD fuel rate (PID 0x5E or FM through eq. 34) integrated the same way;
    *predicted observed fuel*: the same fuel model and b on the observed speed/acceleration/pedal/RPM.
 6. ratio = observed / eco; model_ratio = predicted(observed) / eco (free of OBD sensor bias).
@@ -39,8 +41,10 @@ litre from ``fuel_lhv_j_per_l``):
   speed stayed above it on average ("cruised above the speed the traffic allowed");
 - idling / stop-and-go: extra time below ``idle_speed_mps`` times the model's idle fuel rate.
 
-The minute's fuel difference (observed − eco) is split across the features in proportion to these
-contributions; features below 10 % of the difference are dropped.
+The eco energies and idle time are scaled to the observed distance like the eco litres (below). The
+minute's fuel difference (observed − eco) is split across the features in proportion to these
+contributions; features below 10 % of the difference are dropped; when none is positive the difference
+lies in engine speed and pedal at equal kinematics (gear choice, kick-down), said so in one message.
 """
 
 from __future__ import annotations
@@ -87,6 +91,7 @@ MSG_BRAKE = "kept a short gap and braked often"
 MSG_SPEED = "cruised above the speed the traffic allowed"
 MSG_IDLE = "idled / stop-and-go"
 MSG_ECO = "drove as economically as the eco-driver in this traffic"
+MSG_OTHER = "used more fuel than the eco-driver in the same traffic (engine speed and pedal)"
 
 REASON_FEW = "too few valid samples"
 REASON_GAPS = "sensor gaps"
@@ -453,6 +458,7 @@ def explain_minute(
     short_gap_share: float = 0.85,
     min_share: float = 0.10,
     leader_speed_mps=None,
+    distance_scale: float = 1.0,
 ) -> tuple[tuple[str, float], ...]:
     """Plain-words reasons for a minute's extra fuel, each with the litres it cost (module docstring).
 
@@ -482,6 +488,9 @@ def explain_minute(
         Reasons with a smaller share of the difference are dropped [-].
     leader_speed_mps : array_like, optional
         Leader speed [m/s] (NaN without leader): the traffic's speed is max(eco, leader) where known.
+    distance_scale : float
+        Observed over eco distance of the minute [-]: the eco energies and idle time are scaled by it, as
+        the eco litres are (same distance).
 
     Returns
     -------
@@ -497,8 +506,9 @@ def explain_minute(
     if not math.isfinite(excess_l) or excess_l <= max(0.02 * eco_l, 1e-6):
         return ((MSG_ECO, float(excess_l) if math.isfinite(excess_l) else 0.0),)
     j_to_l = mass_kg / (_ETA_TANK_TO_WHEEL * fuel_lhv_j_per_l)
-    e_pos = float(np.sum(np.maximum(ao, 0) * vo) - np.sum(np.maximum(ae, 0) * ve)) * dt_s
-    e_neg = float(np.sum(np.maximum(-ao, 0) * vo) - np.sum(np.maximum(-ae, 0) * ve)) * dt_s
+    f = float(distance_scale)
+    e_pos = float(np.sum(np.maximum(ao, 0) * vo) - f * np.sum(np.maximum(ae, 0) * ve)) * dt_s
+    e_neg = float(np.sum(np.maximum(-ao, 0) * vo) - f * np.sum(np.maximum(-ae, 0) * ve)) * dt_s
     w_dyn = max(e_pos, 0.0)
     both = np.isfinite(go) & np.isfinite(ge)
     has_leader = bool(both.mean() > 0.5) if both.size else False
@@ -510,7 +520,7 @@ def explain_minute(
     v_ref = np.where(np.isfinite(vl), np.maximum(ve, vl), ve)
     speed_energy = float(np.sum(c_aero * (vo ** 3 - v_ref ** 3) + _G_MPS2 * cr * (vo - v_ref))) * dt_s
     w_speed = max(speed_energy, 0.0) if float(np.mean(vo - v_ref)) > 0.0 else 0.0
-    idle_s = float(np.sum(vo < idle_speed_mps) - np.sum(ve < idle_speed_mps)) * dt_s
+    idle_s = float(np.sum(vo < idle_speed_mps) - f * np.sum(ve < idle_speed_mps)) * dt_s
     contributions = {
         MSG_ACC_LEADER if has_leader else MSG_ACC_FREE: w_acc * j_to_l,
         MSG_BRAKE: w_brake * j_to_l,
@@ -519,7 +529,7 @@ def explain_minute(
     }
     total = sum(contributions.values())
     if total <= 0.0:
-        return ()
+        return ((MSG_OTHER, float(excess_l)),)
     shares = {k: excess_l * c / total for k, c in contributions.items() if c / total >= min_share}
     norm = sum(shares.values())
     shares = {k: excess_l * v / norm for k, v in shares.items()}
@@ -791,8 +801,8 @@ def score_minutes(
             float(eco_cols["speed_mps"][sl.stop - 1]) * dt
         eco_q = eco_cols["fuel_rate_lps"][sl]
         eco_l = float(np.sum(eco_q) * dt)
-        if eco_dist > 1.0 and dist > 1.0:
-            eco_l *= dist / eco_dist
+        scale = dist / eco_dist if eco_dist > 1.0 and dist > 1.0 else 1.0
+        eco_l *= scale
         obs_q = kin.fuel_rate_lps[sl]
         has_fuel = np.isfinite(obs_q)
         observed_l = float(np.sum(obs_q[has_fuel]) * dt * len(obs_q) / has_fuel.sum()) if has_fuel.mean() >= \
@@ -819,7 +829,7 @@ def score_minutes(
             eco_cols["speed_mps"][sl], eco_cols["acc_mps2"][sl], gaps, excess, eco_l=eco_l,
             mass_kg=float(profile.mass_kg), cd_a_m2=cd_a, cr=float(profile.cr), idle_fuel_lps=idle_fuel_lps,
             idle_speed_mps=config.idle_speed_mps, short_gap_share=config.short_gap_share,
-            leader_speed_mps=np.where(leader_ok[sl], kin.v_leader_mps[sl], np.nan),
+            leader_speed_mps=np.where(leader_ok[sl], kin.v_leader_mps[sl], np.nan), distance_scale=scale,
         ) if math.isfinite(excess) else ()
         candidate = None
         if (leaf != "unscored" and ratio < config.candidate_below and calib is not None

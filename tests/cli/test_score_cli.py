@@ -1,0 +1,90 @@
+"""``ecoleaf score`` end to end on canonical CSV and OpenACC files."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from app.cli import main
+from app.engine import lmm
+from app.engine.synth import panel, traffic
+
+OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+MINUTE_KEYS = {"index", "t_start_s", "observed_l", "eco_l", "ratio", "leaf", "reason"}
+TOTAL_KEYS = {"observed_l", "eco_l", "distance_km", "green", "yellow", "red", "unscored"}
+
+
+@pytest.fixture(scope="module")
+def trip_csv(tmp_path_factory):
+    df, truth = traffic.make_trip("rural", 150.0, rng=np.random.default_rng(21))
+    path = traffic.write_canonical_csv(df, tmp_path_factory.mktemp("score") / "trip.csv")
+    return path, truth
+
+
+def _run_json(capsys, *argv):
+    code = main(["score", *map(str, argv), "--json"])
+    out = capsys.readouterr().out
+    return code, json.loads(out)
+
+
+def test_score_json_on_canonical_csv(capsys, trip_csv):
+    path, truth = trip_csv
+    code, body = _run_json(capsys, path)
+    assert code == 0
+    assert [m["index"] for m in body["minutes"]] == [0, 1, 2]
+    assert all(set(m) == MINUTE_KEYS for m in body["minutes"])
+    assert set(body["totals"]) == TOTAL_KEYS
+    first, second, last = body["minutes"]
+    for m in (first, second):  # the default synthetic follower drives the default eco β
+        assert m["leaf"] in ("green", "yellow", "red") and m["reason"] is None
+        assert_allclose(m["ratio"], m["observed_l"] / m["eco_l"])
+    assert last["leaf"] == "unscored" and last["reason"] == "too few valid samples"  # 30 s left over
+    totals = body["totals"]
+    assert totals["green"] + totals["yellow"] + totals["red"] + totals["unscored"] == 3
+    assert_allclose(totals["distance_km"], truth.x_m[-1] / 1000, rtol=0.02)
+    assert_allclose(totals["observed_l"], first["observed_l"] + second["observed_l"])
+
+
+def test_score_text_output(capsys, trip_csv):
+    path, _ = trip_csv
+    assert main(["score", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "3 minutes" in out and "unscored" in out and "total observed" in out
+
+
+def test_score_with_fitted_fuel_model_json(capsys, tmp_path, trip_csv):
+    path, _ = trip_csv
+    data, _ = panel.make_panel(10, 200, beta=panel.THESIS_42["beta"], random_sd=panel.THESIS_42["random_sd"],
+                               sigma=panel.THESIS_42["sigma"], rng=np.random.default_rng(3))
+    fit = lmm.fit_lmm(data, "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)")
+    model_json = tmp_path / "model.json"
+    model_json.write_text(json.dumps(fit.to_dict()))
+    code, fitted = _run_json(capsys, path, "--fuel-model", model_json)
+    assert code == 0
+    code, default = _run_json(capsys, path)
+    # a different model changes the eco litres, and the fitted effects are close to the thesis's
+    eco_fit = fitted["minutes"][0]["eco_l"]
+    eco_default = default["minutes"][0]["eco_l"]
+    assert eco_fit != eco_default
+    assert_allclose(eco_fit, eco_default, rtol=0.15)
+
+
+def test_score_openacc_has_no_fuel_signal(capsys):
+    code, body = _run_json(capsys, OPENACC, "--format", "openacc", "--follower", 3)
+    assert code == 0
+    assert body["totals"]["unscored"] == len(body["minutes"]) == 8
+    assert {m["reason"] for m in body["minutes"]} == {"no fuel signal", "too few valid samples"}
+    assert body["totals"]["observed_l"] == 0.0
+
+
+def test_score_errors(capsys, tmp_path, trip_csv):
+    path, _ = trip_csv
+    assert main(["score", str(tmp_path / "missing.csv")]) == 2
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["score", str(path), "--fuel-model", str(bad)]) == 2
+    assert "fixed_effects" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["score", str(path), "--vehicle", "tractor"])

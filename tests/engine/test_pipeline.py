@@ -1,0 +1,180 @@
+"""score_trip end to end: preprocessing, driver effects, calibration, eco simulation, leaves (issue 4 Done-when)."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from app.engine import car_following, fuel_models, lmm, signals, vehicle
+from app.engine import eco_library as el
+from app.engine.eco_driver import REASON_SLOW, ScoreConfig
+from app.engine.pipeline import preprocess, score_trip
+from app.engine.synth import panel, traffic
+from app.ingest import read_trace
+
+OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+if not OPENACC.exists():
+    OPENACC = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "openacc-zalazone" / "dynamic_part8.csv"
+PROFILE = vehicle.load_profile("diesel_mpv")
+HARSH_BETA = el.eco_beta_for(0.7, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1)
+HARSH_LIMITS = car_following.AccLimits(a_min_mps2=-6.0, a_max_mps2=3.5, jerk_max_mps3=15.0)
+
+
+def _single(entry):
+    return el.EcoLibrary(defaults=tuple(dataclasses.replace(entry, band=i) for i in range(4)))
+
+
+@pytest.mark.parametrize("road, band, seed", [("highway", 3, 1), ("rural", 2, 2), ("congested", 1, 3)])
+def test_follower_driving_exactly_eco_scores_one_green(road, band, seed):
+    entry = el.DEFAULT_ECO_LIBRARY.defaults[band]
+    df, truth = traffic.make_trip(road, 240.0, beta=entry.beta_array(), rng=np.random.default_rng(seed))
+    res = score_trip(df, PROFILE, None, eco_library=_single(entry))
+    assert len(res.minutes) == 4
+    # Sensor noise moves the restart state a little; an automatic-gearbox decision right at a shift line can
+    # then go the other way for a few seconds (seen: a kickdown to 1st at 20 km/h, +4 % in that minute).
+    for m in res.minutes:
+        assert m.leaf == "green", (m.index, m.ratio)
+        assert_allclose(m.ratio, 1.0, atol=0.05)
+        assert m.min_eco_gap_m > 0
+        assert_allclose(m.eco_distance_m, m.distance_m, rtol=0.02)
+    assert res.totals["green"] == 4
+    assert_allclose(res.totals["observed_l"], truth.fuel_l, rtol=0.02)
+    assert_allclose(res.totals["eco_l"], truth.fuel_l, rtol=0.03)
+    assert_allclose(res.totals["distance_km"], truth.x_m[-1] / 1000, rtol=0.01)
+
+
+def test_harsh_follower_scores_worse_and_explains_why():
+    """Short gap, stiff gains in stop-and-go waves: every minute costs more than the eco-driver's."""
+    entry = el.DEFAULT_ECO_LIBRARY.defaults[1]
+    df_h, _ = traffic.make_trip("congested", 300.0, beta=HARSH_BETA, limits=HARSH_LIMITS,
+                                rng=np.random.default_rng(2))
+    df_e, _ = traffic.make_trip("congested", 300.0, beta=entry.beta_array(), rng=np.random.default_rng(2))
+    harsh = score_trip(df_h, PROFILE, None, eco_library=_single(entry))
+    eco = score_trip(df_e, PROFILE, None, eco_library=_single(entry))
+    r_h = np.array([m.ratio for m in harsh.minutes])
+    r_e = np.array([m.ratio for m in eco.minutes])
+    assert np.all(r_h > 1.02) and np.all(np.abs(r_e - 1) < 0.03)
+    assert r_h.mean() > r_e.mean() + 0.04
+    for m in harsh.minutes:
+        assert m.explanation and all(litres > 0 for _, litres in m.explanation)
+        assert_allclose(sum(l for _, l in m.explanation), m.observed_l - m.eco_l, rtol=1e-9)
+
+
+def test_harsh_fuel_hungry_driver_scores_yellow_or_red():
+    """The same harsh following by a driver whose own fuel effects (acc and pedal slopes) are high.
+
+    The eco-driver keeps only the driver's random intercept (DESIGN.md), so these slopes count against him.
+    """
+    b = np.array([0.5, 15.0, 0.1])  # +0.4, +1.6, +1.4 SD of the thesis's Table 8
+    for road in ("congested", "urban"):
+        df, _ = traffic.make_trip(road, 300.0, beta=HARSH_BETA, limits=HARSH_LIMITS, random_effects=b,
+                                  rng=np.random.default_rng(2))
+        res = score_trip(df, PROFILE, None, random_effects=b)
+        leaves = [m.leaf for m in res.minutes]
+        assert all(leaf in ("yellow", "red") for leaf in leaves), leaves
+        assert res.totals["green"] == 0
+
+
+def test_stop_and_go_minute_is_unscored_with_reason():
+    df, _ = traffic.make_trip("rural", 180.0, rng=np.random.default_rng(4))
+    df = df.copy()
+    t = df.index.to_numpy()
+    slow = t < 60.0
+    df.loc[slow, "speed_mps"] = np.round(np.abs(np.sin(t[slow] / 5.0)) * 12.0) / 3.6  # crawling, mean < 10 km/h
+    res = score_trip(df, PROFILE, None)
+    assert res.minutes[0].leaf == "unscored" and res.minutes[0].reason == REASON_SLOW
+    assert math.isnan(res.minutes[0].ratio)
+    assert [m.leaf for m in res.minutes[1:]] != ["unscored", "unscored"]
+    assert res.totals["unscored"] >= 1
+
+
+def test_candidates_only_for_minutes_below_one():
+    """A frugal follower (long gap, soft gains) scored against a harsh eco entry beats it: candidates."""
+    frugal = el.eco_beta_for(2.6, 3.0, k_gap_per_s2=0.05, k_speed_per_s=0.4)
+    df, _ = traffic.make_trip("congested", 240.0, beta=frugal, rng=np.random.default_rng(6))
+    poor_eco = el.EcoEntry(beta=tuple(HARSH_BETA), band=0, time_gap_s=0.7, standstill_gap_m=2.0)
+    res = score_trip(df, PROFILE, None, eco_library=_single(poor_eco), driver="frugal",
+                     config=ScoreConfig(limits=HARSH_LIMITS))
+    below = [m for m in res.minutes if m.leaf != "unscored" and m.ratio < 1.0]
+    assert below
+    for m in res.minutes:
+        assert (m.candidate is not None) == (m in below and m.calibration is not None
+                                             and m.calibration.refused is None and m.calibration.converged)
+    assert res.candidates
+    for c in res.candidates:
+        assert c.source == "frugal" and c.ratio < 1.0
+        assert 1.8 < c.time_gap_s < 3.5  # the frugal follower's own (calibrated) time gap
+    lib = el.DEFAULT_ECO_LIBRARY.with_candidates(res.candidates)
+    assert sum(e.n_minutes for e in lib.entries) == len(res.candidates)
+
+
+def test_fm_only_trace_gets_fuel_from_eq34_and_sensor_gaps_are_invalid():
+    df, _ = traffic.make_trip("rural", 120.0, rng=np.random.default_rng(8))
+    fm_only = df.drop(columns=["fuel_rate_lps"])
+    gap = (df.index > 30.0) & (df.index < 45.0)
+    fm_only = fm_only.loc[~gap]
+    kin, warnings = preprocess(fm_only, PROFILE)
+    assert "observed fuel from fuel metering via eq. 34" in warnings
+    inside = (kin.t_s > 31.5) & (kin.t_s < 43.5)
+    assert not kin.valid[inside].any() and kin.valid[~((kin.t_s > 30) & (kin.t_s < 45))].all()
+    keep = kin.valid & (kin.t_s > 50)
+    expected = signals.fuel_rate_lps_from_fm(df["fuel_mg_per_injection"].to_numpy(), df["rpm"].to_numpy(),
+                                             PROFILE.cylinders, PROFILE.fuel_density_g_per_l)
+    assert_allclose(kin.fuel_rate_lps[keep], np.interp(kin.t_s[keep], df.index.to_numpy(), expected), rtol=1e-9)
+    # speeds integrate to the trip distance; the smoothed acceleration is the derivative of the smoothed speed
+    assert_allclose(np.gradient(kin.speed_mps[keep]), kin.acc_mps2[keep] * 0.1, atol=0.03)
+
+
+def test_lmm_fit_gives_driver_blup_and_accumulates_stats():
+    data, _ = panel.make_panel(12, 300, beta=panel.THESIS_42["beta"], random_sd=panel.THESIS_42["random_sd"],
+                               sigma=panel.THESIS_42["sigma"], rng=np.random.default_rng(0))
+    formula = "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)"
+    fit = lmm.fit_lmm(data, formula)
+    b_true = np.array([2.0, 0.0, 0.0])
+    df, _ = traffic.make_trip("rural", 180.0, random_effects=b_true, rng=np.random.default_rng(9))
+    res1 = score_trip(df, PROFILE, fit, driver="anna")
+    assert res1.driver_stats is not None and res1.driver_stats.n > 50
+    ds = signals.build_fuel_dataset(df, cylinders=PROFILE.cylinders,
+                                    fuel_density_g_per_l=PROFILE.fuel_density_g_per_l, driver="anna")
+    expected = lmm.blup(fit, lmm.group_stats(ds.data, fit.formula)["anna"])
+    assert_allclose(res1.random_effects, expected)
+    assert res1.random_effects[0] > 0.5  # the driver's higher intercept is seen
+    res2 = score_trip(df, PROFILE, fit, driver_stats=res1.driver_stats, driver="anna")
+    assert res2.driver_stats.n == 2 * res1.driver_stats.n
+    # only the intercept enters the fuel predictions
+    b0 = np.array([res1.random_effects[0], 0.0, 0.0])
+    same = score_trip(df, PROFILE, fit, random_effects=b0)
+    assert_allclose([m.eco_l for m in same.minutes], [m.eco_l for m in res1.minutes], rtol=1e-12)
+    # a non-LMM model: zero effects, statistics passed through
+    plain = score_trip(df, PROFILE, fuel_models.thesis_default_model(), driver_stats=res1.driver_stats)
+    assert_allclose(plain.random_effects, 0.0) and plain.driver_stats is res1.driver_stats
+
+
+@pytest.mark.parametrize("follower", [2, 3, 4, 5])
+def test_openacc_followers_never_collide(follower):
+    trace = read_trace(OPENACC, format="openacc", options={"follower": follower})
+    res = score_trip(trace.data, PROFILE, None)
+    simulated = [m for m in res.minutes if m.reason != "too few valid samples"]
+    assert len(simulated) >= 6
+    for m in simulated:
+        assert m.leaf == "unscored" and m.reason == "no fuel signal"  # OpenACC has no fuel signal
+        assert m.eco_l > 0
+        assert m.min_eco_gap_m > 0.5, (follower, m.index, m.min_eco_gap_m)
+    gap = res.eco.gap_m[np.isfinite(res.eco.gap_m)]
+    assert gap.size > 3000 and gap.min() > 0.5
+    assert not any("simulated gap" in w for w in res.warnings)
+    assert len(res.calibrations) == len(res.minutes)  # one learning-mode window per minute
+    assert any(c is not None and c.refused is None for c in res.calibrations)
+
+
+def test_input_validation():
+    df, _ = traffic.make_trip("rural", 30.0, rng=np.random.default_rng(1))
+    with pytest.raises(ValueError, match="speed_mps"):
+        score_trip(df.drop(columns=["speed_mps"]), PROFILE, None)
+    with pytest.raises(ValueError, match="t_s"):
+        score_trip(df.iloc[::-1], PROFILE, None)
+    with pytest.raises(ValueError, match="trace_df"):
+        score_trip(df.to_numpy(), PROFILE, None)
