@@ -1,0 +1,343 @@
+"""Service administration commands.
+
+``ecoleaf migrate`` · ``ecoleaf serve [--host] [--port]`` · ``ecoleaf worker [--threads N]`` ·
+``ecoleaf demo`` · ``ecoleaf fleet create NAME`` · ``ecoleaf vehicle create --fleet NAME --name NAME
+[--profile P]`` · ``ecoleaf driver create --fleet NAME --name NAME`` · ``ecoleaf user create --fleet NAME
+--email E --role R [--driver-id ID] --password-stdin`` · ``ecoleaf token create (--vehicle ID | --user
+EMAIL)`` · ``ecoleaf token revoke (--vehicle ID | --user EMAIL)``. Each takes ``--json`` and then prints
+one JSON object on stdout (a problem+json object and exit code 1 on failure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from sqlalchemy.engine import make_url
+
+from app.api.errors import AppError, NotFound
+from app.config import get_settings
+from app.db import make_engine, make_session_factory, migrate, unit_of_work
+from app.models import ROLES, Vehicle
+from app.services import tenancy
+
+
+def _emit(args: argparse.Namespace, payload: dict[str, Any], human: str) -> int:
+    print(json.dumps(payload, default=str) if args.json else human)
+    return 0
+
+
+def _fail(args: argparse.Namespace, error: AppError) -> int:
+    if args.json:
+        print(json.dumps(error.to_problem()))
+    else:
+        print(f"error: {error.detail}", file=sys.stderr)
+    return 1
+
+
+def _with_session(fn: Callable[[argparse.Namespace, Any], int]) -> Callable[[argparse.Namespace], int]:
+    """Run ``fn(args, session)`` in one transaction on the configured database; AppError → exit 1."""
+
+    def run(args: argparse.Namespace) -> int:
+        engine = make_engine(get_settings().sqlalchemy_url)
+        try:
+            with unit_of_work(make_session_factory(engine)) as session:
+                return fn(args, session)
+        except AppError as error:
+            return _fail(args, error)
+        finally:
+            engine.dispose()
+
+    return run
+
+
+def _redacted(url: str) -> str:
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def cmd_migrate(args: argparse.Namespace) -> int:
+    url = get_settings().sqlalchemy_url
+    migrate(url, args.revision)
+    return _emit(
+        args,
+        {"database": _redacted(url), "revision": args.revision},
+        f"migrated {_redacted(url)} to {args.revision}",
+    )
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    get_settings()  # refuse to start on bad settings (e.g. the default secret in production)
+    uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    settings = get_settings()
+    if settings.job_backend == "celery":
+        from app.jobs.celery_app import celery_app
+
+        celery_app.worker_main(
+            ["worker", "--loglevel=INFO", f"--concurrency={args.threads or settings.workers or 1}"]
+        )
+        return 0
+    from app.jobs import LocalExecutor, load_handlers
+
+    load_handlers()
+    engine = make_engine(settings.sqlalchemy_url)
+    executor = LocalExecutor(make_session_factory(engine), args.threads or max(settings.workers, 1))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    executor.start()
+    print(f"ecoleaf worker: {executor.workers} thread(s) on {_redacted(settings.sqlalchemy_url)}", flush=True)
+    stop.wait()
+    executor.shutdown()
+    engine.dispose()
+    return 0
+
+
+@_with_session
+def cmd_fleet_create(args: argparse.Namespace, session) -> int:
+    fleet = tenancy.create_fleet(session, args.name)
+    return _emit(args, {"id": fleet.id, "name": fleet.name}, f"fleet {fleet.id} {fleet.name!r} created")
+
+
+@_with_session
+def cmd_vehicle_create(args: argparse.Namespace, session) -> int:
+    fleet = tenancy.fleet_by_name(session, args.fleet)
+    vehicle = tenancy.create_vehicle(
+        session, fleet, args.name, profile=args.profile, vehicle_class=args.vehicle_class
+    )
+    payload = {
+        "id": vehicle.id,
+        "fleet_id": fleet.id,
+        "name": vehicle.name,
+        "profile": vehicle.profile,
+        "vehicle_class": vehicle.vehicle_class,
+    }
+    return _emit(
+        args, payload, f"vehicle {vehicle.id} {vehicle.name!r} ({vehicle.profile}) created in {fleet.name!r}"
+    )
+
+
+@_with_session
+def cmd_driver_create(args: argparse.Namespace, session) -> int:
+    fleet = tenancy.fleet_by_name(session, args.fleet)
+    driver = tenancy.create_driver(session, fleet, args.name)
+    payload = {"id": driver.id, "fleet_id": fleet.id, "name": driver.name}
+    return _emit(args, payload, f"driver {driver.id} {driver.name!r} created in {fleet.name!r}")
+
+
+@_with_session
+def cmd_user_create(args: argparse.Namespace, session) -> int:
+    fleet = tenancy.fleet_by_name(session, args.fleet)
+    password = None
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+    user = tenancy.create_user(
+        session, fleet, args.email, args.role, password=password, driver_id=args.driver_id
+    )
+    payload = {
+        "id": user.id,
+        "fleet_id": fleet.id,
+        "email": user.email,
+        "role": user.role,
+        "driver_id": user.driver_id,
+    }
+    return _emit(args, payload, f"user {user.id} {user.email} ({user.role}) created in {fleet.name!r}")
+
+
+def _token_owner(args: argparse.Namespace, session) -> dict[str, Any]:
+    if args.vehicle is not None:
+        vehicle = session.get(Vehicle, args.vehicle)
+        if vehicle is None:
+            raise NotFound(f"No vehicle with id {args.vehicle}.", code="vehicle-not-found")
+        return {"vehicle": vehicle}
+    return {"user": tenancy.user_by_email(session, args.user)}
+
+
+@_with_session
+def cmd_token_create(args: argparse.Namespace, session) -> int:
+    issued = tenancy.create_token(session, **_token_owner(args, session))
+    return _emit(args, {"token": issued.plaintext}, issued.plaintext)
+
+
+@_with_session
+def cmd_token_revoke(args: argparse.Namespace, session) -> int:
+    revoked = tenancy.revoke_tokens(session, **_token_owner(args, session))
+    return _emit(args, {"revoked": revoked}, f"{revoked} token(s) revoked")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    return run_demo(host=args.host, port=args.port, serve=not args.no_serve, as_json=args.json)
+
+
+def _json_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object for scripts")
+
+
+def _owner_flags(parser: argparse.ArgumentParser) -> None:
+    owner = parser.add_mutually_exclusive_group(required=True)
+    owner.add_argument("--vehicle", type=int, metavar="ID", help="the vehicle owning the token")
+    owner.add_argument("--user", metavar="EMAIL", help="the user owning the token")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("migrate", help="upgrade the database schema (alembic upgrade)")
+    p.add_argument("--revision", default="head", help="target revision (default head)")
+    _json_flag(p)
+    p.set_defaults(func=cmd_migrate)
+
+    p = subparsers.add_parser("serve", help="run the API server (uvicorn)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=cmd_serve)
+
+    p = subparsers.add_parser("worker", help="run the job worker (local threads or a Celery worker)")
+    p.add_argument("--threads", type=int, default=None, help="worker threads / Celery concurrency")
+    p.set_defaults(func=cmd_worker)
+
+    p = subparsers.add_parser("demo", help="demo fleet with real trips uploaded through the API, then serve")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--no-serve", action="store_true", help="stop after uploading instead of serving")
+    _json_flag(p)
+    p.set_defaults(func=cmd_demo)
+
+    fleet = subparsers.add_parser("fleet", help="manage fleets").add_subparsers(dest="action", required=True)
+    p = fleet.add_parser("create", help="create a fleet")
+    p.add_argument("name")
+    _json_flag(p)
+    p.set_defaults(func=cmd_fleet_create)
+
+    vehicle = subparsers.add_parser("vehicle", help="manage vehicles").add_subparsers(
+        dest="action", required=True
+    )
+    p = vehicle.add_parser("create", help="register a vehicle in a fleet")
+    p.add_argument("--fleet", required=True, metavar="NAME")
+    p.add_argument("--name", required=True)
+    p.add_argument(
+        "--profile", default=tenancy.DEFAULT_PROFILE, help="vehicle-dynamics profile (default diesel_mpv)"
+    )
+    p.add_argument("--vehicle-class", default=None, help="eco-library class (default: the profile name)")
+    _json_flag(p)
+    p.set_defaults(func=cmd_vehicle_create)
+
+    driver = subparsers.add_parser("driver", help="manage drivers").add_subparsers(
+        dest="action", required=True
+    )
+    p = driver.add_parser("create", help="register a driver in a fleet")
+    p.add_argument("--fleet", required=True, metavar="NAME")
+    p.add_argument("--name", required=True)
+    _json_flag(p)
+    p.set_defaults(func=cmd_driver_create)
+
+    user = subparsers.add_parser("user", help="manage users").add_subparsers(dest="action", required=True)
+    p = user.add_parser("create", help="create a user of a fleet")
+    p.add_argument("--fleet", required=True, metavar="NAME")
+    p.add_argument("--email", required=True)
+    p.add_argument("--role", required=True, choices=ROLES)
+    p.add_argument("--driver-id", type=int, default=None, help="the driver record of a user with role driver")
+    p.add_argument(
+        "--password-stdin", action="store_true", help="read the password from the first stdin line"
+    )
+    _json_flag(p)
+    p.set_defaults(func=cmd_user_create)
+
+    token = subparsers.add_parser("token", help="manage API tokens").add_subparsers(
+        dest="action", required=True
+    )
+    p = token.add_parser("create", help="issue a token (printed once)")
+    _owner_flags(p)
+    _json_flag(p)
+    p.set_defaults(func=cmd_token_create)
+    p = token.add_parser("revoke", help="revoke every live token of a vehicle or user")
+    _owner_flags(p)
+    _json_flag(p)
+    p.set_defaults(func=cmd_token_revoke)
+
+
+def run_demo(*, host: str, port: int, serve: bool, as_json: bool) -> int:
+    """Migrate, seed the demo fleet, start uvicorn, upload the demo files over HTTP, then keep serving."""
+    import time
+
+    import httpx
+    import uvicorn
+
+    from app.main import create_app
+    from app.services.demo import demo_files, seed_demo_fleet
+
+    settings = get_settings()
+    migrate(settings.sqlalchemy_url)
+    engine = make_engine(settings.sqlalchemy_url)
+    with unit_of_work(make_session_factory(engine)) as session:
+        demo = seed_demo_fleet(session)
+    engine.dispose()
+
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, name="ecoleaf-demo-server", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            print(f"error: the server did not start on {host}:{port}", file=sys.stderr)
+            return 1
+        time.sleep(0.05)
+    base = f"http://{host}:{port}"
+    uploads = []
+    with httpx.Client(base_url=base, timeout=300) as client:
+        for i, item in enumerate(demo_files()):
+            token = demo.vehicle_tokens[item.vehicle_index]
+            r = client.post(
+                "/api/v1/trips",
+                files={"file": (item.filename, item.data)},
+                data={"driver_id": str(demo.driver_ids[i % len(demo.driver_ids)])},
+                headers={"Authorization": f"Bearer {token}", "Idempotency-Key": f"demo-{item.filename}"},
+            )
+            body = r.json()
+            uploads.append({"file": item.filename, "status_code": r.status_code, **body})
+            if not as_json:
+                if r.status_code in (200, 202):
+                    outcome = f"trip {body['id']} {body['status']}"
+                elif body.get("code") == "idempotency-key-reused":
+                    outcome = "an earlier version of this file was uploaded by a previous demo run"
+                else:
+                    outcome = body.get("detail")
+                print(f"  {item.filename}: {r.status_code} {outcome}", flush=True)
+    summary = {
+        "url": base,
+        "docs": f"{base}/docs",
+        "login": {"email": demo.admin_email, "password": demo.admin_password},
+        "admin_token": demo.admin_token,
+        "vehicle_tokens": dict(zip(map(str, demo.vehicle_ids), demo.vehicle_tokens, strict=True)),
+        "uploads": uploads,
+    }
+    if as_json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(
+            f"\necoleaf demo ready at {base}  (API docs: {base}/docs)\n"
+            f"  login:       {demo.admin_email} / {demo.admin_password}\n"
+            f"  admin token: {demo.admin_token}\n"
+            f"  try:         curl -H 'Authorization: Bearer {demo.admin_token}' {base}/api/v1/trips\n",
+            flush=True,
+        )
+    if serve:
+        try:
+            thread.join()
+        except KeyboardInterrupt:
+            pass
+    server.should_exit = True
+    thread.join(timeout=30)
+    accepted = all(
+        u["status_code"] in (200, 202) or u.get("code") == "idempotency-key-reused" for u in uploads
+    )
+    return 0 if accepted else 1

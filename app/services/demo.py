@@ -1,0 +1,130 @@
+"""The demo fleet: idempotent set-up of "Demo Fleet" and the trace files its vehicles upload.
+
+Re-running keeps the same fleet, vehicles, drivers and admin user; it resets the admin's password and
+the demo tokens (old ones are revoked), so what is printed always works.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.models import Driver, Fleet, User, Vehicle
+from app.services import tenancy
+from app.services.security import hash_password
+
+log = logging.getLogger(__name__)
+
+DEMO_FLEET = "Demo Fleet"
+DEMO_ADMIN = "admin@demo.ecoleaf"
+DEMO_VEHICLES = (("Multipla 1.9 JTD", "diesel_mpv"), ("Compact 1.4", "petrol_compact"))
+DEMO_DRIVERS = ("Anna Rossi", "Marco Bianchi", "Giulia Esposito")
+
+
+@dataclass(frozen=True)
+class DemoFleet:
+    fleet_id: int
+    vehicle_ids: list[int]
+    driver_ids: list[int]
+    admin_email: str
+    admin_password: str
+    admin_token: str
+    vehicle_tokens: list[str]
+
+
+@dataclass(frozen=True)
+class DemoFile:
+    """One trace to upload: its bytes, file name, and which demo vehicle (index) sends it."""
+
+    filename: str
+    data: bytes
+    vehicle_index: int
+
+
+def seed_demo_fleet(session: Session) -> DemoFleet:
+    """Create (or find) the demo fleet and issue fresh credentials."""
+    fleet = session.scalars(select(Fleet).where(Fleet.name == DEMO_FLEET)).first()
+    if fleet is None:
+        fleet = tenancy.create_fleet(session, DEMO_FLEET)
+    vehicles = []
+    for name, profile in DEMO_VEHICLES:
+        vehicle = session.scalars(
+            select(Vehicle).where(Vehicle.fleet_id == fleet.id, Vehicle.name == name)
+        ).first()
+        vehicles.append(vehicle or tenancy.create_vehicle(session, fleet, name, profile=profile))
+    drivers = []
+    for name in DEMO_DRIVERS:
+        driver = session.scalars(
+            select(Driver).where(Driver.fleet_id == fleet.id, Driver.name == name)
+        ).first()
+        drivers.append(driver or tenancy.create_driver(session, fleet, name))
+    password = secrets.token_urlsafe(12)
+    admin = session.scalars(select(User).where(User.email == DEMO_ADMIN)).first()
+    if admin is None:
+        admin = tenancy.create_user(session, fleet, DEMO_ADMIN, "admin", password=password)
+    else:
+        admin.password_hash = hash_password(password)
+    tenancy.revoke_tokens(session, user=admin)
+    admin_token = tenancy.create_token(session, user=admin).plaintext
+    vehicle_tokens = []
+    for vehicle in vehicles:
+        tenancy.revoke_tokens(session, vehicle=vehicle)
+        vehicle_tokens.append(tenancy.create_token(session, vehicle=vehicle).plaintext)
+    session.flush()
+    return DemoFleet(
+        fleet_id=fleet.id,
+        vehicle_ids=[v.id for v in vehicles],
+        driver_ids=[d.id for d in drivers],
+        admin_email=DEMO_ADMIN,
+        admin_password=password,
+        admin_token=admin_token,
+        vehicle_tokens=vehicle_tokens,
+    )
+
+
+def shared_data_dir() -> Path:
+    """``ECOLEAF_DEMO_DATA`` or the ``../shared/data`` folder beside the project."""
+    configured = os.environ.get("ECOLEAF_DEMO_DATA")
+    if configured:
+        return Path(configured)
+    return Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+def synthetic_files() -> list[DemoFile]:
+    """Two seeded synthetic car-following trips (highway, urban) from the engine's traffic generator."""
+    import numpy as np
+
+    from app.engine.synth.traffic import make_trip
+
+    files = []
+    for i, road in enumerate(("highway", "urban")):
+        trace, _truth = make_trip(
+            road, 600.0, profile=DEMO_VEHICLES[0][1], rng=np.random.default_rng(100 + i)
+        )
+        buffer = io.StringIO()
+        trace.to_csv(buffer, index_label="t_s", float_format="%.6g")
+        files.append(DemoFile(f"synthetic-{road}.csv", buffer.getvalue().encode(), 0))
+    return files
+
+
+def demo_files(data_dir: Path | None = None) -> list[DemoFile]:
+    """Real captures from the shared data folder (when present) plus the synthetic trips."""
+    root = data_dir or shared_data_dir()
+    files: list[DemoFile] = []
+    for pattern, vehicle_index in (("obd-can-capture/*.log", 0), ("carscanner-volvo-v40/*.csv", 1)):
+        for path in sorted(root.glob(pattern)):
+            files.append(DemoFile(path.name, path.read_bytes(), vehicle_index))
+    if not files:
+        log.warning("no real demo data under %s; uploading synthetic trips only", root)
+    try:
+        files.extend(synthetic_files())
+    except ImportError as exc:
+        log.warning("synthetic demo trips unavailable: %s", exc)
+    return files

@@ -1,0 +1,184 @@
+"""The admin CLI against a real migrated SQLite database: JSON output, errors, tokens that work."""
+
+from __future__ import annotations
+
+import io
+import json
+import socket
+
+import pytest
+from sqlalchemy import select
+
+from app.cli import main
+from app.config import get_settings
+from app.db import make_engine, make_session_factory
+from app.models import ApiToken, Trip, User
+from app.services.auth import authenticate_token
+from app.services.security import verify_password
+from tests.api.helpers import canonical_csv
+
+
+@pytest.fixture
+def cli_env(tmp_path, monkeypatch):
+    monkeypatch.setenv("ECOLEAF_DATA_DIR", str(tmp_path / "var"))
+    monkeypatch.delenv("ECOLEAF_DATABASE_URL", raising=False)
+    monkeypatch.setenv("ECOLEAF_WORKERS", "0")
+    get_settings.cache_clear()
+    yield tmp_path
+    get_settings.cache_clear()
+
+
+def run(capsys, *argv: str, stdin: str | None = None, monkeypatch=None) -> tuple[int, dict]:
+    if stdin is not None:
+        monkeypatch.setattr("sys.stdin", io.StringIO(stdin))
+    code = main(list(argv))
+    out = capsys.readouterr().out.strip().splitlines()
+    return code, json.loads(out[-1]) if out else {}
+
+
+def _session():
+    return make_session_factory(make_engine(get_settings().sqlalchemy_url))()
+
+
+def test_admin_commands(cli_env, capsys, monkeypatch) -> None:
+    code, out = run(capsys, "migrate", "--json")
+    assert code == 0 and out["revision"] == "head" and out["database"].endswith("var/ecoleaf.db")
+    assert (cli_env / "var" / "ecoleaf.db").exists()
+
+    code, fleet = run(capsys, "fleet", "create", "Acme Logistics", "--json")
+    assert code == 0 and fleet == {"id": 1, "name": "Acme Logistics"}
+    code, problem = run(capsys, "fleet", "create", "Acme Logistics", "--json")
+    assert code == 1 and problem["status"] == 409 and problem["code"] == "fleet-exists"
+
+    code, vehicle = run(
+        capsys,
+        "vehicle",
+        "create",
+        "--fleet",
+        "Acme Logistics",
+        "--name",
+        "Van 7",
+        "--profile",
+        "petrol_compact",
+        "--json",
+    )
+    assert code == 0 and vehicle == {
+        "id": 1,
+        "fleet_id": 1,
+        "name": "Van 7",
+        "profile": "petrol_compact",
+        "vehicle_class": "petrol_compact",
+    }
+    code, problem = run(capsys, "vehicle", "create", "--fleet", "Nope", "--name", "X", "--json")
+    assert code == 1 and problem["status"] == 404
+
+    code, driver = run(capsys, "driver", "create", "--fleet", "Acme Logistics", "--name", "Ann", "--json")
+    assert code == 0 and driver == {"id": 1, "fleet_id": 1, "name": "Ann"}
+
+    code, user = run(
+        capsys,
+        "user",
+        "create",
+        "--fleet",
+        "Acme Logistics",
+        "--email",
+        "Boss@Acme.io",
+        "--role",
+        "admin",
+        "--password-stdin",
+        "--json",
+        stdin="correct horse battery\n",
+        monkeypatch=monkeypatch,
+    )
+    assert code == 0 and user["email"] == "boss@acme.io" and user["role"] == "admin"
+    code, problem = run(
+        capsys,
+        "user",
+        "create",
+        "--fleet",
+        "Acme Logistics",
+        "--email",
+        "d@acme.io",
+        "--role",
+        "driver",
+        "--json",
+    )
+    assert code == 1 and problem["code"] == "invalid-driver"
+    code, du = run(
+        capsys,
+        "user",
+        "create",
+        "--fleet",
+        "Acme Logistics",
+        "--email",
+        "d@acme.io",
+        "--role",
+        "driver",
+        "--driver-id",
+        "1",
+        "--json",
+    )
+    assert code == 0 and du["driver_id"] == 1
+    with _session() as session:
+        stored = session.scalars(select(User).where(User.email == "boss@acme.io")).one()
+        assert stored.password_hash.startswith("scrypt$")
+        assert verify_password("correct horse battery", stored.password_hash)
+        assert not verify_password("wrong", stored.password_hash)
+
+    code, vt = run(capsys, "token", "create", "--vehicle", "1", "--json")
+    assert code == 0 and list(vt) == ["token"] and vt["token"].startswith("ecl_")
+    code, ut = run(capsys, "token", "create", "--user", "boss@acme.io", "--json")
+    assert code == 0
+    code, problem = run(capsys, "token", "create", "--vehicle", "99", "--json")
+    assert code == 1 and problem["status"] == 404
+    with _session() as session:
+        vehicle_principal = authenticate_token(session, vt["token"])
+        user_principal = authenticate_token(session, ut["token"])
+        assert (vehicle_principal.kind, vehicle_principal.vehicle_id, vehicle_principal.fleet_id) == (
+            "vehicle",
+            1,
+            1,
+        )
+        assert (user_principal.kind, user_principal.role) == ("user", "admin")
+        hashes = session.scalars(select(ApiToken.token_hash)).all()
+        assert vt["token"] not in hashes and ut["token"] not in hashes  # only hashes are stored
+
+    code, revoked = run(capsys, "token", "revoke", "--user", "boss@acme.io", "--json")
+    assert code == 0 and revoked == {"revoked": 1}
+    with _session() as session:
+        assert authenticate_token(session, ut["token"]) is None
+        assert authenticate_token(session, vt["token"]) is not None
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeypatch) -> None:
+    data = cli_env / "shared"
+    (data / "carscanner-volvo-v40").mkdir(parents=True)
+    (data / "carscanner-volvo-v40" / "drive.csv").write_bytes(canonical_csv())
+    monkeypatch.setenv("ECOLEAF_DEMO_DATA", str(data))
+
+    code, first = run(capsys, "demo", "--no-serve", "--port", str(_free_port()), "--json")
+    assert code == 0
+    assert [u["status_code"] for u in first["uploads"]] == [202, 202, 202]
+    assert [u["file"] for u in first["uploads"]] == [
+        "drive.csv",
+        "synthetic-highway.csv",
+        "synthetic-urban.csv",
+    ]
+    code, second = run(capsys, "demo", "--no-serve", "--port", str(_free_port()), "--json")
+    assert code == 0
+    assert [u["status_code"] for u in second["uploads"]] == [200, 200, 200]
+    assert [u["id"] for u in second["uploads"]] == [u["id"] for u in first["uploads"]]
+    with _session() as session:
+        assert len(session.scalars(select(Trip)).all()) == 3
+        admin = session.scalars(select(User).where(User.email == "admin@demo.ecoleaf")).one()
+        assert verify_password(second["login"]["password"], admin.password_hash)
+        assert not verify_password(first["login"]["password"], admin.password_hash)
+        assert authenticate_token(session, first["admin_token"]) is None  # rotated
+        assert authenticate_token(session, second["admin_token"]).role == "admin"
