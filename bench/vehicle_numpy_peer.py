@@ -23,8 +23,8 @@ from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.engine import vehicle as V  # noqa: E402
-from app.engine.vehicle import G_MPS2  # noqa: E402
+from app.engine import vehicle as V
+from app.engine.vehicle import G_MPS2
 
 P = V  # index constants P_* and S_* live in the kernel module
 
@@ -116,14 +116,16 @@ def _substep(state, params, grid, throttle, brake, grade_rad, dt, fz_d, v_start_
     # ABS and traction control
     abs_on, abs_int = state[P.S_ABS_ACTIVE] > 0.5, state[P.S_ABS_INT]
     if brake > 0.0 and v > p[P.P_ABS_V_MIN_MPS]:
-        abs_on, abs_int, u_abs = _slip_pi(abs_on, abs_int, kappa + p[P.P_ABS_TARGET],
-                                          kappa < -p[P.P_ABS_THRESHOLD], p, dt)
+        abs_on, abs_int, u_abs = _slip_pi(
+            abs_on, abs_int, kappa + p[P.P_ABS_TARGET], kappa < -p[P.P_ABS_THRESHOLD], p, dt
+        )
     else:
         abs_on, abs_int, u_abs = False, 0.0, 1.0
     tcs_on, tcs_int = state[P.S_TCS_ACTIVE] > 0.5, state[P.S_TCS_INT]
     if throttle > 0.0 and gear >= 1:
-        tcs_on, tcs_int, u_tcs = _slip_pi(tcs_on, tcs_int, p[P.P_ABS_TARGET] - kappa,
-                                          kappa > p[P.P_ABS_THRESHOLD], p, dt)
+        tcs_on, tcs_int, u_tcs = _slip_pi(
+            tcs_on, tcs_int, p[P.P_ABS_TARGET] - kappa, kappa > p[P.P_ABS_THRESHOLD], p, dt
+        )
     else:
         tcs_on, tcs_int, u_tcs = False, 0.0, 1.0
     # clutch and engine
@@ -221,7 +223,7 @@ def _run_substeps(state, params, throttle, brake, grade_rad, n_sub, dt_s):
 def step_control(state, params, a_desired_mps2, grade_rad, dt_control_s, dt_s):
     """One control step: gearbox, PI controller with feed-forward, substeps (the kernel's semantics)."""
     p = params[0]
-    n_sub = max(int(round(dt_control_s / dt_s)), 1)
+    n_sub = max(round(dt_control_s / dt_s), 1)
     _gearbox(state, params, state[P.S_THROTTLE_PCT] / 100.0)
     v = state[P.S_V_MPS]
     if v < 0.1 and a_desired_mps2 <= 0.0:
@@ -236,7 +238,9 @@ def step_control(state, params, a_desired_mps2, grade_rad, dt_control_s, dt_s):
     if v > 0.0 or a_desired_mps2 > 0.0:
         f_res += m * G_MPS2 * p[P.P_CR] * np.cos(grade_rad)
     err = a_desired_mps2 - state[P.S_A_MPS2]
-    f_cmd = (m_eq + j / r**2) * a_desired_mps2 + f_res + m_eq * (p[P.P_CTRL_KP] * err + state[P.S_CTRL_INT_MPS2])
+    f_cmd = (
+        (m_eq + j / r**2) * a_desired_mps2 + f_res + m_eq * (p[P.P_CTRL_KP] * err + state[P.S_CTRL_INT_MPS2])
+    )
     grid = _grid_rpm(params)
     throttle, f_zero = 0.0, 0.0
     if gear >= 1:
@@ -264,7 +268,7 @@ def step_control(state, params, a_desired_mps2, grade_rad, dt_control_s, dt_s):
 def bench_cycle(hours: float, seed: int = 1) -> np.ndarray:
     """Desired accelerations at 10 Hz for ``hours`` [h] of stop-and-go / cruise driving (seeded)."""
     rng = np.random.default_rng(seed)
-    n = int(round(hours * 36000))
+    n = round(hours * 36000)
     t = np.arange(n) * 0.1
     return 0.8 * np.sin(2 * np.pi * t / 40.0) + 0.2 * rng.standard_normal(n)
 
@@ -298,12 +302,12 @@ def main(argv=None) -> int:
     t_kernel = t_sim = math.inf
     for _ in range(args.repeat):  # best of N: the machine is shared
         t0 = clock()
-        state_k, v_kernel = _run_kernel(params, a, v0)
+        _, v_kernel = _run_kernel(params, a, v0)
         t_kernel = min(t_kernel, clock() - t0)
         t0 = clock()
         run = V.simulate(prof, a, v0)
         t_sim = min(t_sim, clock() - t0)
-    n_peer = int(round(args.peer_seconds * 10))
+    n_peer = round(args.peer_seconds * 10)
     state_p = init_state(params, v0)
     v_peer = np.empty(n_peer)
     t0 = clock()
@@ -317,18 +321,30 @@ def main(argv=None) -> int:
     rate_sim = steps_kernel / t_sim
     rate_peer = steps_peer / t_peer
     dv = float(np.max(np.abs(v_peer - v_kernel[:n_peer])))
-    print(f"machine: nproc={os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, profile={args.profile}, "
-          f"simulated {args.hours:g} h at 1 ms, clock={'process CPU' if args.cpu_time else 'wall'}")
-    print(f"numba njit step_control loop: {t_kernel:.3f} s for {steps_kernel / 1e6:.1f} M steps = "
-          f"{rate_kernel / 1e6:.2f} M steps/s, real-time factor {args.hours * 3600 / t_kernel:,.0f}x")
-    print(f"numba simulate()        : {t_sim:.3f} s = {rate_sim / 1e6:.2f} M steps/s "
-          f"(target >= 7 M steps/s: {'met' if rate_sim >= 7e6 else 'MISSED'})")
-    print(f"numpy per-step peer     : {t_peer:.3f} s for {steps_peer / 1e6:.2f} M steps = "
-          f"{rate_peer / 1e3:.1f} k steps/s, real-time factor {args.peer_seconds / t_peer:.2f}x")
-    print(f"ratio numba/peer        : {rate_kernel / rate_peer:,.0f}x (step_control), "
-          f"{rate_sim / rate_peer:,.0f}x (simulate)")
-    print(f"agreement over {args.peer_seconds:g} s  : max |v_peer - v_numba| = {dv:.2e} m/s; "
-          f"run speeds {run.speed_mps.min():.1f}..{run.speed_mps.max():.1f} m/s")
+    print(
+        f"machine: nproc={os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, profile={args.profile}, "
+        f"simulated {args.hours:g} h at 1 ms, clock={'process CPU' if args.cpu_time else 'wall'}"
+    )
+    print(
+        f"numba njit step_control loop: {t_kernel:.3f} s for {steps_kernel / 1e6:.1f} M steps = "
+        f"{rate_kernel / 1e6:.2f} M steps/s, real-time factor {args.hours * 3600 / t_kernel:,.0f}x"
+    )
+    print(
+        f"numba simulate()        : {t_sim:.3f} s = {rate_sim / 1e6:.2f} M steps/s "
+        f"(target >= 7 M steps/s: {'met' if rate_sim >= 7e6 else 'MISSED'})"
+    )
+    print(
+        f"numpy per-step peer     : {t_peer:.3f} s for {steps_peer / 1e6:.2f} M steps = "
+        f"{rate_peer / 1e3:.1f} k steps/s, real-time factor {args.peer_seconds / t_peer:.2f}x"
+    )
+    print(
+        f"ratio numba/peer        : {rate_kernel / rate_peer:,.0f}x (step_control), "
+        f"{rate_sim / rate_peer:,.0f}x (simulate)"
+    )
+    print(
+        f"agreement over {args.peer_seconds:g} s  : max |v_peer - v_numba| = {dv:.2e} m/s; "
+        f"run speeds {run.speed_mps.min():.1f}..{run.speed_mps.max():.1f} m/s"
+    )
     return 0
 
 

@@ -49,8 +49,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 
@@ -58,18 +58,18 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "N_STATE",
     "PROFILES",
     "VehicleProfile",
     "VehicleRun",
-    "load_profile",
-    "init_state",
-    "step_control",
     "advance",
+    "init_state",
+    "kinetic_energy_j",
+    "load_profile",
+    "magic_formula",
     "simulate",
     "simulate_pedals",
-    "kinetic_energy_j",
-    "magic_formula",
-    "N_STATE",
+    "step_control",
 ]
 
 DATA_DIR = Path(__file__).resolve().parent / "data" / "vehicles"
@@ -226,7 +226,7 @@ class VehicleProfile:
         object.__setattr__(self, "_params", self._build_params())
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, object]) -> "VehicleProfile":
+    def from_dict(cls, data: Mapping[str, object]) -> VehicleProfile:
         """Build and validate a profile from its JSON mapping (raises ValueError naming a bad field)."""
         names = [f for f in cls.__dataclass_fields__ if not f.startswith("_")]
         missing = [n for n in names if n not in data]
@@ -247,17 +247,39 @@ class VehicleProfile:
         return out
 
     def _validate(self) -> None:
-        positive = ("mass_kg", "cd", "frontal_area_m2", "cr", "air_density_kgpm3", "wheel_radius_m",
-                    "wheel_inertia_kgm2", "engine_inertia_kgm2", "final_drive", "idle_rpm", "max_rpm",
-                    "rev_limit_band_rpm", "min_time_in_gear_s", "cg_height_m", "wheelbase_m", "tyre_mu",
-                    "pacejka_b", "pacejka_c", "slip_v_eps_mps", "brake_torque_max_nm", "abs_slip_target",
-                    "abs_slip_threshold", "displacement_l", "fuel_density_g_per_l", "cylinders")
+        positive = (
+            "mass_kg",
+            "cd",
+            "frontal_area_m2",
+            "cr",
+            "air_density_kgpm3",
+            "wheel_radius_m",
+            "wheel_inertia_kgm2",
+            "engine_inertia_kgm2",
+            "final_drive",
+            "idle_rpm",
+            "max_rpm",
+            "rev_limit_band_rpm",
+            "min_time_in_gear_s",
+            "cg_height_m",
+            "wheelbase_m",
+            "tyre_mu",
+            "pacejka_b",
+            "pacejka_c",
+            "slip_v_eps_mps",
+            "brake_torque_max_nm",
+            "abs_slip_target",
+            "abs_slip_threshold",
+            "displacement_l",
+            "fuel_density_g_per_l",
+            "cylinders",
+        )
         for n in positive:
             v = getattr(self, n)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{n} must be positive and finite, got {v!r}")
         if not isinstance(self.cylinders, int):
-            raise ValueError(f"cylinders must be an int, got {self.cylinders!r}")
+            raise TypeError(f"cylinders must be an int, got {self.cylinders!r}")
         if not self.gear_ratios or any(r <= 0 for r in self.gear_ratios):
             raise ValueError(f"gear_ratios must be positive, got {self.gear_ratios!r}")
         if any(a <= b for a, b in zip(self.gear_ratios, self.gear_ratios[1:])):
@@ -265,7 +287,9 @@ class VehicleProfile:
         if len(self.gear_efficiency) != len(self.gear_ratios) or any(
             not 0 < e <= 1 for e in self.gear_efficiency
         ):
-            raise ValueError(f"gear_efficiency needs one value in (0, 1] per gear, got {self.gear_efficiency!r}")
+            raise ValueError(
+                f"gear_efficiency needs one value in (0, 1] per gear, got {self.gear_efficiency!r}"
+            )
         m = np.asarray(self.map_rpm)
         if m.size < 2 or np.any(np.diff(m) <= 0):
             raise ValueError(f"map_rpm must increase strictly, got {self.map_rpm!r}")
@@ -338,8 +362,10 @@ class VehicleProfile:
         p[P_CTRL_KP] = self.controller_kp
         p[P_CTRL_KI] = self.controller_ki
         p[P_HOLD_BRAKE] = self.hold_brake_pct / 100.0
-        p[P_MF_AT_TARGET] = magic_formula(self.abs_slip_target, self.pacejka_b, self.pacejka_c, self.pacejka_e)
-        n_grid = int(round((self.map_rpm[-1] - self.map_rpm[0]) / _MAP_STEP_RPM)) + 1
+        p[P_MF_AT_TARGET] = magic_formula(
+            self.abs_slip_target, self.pacejka_b, self.pacejka_c, self.pacejka_e
+        )
+        n_grid = round((self.map_rpm[-1] - self.map_rpm[0]) / _MAP_STEP_RPM) + 1
         grid = self.map_rpm[0] + _MAP_STEP_RPM * np.arange(n_grid)
         t_full = np.interp(grid, self.map_rpm, self.full_load_torque_nm)
         t_closed = np.interp(grid, self.map_rpm, self.closed_throttle_torque_nm)
@@ -432,8 +458,9 @@ def _gearbox(state: np.ndarray, params, throttle: float) -> None:
 
 
 @njit(cache=True, fastmath=True)
-def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_rad: float, n_sub: int,
-              dt: float) -> None:
+def _substeps(
+    state: np.ndarray, params, throttle: float, brake: float, grade_rad: float, n_sub: int, dt: float
+) -> None:
     """Integrate ``n_sub`` steps of ``dt`` [s] with fixed pedals (throttle, brake in [0, 1])."""
     p = params[0]
     m = p[P_MASS_KG]
@@ -632,8 +659,15 @@ def _substeps(state: np.ndarray, params, throttle: float, brake: float, grade_ra
 
 
 @njit(cache=True)
-def advance(state: np.ndarray, params, throttle_pct: float, brake_pct: float, grade_rad: float, n_sub: int,
-            dt_s: float) -> None:
+def advance(
+    state: np.ndarray,
+    params,
+    throttle_pct: float,
+    brake_pct: float,
+    grade_rad: float,
+    n_sub: int,
+    dt_s: float,
+) -> None:
     """Open-loop pedals: gearbox decision, then ``n_sub`` steps of ``dt_s`` [s] at throttle/brake [%]."""
     throttle = min(max(throttle_pct / 100.0, 0.0), 1.0)
     brake = min(max(brake_pct / 100.0, 0.0), 1.0)
@@ -674,8 +708,9 @@ def _pedals_for_force(state: np.ndarray, params, f_cmd: float) -> tuple:
 
 
 @njit(cache=True)
-def step_control(state: np.ndarray, params, a_desired_mps2: float, grade_rad: float, dt_control_s: float,
-                 dt_s: float) -> None:
+def step_control(
+    state: np.ndarray, params, a_desired_mps2: float, grade_rad: float, dt_control_s: float, dt_s: float
+) -> None:
     """Advance ``state`` in place by one control step of ``dt_control_s`` [s].
 
     The gearbox decides first (on the previous throttle), then the PI acceleration controller with
@@ -683,7 +718,7 @@ def step_control(state: np.ndarray, params, a_desired_mps2: float, grade_rad: fl
     round(dt_control_s / dt_s) substeps of ``dt_s`` [s] run on road grade ``grade_rad`` [rad].
     """
     p = params[0]
-    n_sub = max(int(round(dt_control_s / dt_s)), 1)
+    n_sub = max(round(dt_control_s / dt_s), 1)
     _gearbox(state, params, state[S_THROTTLE_PCT] / 100.0)
     v = state[S_V_MPS]
     if v < 0.1 and a_desired_mps2 <= 0.0:
@@ -754,14 +789,25 @@ def kinetic_energy_j(params: tuple[np.ndarray, ...], state: np.ndarray) -> float
 
 
 # ---- numpy-facing wrappers --------------------------------------------------------------------------------
-_REC = (S_X_M, S_V_MPS, S_A_MPS2, S_RPM, S_THROTTLE_PCT, S_BRAKE_PCT, S_GEAR, S_T_ENGINE_NM, S_SLIP,
-        S_P_ENGINE_W, S_OMEGA_RADPS)
+_REC = (
+    S_X_M,
+    S_V_MPS,
+    S_A_MPS2,
+    S_RPM,
+    S_THROTTLE_PCT,
+    S_BRAKE_PCT,
+    S_GEAR,
+    S_T_ENGINE_NM,
+    S_SLIP,
+    S_P_ENGINE_W,
+    S_OMEGA_RADPS,
+)
 _REC_IDX = np.array(_REC, dtype=np.int64)
 
 
 @njit(cache=True)
 def _run(state, params, a_or_throttle, brake, grade, dt_control_s, dt_s, closed_loop, rec_idx, out):
-    n_sub = max(int(round(dt_control_s / dt_s)), 1)
+    n_sub = max(round(dt_control_s / dt_s), 1)
     for c in range(rec_idx.shape[0]):
         out[0, c] = state[rec_idx[c]]
     for k in range(a_or_throttle.shape[0]):
@@ -824,7 +870,7 @@ def _check_steps(dt_control_s: float, dt_s: float) -> None:
 
 def _execute(profile, commands, brake, v0_mps, a0_mps2, grade_rad, dt_control_s, dt_s, closed_loop, neutral):
     if not isinstance(profile, VehicleProfile):
-        raise ValueError(f"profile must be a VehicleProfile, got {type(profile).__name__}")
+        raise TypeError(f"profile must be a VehicleProfile, got {type(profile).__name__}")
     if not (np.isfinite(v0_mps) and v0_mps >= 0):
         raise ValueError(f"v0_mps must be finite and >= 0, got {v0_mps!r}")
     _check_steps(dt_control_s, dt_s)
@@ -841,21 +887,54 @@ def _execute(profile, commands, brake, v0_mps, a0_mps2, grade_rad, dt_control_s,
     out = np.empty((n + 1, len(_REC)))
     _run(state, params, commands, brake, grade, float(dt_control_s), float(dt_s), closed_loop, _REC_IDX, out)
     energy = {
-        "drive": state[S_E_DRIVE_J], "aero": state[S_E_AERO_J], "rolling": state[S_E_ROLL_J],
-        "grade": state[S_E_GRADE_J], "brake": state[S_E_BRAKE_J], "tyre_slip": state[S_E_SLIP_J],
-        "standstill": state[S_E_CLAMP_J], "engine": state[S_E_ENGINE_J], "kinetic_start": ke0,
+        "drive": state[S_E_DRIVE_J],
+        "aero": state[S_E_AERO_J],
+        "rolling": state[S_E_ROLL_J],
+        "grade": state[S_E_GRADE_J],
+        "brake": state[S_E_BRAKE_J],
+        "tyre_slip": state[S_E_SLIP_J],
+        "standstill": state[S_E_CLAMP_J],
+        "engine": state[S_E_ENGINE_J],
+        "kinetic_start": ke0,
         "kinetic_end": kinetic_energy_j(params, state),
     }
-    cols = {name: out[:, c].copy() for c, name in enumerate(
-        ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "brake_pct", "gear", "engine_torque_nm",
-         "wheel_slip", "engine_power_w", "wheel_speed_radps"))}
+    cols = {
+        name: out[:, c].copy()
+        for c, name in enumerate(
+            (
+                "x_m",
+                "speed_mps",
+                "acc_mps2",
+                "rpm",
+                "throttle_pct",
+                "brake_pct",
+                "gear",
+                "engine_torque_nm",
+                "wheel_slip",
+                "engine_power_w",
+                "wheel_speed_radps",
+            )
+        )
+    }
     cols["gear"] = cols["gear"].astype(np.int64)
-    return VehicleRun(t_s=dt_control_s * np.arange(n + 1), energy_j=MappingProxyType(
-        {k: float(v) for k, v in energy.items()}), n_gear_changes=int(state[S_N_SHIFTS]), **cols)
+    return VehicleRun(
+        t_s=dt_control_s * np.arange(n + 1),
+        energy_j=MappingProxyType({k: float(v) for k, v in energy.items()}),
+        n_gear_changes=int(state[S_N_SHIFTS]),
+        **cols,
+    )
 
 
-def simulate(profile: VehicleProfile, a_desired_mps2: np.ndarray, v0_mps: float, *, a0_mps2: float = 0.0,
-             dt_control_s: float = 0.1, dt_s: float = 0.001, grade_rad: float | np.ndarray = 0.0) -> VehicleRun:
+def simulate(
+    profile: VehicleProfile,
+    a_desired_mps2: np.ndarray,
+    v0_mps: float,
+    *,
+    a0_mps2: float = 0.0,
+    dt_control_s: float = 0.1,
+    dt_s: float = 0.001,
+    grade_rad: float | np.ndarray = 0.0,
+) -> VehicleRun:
     """Open-loop run of the controlled vehicle for a desired-acceleration series.
 
     Parameters
@@ -869,13 +948,22 @@ def simulate(profile: VehicleProfile, a_desired_mps2: np.ndarray, v0_mps: float,
     a = np.ascontiguousarray(np.asarray(a_desired_mps2, dtype=np.float64))
     if a.ndim != 1 or not np.all(np.isfinite(a)):
         raise ValueError("a_desired_mps2 must be a finite 1-d array")
-    return _execute(profile, a, np.zeros(a.shape[0]), v0_mps, a0_mps2, grade_rad, dt_control_s, dt_s,
-                    True, False)
+    return _execute(
+        profile, a, np.zeros(a.shape[0]), v0_mps, a0_mps2, grade_rad, dt_control_s, dt_s, True, False
+    )
 
 
-def simulate_pedals(profile: VehicleProfile, throttle_pct: np.ndarray, brake_pct: np.ndarray | float,
-                    v0_mps: float, *, neutral: bool = False, dt_control_s: float = 0.1, dt_s: float = 0.001,
-                    grade_rad: float | np.ndarray = 0.0) -> VehicleRun:
+def simulate_pedals(
+    profile: VehicleProfile,
+    throttle_pct: np.ndarray,
+    brake_pct: np.ndarray | float,
+    v0_mps: float,
+    *,
+    neutral: bool = False,
+    dt_control_s: float = 0.1,
+    dt_s: float = 0.001,
+    grade_rad: float | np.ndarray = 0.0,
+) -> VehicleRun:
     """Run with given pedals (no speed controller): throttle and brake [%] per control step.
 
     ``neutral=True`` disengages the driveline for the whole run (coast-down); otherwise the automatic

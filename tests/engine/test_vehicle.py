@@ -90,7 +90,7 @@ def test_coast_down_matches_analytic_resistance_curve(profile):
     v_ref = math.sqrt(b / a) * np.tan(math.atan(v0 * math.sqrt(a / b)) - math.sqrt(a * b) * t / m_total)
     moving = v_ref > 1.0
     assert moving.sum() > 300  # a long coast, still rolling after 30 s
-    assert_allclose(run.speed_mps[moving], v_ref[moving], rtol=2e-3, atol=0.01)
+    assert_allclose(run.speed_mps[moving], v_ref[moving], rtol=1e-4)  # measured 6e-6
     assert np.all(run.gear == 0) and np.all(run.brake_pct == 0)
 
 
@@ -162,12 +162,14 @@ def test_energy_balance_closes_with_grade_and_braking(profile):
     assert abs(_balance_residual_j(e)) < 1e-6 * e["drive"]
     # independent checks from the 10 Hz samples: aero work and kinetic energy
     v = run.speed_mps
-    aero_ref = np.trapezoid(0.5 * profile.air_density_kgpm3 * profile.cd * profile.frontal_area_m2 * v**3,
-                            run.t_s)
+    aero_ref = np.trapezoid(
+        0.5 * profile.air_density_kgpm3 * profile.cd * profile.frontal_area_m2 * v**3, run.t_s
+    )
     assert e["aero"] == pytest.approx(aero_ref, rel=0.01)
     p = profile.kernel_params()[0]
-    assert e["kinetic_end"] == pytest.approx(0.5 * p[V.P_M_EQ_KG] * v[-1] ** 2
-                                             + 0.5 * p[V.P_J_DRIVEN_KGM2] * run.wheel_speed_radps[-1] ** 2)
+    assert e["kinetic_end"] == pytest.approx(
+        0.5 * p[V.P_M_EQ_KG] * v[-1] ** 2 + 0.5 * p[V.P_J_DRIVEN_KGM2] * run.wheel_speed_radps[-1] ** 2
+    )
     # the wheels receive less than the crankshaft delivers (gear efficiency, clutch slip)
     assert e["drive"] < e["engine"]
 
@@ -208,7 +210,9 @@ def test_gear_changes_respect_minimum_time_in_gear(profile):
 def test_rpm_follows_wheel_speed_when_clutch_locked(mpv):
     run = V.simulate(mpv, np.zeros(100), 90 / 3.6)
     ratios = np.asarray(mpv.gear_ratios)[run.gear - 1] * mpv.final_drive
-    assert_allclose(run.rpm[1:], (run.wheel_speed_radps * ratios * 30 / math.pi)[1:], rtol=1e-5)  # rpm of the last 1 ms substep
+    assert_allclose(
+        run.rpm[1:], (run.wheel_speed_radps * ratios * 30 / math.pi)[1:], rtol=1e-5
+    )  # rpm of the last 1 ms substep
     assert run.gear[-1] == 5 and 1900 < run.rpm[-1] < 2200  # 90 km/h in top gear ≈ 2000 rpm
     assert np.all(run.wheel_slip[1:] > 0) and np.all(run.wheel_slip[1:] < 0.01)  # small driving slip
 
@@ -239,7 +243,9 @@ def test_numba_cache_is_written_and_reused():
         "print(sum(V._run.stats.cache_misses.values()), sum(V._run.stats.cache_hits.values()))\n"
     )
     for _ in range(2):  # the first may compile if the cache is stale; the second must hit the cache
-        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
+        )
     misses, hits = (int(x) for x in out.stdout.split())
     assert (misses, hits) == (0, 1)
     cache_dir = ROOT / "app" / "engine" / "__pycache__"
