@@ -265,3 +265,15 @@ def test_stop_and_go_hill_start(profile):
     assert run.speed_mps[-1] > 4.0
     assert_allclose(run.acc_mps2[-20:], 1.0, atol=0.15)
     assert run.rpm[-1] > profile.idle_rpm
+
+
+def test_1ms_integration_is_converged_and_first_order(mpv):
+    """Halving the step shrinks the error like h (linearly implicit Euler); 1 ms is within 1 mm/s of 0.25 ms."""
+    a = np.r_[np.full(50, 1.5), np.zeros(50), np.full(30, -3.0), np.full(70, 0.8)]  # launch, cruise, brake
+    runs = {dt: V.simulate(mpv, a, 0.0, dt_s=dt) for dt in (0.002, 0.001, 0.00025)}
+    ref = runs[0.00025]
+    err = {dt: np.abs(runs[dt].speed_mps - ref.speed_mps).max() for dt in (0.002, 0.001)}
+    assert err[0.001] < 1e-3
+    # e(h) ≈ C (h - h_ref): e(2 ms) / e(1 ms) ≈ 1.75 / 0.75
+    assert 1.8 < err[0.002] / err[0.001] < 2.9
+    assert np.array_equal(runs[0.001].gear, ref.gear)
