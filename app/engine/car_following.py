@@ -47,11 +47,20 @@ Free flow (no leader): :func:`cruise_command` = ``(v_set − v_F)/τ_cruise`` th
 Learning mode (thesis §4.1: "finding the regression parameters that minimize the distance between the observed
 vehicle kinematics and the kinematics reproduced by the model", one minute = 600 samples at 10 Hz):
 :func:`calibrate_window` runs the closed loop (sampler → profiler → tutor → point mass) from the window's first
-observed state against the observed leader and least-squares the simulated gap and speed against the observed ones,
-with forward sensitivities for an exact Jacobian. One-step least squares on Δs alone is ill-conditioned at 10 Hz
-(Δs is almost exactly Δt·(v_L − v_F), DESIGN.md); its well-conditioned acceleration form — regress the observed
-acceleration on (1, v_L, v_F, s) in γ — gives the start values and the recursive live estimator
-:class:`RecursiveAccEstimator`.
+observed state against the observed leader (leader position = follower odometry + gap) and least-squares the
+simulated gap and speed against the observed ones::
+
+    min_γ  Σ_k ((s_sim,k − s_k)/σ_s)² + ((v_sim,k − v_F,k)/σ_v)² + ((s0(γ) − s̄0)/σ_s0)² + ((T(γ) − T̄)/σ_T)²
+
+with Levenberg–Marquardt (scipy ``least_squares(method="lm")``) and an exact Jacobian from forward sensitivity
+equations carried through the loop. The gap gain is optimised as log k_s (a fitted driver always closes an opening
+gap, so T is defined). The two weak priors (s0 ≈ 3 ± 2 m, T ≈ 1.5 ± 1 s) only decide what the data cannot: at an
+almost constant speed ``s ≈ s0 + T·v`` is one equation in two unknowns. Only genuine car-following samples are used
+(leader present and closer than a bound, own speed above a bound, contiguous), and windows without excitation
+(relative speed or speed hardly varying) are refused with the reason. One-step least squares on Δs alone is
+ill-conditioned at 10 Hz (Δs is almost exactly Δt·(v_L − v_F), DESIGN.md); its well-conditioned acceleration form
+— regress the observed acceleration on (1, v_L, v_F, s) in γ — gives a start value and the recursive live
+estimator :class:`RecursiveAccEstimator`.
 """
 
 from __future__ import annotations
@@ -64,36 +73,36 @@ from numba import njit
 from scipy.optimize import least_squares
 
 __all__ = [
-    "AccLimits",
-    "L_A_MIN",
+    "DEFAULT_HUMAN_BETA",
     "L_A_MAX",
+    "L_A_MIN",
+    "L_B_LEAD",
+    "L_B_SAFE",
+    "L_CRUISE_TAU",
     "L_JERK_MAX",
+    "L_REACTION",
     "L_S_MIN",
     "L_TTC_MIN",
-    "L_B_SAFE",
-    "L_REACTION",
-    "L_B_LEAD",
-    "L_CRUISE_TAU",
-    "STAGE_SAMPLER",
     "STAGE_ACC_LIMIT",
-    "STAGE_JERK_LIMIT",
-    "STAGE_TTC",
-    "STAGE_SAFE_SPEED",
     "STAGE_EMERGENCY",
+    "STAGE_JERK_LIMIT",
     "STAGE_NAMES",
-    "acc_command",
-    "cruise_command",
-    "beta_from_gains",
-    "gains_from_beta",
-    "beta_from_physical",
-    "implied_equilibrium",
-    "FollowerRun",
-    "simulate_follower",
-    "DEFAULT_HUMAN_BETA",
+    "STAGE_SAFE_SPEED",
+    "STAGE_SAMPLER",
+    "STAGE_TTC",
     "AccCalibration",
-    "calibrate_window",
-    "calibrate_trace",
+    "AccLimits",
+    "FollowerRun",
     "RecursiveAccEstimator",
+    "acc_command",
+    "beta_from_gains",
+    "beta_from_physical",
+    "calibrate_trace",
+    "calibrate_window",
+    "cruise_command",
+    "gains_from_beta",
+    "implied_equilibrium",
+    "simulate_follower",
 ]
 
 # Layout of ``AccLimits.as_array()`` (numba-passable float64 vector).
@@ -852,7 +861,7 @@ def calibrate_window(
     i0, i1 = _longest_run(ok_pairs)
     i1 = i1 + 1 if i1 > i0 else i0  # pairs [i0, i1) cover samples [i0, i1]
     n = i1 - i0
-    need = int(math.ceil(min_valid_s / dt_s - 1e-9))
+    need = math.ceil(min_valid_s / dt_s - 1e-9)
     if n < need:
         return _refused(t0, t1, n, f"too few contiguous car-following samples: {n} ({n * dt_s:.1f} s) < "
                         f"{need} ({min_valid_s:g} s; leader within {max_gap_m:g} m, own speed > {min_speed_mps:g} m/s)",
@@ -1009,7 +1018,7 @@ def calibrate_trace(
     out: list[AccCalibration] = []
     warm = None
     half = 0.5 * dt_s
-    n_windows = int(math.floor((t[-1] - t[0] + half) / step_s)) + 1
+    n_windows = math.floor((t[-1] - t[0] + half) / step_s) + 1
     for k in range(n_windows):
         start = t[0] + k * step_s
         lo = int(np.searchsorted(t, start - half))
