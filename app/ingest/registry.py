@@ -21,42 +21,49 @@ Reader = Callable[[bytes, str, dict], RawSignals]
 
 @dataclass(frozen=True)
 class ReaderSpec:
-    """A reader and how to recognise its files."""
+    """A reader and how to recognise its files: by content (``sniff``) or by file extension."""
 
     read: Reader
     extensions: tuple[str, ...]
     sniff: Callable[[bytes], bool] | None = None
+
+    def __call__(self, data: bytes, name: str, options: dict) -> RawSignals:
+        return self.read(data, name, options)
 
 
 def _text_head(data: bytes) -> str:
     return data[:4096].decode("utf-8", errors="replace").lstrip("\ufeff")
 
 
+#: Registry, in sniffing order: specific signatures first, the generic text formats last.
 READERS: dict[str, ReaderSpec] = {
-    "openacc": ReaderSpec(openacc.read, (".csv",), lambda d: openacc.sniff(_text_head(d))),
-    "carscanner": ReaderSpec(carscanner.read, (".csv",), carscanner.sniff),
+    "parquet": ReaderSpec(tabular.read_parquet, (".parquet", ".pq"), tabular.sniff_parquet),
+    "blf": ReaderSpec(canlog.read_blf, (".blf",), canlog.sniff_blf),
+    "carscanner": ReaderSpec(carscanner.read, (), carscanner.sniff),
+    "openacc": ReaderSpec(openacc.read, (), lambda d: openacc.sniff(_text_head(d))),
+    "can-csv": ReaderSpec(canlog.read_can_csv, (), canlog.sniff_can_csv),
     "candump": ReaderSpec(canlog.read_candump, (".log",), canlog.sniff_candump),
     "asc": ReaderSpec(canlog.read_asc, (".asc",), canlog.sniff_asc),
-    "blf": ReaderSpec(canlog.read_blf, (".blf",), canlog.sniff_blf),
     "trc": ReaderSpec(canlog.read_trc, (".trc",), canlog.sniff_trc),
-    "can-csv": ReaderSpec(canlog.read_can_csv, (".csv",), canlog.sniff_can_csv),
-    "parquet": ReaderSpec(tabular.read_parquet, (".parquet", ".pq"), tabular.sniff_parquet),
-    "ndjson": ReaderSpec(tabular.read_ndjson, (".ndjson", ".jsonl", ".json"), None),
-    "csv": ReaderSpec(tabular.read_csv, (".csv", ".txt"), None),
+    "ndjson": ReaderSpec(tabular.read_ndjson, (".ndjson", ".jsonl", ".json"), tabular.sniff_ndjson),
+    "csv": ReaderSpec(tabular.read_csv, (".csv", ".txt"), tabular.sniff_csv),
 }
-#: Sniffing order for content that more than one reader could claim (specific before generic).
-_SNIFF_ORDER: list[str] = ["parquet", "blf", "carscanner", "openacc", "can-csv", "candump", "asc", "trc"]
 
 
 def detect_format(data: bytes, filename: str | None) -> str:
-    """Name of the reader for ``data``: content sniffing first, then the file extension."""
-    for fmt in _SNIFF_ORDER:
-        spec = READERS[fmt]
-        if spec.sniff is not None and spec.sniff(data):
+    """Name of the reader for ``data``: a distinctive content signature first (Car Scanner header,
+    OpenACC metadata, python-can CSV header, candump line shape, ASC/TRC/BLF/Parquet headers), then
+    the file extension, then plain text tables."""
+    generic = {"ndjson", "csv"}
+    for fmt, spec in READERS.items():
+        if fmt not in generic and spec.sniff is not None and spec.sniff(data):
             return fmt
     suffix = Path(filename).suffix.lower() if filename else ""
     for fmt, spec in READERS.items():
-        if suffix and suffix in spec.extensions and spec.sniff is None:
+        if suffix and suffix in spec.extensions:
+            return fmt
+    for fmt in ("ndjson", "csv"):
+        if not suffix and READERS[fmt].sniff(data):
             return fmt
     raise IngestError(
         415,

@@ -174,7 +174,9 @@ def read_parquet(data: bytes, name: str, options: dict) -> RawSignals:
         table = pd.read_parquet(io.BytesIO(data))
     except Exception as exc:  # pyarrow raises ArrowInvalid and friends
         raise _parse_error("parquet", name, exc) from exc
-    return from_table(table.reset_index(drop=True), "parquet", lambda r: f"{name} row {r}", first_line=1)
+    # a trace saved with DataFrame.to_parquet keeps t_s as its index: bring it back as a column
+    table = table.reset_index(drop=table.index.name is None)
+    return from_table(table, "parquet", lambda r: f"{name} row {r}", first_line=1)
 
 
 def read_ndjson(data: bytes, name: str, options: dict) -> RawSignals:
@@ -193,3 +195,12 @@ def sniff_parquet(data: bytes) -> bool:
 
 def sniff_ndjson(data: bytes) -> bool:
     return data.lstrip()[:1] == b"{"
+
+
+def sniff_csv(data: bytes) -> bool:
+    """Text whose first line looks like a delimited header."""
+    head = data[:4096]
+    if b"\0" in head:
+        return False
+    first = head.decode("utf-8", errors="replace").lstrip("\ufeff").split("\n", 1)[0]
+    return "\ufffd" not in first and ("," in first or ";" in first)

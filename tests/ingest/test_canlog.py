@@ -5,6 +5,7 @@ J1979 formulas written out), independently of app.ingest.obd.
 """
 
 import re
+from functools import cache
 from pathlib import Path
 
 import can
@@ -18,10 +19,21 @@ CAPTURES = sorted(Path("/work/shared/data/obd-can-capture").glob("*.log"))
 LINE = re.compile(r"^\((?P<t>[\d.]+)\) (?P<ifc>\S+) (?P<id>[0-9A-F]+)#(?P<data>[0-9A-F]*)")
 
 
+@cache
+def _capture_trace(path: Path):
+    """Each real capture is read once per test session (a Trace is never mutated by the tests)."""
+    return read_trace(path)
+
+
+@cache
+def _raw_lines(path: Path) -> tuple[str, ...]:
+    return tuple(path.read_text().splitlines())
+
+
 def _raw_pid(path: Path, pid: int):
     """(times, list of data-byte tuples) of single-frame 0x41 responses to ``pid`` on 0x7E8."""
     times, payloads = [], []
-    for line in path.read_text().splitlines():
+    for line in _raw_lines(path):
         m = LINE.match(line)
         if m is None or m["id"] != "7E8":
             continue
@@ -35,7 +47,7 @@ def _raw_pid(path: Path, pid: int):
 @pytest.mark.skipif(not CAPTURES, reason="shared CAN captures not present")
 @pytest.mark.parametrize("path", CAPTURES, ids=lambda p: p.name[-12:])
 def test_real_capture_speed_and_rpm(path):
-    trace = read_trace(path)
+    trace = _capture_trace(path)
     meta = trace.meta
     assert meta.source_format == "candump"
     t_speed, speed_bytes = _raw_pid(path, 0x0D)
@@ -70,7 +82,7 @@ def test_real_capture_speed_and_rpm(path):
 def test_real_captures_speed_range_matches_readme():
     lows, highs = [], []
     for path in CAPTURES:
-        stats = read_trace(path).meta.signals["speed_mps"]
+        stats = _capture_trace(path).meta.signals["speed_mps"]
         lows.append(stats["min"] * 3.6)
         highs.append(stats["max"] * 3.6)
     assert min(lows) == pytest.approx(17.0) and max(highs) == pytest.approx(88.0)
@@ -79,7 +91,7 @@ def test_real_captures_speed_range_matches_readme():
 @pytest.mark.skipif(not CAPTURES, reason="shared CAN captures not present")
 def test_real_capture_other_pids_by_hand():
     path = CAPTURES[0]
-    meta = read_trace(path).meta
+    meta = _capture_trace(path).meta
     for pid, column, formula in [
         (0x05, "coolant_c", lambda b: b[0] - 40),
         (0x0B, "map_kpa", lambda b: b[0]),
@@ -210,10 +222,11 @@ def test_short_and_negative_responses_not_misread(tmp_path):
         "(10.2) can0 7E8#037F011200000000\n"  # negative response
         "(10.3) can0 7E9#03410D2100000000\n"  # a second ECU answering speed (fewer answers: dropped)
         "(10.5) can0 7E8#03410D2200000000\n"  # speed 34 km/h
+        "(10.6) can0 7E8##103410D2300000000\n"  # CAN FD frame (flags nibble 1): speed 35 km/h
     )
     trace = read_trace(path)
-    assert trace.meta.signals["speed_mps"]["n"] == 2
-    assert trace.meta.signals["speed_mps"]["max"] == pytest.approx(34 / 3.6)
+    assert trace.meta.signals["speed_mps"]["n"] == 3
+    assert trace.meta.signals["speed_mps"]["max"] == pytest.approx(35 / 3.6)
     assert "rpm" not in trace.data.columns
     skipped = trace.meta.extra["skipped_frames"]
     assert skipped["response shorter than its PID's data"] == 1

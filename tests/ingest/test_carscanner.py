@@ -4,6 +4,7 @@ The expected fuel is the app's own final ``Fuel used`` read straight from the ra
 """
 
 import csv
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +16,18 @@ FILES = sorted(Path("/work/shared/data/carscanner-volvo-v40").glob("*.csv"))
 pytestmark = pytest.mark.skipif(not FILES, reason="shared Car Scanner data not present")
 
 
+@cache
+def _trace(path: Path):
+    """Each export is read once per test session (a Trace is never mutated by the tests)."""
+    return read_trace(path)
+
+
+@cache
 def _raw(path: Path):
     with path.open(newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh, delimiter=";"))
     assert rows[0] == ["SECONDS", "PID", "VALUE", "UNITS"]
-    return rows[1:]
+    return tuple(rows[1:])
 
 
 def _series(rows, pid):
@@ -31,7 +39,7 @@ def _series(rows, pid):
 def test_fuel_matches_app_fuel_used(path):
     rows = _raw(path)
     fuel_used_final = [float(r[2]) for r in rows if r[1] == "Fuel used"][-1]
-    trace = read_trace(path)
+    trace = _trace(path)
     meta = trace.meta
     assert meta.source_format == "carscanner"
     assert meta.fuel_l == pytest.approx(fuel_used_final, rel=0.05)
@@ -58,7 +66,7 @@ def test_fuel_matches_app_fuel_used(path):
 def test_grid_values_interpolate_source_rows():
     path = FILES[0]
     rows = _raw(path)
-    trace = read_trace(path)
+    trace = _trace(path)
     t, v = _series(rows, "Engine RPM")
     t_origin = min(float(r[0]) for r in rows if r[1] in {
         "Vehicle speed", "Engine RPM", "Absolute pedal position D", "Engine fuel rate", "Vehicle acceleration"})

@@ -1,5 +1,6 @@
 """``ecoleaf ingest`` through the real command-line entry point."""
 
+import argparse
 import json
 import subprocess
 import sys
@@ -9,7 +10,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from app.cli import main
+from app.cli import ingest as ingest_cli
+
+
+def main(argv):
+    """Run ``ecoleaf`` with only this command registered (the full CLI is exercised by subprocess below)."""
+    parser = argparse.ArgumentParser(prog="ecoleaf")
+    ingest_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
 
 OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
 
@@ -36,11 +45,20 @@ def test_fuel_null_without_fuel_signal(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["fuel_l"] is None
 
 
+def test_rejected_file_exits_2_in_process(tmp_path, capsys):
+    path = tmp_path / "bad.csv"
+    path.write_text("t_s,speed_mps\n0,10\n0.1,-4\n")
+    assert main(["ingest", str(path), "--json"]) == 2
+    problem = json.loads(capsys.readouterr().out)
+    assert (problem["status"], problem["code"], problem["location"]) == (422, "negative-speed", "bad.csv line 3")
+
+
+@pytest.mark.slow  # starts the real `ecoleaf` entry point, which imports every command module
 def test_rejected_file_exits_2_with_problem_json(tmp_path):
     path = tmp_path / "bad.csv"
     path.write_text("t_s,speed_mps,rpm\n0,10,1000\n0.1,10,20000\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "app", "ingest", str(path), "--json"], capture_output=True, text=True, timeout=60,
+        [sys.executable, "-m", "app", "ingest", str(path), "--json"], capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 2
     problem = json.loads(proc.stdout)
