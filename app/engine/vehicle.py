@@ -717,6 +717,8 @@ def step_control(
     feed-forward turns ``a_desired_mps2`` [m/s²] into throttle and brake for the whole control step, then
     round(dt_control_s / dt_s) substeps of ``dt_s`` [s] run on road grade ``grade_rad`` [rad].
     """
+    if not (math.isfinite(a_desired_mps2) and math.isfinite(grade_rad)):
+        raise ValueError("step_control: a_desired_mps2 and grade_rad must be finite")
     p = params[0]
     n_sub = max(round(dt_control_s / dt_s), 1)
     _gearbox(state, params, state[S_THROTTLE_PCT] / 100.0)

@@ -232,6 +232,8 @@ def test_step_control_is_callable_from_njit_and_matches_simulate(mpv):
     v_njit = _closed_loop_caller(mpv.kernel_params(), a, 0.1, 0.001)
     run = V.simulate(mpv, a, 10.0)
     assert_allclose(v_njit, run.speed_mps[1:], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="must be finite"):  # a NaN command never poisons the state silently
+        _closed_loop_caller(mpv.kernel_params(), np.array([0.5, np.nan]), 0.1, 0.001)
     assert run.speed_mps[50] == pytest.approx(10.0 + 0.8 * 5.0, abs=0.25)
 
 
