@@ -166,6 +166,11 @@ def test_energy_balance_closes_with_grade_and_braking(profile):
         0.5 * profile.air_density_kgpm3 * profile.cd * profile.frontal_area_m2 * v**3, run.t_s
     )
     assert e["aero"] == pytest.approx(aero_ref, rel=0.01)
+    dx = np.diff(run.x_m)
+    theta = grade  # grade of the step that travelled dx
+    mg = profile.mass_kg * G
+    assert e["rolling"] == pytest.approx(np.sum(mg * profile.cr * np.cos(theta) * dx), rel=1e-3)
+    assert e["grade"] == pytest.approx(np.sum(mg * np.sin(theta) * dx), rel=1e-3)
     p = profile.kernel_params()[0]
     assert e["kinetic_end"] == pytest.approx(
         0.5 * p[V.P_M_EQ_KG] * v[-1] ** 2 + 0.5 * p[V.P_J_DRIVEN_KGM2] * run.wheel_speed_radps[-1] ** 2
