@@ -511,20 +511,63 @@ def _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_out, v_out, a
 
 
 @njit(cache=True)
-def _replay_residuals(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, gap, v_f, w_s, w_v,
-                      x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_out, jac_out):
-    """Closed-loop replay and the weighted residuals [w_s·(s_sim − s), w_v·(v_sim − v_F)] (samples 1..n−1) with
-    their Jacobian with respect to the free gains."""
+def _unpack(x, fixed, free, scale, log3):
+    """Full gain vector γ from the optimiser vector (see :class:`_Packing`)."""
+    gains = fixed.copy()
+    nf = free.shape[0]
+    for j in range(nf):
+        y = x[j]
+        if log3 and j == nf - 1:
+            y = np.exp(min(y, 50.0))
+        gains[free[j]] = y * scale[j]
+    return gains
+
+
+@njit(cache=True)
+def _objective(x, fixed, free, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors,
+               x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_out, jac_out):
+    """Learning-mode residuals and their Jacobian with respect to the optimiser vector x.
+
+    Rows 0..n−2: w_s·(s_sim − s); rows n−1..2n−3: w_v·(v_sim − v_F) (samples 1..n−1); then one row per active
+    prior, ``priors = (on, mean, sd) for s0, then for T``.
+    """
+    gains = _unpack(x, fixed, free, scale, log3)
     _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_sim, v_sim, a_sim, stage, jac_s, jac_v)
     n = x_l.shape[0]
     m = n - 1
     nf = free.shape[0]
+    chain = np.empty(nf)
+    for j in range(nf):
+        chain[j] = gains[3] if (log3 and j == nf - 1) else scale[j]
     for k in range(1, n):
-        res_out[k - 1] = w_s * (x_l[k] - x_sim[k] - gap[k])  # rows beyond 2(n-1) belong to the caller
+        res_out[k - 1] = w_s * (x_l[k] - x_sim[k] - gap[k])
         res_out[m + k - 1] = w_v * (v_sim[k] - v_f[k])
         for j in range(nf):
-            jac_out[k - 1, j] = w_s * jac_s[k, j]
-            jac_out[m + k - 1, j] = w_v * jac_v[k, j]
+            jac_out[k - 1, j] = w_s * jac_s[k, j] * chain[j]
+            jac_out[m + k - 1, j] = w_v * jac_v[k, j] * chain[j]
+    k_s = gains[3] if abs(gains[3]) > 1e-12 else 1e-12
+    row = 2 * m
+    grad = np.empty(4)
+    for p in range(2):
+        if priors[3 * p] == 0.0:
+            continue
+        if p == 0:  # s0 = −γ0/γ3
+            value = -gains[0] / k_s
+            grad[0] = -1.0 / k_s
+            grad[1] = 0.0
+            grad[2] = 0.0
+            grad[3] = gains[0] / (k_s * k_s)
+        else:  # T = −(γ1+γ2)/γ3
+            value = -(gains[1] + gains[2]) / k_s
+            grad[0] = 0.0
+            grad[1] = -1.0 / k_s
+            grad[2] = -1.0 / k_s
+            grad[3] = (gains[1] + gains[2]) / (k_s * k_s)
+        sd = priors[3 * p + 2]
+        res_out[row] = (value - priors[3 * p + 1]) / sd
+        for j in range(nf):
+            jac_out[row, j] = grad[free[j]] * chain[j] / sd
+        row += 1
 
 
 @dataclass(frozen=True)
@@ -658,19 +701,7 @@ class _Packing:
         return x
 
     def unpack(self, x: np.ndarray) -> np.ndarray:
-        gains = self.fixed.copy()
-        y = np.array(x, dtype=float)
-        if self.log3:
-            y[-1] = math.exp(min(y[-1], 50.0))
-        gains[self.mask] = y * self.scale
-        return gains
-
-    def chain(self, gains: np.ndarray) -> np.ndarray:
-        """dγ_free/dx (the optimiser vector maps to the free gains one-to-one)."""
-        d = self.scale.copy()
-        if self.log3:
-            d[-1] = gains[3]
-        return d
+        return _unpack(np.asarray(x, dtype=float), self.fixed, self.index, self.scale, self.log3)
 
 
 @dataclass(frozen=True)
@@ -897,34 +928,22 @@ def calibrate_window(
     v_f0 = float(v_f[0])
     last_x = np.full(nf, np.nan)
     m = 2 * (n - 1)
-    priors = []
-    for name, prior in (("standstill_prior_m", standstill_prior_m), ("time_gap_prior_s", time_gap_prior_s)):
+    priors = np.zeros(6)
+    for p, (name, prior) in enumerate((("standstill_prior_m", standstill_prior_m),
+                                       ("time_gap_prior_s", time_gap_prior_s))):
         if prior is not None:
             mean, sd = (float(v) for v in prior)
             if not (np.isfinite(mean) and np.isfinite(sd) and sd > 0.0):
                 raise ValueError(f"{name} must be (finite mean, sd > 0), got {prior!r}")
-        priors.append(None if prior is None else (mean, sd))
-    n_rows = m + sum(p is not None for p in priors)
+            priors[3 * p: 3 * p + 3] = (1.0, mean, sd)
+    n_rows = m + int(priors[0] + priors[3])
     res_buf = np.zeros(n_rows)
     jac_buf = np.zeros((n_rows, nf), order="F")  # MINPACK's layout: no copy per iteration
+    fixed, index, scale, log3 = packing.fixed, packing.index, packing.scale, packing.log3
 
     def run(x: np.ndarray) -> np.ndarray:
-        gains = packing.unpack(x)
-        _replay_residuals(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, packing.index, gap, v_f, w_s, w_v,
-                          x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_buf, jac_buf)
-        chain = packing.chain(gains)
-        jac_buf[:m] *= chain
-        row = m
-        k_s = gains[3] if abs(gains[3]) > 1e-12 else 1e-12
-        for prior, value, grad in (
-            (priors[0], -gains[0] / k_s, np.array([-1.0 / k_s, 0.0, 0.0, gains[0] / k_s**2])),
-            (priors[1], -(gains[1] + gains[2]) / k_s,
-             np.array([0.0, -1.0 / k_s, -1.0 / k_s, (gains[1] + gains[2]) / k_s**2])),
-        ):
-            if prior is not None:
-                res_buf[row] = (value - prior[0]) / prior[1]
-                jac_buf[row] = grad[packing.mask] * chain / prior[1]
-                row += 1
+        _objective(x, fixed, index, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors,
+                   x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_buf, jac_buf)
         last_x[:] = x
         return res_buf.copy()
 

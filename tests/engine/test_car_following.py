@@ -239,32 +239,37 @@ DRIVERS = [
 ]
 
 
-def test_replay_jacobian_matches_finite_differences():
+@pytest.mark.parametrize("free", [(True, True, True, True), (False, True, True, True), (True, True, True, False)])
+def test_learning_jacobian_matches_finite_differences(free):
+    """The forward-sensitivity Jacobian of the learning objective (replay residuals, log k_s, priors)."""
     beta = cf.beta_from_physical(1.2, 4.0, 0.15, 0.4)
     t, gap, v_l, v_f, run = _synthetic_follower(beta, n=300, seed=3, noise=False)
     assert run.stage_share["sampler"] == 1.0  # smooth loop: the sensitivities are exact
     x_l = gap + run.x_m
     a_l = np.r_[0.0, np.diff(v_l) / DT]
-    free = np.arange(4, dtype=np.int64)
-    lim = LIM_ARR
     n = t.size
+    packing = cf._Packing(free, cf.gains_from_beta(cf.DEFAULT_HUMAN_BETA, DT))
+    nf = packing.index.size
+    priors = np.array([1.0, 3.0, 2.0, 1.0, 1.5, 1.0])
 
-    def residuals(gains):
-        bufs = [np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, 4)),
-                np.empty((n, 4)), np.empty(2 * (n - 1)), np.empty((2 * (n - 1), 4))]
-        cf._replay_residuals(gains, lim, x_l, v_l, a_l, v_f[0], 0.0, DT, free, gap + 0.5, v_f, 1.0, 2.0, *bufs)
+    def objective(x):
+        bufs = [np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, nf)),
+                np.empty((n, nf)), np.empty(2 * (n - 1) + 2), np.empty((2 * (n - 1) + 2, nf))]
+        cf._objective(x, packing.fixed, packing.index, packing.scale, packing.log3, LIM_ARR, x_l, v_l, a_l, v_f[0],
+                      0.0, DT, gap + 0.5, v_f, 1.0, 2.0, priors, *bufs)
         return bufs[6], bufs[7]
 
-    g0 = cf.gains_from_beta(beta, DT) * np.array([1.1, 0.9, 1.05, 1.2])
-    _, jac = residuals(g0)
+    x0 = packing.pack(cf.gains_from_beta(beta, DT) * np.array([1.1, 0.9, 1.05, 1.2]))
+    _, jac = objective(x0)
     numeric = np.empty_like(jac)
-    for j in range(4):
-        h = 1e-6 * max(abs(g0[j]), 0.1)
-        up, down = g0.copy(), g0.copy()
+    for j in range(nf):
+        h = 1e-6
+        up, down = x0.copy(), x0.copy()
         up[j] += h
         down[j] -= h
-        numeric[:, j] = (residuals(up)[0] - residuals(down)[0]) / (2 * h)
+        numeric[:, j] = (objective(up)[0] - objective(down)[0]) / (2 * h)
     assert_allclose(jac, numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
+    assert np.all(np.abs(jac[-2:]).max(axis=1) > 0.0)  # the prior rows depend on the parameters
 
 
 @pytest.mark.parametrize("truth", DRIVERS, ids=lambda d: f"T{d[0]}_s{d[1]}")
