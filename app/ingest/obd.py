@@ -138,7 +138,8 @@ def decode(
         rows = idx[enough]
         if rows.size == 0:
             continue
-        # One ECU per PID: when several answer (engine and gearbox both report speed), keep the busiest.
+        # One ECU per PID: when several answer (engine and gearbox both report speed), keep the busiest
+        # (ties: the lowest identifier, np.unique sorts them).
         ids = arb_id[rows]
         uniq, counts = np.unique(ids, return_counts=True)
         best = uniq[np.argmax(counts)]

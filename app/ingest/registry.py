@@ -106,7 +106,7 @@ def read_trace(
     format : a key of ``READERS`` to skip detection.
     dbc : optional DBC file for manufacturer signals in CAN logs.
     options : reader and grid options, e.g. ``{"follower": 3}`` (OpenACC), ``{"grid_hz": 10}``,
-        ``{"max_gap_s": 2.0}``, ``{"max_bytes": ...}``.
+        ``{"max_gap_s": 5.0}``, ``{"max_bytes": ...}``.
 
     Raises
     ------

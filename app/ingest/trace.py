@@ -12,8 +12,8 @@ and :func:`canonicalise` turns them into a :class:`Trace`:
    samples (CAN, Car Scanner) go on a regular grid (default 10 Hz). Continuous signals are linearly
    interpolated between two samples no further apart than the signal's maximum gap, flags are held
    for at most that gap; beyond it the value is NaN. The maximum gap of a signal is
-   ``max(max_gap_s, 2.5 * the 90th percentile of its sampling intervals)`` (default ``max_gap_s``
-   3 s; phone OBD apps poll a PID every 0.3-2.5 s), recorded in ``meta.grid``;
+   ``max(max_gap_s, 2.5 * its median sampling interval)`` (default ``max_gap_s`` 5 s: phone OBD
+   apps poll each PID every 0.3-5 s), recorded in ``meta.grid``;
 4. metadata: per-signal source statistics, missing core signals, duration, distance (trapezoidal
    integral of ``speed_mps``) and fuel (trapezoidal integral of ``fuel_rate_lps``).
 """
@@ -31,7 +31,7 @@ from app.ingest.errors import bad_content
 from app.ingest.units import CORE_SIGNALS, FLAG_COLUMNS
 
 DEFAULT_GRID_HZ = 10.0
-DEFAULT_MAX_GAP_S = 3.0
+DEFAULT_MAX_GAP_S = 5.0
 #: (low, high, code) physical limits per canonical column, checked on the source samples.
 LIMITS: dict[str, tuple[float, float, str]] = {
     "speed_mps": (0.0, 125.0, "speed-out-of-range"),
@@ -197,7 +197,7 @@ def resample(
     ----------
     signals : mapping of name to Signal with strictly increasing ``t_s`` [s] and finite values.
     dt_s : grid step [s].
-    max_gap_s : smallest maximum gap [s]; each signal's gap is ``max(max_gap_s, 2.5 * p90 step)``.
+    max_gap_s : smallest maximum gap [s]; each signal's gap is ``max(max_gap_s, 2.5 * median step)``.
 
     Returns the grid times [s, absolute like the input], the gridded values, and the gap used per signal.
     """
@@ -210,7 +210,7 @@ def resample(
         t, v = sig.t_s, sig.values.astype(np.float64)
         gap = max_gap_s
         if t.size > 1:
-            gap = max(max_gap_s, 2.5 * float(np.percentile(np.diff(t), 90)))
+            gap = max(max_gap_s, 2.5 * float(np.median(np.diff(t))))
         gaps[name] = gap
         i = np.searchsorted(t, grid, side="right") - 1
         valid = i >= 0
@@ -244,7 +244,7 @@ def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mappi
     """Validate, repair time, grid and describe a reader's output.
 
     Options: ``grid_hz`` [Hz] (default: keep a table's own clock, 10 Hz for asynchronous samples),
-    ``max_gap_s`` [s] (default 3.0), ``jitter_s`` [s] (largest step back in time repaired; default
+    ``max_gap_s`` [s] (default 5.0), ``jitter_s`` [s] (largest step back in time repaired; default
     twice the median sampling interval).
     """
     opts = dict(options or {})
