@@ -18,6 +18,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from pydantic import ValidationError
 from sqlalchemy.engine import make_url
 
 from app.api.errors import AppError, NotFound
@@ -73,7 +74,11 @@ def cmd_migrate(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    get_settings()  # refuse to start on bad settings (e.g. the default secret in production)
+    try:
+        get_settings()  # refuse to start on bad settings (e.g. the default secret in production)
+    except ValidationError as exc:
+        print(f"error: invalid settings: {exc.errors()[0]['msg']}", file=sys.stderr)
+        return 2
     uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, log_level=args.log_level)
     return 0
 

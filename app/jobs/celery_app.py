@@ -18,8 +18,10 @@ from app.jobs.runner import run_job
 
 
 def make_celery(broker_url: str) -> Celery:
-    app = Celery("ecoleaf", broker=broker_url, backend=broker_url)
+    """The Celery app: Redis broker, no result backend (job state and errors live in the jobs table)."""
+    app = Celery("ecoleaf", broker=broker_url)
     app.conf.update(
+        task_ignore_result=True,
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,

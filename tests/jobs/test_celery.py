@@ -1,0 +1,107 @@
+"""The Celery task wraps the same runner: eager mode always, a real worker on Redis when reachable."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from app.config import get_settings
+from app.db import unit_of_work
+from app.jobs import JOB_HANDLERS, CeleryExecutor, enqueue
+from app.models import Fleet, Job, Trip, Vehicle
+
+REDIS_ENV = "ECOLEAF_TEST_REDIS_URL"
+
+
+@pytest.fixture
+def celery_module(database_url, monkeypatch):
+    """app.jobs.celery_app bound to the test database (and, when set, the test Redis broker)."""
+    monkeypatch.setenv("ECOLEAF_DATABASE_URL", database_url)
+    if os.environ.get(REDIS_ENV):
+        monkeypatch.setenv(
+            "ECOLEAF_REDIS_URL", os.environ[REDIS_ENV]
+        )  # read when the module is first imported
+    get_settings.cache_clear()
+    from app.jobs import celery_app as module
+
+    module._factory.cache_clear()
+    saved = dict(JOB_HANDLERS)
+    JOB_HANDLERS.clear()
+    yield module
+    JOB_HANDLERS.clear()
+    JOB_HANDLERS.update(saved)
+    module._factory.cache_clear()
+    get_settings.cache_clear()
+
+
+def _queued_job(session_factory) -> int:
+    with unit_of_work(session_factory) as session:
+        fleet = Fleet(name="F")
+        session.add(fleet)
+        session.flush()
+        vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
+        session.add(vehicle)
+        session.flush()
+        trip = Trip(
+            fleet_id=fleet.id,
+            vehicle_id=vehicle.id,
+            source_format="csv",
+            filename="t.csv",
+            blob_sha256="0" * 64,
+            size_bytes=1,
+            duration_s=60.0,
+        )
+        session.add(trip)
+        session.flush()
+        return enqueue(session, "score_trip", trip.id).id
+
+
+def _score(session, trip_id: int) -> None:
+    session.get(Trip, trip_id).status = "scored"
+    session.flush()
+
+
+def _job(session_factory, job_id: int) -> tuple[str, int, str]:
+    with session_factory() as session:
+        job = session.get(Job, job_id)
+        return job.status, job.attempts, session.get(Trip, job.trip_id).status
+
+
+def test_celery_executor_eager(celery_module, session_factory) -> None:
+    JOB_HANDLERS["score_trip"] = _score
+    job_id = _queued_job(session_factory)
+    celery_module.celery_app.conf.task_always_eager = True
+    try:
+        CeleryExecutor(session_factory).submit(job_id)
+    finally:
+        celery_module.celery_app.conf.task_always_eager = False
+    assert _job(session_factory, job_id) == ("done", 1, "scored")
+
+
+@pytest.mark.slow
+def test_celery_worker_on_redis(celery_module, session_factory, database_url) -> None:
+    url = os.environ.get(REDIS_ENV)
+    if not url:
+        pytest.skip(f"{REDIS_ENV} unset: no Redis server for a real Celery worker")
+    import redis
+    from celery.contrib.testing.worker import start_worker
+
+    try:
+        redis.Redis.from_url(url, socket_connect_timeout=2).ping()
+    except redis.RedisError:
+        pytest.skip(f"{REDIS_ENV} unreachable")
+    if not database_url.startswith("sqlite"):
+        pytest.skip("one database backend is enough for the broker round trip")
+    JOB_HANDLERS["score_trip"] = _score
+    app = celery_module.celery_app
+    if app.conf.broker_url != url:
+        pytest.skip("app.jobs.celery_app was imported before the test broker was configured")
+    job_id = _queued_job(session_factory)
+    with start_worker(app, pool="solo", perform_ping_check=False, shutdown_timeout=20):
+        CeleryExecutor(session_factory).submit(job_id)
+        deadline = time.monotonic() + 60
+        while _job(session_factory, job_id)[0] != "done" and time.monotonic() < deadline:
+            time.sleep(0.1)
+    assert _job(session_factory, job_id) == ("done", 1, "scored")
