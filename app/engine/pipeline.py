@@ -21,13 +21,14 @@
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from app.engine import car_following, fuel_models, kalman, lmm, signals, vehicle
+from app.engine import car_following, fuel_models, kalman, signals, vehicle
 from app.engine.eco_driver import FuelModel, Kinematics, ScoreConfig, TripScore, score_minutes
 from app.engine.eco_library import EcoLibrary
 
@@ -143,7 +144,10 @@ def driver_random_effects(fuel_model: FuelModel, trace_df: pd.DataFrame, profile
     terms = tuple(getattr(fuel_model, "random_terms", ()))
     if not terms:
         return None, driver_stats, []
-    if not isinstance(fuel_model, lmm.LmmFit):
+    # An LmmFit exists only once app.engine.lmm is imported; looking it up there keeps scipy.stats (imported by
+    # the LMM) out of the start-up of a process that scores with a fixed model (bench: first-minute latency).
+    lmm = sys.modules.get("app.engine.lmm")
+    if lmm is None or not isinstance(fuel_model, lmm.LmmFit):
         return np.zeros(len(terms)), driver_stats, []
     warnings: list[str] = []
     stats = driver_stats
