@@ -29,7 +29,7 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.ingest import read_trace  # noqa: E402
+from app.ingest import read_trace
 
 N_ROWS = 36_000
 DT_S = 0.1
@@ -136,12 +136,22 @@ def main(argv: list[str] | None = None) -> int:
     can_ratio = (n_frames / ours_can_s) / (n_frames / bare_can_s)
     print(f"csv rows: {N_ROWS}, columns: {df.shape[1]}, file {csv_path.name}")
     print(f"csv bare pandas.read_csv(pyarrow): {bare_csv * 1e3:8.1f} ms  {N_ROWS / bare_csv:12,.0f} rows/s")
-    print(f"csv read_trace (parse+validate+canonicalise): {ours_csv * 1e3:8.1f} ms  {N_ROWS / ours_csv:12,.0f} rows/s")
-    print(f"csv time ratio ours/bare: {csv_ratio:.2f}x (target <= {CSV_TARGET}x) {'MET' if csv_ratio <= CSV_TARGET else 'MISSED'}")
+    print(
+        f"csv read_trace (parse+validate+canonicalise): {ours_csv * 1e3:8.1f} ms  {N_ROWS / ours_csv:12,.0f} rows/s"
+    )
+    print(
+        f"csv time ratio ours/bare: {csv_ratio:.2f}x (target <= {CSV_TARGET}x) {'MET' if csv_ratio <= CSV_TARGET else 'MISSED'}"
+    )
     print(f"can frames: {n_frames}")
-    print(f"can bare python-can LogReader loop: {bare_can_s * 1e3:8.1f} ms  {n_frames / bare_can_s:12,.0f} frames/s")
-    print(f"can read_trace (read+decode+grid): {ours_can_s * 1e3:8.1f} ms  {n_frames / ours_can_s:12,.0f} frames/s")
-    print(f"can throughput ratio ours/bare: {can_ratio:.2f}x (target >= {CAN_TARGET}x) {'MET' if can_ratio >= CAN_TARGET else 'MISSED'}")
+    print(
+        f"can bare python-can LogReader loop: {bare_can_s * 1e3:8.1f} ms  {n_frames / bare_can_s:12,.0f} frames/s"
+    )
+    print(
+        f"can read_trace (read+decode+grid): {ours_can_s * 1e3:8.1f} ms  {n_frames / ours_can_s:12,.0f} frames/s"
+    )
+    print(
+        f"can throughput ratio ours/bare: {can_ratio:.2f}x (target >= {CAN_TARGET}x) {'MET' if can_ratio >= CAN_TARGET else 'MISSED'}"
+    )
     return 0
 
 

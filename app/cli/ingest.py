@@ -51,8 +51,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_clean(body), indent=2))
         return 0
-    print(f"{args.file}: {meta.source_format}, {len(trace.data)} rows at {meta.sample_rate_hz:.3g} Hz, "
-          f"{meta.duration_s:.1f} s")
+    print(
+        f"{args.file}: {meta.source_format}, {len(trace.data)} rows at {meta.sample_rate_hz:.3g} Hz, "
+        f"{meta.duration_s:.1f} s"
+    )
     if meta.distance_km is not None:
         print(f"  distance {meta.distance_km:.3f} km")
     print(f"  fuel {meta.fuel_l:.4f} l" if meta.fuel_l is not None else "  fuel: no fuel signal")
@@ -65,7 +67,10 @@ def run(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("ingest", help="read a trace file and describe it (no server needed)")
-    p.add_argument("file", help="trace file: CSV, Parquet, NDJSON, candump/ASC/BLF/TRC/python-can CSV, Car Scanner, OpenACC")
+    p.add_argument(
+        "file",
+        help="trace file: CSV, Parquet, NDJSON, candump/ASC/BLF/TRC/python-can CSV, Car Scanner, OpenACC",
+    )
     p.add_argument("--format", choices=sorted(READERS), help="skip format detection")
     p.add_argument("--dbc", help="DBC file for manufacturer CAN signals")
     p.add_argument("--follower", type=int, help="OpenACC: position of the ego vehicle (2..n)")

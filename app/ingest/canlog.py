@@ -33,7 +33,9 @@ CAN_ERR_FLAG = 0x20000000
 class Frames:
     """Frame arrays of one log: ``t_s`` [s], ``arb_id``, ``is_extended``, ``data`` (n, 8) uint8, ``dlc``."""
 
-    def __init__(self, t_s, arb_id, is_extended, data, dlc, frame_numbers, n_total: int, skipped: dict[str, int]):
+    def __init__(
+        self, t_s, arb_id, is_extended, data, dlc, frame_numbers, n_total: int, skipped: dict[str, int]
+    ):
         self.t_s = t_s
         self.arb_id = arb_id
         self.is_extended = is_extended
@@ -52,7 +54,9 @@ def _hex_matrix(hex_strings: pa.Array) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((0, 8), np.uint8), dlc
     padded = padded.cast(pa.large_string())
     # every entry is now exactly 16 characters: the string buffer is their concatenation
-    offsets = np.frombuffer(padded.buffers()[1], dtype=np.int64)[padded.offset : padded.offset + len(padded) + 1]
+    offsets = np.frombuffer(padded.buffers()[1], dtype=np.int64)[
+        padded.offset : padded.offset + len(padded) + 1
+    ]
     text = padded.buffers()[2].to_pybytes()[offsets[0] : offsets[-1]]
     data = np.frombuffer(bytes.fromhex(text.decode("ascii")), dtype=np.uint8).reshape(-1, 8)
     return data, np.minimum(dlc, 64)
@@ -68,7 +72,9 @@ def frames_from_candump(data: bytes, name: str, wanted_ids: frozenset[int]) -> F
     table = pacsv.read_csv(
         io.BytesIO(data),
         read_options=pacsv.ReadOptions(column_names=["line"], block_size=1 << 24),
-        parse_options=pacsv.ParseOptions(delimiter="\x1f", quote_char=False, escape_char=False, ignore_empty_lines=False),
+        parse_options=pacsv.ParseOptions(
+            delimiter="\x1f", quote_char=False, escape_char=False, ignore_empty_lines=False
+        ),
         convert_options=pacsv.ConvertOptions(column_types={"line": pa.string()}, strings_can_be_null=False),
     )
     lines = table["line"].combine_chunks()
@@ -81,7 +87,8 @@ def frames_from_candump(data: bytes, name: str, wanted_ids: frozenset[int]) -> F
         if bad.any():
             i = int(np.argmax(bad))
             raise bad_content(
-                "bad-candump", f"line is not a candump frame '(time) interface ID#DATA': {lines[i].as_py()[:80]!r}",
+                "bad-candump",
+                f"line is not a candump frame '(time) interface ID#DATA': {lines[i].as_py()[:80]!r}",
                 location=f"{name} line {i + 1}",
             )
     keep_lines = np.flatnonzero(nonempty.to_numpy(zero_copy_only=False))
@@ -118,10 +125,18 @@ def frames_from_candump(data: bytes, name: str, wanted_ids: frozenset[int]) -> F
         data_u8, dlc = _hex_matrix(pay)
     except (ValueError, UnicodeDecodeError) as exc:
         raise bad_content("bad-candump", f"a frame's data is not hexadecimal: {exc}", location=name) from exc
-    skipped = {k: int(v) for k, v in {"error frames": error.sum(), "remote frames": remote.sum()}.items() if v}
+    skipped = {
+        k: int(v) for k, v in {"error frames": error.sum(), "remote frames": remote.sum()}.items() if v
+    }
     return Frames(
-        t_all[idx], arb_all[idx], ext_all[idx].astype(bool), data_u8, dlc, (keep_lines[idx] + 1).astype(np.int64),
-        n_total=int(keep_lines.size), skipped=skipped,
+        t_all[idx],
+        arb_all[idx],
+        ext_all[idx].astype(bool),
+        data_u8,
+        dlc,
+        (keep_lines[idx] + 1).astype(np.int64),
+        n_total=int(keep_lines.size),
+        skipped=skipped,
     )
 
 
@@ -145,8 +160,13 @@ def frames_from_messages(messages) -> Frames:
         numbers.append(n)
     data = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(-1, 8)
     return Frames(
-        np.asarray(t, np.float64), np.asarray(ids, np.int64), np.asarray(ext, bool), data,
-        np.asarray(dlcs, np.int64), np.asarray(numbers, np.int64), n_total=n,
+        np.asarray(t, np.float64),
+        np.asarray(ids, np.int64),
+        np.asarray(ext, bool),
+        data,
+        np.asarray(dlcs, np.int64),
+        np.asarray(numbers, np.int64),
+        n_total=n,
         skipped={k: v for k, v in skipped.items() if v},
     )
 
@@ -176,6 +196,8 @@ def _dbc_conversion(signal, mapping: dict[str, str]) -> Conversion | None:
 
 def _dbc_samples(db, frames: Frames, mapping: dict[str, str]) -> tuple[dict[str, tuple], list[str]]:
     out: dict[str, tuple[list, list, list]] = {}
+    from cantools.database.errors import DecodeError
+
     problems: list[str] = []
     convs: dict[tuple[int, str], Conversion] = {}
     for message in db.messages:
@@ -189,8 +211,10 @@ def _dbc_samples(db, frames: Frames, mapping: dict[str, str]) -> tuple[dict[str,
     for k in sel:
         frame_id = int(frames.arb_id[k])
         try:
-            decoded = db.decode_message(frame_id, bytes(frames.data[k, : frames.dlc[k]]), decode_choices=False)
-        except Exception:  # cantools raises on short or inconsistent payloads
+            decoded = db.decode_message(
+                frame_id, bytes(frames.data[k, : frames.dlc[k]]), decode_choices=False
+            )
+        except (DecodeError, ValueError, KeyError, IndexError):  # short or inconsistent payloads
             failed += 1
             continue
         for sig_name, value in decoded.items():
@@ -209,7 +233,9 @@ def _dbc_samples(db, frames: Frames, mapping: dict[str, str]) -> tuple[dict[str,
 def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> RawSignals:
     """OBD (and DBC) decoding of frame arrays into raw canonical signals."""
     db = _load_dbc(options.get("dbc"))
-    decoded = obd.decode(frames.t_s, frames.arb_id, frames.is_extended, frames.data, frames.dlc, frames.frame_numbers)
+    decoded = obd.decode(
+        frames.t_s, frames.arb_id, frames.is_extended, frames.data, frames.dlc, frames.frame_numbers
+    )
     samples = dict(decoded.samples)
     problems: list[str] = []
     if db is not None:
@@ -224,7 +250,8 @@ def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> 
         raise bad_content(
             "no-obd-responses",
             f"{name}: none of its {frames.n_total} frames is an OBD-II service 01 response "
-            "(0x7E8-0x7EF or 0x18DAF1xx, ISO-TP single frame, 0x41)" + (" or a mapped DBC signal" if db else ""),
+            "(0x7E8-0x7EF or 0x18DAF1xx, ISO-TP single frame, 0x41)"
+            + (" or a mapped DBC signal" if db else ""),
             location=f"{name} ({frames.n_total} frames)",
         )
     other = frames.n_total - sum(frames.skipped.values()) - decoded.n_response_frames
@@ -234,18 +261,26 @@ def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> 
         problems.append("frames skipped: " + ", ".join(f"{v} {k}" for k, v in skipped.items()))
     if decoded.unknown_pids:
         problems.append(
-            "service 01 PIDs not decoded: " + ", ".join(f"0x{p:02X} ({c})" for p, c in sorted(decoded.unknown_pids.items()))
+            "service 01 PIDs not decoded: "
+            + ", ".join(f"0x{p:02X} ({c})" for p, c in sorted(decoded.unknown_pids.items()))
         )
     t_first = min(float(s[0][0]) for s in samples.values() if len(s[0]))
     started_at = datetime.fromtimestamp(t_first, tz=UTC) if t_first >= EPOCH_MIN_S else None
     return RawSignals(
         source_format=source_format,
-        signals={c: Signal(np.asarray(t, np.float64), np.asarray(v, np.float64), np.asarray(n, np.int64))
-                 for c, (t, v, n) in samples.items()},
+        signals={
+            c: Signal(np.asarray(t, np.float64), np.asarray(v, np.float64), np.asarray(n, np.int64))
+            for c, (t, v, n) in samples.items()
+        },
         locate=lambda r: f"{name} frame {r}",
         started_at=started_at,
         problems=problems,
-        extra={"frames": frames.n_total, "obd_responses": decoded.n_obd, "ecus": decoded.ecus, "skipped_frames": skipped},
+        extra={
+            "frames": frames.n_total,
+            "obd_responses": decoded.n_obd,
+            "ecus": decoded.ecus,
+            "skipped_frames": skipped,
+        },
     )
 
 
@@ -263,7 +298,9 @@ def _python_can(reader_factory, source_format: str):
         try:
             frames = frames_from_messages(reader_factory(data))
         except (ValueError, IndexError, KeyError, UnicodeDecodeError) as exc:
-            raise bad_content(f"bad-{source_format}", f"{name} does not parse as {source_format}: {exc}", location=name) from exc
+            raise bad_content(
+                f"bad-{source_format}", f"{name} does not parse as {source_format}: {exc}", location=name
+            ) from exc
         return to_signals(frames, source_format, name, options)
 
     read.__doc__ = f"Read a {source_format} CAN log with python-can and decode its OBD-II responses."
@@ -309,7 +346,12 @@ def sniff_blf(data: bytes) -> bool:
 
 
 def sniff_can_csv(data: bytes) -> bool:
-    return data[:64].decode("utf-8", errors="replace").lstrip("\ufeff").startswith("timestamp,arbitration_id,extended")
+    return (
+        data[:64]
+        .decode("utf-8", errors="replace")
+        .lstrip("\ufeff")
+        .startswith("timestamp,arbitration_id,extended")
+    )
 
 
 def sniff_asc(data: bytes) -> bool:

@@ -32,19 +32,29 @@ def pid_profile() -> dict[str, str]:
 
 def sniff(data: bytes) -> bool:
     head = data[:64].decode("utf-8", errors="replace").lstrip("\ufeff")
-    return head.startswith(HEADER) or head.startswith("SECONDS;PID;VALUE;UNITS")
+    return head.startswith((HEADER, "SECONDS;PID;VALUE;UNITS"))
 
 
 def read(data: bytes, name: str, options: dict) -> RawSignals:
     if not sniff(data):
-        raise bad_content("bad-header", f"a Car Scanner export starts with {HEADER}", location=f"{name} line 1")
+        raise bad_content(
+            "bad-header", f"a Car Scanner export starts with {HEADER}", location=f"{name} line 1"
+        )
     try:
         table = pd.read_csv(
-            io.BytesIO(data), sep=";", engine="pyarrow", dtype={"PID": "string", "UNITS": "string", "VALUE": "string"}
+            io.BytesIO(data),
+            sep=";",
+            engine="pyarrow",
+            dtype={"PID": "string", "UNITS": "string", "VALUE": "string"},
         )
     except Exception as exc:  # pyarrow raises ArrowInvalid and friends
-        raise bad_content("bad-csv", f"{name} does not parse as a Car Scanner export: {exc}", location=name) from exc
-    locate = lambda r: f"{name} line {r}"  # noqa: E731
+        raise bad_content(
+            "bad-csv", f"{name} does not parse as a Car Scanner export: {exc}", location=name
+        ) from exc
+
+    def locate(row: int) -> str:
+        return f"{name} line {row}"
+
     if table.empty:
         raise bad_content("empty", "the export has a header but no readings", location=locate(2))
     seconds = pd.to_numeric(table["SECONDS"], errors="coerce").to_numpy(np.float64, na_value=np.nan)

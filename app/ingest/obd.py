@@ -58,7 +58,11 @@ PIDS: dict[int, tuple[str, int, Callable[[np.ndarray], np.ndarray]]] = {
     0x4A: ("gas_pedal_e_pct", 1, lambda d: d[:, 0] * (100.0 / 255.0)),
     0x5E: ("fuel_rate_lps", 2, lambda d: (256.0 * d[:, 0] + d[:, 1]) / 20.0 / 3600.0),
     0x62: ("torque_pct", 1, lambda d: d[:, 0] - 125.0),
-    0xA6: ("odometer_km", 4, lambda d: (d[:, 0] * 16777216.0 + d[:, 1] * 65536.0 + d[:, 2] * 256.0 + d[:, 3]) / 10.0),
+    0xA6: (
+        "odometer_km",
+        4,
+        lambda d: (d[:, 0] * 16777216.0 + d[:, 1] * 65536.0 + d[:, 2] * 256.0 + d[:, 3]) / 10.0,
+    ),
 }
 
 CAN_EFF_FLAG = 0x80000000  # SocketCAN's extended-frame flag, cleared from identifiers
@@ -89,7 +93,11 @@ def response_mask(arb_id: np.ndarray, is_extended: np.ndarray) -> np.ndarray:
 
 
 def decode(
-    t_s: np.ndarray, arb_id: np.ndarray, is_extended: np.ndarray, data: np.ndarray, dlc: np.ndarray,
+    t_s: np.ndarray,
+    arb_id: np.ndarray,
+    is_extended: np.ndarray,
+    data: np.ndarray,
+    dlc: np.ndarray,
     frame_numbers: np.ndarray | None = None,
 ) -> ObdDecode:
     """Decode OBD-II service 01 single-frame responses.
@@ -157,6 +165,11 @@ def decode(
     if short:
         skipped["response shorter than its PID's data"] = short
     return ObdDecode(
-        samples=samples, n_frames=n, n_obd=n_obd, n_response_frames=int(idx.size), skipped={k: v for k, v in skipped.items() if v},
-        unknown_pids=unknown, ecus=ecus,
+        samples=samples,
+        n_frames=n,
+        n_obd=n_obd,
+        n_response_frames=int(idx.size),
+        skipped={k: v for k, v in skipped.items() if v},
+        unknown_pids=unknown,
+        ecus=ecus,
     )

@@ -40,13 +40,18 @@ def _metadata(text: str) -> dict[str, list[str]]:
 def read(data: bytes, name: str, options: dict) -> RawSignals:
     head = data[:4096].decode("utf-8", errors="replace")
     if not sniff(head):
-        raise bad_content("bad-header", "an OpenACC file starts with 'Date,' and 'Vehicle_order,' metadata lines",
-                          location=f"{name} line 1")
+        raise bad_content(
+            "bad-header",
+            "an OpenACC file starts with 'Date,' and 'Vehicle_order,' metadata lines",
+            location=f"{name} line 1",
+        )
     meta = _metadata(head)
     try:
         table = pd.read_csv(io.BytesIO(data), skiprows=METADATA_LINES, engine="pyarrow")
     except Exception as exc:  # pyarrow raises several types for malformed CSV
-        raise bad_content("bad-csv", f"the OpenACC table does not parse: {exc}", location=f"{name} line {HEADER_LINE}") from exc
+        raise bad_content(
+            "bad-csv", f"the OpenACC table does not parse: {exc}", location=f"{name} line {HEADER_LINE}"
+        ) from exc
     n_vehicles = sum(1 for c in table.columns if str(c).startswith("Speed"))
     follower = options.get("follower", 2)
     if not isinstance(follower, int) or isinstance(follower, bool) or not 2 <= follower <= n_vehicles:
@@ -55,7 +60,9 @@ def read(data: bytes, name: str, options: dict) -> RawSignals:
     needed = ["Time", f"Speed{follower}", f"Speed{lead}", f"IVS{lead}"]
     absent = [c for c in needed if c not in table.columns]
     if absent:
-        raise bad_content("missing-column", f"OpenACC columns {absent} not found", location=f"{name} line {HEADER_LINE}")
+        raise bad_content(
+            "missing-column", f"OpenACC columns {absent} not found", location=f"{name} line {HEADER_LINE}"
+        )
 
     def col(c: str) -> np.ndarray:
         return pd.to_numeric(table[c], errors="coerce").to_numpy(np.float64, na_value=np.nan)

@@ -75,7 +75,9 @@ def detect_format(data: bytes, filename: str | None) -> str:
 
 def _inflate(data: bytes, max_bytes: int, filename: str | None) -> bytes:
     if len(data) > max_bytes:
-        raise IngestError(413, "too-large", f"file is {len(data)} bytes; the limit is {max_bytes}", filename=filename)
+        raise IngestError(
+            413, "too-large", f"file is {len(data)} bytes; the limit is {max_bytes}", filename=filename
+        )
     if data[:2] != b"\x1f\x8b":
         return data
     out = zlib.decompressobj(wbits=31)
@@ -84,7 +86,9 @@ def _inflate(data: bytes, max_bytes: int, filename: str | None) -> bytes:
     except zlib.error as exc:
         raise IngestError(422, "bad-gzip", f"gzip stream is corrupt: {exc}", filename=filename) from exc
     if len(body) > max_bytes or out.unconsumed_tail:
-        raise IngestError(413, "too-large", f"file inflates past the limit of {max_bytes} bytes", filename=filename)
+        raise IngestError(
+            413, "too-large", f"file inflates past the limit of {max_bytes} bytes", filename=filename
+        )
     return body
 
 
@@ -135,7 +139,9 @@ def read_trace(
     fmt = format or detect_format(raw_bytes, filename_inner)
     if fmt not in READERS:
         raise IngestError(
-            415, "unknown-format", f"format {fmt!r} is not supported; supported: {', '.join(sorted(READERS))}",
+            415,
+            "unknown-format",
+            f"format {fmt!r} is not supported; supported: {', '.join(sorted(READERS))}",
             filename=filename,
         )
     shown = filename or "upload"
@@ -147,4 +153,6 @@ def read_trace(
             exc.filename = filename
         raise
     except (UnicodeDecodeError, gzip.BadGzipFile) as exc:
-        raise IngestError(422, "bad-encoding", f"{shown} is not readable as {fmt}: {exc}", filename=filename) from exc
+        raise IngestError(
+            422, "bad-encoding", f"{shown} is not readable as {fmt}: {exc}", filename=filename
+        ) from exc

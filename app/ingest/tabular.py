@@ -21,7 +21,14 @@ from app.ingest.trace import RawSignals, Signal
 from app.ingest.units import FLAG_COLUMNS, map_column, normalise_name, unit_table
 
 _RELATIVE_TIME_BASES = ("t", "time", "elapsed", "elapsed_time", "seconds_since_start")
-_EPOCH_TIME = {"unix_s": 1.0, "epoch_s": 1.0, "unix_ms": 1e-3, "epoch_ms": 1e-3, "timestamp_s": 1.0, "timestamp_ms": 1e-3}
+_EPOCH_TIME = {
+    "unix_s": 1.0,
+    "epoch_s": 1.0,
+    "unix_ms": 1e-3,
+    "epoch_ms": 1e-3,
+    "timestamp_s": 1.0,
+    "timestamp_ms": 1e-3,
+}
 _ISO_TIME = ("timestamp", "datetime", "date_time", "time_utc", "timestamp_utc", "iso_time", "utc")
 _FLAG_WORDS = {"true": 1.0, "false": 0.0, "on": 1.0, "off": 0.0, "yes": 1.0, "no": 0.0, "1": 1.0, "0": 0.0}
 
@@ -54,7 +61,9 @@ def _numbers(series: pd.Series, column: str, locate, first_line: int) -> np.ndar
     if bad.any():
         i = int(np.argmax(bad))
         raise bad_content(
-            "bad-number", f"column {column!r} holds {text.iloc[i]!r}, not a number", location=locate(first_line + i)
+            "bad-number",
+            f"column {column!r} holds {text.iloc[i]!r}, not a number",
+            location=locate(first_line + i),
         )
     return values
 
@@ -68,12 +77,19 @@ def _flags(series: pd.Series, column: str, locate, first_line: int) -> np.ndarra
         bad = np.isnan(values) & text.notna().to_numpy() & (text != "").to_numpy(dtype=bool, na_value=False)
         if bad.any():
             i = int(np.argmax(bad))
-            raise bad_content("bad-flag", f"column {column!r} holds {series.iloc[i]!r}, not an on/off value",
-                              location=locate(first_line + i))
+            raise bad_content(
+                "bad-flag",
+                f"column {column!r} holds {series.iloc[i]!r}, not an on/off value",
+                location=locate(first_line + i),
+            )
     odd = np.isfinite(values) & (values != 0.0) & (values != 1.0)
     if odd.any():
         i = int(np.argmax(odd))
-        raise bad_content("bad-flag", f"column {column!r} holds {values[i]!r}; flags are 0/1", location=locate(first_line + i))
+        raise bad_content(
+            "bad-flag",
+            f"column {column!r} holds {values[i]!r}; flags are 0/1",
+            location=locate(first_line + i),
+        )
     return values
 
 
@@ -93,23 +109,32 @@ def from_table(table: pd.DataFrame, source_format: str, locate, first_line: int)
             break
     if time_col is None:
         raise bad_content(
-            "no-time", "no time column; name one t_s, time_s, time_ms, unix_s, epoch_ms or timestamp (ISO 8601)",
+            "no-time",
+            "no time column; name one t_s, time_s, time_ms, unix_s, epoch_ms or timestamp (ISO 8601)",
             location="header",
         )
     tname, tkind, tscale = time_col
     started_at = None
     if tkind == "relative-no-unit":
-        raise bad_content("unknown-unit", f"time column {tname!r} has no unit; use e.g. {tname}_s or {tname}_ms",
-                          location=f"column {tname!r}")
+        raise bad_content(
+            "unknown-unit",
+            f"time column {tname!r} has no unit; use e.g. {tname}_s or {tname}_ms",
+            location=f"column {tname!r}",
+        )
     if tkind == "iso":
         col = table[tname]
         if pd.api.types.is_numeric_dtype(col.dtype):
-            raise bad_content("unknown-unit", f"time column {tname!r} is numeric: say whether it is unix_s or unix_ms",
-                              location=f"column {tname!r}")
+            raise bad_content(
+                "unknown-unit",
+                f"time column {tname!r} is numeric: say whether it is unix_s or unix_ms",
+                location=f"column {tname!r}",
+            )
         try:
             stamps = pd.to_datetime(col, utc=False, format="ISO8601")
         except (ValueError, TypeError) as exc:
-            raise bad_content("bad-time", f"time column {tname!r} is not ISO 8601: {exc}", location=f"column {tname!r}") from exc
+            raise bad_content(
+                "bad-time", f"time column {tname!r} is not ISO 8601: {exc}", location=f"column {tname!r}"
+            ) from exc
         if stamps.dt.tz is None:
             stamps = stamps.dt.tz_localize("UTC")
             problems.append(f"time stamps in {tname!r} carry no time zone; read as UTC")
@@ -150,8 +175,12 @@ def from_table(table: pd.DataFrame, source_format: str, locate, first_line: int)
     if ignored:
         problems.append(f"columns ignored (no known quantity): {', '.join(ignored)}")
     return RawSignals(
-        source_format=source_format, signals=signals, locate=locate, shared_clock=True,
-        started_at=started_at, problems=problems,
+        source_format=source_format,
+        signals=signals,
+        locate=locate,
+        shared_clock=True,
+        started_at=started_at,
+        problems=problems,
     )
 
 

@@ -42,7 +42,11 @@ LIMITS: dict[str, tuple[float, float, str]] = {
     "lat_deg": (-90.0, 90.0, "latitude-out-of-range"),
     "lon_deg": (-180.0, 180.0, "longitude-out-of-range"),
 }
-_NEGATIVE_CODES = {"speed_mps": "negative-speed", "gps_speed_mps": "negative-speed", "rpm": "rpm-out-of-range"}
+_NEGATIVE_CODES = {
+    "speed_mps": "negative-speed",
+    "gps_speed_mps": "negative-speed",
+    "rpm": "rpm-out-of-range",
+}
 
 
 @dataclass(frozen=True)
@@ -109,11 +113,17 @@ class RawSignals:
     extra: dict[str, object] = field(default_factory=dict)
 
 
-def _repair_time(t: np.ndarray, rows: np.ndarray, locate: Callable[[int], str], what: str, jitter_s: float | None):
+def _repair_time(
+    t: np.ndarray, rows: np.ndarray, locate: Callable[[int], str], what: str, jitter_s: float | None
+):
     """Index that sorts and de-duplicates ``t`` (None if already strictly increasing), and notes."""
     bad = ~np.isfinite(t)
     if bad.any():
-        raise bad_content("bad-time", f"time of {what} is missing or not a number", location=locate(int(rows[np.argmax(bad)])))
+        raise bad_content(
+            "bad-time",
+            f"time of {what} is missing or not a number",
+            location=locate(int(rows[np.argmax(bad)])),
+        )
     step = np.diff(t)
     if step.size == 0 or (step > 0).all():
         return None, []
@@ -121,7 +131,11 @@ def _repair_time(t: np.ndarray, rows: np.ndarray, locate: Callable[[int], str], 
     back = step < 0
     if back.any():
         forward = step[step > 0]
-        tol = jitter_s if jitter_s is not None else max(2.0 * float(np.median(forward)) if forward.size else 0.0, 1e-3)
+        tol = (
+            jitter_s
+            if jitter_s is not None
+            else max(2.0 * float(np.median(forward)) if forward.size else 0.0, 1e-3)
+        )
         big = step < -tol
         if big.any():
             i = int(np.argmax(big)) + 1
@@ -131,7 +145,9 @@ def _repair_time(t: np.ndarray, rows: np.ndarray, locate: Callable[[int], str], 
                 f"only jitter up to {tol:.3g} s is repaired",
                 location=locate(int(rows[i])),
             )
-        notes.append(f"{what}: time went backwards {int(back.sum())} times by at most {-step.min():.3g} s; samples re-ordered")
+        notes.append(
+            f"{what}: time went backwards {int(back.sum())} times by at most {-step.min():.3g} s; samples re-ordered"
+        )
     order = np.argsort(t, kind="stable")
     ts = t[order]
     keep = np.ones(ts.size, dtype=bool)
@@ -160,7 +176,9 @@ def _validate(name: str, values: np.ndarray, rows: np.ndarray, locate: Callable[
     if above.any():
         i = int(np.argmax(above))
         raise bad_content(
-            code, f"{name} = {values[i]:.6g} is above the physical limit {high:g}", location=locate(int(rows[i]))
+            code,
+            f"{name} = {values[i]:.6g} is above the physical limit {high:g}",
+            location=locate(int(rows[i])),
         )
 
 
@@ -240,7 +258,9 @@ def _column(name: str, values: np.ndarray) -> np.ndarray:
     return values
 
 
-def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mapping[str, object] | None = None) -> Trace:
+def canonicalise(
+    raw: RawSignals, *, filename: str | None = None, options: Mapping[str, object] | None = None
+) -> Trace:
     """Validate, repair time, grid and describe a reader's output.
 
     Options: ``grid_hz`` [Hz] (default: keep a table's own clock, 10 Hz for asynchronous samples),
@@ -260,7 +280,9 @@ def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mappi
     locate = raw.locate
 
     if not raw.signals:
-        raise bad_content("no-signals", "no column or reading maps onto a known signal of the canonical trace")
+        raise bad_content(
+            "no-signals", "no column or reading maps onto a known signal of the canonical trace"
+        )
 
     # Drop signals with nothing finite; everything empty is an error.
     signals: dict[str, Signal] = {}
@@ -291,7 +313,9 @@ def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mappi
     for name, sig in signals.items():
         _validate(name, sig.values, sig.rows, locate)
 
-    stats = {name: _stats(sig.t_s, sig.values.astype(np.float64, copy=False)) for name, sig in signals.items()}
+    stats = {
+        name: _stats(sig.t_s, sig.values.astype(np.float64, copy=False)) for name, sig in signals.items()
+    }
 
     if "speed_mps" not in signals and "gps_speed_mps" in signals:
         signals["speed_mps"] = signals["gps_speed_mps"]
@@ -339,7 +363,9 @@ def canonicalise(raw: RawSignals, *, filename: str | None = None, options: Mappi
     if "fuel_rate_lps" in present:
         fuel_l = source_integral("fuel_rate_lps")
     elif "fuel_mg_per_injection" in present:
-        problems.append("fuel given as mg per injection only: litres need the vehicle's cylinders and fuel density")
+        problems.append(
+            "fuel given as mg per injection only: litres need the vehicle's cylinders and fuel density"
+        )
 
     meta = TraceMeta(
         source_format=raw.source_format,

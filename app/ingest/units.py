@@ -42,7 +42,10 @@ def _load(name: str) -> dict:
 @cache
 def unit_table() -> dict[str, dict[str, tuple[float, float]]]:
     """quantity -> {normalised unit: (scale, offset)}."""
-    return {q: {u: (float(s), float(o)) for u, (s, o) in spec["units"].items()} for q, spec in _load("units.json").items()}
+    return {
+        q: {u: (float(s), float(o)) for u, (s, o) in spec["units"].items()}
+        for q, spec in _load("units.json").items()
+    }
 
 
 @cache

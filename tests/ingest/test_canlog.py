@@ -50,7 +50,7 @@ def test_real_capture_speed_and_rpm(path):
     trace = _capture_trace(path)
     meta = trace.meta
     assert meta.source_format == "candump"
-    t_speed, speed_bytes = _raw_pid(path, 0x0D)
+    _, speed_bytes = _raw_pid(path, 0x0D)
     speed_kmh = np.array([b[0] for b in speed_bytes], dtype=float)
     t_rpm, rpm_bytes = _raw_pid(path, 0x0C)
     rpm = np.array([(256 * a + b) / 4 for a, b, *_ in rpm_bytes])
@@ -121,23 +121,49 @@ def _frames():
         rpm_raw = 4 * (1500 + 10 * k)  # (256A+B)/4 = 1500 + 10k
         fuel_raw = 20 * 2 + k  # (256A+B)/20 l/h
         msgs += [
-            can.Message(timestamp=ts, arbitration_id=0x7DF, is_extended_id=False, data=[2, 1, 0x0D, 0, 0, 0, 0, 0]),
-            can.Message(timestamp=ts + 0.01, arbitration_id=0x7E8, is_extended_id=False,
-                        data=[3, 0x41, 0x0D, speed_kmh, 0, 0, 0, 0]),
-            can.Message(timestamp=ts + 0.02, arbitration_id=0x7E8, is_extended_id=False,
-                        data=[4, 0x41, 0x0C, rpm_raw >> 8, rpm_raw & 0xFF, 0, 0, 0]),
-            can.Message(timestamp=ts + 0.03, arbitration_id=0x18DAF110, is_extended_id=True,
-                        data=[4, 0x41, 0x5E, fuel_raw >> 8, fuel_raw & 0xFF, 0xAA, 0xAA, 0xAA]),
+            can.Message(
+                timestamp=ts, arbitration_id=0x7DF, is_extended_id=False, data=[2, 1, 0x0D, 0, 0, 0, 0, 0]
+            ),
+            can.Message(
+                timestamp=ts + 0.01,
+                arbitration_id=0x7E8,
+                is_extended_id=False,
+                data=[3, 0x41, 0x0D, speed_kmh, 0, 0, 0, 0],
+            ),
+            can.Message(
+                timestamp=ts + 0.02,
+                arbitration_id=0x7E8,
+                is_extended_id=False,
+                data=[4, 0x41, 0x0C, rpm_raw >> 8, rpm_raw & 0xFF, 0, 0, 0],
+            ),
+            can.Message(
+                timestamp=ts + 0.03,
+                arbitration_id=0x18DAF110,
+                is_extended_id=True,
+                data=[4, 0x41, 0x5E, fuel_raw >> 8, fuel_raw & 0xFF, 0xAA, 0xAA, 0xAA],
+            ),
             can.Message(timestamp=ts + 0.04, arbitration_id=0x123, is_extended_id=False, data=[9, 9, 9, 9]),
         ]
     # multi-frame VIN reply (service 09): first frame + consecutive frames, must not be read as PIDs
     msgs += [
-        can.Message(timestamp=t + 6.0, arbitration_id=0x7E8, is_extended_id=False,
-                    data=[0x10, 0x14, 0x49, 0x02, 0x01, 0x41, 0x0D, 0x57]),
-        can.Message(timestamp=t + 6.01, arbitration_id=0x7E8, is_extended_id=False,
-                    data=[0x21, 0x41, 0x0D, 0x30, 0x30, 0x30, 0x30, 0x30]),
-        can.Message(timestamp=t + 6.02, arbitration_id=0x7E8, is_extended_id=False,
-                    data=[0x22, 0x41, 0x0C, 0x30, 0x30, 0x30, 0x30, 0x30]),
+        can.Message(
+            timestamp=t + 6.0,
+            arbitration_id=0x7E8,
+            is_extended_id=False,
+            data=[0x10, 0x14, 0x49, 0x02, 0x01, 0x41, 0x0D, 0x57],
+        ),
+        can.Message(
+            timestamp=t + 6.01,
+            arbitration_id=0x7E8,
+            is_extended_id=False,
+            data=[0x21, 0x41, 0x0D, 0x30, 0x30, 0x30, 0x30, 0x30],
+        ),
+        can.Message(
+            timestamp=t + 6.02,
+            arbitration_id=0x7E8,
+            is_extended_id=False,
+            data=[0x22, 0x41, 0x0C, 0x30, 0x30, 0x30, 0x30, 0x30],
+        ),
     ]
     return sorted(msgs, key=lambda m: m.timestamp)
 
@@ -253,10 +279,14 @@ def test_dbc_signals_mapped(tmp_path):
     writer = can.CanutilsLogWriter(path, channel="can0")
     for k in range(20):
         writer.on_message_received(
-            can.Message(timestamp=1.7e9 + 0.1 * k, arbitration_id=0x200, is_extended_id=False, data=[2 * k, 130, 0, 0])
+            can.Message(
+                timestamp=1.7e9 + 0.1 * k, arbitration_id=0x200, is_extended_id=False, data=[2 * k, 130, 0, 0]
+            )
         )
         writer.on_message_received(
-            can.Message(timestamp=1.7e9 + 0.1 * k + 0.01, arbitration_id=0x7E8, data=[3, 0x41, 0x0D, 50, 0, 0, 0, 0])
+            can.Message(
+                timestamp=1.7e9 + 0.1 * k + 0.01, arbitration_id=0x7E8, data=[3, 0x41, 0x0D, 50, 0, 0, 0, 0]
+            )
         )
     writer.stop()
     trace = read_trace(path, dbc=dbc, options={"dbc_map": {"PedalPos": "gas_pedal_pct"}})

@@ -50,7 +50,7 @@ def test_fuel_matches_app_fuel_used(path):
         ("Engine fuel rate", "fuel_rate_lps", 1 / 3600),
         ("Vehicle acceleration", "acc_mps2", 1.0),
     ]:
-        t, v = _series(rows, pid)
+        _, v = _series(rows, pid)
         stats = meta.signals[column]
         assert stats["n"] == v.size, column
         assert stats["min"] == pytest.approx(v.min() * scale), column
@@ -68,8 +68,18 @@ def test_grid_values_interpolate_source_rows():
     rows = _raw(path)
     trace = _trace(path)
     t, v = _series(rows, "Engine RPM")
-    t_origin = min(float(r[0]) for r in rows if r[1] in {
-        "Vehicle speed", "Engine RPM", "Absolute pedal position D", "Engine fuel rate", "Vehicle acceleration"})
+    t_origin = min(
+        float(r[0])
+        for r in rows
+        if r[1]
+        in {
+            "Vehicle speed",
+            "Engine RPM",
+            "Absolute pedal position D",
+            "Engine fuel rate",
+            "Vehicle acceleration",
+        }
+    )
     grid_t = trace.data.index.to_numpy() + t_origin
     rpm = trace.data["rpm"].to_numpy()
     gap = trace.meta.grid["max_gap_s"]["rpm"]

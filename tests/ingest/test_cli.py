@@ -20,6 +20,7 @@ def main(argv):
     args = parser.parse_args(argv)
     return args.func(args)
 
+
 OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
 
 
@@ -50,7 +51,11 @@ def test_rejected_file_exits_2_in_process(tmp_path, capsys):
     path.write_text("t_s,speed_mps\n0,10\n0.1,-4\n")
     assert main(["ingest", str(path), "--json"]) == 2
     problem = json.loads(capsys.readouterr().out)
-    assert (problem["status"], problem["code"], problem["location"]) == (422, "negative-speed", "bad.csv line 3")
+    assert (problem["status"], problem["code"], problem["location"]) == (
+        422,
+        "negative-speed",
+        "bad.csv line 3",
+    )
 
 
 @pytest.mark.slow  # starts the real `ecoleaf` entry point, which imports every command module
@@ -58,7 +63,11 @@ def test_rejected_file_exits_2_with_problem_json(tmp_path):
     path = tmp_path / "bad.csv"
     path.write_text("t_s,speed_mps,rpm\n0,10,1000\n0.1,10,20000\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "app", "ingest", str(path), "--json"], capture_output=True, text=True, timeout=120,
+        [sys.executable, "-m", "app", "ingest", str(path), "--json"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2
     problem = json.loads(proc.stdout)

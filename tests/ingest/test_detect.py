@@ -29,8 +29,11 @@ def test_shared_files_detected_by_content_without_name():
 def test_python_can_formats_detected(tmp_path):
     msg = can.Message(timestamp=1.7e9, arbitration_id=0x7E8, data=[3, 0x41, 0x0D, 50, 0, 0, 0, 0])
     for suffix, writer_cls, fmt in [
-        (".asc", can.ASCWriter, "asc"), (".blf", can.BLFWriter, "blf"), (".trc", can.TRCWriter, "trc"),
-        (".csv", can.CSVWriter, "can-csv"), (".log", can.CanutilsLogWriter, "candump"),
+        (".asc", can.ASCWriter, "asc"),
+        (".blf", can.BLFWriter, "blf"),
+        (".trc", can.TRCWriter, "trc"),
+        (".csv", can.CSVWriter, "can-csv"),
+        (".log", can.CanutilsLogWriter, "candump"),
     ]:
         path = tmp_path / f"x{suffix}"
         writer = writer_cls(path)
@@ -54,7 +57,9 @@ def test_generic_text_by_content_and_extension():
 
 def test_trace_saved_as_parquet_reads_back_identically(tmp_path):
     t = np.round(0.1 * np.arange(200), 6)
-    csv = pd.DataFrame({"t_s": t, "speed_kmh": 50 + 10 * np.sin(t), "rpm": 1500 + t, "brake_on": (t > 10).astype(int)})
+    csv = pd.DataFrame(
+        {"t_s": t, "speed_kmh": 50 + 10 * np.sin(t), "rpm": 1500 + t, "brake_on": (t > 10).astype(int)}
+    )
     first = read_trace(csv.to_csv(index=False).encode(), filename="a.csv")
     path = tmp_path / "trace.parquet"
     first.data.to_parquet(path)

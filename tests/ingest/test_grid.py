@@ -45,6 +45,11 @@ def test_canonicalise_async_meta_and_relative_index():
     assert trace.meta.duration_s == pytest.approx(10.0)
     assert trace.meta.distance_km == pytest.approx(0.1)
     assert trace.meta.fuel_l == pytest.approx(0.009)  # 9 s between the first and last fuel samples
-    assert trace.meta.signals["fuel_rate_lps"] == {"n": 10, "rate_hz": pytest.approx(1.0), "min": 0.001, "max": 0.001}
+    assert trace.meta.signals["fuel_rate_lps"] == {
+        "n": 10,
+        "rate_hz": pytest.approx(1.0),
+        "min": 0.001,
+        "max": 0.001,
+    }
     assert trace.meta.grid["method"].startswith("linear")
     assert set(trace.meta.missing) == {"rpm", "gas_pedal_pct", "leader"}

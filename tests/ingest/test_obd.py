@@ -65,12 +65,15 @@ def test_identifier_and_iso_tp_rules():
     ]
     n = len(rows)
     out = decode(
-        np.arange(n, dtype=float), np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-        np.array([r[2] for r in rows], dtype=np.uint8), np.full(n, 8),
+        np.arange(n, dtype=float),
+        np.array([r[0] for r in rows]),
+        np.array([r[1] for r in rows]),
+        np.array([r[2] for r in rows], dtype=np.uint8),
+        np.full(n, 8),
     )
     # speed: two ECUs answer on 11 bit (0x7E8 twice, 0x7EF once) and one on 29 bit (twice);
     # the decoder keeps the busiest single source (ties: the lowest identifier), 0x7E8, and says what it dropped
-    times, values, _ = out.samples["speed_mps"]
+    _, values, _ = out.samples["speed_mps"]
     assert (values * 3.6).round(9).tolist() == [50.0, 61.0]
     assert out.ecus == {"0x7E8": 2, "0x7EF": 1, "0x18DAF10E": 2}
     assert out.skipped["PID 0x0D from a second ECU"] == 3

@@ -50,7 +50,9 @@ def test_csv_units_converted_and_meta():
     t = df["t_s"].to_numpy()
     v = df["speed_kmh"].to_numpy() / 3.6
     f = df["fuel_rate_lph"].to_numpy() / 3600
-    assert trace.meta.distance_km == pytest.approx(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)) / 1000, rel=1e-12)
+    assert trace.meta.distance_km == pytest.approx(
+        np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)) / 1000, rel=1e-12
+    )
     assert trace.meta.fuel_l == pytest.approx(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(t)), rel=1e-12)
     assert trace.meta.sample_rate_hz == pytest.approx(10.0)
     assert trace.meta.missing == ["leader"]
