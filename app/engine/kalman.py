@@ -151,6 +151,27 @@ def _fill_transition(f, dt, reset):
 
 
 @njit(cache=True)
+def _apply_transition(m, out, dt, reset, transpose):
+    """out = F·m (or F·mᵀ when ``transpose``), using the sparsity of F (see :func:`_fill_transition`)."""
+    h = 0.5 * dt * dt
+    for j in range(_N):
+        if transpose:
+            m0, m1, m2, m3, m4 = m[j, 0], m[j, 1], m[j, 2], m[j, 3], m[j, 4]
+        else:
+            m0, m1, m2, m3, m4 = m[0, j], m[1, j], m[2, j], m[3, j], m[4, j]
+        out[1, j] = m1 + dt * m2
+        out[2, j] = m2
+        if reset:
+            out[0, j] = 0.0
+            out[3, j] = 0.0
+            out[4, j] = 0.0
+        else:
+            out[0, j] = m0 - dt * m1 - h * m2 + dt * m3 + h * m4
+            out[3, j] = m3 + dt * m4
+            out[4, j] = m4
+
+
+@njit(cache=True)
 def _fill_process_noise(q, dt, q_f, q_l, reset, diffuse):
     """Q = T·blockdiag(q_F·B, q_L·B)·Tᵀ written out (B the white-jerk block, T: s = p_L − p_F)."""
     b00 = dt ** 5 / 20.0
@@ -191,17 +212,6 @@ def _matmul(a, b, out):
 
 
 @njit(cache=True)
-def _matmul_bt(a, b, out):
-    """out = a·bᵀ."""
-    for i in range(_N):
-        for j in range(_N):
-            acc = 0.0
-            for k in range(_N):
-                acc += a[i, k] * b[j, k]
-            out[i, j] = acc
-
-
-@njit(cache=True)
 def _cholesky_solve(a, b, chol, out):
     """Solve a·out = b for symmetric positive-definite 5×5 ``a`` (b and out 5×5)."""
     for j in range(_N):
@@ -225,6 +235,15 @@ def _cholesky_solve(a, b, chol, out):
             for k in range(i + 1, _N):
                 v -= chol[k, i] * out[k, c]
             out[i, c] = v / chol[i, i]
+
+
+@njit(cache=True)
+def _store(xs, ps, k, x, p):
+    """xs[k] = x, ps[k] = p (explicit loops: numba's slice assignment is several times slower here)."""
+    for i in range(_N):
+        xs[k, i] = x[i]
+        for j in range(_N):
+            ps[k, i, j] = p[i, j]
 
 
 @njit(cache=True)
@@ -256,24 +275,29 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
     q = np.zeros((_N, _N))
     tmp = np.zeros((_N, _N))
     ph = np.zeros(_N)
+    last_dt = -1.0
+    last_reset = False
     for k in range(n):
         if k > 0:
             dt = t_s[k] - t_s[k - 1]
-            _fill_transition(f, dt, reset[k])
-            _fill_process_noise(q, dt, q_f, q_l, reset[k], diffuse)
+            if dt != last_dt or reset[k] != last_reset:
+                _fill_transition(f, dt, reset[k])
+                _fill_process_noise(q, dt, q_f, q_l, reset[k], diffuse)
+                last_dt = dt
+                last_reset = reset[k]
             for i in range(_N):
                 acc = 0.0
                 for j in range(_N):
                     acc += f[i, j] * x[j]
                 xn[i] = acc
-            x[:] = xn
-            _matmul(f, p, tmp)
-            _matmul_bt(tmp, f, p)
+            for i in range(_N):
+                x[i] = xn[i]
+            _apply_transition(p, tmp, dt, reset[k], False)   # F P
+            _apply_transition(tmp, p, dt, reset[k], True)    # F (F P)ᵀ = F P Fᵀ
             for i in range(_N):
                 for j in range(_N):
                     p[i, j] += q[i, j]
-        xp[k] = x
-        pp[k] = p
+        _store(xp, pp, k, x, p)
         for m in range(4):
             zm = z[k, m]
             if np.isnan(zm):
@@ -288,25 +312,25 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
                 s += h[m, i] * acc
                 pred += h[m, i] * x[i]
             nu = zm - pred
+            inv_s = 1.0 / s
             for i in range(_N):
-                x[i] += ph[i] * nu / s
+                x[i] += ph[i] * nu * inv_s
             for i in range(_N):
+                gi = ph[i] * inv_s
                 for j in range(i, _N):
-                    v = p[i, j] - ph[i] * ph[j] / s
+                    v = p[i, j] - gi * ph[j]
                     p[i, j] = v
                     p[j, i] = v
-            loglik += -0.5 * (np.log(2.0 * np.pi * s) + nu * nu / s)
-        xf[k] = x
-        pf[k] = p
+            loglik += -0.5 * (np.log(2.0 * np.pi * s) + nu * nu * inv_s)
+        _store(xf, pf, k, x, p)
     if smooth:
         fp = np.zeros((_N, _N))
         gt = np.zeros((_N, _N))
         chol = np.zeros((_N, _N))
         dp = np.zeros((_N, _N))
         for k in range(n - 2, -1, -1):
-            _fill_transition(f, t_s[k + 1] - t_s[k], reset[k + 1])
             # G = P_f Fᵀ P_p⁻¹  <=>  Gᵀ = P_p⁻¹ (F P_f)
-            _matmul(f, pf[k], fp)
+            _apply_transition(pf[k], fp, t_s[k + 1] - t_s[k], reset[k + 1], False)
             _cholesky_solve(pp[k + 1], fp, chol, gt)
             for i in range(_N):
                 acc = 0.0
