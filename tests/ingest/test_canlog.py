@@ -15,7 +15,9 @@ from numpy.testing import assert_allclose
 
 from app.ingest import IngestError, read_trace
 
-CAPTURES = sorted(Path("/work/shared/data/obd-can-capture").glob("*.log"))
+SHARED_CAPTURES = sorted(Path("/work/shared/data/obd-can-capture").glob("*.log"))
+EXCERPT = Path(__file__).parents[1] / "data" / "ingest" / "obd_can_capture_excerpt.log"
+CAPTURES = [EXCERPT, *SHARED_CAPTURES]
 LINE = re.compile(r"^\((?P<t>[\d.]+)\) (?P<ifc>\S+) (?P<id>[0-9A-F]+)#(?P<data>[0-9A-F]*)")
 
 
@@ -44,13 +46,12 @@ def _raw_pid(path: Path, pid: int):
     return np.array(times), payloads
 
 
-@pytest.mark.skipif(not CAPTURES, reason="shared CAN captures not present")
 @pytest.mark.parametrize("path", CAPTURES, ids=lambda p: p.name[-12:])
 def test_real_capture_speed_and_rpm(path):
     trace = _capture_trace(path)
     meta = trace.meta
     assert meta.source_format == "candump"
-    _, speed_bytes = _raw_pid(path, 0x0D)
+    t_speed, speed_bytes = _raw_pid(path, 0x0D)
     speed_kmh = np.array([b[0] for b in speed_bytes], dtype=float)
     t_rpm, rpm_bytes = _raw_pid(path, 0x0C)
     rpm = np.array([(256 * a + b) / 4 for a, b, *_ in rpm_bytes])
@@ -74,23 +75,27 @@ def test_real_capture_speed_and_rpm(path):
     assert "fuel" in meta.missing and "gas_pedal_pct" in meta.missing
     assert meta.fuel_l is None
     assert "fuel_rate_lps" not in df.columns and "gas_pedal_pct" not in df.columns
-    assert 10.0 < meta.distance_km < 14.0  # README: about 12 km each
+    speed_mps = speed_kmh / 3.6
+    distance_m = np.sum(0.5 * (speed_mps[1:] + speed_mps[:-1]) * np.diff(t_speed))
+    assert meta.distance_km == pytest.approx(distance_m / 1000, rel=1e-9)
+    if path in SHARED_CAPTURES:
+        assert 10.0 < meta.distance_km < 14.0  # README: about 10 minutes and 12 km each
+        assert meta.duration_s == pytest.approx(600, abs=5)
     assert meta.started_at.year == 2021
 
 
-@pytest.mark.skipif(len(CAPTURES) != 2, reason="shared CAN captures not present")
+@pytest.mark.skipif(len(SHARED_CAPTURES) != 2, reason="shared CAN captures not present")
 def test_real_captures_speed_range_matches_readme():
     lows, highs = [], []
-    for path in CAPTURES:
+    for path in SHARED_CAPTURES:
         stats = _capture_trace(path).meta.signals["speed_mps"]
         lows.append(stats["min"] * 3.6)
         highs.append(stats["max"] * 3.6)
     assert min(lows) == pytest.approx(17.0) and max(highs) == pytest.approx(88.0)
 
 
-@pytest.mark.skipif(not CAPTURES, reason="shared CAN captures not present")
-def test_real_capture_other_pids_by_hand():
-    path = CAPTURES[0]
+@pytest.mark.parametrize("path", CAPTURES[:2], ids=lambda p: p.name[-12:])
+def test_real_capture_other_pids_by_hand(path):
     meta = _capture_trace(path).meta
     for pid, column, formula in [
         (0x05, "coolant_c", lambda b: b[0] - 40),

@@ -12,8 +12,8 @@ import pytest
 
 from app.ingest import IngestError, read_trace
 
-FILES = sorted(Path("/work/shared/data/carscanner-volvo-v40").glob("*.csv"))
-pytestmark = pytest.mark.skipif(not FILES, reason="shared Car Scanner data not present")
+EXCERPT = Path(__file__).parents[1] / "data" / "ingest" / "carscanner_volvo_v40_excerpt.csv"
+FILES = [EXCERPT, *sorted(Path("/work/shared/data/carscanner-volvo-v40").glob("*.csv"))]
 
 
 @cache
@@ -64,7 +64,7 @@ def test_fuel_matches_app_fuel_used(path):
 
 
 def test_grid_values_interpolate_source_rows():
-    path = FILES[0]
+    path = EXCERPT
     rows = _raw(path)
     trace = _trace(path)
     t, v = _series(rows, "Engine RPM")
@@ -93,7 +93,7 @@ def test_grid_values_interpolate_source_rows():
 
 
 def test_unknown_unit_refused(tmp_path):
-    lines = FILES[1].read_text(encoding="utf-8").splitlines()
+    lines = EXCERPT.read_text(encoding="utf-8").splitlines()
     k = next(i for i, line in enumerate(lines) if '"Vehicle speed"' in line)
     lines[k] = lines[k].rsplit(";", 1)[0] + ';"furlong/h"'
     bad = tmp_path / "cs.csv"

@@ -9,12 +9,14 @@ from numpy.testing import assert_allclose
 
 from app.ingest import IngestError, read_trace
 
-DATA = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
-pytestmark = pytest.mark.skipif(not DATA.exists(), reason="shared OpenACC data not present")
+FULL = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+EXCERPT = Path(__file__).parents[1] / "data" / "ingest" / "openacc_zalazone_excerpt.csv"
+FILES = [EXCERPT] + ([FULL] if FULL.exists() else [])
+files = pytest.mark.parametrize("path", FILES, ids=lambda p: p.stem)
 
 
-def _raw_rows():
-    with DATA.open(newline="") as fh:
+def _raw_rows(path):
+    with path.open(newline="") as fh:
         rows = list(csv.reader(fh))
     header = rows[5]
     return header, rows[6:]
@@ -24,20 +26,21 @@ def _num(cell: str) -> float:
     return float(cell) if cell.strip() else np.nan
 
 
+@files
 @pytest.mark.parametrize("follower", [2, 3, 5])
-def test_follower_pair_matches_raw_columns(follower):
-    header, rows = _raw_rows()
+def test_follower_pair_matches_raw_columns(path, follower):
+    header, rows = _raw_rows(path)
     col = {name: i for i, name in enumerate(header)}
 
     def cell(row, name):
         i = col[name]
         return _num(row[i]) if i < len(row) else np.nan
 
-    trace = read_trace(DATA, format="openacc", options={"follower": follower})
+    trace = read_trace(path, format="openacc", options={"follower": follower})
     df = trace.data
-    assert len(df) == len(rows) == 4448
+    assert len(df) == len(rows) == (4448 if path == FULL else 150)
     t0 = float(rows[0][0])
-    for k in (0, 1, 1234, 4447):
+    for k in (0, 1, 51, 52, len(rows) // 2, len(rows) - 1):
         row = rows[k]
         assert_allclose(df.index[k], float(row[0]) - t0, atol=1e-6)
         assert_allclose(df["speed_mps"].iloc[k], cell(row, f"Speed{follower}"), rtol=1e-12)
@@ -58,9 +61,10 @@ def test_follower_pair_matches_raw_columns(follower):
     assert trace.meta.extra["follower"] == follower
 
 
-def test_default_follower_is_two_and_meta():
-    header, rows = _raw_rows()
-    trace = read_trace(DATA)  # detected by its metadata lines
+@files
+def test_default_follower_is_two_and_meta(path):
+    header, rows = _raw_rows(path)
+    trace = read_trace(path)  # detected by its metadata lines
     meta = trace.meta
     speeds = np.array([float(r[header.index("Speed2")]) for r in rows])
     times = np.array([float(r[0]) for r in rows])
@@ -72,7 +76,7 @@ def test_default_follower_is_two_and_meta():
     assert meta.distance_km == pytest.approx(distance_m / 1000.0, rel=1e-9)
     assert meta.fuel_l is None
     assert set(meta.missing) == {"rpm", "gas_pedal_pct", "fuel"}
-    assert meta.signals["speed_mps"]["n"] == 4448
+    assert meta.signals["speed_mps"]["n"] == len(rows)
     assert meta.signals["speed_mps"]["max"] == pytest.approx(speeds.max())
     assert meta.extra["vehicle"] == "MERCEDES_GLE450"
     assert meta.extra["leader_vehicle"] == "SMART_TARGET"
@@ -80,12 +84,13 @@ def test_default_follower_is_two_and_meta():
     assert trace.data.index.is_monotonic_increasing and trace.data.index.is_unique
 
 
-def test_empty_cells_stay_nan():
-    # follower 3 uses IVS2, which has three empty cells in the raw file
-    header, rows = _raw_rows()
+@files
+def test_empty_cells_stay_nan(path):
+    # follower 3 uses IVS2, which has three empty cells in the raw file (all inside the excerpt)
+    header, rows = _raw_rows(path)
     i = header.index("IVS2")
     empty = sum(1 for r in rows if i >= len(r) or not r[i].strip())
-    trace = read_trace(DATA, format="openacc", options={"follower": 3})
+    trace = read_trace(path, format="openacc", options={"follower": 3})
     assert empty == 3
     assert int(trace.data["leader_gap_m"].isna().sum()) == empty
     assert trace.meta.signals["leader_gap_m"]["n"] == len(rows) - empty
@@ -93,13 +98,13 @@ def test_empty_cells_stay_nan():
 
 def test_bad_follower_is_a_value_error():
     with pytest.raises(ValueError, match="follower"):
-        read_trace(DATA, format="openacc", options={"follower": 6})
+        read_trace(EXCERPT, format="openacc", options={"follower": 6})
     with pytest.raises(ValueError, match="follower"):
-        read_trace(DATA, format="openacc", options={"follower": 1})
+        read_trace(EXCERPT, format="openacc", options={"follower": 1})
 
 
 def test_negative_speed_rejected_with_line(tmp_path):
-    lines = DATA.read_text().splitlines()
+    lines = EXCERPT.read_text().splitlines()
     header = lines[5].split(",")
     cells = lines[6 + 10].split(",")
     cells[header.index("Speed2")] = "-3.0"
