@@ -174,3 +174,16 @@ def test_bad_input(kwargs, match):
         smooth_kinematics(**args)
     with pytest.raises(ValueError, match="sd_gap_m"):
         KalmanNoise(sd_gap_m=0.0)
+
+
+def test_irregular_phone_rate_sampling():
+    # a phone OBD app: 2-5 Hz with jitter; the transition and process noise follow each step's own dt
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0.2, 0.5, 1200))
+    a_f = 0.5 * np.sin(t / 6.0 + 1.0) + 0.25 * np.sin(t / 2.3)
+    # speed as the exact integral of a_f
+    v_f = 15.0 + (-6.0 * 0.5 * np.cos(t / 6.0 + 1.0) - 2.3 * 0.25 * np.cos(t / 2.3)) \
+        - (-6.0 * 0.5 * np.cos(t[0] / 6.0 + 1.0) - 2.3 * 0.25 * np.cos(t[0] / 2.3))
+    k = smooth_kinematics(t, speed_mps=v_f + rng.normal(0, SD["speed"], t.size), noise=NOISE)
+    assert _rmse(k.v_f_mps, v_f) < 0.4 * SD["speed"]
+    assert _rmse(k.a_f_mps2[20:-20], a_f[20:-20]) < 0.1
