@@ -247,15 +247,16 @@ def test_numba_cache_is_written_and_reused():
         "import numpy as np\n"
         "from app.engine import vehicle as V\n"
         "V.simulate(V.load_profile(), np.zeros(3), 10.0)\n"
-        "print(sum(V._run.stats.cache_misses.values()), sum(V._run.stats.cache_hits.values()))\n"
+        "s = V._run.stats\n"
+        "print(sum(s.cache_misses.values()), sum(s.cache_hits.values()), s.cache_path)\n"
     )
     for _ in range(2):  # the first may compile if the cache is stale; the second must hit the cache
         out = subprocess.run(
             [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
         )
-    misses, hits = (int(x) for x in out.stdout.split())
-    assert (misses, hits) == (0, 1)
-    cache_dir = ROOT / "app" / "engine" / "__pycache__"
+    misses, hits, cache_path = out.stdout.split()
+    assert (int(misses), int(hits)) == (0, 1)
+    cache_dir = Path(cache_path)  # app/engine/__pycache__ unless NUMBA_CACHE_DIR is set
     assert list(cache_dir.glob("vehicle.*.nbi")) and list(cache_dir.glob("vehicle.*.nbc"))
 
 
