@@ -192,3 +192,20 @@ def test_unknown_format_415():
     with pytest.raises(IngestError) as err:
         read_trace(b"t_s,speed_mps\n0,1\n", filename="a.csv", format="excel")
     assert err.value.status == 415
+
+
+def test_epoch_milliseconds_give_started_at():
+    trace = read_trace(b"unix_ms,speed_kmh\n1700000000000,36\n1700000000100,72\n", filename="e.csv")
+    assert trace.meta.started_at.isoformat() == "2023-11-14T22:13:20+00:00"
+    assert_allclose(trace.data.index, [0.0, 0.1])
+    assert_allclose(trace.data["speed_mps"], [10.0, 20.0])
+    with pytest.raises(IngestError) as err:  # seconds or milliseconds? not guessed
+        read_trace(b"timestamp,speed_kmh\n1700000000000,36\n", filename="e.csv")
+    assert err.value.code == "unknown-unit"
+
+
+def test_ndjson_error_names_the_line():
+    body = b'{"t_s": 0, "rpm": 900}\n{"t_s": 0.1, "rpm": 950}\n{"t_s": 0.2, "rpm": 10500}\n'
+    with pytest.raises(IngestError) as err:
+        read_trace(body, filename="s.ndjson")
+    assert (err.value.code, err.value.location) == ("rpm-out-of-range", "s.ndjson line 3")
