@@ -11,6 +11,9 @@ Thesis default (model 42, Tables 5 and 8), :func:`thesis_default_model`::
     FM [mg/inj] = 6.80 + 0.77·v2 + 12.95·acc + 0.23·GasPedal + b0 + b1·acc + b2·GasPedal
     v2 = speed_mps²/100,   D = diag(1.46, 88.50, 0.004),   σ = 3.505 mg
 
+Model 46 (Tables 10 and 11), :func:`thesis_heteroscedastic_model`: β = (6.98, 0.72, 13.07, 0.24),
+D = diag(1.38, 86.62, 0.005), sd(ε) = 0.58·|μ|^0.63 mg.
+
 VT-Micro (eq. 1; Ahn 1998, Ahn et al. 2002), :class:`VTMicro`::
 
     ln F = Σ_{i=0..3} Σ_{j=0..3} L_ij v^i a^j   (a ≥ 0),   M_ij for a < 0
@@ -65,6 +68,7 @@ __all__ = [
     "VTMicro",
     "rank_models",
     "thesis_default_model",
+    "thesis_heteroscedastic_model",
     "vt_micro_fuel_mlps",
 ]
 
@@ -111,7 +115,9 @@ class LinearFuelModel:
     random_cov : tuple of tuple of float
         Covariance D of the random effects (absolute, in squared response units per squared regressor).
     sigma : float
-        Residual SD [response units].
+        Residual SD [response units]; with ``variance_power`` δ the SD of a row is ``σ·|μ|^δ``.
+    variance_power : float or None
+        δ of nlme's ``varPower(~fitted(.))`` (model 46), None for homoscedastic residuals.
     label : str
         Human-readable name.
     """
@@ -122,6 +128,7 @@ class LinearFuelModel:
     random_terms: tuple[str, ...] = ()
     random_cov: tuple[tuple[float, ...], ...] = ()
     sigma: float = float("nan")
+    variance_power: float | None = None
     label: str = ""
 
     def __post_init__(self) -> None:
@@ -135,6 +142,13 @@ class LinearFuelModel:
     def fixed_effects(self) -> dict[str, float]:
         """Fixed effects by term name."""
         return dict(zip(self.fixed_terms, self.beta))
+
+    def residual_sd(self, fitted) -> np.ndarray:
+        """SD of the residual at each fitted value μ: σ, or σ·|μ|^δ with a variance power [response units]."""
+        mu = np.asarray(fitted, dtype=float)
+        if self.variance_power is None:
+            return np.full(mu.shape, self.sigma)
+        return self.sigma * np.abs(mu) ** self.variance_power
 
     def predict(self, data: pd.DataFrame, random_effects: np.ndarray | None = None) -> np.ndarray:
         """``X β`` (+ ``Z b`` when ``random_effects`` b, ordered as ``random_terms``, is given) [response units]."""
@@ -162,6 +176,25 @@ def thesis_default_model() -> LinearFuelModel:
         random_cov=((1.46, 0.0, 0.0), (0.0, 88.50, 0.0), (0.0, 0.0, 0.004)),
         sigma=3.505,
         label="thesis model (42), Tables 5 and 8",
+    )
+
+
+def thesis_heteroscedastic_model() -> LinearFuelModel:
+    """Model (46) of the thesis: Table 10's fixed effects, Table 11's diagonal D, varPower of the fitted values.
+
+    FM = 6.98 + 0.72·v2 + 13.07·acc + 0.24·GasPedal (+ b), D = diag(1.38, 86.62, 0.005),
+    sd(ε) = 0.58·|μ|^0.63 mg. Units as :func:`thesis_default_model`. Table 11's d22 = 86.62 gives an SD of
+    9.31 where Table 10 prints 9.36 (87.6); D is taken from Table 11, as Table 8 is for model 42.
+    """
+    return LinearFuelModel(
+        response="FM",
+        fixed_terms=("(Intercept)", "v2", "acc", "GasPedal"),
+        beta=(6.98, 0.72, 13.07, 0.24),
+        random_terms=("(Intercept)", "acc", "GasPedal"),
+        random_cov=((1.38, 0.0, 0.0), (0.0, 86.62, 0.0), (0.0, 0.0, 0.005)),
+        sigma=0.58,
+        variance_power=0.63,
+        label="thesis model (46), Tables 10 and 11",
     )
 
 

@@ -14,6 +14,7 @@ from app.engine.fuel_models import (
     VTMicro,
     rank_models,
     thesis_default_model,
+    thesis_heteroscedastic_model,
     vt_micro_fuel_mlps,
 )
 from app.engine.signals import design_frame, fuel_rate_lps_from_fm
@@ -42,6 +43,19 @@ def test_thesis_default_contract_fields():
         model.predict(design_frame([25.0], [0.4], [30.0]), np.zeros(2))
     with pytest.raises(ValueError, match="GasPedal"):
         model.predict(pd.DataFrame({"v2": [1.0], "acc": [0.0]}))
+
+
+def test_thesis_model_46_hand_computed():
+    model = thesis_heteroscedastic_model()
+    frame = design_frame([25.0], [0.4], [30.0])
+    # 6.98 + 0.72*6.25 + 13.07*0.4 + 0.24*30 = 6.98 + 4.5 + 5.228 + 7.2 = 23.908 mg
+    assert_allclose(model.predict(frame), [23.908], rtol=1e-12)
+    # residual SD at that mean: 0.58 * 23.908**0.63 (Table 10: sigma 0.58, delta 0.63)
+    assert_allclose(model.residual_sd([23.908]), [0.58 * 23.908 ** 0.63], rtol=1e-12)
+    assert_allclose(np.diag(model.random_cov), [1.38, 86.62, 0.005])
+    # Table 11's D agrees with Table 10's SDs (1.17, 9.36, 0.07) to within 0.6 % (sqrt(86.62) = 9.307)
+    assert_allclose(np.sqrt(np.diag(model.random_cov)), [1.17, 9.36, 0.07], rtol=0.01)
+    assert_allclose(thesis_default_model().residual_sd([10.0, 30.0]), [3.505, 3.505])
 
 
 def _kinematic_panel(n=4000, seed=0):
