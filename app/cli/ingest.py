@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     except IngestError as exc:
         print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
         return 2
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:  # no such file, or a bad option value
         print(f"ecoleaf ingest: {exc}", file=sys.stderr)
         return 2
     meta = trace.meta

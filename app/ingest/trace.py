@@ -319,6 +319,7 @@ def canonicalise(
 
     if "speed_mps" not in signals and "gps_speed_mps" in signals:
         signals["speed_mps"] = signals["gps_speed_mps"]
+        stats["speed_mps"] = dict(stats["gps_speed_mps"])
         problems.append("no vehicle speed; speed_mps taken from gps_speed_mps")
 
     if raw.shared_clock and grid_hz is None:

@@ -21,7 +21,7 @@ def main(argv):
     return args.func(args)
 
 
-OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+OPENACC = Path(__file__).parents[1] / "data" / "ingest" / "openacc_zalazone_excerpt.csv"
 
 
 def test_json_summary(tmp_path, capsys):
@@ -75,9 +75,13 @@ def test_rejected_file_exits_2_with_problem_json(tmp_path):
     assert problem["location"] == "bad.csv line 3" and problem["filename"] == "bad.csv"
 
 
-@pytest.mark.skipif(not OPENACC.exists(), reason="shared OpenACC data not present")
 def test_format_and_follower_options(capsys):
     assert main(["ingest", str(OPENACC), "--format", "openacc", "--follower", "4", "--json"]) == 0
     body = json.loads(capsys.readouterr().out)
-    assert body["format"] == "openacc" and body["rows"] == 4448
+    assert body["format"] == "openacc" and body["rows"] == 150
     assert "leader_gap_m" in body["signals"]
+
+
+def test_bad_option_is_a_clean_error(tmp_path, capsys):
+    assert main(["ingest", str(OPENACC), "--follower", "9"]) == 2
+    assert "follower" in capsys.readouterr().err

@@ -209,3 +209,11 @@ def test_ndjson_error_names_the_line():
     with pytest.raises(IngestError) as err:
         read_trace(body, filename="s.ndjson")
     assert (err.value.code, err.value.location) == ("rpm-out-of-range", "s.ndjson line 3")
+
+
+def test_gps_speed_is_the_fallback_speed():
+    trace = read_trace(b"t_s,gps_speed_kmh\n0,36\n1,36\n", filename="g.csv")
+    assert_allclose(trace.data["speed_mps"], [10.0, 10.0])
+    assert trace.meta.signals["speed_mps"]["n"] == 2
+    assert "speed_mps" not in trace.meta.missing
+    assert any("gps_speed_mps" in p for p in trace.meta.problems)
