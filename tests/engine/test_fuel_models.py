@@ -53,8 +53,9 @@ def test_thesis_model_46_hand_computed():
     # residual SD at that mean: 0.58 * 23.908**0.63 (Table 10: sigma 0.58, delta 0.63)
     assert_allclose(model.residual_sd([23.908]), [0.58 * 23.908 ** 0.63], rtol=1e-12)
     assert_allclose(np.diag(model.random_cov), [1.38, 86.62, 0.005])
-    # Table 11's D agrees with Table 10's SDs (1.17, 9.36, 0.07) to within 0.6 % (sqrt(86.62) = 9.307)
-    assert_allclose(np.sqrt(np.diag(model.random_cov)), [1.17, 9.36, 0.07], rtol=0.01)
+    # Table 11's D agrees with Table 10's SDs (1.17, 9.36, 0.07) as printed to 2 decimals, except
+    # sqrt(86.62) = 9.307 against 9.36 (0.6 %)
+    assert_allclose(np.sqrt(np.diag(model.random_cov)), [1.17, 9.36, 0.07], atol=0.006, rtol=0.006)
     assert_allclose(thesis_default_model().residual_sd([10.0, 30.0]), [3.505, 3.505])
 
 
