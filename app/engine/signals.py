@@ -39,9 +39,9 @@ Fuel-model dataset (thesis §3.3, :func:`build_fuel_dataset`):
    the order FM, FC, speed; speed comes first here so that FC_km is only evaluated where it is finite
    and the ``fc_max`` count reports implausible fuel readings rather than near-standstill rows.
 
-Acceleration comes from the IMU column ``acc_mps2`` when present; otherwise it is derived from speed
-with the follower-only Kalman/RTS smoother of :mod:`app.engine.kalman` (constant-acceleration model),
-so that it is consistent with the speed profile.
+Acceleration comes from the IMU column ``acc_mps2`` when present; otherwise (and for IMU samples that
+are NaN) it is derived from speed with the follower-only Kalman/RTS smoother of :mod:`app.engine.kalman`
+(constant-acceleration model), so that it is consistent with the speed profile.
 
 Per-sample design frame for simulated or observed driving (:func:`design_frame`) uses the thesis's
 variable names: ``v2 = speed_mps² / 100`` [(m/s)²/100], ``acc`` [m/s²], ``GasPedal`` [%], ``RPM``
@@ -404,9 +404,13 @@ def build_fuel_dataset(
         intake = intake_air_mg_from_maf(_column(trace_df, "maf_gps"), rpm, cyl)
         sources["IntakeAir"] = "maf_gps per cylinder per cycle"
 
-    if "acc_mps2" in trace_df.columns:
-        acc = _column(trace_df, "acc_mps2")
+    acc = _column(trace_df, "acc_mps2") if "acc_mps2" in trace_df.columns else np.full(t.size, np.nan)
+    imu = np.isfinite(acc)
+    if imu.all():
         sources["acc"] = "acc_mps2 (IMU)"
+    elif imu.any():
+        acc = np.where(imu, acc, _derived_acc_mps2(t, speed))
+        sources["acc"] = f"acc_mps2 (IMU), {int((~imu).sum())} missing samples derived from speed_mps"
     else:
         acc = _derived_acc_mps2(t, speed)
         sources["acc"] = "derived from speed_mps (Kalman/RTS)"

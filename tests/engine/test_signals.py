@@ -186,6 +186,17 @@ def test_acceleration_derived_from_speed_when_no_imu():
     assert np.abs(err).max() < 0.1 and np.sqrt(np.mean(err**2)) < 0.04
 
 
+def test_imu_gaps_filled_from_speed():
+    t = np.round(np.arange(0, 60.01, 0.1), 1)
+    df = pd.DataFrame({"speed_mps": 12.0 + 0.5 * t, "rpm": 1500.0, "gas_pedal_pct": 30.0,
+                       "fuel_mg_per_injection": 20.0, "acc_mps2": 0.5}, index=pd.Index(t, name="t_s"))
+    df.loc[(df.index > 20) & (df.index <= 30), "acc_mps2"] = np.nan
+    ds = build_fuel_dataset(df, cylinders=4, fuel_density_g_per_l=825.0, rules=FilterRules(fc_max_l_per_km=1.0))
+    assert ds.removed["missing"] == 4  # only the incomplete FM windows at the ends
+    assert "100 missing samples derived" in ds.sources["acc"]
+    assert_allclose(ds.data["acc"], 0.5, atol=0.02)
+
+
 def test_resample_keeps_empty_seconds_as_nan():
     t = np.r_[np.arange(0, 5.01, 0.5), np.arange(8.0, 10.01, 0.5)]
     df = pd.DataFrame({"x": t * 2, "acc_mps2": t}, index=pd.Index(t, name="t_s"))
