@@ -92,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
         def f(x, w, p):
             return f"{x:{w}.{p}f}" if x is not None else " " * (w - 1) + "-"
         why = m["reason"] or "; ".join(f"{msg} ({litres:+.3f} l)" for msg, litres in full.explanation)
+        if m["reason"] and math.isfinite(full.model_ratio):
+            why += f" (model ratio {full.model_ratio:.2f})"
         print(f"{m['index']:>4} {m['t_start_s']:9.1f} {f(m['observed_l'], 10, 4)} {f(m['eco_l'], 8, 4)} "
               f"{f(m['ratio'], 6, 2)}  {m['leaf']:<9} {why}")
     print(f"total observed {totals['observed_l']:.3f} l, eco {totals['eco_l']:.3f} l; green {totals['green']}, "

@@ -19,7 +19,9 @@ For each minute m of a trip on the uniform control grid t_k = t_0 + k·Δt (Δt 
    scaled by d_obs/d_eco so that both cars are compared over the same distance (an eco car that opens a
    longer gap ends the minute some metres behind and would otherwise be credited for driving less).
 5. *Observed fuel*: the OBD fuel rate (PID 0x5E or FM through eq. 34) integrated the same way;
-   *predicted observed fuel*: the same fuel model and b on the observed speed/acceleration/pedal/RPM.
+   *predicted observed fuel*: the same fuel model and b on the observed speed/acceleration/pedal/RPM
+   (a trace without pedal or RPM gets them from :func:`replay_observed`, the vehicle model driven along
+   the observed speed, so model_ratio exists even without any engine signal).
 6. ratio = observed / eco; model_ratio = predicted(observed) / eco (free of OBD sensor bias).
    Leaf (thesis §4.2): ratio < 1.1 green, 1.1 ≤ ratio ≤ 1.5 yellow, ratio > 1.5 red. A minute with
    ratio < 1.0 makes the driver's calibrated ACC parameters of that minute an eco-library candidate.
@@ -79,6 +81,7 @@ __all__ = [
     "leaf_for",
     "observed_gear",
     "predict_fuel_rate_lps",
+    "replay_observed",
     "score_minutes",
     "simulate_closed_loop",
 ]
@@ -374,6 +377,60 @@ def simulate_closed_loop(
     return SimRun(x_m=out[:, 0].copy(), speed_mps=out[:, 1].copy(), acc_mps2=out[:, 2].copy(),
                   rpm=out[:, 3].copy(), throttle_pct=out[:, 4].copy(), brake_pct=out[:, 5].copy(),
                   gear=out[:, 6].copy(), gap_m=gap, a_cmd_mps2=out[:, 8].copy())
+
+
+@njit(cache=True)
+def _replay_loop(state, vparams, v_ref, a_ref, grade, k_track, dt_control_s, dt_s, out):
+    """Drive the vehicle along a speed trace: a* = a_ref + k_track·(v_ref − v); rows of ``out`` as SimRun."""
+    for k in range(v_ref.shape[0]):
+        v = state[vehicle.S_V_MPS]
+        out[k, 0] = state[vehicle.S_X_M]
+        out[k, 1] = v
+        out[k, 2] = state[vehicle.S_A_MPS2]
+        out[k, 3] = state[vehicle.S_RPM]
+        out[k, 4] = state[vehicle.S_THROTTLE_PCT]
+        out[k, 5] = state[vehicle.S_BRAKE_PCT]
+        out[k, 6] = state[vehicle.S_GEAR]
+        out[k, 7] = np.nan
+        a_cmd = a_ref[k] + k_track * (v_ref[k] - v)
+        out[k, 8] = a_cmd
+        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s)
+
+
+def replay_observed(profile, speed_mps, acc_mps2, *, grade_rad=None, k_track_per_s: float = 1.0,
+                    dt_control_s: float = 0.1, dt_s: float = 0.001, params=None) -> SimRun:
+    """The pedal and engine speed the vehicle model needs to drive an observed speed trace.
+
+    Used for the model's prediction of the observed driving when the trace has no pedal or RPM (e.g. a
+    platoon data set): the controller follows a* = a_obs + k_track·(v_obs − v).
+
+    Parameters
+    ----------
+    profile : vehicle.VehicleProfile
+    speed_mps, acc_mps2 : array_like
+        Observed speed [m/s] and acceleration [m/s²] per control step (NaN acceleration → 0).
+    grade_rad : array_like, optional
+        Road grade [rad].
+    k_track_per_s : float
+        Speed-tracking gain [1/s].
+    dt_control_s, dt_s : float
+        Control step [s] and vehicle integration step [s].
+    params : tuple, optional
+        ``profile.kernel_params()``.
+    """
+    v_ref = np.ascontiguousarray(np.nan_to_num(np.asarray(speed_mps, dtype=np.float64)))
+    n = v_ref.shape[0]
+    a_ref = np.ascontiguousarray(np.nan_to_num(np.broadcast_to(np.asarray(acc_mps2, dtype=np.float64), (n,))))
+    grade = np.zeros(n) if grade_rad is None else np.ascontiguousarray(
+        np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,)))
+    if params is None:
+        params = profile.kernel_params()
+    state = vehicle.init_state(params, float(max(v_ref[0], 0.0)), float(a_ref[0]))
+    out = np.empty((n, 9))
+    _replay_loop(state, params, v_ref, a_ref, grade, float(k_track_per_s), dt_control_s, dt_s, out)
+    return SimRun(x_m=out[:, 0].copy(), speed_mps=out[:, 1].copy(), acc_mps2=out[:, 2].copy(),
+                  rpm=out[:, 3].copy(), throttle_pct=out[:, 4].copy(), brake_pct=out[:, 5].copy(),
+                  gear=out[:, 6].copy(), gap_m=out[:, 7].copy(), a_cmd_mps2=out[:, 8].copy())
 
 
 def observed_gear(profile, speed_mps: float, rpm_rpm: float) -> int:
@@ -722,17 +779,9 @@ def score_minutes(
     leader_ok = np.isfinite(kin.gap_m) & np.isfinite(kin.v_leader_mps) & (kin.gap_m <= config.max_leader_gap_m)
     x_leader = np.where(leader_ok, kin.x_m + kin.gap_m, np.nan)
     v_set = _cruise_speed(kin.speed_mps, int(round(config.cruise_window_s / dt)), config.cruise_cap_mps)
-    have_pedal_rpm = np.isfinite(kin.gas_pedal_pct) & np.isfinite(kin.rpm)
 
     eco_cols = {k: np.full(n, np.nan) for k in ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear",
                                                  "gap_m", "fuel_rate_lps")}
-    # Observed predicted fuel for the whole trip in one call.
-    pred_obs = np.full(n, np.nan)
-    if have_pedal_rpm.any():
-        idx = np.flatnonzero(have_pedal_rpm & np.isfinite(kin.speed_mps))
-        acc_obs = np.nan_to_num(kin.acc_mps2[idx])
-        pred_obs[idx] = predict_fuel_rate_lps(fuel_model, kin.speed_mps[idx], acc_obs, kin.gas_pedal_pct[idx],
-                                              kin.rpm[idx], b_eco, cylinders=cyl, fuel_density_g_per_l=rho)
     idle_fuel_lps = float(predict_fuel_rate_lps(fuel_model, [0.0], [0.0], [0.0], [float(profile.idle_rpm)],
                                                 b_eco, cylinders=cyl, fuel_density_g_per_l=rho)[0])
 
@@ -773,6 +822,27 @@ def score_minutes(
         eco_cols["gap_m"][sl] = run.gap_m
         sim_idx.append(np.arange(sl.start, sl.stop))
 
+    # The model's prediction of the observed driving, for the whole trip in one call; a simulated minute
+    # without pedal or RPM gets them by replaying the observed speed through the vehicle model.
+    obs_pedal = kin.gas_pedal_pct.copy()
+    obs_rpm = kin.rpm.copy()
+    replayed = 0
+    for idx in sim_idx:
+        gaps = ~(np.isfinite(obs_pedal[idx]) & np.isfinite(obs_rpm[idx]))
+        if gaps.any():
+            rep = replay_observed(profile, kin.speed_mps[idx], kin.acc_mps2[idx], grade_rad=kin.grade_rad[idx],
+                                  dt_control_s=dt, dt_s=sub_dt, params=params)
+            obs_pedal[idx] = np.where(gaps, rep.throttle_pct, obs_pedal[idx])
+            obs_rpm[idx] = np.where(gaps, rep.rpm, obs_rpm[idx])
+            replayed += 1
+    pred_obs = np.full(n, np.nan)
+    have = np.isfinite(obs_pedal) & np.isfinite(obs_rpm) & np.isfinite(kin.speed_mps)
+    if have.any():
+        idx = np.flatnonzero(have)
+        pred_obs[idx] = predict_fuel_rate_lps(fuel_model, kin.speed_mps[idx], np.nan_to_num(kin.acc_mps2[idx]),
+                                              obs_pedal[idx], obs_rpm[idx], b_eco, cylinders=cyl,
+                                              fuel_density_g_per_l=rho)
+
     if sim_idx:
         idx = np.concatenate(sim_idx)
         eco_cols["fuel_rate_lps"][idx] = predict_fuel_rate_lps(
@@ -782,6 +852,9 @@ def score_minutes(
     minutes: list[MinuteScore] = []
     candidates: list[EcoEntry] = []
     warnings: list[str] = []
+    if replayed:
+        warnings.append(f"{replayed} minute(s) without pedal/RPM: reconstructed by replaying the observed speed "
+                        "through the vehicle model (model_ratio only)")
     counts = {"green": 0, "yellow": 0, "red": 0, "unscored": 0}
     tot_obs = tot_eco = 0.0
     for plan in plans:

@@ -121,8 +121,6 @@ def preprocess(trace_df: pd.DataFrame, profile, config: ScoreConfig = ScoreConfi
             warnings.append("observed fuel from fuel metering via eq. 34")
     if not np.isfinite(fuel).any():
         warnings.append("no fuel signal: minutes are unscored, model_ratio only")
-    if not np.isfinite(pedal).any():
-        warnings.append("no gas pedal signal: model_ratio unavailable")
     grade = np.nan_to_num(on_grid("grade_rad"))
     kin = Kinematics(t_s=grid, speed_mps=np.where(speed_raw_ok, v_f, np.nan), acc_mps2=a_f, x_m=x_f, gap_m=gap,
                      v_leader_mps=v_l, a_leader_mps2=a_l, gas_pedal_pct=pedal, rpm=rpm, fuel_rate_lps=fuel,

@@ -163,11 +163,25 @@ def test_openacc_followers_never_collide(follower):
         assert m.leaf == "unscored" and m.reason == "no fuel signal"  # OpenACC has no fuel signal
         assert m.eco_l > 0
         assert m.min_eco_gap_m > 0.5, (follower, m.index, m.min_eco_gap_m)
+        assert 0.8 < m.model_ratio < 1.5  # from the vehicle-model replay of the observed speed
     gap = res.eco.gap_m[np.isfinite(res.eco.gap_m)]
     assert gap.size > 3000 and gap.min() > 0.5
     assert not any("simulated gap" in w for w in res.warnings)
     assert len(res.calibrations) == len(res.minutes)  # one learning-mode window per minute
     assert any(c is not None and c.refused is None for c in res.calibrations)
+
+
+def test_model_ratio_without_pedal_and_rpm_comes_from_the_replay():
+    """Dropping pedal and RPM: the replay of the observed speed gives nearly the same model prediction."""
+    df, _ = traffic.make_trip("rural", 180.0, rng=np.random.default_rng(12))
+    full = score_trip(df, PROFILE, None)
+    bare = score_trip(df.drop(columns=["gas_pedal_pct", "rpm", "fuel_mg_per_injection", "fuel_rate_lps"]),
+                      PROFILE, None)
+    assert any("replaying the observed speed" in w for w in bare.warnings)
+    for a, b in zip(full.minutes, bare.minutes):
+        assert b.leaf == "unscored" and b.reason == "no fuel signal"
+        assert_allclose(b.predicted_observed_l, a.predicted_observed_l, rtol=0.05)
+        assert_allclose(b.model_ratio, a.model_ratio, rtol=0.05)
 
 
 def test_input_validation():
