@@ -524,27 +524,28 @@ def _unpack(x, fixed, free, scale, log3):
 
 
 @njit(cache=True)
-def _objective(x, fixed, free, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors,
+def _objective(x, fixed, free, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors, stride,
                x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_out, jac_out):
     """Learning-mode residuals and their Jacobian with respect to the optimiser vector x.
 
-    Rows 0..n−2: w_s·(s_sim − s); rows n−1..2n−3: w_v·(v_sim − v_F) (samples 1..n−1); then one row per active
-    prior, ``priors = (on, mean, sd) for s0, then for T``.
+    Rows 0..m−1: w_s·(s_sim − s) and rows m..2m−1: w_v·(v_sim − v_F) at the samples stride, 2·stride, ...
+    (m = (n−1)//stride); then one row per active prior, ``priors = (on, mean, sd) for s0, then for T``.
     """
     gains = _unpack(x, fixed, free, scale, log3)
     _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_sim, v_sim, a_sim, stage, jac_s, jac_v)
     n = x_l.shape[0]
-    m = n - 1
+    m = (n - 1) // stride
     nf = free.shape[0]
     chain = np.empty(nf)
     for j in range(nf):
         chain[j] = gains[3] if (log3 and j == nf - 1) else scale[j]
-    for k in range(1, n):
-        res_out[k - 1] = w_s * (x_l[k] - x_sim[k] - gap[k])
-        res_out[m + k - 1] = w_v * (v_sim[k] - v_f[k])
+    for i in range(m):
+        k = (i + 1) * stride
+        res_out[i] = w_s * (x_l[k] - x_sim[k] - gap[k])
+        res_out[m + i] = w_v * (v_sim[k] - v_f[k])
         for j in range(nf):
-            jac_out[k - 1, j] = w_s * jac_s[k, j] * chain[j]
-            jac_out[m + k - 1, j] = w_v * jac_v[k, j] * chain[j]
+            jac_out[i, j] = w_s * jac_s[k, j] * chain[j]
+            jac_out[m + i, j] = w_v * jac_v[k, j] * chain[j]
     k_s = gains[3] if abs(gains[3]) > 1e-12 else 1e-12
     row = 2 * m
     grad = np.empty(4)
@@ -820,8 +821,9 @@ def calibrate_window(
     sigma_speed_mps: float = 0.5,
     standstill_prior_m: tuple[float, float] | None = (3.0, 2.0),
     time_gap_prior_s: tuple[float, float] | None = (1.5, 1.0),
-    ftol: float = 1e-4,
-    xtol: float = 1e-4,
+    residual_stride: int = 5,
+    ftol: float = 1e-3,
+    xtol: float = 1e-3,
     max_nfev: int = 100,
 ) -> AccCalibration:
     """Learning mode on one window: fit β so the closed-loop replay reproduces the observed gap and speed.
@@ -857,6 +859,9 @@ def calibrate_window(
         window's speed hardly varies (then s ≈ s0 + T·v is one equation in two unknowns) or the driver hardly reacts
         to the gap (k_s → 0 leaves T undefined); None to drop it.
     time_gap_prior_s : (mean [s], standard deviation [s]) of the weak prior on the time gap; None to drop it.
+    residual_stride : compare gap and speed every this many samples (the replay itself runs at every sample);
+        the replayed trajectories are smooth, so 2 Hz residuals carry almost all of the information at a fifth
+        of the optimiser's cost [-].
     ftol, xtol : relative tolerances of the optimiser on the cost and on the (scaled) parameters [-].
     max_nfev : optimiser budget [-].
     """
@@ -927,7 +932,11 @@ def calibrate_window(
     w_s, w_v = 1.0 / sigma_gap_m, 1.0 / sigma_speed_mps
     v_f0 = float(v_f[0])
     last_x = np.full(nf, np.nan)
-    m = 2 * (n - 1)
+    stride = int(residual_stride)
+    if stride < 1 or stride > (n - 1) // 4:
+        raise ValueError(f"residual_stride must be an integer in [1, {(n - 1) // 4}], got {residual_stride!r}")
+    w_s, w_v = w_s * math.sqrt(stride), w_v * math.sqrt(stride)  # the same total weight against the priors
+    m = 2 * ((n - 1) // stride)
     priors = np.zeros(6)
     for p, (name, prior) in enumerate((("standstill_prior_m", standstill_prior_m),
                                        ("time_gap_prior_s", time_gap_prior_s))):
@@ -943,7 +952,7 @@ def calibrate_window(
 
     def run(x: np.ndarray) -> np.ndarray:
         _objective(x, fixed, index, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors,
-                   x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_buf, jac_buf)
+                   stride, x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_buf, jac_buf)
         last_x[:] = x
         return res_buf.copy()
 

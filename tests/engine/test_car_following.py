@@ -239,8 +239,9 @@ DRIVERS = [
 ]
 
 
-@pytest.mark.parametrize("free", [(True, True, True, True), (False, True, True, True), (True, True, True, False)])
-def test_learning_jacobian_matches_finite_differences(free):
+@pytest.mark.parametrize(("free", "stride"), [((True, True, True, True), 1), ((False, True, True, True), 3),
+                                              ((True, True, True, False), 5)])
+def test_learning_jacobian_matches_finite_differences(free, stride):
     """The forward-sensitivity Jacobian of the learning objective (replay residuals, log k_s, priors)."""
     beta = cf.beta_from_physical(1.2, 4.0, 0.15, 0.4)
     t, gap, v_l, v_f, run = _synthetic_follower(beta, n=300, seed=3, noise=False)
@@ -252,11 +253,13 @@ def test_learning_jacobian_matches_finite_differences(free):
     nf = packing.index.size
     priors = np.array([1.0, 3.0, 2.0, 1.0, 1.5, 1.0])
 
+    rows = 2 * ((n - 1) // stride) + 2
+
     def objective(x):
         bufs = [np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, nf)),
-                np.empty((n, nf)), np.empty(2 * (n - 1) + 2), np.empty((2 * (n - 1) + 2, nf))]
+                np.empty((n, nf)), np.empty(rows), np.empty((rows, nf))]
         cf._objective(x, packing.fixed, packing.index, packing.scale, packing.log3, LIM_ARR, x_l, v_l, a_l, v_f[0],
-                      0.0, DT, gap + 0.5, v_f, 1.0, 2.0, priors, *bufs)
+                      0.0, DT, gap + 0.5, v_f, 1.0, 2.0, priors, stride, *bufs)
         return bufs[6], bufs[7]
 
     x0 = packing.pack(cf.gains_from_beta(beta, DT) * np.array([1.1, 0.9, 1.05, 1.2]))
