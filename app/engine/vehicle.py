@@ -14,7 +14,8 @@ Notation (SI; ``_kg _m _mps _radps _nm _n _w`` in names)::
                 T_in = η_g i T_e (T_e ≥ 0),  i T_e / η_g (T_e < 0),  i = i_g i_f,  J_refl = J_e i² (clutch locked)
     tyre        F_x = D sin(C atan(B κ - E (B κ - atan B κ))),   D = μ F_z,d     (Pacejka magic formula)
                 κ = (ω r - v) / max(|v|, v_eps)
-                F_z,d = m g cos θ f_d -/+ m (a + g sin θ) h / L  (static split + load transfer; - for front drive)
+                F_z,d = m g cos θ f_d -/+ m (a + g sin θ) h / L  (static split + load transfer, - for front
+                drive; a of the last control step; h = cg_height_m = 0 switches load transfer off)
     engine      T_e(n, u) = T_ct(n) + u_eff (T_fl(n) - T_ct(n)),  u_eff = u clip((n_max - n) / band, 0, 1)
     clutch      locked: n_e = n_ws = ω i 30/π;   slipping: n_e = n_idle + u (n_launch - n_idle) ≥ n_ws,
                 transmitted torque max(T_e(n_e, u), 0) (quasi-static engine speed: the idle governor holds n_e,
@@ -26,7 +27,8 @@ Notation (SI; ``_kg _m _mps _radps _nm _n _w`` in names)::
                 e = κ - (-κ_target), active while |κ| exceeded the threshold; the undriven axle's force is
                 T_b (1 - f_b,d)/r capped at the tyre force at the target slip (an idealised ABS on that axle);
                 ABS is off below abs_min_speed_mps (as real units), so the wheels may lock in the last metres
-    traction    the same PI law trims the throttle (u_eff · u_tcs) when κ exceeds the threshold under drive
+    traction    the same PI law (same gains and target) trims the throttle (u_eff · u_tcs) when κ exceeds the
+                threshold under drive (the thesis's ABS block also uses "two proportional-integral controllers")
     controller  F = M_eff a* + F_aero + F_roll + F_grade + m_eq (K_p (a* - a) + K_i ∫(a* - a) dt)   (10 Hz),
                 M_eff = m_eq + (J_d + J_refl)/r²; F ≥ F(u = 0) -> throttle, else brake; conditional-integration
                 anti-windup; brake hold at standstill.
@@ -261,7 +263,6 @@ class VehicleProfile:
             "max_rpm",
             "rev_limit_band_rpm",
             "min_time_in_gear_s",
-            "cg_height_m",
             "wheelbase_m",
             "tyre_mu",
             "pacejka_b",
@@ -278,6 +279,10 @@ class VehicleProfile:
             v = getattr(self, n)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"{n} must be positive and finite, got {v!r}")
+        if not (isinstance(self.cg_height_m, (int, float)) and 0 <= self.cg_height_m < self.wheelbase_m):
+            raise ValueError(
+                f"cg_height_m must be in [0, wheelbase_m) (0: no load transfer), got {self.cg_height_m!r}"
+            )
         if not isinstance(self.cylinders, int):
             raise TypeError(f"cylinders must be an int, got {self.cylinders!r}")
         if not self.gear_ratios or any(r <= 0 for r in self.gear_ratios):

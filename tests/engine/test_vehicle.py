@@ -63,6 +63,10 @@ def test_profile_validation_names_the_field(mpv):
         _profile_with(mpv, gear_ratios=[3.8, 4.0, 1.36, 0.971, 0.763])
     with pytest.raises(ValueError, match="shift lines"):  # downshift line above the upshift image: hunting
         _profile_with(mpv, downshift_rpm=[1500.0, 2400.0])
+    with pytest.raises(ValueError, match="cg_height_m"):
+        _profile_with(mpv, cg_height_m=-0.1)
+    flat = _profile_with(mpv, cg_height_m=0.0)  # no load transfer: launch grip is the static share
+    assert flat.kernel_params()[0][V.P_CG_H_M] == 0.0
     with pytest.raises(ValueError, match="mass_kg"):
         _profile_with(mpv, mass_kg=-1.0)
     raw = json.loads((V.DATA_DIR / "diesel_mpv.json").read_text())
