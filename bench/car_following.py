@@ -67,7 +67,7 @@ def peer_calibrate(t, gap, v_l, v_f, window: int = 600) -> list[float]:
             return np.r_[run.gap_m[1:] - g[1:], (run.speed_mps[1:] - vf[1:]) / 0.5]
 
         x0 = cf.gains_from_beta(cf.DEFAULT_HUMAN_BETA, DT) / np.array([0.3, 0.5, 0.5, 0.1])
-        res = least_squares(residuals, x0, ftol=1e-4, xtol=1e-4)
+        res = least_squares(residuals, x0, ftol=1e-3, xtol=1e-3)  # the tolerances calibrate_window uses
         out.append(cf.implied_equilibrium(cf.beta_from_gains(res.x * np.array([0.3, 0.5, 0.5, 0.1]), DT))[0])
     return out
 
