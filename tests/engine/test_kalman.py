@@ -162,6 +162,27 @@ def test_defaults_tuned_on_openacc():
     assert _rmse(k.gap_m, gap) < 0.2 and _rmse(k.v_f_mps, v_f) < 0.1
 
 
+@pytest.mark.skipif(not OPENACC.exists(), reason="shared OpenACC data not present")
+def test_openacc_speeds_integrate_to_measured_gaps():
+    df = pd.read_csv(OPENACC, skiprows=5)
+    t = df["Time"].to_numpy(float)
+    gap = df["IVS1"].to_numpy(float)
+    v_l, v_f = df["Speed1"].to_numpy(float), df["Speed2"].to_numpy(float)
+    k = smooth_kinematics(t, gap_m=gap, rel_speed_mps=v_l - v_f, speed_mps=v_f)
+    raw_err, smooth_err = [], []
+    for start in range(0, t.size - 600, 300):  # 60 s windows
+        stop = start + 600
+        seg = slice(start, stop + 1)
+        raw_err.append(abs(gap[stop] - gap[start] - np.trapezoid((v_l - v_f)[seg], t[seg])))
+        smooth_err.append(abs(k.gap_m[stop] - k.gap_m[start]
+                              - np.trapezoid((k.v_l_mps - k.v_f_mps)[seg], t[seg])))
+    # the measured GPS speeds drift from the measured gap by metres per minute; the smoothed ones do not,
+    # while the smoothed gap stays within decimetres of the measured one
+    assert max(raw_err) > 2.0
+    assert max(smooth_err) < 0.01
+    assert _rmse(k.gap_m, gap) < 0.15
+
+
 @pytest.mark.parametrize(("kwargs", "match"), [
     ({"t_s": np.array([0.0, 0.0, 0.1])}, "t_s"),
     ({"speed_mps": np.ones(2)}, "speed_mps"),
