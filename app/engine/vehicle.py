@@ -9,42 +9,46 @@ speed, acceleration), "RPM" and "Throttle" — the independent variables of the 
 Notation (SI; ``_kg _m _mps _radps _nm _n _w`` in names)::
 
     body        m_eq dv/dt = F_x - F_bu - ½ ρ C_d A v² - m g C_r cos θ - m g sin θ
-                m_eq = m + J_u / r²                 (undriven axle rolls without slip, inertia J_u)
+                m_eq = m + J_u / r²            (undriven axle rolls without slip, inertia J_u)
     driven axle (J_d + J_refl) dω/dt = T_in - T_bd - r F_x
-                T_in = η_g i T_e (T_e ≥ 0),  i T_e / η_g (T_e < 0),  i = i_g i_f,  J_refl = J_e i² (clutch locked)
-    tyre        F_x = D sin(C atan(B κ - E (B κ - atan B κ))),   D = μ F_z,d     (Pacejka magic formula)
+                T_in = η_g i T_e (T_e ≥ 0) or i T_e / η_g (T_e < 0),  i = i_g i_f,
+                J_refl = J_e i² while the clutch is locked
+    tyre        F_x = D sin(C atan(B κ - E (B κ - atan B κ))),  D = μ F_z,d   (Pacejka magic formula)
                 κ = (ω r - v) / max(|v|, v_eps)
-                F_z,d = m g cos θ f_d -/+ m (a + g sin θ) h / L  (static split + load transfer, - for front
-                drive; a of the last control step; h = cg_height_m = 0 switches load transfer off)
-    engine      T_e(n, u) = T_ct(n) + u_eff (T_fl(n) - T_ct(n)),  u_eff = u clip((n_max - n) / band, 0, 1)
-    clutch      locked: n_e = n_ws = ω i 30/π;   slipping: n_e = n_idle + u (n_launch - n_idle) ≥ n_ws,
-                transmitted torque max(T_e(n_e, u), 0) (quasi-static engine speed: the idle governor holds n_e,
-                engine inertia acts only when locked); locks once n_ws ≥ n_e, opens when n_ws < 0.9 n_idle
-    gearbox     up when n_ws > n_up(u), down when n_ws < n_dn(u) (linear in u between the 0 % and 100 %
-                lines, n_dn < step · n_up is checked so there is no hunting), and only after the minimum time in gear;
-                decided once per control step, a downshift may skip gears, shifts are instantaneous (no torque gap)
-    brakes      T_b = b T_b,max;  driven axle share f_b,d modulated by ABS u_abs = clip(1 + K_p e + ∫K_i e, 0, 1),
-                e = κ - (-κ_target), active while |κ| exceeded the threshold; the undriven axle's force is
-                T_b (1 - f_b,d)/r capped at the tyre force at the target slip (an idealised ABS on that axle);
-                ABS is off below abs_min_speed_mps (as real units), so the wheels may lock in the last metres
-    traction    the same PI law (same gains and target) trims the throttle (u_eff · u_tcs) when κ exceeds the
-                threshold under drive (the thesis's ABS block also uses "two proportional-integral controllers")
-    controller  F = M_eff a* + F_aero + F_roll + F_grade + m_eq (K_p (a* - a) + K_i ∫(a* - a) dt)   (10 Hz),
-                M_eff = m_eq + (J_d + J_refl)/r²; F ≥ F(u = 0) -> throttle, else brake; conditional-integration
-                anti-windup; brake hold at standstill.
+                F_z,d = m g cos θ f_d -/+ m (a + g sin θ) h / L  (static split + load transfer, - for
+                front drive; a of the last control step; h = cg_height_m = 0 switches transfer off)
+    engine      T_e(n, u) = T_ct(n) + u_eff (T_fl(n) - T_ct(n)),  u_eff = u clip((n_max - n)/band, 0, 1)
+    clutch      locked: n_e = n_ws = ω i 30/π;  slipping: n_e = n_idle + u (n_launch - n_idle) ≥ n_ws,
+                transmitted torque max(T_e(n_e, u), 0) (quasi-static engine speed: the idle governor
+                holds n_e, engine inertia acts only when locked); locks once n_ws ≥ n_e, opens when
+                n_ws < 0.9 n_idle
+    gearbox     up when n_ws > n_up(u), down when n_ws < n_dn(u) (linear in u between the 0 % and
+                100 % lines; n_dn < step · n_up is checked so there is no hunting), only after the
+                minimum time in gear; decided once per control step, a downshift may skip gears,
+                shifts are instantaneous (no torque gap)
+    brakes      T_b = b T_b,max; the driven axle's share f_b,d is modulated by ABS
+                u_abs = clip(1 + K_p e + ∫K_i e, 0, 1), e = κ + κ_target, active once κ < -threshold;
+                the undriven axle's force T_b (1 - f_b,d)/r is capped at the tyre force at the target
+                slip (an idealised ABS on that axle); ABS is off below abs_min_speed_mps (as real units)
+    traction    the same PI law (same gains and target) trims the throttle (u_eff · u_tcs) once
+                κ > threshold under drive (the thesis's ABS block also uses "two proportional-integral
+                controllers")
+    controller  F = M_eff a* + F_aero + F_roll + F_grade + m_eq (K_p (a* - a) + K_i ∫(a* - a) dt) at 10 Hz,
+                M_eff = m_eq + (J_d + J_refl)/r²; F ≥ F(u = 0) -> throttle, else brake;
+                conditional-integration anti-windup; brake hold at standstill.
 
-Numerics: a linearly implicit Euler step of 1 ms. The stiff mode is the tyre slip (rate r² C_κ/(J v_eps) ≈
-3000 s⁻¹ at crawl speed), so the tyre force is linearised in the slip velocity s = ω r - v:
-F_eff = F(κ) + k Δs, k = max(dF/dκ, 0)/max(|v|, v_eps), and Δv, Δω are solved in closed form — unconditionally
-stable for the slip mode, first-order accurate, and well defined at v = 0 (v_eps keeps κ finite: at standstill
-κ = ω r / v_eps is a slip velocity in units of v_eps). Speeds are clamped at zero (no reverse).
-Energy is booked with midpoint speeds, so the discrete balance closes to rounding:
-∫T_shaft ω = Δ(½ m_eq v² + ½ J_d ω²) + ∫(F_aero + F_roll + F_grade) v + ∫(T_bd ω + F_bu v) + ∫F_x (ω r - v)
-+ standstill clamp, where T_shaft = T_in - J_refl dω/dt is the torque reaching the wheels.
+Numerics: a linearly implicit Euler step of 1 ms. The stiff mode is the tyre slip (rate
+r² C_κ/(J v_eps), ~10⁴ s⁻¹ at crawl speed, clutch open), so the tyre force is linearised in the slip velocity
+s = ω r - v: F_eff = F(κ) + k Δs, k = max(dF/dκ, 0)/max(|v|, v_eps), and Δv, Δω are solved in closed
+form — unconditionally stable for the slip mode, first-order accurate, and well defined at v = 0 (v_eps
+keeps κ finite: at standstill κ = ω r / v_eps is a slip velocity in units of v_eps). Speeds are clamped
+at zero (no reverse). Energy is booked with midpoint speeds, so the discrete balance closes to rounding:
+∫T_shaft ω = Δ(½ m_eq v² + ½ J_d ω²) + ∫(F_aero + F_roll + F_grade) v + ∫(T_bd ω + F_bu v)
++ ∫F_x (ω r - v) + standstill clamp, where T_shaft = T_in - J_refl dω/dt reaches the wheels.
 
-The kernel is numba ``@njit(cache=True)``: ``step_control`` (controller, then round(dt_control/dt) substeps)
-and ``advance`` (open-loop pedals) act in place on the state vector of ``init_state``; ``simulate`` and
-``simulate_pedals`` are the numpy-facing wrappers.
+The kernel is numba ``@njit(cache=True)``: ``step_control`` (controller, then round(dt_control/dt)
+substeps) and ``advance`` (open-loop pedals) act in place on the state vector of ``init_state``;
+``simulate`` and ``simulate_pedals`` are the numpy-facing wrappers.
 """
 
 from __future__ import annotations
@@ -682,7 +686,7 @@ def advance(
 
 @njit(cache=True)
 def _pedals_for_force(state: np.ndarray, params, f_cmd: float) -> tuple:
-    """Throttle and brake [0..1] that produce ground force ``f_cmd`` [N] in the current gear and clutch state."""
+    """Throttle and brake [0..1] giving ground force ``f_cmd`` [N] in the current gear and clutch state."""
     p = params[0]
     r = p[P_R_M]
     gear = int(state[S_GEAR])
@@ -790,7 +794,7 @@ def init_state(params, v0_mps: float, a0_mps2: float = 0.0) -> np.ndarray:
 
 
 def kinetic_energy_j(params: tuple[np.ndarray, ...], state: np.ndarray) -> float:
-    """Kinetic energy ½ m_eq v² + ½ J_d ω² [J] of ``state`` (engine inertia excluded: it is behind T_shaft)."""
+    """Kinetic energy ½ m_eq v² + ½ J_d ω² [J] of ``state`` (engine inertia is behind T_shaft)."""
     p = params[0]
     return 0.5 * p[P_M_EQ_KG] * state[S_V_MPS] ** 2 + 0.5 * p[P_J_DRIVEN_KGM2] * state[S_OMEGA_RADPS] ** 2
 

@@ -117,7 +117,7 @@ def test_full_throttle_0_100_time_is_plausible(name, lo_s, hi_s):
 
 
 def test_hard_launch_slip_bounded_and_traction_control_matters(mpv):
-    """A hard launch on a low-grip road: traction control keeps slip near target; without it the wheel spins."""
+    """Hard launch on a low-grip road: traction control keeps slip near target; without it the wheel spins."""
     wet = _profile_with(mpv, tyre_mu=0.5)
     run = V.simulate_pedals(wet, np.full(80, 100.0), 0.0, 0.0)
     assert np.all(np.isfinite(run.speed_mps)) and np.all(np.isfinite(run.wheel_slip))
@@ -280,7 +280,7 @@ def test_stop_and_go_hill_start(profile):
 
 
 def test_1ms_integration_is_converged_and_first_order(mpv):
-    """Halving the step shrinks the error like h (linearly implicit Euler); 1 ms is within 1 mm/s of 0.25 ms."""
+    """Halving the step shrinks the error like h (linearly implicit Euler); 1 ms is 1 mm/s from 0.25 ms."""
     a = np.r_[np.full(50, 1.5), np.zeros(50), np.full(30, -3.0), np.full(70, 0.8)]  # launch, cruise, brake
     runs = {dt: V.simulate(mpv, a, 0.0, dt_s=dt) for dt in (0.002, 0.001, 0.00025)}
     ref = runs[0.00025]
