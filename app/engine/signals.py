@@ -55,6 +55,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from app.engine.kalman import smooth_kinematics
+
 __all__ = [
     "DATASET_COLUMNS",
     "RULE_ORDER",
@@ -340,8 +342,6 @@ def _column(trace_df: pd.DataFrame, name: str) -> np.ndarray:
 
 
 def _derived_acc_mps2(t_s: np.ndarray, speed_mps: np.ndarray) -> np.ndarray:
-    from app.engine.kalman import smooth_kinematics
-
     return smooth_kinematics(t_s, speed_mps=speed_mps).a_f_mps2
 
 
