@@ -1,0 +1,234 @@
+"""numba kernels of the per-group likelihood algebra (see :mod:`app.engine.lmm.fit` for the equations).
+
+``group_pass`` accumulates, over groups, log|M_i|, XᵀV⁻¹X, XᵀV⁻¹y, yᵀV⁻¹y and stores P_i = L M_i⁻¹ Lᵀ;
+``gradient_pass`` accumulates Σ(A_i − A_iP_iA_i), Σ u_iu_iᵀ and Σ G_iC⁻¹G_iᵀ for the analytic gradient;
+``delta_pass`` is the row pass for ∂(−2ℓ)/∂δ of varPower (fit.py docstring). Small dense algebra is written out
+(q and p are a handful), so a likelihood evaluation is a few microseconds per group.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _chol_inplace(M: np.ndarray) -> bool:
+    """Lower Cholesky factor of a small SPD matrix, in place; False if not positive definite."""
+    q = M.shape[0]
+    for j in range(q):
+        s = M[j, j]
+        for k in range(j):
+            s -= M[j, k] * M[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        M[j, j] = d
+        for i in range(j + 1, q):
+            t = M[i, j]
+            for k in range(j):
+                t -= M[i, k] * M[j, k]
+            M[i, j] = t / d
+        for i in range(j):
+            M[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _chol_solve(R: np.ndarray, B: np.ndarray) -> None:
+    """Solve (R Rᵀ) X = B in place (B is q × m)."""
+    q, m = B.shape
+    for c in range(m):
+        for i in range(q):
+            t = B[i, c]
+            for k in range(i):
+                t -= R[i, k] * B[k, c]
+            B[i, c] = t / R[i, i]
+        for i in range(q - 1, -1, -1):
+            t = B[i, c]
+            for k in range(i + 1, q):
+                t -= R[k, i] * B[k, c]
+            B[i, c] = t / R[i, i]
+
+
+@njit(cache=True)
+def group_pass(L: np.ndarray, A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, C: np.ndarray, Xy_v: np.ndarray,
+               P: np.ndarray) -> tuple[float, float, bool]:
+    """Subtract the Woodbury terms of every group from C (XᵀWX) and Xy_v (XᵀWy) in place, fill P.
+
+    Returns (Σ log|M_i|, Σ c_iᵀM_i⁻¹c_i, ok).
+    """
+    G, q, p = ZX.shape
+    logdet = 0.0
+    yq = 0.0
+    M = np.empty((q, q))
+    B = np.empty((q, p + 1 + q))
+    S = np.empty((q, p + 1 + q))
+    T = np.empty((q, q))
+    for g in range(G):
+        for i in range(q):
+            for j in range(q):
+                s = 0.0
+                for k in range(q):
+                    s += A[g, i, k] * L[k, j]
+                T[i, j] = s
+        for i in range(q):
+            for j in range(q):
+                s = 0.0
+                for k in range(q):
+                    s += L[k, i] * T[k, j]
+                M[i, j] = s + (1.0 if i == j else 0.0)
+        if not _chol_inplace(M):
+            return 0.0, 0.0, False
+        for i in range(q):
+            logdet += 2.0 * np.log(M[i, i])
+        for i in range(q):
+            for c in range(p):
+                s = 0.0
+                for k in range(q):
+                    s += L[k, i] * ZX[g, k, c]
+                B[i, c] = s
+            s = 0.0
+            for k in range(q):
+                s += L[k, i] * Zy[g, k]
+            B[i, p] = s
+            for c in range(q):
+                B[i, p + 1 + c] = L[c, i]
+        for i in range(q):
+            for c in range(p + 1 + q):
+                S[i, c] = B[i, c]
+        _chol_solve(M, S)
+        for a in range(p):
+            for b in range(p):
+                s = 0.0
+                for k in range(q):
+                    s += B[k, a] * S[k, b]
+                C[a, b] -= s
+            s = 0.0
+            for k in range(q):
+                s += B[k, a] * S[k, p]
+            Xy_v[a] -= s
+        for k in range(q):
+            yq += B[k, p] * S[k, p]
+        for i in range(q):
+            for j in range(q):
+                s = 0.0
+                for k in range(q):
+                    s += L[i, k] * S[k, p + 1 + j]
+                P[g, i, j] = s
+    return logdet, yq, True
+
+
+@njit(cache=True)
+def gradient_pass(A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, P: np.ndarray, beta: np.ndarray,
+                  Cinv: np.ndarray, reml: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(ΣW_i, Σu_iu_iᵀ, ΣG_iC⁻¹G_iᵀ, b̂ (G, q)) with W_i = A_i − A_iP_iA_i, u_i = Z_iᵀV_i⁻¹r_i, G_i = Z_iᵀV_i⁻¹X_i."""
+    G, q, p = ZX.shape
+    sw = np.zeros((q, q))
+    suu = np.zeros((q, q))
+    sgg = np.zeros((q, q))
+    blup = np.empty((G, q))
+    AP = np.empty((q, q))
+    ztr = np.empty(q)
+    u = np.empty(q)
+    Gi = np.empty((q, p))
+    GC = np.empty((q, p))
+    for g in range(G):
+        for i in range(q):
+            for j in range(q):
+                s = 0.0
+                for k in range(q):
+                    s += A[g, i, k] * P[g, k, j]
+                AP[i, j] = s
+        for i in range(q):
+            for j in range(q):
+                s = 0.0
+                for k in range(q):
+                    s += AP[i, k] * A[g, k, j]
+                sw[i, j] += A[g, i, j] - s
+        for i in range(q):
+            s = Zy[g, i]
+            for c in range(p):
+                s -= ZX[g, i, c] * beta[c]
+            ztr[i] = s
+        for i in range(q):
+            s = ztr[i]
+            t = 0.0
+            for k in range(q):
+                s -= AP[i, k] * ztr[k]
+                t += P[g, i, k] * ztr[k]
+            u[i] = s
+            blup[g, i] = t
+        for i in range(q):
+            for j in range(q):
+                suu[i, j] += u[i] * u[j]
+        if reml:
+            for i in range(q):
+                for c in range(p):
+                    s = ZX[g, i, c]
+                    for k in range(q):
+                        s -= AP[i, k] * ZX[g, k, c]
+                    Gi[i, c] = s
+            for i in range(q):
+                for c in range(p):
+                    s = 0.0
+                    for d in range(p):
+                        s += Gi[i, d] * Cinv[d, c]
+                    GC[i, c] = s
+            for i in range(q):
+                for j in range(q):
+                    s = 0.0
+                    for c in range(p):
+                        s += GC[i, c] * Gi[j, c]
+                    sgg[i, j] += s
+    return sw, suu, sgg, blup
+
+
+@njit(cache=True)
+def delta_pass(X: np.ndarray, Z: np.ndarray, y: np.ndarray, codes: np.ndarray, w: np.ndarray, logv: np.ndarray,
+               P: np.ndarray, ZX: np.ndarray, beta: np.ndarray, blup: np.ndarray, Cinv: np.ndarray,
+               s2: float, reml: bool) -> float:
+    """∂(−2ℓ)/∂δ for varPower weights w = exp(−2δ·logv) (fit.py): Σ w'(zᵀPz + hᵀC⁻¹h + ε̂²/s²) + 2Σ logv."""
+    n, p = X.shape
+    q = Z.shape[1]
+    G = P.shape[0]
+    PZX = np.empty((G, q, p))
+    for g in range(G):
+        for i in range(q):
+            for c in range(p):
+                s = 0.0
+                for k in range(q):
+                    s += P[g, i, k] * ZX[g, k, c]
+                PZX[g, i, c] = s
+    h = np.empty(p)
+    total = 0.0
+    for t in range(n):
+        g = codes[t]
+        wd = -2.0 * logv[t] * w[t]
+        zpz = 0.0
+        for i in range(q):
+            s = 0.0
+            for k in range(q):
+                s += P[g, i, k] * Z[t, k]
+            zpz += Z[t, i] * s
+        e = y[t]
+        for c in range(p):
+            e -= X[t, c] * beta[c]
+        for i in range(q):
+            e -= Z[t, i] * blup[g, i]
+        term = zpz + e * e / s2
+        if reml:
+            for c in range(p):
+                s = X[t, c]
+                for i in range(q):
+                    s -= Z[t, i] * PZX[g, i, c]
+                h[c] = s
+            hch = 0.0
+            for a in range(p):
+                s = 0.0
+                for b in range(p):
+                    s += Cinv[a, b] * h[b]
+                hch += h[a] * s
+            term += hch
+        total += wd * term + 2.0 * logv[t]
+    return total

@@ -1,0 +1,193 @@
+"""The mixed-model engine against R (nlme 3.1-162, lme4 1.1-31) on the same data.
+
+The numbers in tests/data/lmm/*.json were produced by tests/data/lmm/make_references.R (the exact R calls are in
+its header) on panels drawn by tests/data/lmm/make_references.py; each test first regenerates the panel from the
+stored seed and checks the stored checksum, so a changed RNG stream fails loudly instead of silently comparing
+different data. Tolerances (issue 3): fixed effects 1e-4 relative, variance components 1e-3 relative,
+logLik 1e-3 absolute. Where R stops short of the optimum the engine must reach at least R's likelihood.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from numpy.testing import assert_allclose
+
+from app.engine.lmm import MODELS, fit_lmm, lrt
+from app.engine.synth.panel import panel_checksum
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "lmm"
+F42 = MODELS["42"].formula
+F41 = MODELS["41"].formula
+F40 = MODELS["40"].formula
+F42_FULL = F42.replace("||", "|")
+
+
+def _load_maker():
+    spec = importlib.util.spec_from_file_location("lmm_make_references", DATA / "make_references.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@cache
+def reference(case: str) -> dict:
+    return json.loads((DATA / f"{case}.json").read_text())
+
+
+@cache
+def panel(case: str) -> pd.DataFrame:
+    ref = reference(case)
+    data, _ = _load_maker().panel_for(ref["spec"])
+    assert panel_checksum(data) == ref["checksum"], f"{case}: regenerated panel differs from the one R fitted"
+    return data
+
+
+@cache
+def sleepstudy() -> pd.DataFrame:
+    d = pd.read_csv(DATA / "sleepstudy.csv")
+    d["Subject"] = d["Subject"].astype(str)
+    return d
+
+
+@cache
+def fitted(case: str, formula: str, method: str, variance: str | None = None):
+    data = sleepstudy() if case == "sleepstudy" else panel(case)
+    return fit_lmm(data, formula, method=method, variance=variance)
+
+
+def assert_matches(fit, ref: dict, *, ll_tol: float = 1e-3) -> None:
+    assert fit.converged, fit.message
+    assert fit.df == ref["df"]
+    assert fit.loglik == pytest.approx(ref["loglik"], abs=ll_tol)
+    assert fit.aic == pytest.approx(ref["aic"], abs=2 * ll_tol)
+    names = list(ref["fixed_effects"])
+    assert list(fit.fixed_effects) == names
+    assert_allclose([fit.fixed_effects[k] for k in names], [ref["fixed_effects"][k] for k in names], rtol=1e-4)
+    assert_allclose([fit.fixed_effects_se[k] for k in names], [ref["fixed_effects_se"][k] for k in names],
+                    rtol=1e-3)
+    sds = list(ref["random_sd"])
+    assert_allclose([fit.random_sd[k] for k in sds], [ref["random_sd"][k] for k in sds], rtol=1e-3)
+    assert fit.sigma == pytest.approx(ref["sigma"], rel=1e-3)
+    if "delta" in ref:
+        assert fit.delta == pytest.approx(ref["delta"], rel=1e-3)
+
+
+def test_panels_regenerate_bit_for_bit():
+    for case in ("homo", "powcov", "powfit", "m46", "powcov_nlmefail"):
+        panel(case)
+
+
+@pytest.mark.parametrize(("key", "formula", "method"), [
+    ("nlme_40_REML", F40, "REML"),
+    ("lme4_40_REML", F40, "REML"),
+    ("nlme_42_REML", F42, "REML"),
+    ("lme4_42_REML", F42, "REML"),
+    ("nlme_42_ML", F42, "ML"),
+    ("nlme_41_ML", F41, "ML"),
+    ("nlme_42full_REML", F42_FULL, "REML"),
+])
+def test_thesis_size_panel_matches_r(key, formula, method):
+    ref = reference("homo")[key]
+    fit = fitted("homo", formula, method)
+    assert fit.n_obs == 85_850 and fit.n_groups == 50
+    assert_matches(fit, ref)
+    if key.startswith("nlme") and method == "REML" and "full" not in key:
+        assert fit.bic == pytest.approx(ref["bic"], abs=2e-3)  # nlme: BIC uses N - p under REML
+
+
+def test_full_covariance_correlations_match_nlme():
+    ref = np.array(reference("homo")["nlme_42full_REML"]["random_cov"])
+    fit = fitted("homo", F42_FULL, "REML")
+    assert_allclose(fit.random_cov, ref, rtol=2e-3, atol=1e-6 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize(("key", "formula", "method"), [
+    ("lme4_42_ML", F42, "ML"), ("lme4_42full_REML", F42_FULL, "REML")])
+def test_at_least_lme4_likelihood_where_its_optimizer_stops_short(key, formula, method):
+    ref = reference("homo")[key]
+    fit = fitted("homo", formula, method)
+    assert fit.loglik >= ref["loglik"] - 1e-6
+    nlme_key = key.replace("lme4", "nlme")
+    if nlme_key in reference("homo"):
+        assert fit.loglik == pytest.approx(reference("homo")[nlme_key]["loglik"], abs=1e-3)
+
+
+def test_lrt_41_vs_42_matches_nlme_anova():
+    ref = reference("homo")["lrt_41_42"]
+    res = lrt(fitted("homo", F42, "ML"), fitted("homo", F41, "ML"))
+    # anova(m41, m42) lists the bigger model first; ours lists (small, big)
+    assert res.df == (ref["df"][1], ref["df"][0])
+    assert_allclose(res.loglik[::-1], ref["loglik"], atol=1e-3)
+    assert_allclose(res.aic[::-1], ref["aic"], atol=2e-3)
+    assert_allclose(res.bic[::-1], ref["bic"], atol=2e-3)
+    assert res.l_ratio == pytest.approx(ref["l_ratio"], abs=2e-3)
+    assert res.p_value == pytest.approx(ref["p_value"], abs=1e-3)
+
+
+def test_lrt_requires_ml():
+    with pytest.raises(ValueError, match="fitted by ML"):
+        lrt(fitted("homo", F42, "REML"), fitted("homo", F41, "ML"))
+
+
+def test_random_sd_intervals_of_acc_and_sigma_match_nlme():
+    ref = reference("homo")["nlme_42_ML"]
+    fit = fitted("homo", F42, "ML")
+    assert_allclose(fit.random_sd_ci["acc"], ref["random_sd_ci"]["sd(acc)"], rtol=2e-3)
+    assert_allclose(fit.random_sd_ci["GasPedal"], ref["random_sd_ci"]["sd(GasPedal)"], rtol=2e-3)
+    assert_allclose(fit.sigma_ci, ref["sigma_ci"], rtol=1e-4)
+
+
+@pytest.mark.parametrize("key", ["lme4_diag_REML", "lme4_full_REML", "lme4_diag_ML", "lme4_full_ML",
+                                 "nlme_diag_REML", "nlme_full_REML", "nlme_diag_ML", "nlme_full_ML"])
+def test_sleepstudy_matches_r(key):
+    _, struct, method = key.split("_")
+    formula = "Reaction ~ Days + (Days " + ("||" if struct == "diag" else "|") + " Subject)"
+    ref = reference("sleepstudy")[key]
+    fit = fitted("sleepstudy", formula, method)
+    assert fit.n_obs == 180 and fit.n_groups == 18
+    assert_matches(fit, ref)
+    if "random_cor" in ref:
+        assert fit.random_cor[1, 0] == pytest.approx(ref["random_cor"]["(Intercept):Days"], rel=1e-3)
+
+
+def test_sleepstudy_blups_match_nlme():
+    ref = reference("sleepstudy")["nlme_full_REML"]["blups"]
+    fit = fitted("sleepstudy", "Reaction ~ Days + (Days | Subject)", "REML")
+    for subject, b in ref.items():
+        assert_allclose(fit.blups[subject], b, rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("method", ["REML", "ML"])
+def test_varpower_covariate_matches_nlme(method):
+    ref = reference("powcov")[f"nlme_powcov_{method}"]
+    fit = fitted("powcov", F42, method, "power:speed_kmh")
+    assert_matches(fit, ref)
+    assert_allclose(fit.delta_ci, ref["delta_ci"], rtol=2e-3)
+
+
+def test_varpower_covariate_beats_nlme_local_optimum():
+    ref = reference("powcov_nlmefail")["nlme_powcov_REML"]
+    fit = fitted("powcov_nlmefail", F42, "REML", "power:speed_kmh")
+    assert fit.converged
+    assert ref["random_sd"]["(Intercept)"] < 0.01  # nlme collapsed the random intercept
+    assert fit.loglik > ref["loglik"] + 10.0
+    truth = reference("powcov_nlmefail")["spec"]
+    lo, hi = fit.random_sd_ci["(Intercept)"]
+    assert lo < truth["random_sd"]["(Intercept)"] < hi
+
+
+def test_varpower_fitted_matches_nlme_where_it_converges():
+    ref = reference("powfit")["nlme_46_REML"]
+    assert ref["warnings"] == [] and ref["num_iter"] < 50
+    fit = fitted("powfit", F42, "REML", "power")
+    assert_matches(fit, ref)
+    assert_allclose(fit.delta_ci, ref["delta_ci"], rtol=2e-3)
+    b = np.array([fit.blups[g] for g in sorted(ref["blups"])])
+    assert_allclose(b, np.array([ref["blups"][g] for g in sorted(ref["blups"])]), rtol=2e-3, atol=2e-4)
