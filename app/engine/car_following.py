@@ -40,7 +40,8 @@ With b̃ ≤ b_L, D ≥ 0 gives ``s ≥ s_min`` whenever the follower is not slo
 never shrink below s_min (it can only shrink while v_F > v_L): **no collision, and s ≥ s_min, for any leader that
 brakes no harder than b_L, from any initial state with D ≥ 0.** An initial state with D < 0 (e.g. a cut-in closer
 than physics allows) gets full braking at b_safe, which is the best any controller can do. The TTC floor and the
-comfort profile only ever lower the command further, so they do not weaken the guarantee.
+comfort profile only ever lower the command further, so they do not weaken the guarantee. A measured leader whose
+noisy speed shows decelerations beyond b_L is outside the guarantee; the tests replay the OpenACC leaders directly.
 
 Free flow (no leader): :func:`cruise_command` = ``(v_set − v_F)/τ_cruise`` through the same profiler.
 
@@ -52,8 +53,9 @@ simulated gap and speed against the observed ones::
 
     min_γ  Σ_k ((s_sim,k − s_k)/σ_s)² + ((v_sim,k − v_F,k)/σ_v)² + ((s0(γ) − s̄0)/σ_s0)² + ((T(γ) − T̄)/σ_T)²
 
-with Levenberg–Marquardt (scipy ``least_squares(method="lm")``) and an exact Jacobian from forward sensitivity
-equations carried through the loop. The gap gain is optimised as log k_s (a fitted driver always closes an opening
+over the samples k = r, 2r, ... (r = ``residual_stride``, default 5: the replay runs at 10 Hz and is compared at
+2 Hz), with Levenberg–Marquardt (scipy ``least_squares(method="lm")``) and an exact Jacobian from forward
+sensitivity equations carried through the loop. The gap gain is optimised as log k_s (a fitted driver always closes an opening
 gap, so T is defined). The two weak priors (s0 ≈ 3 ± 2 m, T ≈ 1.5 ± 1 s) only decide what the data cannot: at an
 almost constant speed ``s ≈ s0 + T·v`` is one equation in two unknowns. Only genuine car-following samples are used
 (leader present and closer than a bound, own speed above a bound, contiguous), and windows without excitation
@@ -217,9 +219,7 @@ def gains_from_beta(beta, dt_s: float = 0.1) -> np.ndarray:
     -------
     (γ0 [m/s²], γ1 [1/s], γ2 [1/s], γ3 [1/s²]).
     """
-    dt_s = _check_dt(dt_s)
-    beta = _as_vector4("beta", beta)
-    return -2.0 / dt_s**2 * beta + np.array([0.0, 2.0 / dt_s, -2.0 / dt_s, 0.0])
+    return _gains_of(_as_vector4("beta", beta), _check_dt(dt_s))
 
 
 def beta_from_gains(gains, dt_s: float = 0.1) -> np.ndarray:
@@ -295,19 +295,19 @@ def _acc_core(gains, lim, s_m, v_l_mps, v_f_mps, a_l_mps2, a_prev_mps2, dt_s):
     da_dap = 0.0
     lin = 1.0
     # profiler: comfort acceleration limits, then jerk
-    if a < lim[0]:
-        a = lim[0]
+    if a < lim[L_A_MIN]:
+        a = lim[L_A_MIN]
         stage = 1
         da_ds = 0.0
         da_dv = 0.0
         lin = 0.0
-    elif a > lim[1]:
-        a = lim[1]
+    elif a > lim[L_A_MAX]:
+        a = lim[L_A_MAX]
         stage = 1
         da_ds = 0.0
         da_dv = 0.0
         lin = 0.0
-    dj = lim[2] * dt_s
+    dj = lim[L_JERK_MAX] * dt_s
     if a > a_prev_mps2 + dj:
         a = a_prev_mps2 + dj
         stage = 2
@@ -323,10 +323,10 @@ def _acc_core(gains, lim, s_m, v_l_mps, v_f_mps, a_l_mps2, a_prev_mps2, dt_s):
         da_dap = 1.0
         lin = 0.0
     # tutor: time-to-collision floor
-    s_min = lim[3]
-    b_safe = lim[5]
+    s_min = lim[L_S_MIN]
+    b_safe = lim[L_B_SAFE]
     closing = v_f_mps - v_l_mps
-    if closing > 0.0 and s_m < lim[4] * closing:
+    if closing > 0.0 and s_m < lim[L_TTC_MIN] * closing:
         room = s_m - s_min
         if room > 1e-6:
             a_ttc = min(a_l_mps2, 0.0) - closing * closing / (2.0 * room)
@@ -345,9 +345,9 @@ def _acc_core(gains, lim, s_m, v_l_mps, v_f_mps, a_l_mps2, a_prev_mps2, dt_s):
             da_dap = 0.0
             lin = 0.0
     # tutor: Gipps-type safe speed against a leader braking at b_lead from now
-    b_lead = lim[7]
+    b_lead = lim[L_B_LEAD]
     b_f = min(b_safe, b_lead)
-    c = 0.5 * dt_s + lim[6]
+    c = 0.5 * dt_s + lim[L_REACTION]
     room = s_m + v_l_mps * v_l_mps / (2.0 * b_lead) - s_min
     rad = c * c + 2.0 * (room - 0.5 * v_f_mps * dt_s) / b_f
     if rad >= c * c:
@@ -390,6 +390,7 @@ def _acc_core(gains, lim, s_m, v_l_mps, v_f_mps, a_l_mps2, a_prev_mps2, dt_s):
 
 @njit(cache=True)
 def _gains_of(beta, dt_s):
+    """γ = −(2/Δt²)·β + (0, 2/Δt, −2/Δt, 0) (module docstring); also behind :func:`gains_from_beta`."""
     g = np.empty(4)
     k = -2.0 / (dt_s * dt_s)
     g[0] = k * beta[0]
@@ -430,9 +431,9 @@ def cruise_command(v_set_mps, limits_arr, v_f_mps, a_prev_mps2, dt_s):
     a_prev_mps2 : acceleration applied in the previous step [m/s²].
     dt_s : control step [s].
     """
-    a = (v_set_mps - v_f_mps) / limits_arr[8]
-    a = min(max(a, limits_arr[0]), limits_arr[1])
-    dj = limits_arr[2] * dt_s
+    a = (v_set_mps - v_f_mps) / limits_arr[L_CRUISE_TAU]
+    a = min(max(a, limits_arr[L_A_MIN]), limits_arr[L_A_MAX])
+    dj = limits_arr[L_JERK_MAX] * dt_s
     return min(max(a, a_prev_mps2 - dj), a_prev_mps2 + dj)
 
 
