@@ -1,4 +1,4 @@
-"""``ecoleaf score DATA [--vehicle PROFILE] [--fuel-model FILE] [--format F] [--json]``: score a trace offline.
+"""``ecoleaf score DATA [--vehicle PROFILE] [--fuel-model FILE] [--format F] [--json]``: offline scoring.
 
 DATA is any format ``app.ingest`` reads. ``--fuel-model`` is the JSON of a fitted model as printed by
 ``ecoleaf fit-model --json`` (``formula``, ``fixed_effects``, ``random_sd`` and optionally ``random_cor``
@@ -37,7 +37,11 @@ def load_fuel_model(path: str | Path) -> fuel_models.LinearFuelModel:
         body = json.loads(Path(path).read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"--fuel-model {path}: not JSON ({exc})") from exc
-    if not isinstance(body, dict) or not isinstance(body.get("fixed_effects"), dict) or not body["fixed_effects"]:
+    if (
+        not isinstance(body, dict)
+        or not isinstance(body.get("fixed_effects"), dict)
+        or not body["fixed_effects"]
+    ):
         raise ValueError(f"--fuel-model {path}: needs a non-empty 'fixed_effects' object {{term: value}}")
     formula = str(body.get("formula", "FM ~"))
     response = formula.split("~", 1)[0].strip() or "FM"
@@ -51,9 +55,14 @@ def load_fuel_model(path: str | Path) -> fuel_models.LinearFuelModel:
     cov = (sd[:, None] * sd[None, :] * cor) if terms else np.zeros((0, 0))
     sigma = body.get("sigma")
     return fuel_models.LinearFuelModel(
-        response=response, fixed_terms=tuple(fixed), beta=tuple(fixed.values()), random_terms=terms,
+        response=response,
+        fixed_terms=tuple(fixed),
+        beta=tuple(fixed.values()),
+        random_terms=terms,
         random_cov=tuple(tuple(float(x) for x in row) for row in cov),
-        sigma=float(sigma) if sigma is not None else float("nan"), label=f"from {Path(path).name}")
+        sigma=float(sigma) if sigma is not None else float("nan"),
+        label=f"from {Path(path).name}",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,30 +96,51 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"minutes": minutes, "totals": totals, "warnings": list(result.warnings)}, indent=2))
         return 0
     print(f"{args.data}: {len(minutes)} minutes, {totals['distance_km']:.2f} km, vehicle {profile.name}")
-    print(f"{'min':>4} {'t_start_s':>9} {'observed_l':>10} {'eco_l':>8} {'ratio':>6}  leaf      reason / explanation")
-    for m, full in zip(minutes, result.minutes):
+    print(
+        f"{'min':>4} {'t_start_s':>9} {'observed_l':>10} {'eco_l':>8} {'ratio':>6}  leaf      "
+        "reason / explanation"
+    )
+    for m, full in zip(minutes, result.minutes, strict=True):
+
         def f(x, w, p):
             return f"{x:{w}.{p}f}" if x is not None else " " * (w - 1) + "-"
+
         why = m["reason"] or "; ".join(f"{msg} ({litres:+.3f} l)" for msg, litres in full.explanation)
         if m["reason"] and math.isfinite(full.model_ratio):
             why += f" (model ratio {full.model_ratio:.2f})"
-        print(f"{m['index']:>4} {m['t_start_s']:9.1f} {f(m['observed_l'], 10, 4)} {f(m['eco_l'], 8, 4)} "
-              f"{f(m['ratio'], 6, 2)}  {m['leaf']:<9} {why}")
-    print(f"total observed {totals['observed_l']:.3f} l, eco {totals['eco_l']:.3f} l; green {totals['green']}, "
-          f"yellow {totals['yellow']}, red {totals['red']}, unscored {totals['unscored']}")
+        print(
+            f"{m['index']:>4} {m['t_start_s']:9.1f} {f(m['observed_l'], 10, 4)} {f(m['eco_l'], 8, 4)} "
+            f"{f(m['ratio'], 6, 2)}  {m['leaf']:<9} {why}"
+        )
+    print(
+        f"total observed {totals['observed_l']:.3f} l, eco {totals['eco_l']:.3f} l; green {totals['green']}, "
+        f"yellow {totals['yellow']}, red {totals['red']}, unscored {totals['unscored']}"
+    )
     for w in result.warnings:
         print(f"warning: {w}")
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("score", help="score a trace minute by minute against the eco-driver",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "score",
+        help="score a trace minute by minute against the eco-driver",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("data", help="trace file (any format app.ingest reads)")
-    p.add_argument("--vehicle", default=vehicle.DEFAULT_PROFILE, choices=vehicle.PROFILES,
-                   help="vehicle profile (default %(default)s)")
-    p.add_argument("--fuel-model", dest="fuel_model", default=None,
-                   help="JSON of a fitted fuel model (ecoleaf fit-model --json); default the thesis model (42)")
+    p.add_argument(
+        "--vehicle",
+        default=vehicle.DEFAULT_PROFILE,
+        choices=vehicle.PROFILES,
+        help="vehicle profile (default %(default)s)",
+    )
+    p.add_argument(
+        "--fuel-model",
+        dest="fuel_model",
+        default=None,
+        help="JSON of a fitted fuel model (ecoleaf fit-model --json); default the thesis model (42)",
+    )
     p.add_argument("--format", default=None, choices=sorted(READERS), help="skip format detection")
     p.add_argument("--follower", type=int, default=None, help="OpenACC: position of the follower (2..n)")
     p.add_argument("--json", action="store_true", help="print JSON")

@@ -68,13 +68,13 @@ from app.engine.eco_library import (
 )
 
 __all__ = [
+    "LEAVES",
     "EcoTrajectory",
     "FuelModel",
-    "Kinematics",
-    "LEAVES",
     "MinuteScore",
     "ScoreConfig",
     "SimRun",
+    "TripKinematics",
     "TripScore",
     "explain_minute",
     "intercept_only",
@@ -144,7 +144,7 @@ class ScoreConfig:
     cruise_cap_mps : float
         Upper bound of the eco cruise speed [m/s] (130 km/h: the speed limit when none is known).
     limits : car_following.AccLimits or None
-        Profiler/tutor limits of the eco ACC (``eco_library.ECO_LIMITS``; None → ``car_following.AccLimits()``).
+        Profiler/tutor limits of the eco ACC (default ``eco_library.ECO_LIMITS``; None → ``AccLimits()``).
     idle_speed_mps : float
         Below this speed a sample counts as idling / stop-and-go for the explanation [m/s].
     short_gap_share : float
@@ -165,14 +165,23 @@ class ScoreConfig:
     max_leader_gap_m: float = 150.0
     cruise_window_s: float = 10.0
     cruise_cap_mps: float = 130.0 / 3.6
-    limits: Any = ECO_LIMITS
+    limits: car_following.AccLimits | None = ECO_LIMITS
     idle_speed_mps: float = 0.5
     short_gap_share: float = 0.85
     calibrate: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("minute_s", "dt_s", "vehicle_dt_s", "green_below", "red_above", "max_sample_gap_s",
-                     "max_leader_gap_m", "cruise_window_s", "cruise_cap_mps"):
+        for name in (
+            "minute_s",
+            "dt_s",
+            "vehicle_dt_s",
+            "green_below",
+            "red_above",
+            "max_sample_gap_s",
+            "max_leader_gap_m",
+            "cruise_window_s",
+            "cruise_cap_mps",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -192,7 +201,11 @@ class ScoreConfig:
         return np.ascontiguousarray(limits.as_array(), dtype=np.float64)
 
 
-def leaf_for(ratio: float, config: ScoreConfig = ScoreConfig()) -> str:
+DEFAULT_CONFIG = ScoreConfig()
+"""The default comparison settings (thesis thresholds)."""
+
+
+def leaf_for(ratio: float, config: ScoreConfig = DEFAULT_CONFIG) -> str:
     """Leaf colour of a ratio [-]: ``green`` < 1.1 ≤ ``yellow`` ≤ 1.5 < ``red`` (configurable)."""
     if not math.isfinite(ratio):
         raise ValueError(f"ratio must be finite, got {ratio!r}")
@@ -204,7 +217,7 @@ def leaf_for(ratio: float, config: ScoreConfig = ScoreConfig()) -> str:
 
 
 @dataclass(frozen=True)
-class Kinematics:
+class TripKinematics:
     """A preprocessed trip on the uniform control grid (what ``pipeline.score_trip`` builds).
 
     All arrays have the length of ``t_s``; NaN marks a missing value.
@@ -236,8 +249,19 @@ class Kinematics:
 
     def __post_init__(self) -> None:
         n = len(self.t_s)
-        for name in ("speed_mps", "acc_mps2", "x_m", "gap_m", "v_leader_mps", "a_leader_mps2",
-                     "gas_pedal_pct", "rpm", "fuel_rate_lps", "grade_rad", "valid"):
+        for name in (
+            "speed_mps",
+            "acc_mps2",
+            "x_m",
+            "gap_m",
+            "v_leader_mps",
+            "a_leader_mps2",
+            "gas_pedal_pct",
+            "rpm",
+            "fuel_rate_lps",
+            "grade_rad",
+            "valid",
+        ):
             arr = getattr(self, name)
             if np.shape(arr) != (n,):
                 raise ValueError(f"{name} must have shape ({n},) like t_s, got {np.shape(arr)}")
@@ -342,9 +366,17 @@ def simulate_closed_loop(
     x_l = np.ascontiguousarray(x_leader_m, dtype=np.float64)
     n = x_l.shape[0]
     arrays = {"v_leader_mps": v_leader_mps, "a_leader_mps2": a_leader_mps2, "v_set_mps": v_set_mps}
-    conv = {k: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,))) for k, a in arrays.items()}
-    grade = np.zeros(n) if grade_rad is None else np.ascontiguousarray(
-        np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,)))
+    conv = {
+        k: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)))
+        for k, a in arrays.items()
+    }
+    grade = (
+        np.zeros(n)
+        if grade_rad is None
+        else np.ascontiguousarray(
+            np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,))
+        )
+    )
     b = np.ascontiguousarray(beta, dtype=np.float64)
     if b.shape != (4,):
         raise ValueError(f"beta must have 4 elements, got shape {b.shape}")
@@ -359,13 +391,20 @@ def simulate_closed_loop(
     v_set = np.nan_to_num(conv["v_set_mps"], nan=0.0)
     if params is None:
         params = profile.kernel_params()
-    limits = (car_following.AccLimits().as_array() if limits_arr is None else limits_arr)
+    limits = car_following.AccLimits().as_array() if limits_arr is None else limits_arr
     limits = np.ascontiguousarray(limits, dtype=np.float64)
     state = vehicle.init_state(params, float(v0_mps), float(a0_mps2) if math.isfinite(a0_mps2) else 0.0)
     state[vehicle.S_X_M] = x0_m
     gear = observed_gear(profile, v0_mps, rpm0_rpm)
     if gear:
-        n_ws = v0_mps / profile.wheel_radius_m * profile.gear_ratios[gear - 1] * profile.final_drive * 30 / math.pi
+        n_ws = (
+            v0_mps
+            / profile.wheel_radius_m
+            * profile.gear_ratios[gear - 1]
+            * profile.final_drive
+            * 30
+            / math.pi
+        )
         state[vehicle.S_GEAR] = gear
         state[vehicle.S_RPM] = n_ws
         state[vehicle.S_CLUTCH_LOCKED] = 1.0
@@ -374,9 +413,17 @@ def simulate_closed_loop(
     out = np.empty((n, 9))
     _closed_loop(state, params, b, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out)
     gap = out[:, 7].copy()
-    return SimRun(x_m=out[:, 0].copy(), speed_mps=out[:, 1].copy(), acc_mps2=out[:, 2].copy(),
-                  rpm=out[:, 3].copy(), throttle_pct=out[:, 4].copy(), brake_pct=out[:, 5].copy(),
-                  gear=out[:, 6].copy(), gap_m=gap, a_cmd_mps2=out[:, 8].copy())
+    return SimRun(
+        x_m=out[:, 0].copy(),
+        speed_mps=out[:, 1].copy(),
+        acc_mps2=out[:, 2].copy(),
+        rpm=out[:, 3].copy(),
+        throttle_pct=out[:, 4].copy(),
+        brake_pct=out[:, 5].copy(),
+        gear=out[:, 6].copy(),
+        gap_m=gap,
+        a_cmd_mps2=out[:, 8].copy(),
+    )
 
 
 @njit(cache=True)
@@ -397,8 +444,17 @@ def _replay_loop(state, vparams, v_ref, a_ref, grade, k_track, dt_control_s, dt_
         vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s)
 
 
-def replay_observed(profile, speed_mps, acc_mps2, *, grade_rad=None, k_track_per_s: float = 1.0,
-                    dt_control_s: float = 0.1, dt_s: float = 0.001, params=None) -> SimRun:
+def replay_observed(
+    profile,
+    speed_mps,
+    acc_mps2,
+    *,
+    grade_rad=None,
+    k_track_per_s: float = 1.0,
+    dt_control_s: float = 0.1,
+    dt_s: float = 0.001,
+    params=None,
+) -> SimRun:
     """The pedal and engine speed the vehicle model needs to drive an observed speed trace.
 
     Used for the model's prediction of the observed driving when the trace has no pedal or RPM (e.g. a
@@ -421,16 +477,29 @@ def replay_observed(profile, speed_mps, acc_mps2, *, grade_rad=None, k_track_per
     v_ref = np.ascontiguousarray(np.nan_to_num(np.asarray(speed_mps, dtype=np.float64)))
     n = v_ref.shape[0]
     a_ref = np.ascontiguousarray(np.nan_to_num(np.broadcast_to(np.asarray(acc_mps2, dtype=np.float64), (n,))))
-    grade = np.zeros(n) if grade_rad is None else np.ascontiguousarray(
-        np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,)))
+    grade = (
+        np.zeros(n)
+        if grade_rad is None
+        else np.ascontiguousarray(
+            np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,))
+        )
+    )
     if params is None:
         params = profile.kernel_params()
     state = vehicle.init_state(params, float(max(v_ref[0], 0.0)), float(a_ref[0]))
     out = np.empty((n, 9))
     _replay_loop(state, params, v_ref, a_ref, grade, float(k_track_per_s), dt_control_s, dt_s, out)
-    return SimRun(x_m=out[:, 0].copy(), speed_mps=out[:, 1].copy(), acc_mps2=out[:, 2].copy(),
-                  rpm=out[:, 3].copy(), throttle_pct=out[:, 4].copy(), brake_pct=out[:, 5].copy(),
-                  gear=out[:, 6].copy(), gap_m=out[:, 7].copy(), a_cmd_mps2=out[:, 8].copy())
+    return SimRun(
+        x_m=out[:, 0].copy(),
+        speed_mps=out[:, 1].copy(),
+        acc_mps2=out[:, 2].copy(),
+        rpm=out[:, 3].copy(),
+        throttle_pct=out[:, 4].copy(),
+        brake_pct=out[:, 5].copy(),
+        gear=out[:, 6].copy(),
+        gap_m=out[:, 7].copy(),
+        a_cmd_mps2=out[:, 8].copy(),
+    )
 
 
 def observed_gear(profile, speed_mps: float, rpm_rpm: float) -> int:
@@ -459,7 +528,9 @@ def intercept_only(fuel_model: FuelModel, random_effects) -> np.ndarray | None:
         return b
     full = np.asarray(random_effects, dtype=float)
     if full.shape != (len(terms),):
-        raise ValueError(f"random_effects must have shape ({len(terms)},) like random_terms, got {full.shape}")
+        raise ValueError(
+            f"random_effects must have shape ({len(terms)},) like random_terms, got {full.shape}"
+        )
     if "(Intercept)" in terms:
         i = terms.index("(Intercept)")
         b[i] = full[i]
@@ -467,7 +538,14 @@ def intercept_only(fuel_model: FuelModel, random_effects) -> np.ndarray | None:
 
 
 def predict_fuel_rate_lps(
-    fuel_model: FuelModel, speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm, random_effects, *, cylinders: int,
+    fuel_model: FuelModel,
+    speed_mps,
+    acc_mps2,
+    gas_pedal_pct,
+    rpm_rpm,
+    random_effects,
+    *,
+    cylinders: int,
     fuel_density_g_per_l: float,
 ) -> np.ndarray:
     """Fuel rate [l/s] the model predicts for a driving trace (FM clipped at 0, then eq. 34).
@@ -491,8 +569,10 @@ def predict_fuel_rate_lps(
     frame = signals.design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm)
     fm = np.asarray(fuel_model.predict(frame, random_effects), dtype=float)
     fm = np.maximum(fm, 0.0)
-    return np.asarray(signals.fuel_rate_lps_from_fm(fm, np.asarray(rpm_rpm, dtype=float), cylinders,
-                                                    fuel_density_g_per_l), dtype=float)
+    return np.asarray(
+        signals.fuel_rate_lps_from_fm(fm, np.asarray(rpm_rpm, dtype=float), cylinders, fuel_density_g_per_l),
+        dtype=float,
+    )
 
 
 def explain_minute(
@@ -573,9 +653,13 @@ def explain_minute(
     w_brake = min(max(e_neg, 0.0), w_dyn) if short_gap else 0.0
     w_acc = w_dyn - w_brake
     c_aero = 0.5 * _RHO_AIR_KG_M3 * cd_a_m2 / mass_kg
-    vl = np.asarray(leader_speed_mps, dtype=float) if leader_speed_mps is not None else np.full(vo.shape, np.nan)
+    vl = (
+        np.asarray(leader_speed_mps, dtype=float)
+        if leader_speed_mps is not None
+        else np.full(vo.shape, np.nan)
+    )
     v_ref = np.where(np.isfinite(vl), np.maximum(ve, vl), ve)
-    speed_energy = float(np.sum(c_aero * (vo ** 3 - v_ref ** 3) + _G_MPS2 * cr * (vo - v_ref))) * dt_s
+    speed_energy = float(np.sum(c_aero * (vo**3 - v_ref**3) + _G_MPS2 * cr * (vo - v_ref))) * dt_s
     w_speed = max(speed_energy, 0.0) if float(np.mean(vo - v_ref)) > 0.0 else 0.0
     idle_s = float(np.sum(vo < idle_speed_mps) - f * np.sum(ve < idle_speed_mps)) * dt_s
     contributions = {
@@ -648,18 +732,28 @@ class MinuteScore:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly summary (NaN → None)."""
+
         def num(x: float) -> float | None:
             return None if x is None or not math.isfinite(x) else float(x)
+
         return {
-            "index": self.index, "t_start_s": self.t_start_s, "t_end_s": self.t_end_s,
-            "observed_l": num(self.observed_l), "eco_l": num(self.eco_l),
-            "predicted_observed_l": num(self.predicted_observed_l), "ratio": num(self.ratio),
-            "model_ratio": num(self.model_ratio), "leaf": self.leaf, "reason": self.reason,
+            "index": self.index,
+            "t_start_s": self.t_start_s,
+            "t_end_s": self.t_end_s,
+            "observed_l": num(self.observed_l),
+            "eco_l": num(self.eco_l),
+            "predicted_observed_l": num(self.predicted_observed_l),
+            "ratio": num(self.ratio),
+            "model_ratio": num(self.model_ratio),
+            "leaf": self.leaf,
+            "reason": self.reason,
             "explanation": [{"message": m, "litres": num(v)} for m, v in self.explanation],
             "eco_entry": None if self.eco_entry is None else self.eco_entry.to_dict(),
             "candidate": None if self.candidate is None else self.candidate.to_dict(),
-            "distance_m": num(self.distance_m), "eco_distance_m": num(self.eco_distance_m),
-            "mean_speed_kmh": num(self.mean_speed_kmh), "min_eco_gap_m": num(self.min_eco_gap_m),
+            "distance_m": num(self.distance_m),
+            "eco_distance_m": num(self.eco_distance_m),
+            "mean_speed_kmh": num(self.mean_speed_kmh),
+            "min_eco_gap_m": num(self.min_eco_gap_m),
         }
 
 
@@ -710,8 +804,11 @@ class TripScore:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly summary: ``minutes`` and ``totals`` (the CLI's output)."""
-        return {"minutes": [m.to_dict() for m in self.minutes], "totals": dict(self.totals),
-                "warnings": list(self.warnings)}
+        return {
+            "minutes": [m.to_dict() for m in self.minutes],
+            "totals": dict(self.totals),
+            "warnings": list(self.warnings),
+        }
 
 
 def _cruise_speed(speed_mps: np.ndarray, window_n: int, cap_mps: float) -> np.ndarray:
@@ -727,7 +824,7 @@ def _minute_slices(n: int, per_minute: int) -> list[slice]:
 
 
 def score_minutes(
-    kin: Kinematics,
+    kin: TripKinematics,
     profile,
     fuel_model: FuelModel,
     *,
@@ -735,13 +832,13 @@ def score_minutes(
     eco_library: EcoLibrary | None = None,
     calibrations=None,
     source: str = "driver",
-    config: ScoreConfig = ScoreConfig(),
+    config: ScoreConfig = DEFAULT_CONFIG,
 ) -> TripScore:
     """Simulate the eco-driver minute by minute and compare its fuel with the observed (module docstring).
 
     Parameters
     ----------
-    kin : Kinematics
+    kin : TripKinematics
         Preprocessed trip on a uniform grid of step ``config.dt_s``.
     profile : vehicle.VehicleProfile
         The car (simulated and observed).
@@ -765,10 +862,12 @@ def score_minutes(
     steps = np.diff(kin.t_s)
     if np.max(np.abs(steps - dt)) > 1e-6:
         raise ValueError(f"kin.t_s must be a uniform grid of step {dt} s")
-    per_minute = int(round(config.minute_s / dt))
+    per_minute = round(config.minute_s / dt)
     slots = _minute_slices(n, per_minute)
     if calibrations is not None and len(calibrations) != len(slots):
-        raise ValueError(f"calibrations must have one entry per minute ({len(slots)}), got {len(calibrations)}")
+        raise ValueError(
+            f"calibrations must have one entry per minute ({len(slots)}), got {len(calibrations)}"
+        )
     params = profile.kernel_params()
     limits = config.limits_array()
     b_eco = intercept_only(fuel_model, random_effects)
@@ -776,14 +875,28 @@ def score_minutes(
     cd_a = float(profile.cd) * float(profile.frontal_area_m2)
     sub_dt = config.vehicle_dt_s
 
-    leader_ok = np.isfinite(kin.gap_m) & np.isfinite(kin.v_leader_mps) & (kin.gap_m <= config.max_leader_gap_m)
+    leader_ok = (
+        np.isfinite(kin.gap_m) & np.isfinite(kin.v_leader_mps) & (kin.gap_m <= config.max_leader_gap_m)
+    )
     x_leader = np.where(leader_ok, kin.x_m + kin.gap_m, np.nan)
-    v_set = _cruise_speed(kin.speed_mps, int(round(config.cruise_window_s / dt)), config.cruise_cap_mps)
+    v_set = _cruise_speed(kin.speed_mps, round(config.cruise_window_s / dt), config.cruise_cap_mps)
 
-    eco_cols = {k: np.full(n, np.nan) for k in ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear",
-                                                 "gap_m", "fuel_rate_lps")}
-    idle_fuel_lps = float(predict_fuel_rate_lps(fuel_model, [0.0], [0.0], [0.0], [float(profile.idle_rpm)],
-                                                b_eco, cylinders=cyl, fuel_density_g_per_l=rho)[0])
+    eco_cols = {
+        k: np.full(n, np.nan)
+        for k in ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear", "gap_m", "fuel_rate_lps")
+    }
+    idle_fuel_lps = float(
+        predict_fuel_rate_lps(
+            fuel_model,
+            [0.0],
+            [0.0],
+            [0.0],
+            [float(profile.idle_rpm)],
+            b_eco,
+            cylinders=cyl,
+            fuel_density_g_per_l=rho,
+        )[0]
+    )
 
     plans: list[dict[str, Any]] = []
     sim_idx: list[np.ndarray] = []
@@ -808,11 +921,23 @@ def score_minutes(
         plan["entry"] = entry
         first = sl.start
         run = simulate_closed_loop(
-            profile, entry.beta_array(), x_leader[sl], kin.v_leader_mps[sl], kin.a_leader_mps2[sl], v_set[sl],
-            x0_m=float(kin.x_m[first]), v0_mps=max(float(kin.speed_mps[first]), 0.0),
-            a0_mps2=float(np.nan_to_num(kin.acc_mps2[first])), grade_rad=kin.grade_rad[sl], limits_arr=limits,
-            dt_control_s=dt, dt_s=sub_dt, params=params, rpm0_rpm=float(kin.rpm[first]),
-            throttle0_pct=float(kin.gas_pedal_pct[first]))
+            profile,
+            entry.beta_array(),
+            x_leader[sl],
+            kin.v_leader_mps[sl],
+            kin.a_leader_mps2[sl],
+            v_set[sl],
+            x0_m=float(kin.x_m[first]),
+            v0_mps=max(float(kin.speed_mps[first]), 0.0),
+            a0_mps2=float(np.nan_to_num(kin.acc_mps2[first])),
+            grade_rad=kin.grade_rad[sl],
+            limits_arr=limits,
+            dt_control_s=dt,
+            dt_s=sub_dt,
+            params=params,
+            rpm0_rpm=float(kin.rpm[first]),
+            throttle0_pct=float(kin.gas_pedal_pct[first]),
+        )
         eco_cols["x_m"][sl] = run.x_m
         eco_cols["speed_mps"][sl] = run.speed_mps
         eco_cols["acc_mps2"][sl] = run.acc_mps2
@@ -830,8 +955,15 @@ def score_minutes(
     for idx in sim_idx:
         gaps = ~(np.isfinite(obs_pedal[idx]) & np.isfinite(obs_rpm[idx]))
         if gaps.any():
-            rep = replay_observed(profile, kin.speed_mps[idx], kin.acc_mps2[idx], grade_rad=kin.grade_rad[idx],
-                                  dt_control_s=dt, dt_s=sub_dt, params=params)
+            rep = replay_observed(
+                profile,
+                kin.speed_mps[idx],
+                kin.acc_mps2[idx],
+                grade_rad=kin.grade_rad[idx],
+                dt_control_s=dt,
+                dt_s=sub_dt,
+                params=params,
+            )
             obs_pedal[idx] = np.where(gaps, rep.throttle_pct, obs_pedal[idx])
             obs_rpm[idx] = np.where(gaps, rep.rpm, obs_rpm[idx])
             replayed += 1
@@ -839,47 +971,88 @@ def score_minutes(
     have = np.isfinite(obs_pedal) & np.isfinite(obs_rpm) & np.isfinite(kin.speed_mps)
     if have.any():
         idx = np.flatnonzero(have)
-        pred_obs[idx] = predict_fuel_rate_lps(fuel_model, kin.speed_mps[idx], np.nan_to_num(kin.acc_mps2[idx]),
-                                              obs_pedal[idx], obs_rpm[idx], b_eco, cylinders=cyl,
-                                              fuel_density_g_per_l=rho)
+        pred_obs[idx] = predict_fuel_rate_lps(
+            fuel_model,
+            kin.speed_mps[idx],
+            np.nan_to_num(kin.acc_mps2[idx]),
+            obs_pedal[idx],
+            obs_rpm[idx],
+            b_eco,
+            cylinders=cyl,
+            fuel_density_g_per_l=rho,
+        )
 
     if sim_idx:
         idx = np.concatenate(sim_idx)
         eco_cols["fuel_rate_lps"][idx] = predict_fuel_rate_lps(
-            fuel_model, eco_cols["speed_mps"][idx], eco_cols["acc_mps2"][idx], eco_cols["throttle_pct"][idx],
-            eco_cols["rpm"][idx], b_eco, cylinders=cyl, fuel_density_g_per_l=rho)
+            fuel_model,
+            eco_cols["speed_mps"][idx],
+            eco_cols["acc_mps2"][idx],
+            eco_cols["throttle_pct"][idx],
+            eco_cols["rpm"][idx],
+            b_eco,
+            cylinders=cyl,
+            fuel_density_g_per_l=rho,
+        )
 
     minutes: list[MinuteScore] = []
     candidates: list[EcoEntry] = []
     warnings: list[str] = []
     if replayed:
-        warnings.append(f"{replayed} minute(s) without pedal/RPM: reconstructed by replaying the observed speed "
-                        "through the vehicle model (model_ratio only)")
+        warnings.append(
+            f"{replayed} minute(s) without pedal/RPM: reconstructed by replaying the observed speed "
+            "through the vehicle model (model_ratio only)"
+        )
     counts = {"green": 0, "yellow": 0, "red": 0, "unscored": 0}
     tot_obs = tot_eco = 0.0
     for plan in plans:
         sl = plan["sl"]
         calib = None if calibrations is None else calibrations[plan["index"]]
-        dist = float(kin.x_m[sl.stop - 1] - kin.x_m[sl.start]) + float(np.nan_to_num(kin.speed_mps[sl.stop - 1])) * dt
-        common = {"index": plan["index"], "t_start_s": plan["t0"], "t_end_s": plan["t1"],
-                  "calibration": calib, "distance_m": dist, "mean_speed_kmh": plan["mean_speed_kmh"]}
+        dist = (
+            float(kin.x_m[sl.stop - 1] - kin.x_m[sl.start])
+            + float(np.nan_to_num(kin.speed_mps[sl.stop - 1])) * dt
+        )
+        common = {
+            "index": plan["index"],
+            "t_start_s": plan["t0"],
+            "t_end_s": plan["t1"],
+            "calibration": calib,
+            "distance_m": dist,
+            "mean_speed_kmh": plan["mean_speed_kmh"],
+        }
         if plan["reason"] is not None:
             counts["unscored"] += 1
-            minutes.append(MinuteScore(observed_l=math.nan, eco_l=math.nan, predicted_observed_l=math.nan,
-                                       ratio=math.nan, model_ratio=math.nan, leaf="unscored",
-                                       reason=plan["reason"], explanation=(), eco_entry=None, candidate=None,
-                                       **common))
+            minutes.append(
+                MinuteScore(
+                    observed_l=math.nan,
+                    eco_l=math.nan,
+                    predicted_observed_l=math.nan,
+                    ratio=math.nan,
+                    model_ratio=math.nan,
+                    leaf="unscored",
+                    reason=plan["reason"],
+                    explanation=(),
+                    eco_entry=None,
+                    candidate=None,
+                    **common,
+                )
+            )
             continue
-        eco_dist = float(eco_cols["x_m"][sl.stop - 1] - eco_cols["x_m"][sl.start]) + \
-            float(eco_cols["speed_mps"][sl.stop - 1]) * dt
+        eco_dist = (
+            float(eco_cols["x_m"][sl.stop - 1] - eco_cols["x_m"][sl.start])
+            + float(eco_cols["speed_mps"][sl.stop - 1]) * dt
+        )
         eco_q = eco_cols["fuel_rate_lps"][sl]
         eco_l = float(np.sum(eco_q) * dt)
         scale = dist / eco_dist if eco_dist > 1.0 and dist > 1.0 else 1.0
         eco_l *= scale
         obs_q = kin.fuel_rate_lps[sl]
         has_fuel = np.isfinite(obs_q)
-        observed_l = float(np.sum(obs_q[has_fuel]) * dt * len(obs_q) / has_fuel.sum()) if has_fuel.mean() >= \
-            config.min_valid_fraction else math.nan
+        observed_l = (
+            float(np.sum(obs_q[has_fuel]) * dt * len(obs_q) / has_fuel.sum())
+            if has_fuel.mean() >= config.min_valid_fraction
+            else math.nan
+        )
         p = pred_obs[sl]
         pred_l = float(np.sum(p) * dt) if np.isfinite(p).all() else math.nan
         ratio = observed_l / eco_l if math.isfinite(observed_l) and eco_l > 0 else math.nan
@@ -897,30 +1070,74 @@ def score_minutes(
             leaf, reason = "unscored", REASON_NO_FUEL
             counts["unscored"] += 1
         excess = (observed_l if math.isfinite(observed_l) else pred_l) - eco_l
-        explanation = explain_minute(
-            dt, kin.speed_mps[sl], kin.acc_mps2[sl], np.where(leader_ok[sl], kin.gap_m[sl], np.nan),
-            eco_cols["speed_mps"][sl], eco_cols["acc_mps2"][sl], gaps, excess, eco_l=eco_l,
-            mass_kg=float(profile.mass_kg), cd_a_m2=cd_a, cr=float(profile.cr), idle_fuel_lps=idle_fuel_lps,
-            idle_speed_mps=config.idle_speed_mps, short_gap_share=config.short_gap_share,
-            leader_speed_mps=np.where(leader_ok[sl], kin.v_leader_mps[sl], np.nan), distance_scale=scale,
-        ) if math.isfinite(excess) else ()
+        explanation = (
+            explain_minute(
+                dt,
+                kin.speed_mps[sl],
+                kin.acc_mps2[sl],
+                np.where(leader_ok[sl], kin.gap_m[sl], np.nan),
+                eco_cols["speed_mps"][sl],
+                eco_cols["acc_mps2"][sl],
+                gaps,
+                excess,
+                eco_l=eco_l,
+                mass_kg=float(profile.mass_kg),
+                cd_a_m2=cd_a,
+                cr=float(profile.cr),
+                idle_fuel_lps=idle_fuel_lps,
+                idle_speed_mps=config.idle_speed_mps,
+                short_gap_share=config.short_gap_share,
+                leader_speed_mps=np.where(leader_ok[sl], kin.v_leader_mps[sl], np.nan),
+                distance_scale=scale,
+            )
+            if math.isfinite(excess)
+            else ()
+        )
         candidate = None
-        if (leaf != "unscored" and ratio < config.candidate_below and calib is not None
-                and getattr(calib, "refused", None) is None and getattr(calib, "converged", False)
-                and calib.time_gap_s > 0):
-            candidate = EcoEntry(beta=tuple(np.asarray(calib.beta, dtype=float)), band=plan["entry"].band,
-                                 time_gap_s=float(calib.time_gap_s),
-                                 standstill_gap_m=max(float(calib.standstill_gap_m), 0.0),
-                                 source=source, ratio=ratio, n_minutes=1)
+        if (
+            leaf != "unscored"
+            and ratio < config.candidate_below
+            and calib is not None
+            and getattr(calib, "refused", None) is None
+            and getattr(calib, "converged", False)
+            and calib.time_gap_s > 0
+        ):
+            candidate = EcoEntry(
+                beta=tuple(np.asarray(calib.beta, dtype=float)),
+                band=plan["entry"].band,
+                time_gap_s=float(calib.time_gap_s),
+                standstill_gap_m=max(float(calib.standstill_gap_m), 0.0),
+                source=source,
+                ratio=ratio,
+                n_minutes=1,
+            )
             candidates.append(candidate)
-        minutes.append(MinuteScore(observed_l=observed_l, eco_l=eco_l, predicted_observed_l=pred_l, ratio=ratio,
-                                   model_ratio=model_ratio, leaf=leaf, reason=reason, explanation=explanation,
-                                   eco_entry=plan["entry"], candidate=candidate, eco_distance_m=eco_dist,
-                                   min_eco_gap_m=min_gap, **common))
+        minutes.append(
+            MinuteScore(
+                observed_l=observed_l,
+                eco_l=eco_l,
+                predicted_observed_l=pred_l,
+                ratio=ratio,
+                model_ratio=model_ratio,
+                leaf=leaf,
+                reason=reason,
+                explanation=explanation,
+                eco_entry=plan["entry"],
+                candidate=candidate,
+                eco_distance_m=eco_dist,
+                min_eco_gap_m=min_gap,
+                **common,
+            )
+        )
     dist_km = float(np.nanmax(kin.x_m) - np.nanmin(kin.x_m)) / 1000.0 if np.isfinite(kin.x_m).any() else 0.0
     totals: dict[str, float] = {"observed_l": tot_obs, "eco_l": tot_eco, "distance_km": dist_km, **counts}
     eco = EcoTrajectory(t_s=np.asarray(kin.t_s, dtype=float).copy(), **eco_cols)
-    return TripScore(minutes=tuple(minutes), totals=totals, warnings=tuple(warnings), eco=eco,
-                     candidates=tuple(candidates), random_effects=None if random_effects is None else
-                     np.asarray(random_effects, dtype=float), calibrations=tuple(calibrations or ()))
-
+    return TripScore(
+        minutes=tuple(minutes),
+        totals=totals,
+        warnings=tuple(warnings),
+        eco=eco,
+        candidates=tuple(candidates),
+        random_effects=None if random_effects is None else np.asarray(random_effects, dtype=float),
+        calibrations=tuple(calibrations or ()),
+    )

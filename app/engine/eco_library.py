@@ -15,8 +15,9 @@ The default set is derived from the textbook constant-time-headway controller
 
     β0 = ½Δt²·k_s·s0,   β1 = Δt − ½Δt²·k_v,   β2 = −Δt + ½Δt²·(k_v + k_s·T),   β3 = −½Δt²·k_s
 
-(``eco_beta_for``, which is ``car_following.beta_from_physical``). The closed loop's gap error obeys ë + (k_v + k_s·T)·ė + k_s·e = (driven by the leader),
-and its response to the leader's speed is string-stable (|G(jω)| ≤ 1 for all ω) iff
+(``eco_beta_for``, which is ``car_following.beta_from_physical``). The follower's speed then answers the
+leader's through G(s) = (k_v·s + k_s) / (s² + (k_v + k_s·T)·s + k_s), with natural frequency ω_n = √k_s and
+damping ratio ζ = (k_v + k_s·T)/(2√k_s); it is string-stable (|G(jω)| ≤ 1 for all ω) iff
 ``2·k_v·T + k_s·T² ≥ 2``. The eco values are chosen for fuel, not reaction: long time gaps (1.8–2.2 s,
 above the ~1.2–1.5 s human median, so the car can coast on the leader's decelerations instead of braking),
 soft gap gains k_s = 0.06–0.10 s⁻² (ω_n ≈ 0.25–0.32 rad/s, damping ratio ≥ 1, no overshoot, no oscillating
@@ -113,8 +114,9 @@ def eco_beta_for(
     """
     if not time_gap_s > 0.0:
         raise ValueError(f"time_gap_s must be > 0, got {time_gap_s!r}")
-    return car_following.beta_from_physical(time_gap_s, standstill_gap_m, gap_gain_per_s2=k_gap_per_s2,
-                                            speed_gain_per_s=k_speed_per_s, dt_s=dt_s)
+    return car_following.beta_from_physical(
+        time_gap_s, standstill_gap_m, gap_gain_per_s2=k_gap_per_s2, speed_gain_per_s=k_speed_per_s, dt_s=dt_s
+    )
 
 
 @dataclass(frozen=True)
@@ -208,7 +210,11 @@ def default_entry(
     """Built-in eco entry of ``band`` from the constant-time-headway gains (see ``eco_beta_for``)."""
     beta = eco_beta_for(time_gap_s, standstill_gap_m, k_gap_per_s2=k_gap_per_s2, k_speed_per_s=k_speed_per_s)
     return EcoEntry(
-        beta=tuple(beta), band=band, time_gap_s=time_gap_s, standstill_gap_m=standstill_gap_m, source="default"
+        beta=tuple(beta),
+        band=band,
+        time_gap_s=time_gap_s,
+        standstill_gap_m=standstill_gap_m,
+        source="default",
     )
 
 
@@ -264,7 +270,7 @@ class EcoLibrary:
         return min(candidates, key=lambda e: (e.ratio, -e.time_gap_s))
 
     def select(self, speed_kmh: float) -> EcoEntry:
-        """The eco entry for a minute whose mean leader speed is ``speed_kmh`` [km/h] (module docstring rule)."""
+        """The eco entry for a minute of mean leader speed ``speed_kmh`` [km/h] (rule: module docstring)."""
         band = band_of(speed_kmh)
         supported = [e for e in self.entries if e.n_minutes >= self.min_support and math.isfinite(e.ratio)]
         best = self._best([e for e in supported if e.band == band])

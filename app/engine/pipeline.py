@@ -29,7 +29,14 @@ import numpy as np
 import pandas as pd
 
 from app.engine import car_following, fuel_models, kalman, signals, vehicle
-from app.engine.eco_driver import FuelModel, Kinematics, ScoreConfig, TripScore, score_minutes
+from app.engine.eco_driver import (
+    DEFAULT_CONFIG,
+    FuelModel,
+    ScoreConfig,
+    TripKinematics,
+    TripScore,
+    score_minutes,
+)
 from app.engine.eco_library import EcoLibrary
 
 __all__ = ["ScoreConfig", "TripScore", "driver_random_effects", "preprocess", "score_trip"]
@@ -38,7 +45,7 @@ _REQUIRED = ("speed_mps",)
 
 
 def _grid_signal(t: np.ndarray, values: np.ndarray, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
-    """Linear interpolation of the measured samples onto ``grid``; NaN farther than ``max_gap_s`` from them."""
+    """Measured samples linearly interpolated onto ``grid``; NaN farther than ``max_gap_s`` from any."""
     ok = np.isfinite(values)
     if not ok.any():
         return np.full(grid.shape, np.nan)
@@ -58,8 +65,10 @@ def _column(trace_df: pd.DataFrame, name: str) -> np.ndarray | None:
     return pd.to_numeric(trace_df[name], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
 
 
-def preprocess(trace_df: pd.DataFrame, profile, config: ScoreConfig = ScoreConfig()) -> tuple[Kinematics, list[str]]:
-    """Canonical trace → :class:`eco_driver.Kinematics` on the control grid (steps 1–3 of the module docstring).
+def preprocess(
+    trace_df: pd.DataFrame, profile, config: ScoreConfig = DEFAULT_CONFIG
+) -> tuple[TripKinematics, list[str]]:
+    """Canonical trace → :class:`eco_driver.TripKinematics` on the control grid (module docstring, steps 1–3).
 
     Parameters
     ----------
@@ -79,7 +88,7 @@ def preprocess(trace_df: pd.DataFrame, profile, config: ScoreConfig = ScoreConfi
         raise ValueError("trace_df must be indexed by t_s [s]: finite, strictly increasing, >= 2 samples")
     warnings: list[str] = []
     dt = config.dt_s
-    n = int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
+    n = math.floor((t[-1] - t[0]) / dt + 1e-9) + 1
     grid = t[0] + np.arange(n) * dt
     gmax = config.max_sample_gap_s
 
@@ -98,8 +107,12 @@ def preprocess(trace_df: pd.DataFrame, profile, config: ScoreConfig = ScoreConfi
     acc_raw = on_grid("acc_mps2")
     has_leader = bool(np.isfinite(gap_raw).any())
     smooth = kalman.smooth_kinematics(
-        grid, gap_m=gap_raw if has_leader else None, rel_speed_mps=rel_raw if has_leader else None,
-        speed_mps=speed, acc_mps2=acc_raw if np.isfinite(acc_raw).any() else None)
+        grid,
+        gap_m=gap_raw if has_leader else None,
+        rel_speed_mps=rel_raw if has_leader else None,
+        speed_mps=speed,
+        acc_mps2=acc_raw if np.isfinite(acc_raw).any() else None,
+    )
     v_f = np.maximum(np.asarray(smooth.v_f_mps, dtype=float), 0.0)
     a_f = np.asarray(smooth.a_f_mps2, dtype=float)
     x_f = np.concatenate([[0.0], np.cumsum(0.5 * (v_f[1:] + v_f[:-1]) * dt)])
@@ -116,20 +129,36 @@ def preprocess(trace_df: pd.DataFrame, profile, config: ScoreConfig = ScoreConfi
     if not np.isfinite(fuel).any():
         fm = on_grid("fuel_mg_per_injection")
         if np.isfinite(fm).any() and np.isfinite(rpm).any():
-            fuel = np.asarray(signals.fuel_rate_lps_from_fm(fm, rpm, int(profile.cylinders),
-                                                            float(profile.fuel_density_g_per_l)), dtype=float)
+            fuel = np.asarray(
+                signals.fuel_rate_lps_from_fm(
+                    fm, rpm, int(profile.cylinders), float(profile.fuel_density_g_per_l)
+                ),
+                dtype=float,
+            )
             warnings.append("observed fuel from fuel metering via eq. 34")
     if not np.isfinite(fuel).any():
         warnings.append("no fuel signal: minutes are unscored, model_ratio only")
     grade = np.nan_to_num(on_grid("grade_rad"))
-    kin = Kinematics(t_s=grid, speed_mps=np.where(speed_raw_ok, v_f, np.nan), acc_mps2=a_f, x_m=x_f, gap_m=gap,
-                     v_leader_mps=v_l, a_leader_mps2=a_l, gas_pedal_pct=pedal, rpm=rpm, fuel_rate_lps=fuel,
-                     grade_rad=grade, valid=speed_raw_ok)
+    kin = TripKinematics(
+        t_s=grid,
+        speed_mps=np.where(speed_raw_ok, v_f, np.nan),
+        acc_mps2=a_f,
+        x_m=x_f,
+        gap_m=gap,
+        v_leader_mps=v_l,
+        a_leader_mps2=a_l,
+        gas_pedal_pct=pedal,
+        rpm=rpm,
+        fuel_rate_lps=fuel,
+        grade_rad=grade,
+        valid=speed_raw_ok,
+    )
     return kin, warnings
 
 
-def driver_random_effects(fuel_model: FuelModel, trace_df: pd.DataFrame, profile, driver: str,
-                          driver_stats=None) -> tuple[np.ndarray | None, Any, list[str]]:
+def driver_random_effects(
+    fuel_model: FuelModel, trace_df: pd.DataFrame, profile, driver: str, driver_stats=None
+) -> tuple[np.ndarray | None, Any, list[str]]:
     """The driver's random effects for the fuel model, and the driver's updated statistics.
 
     With an ``lmm.LmmFit``: BLUP from ``driver_stats`` + this trip's ``lmm.group_stats`` (step 4); with any
@@ -142,7 +171,7 @@ def driver_random_effects(fuel_model: FuelModel, trace_df: pd.DataFrame, profile
     terms = tuple(getattr(fuel_model, "random_terms", ()))
     if not terms:
         return None, driver_stats, []
-    # An LmmFit exists only once app.engine.lmm is imported; looking it up there keeps scipy.stats (imported by
+    # An LmmFit exists only once app.engine.lmm is imported; looking it up there keeps scipy.stats (used by
     # the LMM) out of the start-up of a process that scores with a fixed model (bench: first-minute latency).
     lmm = sys.modules.get("app.engine.lmm")
     if lmm is None or not isinstance(fuel_model, lmm.LmmFit):
@@ -150,9 +179,12 @@ def driver_random_effects(fuel_model: FuelModel, trace_df: pd.DataFrame, profile
     warnings: list[str] = []
     stats = driver_stats
     try:
-        dataset = signals.build_fuel_dataset(trace_df, cylinders=int(profile.cylinders),
-                                             fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
-                                             driver=driver)
+        dataset = signals.build_fuel_dataset(
+            trace_df,
+            cylinders=int(profile.cylinders),
+            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+            driver=driver,
+        )
         if dataset.n_out > 0:
             trip = lmm.group_stats(dataset.data, fuel_model.formula).get(str(driver))
             if trip is not None:
@@ -164,8 +196,8 @@ def driver_random_effects(fuel_model: FuelModel, trace_df: pd.DataFrame, profile
     return np.asarray(lmm.blup(fuel_model, stats), dtype=float), stats, warnings
 
 
-def _calibrations(kin: Kinematics, config: ScoreConfig) -> list[Any]:
-    per_minute = int(round(config.minute_s / config.dt_s))
+def _calibrations(kin: TripKinematics, config: ScoreConfig) -> list[Any]:
+    per_minute = round(config.minute_s / config.dt_s)
     out: list[Any] = []
     for start in range(0, len(kin.t_s), per_minute):
         sl = slice(start, min(start + per_minute, len(kin.t_s)))
@@ -173,8 +205,11 @@ def _calibrations(kin: Kinematics, config: ScoreConfig) -> list[Any]:
         if lead.sum() < 0.5 * per_minute:
             out.append(None)
             continue
-        out.append(car_following.calibrate_window(kin.t_s[sl], kin.gap_m[sl], kin.v_leader_mps[sl],
-                                                  kin.speed_mps[sl], dt_s=config.dt_s))
+        out.append(
+            car_following.calibrate_window(
+                kin.t_s[sl], kin.gap_m[sl], kin.v_leader_mps[sl], kin.speed_mps[sl], dt_s=config.dt_s
+            )
+        )
     return out
 
 
@@ -187,7 +222,7 @@ def score_trip(
     *,
     driver: str = "driver",
     random_effects=None,
-    config: ScoreConfig = ScoreConfig(),
+    config: ScoreConfig = DEFAULT_CONFIG,
 ) -> TripScore:
     """Score a trip minute by minute against the eco-driver (module docstring).
 
@@ -226,6 +261,14 @@ def score_trip(
     else:
         b, stats = np.asarray(random_effects, dtype=float), driver_stats
     calibrations = _calibrations(kin, config) if config.calibrate else None
-    result = score_minutes(kin, profile, model, random_effects=b, eco_library=eco_library,
-                           calibrations=calibrations, source=str(driver), config=config)
+    result = score_minutes(
+        kin,
+        profile,
+        model,
+        random_effects=b,
+        eco_library=eco_library,
+        calibrations=calibrations,
+        source=str(driver),
+        config=config,
+    )
     return replace(result, warnings=tuple(warnings) + result.warnings, driver_stats=stats)

@@ -56,8 +56,14 @@ def test_score_text_output(capsys, trip_csv):
 
 def test_score_with_fitted_fuel_model_json(capsys, tmp_path, trip_csv):
     path, _ = trip_csv
-    data, _ = panel.make_panel(10, 200, beta=panel.THESIS_42["beta"], random_sd=panel.THESIS_42["random_sd"],
-                               sigma=panel.THESIS_42["sigma"], rng=np.random.default_rng(3))
+    data, _ = panel.make_panel(
+        10,
+        200,
+        beta=panel.THESIS_42["beta"],
+        random_sd=panel.THESIS_42["random_sd"],
+        sigma=panel.THESIS_42["sigma"],
+        rng=np.random.default_rng(3),
+    )
     fit = lmm.fit_lmm(data, "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)")
     model_json = tmp_path / "model.json"
     model_json.write_text(json.dumps(fit.to_dict()))

@@ -18,6 +18,7 @@ MODEL = fuel_models.thesis_default_model()
 
 # ---------------------------------------------------------------------------------------------- eco library
 
+
 def test_default_entries_are_long_gap_gentle_and_string_stable():
     for band, (t_gap, s0, k_s, k_v) in enumerate(el.DEFAULT_ECO_GAINS):
         entry = el.DEFAULT_ECO_LIBRARY.defaults[band]
@@ -38,7 +39,16 @@ def test_default_entries_are_long_gap_gentle_and_string_stable():
 
 
 def test_band_edges():
-    assert [el.band_of(v) for v in (0.0, 29.9, 30.0, 59.99, 60.0, 89.9, 90.0, 250.0)] == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert [el.band_of(v) for v in (0.0, 29.9, 30.0, 59.99, 60.0, 89.9, 90.0, 250.0)] == [
+        0,
+        0,
+        1,
+        1,
+        2,
+        2,
+        3,
+        3,
+    ]
     with pytest.raises(ValueError, match="speed_kmh"):
         el.band_of(-1.0)
     with pytest.raises(ValueError, match="band"):
@@ -47,20 +57,30 @@ def test_band_edges():
 
 def _learned(band, ratio, n, t_gap, source="d1"):
     beta = el.eco_beta_for(t_gap, 2.5, k_gap_per_s2=0.1, k_speed_per_s=0.5)
-    return el.EcoEntry(beta=tuple(beta), band=band, time_gap_s=t_gap, standstill_gap_m=2.5, source=source,
-                       ratio=ratio, n_minutes=n)
+    return el.EcoEntry(
+        beta=tuple(beta),
+        band=band,
+        time_gap_s=t_gap,
+        standstill_gap_m=2.5,
+        source=source,
+        ratio=ratio,
+        n_minutes=n,
+    )
 
 
 def test_selection_rule_band_support_ratio_ties_neighbours_default():
-    lib = el.EcoLibrary(entries=(
-        _learned(2, 0.90, 5, 1.6, "a"),
-        _learned(2, 0.85, 2, 1.4, "b"),   # better ratio but too little support
-        _learned(2, 0.90, 4, 2.1, "c"),   # ties with "a" → longer time gap wins
-        _learned(0, 0.95, 9, 1.7, "d"),
-    ), min_support=3)
+    lib = el.EcoLibrary(
+        entries=(
+            _learned(2, 0.90, 5, 1.6, "a"),
+            _learned(2, 0.85, 2, 1.4, "b"),  # better ratio but too little support
+            _learned(2, 0.90, 4, 2.1, "c"),  # ties with "a" → longer time gap wins
+            _learned(0, 0.95, 9, 1.7, "d"),
+        ),
+        min_support=3,
+    )
     assert lib.select(75.0).source == "c"
-    assert lib.select(100.0).source == "c"          # band 3 empty → neighbour band 2
-    assert lib.select(40.0).source == "c"           # band 1 empty → neighbours 0 and 2: best ratio is c (0.90)
+    assert lib.select(100.0).source == "c"  # band 3 empty → neighbour band 2
+    assert lib.select(40.0).source == "c"  # band 1 empty → neighbours 0 and 2: best ratio is c (0.90)
     assert lib.select(10.0).source == "d"
     lonely = el.EcoLibrary(entries=(_learned(0, 0.9, 5, 1.7),))
     assert lonely.select(100.0) is lonely.defaults[3]  # no learned entry within one band → default
@@ -70,9 +90,15 @@ def test_with_candidates_merges_by_source_and_band_and_filters():
     lib = el.DEFAULT_ECO_LIBRARY
     c1 = _learned(1, 0.9, 1, 1.5)
     c2 = _learned(1, 0.8, 1, 2.5)
-    out = lib.with_candidates([c1, c2, _learned(1, 1.0, 1, 1.5, "x"),             # ratio not < 1
-                               _learned(1, 0.5, 1, 8.0, "y"),                     # implausible time gap
-                               dataclasses.replace(c1, source="default")])         # not learned
+    out = lib.with_candidates(
+        [
+            c1,
+            c2,
+            _learned(1, 1.0, 1, 1.5, "x"),  # ratio not < 1
+            _learned(1, 0.5, 1, 8.0, "y"),  # implausible time gap
+            dataclasses.replace(c1, source="default"),
+        ]
+    )  # not learned
     assert lib.entries == ()  # immutable: the original is unchanged
     assert len(out.entries) == 1
     e = out.entries[0]
@@ -99,8 +125,10 @@ def test_library_round_trip_and_validation():
 
 # ---------------------------------------------------------------------------------------------- small pieces
 
-@pytest.mark.parametrize("ratio, leaf", [(0.5, "green"), (1.0999, "green"), (1.1, "yellow"), (1.5, "yellow"),
-                                         (1.5001, "red")])
+
+@pytest.mark.parametrize(
+    "ratio, leaf", [(0.5, "green"), (1.0999, "green"), (1.1, "yellow"), (1.5, "yellow"), (1.5001, "red")]
+)
 def test_leaf_thresholds(ratio, leaf):
     assert ed.leaf_for(ratio) == leaf
 
@@ -130,7 +158,12 @@ def test_observed_gear_from_rpm():
 
 
 def test_predicted_fuel_rate_is_eq34_of_the_clipped_model():
-    v, a, p, rpm = np.array([20.0, 20.0]), np.array([0.5, -3.0]), np.array([30.0, 0.0]), np.array([2000.0, 1800.0])
+    v, a, p, rpm = (
+        np.array([20.0, 20.0]),
+        np.array([0.5, -3.0]),
+        np.array([30.0, 0.0]),
+        np.array([2000.0, 1800.0]),
+    )
     q = ed.predict_fuel_rate_lps(MODEL, v, a, p, rpm, None, cylinders=4, fuel_density_g_per_l=835.0)
     fm = 6.80 + 0.77 * v**2 / 100 + 12.95 * a + 0.23 * p
     fm = np.maximum(fm, 0.0)
@@ -142,14 +175,14 @@ def test_predicted_fuel_rate_is_eq34_of_the_clipped_model():
 
 DT = 0.1
 N = 600
-EXPL = dict(mass_kg=1500.0, cd_a_m2=0.75, cr=0.012, idle_fuel_lps=2.2e-4)
+EXPL = {"mass_kg": 1500.0, "cd_a_m2": 0.75, "cr": 0.012, "idle_fuel_lps": 2.2e-4}
 
 
 def _profile(n, v0, changes):
     """Speed [m/s] and acceleration [m/s²] from piecewise-constant accelerations [(start_s, stop_s, a)]."""
     a = np.zeros(n)
     for t0, t1, acc in changes:
-        a[int(t0 / DT):int(t1 / DT)] = acc
+        a[int(t0 / DT) : int(t1 / DT)] = acc
     v = v0 + np.concatenate([[0.0], np.cumsum(a[:-1]) * DT])
     return v, a
 
@@ -161,7 +194,9 @@ def test_explain_harder_acceleration_after_leader():
     out = ed.explain_minute(DT, v_o, a_o, gap, v_e, a_e, gap, 0.02, eco_l=0.1, **EXPL)
     assert out[0][0] == ed.MSG_ACC_LEADER
     assert_allclose(sum(l for _, l in out), 0.02)
-    free = ed.explain_minute(DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.02, eco_l=0.1, **EXPL)
+    free = ed.explain_minute(
+        DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.02, eco_l=0.1, **EXPL
+    )
     assert free[0][0] == ed.MSG_ACC_FREE
 
 
@@ -169,7 +204,9 @@ def test_explain_short_gap_and_braking():
     v_e, a_e = np.full(N, 20.0), np.zeros(N)
     changes = [(t, t + 2, 1.5) for t in range(5, 55, 10)] + [(t + 2, t + 4, -1.5) for t in range(5, 55, 10)]
     v_o, a_o = _profile(N, 20.0, changes)
-    out = ed.explain_minute(DT, v_o, a_o, np.full(N, 12.0), v_e, a_e, np.full(N, 40.0), 0.03, eco_l=0.1, **EXPL)
+    out = ed.explain_minute(
+        DT, v_o, a_o, np.full(N, 12.0), v_e, a_e, np.full(N, 40.0), 0.03, eco_l=0.1, **EXPL
+    )
     assert out[0][0] == ed.MSG_BRAKE
     assert_allclose(sum(l for _, l in out), 0.03)
 
@@ -177,18 +214,33 @@ def test_explain_short_gap_and_braking():
 def test_explain_cruising_above_traffic_speed():
     v_e, a_e = np.full(N, 25.0), np.zeros(N)
     v_o, a_o = np.full(N, 32.0), np.zeros(N)
-    out = ed.explain_minute(DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.05, eco_l=0.1, **EXPL)
+    out = ed.explain_minute(
+        DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.05, eco_l=0.1, **EXPL
+    )
     assert out == ((ed.MSG_SPEED, pytest.approx(0.05)),)
     # following a leader at the observed speed is not "above the traffic", even if the eco car lags behind
-    out = ed.explain_minute(DT, v_o, a_o, np.full(N, 40.0), v_e, a_e, np.full(N, 60.0), 0.05, eco_l=0.1,
-                            leader_speed_mps=np.full(N, 32.0), **EXPL)
+    out = ed.explain_minute(
+        DT,
+        v_o,
+        a_o,
+        np.full(N, 40.0),
+        v_e,
+        a_e,
+        np.full(N, 60.0),
+        0.05,
+        eco_l=0.1,
+        leader_speed_mps=np.full(N, 32.0),
+        **EXPL,
+    )
     assert ed.MSG_SPEED not in [m for m, _ in out]
 
 
 def test_explain_idling_and_stop_and_go():
     v_e, a_e = np.full(N, 6.0), np.zeros(N)
     v_o, a_o = np.where(np.arange(N) < 300, 0.0, 12.0), np.zeros(N)
-    out = ed.explain_minute(DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.01, eco_l=0.05, **EXPL)
+    out = ed.explain_minute(
+        DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.01, eco_l=0.05, **EXPL
+    )
     assert out[0][0] == ed.MSG_IDLE
 
 
@@ -200,16 +252,26 @@ def test_explain_as_good_as_eco():
 
 # ---------------------------------------------------------------------------------------------- closed loop
 
+
 def _kin_from_truth(tr, *, fuel=True, leader=True, speed=None):
     n = len(tr.t_s)
     v = tr.speed_mps if speed is None else speed
     nan = np.full(n, np.nan)
     q = tr.fuel_rate_lps if fuel else nan
-    return ed.Kinematics(t_s=tr.t_s, speed_mps=v, acc_mps2=tr.acc_mps2, x_m=tr.x_m,
-                         gap_m=tr.gap_m if leader else nan, v_leader_mps=tr.leader_speed_mps if leader else nan,
-                         a_leader_mps2=np.gradient(tr.leader_speed_mps, DT) if leader else nan,
-                         gas_pedal_pct=tr.throttle_pct, rpm=tr.rpm, fuel_rate_lps=q, grade_rad=np.zeros(n),
-                         valid=np.ones(n, dtype=bool))
+    return ed.TripKinematics(
+        t_s=tr.t_s,
+        speed_mps=v,
+        acc_mps2=tr.acc_mps2,
+        x_m=tr.x_m,
+        gap_m=tr.gap_m if leader else nan,
+        v_leader_mps=tr.leader_speed_mps if leader else nan,
+        a_leader_mps2=np.gradient(tr.leader_speed_mps, DT) if leader else nan,
+        gas_pedal_pct=tr.throttle_pct,
+        rpm=tr.rpm,
+        fuel_rate_lps=q,
+        grade_rad=np.zeros(n),
+        valid=np.ones(n, dtype=bool),
+    )
 
 
 def _single_entry_library(entry):
@@ -219,7 +281,9 @@ def _single_entry_library(entry):
 @pytest.fixture(scope="module")
 def eco_trip():
     entry = el.DEFAULT_ECO_LIBRARY.defaults[2]
-    _, tr = traffic.make_trip("rural", 240.0, beta=entry.beta_array(), rng=np.random.default_rng(11), noise=False)
+    _, tr = traffic.make_trip(
+        "rural", 240.0, beta=entry.beta_array(), rng=np.random.default_rng(11), noise=False
+    )
     return entry, tr
 
 
@@ -249,16 +313,20 @@ def test_unscored_reasons_and_model_ratio_without_fuel(eco_trip):
         assert m.leaf == "unscored" and m.reason == ed.REASON_NO_FUEL
         assert math.isnan(m.ratio) and math.isnan(m.observed_l)
         assert_allclose(m.model_ratio, 1.0, atol=0.01)
-    slow = np.where(np.arange(n) < 600, 2.0, tr.speed_mps)   # first minute at 7.2 km/h
+    slow = np.where(np.arange(n) < 600, 2.0, tr.speed_mps)  # first minute at 7.2 km/h
     valid = np.ones(n, dtype=bool)
-    valid[700:1000] = False                                   # 30 s sensor gap in minute 1
+    valid[700:1000] = False  # 30 s sensor gap in minute 1
     kin = dataclasses.replace(_kin_from_truth(tr, speed=slow), valid=valid)
     res = ed.score_minutes(kin, PROFILE, MODEL, eco_library=_single_entry_library(entry))
     assert [m.reason for m in res.minutes[:2]] == [ed.REASON_SLOW, ed.REASON_GAPS]
     assert [m.leaf for m in res.minutes[2:]] == ["green", "green"]
     assert res.totals["unscored"] == 2
-    short = dataclasses.replace(_kin_from_truth(tr), **{f.name: getattr(_kin_from_truth(tr), f.name)[:2100]
-                                                        for f in dataclasses.fields(ed.Kinematics)})
+    short = dataclasses.replace(
+        _kin_from_truth(tr),
+        **{
+            f.name: getattr(_kin_from_truth(tr), f.name)[:2100] for f in dataclasses.fields(ed.TripKinematics)
+        },
+    )
     res = ed.score_minutes(short, PROFILE, MODEL, eco_library=_single_entry_library(entry))
     assert res.minutes[-1].reason == ed.REASON_FEW  # 30 s left over
 
@@ -277,12 +345,24 @@ def test_candidates_only_below_one():
     # a follower more frugal than the eco entry (a longer gap, softer gains) against a harsher eco entry
     frugal = el.eco_beta_for(2.6, 3.0, k_gap_per_s2=0.05, k_speed_per_s=0.4)
     _, tr = traffic.make_trip("congested", 240.0, beta=frugal, rng=np.random.default_rng(5), noise=False)
-    harsh = el.EcoEntry(beta=tuple(el.eco_beta_for(0.8, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1)), band=0,
-                        time_gap_s=0.8, standstill_gap_m=2.0)
+    harsh = el.EcoEntry(
+        beta=tuple(el.eco_beta_for(0.8, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1)),
+        band=0,
+        time_gap_s=0.8,
+        standstill_gap_m=2.0,
+    )
     calibs = [_Calib(frugal)] * 4
-    res = ed.score_minutes(_kin_from_truth(tr), PROFILE, MODEL, eco_library=_single_entry_library(harsh),
-                           calibrations=calibs, source="driver-7", config=ed.ScoreConfig(
-                               limits=car_following.AccLimits(a_min_mps2=-6, a_max_mps2=3.5, jerk_max_mps3=15)))
+    res = ed.score_minutes(
+        _kin_from_truth(tr),
+        PROFILE,
+        MODEL,
+        eco_library=_single_entry_library(harsh),
+        calibrations=calibs,
+        source="driver-7",
+        config=ed.ScoreConfig(
+            limits=car_following.AccLimits(a_min_mps2=-6, a_max_mps2=3.5, jerk_max_mps3=15)
+        ),
+    )
     scored = [m for m in res.minutes if m.leaf != "unscored"]
     assert scored
     for m in scored:
@@ -298,6 +378,7 @@ def test_candidates_only_below_one():
 
 # ---------------------------------------------------------------------------------------------- no collision
 
+
 def _leader_run(v_l, a_l, gap0):
     x_l = gap0 + np.concatenate([[0.0], np.cumsum(0.5 * (v_l[1:] + v_l[:-1]) * DT)])
     return x_l
@@ -310,8 +391,17 @@ def test_no_collision_when_leader_brakes_at_the_limit(entry):
     a_l = np.where((t >= 5) & (t < 5 + 30 / 8.0), -8.0, 0.0)
     v_l = np.maximum(30.0 + np.concatenate([[0.0], np.cumsum(a_l[:-1]) * DT]), 0.0)
     x_l = _leader_run(v_l, a_l, 15.0)  # half a second behind at 30 m/s: far shorter than the eco gap
-    run = ed.simulate_closed_loop(PROFILE, entry.beta_array(), x_l, v_l, a_l, v_l, x0_m=0.0, v0_mps=30.0,
-                                  limits_arr=el.ECO_LIMITS.as_array())
+    run = ed.simulate_closed_loop(
+        PROFILE,
+        entry.beta_array(),
+        x_l,
+        v_l,
+        a_l,
+        v_l,
+        x0_m=0.0,
+        v0_mps=30.0,
+        limits_arr=el.ECO_LIMITS.as_array(),
+    )
     assert np.nanmin(run.gap_m) > 0.0
     assert run.speed_mps[-1] < 0.1 and np.all(run.speed_mps >= 0)
 
@@ -321,9 +411,18 @@ def test_no_collision_on_cut_in_and_radar_dropouts():
     v_l = np.full(n, 20.0)
     x_l = np.full(n, np.nan)
     x_l[100:] = 30.0 * DT * 100 + 8.0 + np.arange(n - 100) * 20.0 * DT  # cut-in 8 m ahead, 10 m/s slower
-    x_l[300:320] = np.nan                                                  # radar dropout
-    run = ed.simulate_closed_loop(PROFILE, el.DEFAULT_ECO_BETA, x_l, v_l, np.zeros(n), np.full(n, 30.0),
-                                  x0_m=0.0, v0_mps=30.0, limits_arr=el.ECO_LIMITS.as_array())
+    x_l[300:320] = np.nan  # radar dropout
+    run = ed.simulate_closed_loop(
+        PROFILE,
+        el.DEFAULT_ECO_BETA,
+        x_l,
+        v_l,
+        np.zeros(n),
+        np.full(n, 30.0),
+        x0_m=0.0,
+        v0_mps=30.0,
+        limits_arr=el.ECO_LIMITS.as_array(),
+    )
     assert np.nanmin(run.gap_m) > 0.0
     assert np.isnan(run.gap_m[:100]).all() and np.isnan(run.gap_m[300:320]).all()
 
@@ -339,9 +438,16 @@ def test_no_collision_behind_a_random_erratic_leader(seed):
         v_l[k + 1] = max(v_l[k] + a_l[k] * DT, 0.0)
         a_l[k] = (v_l[k + 1] - v_l[k]) / DT
     x_l = _leader_run(v_l, a_l, rng.uniform(5, 40))
-    run = ed.simulate_closed_loop(PROFILE, el.DEFAULT_ECO_LIBRARY.defaults[rng.integers(4)].beta_array(), x_l,
-                                  v_l, a_l, v_l, x0_m=0.0, v0_mps=float(v_l[0]),
-                                  limits_arr=el.ECO_LIMITS.as_array())
+    run = ed.simulate_closed_loop(
+        PROFILE,
+        el.DEFAULT_ECO_LIBRARY.defaults[rng.integers(4)].beta_array(),
+        x_l,
+        v_l,
+        a_l,
+        v_l,
+        x0_m=0.0,
+        v0_mps=float(v_l[0]),
+        limits_arr=el.ECO_LIMITS.as_array(),
+    )
     assert np.nanmin(run.gap_m) > 0.0
     assert np.all(run.speed_mps >= 0.0)
-

@@ -1,4 +1,4 @@
-"""score_trip end to end: preprocessing, driver effects, calibration, eco simulation, leaves (issue 4 Done-when)."""
+"""score_trip end to end: preprocessing, driver effects, calibration, eco simulation, leaves (issue 4)."""
 
 import dataclasses
 import math
@@ -17,7 +17,13 @@ from app.ingest import read_trace
 
 OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
 if not OPENACC.exists():
-    OPENACC = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "openacc-zalazone" / "dynamic_part8.csv"
+    OPENACC = (
+        Path(__file__).resolve().parents[2].parent
+        / "shared"
+        / "data"
+        / "openacc-zalazone"
+        / "dynamic_part8.csv"
+    )
 PROFILE = vehicle.load_profile("diesel_mpv")
 HARSH_BETA = el.eco_beta_for(0.7, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1)
 HARSH_LIMITS = car_following.AccLimits(a_min_mps2=-6.0, a_max_mps2=3.5, jerk_max_mps3=15.0)
@@ -49,8 +55,9 @@ def test_follower_driving_exactly_eco_scores_one_green(road, band, seed):
 def test_harsh_follower_scores_worse_and_explains_why():
     """Short gap, stiff gains in stop-and-go waves: every minute costs more than the eco-driver's."""
     entry = el.DEFAULT_ECO_LIBRARY.defaults[1]
-    df_h, _ = traffic.make_trip("congested", 300.0, beta=HARSH_BETA, limits=HARSH_LIMITS,
-                                rng=np.random.default_rng(2))
+    df_h, _ = traffic.make_trip(
+        "congested", 300.0, beta=HARSH_BETA, limits=HARSH_LIMITS, rng=np.random.default_rng(2)
+    )
     df_e, _ = traffic.make_trip("congested", 300.0, beta=entry.beta_array(), rng=np.random.default_rng(2))
     harsh = score_trip(df_h, PROFILE, None, eco_library=_single(entry))
     eco = score_trip(df_e, PROFILE, None, eco_library=_single(entry))
@@ -70,8 +77,9 @@ def test_harsh_fuel_hungry_driver_scores_yellow_or_red():
     """
     b = np.array([0.5, 15.0, 0.1])  # +0.4, +1.6, +1.4 SD of the thesis's Table 8
     for road in ("congested", "urban"):
-        df, _ = traffic.make_trip(road, 300.0, beta=HARSH_BETA, limits=HARSH_LIMITS, random_effects=b,
-                                  rng=np.random.default_rng(2))
+        df, _ = traffic.make_trip(
+            road, 300.0, beta=HARSH_BETA, limits=HARSH_LIMITS, random_effects=b, rng=np.random.default_rng(2)
+        )
         res = score_trip(df, PROFILE, None, random_effects=b)
         leaves = [m.leaf for m in res.minutes]
         assert all(leaf in ("yellow", "red") for leaf in leaves), leaves
@@ -83,7 +91,9 @@ def test_stop_and_go_minute_is_unscored_with_reason():
     df = df.copy()
     t = df.index.to_numpy()
     slow = t < 60.0
-    df.loc[slow, "speed_mps"] = np.round(np.abs(np.sin(t[slow] / 5.0)) * 12.0) / 3.6  # crawling, mean < 10 km/h
+    df.loc[slow, "speed_mps"] = (
+        np.round(np.abs(np.sin(t[slow] / 5.0)) * 12.0) / 3.6
+    )  # crawling, mean < 10 km/h
     res = score_trip(df, PROFILE, None)
     assert res.minutes[0].leaf == "unscored" and res.minutes[0].reason == REASON_SLOW
     assert math.isnan(res.minutes[0].ratio)
@@ -96,13 +106,23 @@ def test_candidates_only_for_minutes_below_one():
     frugal = el.eco_beta_for(2.6, 3.0, k_gap_per_s2=0.05, k_speed_per_s=0.4)
     df, _ = traffic.make_trip("congested", 240.0, beta=frugal, rng=np.random.default_rng(6))
     poor_eco = el.EcoEntry(beta=tuple(HARSH_BETA), band=0, time_gap_s=0.7, standstill_gap_m=2.0)
-    res = score_trip(df, PROFILE, None, eco_library=_single(poor_eco), driver="frugal",
-                     config=ScoreConfig(limits=HARSH_LIMITS))
+    res = score_trip(
+        df,
+        PROFILE,
+        None,
+        eco_library=_single(poor_eco),
+        driver="frugal",
+        config=ScoreConfig(limits=HARSH_LIMITS),
+    )
     below = [m for m in res.minutes if m.leaf != "unscored" and m.ratio < 1.0]
     assert below
     for m in res.minutes:
-        assert (m.candidate is not None) == (m in below and m.calibration is not None
-                                             and m.calibration.refused is None and m.calibration.converged)
+        assert (m.candidate is not None) == (
+            m in below
+            and m.calibration is not None
+            and m.calibration.refused is None
+            and m.calibration.converged
+        )
     assert res.candidates
     for c in res.candidates:
         assert c.source == "frugal" and c.ratio < 1.0
@@ -121,24 +141,37 @@ def test_fm_only_trace_gets_fuel_from_eq34_and_sensor_gaps_are_invalid():
     inside = (kin.t_s > 31.5) & (kin.t_s < 43.5)
     assert not kin.valid[inside].any() and kin.valid[~((kin.t_s > 30) & (kin.t_s < 45))].all()
     keep = kin.valid & (kin.t_s > 50)
-    expected = signals.fuel_rate_lps_from_fm(df["fuel_mg_per_injection"].to_numpy(), df["rpm"].to_numpy(),
-                                             PROFILE.cylinders, PROFILE.fuel_density_g_per_l)
-    assert_allclose(kin.fuel_rate_lps[keep], np.interp(kin.t_s[keep], df.index.to_numpy(), expected), rtol=1e-9)
+    expected = signals.fuel_rate_lps_from_fm(
+        df["fuel_mg_per_injection"].to_numpy(),
+        df["rpm"].to_numpy(),
+        PROFILE.cylinders,
+        PROFILE.fuel_density_g_per_l,
+    )
+    assert_allclose(
+        kin.fuel_rate_lps[keep], np.interp(kin.t_s[keep], df.index.to_numpy(), expected), rtol=1e-9
+    )
     # speeds integrate to the trip distance; the smoothed acceleration is the derivative of the smoothed speed
     assert_allclose(np.gradient(kin.speed_mps[keep]), kin.acc_mps2[keep] * 0.1, atol=0.03)
 
 
 def test_lmm_fit_gives_driver_blup_and_accumulates_stats():
-    data, _ = panel.make_panel(12, 300, beta=panel.THESIS_42["beta"], random_sd=panel.THESIS_42["random_sd"],
-                               sigma=panel.THESIS_42["sigma"], rng=np.random.default_rng(0))
+    data, _ = panel.make_panel(
+        12,
+        300,
+        beta=panel.THESIS_42["beta"],
+        random_sd=panel.THESIS_42["random_sd"],
+        sigma=panel.THESIS_42["sigma"],
+        rng=np.random.default_rng(0),
+    )
     formula = "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)"
     fit = lmm.fit_lmm(data, formula)
     b_true = np.array([2.0, 0.0, 0.0])
     df, _ = traffic.make_trip("rural", 180.0, random_effects=b_true, rng=np.random.default_rng(9))
     res1 = score_trip(df, PROFILE, fit, driver="anna")
     assert res1.driver_stats is not None and res1.driver_stats.n > 50
-    ds = signals.build_fuel_dataset(df, cylinders=PROFILE.cylinders,
-                                    fuel_density_g_per_l=PROFILE.fuel_density_g_per_l, driver="anna")
+    ds = signals.build_fuel_dataset(
+        df, cylinders=PROFILE.cylinders, fuel_density_g_per_l=PROFILE.fuel_density_g_per_l, driver="anna"
+    )
     expected = lmm.blup(fit, lmm.group_stats(ds.data, fit.formula)["anna"])
     assert_allclose(res1.random_effects, expected)
     assert res1.random_effects[0] > 0.5  # the driver's higher intercept is seen
@@ -175,10 +208,11 @@ def test_model_ratio_without_pedal_and_rpm_comes_from_the_replay():
     """Dropping pedal and RPM: the replay of the observed speed gives nearly the same model prediction."""
     df, _ = traffic.make_trip("rural", 180.0, rng=np.random.default_rng(12))
     full = score_trip(df, PROFILE, None)
-    bare = score_trip(df.drop(columns=["gas_pedal_pct", "rpm", "fuel_mg_per_injection", "fuel_rate_lps"]),
-                      PROFILE, None)
+    bare = score_trip(
+        df.drop(columns=["gas_pedal_pct", "rpm", "fuel_mg_per_injection", "fuel_rate_lps"]), PROFILE, None
+    )
     assert any("replaying the observed speed" in w for w in bare.warnings)
-    for a, b in zip(full.minutes, bare.minutes):
+    for a, b in zip(full.minutes, bare.minutes, strict=True):
         assert b.leaf == "unscored" and b.reason == "no fuel signal"
         assert_allclose(b.predicted_observed_l, a.predicted_observed_l, rtol=0.05)
         assert_allclose(b.model_ratio, a.model_ratio, rtol=0.05)

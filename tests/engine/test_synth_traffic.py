@@ -12,9 +12,15 @@ from app.engine.synth import traffic
 DT = 0.1
 
 
-@pytest.mark.parametrize("road, v_range_kmh, a_max, b_max", [
-    ("highway", (50, 130), 1.0, 1.5), ("rural", (30, 90), 1.2, 2.0), ("urban", (0, 50), 1.5, 2.0),
-    ("congested", (10, 80), 2.0, 3.0)])
+@pytest.mark.parametrize(
+    "road, v_range_kmh, a_max, b_max",
+    [
+        ("highway", (50, 130), 1.0, 1.5),
+        ("rural", (30, 90), 1.2, 2.0),
+        ("urban", (0, 50), 1.5, 2.0),
+        ("congested", (10, 80), 2.0, 3.0),
+    ],
+)
 def test_leader_profiles_are_realistic(road, v_range_kmh, a_max, b_max):
     t, v, a = traffic.leader_profile(road, 900.0, rng=np.random.default_rng(1))
     assert len(t) == 9000 and np.all(np.diff(t) > 0)
@@ -51,10 +57,18 @@ def test_trace_has_canonical_columns_and_quantisation(trip):
     df, truth = trip
     assert df.index.name == "t_s"
     assert_allclose(np.diff(df.index.to_numpy()), DT)
-    assert set(df.columns) == {"speed_mps", "acc_mps2", "rpm", "gas_pedal_pct", "fuel_mg_per_injection",
-                               "fuel_rate_lps", "leader_gap_m", "leader_rel_speed_mps"}
+    assert set(df.columns) == {
+        "speed_mps",
+        "acc_mps2",
+        "rpm",
+        "gas_pedal_pct",
+        "fuel_mg_per_injection",
+        "fuel_rate_lps",
+        "leader_gap_m",
+        "leader_rel_speed_mps",
+    }
     kmh = df["speed_mps"].to_numpy() * 3.6
-    assert_allclose(kmh, np.round(kmh), atol=1e-9)                      # OBD speed is integer km/h
+    assert_allclose(kmh, np.round(kmh), atol=1e-9)  # OBD speed is integer km/h
     assert_allclose(df["rpm"], np.round(df["rpm"]))
     assert_allclose(df["leader_gap_m"] * 10, np.round(df["leader_gap_m"] * 10), atol=1e-9)
     # noise is zero-mean and of the stated size
@@ -78,8 +92,9 @@ def test_follower_obeys_its_acc_and_the_fuel_model(trip):
     fm = model.predict(signals.design_frame(truth.speed_mps, truth.acc_mps2, truth.throttle_pct, truth.rpm))
     assert_allclose(truth.fm_mg, np.maximum(fm, 0.0))
     prof = vehicle.load_profile("diesel_mpv")
-    q = signals.fuel_rate_lps_from_fm(df["fuel_mg_per_injection"].to_numpy(), truth.rpm, prof.cylinders,
-                                      prof.fuel_density_g_per_l)
+    q = signals.fuel_rate_lps_from_fm(
+        df["fuel_mg_per_injection"].to_numpy(), truth.rpm, prof.cylinders, prof.fuel_density_g_per_l
+    )
     assert_allclose(df["fuel_rate_lps"], q)
     assert_allclose(df["fuel_rate_lps"].sum() * DT, truth.fuel_l, rtol=0.01)
     # physically plausible consumption for a diesel MPV on the motorway: 5–10 l/100 km
@@ -90,18 +105,20 @@ def test_follower_obeys_its_acc_and_the_fuel_model(trip):
 def test_calibration_recovers_the_generating_time_gap():
     beta = el.eco_beta_for(1.4, 2.5, k_gap_per_s2=0.15, k_speed_per_s=0.6)
     _, truth = traffic.make_trip("congested", 60.0, beta=beta, rng=np.random.default_rng(4), noise=False)
-    cal = car_following.calibrate_window(truth.t_s, truth.gap_m, truth.leader_speed_mps, truth.speed_mps, dt_s=DT)
+    cal = car_following.calibrate_window(
+        truth.t_s, truth.gap_m, truth.leader_speed_mps, truth.speed_mps, dt_s=DT
+    )
     assert cal.refused is None and cal.converged
     assert_allclose(cal.time_gap_s, 1.4, atol=0.2)
 
 
 def test_driver_random_effects_change_the_fuel():
     b = np.array([0.5, 10.0, 0.05])
-    kw = dict(road="rural", duration_s=120.0, rng=None, noise=False)
+    kw = {"road": "rural", "duration_s": 120.0, "rng": None, "noise": False}
     _, base = traffic.make_trip(**kw)
     _, heavy = traffic.make_trip(random_effects=b, **kw)
-    assert_allclose(heavy.speed_mps, base.speed_mps)   # the same driving ...
-    assert heavy.fuel_l > 1.05 * base.fuel_l            # ... costs more for this driver
+    assert_allclose(heavy.speed_mps, base.speed_mps)  # the same driving ...
+    assert heavy.fuel_l > 1.05 * base.fuel_l  # ... costs more for this driver
 
 
 def test_canonical_csv_round_trip(tmp_path, trip):

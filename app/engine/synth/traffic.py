@@ -80,8 +80,9 @@ def _targets(road: str, duration_s: float, rng: np.random.Generator) -> list[tup
     return segs
 
 
-def leader_profile(road: str, duration_s: float, *, rng: np.random.Generator, dt_s: float = 0.1,
-                   v0_mps: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def leader_profile(
+    road: str, duration_s: float, *, rng: np.random.Generator, dt_s: float = 0.1, v0_mps: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeded leader speed profile of a road type (module docstring).
 
     Parameters
@@ -106,13 +107,13 @@ def leader_profile(road: str, duration_s: float, *, rng: np.random.Generator, dt
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
     a_max, b_max, jerk, tau = _ROAD_DYNAMICS[road]
-    n = int(round(duration_s / dt_s))
+    n = round(duration_s / dt_s)
     segs = _targets(road, duration_s + 60.0, rng)
     target = np.empty(n)
     k = 0
     for v, hold in segs:
-        m = int(round(hold / dt_s))
-        target[k:k + m] = v
+        m = round(hold / dt_s)
+        target[k : k + m] = v
         k += m
         if k >= n:
             break
@@ -240,15 +241,34 @@ def make_trip(
     t = np.arange(n) * dt_s
     gap0 = standstill_gap_m + time_gap_s * v_l[0] if math.isfinite(time_gap_s) else 30.0
     x_l = gap0 + np.concatenate([[0.0], np.cumsum(0.5 * (v_l[1:] + v_l[:-1]) * dt_s)])
-    run = simulate_closed_loop(prof, b, x_l, v_l, a_l, v_l, x0_m=0.0, v0_mps=float(v_l[0]), a0_mps2=0.0,
-                               limits_arr=limits.as_array(), dt_control_s=dt_s)
+    run = simulate_closed_loop(
+        prof,
+        b,
+        x_l,
+        v_l,
+        a_l,
+        v_l,
+        x0_m=0.0,
+        v0_mps=float(v_l[0]),
+        a0_mps2=0.0,
+        limits_arr=limits.as_array(),
+        dt_control_s=dt_s,
+    )
     terms = tuple(getattr(model, "random_terms", ()))
     b_fuel = None if random_effects is None or not terms else np.asarray(random_effects, dtype=float)
     cyl, rho = int(prof.cylinders), float(prof.fuel_density_g_per_l)
     frame = signals.design_frame(run.speed_mps, run.acc_mps2, run.throttle_pct, run.rpm)
     fm = np.maximum(np.asarray(model.predict(frame, b_fuel), dtype=float), 0.0)
-    q_true = predict_fuel_rate_lps(model, run.speed_mps, run.acc_mps2, run.throttle_pct, run.rpm, b_fuel,
-                                   cylinders=cyl, fuel_density_g_per_l=rho)
+    q_true = predict_fuel_rate_lps(
+        model,
+        run.speed_mps,
+        run.acc_mps2,
+        run.throttle_pct,
+        run.rpm,
+        b_fuel,
+        cylinders=cyl,
+        fuel_density_g_per_l=rho,
+    )
     gap = x_l - run.x_m
     if noise:
         speed_kmh = np.maximum(np.round(run.speed_mps * 3.6 + rng.normal(0, 0.3, n)), 0.0)
@@ -277,11 +297,26 @@ def make_trip(
         index=pd.Index(t, name="t_s"),
     )
     truth = TripTruth(
-        road=road, profile=profile, beta=b, time_gap_s=time_gap_s, standstill_gap_m=standstill_gap_m,
+        road=road,
+        profile=profile,
+        beta=b,
+        time_gap_s=time_gap_s,
+        standstill_gap_m=standstill_gap_m,
         random_effects=None if random_effects is None else np.asarray(random_effects, dtype=float),
-        t_s=t, leader_speed_mps=v_l, leader_x_m=x_l, speed_mps=run.speed_mps, acc_mps2=run.acc_mps2,
-        x_m=run.x_m, gap_m=gap, rpm=run.rpm, throttle_pct=run.throttle_pct, gear=run.gear, fm_mg=fm,
-        fuel_rate_lps=q_true, fuel_l=float(np.sum(q_true) * dt_s), min_gap_m=float(np.min(gap)),
+        t_s=t,
+        leader_speed_mps=v_l,
+        leader_x_m=x_l,
+        speed_mps=run.speed_mps,
+        acc_mps2=run.acc_mps2,
+        x_m=run.x_m,
+        gap_m=gap,
+        rpm=run.rpm,
+        throttle_pct=run.throttle_pct,
+        gear=run.gear,
+        fm_mg=fm,
+        fuel_rate_lps=q_true,
+        fuel_l=float(np.sum(q_true) * dt_s),
+        min_gap_m=float(np.min(gap)),
     )
     return trace, truth
 
