@@ -253,10 +253,12 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
     Returns the state means (n×5), their variances (n×5) and the innovation log-likelihood.
     """
     n = t_s.shape[0]
+    m_hist = n if smooth else 1  # the covariance history is only needed by the RTS pass
     xf = np.zeros((n, _N))
-    pf = np.zeros((n, _N, _N))
-    xp = np.zeros((n, _N))
-    pp = np.zeros((n, _N, _N))
+    var = np.zeros((n, _N))
+    pf = np.zeros((m_hist, _N, _N))
+    xp = np.zeros((m_hist, _N))
+    pp = np.zeros((m_hist, _N, _N))
     # measurement rows: gap = s, rel = v_L - v_F, speed = v_F, acc = a_F
     h = np.zeros((4, _N))
     h[0, 0] = 1.0
@@ -297,7 +299,8 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
             for i in range(_N):
                 for j in range(_N):
                     p[i, j] += q[i, j]
-        _store(xp, pp, k, x, p)
+        if smooth:
+            _store(xp, pp, k, x, p)
         for m in range(4):
             zm = z[k, m]
             if np.isnan(zm):
@@ -322,7 +325,12 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
                     p[i, j] = v
                     p[j, i] = v
             loglik += -0.5 * (np.log(2.0 * np.pi * s) + nu * nu * inv_s)
-        _store(xf, pf, k, x, p)
+        if smooth:
+            _store(xf, pf, k, x, p)
+        else:
+            for i in range(_N):
+                xf[k, i] = x[i]
+                var[k, i] = p[i, i]
     if smooth:
         fp = np.zeros((_N, _N))
         gt = np.zeros((_N, _N))
@@ -350,10 +358,9 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
             for i in range(_N):
                 for j in range(_N):
                     pf[k, i, j] += 0.5 * (fp[i, j] + fp[j, i])
-    var = np.zeros((n, _N))
-    for k in range(n):
-        for i in range(_N):
-            var[k, i] = pf[k, i, i]
+        for k in range(n):
+            for i in range(_N):
+                var[k, i] = pf[k, i, i]
     return xf, var, loglik
 
 
