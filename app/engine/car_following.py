@@ -104,6 +104,7 @@ __all__ = [
     "cruise_command",
     "gains_from_beta",
     "implied_equilibrium",
+    "leader_position_from_gap",
     "simulate_follower",
 ]
 
@@ -577,7 +578,8 @@ class FollowerRun:
     """Trajectory of the point-mass follower (position 0 at the start, leader position in the same frame).
 
     t_s [s], x_m [m], gap_m [m], speed_mps [m/s], acc_mps2 [m/s²] (applied over the step that starts at the
-    sample), stage (which block set the command, ``STAGE_NAMES``), min_gap_m [m], collided (gap ≤ 0 at a sample).
+    sample), stage (which block set the command, ``STAGE_NAMES``), min_gap_m [m], collided (gap ≤ 0 at a sample),
+    stage_share (share of steps per block, by name).
     """
 
     t_s: np.ndarray
@@ -589,6 +591,27 @@ class FollowerRun:
     min_gap_m: float
     collided: bool
     stage_share: dict = field(default_factory=dict)
+
+
+def leader_position_from_gap(gap_m, v_f_mps, dt_s: float = 0.1) -> np.ndarray:
+    """Leader rear position [m] in the follower's frame: the follower's odometry (trapezoidal integral of its
+    speed, 0 at the first sample) plus the measured gap; a replay against it reproduces the observed gap exactly
+    when it reproduces the observed speed.
+
+    Parameters
+    ----------
+    gap_m : bumper-to-bumper gap [m].
+    v_f_mps : follower speed [m/s].
+    dt_s : sample step [s].
+    """
+    dt_s = _check_dt(dt_s)
+    gap = np.asarray(gap_m, dtype=float)
+    v_f = np.asarray(v_f_mps, dtype=float)
+    if gap.ndim != 1 or gap.shape != v_f.shape:
+        raise ValueError(f"gap_m and v_f_mps must be 1-D and of equal shape, got {gap.shape} and {v_f.shape}")
+    x_l = gap.copy()
+    x_l[1:] += np.cumsum(0.5 * (v_f[1:] + v_f[:-1]) * dt_s)
+    return x_l
 
 
 def _leader_kinematics(v_l: np.ndarray, x_l: np.ndarray | None, gap0_m: float | None, dt_s: float):
@@ -918,10 +941,7 @@ def calibrate_window(
         start = beta_from_physical(1.5, 3.0, 0.1, 0.6, dt_s)
     packing = _Packing(free, gains_from_beta(start, dt_s))
     lim = limits.as_array()
-    x_l = gap.copy()
-    x_l[1:] += np.cumsum(0.5 * (v_f[1:] + v_f[:-1]) * dt_s)
-    a_l = np.zeros(n)
-    a_l[1:] = np.diff(v_l) / dt_s
+    x_l, a_l = _leader_kinematics(v_l, leader_position_from_gap(gap, v_f, dt_s), None, dt_s)
     a_f0 = float((v_f[1] - v_f[0]) / dt_s)
     x_sim = np.empty(n)
     v_sim = np.empty(n)

@@ -398,7 +398,8 @@ def test_openacc_followers_calibrate_to_plausible_acc_settings(follower):
     finite = np.isfinite(gap) & np.isfinite(v_l) & np.isfinite(v_f)
     stop = int(np.argmin(finite)) if not finite.all() else t.size
     g, vl, vf = gap[:stop], v_l[:stop], v_f[:stop]
-    x_l = g + np.r_[0.0, np.cumsum(0.5 * (vf[1:] + vf[:-1]) * DT)]
+    x_l = cf.leader_position_from_gap(g, vf, DT)
+    assert_allclose(x_l[1:] - x_l[:-1], g[1:] - g[:-1] + 0.5 * (vf[1:] + vf[:-1]) * DT, rtol=1e-9, atol=1e-9)
     for beta in [c.beta for c in fitted] + [AGGRESSIVE]:
         run = cf.simulate_follower(beta, LIM, t[:stop], vl, v_f0_mps=vf[0], x_l_m=x_l)
         assert not run.collided and run.min_gap_m > LIM.s_min_m
