@@ -6,11 +6,12 @@ Figures, each against a peer in the same run:
    scipy ``least_squares`` (default trust-region method, finite-difference Jacobian) on the residuals of
    ``simulate_follower``, same windows, same start values. Target: well under 0.2 s for the hour.
 2. the same learning mode on the real OpenACC ZalaZone platoon (4 followers × 445 s), scaled to one hour.
-3. the closed-loop point-mass simulator (sampler → profiler → tutor) over one hour: ``simulate_follower`` against
-   a plain-Python per-step loop calling the same numba ``acc_command``, and against a pure-Python implementation of
-   the same equations.
+3. the closed-loop point-mass simulator (sampler → profiler → tutor) over one hour: ``simulate_follower``
+   against a plain-Python per-step loop calling the same numba ``acc_command``, and against a
+   pure-Python implementation of the same equations.
 
-Run: ``.venv/bin/python bench/car_following.py`` (times are the best of a few repeats, CPU time of this process).
+Run: ``.venv/bin/python bench/car_following.py`` (times are the best of a few repeats, CPU time of this
+process).
 """
 
 from __future__ import annotations
@@ -42,8 +43,12 @@ def synthetic_hour(seed: int = 1):
     rng = np.random.default_rng(seed)
     n = 36_000
     t = np.arange(n) * DT
-    v_l = (18.0 + 3.0 * np.sin(2 * np.pi * t / 31.0) + 1.5 * np.sin(2 * np.pi * t / 9.7)
-           + 2.0 * np.sin(2 * np.pi * t / 311.0))
+    v_l = (
+        18.0
+        + 3.0 * np.sin(2 * np.pi * t / 31.0)
+        + 1.5 * np.sin(2 * np.pi * t / 9.7)
+        + 2.0 * np.sin(2 * np.pi * t / 311.0)
+    )
     beta = cf.beta_from_physical(1.3, 3.5, 0.12, 0.5)
     run = cf.simulate_follower(beta, cf.AccLimits(), t, v_l, v_f0_mps=v_l[0], gap0_m=3.5 + 1.3 * v_l[0])
     gap = run.gap_m + rng.normal(0.0, 0.2, n)
@@ -52,7 +57,8 @@ def synthetic_hour(seed: int = 1):
 
 
 def peer_calibrate(t, gap, v_l, v_f, window: int = 600) -> list[float]:
-    """Straightforward learning mode: least_squares (trf, 2-point Jacobian) on simulate_follower's residuals."""
+    """Straightforward learning mode: least_squares (trf, 2-point Jacobian) on simulate_follower's
+    residuals."""
     limits = cf.AccLimits()
     out = []
     for lo in range(0, t.size, window):
@@ -62,8 +68,9 @@ def peer_calibrate(t, gap, v_l, v_f, window: int = 600) -> list[float]:
 
         def residuals(x, tt=tt, g=g, vl=vl, vf=vf, x_l=x_l):
             beta = cf.beta_from_gains(x * np.array([0.3, 0.5, 0.5, 0.1]), DT)
-            run = cf.simulate_follower(beta, limits, tt, vl, v_f0_mps=vf[0], x_l_m=x_l,
-                                       a_f0_mps2=(vf[1] - vf[0]) / DT)
+            run = cf.simulate_follower(
+                beta, limits, tt, vl, v_f0_mps=vf[0], x_l_m=x_l, a_f0_mps2=(vf[1] - vf[0]) / DT
+            )
             return np.r_[run.gap_m[1:] - g[1:], (run.speed_mps[1:] - vf[1:]) / 0.5]
 
         x0 = cf.gains_from_beta(cf.DEFAULT_HUMAN_BETA, DT) / np.array([0.3, 0.5, 0.5, 0.1])
@@ -143,11 +150,16 @@ def main() -> None:
     peer_t = peer_calibrate(t[:6000], gap[:6000], v_l[:6000], v_f[:6000])
     peer = best_of(lambda: peer_calibrate(t[:6000], gap[:6000], v_l[:6000], v_f[:6000]), repeat=1) * 6
     med = float(np.median([c.time_gap_s for c in cals]))
-    print(f"calibration, 1 h synthetic 10 Hz (60 windows): {ours:.3f} s (target < 0.2 s: "
-          f"{'met' if ours < 0.2 else 'MISSED'}); peer least_squares+FD {peer:.3f} s (10 windows x 6); "
-          f"ratio {peer / ours:.1f}x; median time gap {med:.3f} s (truth 1.3), peer {np.median(peer_t):.3f} s")
+    print(
+        f"calibration, 1 h synthetic 10 Hz (60 windows): {ours:.3f} s (target < 0.2 s: "
+        f"{'met' if ours < 0.2 else 'MISSED'}); peer least_squares+FD {peer:.3f} s (10 windows x 6); "
+        f"ratio {peer / ours:.1f}x; median time gap {med:.3f} s (truth 1.3), peer {np.median(peer_t):.3f} s"
+    )
     per_window = ours / len(cals)
-    print(f"calibration per window: {1000 * per_window:.2f} ms, nit median {np.median([c.nit for c in cals]):.0f}")
+    print(
+        f"calibration per window: {1000 * per_window:.2f} ms, "
+        f"nit median {np.median([c.nit for c in cals]):.0f}"
+    )
 
     if OPENACC.exists():
         from app.ingest import read_trace
@@ -162,8 +174,11 @@ def main() -> None:
             total += best_of(functools.partial(cf.calibrate_trace, tt, g, vl, vf))
             windows += len(cf.calibrate_trace(tt, g, vl, vf))
         hour = total / windows * 60
-        print(f"calibration, OpenACC 4 followers ({windows} windows incl. refused tails): {1000 * total / windows:.2f} "
-              f"ms/window = {hour:.3f} s per hour of trace (target < 0.2 s: {'met' if hour < 0.2 else 'MISSED'})")
+        print(
+            f"calibration, OpenACC 4 followers ({windows} windows incl. refused tails): "
+            f"{1000 * total / windows:.2f} ms/window = {hour:.3f} s per hour of trace "
+            f"(target < 0.2 s: {'met' if hour < 0.2 else 'MISSED'})"
+        )
 
     beta = cf.beta_from_physical(1.3, 3.5, 0.12, 0.5)
     limits = cf.AccLimits()
@@ -173,12 +188,19 @@ def main() -> None:
     loop = best_of(lambda: python_loop_simulate(beta, limits.as_array(), v_l, x_l, v_f[0]), repeat=1)
     pure = best_of(lambda: pure_python_simulate(beta, limits, v_l, x_l, v_f[0]), repeat=1)
     ref = cf.simulate_follower(beta, limits, t, v_l, v_f0_mps=v_f[0], x_l_m=x_l).gap_m
-    agree = max(np.abs(python_loop_simulate(beta, limits.as_array(), v_l, x_l, v_f[0]) - ref).max(),
-                np.abs(pure_python_simulate(beta, limits, v_l, x_l, v_f[0]) - ref).max())
-    print(f"simulate_follower, 1 h at 10 Hz (36,000 steps): {1000 * sim:.2f} ms = {t.size / sim / 1e6:.1f} M steps/s, "
-          f"{3600 / sim:,.0f}x real time")
-    print(f"  peer: Python loop around numba acc_command {1000 * loop:.0f} ms (ratio {loop / sim:.0f}x); "
-          f"pure Python {1000 * pure:.0f} ms (ratio {pure / sim:.0f}x); max gap difference {agree:.2e} m")
+    agree = max(
+        np.abs(python_loop_simulate(beta, limits.as_array(), v_l, x_l, v_f[0]) - ref).max(),
+        np.abs(pure_python_simulate(beta, limits, v_l, x_l, v_f[0]) - ref).max(),
+    )
+    print(
+        f"simulate_follower, 1 h at 10 Hz (36,000 steps): {1000 * sim:.2f} ms = "
+        f"{t.size / sim / 1e6:.1f} M steps/s, "
+        f"{3600 / sim:,.0f}x real time"
+    )
+    print(
+        f"  peer: Python loop around numba acc_command {1000 * loop:.0f} ms (ratio {loop / sim:.0f}x); "
+        f"pure Python {1000 * pure:.0f} ms (ratio {pure / sim:.0f}x); max gap difference {agree:.2e} m"
+    )
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 """``ecoleaf calibrate-acc DATA [--window-s 60] [--step-s S] [--format F] [--follower N] [--json]``.
 
 Learning mode of the human-like ACC (app.engine.car_following) over a trace any ingest reader understands: one
-calibration per window (default one minute), with the implied time gap and stand-still gap, the replay's gap RMSE,
-and the reason when a window is refused.
+calibration per window (default one minute), with the implied time gap and stand-still gap, the replay's gap
+RMSE, and the reason when a window is refused.
 """
 
 from __future__ import annotations
@@ -54,8 +54,11 @@ def run(args: argparse.Namespace) -> int:
     data = trace.data
     missing = [c for c in REQUIRED if c not in data.columns]
     if missing:
-        print(f"ecoleaf calibrate-acc: {args.data} has no {', '.join(missing)}: ACC calibration needs the gap and "
-              "relative speed of a leader", file=sys.stderr)
+        print(
+            f"ecoleaf calibrate-acc: {args.data} has no {', '.join(missing)}: ACC calibration needs the gap "
+            "and relative speed of a leader",
+            file=sys.stderr,
+        )
         return 2
     t_s = data.index.to_numpy(dtype=float)
     v_f = data["speed_mps"].to_numpy(dtype=float)
@@ -71,10 +74,20 @@ def run(args: argparse.Namespace) -> int:
         windows = []
         for c in cals:
             row = c.to_dict()
-            windows.append({"t_start_s": row["t_start_s"], "beta": row["beta"], "time_gap_s": row["time_gap_s"],
-                            "standstill_gap_m": row["standstill_gap_m"], "rmse_m": row["rmse_m"],
-                            "refused": row["refused"], "rmse_speed_mps": row["rmse_speed_mps"], "n": row["n"],
-                            "converged": row["converged"], "warnings": row["warnings"]})
+            windows.append(
+                {
+                    "t_start_s": row["t_start_s"],
+                    "beta": row["beta"],
+                    "time_gap_s": row["time_gap_s"],
+                    "standstill_gap_m": row["standstill_gap_m"],
+                    "rmse_m": row["rmse_m"],
+                    "refused": row["refused"],
+                    "rmse_speed_mps": row["rmse_speed_mps"],
+                    "n": row["n"],
+                    "converged": row["converged"],
+                    "warnings": row["warnings"],
+                }
+            )
         print(json.dumps({"windows": windows, "summary": summary}, indent=2))
         return 0
     print(f"{'t_start_s':>9}  {'time_gap_s':>10}  {'standstill_m':>12}  {'rmse_m':>7}  {'n':>5}  note")
@@ -83,15 +96,20 @@ def run(args: argparse.Namespace) -> int:
             print(f"{c.t_start_s:9.1f}  {'-':>10}  {'-':>12}  {'-':>7}  {c.n:5d}  refused: {c.refused}")
         else:
             note = "; ".join(c.warnings)
-            print(f"{c.t_start_s:9.1f}  {c.time_gap_s:10.2f}  {c.standstill_gap_m:12.2f}  {c.rmse_gap_m:7.2f}  "
-                  f"{c.n:5d}  {note}")
+            print(
+                f"{c.t_start_s:9.1f}  {c.time_gap_s:10.2f}  {c.standstill_gap_m:12.2f}  {c.rmse_gap_m:7.2f}  "
+                f"{c.n:5d}  {note}"
+            )
 
     def fmt(value: float | None, unit: str) -> str:
         return "n/a" if value is None else f"{value:.2f} {unit}"
 
-    print(f"median time gap {fmt(summary['median_time_gap_s'], 's')}, median stand-still gap "
-          f"{fmt(summary['median_standstill_gap_m'], 'm')}, median gap RMSE {fmt(summary['median_rmse_m'], 'm')}; "
-          f"{summary['n_windows']} windows, {summary['n_refused']} refused")
+    print(
+        f"median time gap {fmt(summary['median_time_gap_s'], 's')}, median stand-still gap "
+        f"{fmt(summary['median_standstill_gap_m'], 'm')}, "
+        f"median gap RMSE {fmt(summary['median_rmse_m'], 'm')}; "
+        f"{summary['n_windows']} windows, {summary['n_refused']} refused"
+    )
     return 0
 
 
@@ -103,8 +121,12 @@ def _positive(text: str) -> float:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("calibrate-acc", help="calibrate the human-like ACC per window of a car-following trace")
-    p.add_argument("data", help="trace file in any format `ecoleaf ingest` reads (needs gap and relative speed)")
+    p = subparsers.add_parser(
+        "calibrate-acc", help="calibrate the human-like ACC per window of a car-following trace"
+    )
+    p.add_argument(
+        "data", help="trace file in any format `ecoleaf ingest` reads (needs gap and relative speed)"
+    )
     p.add_argument("--window-s", type=_positive, default=60.0, help="window length [s] (default 60)")
     p.add_argument("--step-s", type=_positive, default=None, help="window step [s] (default = window)")
     p.add_argument("--format", choices=sorted(READERS), help="skip format detection")

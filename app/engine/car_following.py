@@ -1,12 +1,12 @@
 """Human-like linear ACC: running mode (sampler, profiler, tutor) and learning mode (thesis ch. IV §4.1).
 
-Model (Bifulco, Pariota et al. 2011; thesis §4.1, "Driver" and "Simulated Driver" blocks). The follower's desired
-change of gap over the next step is linear in leader speed, own speed and gap::
+Model (Bifulco, Pariota et al. 2011; thesis §4.1, "Driver" and "Simulated Driver" blocks). The follower's
+desired change of gap over the next step is linear in leader speed, own speed and gap::
 
     Δs*(t+Δt) = β0 + β1·v_L(t) + β2·v_F(t) + β3·s(t)                              (β0 [m], β1, β2 [s], β3 [-])
 
-Equilibrium (Δs* = 0, v_L = v_F = v) gives ``s = s0 + T·v`` with the stand-still gap ``s0 = −β0/β3`` [m] and the
-time gap ``T = −(β1+β2)/β3`` [s]. β belongs to the step Δt it was identified at (0.1 s at 10 Hz).
+Equilibrium (Δs* = 0, v_L = v_F = v) gives ``s = s0 + T·v`` with the stand-still gap ``s0 = −β0/β3`` [m] and
+the time gap ``T = −(β1+β2)/β3`` [s]. β belongs to the step Δt it was identified at (0.1 s at 10 Hz).
 
 Running mode, one call of :func:`acc_command` per control step:
 
@@ -18,51 +18,52 @@ Running mode, one call of :func:`acc_command` per control step:
   a driver with gap gain k_s [1/s²], speed gain k_v [1/s], time gap T and stand-still gap s0 has
   ``γ = (−k_s·s0, k_v, −k_v − k_s·T, k_s)`` — :func:`beta_from_physical`. The gains are O(0.1–1) while β1 ≈ Δt
   and β2 ≈ −Δt, so every fit works on γ (:class:`_Packing`); β is what is reported and stored.
-* profiler — comfort limits ``a_min ≤ a ≤ a_max`` and the jerk limit ``|a − a_prev| ≤ j_max·Δt``, so the applied
-  profile is continuous and piecewise linear.
+* profiler — comfort limits ``a_min ≤ a ≤ a_max`` and the jerk limit ``|a − a_prev| ≤ j_max·Δt``, so the
+  applied profile is continuous and piecewise linear.
 * tutor — overrides the profile (down to the emergency braking ``−b_safe``, jerk ignored) to stay safe:
   time-to-collision floor: when closing with ``s/(v_F − v_L) < TTC_min``, brake at least at
-  ``min(a_L, 0) − (v_F − v_L)²/(2(s − s_min))``; and a Gipps (1981)-type safe speed: the speed ``w`` at the end of
-  the step must let the follower stop behind a leader that brakes now at its physical limit b_L::
+  ``min(a_L, 0) − (v_F − v_L)²/(2(s − s_min))``; and a Gipps (1981)-type safe speed: the speed ``w`` at the
+  end of the step must let the follower stop behind a leader that brakes now at its physical limit b_L::
 
       (v_F + w)·Δt/2 + w·τ + w²/(2b̃) ≤ s + v_L²/(2b_L) − s_min,      b̃ = min(b_safe, b_L),
 
-  i.e. ``w_safe = b̃·(−c + sqrt(c² + 2(S − v_F·Δt/2)/b̃))`` with ``c = Δt/2 + τ`` and ``S`` the right-hand side,
-  and ``a ≤ (w_safe − v_F)/Δt``.
+  i.e. ``w_safe = b̃·(−c + sqrt(c² + 2(S − v_F·Δt/2)/b̃))`` with ``c = Δt/2 + τ`` and ``S`` the right-hand
+  side, and ``a ≤ (w_safe − v_F)/Δt``.
 
 Safety guarantee (point-mass follower, exact constant-acceleration steps with a stop at v = 0, as in
 :func:`simulate_follower`). Let ``L = x_L + v_L²/(2b_L)`` be the leader's stopping point and
 ``F = x_F + v_F²/(2b̃)`` the follower's. If the leader's deceleration never exceeds b_L, L never decreases
-(dL/dt = v_L(1 + a_L/b_L) ≥ 0). Within a step of constant acceleration a ≥ −b_safe, F is monotone, and braking at
-−b_safe does not increase it; the tutor only allows steps whose end state satisfies F + w·τ ≤ L(start) − s_min, and
-otherwise brakes at −b_safe. Hence if ``D = L − F − s_min ≥ 0`` holds once, it holds at every instant after.
-With b̃ ≤ b_L, D ≥ 0 gives ``s ≥ s_min`` whenever the follower is not slower than the leader, so the gap can
-never shrink below s_min (it can only shrink while v_F > v_L): **no collision, and s ≥ s_min, for any leader that
-brakes no harder than b_L, from any initial state with D ≥ 0.** An initial state with D < 0 (e.g. a cut-in closer
-than physics allows) gets full braking at b_safe, which is the best any controller can do. The TTC floor and the
-comfort profile only ever lower the command further, so they do not weaken the guarantee. A measured leader whose
-noisy speed shows decelerations beyond b_L is outside the guarantee; the tests replay the OpenACC leaders directly.
+(dL/dt = v_L(1 + a_L/b_L) ≥ 0). Within a step of constant acceleration a ≥ −b_safe, F is monotone, and braking
+at −b_safe does not increase it; the tutor only allows steps whose end state satisfies F + w·τ ≤ L(start) −
+s_min, and otherwise brakes at −b_safe. Hence if ``D = L − F − s_min ≥ 0`` holds once, it holds at every
+instant after. With b̃ ≤ b_L, D ≥ 0 gives ``s ≥ s_min`` whenever the follower is not slower than the leader,
+so the gap can never shrink below s_min (it can only shrink while v_F > v_L): **no collision, and s ≥ s_min,
+for any leader that brakes no harder than b_L, from any initial state with D ≥ 0.** An initial state with D <
+0 (e.g. a cut-in closer than physics allows) gets full braking at b_safe, which is the best any controller can
+do. The TTC floor and the comfort profile only ever lower the command further, so they do not weaken the
+guarantee. A measured leader whose noisy speed shows decelerations beyond b_L is outside the guarantee; the
+tests replay the OpenACC leaders directly.
 
 Free flow (no leader): :func:`cruise_command` = ``(v_set − v_F)/τ_cruise`` through the same profiler.
 
 Learning mode (thesis §4.1: "finding the regression parameters that minimize the distance between the observed
 vehicle kinematics and the kinematics reproduced by the model", one minute = 600 samples at 10 Hz):
-:func:`calibrate_window` runs the closed loop (sampler → profiler → tutor → point mass) from the window's first
-observed state against the observed leader (leader position = follower odometry + gap) and least-squares the
-simulated gap and speed against the observed ones::
+:func:`calibrate_window` runs the closed loop (sampler → profiler → tutor → point mass) from the window's
+first observed state against the observed leader (leader position = follower odometry + gap) and least-squares
+the simulated gap and speed against the observed ones::
 
     min_γ  Σ_k ((s_sim,k − s_k)/σ_s)² + ((v_sim,k − v_F,k)/σ_v)² + ((s0(γ) − s̄0)/σ_s0)² + ((T(γ) − T̄)/σ_T)²
 
-over the samples k = r, 2r, ... (r = ``residual_stride``, default 5: the replay runs at 10 Hz and is compared at
-2 Hz), with Levenberg–Marquardt (scipy ``least_squares(method="lm")``) and an exact Jacobian from forward
-sensitivity equations carried through the loop. The gap gain is optimised as log k_s (a fitted driver always closes an opening
-gap, so T is defined). The two weak priors (s0 ≈ 3 ± 2 m, T ≈ 1.5 ± 1 s) only decide what the data cannot: at an
-almost constant speed ``s ≈ s0 + T·v`` is one equation in two unknowns. Only genuine car-following samples are used
-(leader present and closer than a bound, own speed above a bound, contiguous), and windows without excitation
-(relative speed or speed hardly varying) are refused with the reason. One-step least squares on Δs alone is
-ill-conditioned at 10 Hz (Δs is almost exactly Δt·(v_L − v_F), DESIGN.md); its well-conditioned acceleration form
-— regress the observed acceleration on (1, v_L, v_F, s) in γ — gives a start value and the recursive live
-estimator :class:`RecursiveAccEstimator`.
+over the samples k = r, 2r, ... (r = ``residual_stride``, default 5: the replay runs at 10 Hz and is compared
+at 2 Hz), with Levenberg–Marquardt (scipy ``least_squares(method="lm")``) and an exact Jacobian from forward
+sensitivity equations carried through the loop. The gap gain is optimised as log k_s (a fitted driver always
+closes an opening gap, so T is defined). The two weak priors (s0 ≈ 3 ± 2 m, T ≈ 1.5 ± 1 s) only decide what
+the data cannot: at an almost constant speed ``s ≈ s0 + T·v`` is one equation in two unknowns. Only genuine
+car-following samples are used (leader present and closer than a bound, own speed above a bound, contiguous),
+and windows without excitation (relative speed or speed hardly varying) are refused with the reason. One-step
+least squares on Δs alone is ill-conditioned at 10 Hz (Δs is almost exactly Δt·(v_L − v_F), DESIGN.md); its
+well-conditioned acceleration form — regress the observed acceleration on (1, v_L, v_F, s) in γ — gives a
+start value and the recursive live estimator :class:`RecursiveAccEstimator`.
 """
 
 from __future__ import annotations
@@ -143,8 +144,8 @@ class AccLimits:
     ttc_min_s : time-to-collision floor [s].
     b_safe_mps2 : the follower's emergency braking, used only by the tutor [m/s²], positive.
     reaction_s : extra reaction margin of the safe speed, beyond the control step [s].
-    b_lead_mps2 : the hardest braking assumed of any leader [m/s²], positive; the no-collision guarantee holds for
-        every leader that never brakes harder.
+    b_lead_mps2 : the hardest braking assumed of any leader [m/s²], positive; the no-collision guarantee holds
+        for every leader that never brakes harder.
     cruise_tau_s : time constant of the free-flow speed controller [s].
     """
 
@@ -190,7 +191,7 @@ class AccLimits:
         return out
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # parameter conversions
 
 
@@ -253,8 +254,11 @@ def beta_from_physical(
     speed_gain_per_s : k_v [1/s], >= 0.
     dt_s : model step [s].
     """
-    for name, value in (("time_gap_s", time_gap_s), ("standstill_gap_m", standstill_gap_m),
-                        ("speed_gain_per_s", speed_gain_per_s)):
+    for name, value in (
+        ("time_gap_s", time_gap_s),
+        ("standstill_gap_m", standstill_gap_m),
+        ("speed_gain_per_s", speed_gain_per_s),
+    ):
         if not (np.isfinite(value) and value >= 0.0):
             raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
     if not (np.isfinite(gap_gain_per_s2) and gap_gain_per_s2 > 0.0):
@@ -277,7 +281,7 @@ def implied_equilibrium(beta) -> tuple[float, float]:
     return float(-(beta[1] + beta[2]) / beta[3]), float(-beta[0] / beta[3])
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # running mode kernels
 
 
@@ -450,9 +454,11 @@ def _point_mass_step(x_m, v_mps, a_mps2, dt_s):
 
 
 @njit(cache=True)
-def _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_out, v_out, a_out, stage_out, jac_s, jac_v):
-    """Closed loop against a given leader; fills the outputs and, for the `free` gain indices, the sensitivities
-    ∂gap/∂γ and ∂v_F/∂γ (forward sensitivity equations, exact for the piecewise-smooth loop)."""
+def _simulate(
+    gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_out, v_out, a_out, stage_out, jac_s, jac_v
+):
+    """Closed loop against a given leader; fills the outputs and, for the `free` gain indices, the
+    sensitivities ∂gap/∂γ and ∂v_F/∂γ (forward sensitivity equations, exact for the piecewise-smooth loop)."""
     n = x_l.shape[0]
     nf = free.shape[0]
     sx = np.zeros(nf)
@@ -526,8 +532,34 @@ def _unpack(x, fixed, free, scale, log3):
 
 
 @njit(cache=True)
-def _objective(x, fixed, free, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors, stride,
-               x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_out, jac_out):
+def _objective(
+    x,
+    fixed,
+    free,
+    scale,
+    log3,
+    lim,
+    x_l,
+    v_l,
+    a_l,
+    v_f0,
+    a_f0,
+    dt_s,
+    gap,
+    v_f,
+    w_s,
+    w_v,
+    priors,
+    stride,
+    x_sim,
+    v_sim,
+    a_sim,
+    stage,
+    jac_s,
+    jac_v,
+    res_out,
+    jac_out,
+):
     """Learning-mode residuals and their Jacobian with respect to the optimiser vector x.
 
     Rows 0..m−1: w_s·(s_sim − s) and rows m..2m−1: w_v·(v_sim − v_F) at the samples stride, 2·stride, ...
@@ -578,8 +610,8 @@ class FollowerRun:
     """Trajectory of the point-mass follower (position 0 at the start, leader position in the same frame).
 
     t_s [s], x_m [m], gap_m [m], speed_mps [m/s], acc_mps2 [m/s²] (applied over the step that starts at the
-    sample), stage (which block set the command, ``STAGE_NAMES``), min_gap_m [m], collided (gap ≤ 0 at a sample),
-    stage_share (share of steps per block, by name).
+    sample), stage (which block set the command, ``STAGE_NAMES``), min_gap_m [m], collided (gap ≤ 0 at a
+    sample), stage_share (share of steps per block, by name).
     """
 
     t_s: np.ndarray
@@ -595,8 +627,8 @@ class FollowerRun:
 
 def leader_position_from_gap(gap_m, v_f_mps, dt_s: float = 0.1) -> np.ndarray:
     """Leader rear position [m] in the follower's frame: the follower's odometry (trapezoidal integral of its
-    speed, 0 at the first sample) plus the measured gap; a replay against it reproduces the observed gap exactly
-    when it reproduces the observed speed.
+    speed, 0 at the first sample) plus the measured gap; a replay against it reproduces the observed gap
+    exactly when it reproduces the observed speed.
 
     Parameters
     ----------
@@ -649,7 +681,8 @@ def simulate_follower(
     v_l_mps : leader speed at the samples [m/s].
     v_f0_mps : follower speed at t_s[0] [m/s].
     gap0_m : initial gap [m]; the leader position is then the trapezoidal integral of v_l_mps.
-    x_l_m : leader rear position [m] in the follower's frame (follower front at 0 at t_s[0]); overrides gap0_m.
+    x_l_m : leader rear position [m] in the follower's frame (follower front at 0 at t_s[0]); overrides
+        gap0_m.
     a_f0_mps2 : follower acceleration before t_s[0] [m/s²] (jerk limit of the first step).
     dt_s : step [s].
     """
@@ -677,21 +710,45 @@ def simulate_follower(
     stage = np.empty(n, dtype=np.int64)
     free = np.empty(0, dtype=np.int64)
     dummy = np.empty((n, 0))
-    _simulate(gains, limits.as_array(), x_l, v_l, a_l, float(v_f0_mps), float(a_f0_mps2), dt_s, free,
-              x, v, a, stage, dummy, dummy)
+    _simulate(
+        gains,
+        limits.as_array(),
+        x_l,
+        v_l,
+        a_l,
+        float(v_f0_mps),
+        float(a_f0_mps2),
+        dt_s,
+        free,
+        x,
+        v,
+        a,
+        stage,
+        dummy,
+        dummy,
+    )
     gap = x_l - x
     counts = np.bincount(stage[:-1], minlength=len(STAGE_NAMES))
     share = {name: float(c) / max(n - 1, 1) for name, c in zip(STAGE_NAMES, counts)}
-    return FollowerRun(t_s=t, x_m=x, gap_m=gap, speed_mps=v, acc_mps2=a, stage=stage,
-                       min_gap_m=float(gap.min()), collided=bool(gap.min() <= 0.0), stage_share=share)
+    return FollowerRun(
+        t_s=t,
+        x_m=x,
+        gap_m=gap,
+        speed_mps=v,
+        acc_mps2=a,
+        stage=stage,
+        min_gap_m=float(gap.min()),
+        collided=bool(gap.min() <= 0.0),
+        stage_share=share,
+    )
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # learning mode
 
 _DEFAULT_LIMITS = AccLimits()
 DEFAULT_HUMAN_BETA = beta_from_physical(1.5, 3.0, gap_gain_per_s2=0.1, speed_gain_per_s=0.6, dt_s=0.1)
-"""β of a comfortable human driver at 10 Hz: T = 1.5 s, s0 = 3 m, k_s = 0.1 1/s², k_v = 0.6 1/s (start value)."""
+"""Start value: a comfortable human driver at 10 Hz (T = 1.5 s, s0 = 3 m, k_s = 0.1 1/s², k_v = 0.6 1/s)."""
 
 # typical magnitudes of the gains γ (optimiser scaling) and the plausible ranges used for warnings
 _GAIN_SCALE = np.array([0.3, 0.5, 0.5, 0.1])
@@ -703,8 +760,8 @@ class _Packing:
     """Converts between the optimiser vector and the full gain vector γ.
 
     Free gains are scaled by their typical magnitude (``_GAIN_SCALE``); the gap gain γ3 = k_s, when free, is
-    optimised as log(γ3/scale) so a fitted driver always closes a gap that opens (k_s > 0, a stable equilibrium and
-    a defined time gap). Fixed gains keep their start value.
+    optimised as log(γ3/scale) so a fitted driver always closes a gap that opens (k_s > 0, a stable
+    equilibrium and a defined time gap). Fixed gains keep their start value.
     """
 
     def __init__(self, free, fixed_gains: np.ndarray):
@@ -736,8 +793,9 @@ class AccCalibration:
     beta (β0 [m], β1 [s], β2 [s], β3 [-]) at step dt_s and gains γ (see module docstring); time_gap_s [s] and
     standstill_gap_m [m] are the implied equilibrium; rmse_gap_m [m] and rmse_speed_mps [m/s] compare the
     closed-loop replay with the observation; n = samples used; refused = reason when the window was not fitted
-    (then the numbers are NaN); tutor_share = share of replay steps where the profiler limits or the tutor set the
-    command; converged, message, nit (Jacobian evaluations) from the optimiser; warnings in plain words.
+    (then the numbers are NaN); limited_share = share of replay steps where the profiler limits or the tutor
+    set the command; converged, message, nit (Jacobian evaluations) from the optimiser; warnings in plain
+    words.
     """
 
     t_start_s: float
@@ -755,7 +813,7 @@ class AccCalibration:
     nit: int
     warnings: tuple[str, ...] = ()
     dt_s: float = 0.1
-    tutor_share: float = float("nan")
+    limited_share: float = float("nan")
 
     def to_dict(self) -> dict:
         """JSON-ready view (NaN → None)."""
@@ -782,9 +840,22 @@ class AccCalibration:
 
 def _refused(t0: float, t1: float, n: int, reason: str, dt_s: float) -> AccCalibration:
     nan4 = np.full(4, np.nan)
-    return AccCalibration(t_start_s=t0, t_end_s=t1, beta=nan4, gains=nan4.copy(), time_gap_s=float("nan"),
-                          standstill_gap_m=float("nan"), rmse_gap_m=float("nan"), rmse_speed_mps=float("nan"),
-                          n=n, refused=reason, converged=False, message="refused: " + reason, nit=0, dt_s=dt_s)
+    return AccCalibration(
+        t_start_s=t0,
+        t_end_s=t1,
+        beta=nan4,
+        gains=nan4.copy(),
+        time_gap_s=float("nan"),
+        standstill_gap_m=float("nan"),
+        rmse_gap_m=float("nan"),
+        rmse_speed_mps=float("nan"),
+        n=n,
+        refused=reason,
+        converged=False,
+        message="refused: " + reason,
+        nit=0,
+        dt_s=dt_s,
+    )
 
 
 def _longest_run(ok: np.ndarray) -> tuple[int, int]:
@@ -821,8 +892,10 @@ def _plausible(gains: np.ndarray) -> bool:
         return False
     t_gap = -(gains[1] + gains[2]) / gains[3]
     s0 = -gains[0] / gains[3]
-    return (_PLAUSIBLE_TIME_GAP_S[0] <= t_gap <= _PLAUSIBLE_TIME_GAP_S[1]
-            and _PLAUSIBLE_STANDSTILL_M[0] <= s0 <= _PLAUSIBLE_STANDSTILL_M[1])
+    return (
+        _PLAUSIBLE_TIME_GAP_S[0] <= t_gap <= _PLAUSIBLE_TIME_GAP_S[1]
+        and _PLAUSIBLE_STANDSTILL_M[0] <= s0 <= _PLAUSIBLE_STANDSTILL_M[1]
+    )
 
 
 def calibrate_window(
@@ -853,11 +926,11 @@ def calibrate_window(
     """Learning mode on one window: fit β so the closed-loop replay reproduces the observed gap and speed.
 
     The longest contiguous run of genuine car-following samples (all finite, 0 < gap < max_gap_m,
-    v_F > min_speed_mps, uniform time step) is used; the follower starts at its first observed state and is driven
-    by the model against the observed leader (leader position = follower odometry + gap, so the observed gap is
-    reproduced exactly by a perfect model). Residuals ``(s_sim − s)/σ_s`` and ``(v_sim − v_F)/σ_v`` are minimised
-    by Levenberg–Marquardt on the gains with forward-sensitivity Jacobians (plus a weak prior on the stand-still
-    gap, see ``standstill_prior_m``); the start is the better of the
+    v_F > min_speed_mps, uniform time step) is used; the follower starts at its first observed state and is
+    driven by the model against the observed leader (leader position = follower odometry + gap, so the
+    observed gap is reproduced exactly by a perfect model). Residuals ``(s_sim − s)/σ_s`` and
+    ``(v_sim − v_F)/σ_v`` are minimised by Levenberg–Marquardt on the gains with forward-sensitivity Jacobians
+    (plus a weak prior on the stand-still gap, see ``standstill_prior_m``); the start is the better of the
     acceleration-form one-step least squares (when physically plausible) and ``beta_start``.
 
     Parameters
@@ -878,10 +951,10 @@ def calibrate_window(
     min_speed_std_mps : minimum standard deviation of v_F [m/s].
     sigma_gap_m : gap residual scale [m].
     sigma_speed_mps : speed residual scale [m/s].
-    standstill_prior_m : (mean [m], standard deviation [m]) of a weak Gaussian prior on the stand-still gap, added
-        as one pseudo-residual; with ``time_gap_prior_s`` it decides the split between s0 and T only when the
-        window's speed hardly varies (then s ≈ s0 + T·v is one equation in two unknowns) or the driver hardly reacts
-        to the gap (k_s → 0 leaves T undefined); None to drop it.
+    standstill_prior_m : (mean [m], standard deviation [m]) of a weak Gaussian prior on the stand-still gap,
+        added as one pseudo-residual; with ``time_gap_prior_s`` it decides the split between s0 and T only
+        when the window's speed hardly varies (then s ≈ s0 + T·v is one equation in two unknowns) or the
+        driver hardly reacts to the gap (k_s → 0 leaves T undefined); None to drop it.
     time_gap_prior_s : (mean [s], standard deviation [s]) of the weak prior on the time gap; None to drop it.
     residual_stride : compare gap and speed every this many samples (the replay itself runs at every sample);
         the replayed trajectories are smooth, so 2 Hz residuals carry almost all of the information at a fifth
@@ -900,10 +973,25 @@ def calibrate_window(
         if arr.shape != t.shape:
             raise ValueError(f"{name} must be shaped like t_s {t.shape}, got {arr.shape}")
         arrs[name] = arr
-    for name, value in (("max_gap_m", max_gap_m), ("min_valid_s", min_valid_s), ("sigma_gap_m", sigma_gap_m),
-                        ("sigma_speed_mps", sigma_speed_mps)):
+    for name, value in (
+        ("max_gap_m", max_gap_m),
+        ("min_valid_s", min_valid_s),
+        ("sigma_gap_m", sigma_gap_m),
+        ("sigma_speed_mps", sigma_speed_mps),
+        ("ftol", ftol),
+        ("xtol", xtol),
+    ):
         if not (np.isfinite(value) and value > 0.0):
             raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    for name, value in (
+        ("min_speed_mps", min_speed_mps),
+        ("min_rel_speed_std_mps", min_rel_speed_std_mps),
+        ("min_speed_std_mps", min_speed_std_mps),
+    ):
+        if not (np.isfinite(value) and value >= 0.0):
+            raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+    if int(max_nfev) < 1:
+        raise ValueError(f"max_nfev must be >= 1, got {max_nfev!r}")
     limits = _DEFAULT_LIMITS if limits is None else limits
     gap, v_l, v_f = arrs["gap_m"], arrs["v_l_mps"], arrs["v_f_mps"]
     if t.size == 0:
@@ -912,8 +1000,16 @@ def calibrate_window(
     n_all = t.size
 
     with np.errstate(invalid="ignore"):
-        ok = (np.isfinite(t) & np.isfinite(gap) & np.isfinite(v_l) & np.isfinite(v_f)
-              & (gap > 0.0) & (gap < max_gap_m) & (v_f > min_speed_mps) & (v_l >= 0.0))
+        ok = (
+            np.isfinite(t)
+            & np.isfinite(gap)
+            & np.isfinite(v_l)
+            & np.isfinite(v_f)
+            & (gap > 0.0)
+            & (gap < max_gap_m)
+            & (v_f > min_speed_mps)
+            & (v_l >= 0.0)
+        )
     # a time step other than dt_s breaks contiguity
     step_ok = np.abs(np.diff(t) - dt_s) <= 1e-6 + 1e-3 * dt_s
     ok_pairs = np.zeros(t.size, dtype=bool)
@@ -923,18 +1019,33 @@ def calibrate_window(
     n = i1 - i0
     need = math.ceil(min_valid_s / dt_s - 1e-9)
     if n < need:
-        return _refused(t0, t1, n, f"too few contiguous car-following samples: {n} ({n * dt_s:.1f} s) < "
-                        f"{need} ({min_valid_s:g} s; leader within {max_gap_m:g} m, own speed > {min_speed_mps:g} m/s)",
-                        dt_s)
+        return _refused(
+            t0,
+            t1,
+            n,
+            f"too few contiguous car-following samples: {n} ({n * dt_s:.1f} s) < "
+            f"{need} ({min_valid_s:g} s; leader within {max_gap_m:g} m, own speed > {min_speed_mps:g} m/s)",
+            dt_s,
+        )
     t, gap, v_l, v_f = t[i0:i1], gap[i0:i1], v_l[i0:i1], v_f[i0:i1]
     rel_std = float(np.std(v_l - v_f))
     speed_std = float(np.std(v_f))
     if rel_std < min_rel_speed_std_mps:
-        return _refused(t0, t1, n, f"too little excitation: std of relative speed {rel_std:.3f} m/s < "
-                        f"{min_rel_speed_std_mps:g} m/s", dt_s)
+        return _refused(
+            t0,
+            t1,
+            n,
+            f"too little excitation: std of relative speed {rel_std:.3f} m/s < {min_rel_speed_std_mps:g} m/s",
+            dt_s,
+        )
     if speed_std < min_speed_std_mps:
-        return _refused(t0, t1, n, f"too little excitation: std of own speed {speed_std:.3f} m/s < "
-                        f"{min_speed_std_mps:g} m/s", dt_s)
+        return _refused(
+            t0,
+            t1,
+            n,
+            f"too little excitation: std of own speed {speed_std:.3f} m/s < {min_speed_std_mps:g} m/s",
+            dt_s,
+        )
 
     start = DEFAULT_HUMAN_BETA if beta_start is None else _as_vector4("beta_start", beta_start)
     if beta_start is None and dt_s != 0.1:
@@ -955,25 +1066,54 @@ def calibrate_window(
     last_x = np.full(nf, np.nan)
     stride = int(residual_stride)
     if stride < 1 or stride > (n - 1) // 4:
-        raise ValueError(f"residual_stride must be an integer in [1, {(n - 1) // 4}], got {residual_stride!r}")
+        raise ValueError(
+            f"residual_stride must be an integer in [1, {(n - 1) // 4}], got {residual_stride!r}"
+        )
     w_s, w_v = w_s * math.sqrt(stride), w_v * math.sqrt(stride)  # the same total weight against the priors
     m = 2 * ((n - 1) // stride)
     priors = np.zeros(6)
-    for p, (name, prior) in enumerate((("standstill_prior_m", standstill_prior_m),
-                                       ("time_gap_prior_s", time_gap_prior_s))):
+    for p, (name, prior) in enumerate(
+        (("standstill_prior_m", standstill_prior_m), ("time_gap_prior_s", time_gap_prior_s))
+    ):
         if prior is not None:
             mean, sd = (float(v) for v in prior)
             if not (np.isfinite(mean) and np.isfinite(sd) and sd > 0.0):
                 raise ValueError(f"{name} must be (finite mean, sd > 0), got {prior!r}")
-            priors[3 * p: 3 * p + 3] = (1.0, mean, sd)
+            priors[3 * p : 3 * p + 3] = (1.0, mean, sd)
     n_rows = m + int(priors[0] + priors[3])
     res_buf = np.zeros(n_rows)
     jac_buf = np.zeros((n_rows, nf), order="F")  # MINPACK's layout: no copy per iteration
     fixed, index, scale, log3 = packing.fixed, packing.index, packing.scale, packing.log3
 
     def run(x: np.ndarray) -> np.ndarray:
-        _objective(x, fixed, index, scale, log3, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, gap, v_f, w_s, w_v, priors,
-                   stride, x_sim, v_sim, a_sim, stage, jac_s, jac_v, res_buf, jac_buf)
+        _objective(
+            x,
+            fixed,
+            index,
+            scale,
+            log3,
+            lim,
+            x_l,
+            v_l,
+            a_l,
+            v_f0,
+            a_f0,
+            dt_s,
+            gap,
+            v_f,
+            w_s,
+            w_v,
+            priors,
+            stride,
+            x_sim,
+            v_sim,
+            a_sim,
+            stage,
+            jac_s,
+            jac_v,
+            res_buf,
+            jac_buf,
+        )
         last_x[:] = x
         return res_buf.copy()
 
@@ -1008,18 +1148,36 @@ def calibrate_window(
     if not (_PLAUSIBLE_TIME_GAP_S[0] <= time_gap <= _PLAUSIBLE_TIME_GAP_S[1]):
         notes.append(f"implied time gap {time_gap:.2f} s outside the plausible {_PLAUSIBLE_TIME_GAP_S} s")
     if not (_PLAUSIBLE_STANDSTILL_M[0] <= standstill <= _PLAUSIBLE_STANDSTILL_M[1]):
-        notes.append(f"implied stand-still gap {standstill:.2f} m outside the plausible {_PLAUSIBLE_STANDSTILL_M} m")
+        notes.append(
+            f"implied stand-still gap {standstill:.2f} m outside the plausible {_PLAUSIBLE_STANDSTILL_M} m"
+        )
     if limited > 0.2:
         counts = np.bincount(stage[:-1], minlength=len(STAGE_NAMES))[1:]
         top = STAGE_NAMES[1 + int(np.argmax(counts))]
-        notes.append(f"profiler limits or tutor set the replay's command in {100 * limited:.0f}% of steps "
-                     f"(mostly {top})")
+        notes.append(
+            f"profiler limits or tutor set the replay's command in {100 * limited:.0f}% of steps "
+            f"(mostly {top})"
+        )
     if n < n_all:
         notes.append(f"used the longest contiguous car-following stretch: {n} of {n_all} samples")
-    return AccCalibration(t_start_s=t0, t_end_s=t1, beta=beta, gains=gains, time_gap_s=time_gap,
-                          standstill_gap_m=standstill, rmse_gap_m=rmse_gap, rmse_speed_mps=rmse_speed, n=n,
-                          refused=None, converged=bool(res.success), message=str(res.message), nit=int(res.njev or 0),
-                          warnings=tuple(notes), dt_s=dt_s, tutor_share=limited)
+    return AccCalibration(
+        t_start_s=t0,
+        t_end_s=t1,
+        beta=beta,
+        gains=gains,
+        time_gap_s=time_gap,
+        standstill_gap_m=standstill,
+        rmse_gap_m=rmse_gap,
+        rmse_speed_mps=rmse_speed,
+        n=n,
+        refused=None,
+        converged=bool(res.success),
+        message=str(res.message),
+        nit=int(res.njev or 0),
+        warnings=tuple(notes),
+        dt_s=dt_s,
+        limited_share=limited,
+    )
 
 
 def calibrate_trace(
@@ -1033,7 +1191,8 @@ def calibrate_trace(
     dt_s: float | None = None,
     **options,
 ) -> list[AccCalibration]:
-    """Learning mode over a whole trace: :func:`calibrate_window` on windows [t0 + k·step, t0 + k·step + window).
+    """Learning mode over a whole trace: :func:`calibrate_window` on windows [t0 + k·step, t0 + k·step +
+    window).
 
     Parameters
     ----------
@@ -1044,8 +1203,8 @@ def calibrate_trace(
     window_s : window length [s] (thesis: one minute = 600 samples at 10 Hz).
     step_s : window step [s]; default = window_s (one calibration per minute).
     dt_s : sample step [s]; default the median step of t_s.
-    options : passed to :func:`calibrate_window`; each window also tries the previous converged window's β as a
-        start.
+    options : passed to :func:`calibrate_window`; each window also tries the previous converged window's β as
+        a start.
     """
     t = np.asarray(t_s, dtype=float)
     if t.ndim != 1 or t.size < 2:
@@ -1074,7 +1233,9 @@ def calibrate_trace(
         hi = int(np.searchsorted(t, start + window_s - half))
         if hi - lo < 1:
             continue
-        cal = calibrate_window(t[lo:hi], gap[lo:hi], v_l[lo:hi], v_f[lo:hi], dt_s=dt_s, beta_warm=warm, **options)
+        cal = calibrate_window(
+            t[lo:hi], gap[lo:hi], v_l[lo:hi], v_f[lo:hi], dt_s=dt_s, beta_warm=warm, **options
+        )
         if cal.refused is None and cal.converged:
             warm = cal.beta
         out.append(cal)
@@ -1084,12 +1245,13 @@ def calibrate_trace(
 class RecursiveAccEstimator:
     """Live (sample-by-sample) estimate of β: recursive least squares with exponential forgetting.
 
-    The regression is the acceleration form of the one-step model, ``(v_F(t+Δt) − v_F(t))/Δt = γ·(1, v_L, v_F, s)(t)``,
-    i.e. one-step least squares on a kinematically consistent Δs (double-differencing the radar gap instead is
-    hopeless at 10 Hz). It costs O(1) per sample and is the start value / live display of learning mode.
-    Limitation: it is an equation-error (open-loop) estimator — it ignores the profiler and tutor, is biased by
-    noise in the regressors and by the noise of differentiated speed, and its time gap wanders when the traffic
-    does not excite the driver. The closed-loop window fit :func:`calibrate_window` is the estimate to store.
+    The regression is the acceleration form of the one-step model,
+    ``(v_F(t+Δt) − v_F(t))/Δt = γ·(1, v_L, v_F, s)(t)``, i.e. one-step least squares on a kinematically
+    consistent Δs (double-differencing the radar gap instead is hopeless at 10 Hz). It costs O(1) per sample
+    and is the start value / live display of learning mode. Limitation: it is an equation-error (open-loop)
+    estimator — it ignores the profiler and tutor, is biased by noise in the regressors and by the noise of
+    differentiated speed, and its time gap wanders when the traffic does not excite the driver. The
+    closed-loop window fit :func:`calibrate_window` is the estimate to store.
 
     Parameters
     ----------
@@ -1098,12 +1260,20 @@ class RecursiveAccEstimator:
     beta_prior : prior β [m, s, s, -]; default ``DEFAULT_HUMAN_BETA``.
     prior_weight : precision of the prior on the scaled gains (one sample at 20 m/s carries ~200) [-]; it only
         matters along directions the traffic does not excite.
-    max_gap_m, min_speed_mps : samples outside (leader within max_gap_m [m], v_F > min_speed_mps [m/s]) are skipped
-        and break the chain.
+    max_gap_m, min_speed_mps : samples outside (leader within max_gap_m [m], v_F > min_speed_mps [m/s]) are
+        skipped and break the chain.
     """
 
-    def __init__(self, dt_s: float = 0.1, *, forgetting: float = 0.998, beta_prior=None, prior_weight: float = 0.1,
-                 max_gap_m: float = 120.0, min_speed_mps: float = 2.0):
+    def __init__(
+        self,
+        dt_s: float = 0.1,
+        *,
+        forgetting: float = 0.998,
+        beta_prior=None,
+        prior_weight: float = 0.1,
+        max_gap_m: float = 120.0,
+        min_speed_mps: float = 2.0,
+    ):
         self.dt_s = _check_dt(dt_s)
         if not (0.0 < forgetting <= 1.0):
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
@@ -1120,8 +1290,13 @@ class RecursiveAccEstimator:
 
     def update(self, gap_m: float, v_l_mps: float, v_f_mps: float) -> None:
         """Feed the next sample (gap [m], leader speed [m/s], own speed [m/s]), one every dt_s."""
-        usable = (math.isfinite(gap_m) and math.isfinite(v_l_mps) and math.isfinite(v_f_mps)
-                  and 0.0 < gap_m < self.max_gap_m and v_f_mps > self.min_speed_mps)
+        usable = (
+            math.isfinite(gap_m)
+            and math.isfinite(v_l_mps)
+            and math.isfinite(v_f_mps)
+            and 0.0 < gap_m < self.max_gap_m
+            and v_f_mps > self.min_speed_mps
+        )
         if not usable:
             self._last = None
             return
@@ -1138,7 +1313,9 @@ class RecursiveAccEstimator:
 
     def update_many(self, gap_m, v_l_mps, v_f_mps) -> None:
         """Feed consecutive samples (arrays of gap [m], leader speed [m/s], own speed [m/s])."""
-        for s, vl, vf in zip(np.asarray(gap_m, float), np.asarray(v_l_mps, float), np.asarray(v_f_mps, float)):
+        for s, vl, vf in zip(
+            np.asarray(gap_m, float), np.asarray(v_l_mps, float), np.asarray(v_f_mps, float)
+        ):
             self.update(float(s), float(vl), float(vf))
 
     @property

@@ -41,12 +41,14 @@ def _synthetic_csv(path: Path) -> None:
     v_l = 17.0 + 2.5 * np.sin(2 * np.pi * t / 27.0) + 1.0 * np.sin(2 * np.pi * t / 8.5)
     beta = cf.beta_from_physical(1.3, 3.5, 0.15, 0.5)
     run = cf.simulate_follower(beta, cf.AccLimits(), t, v_l, v_f0_mps=17.0, gap0_m=26.0)
-    frame = pd.DataFrame({
-        "t_s": t,
-        "speed_mps": run.speed_mps + rng.normal(0, 0.03, n),
-        "leader_gap_m": run.gap_m + rng.normal(0, 0.1, n),
-        "leader_rel_speed_mps": v_l - run.speed_mps,
-    })
+    frame = pd.DataFrame(
+        {
+            "t_s": t,
+            "speed_mps": run.speed_mps + rng.normal(0, 0.03, n),
+            "leader_gap_m": run.gap_m + rng.normal(0, 0.1, n),
+            "leader_rel_speed_mps": v_l - run.speed_mps,
+        }
+    )
     frame.to_csv(path, index=False)
 
 

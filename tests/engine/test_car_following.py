@@ -22,8 +22,8 @@ def _d0(s, v_l, v_f, lim=LIM):
 
 
 def _min_gap_between_samples(run: cf.FollowerRun, v_l: np.ndarray) -> float:
-    """Minimum gap including the inside of each step: both cars move at constant acceleration within a step, and
-    a follower that stops inside a step (speed 0 at its end) braked at v²/(2·dx) and then stood still."""
+    """Minimum gap including the inside of each step: both cars move at constant acceleration within a step,
+    and a follower that stops inside a step (speed 0 at its end) braked at v²/(2·dx) and then stood still."""
     a_l = np.diff(v_l) / DT
     tau = np.linspace(0.0, DT, 21)[None, :]
     v0 = run.speed_mps[:-1, None]
@@ -68,7 +68,9 @@ def test_profiler_clips_acceleration_and_jerk():
     beta = cf.beta_from_physical(1.5, 3.0)
     # far behind: sampler wants 0.1*(100-3-30)+0 = 6.7 m/s² > a_max, and jerk allows only +0.5 from 0
     assert_allclose(cf.acc_command(beta, LIM_ARR, 100.0, 20.0, 20.0, 0.0, 0.0, DT), 0.5, rtol=1e-12)
-    assert_allclose(cf.acc_command(beta, LIM_ARR, 100.0, 20.0, 20.0, 0.0, 2.3, DT), LIM.a_max_mps2, rtol=1e-12)
+    assert_allclose(
+        cf.acc_command(beta, LIM_ARR, 100.0, 20.0, 20.0, 0.0, 2.3, DT), LIM.a_max_mps2, rtol=1e-12
+    )
     assert_allclose(cf.cruise_command(30.0, LIM_ARR, 20.0, 0.0, DT), 0.5, rtol=1e-12)
     assert_allclose(cf.cruise_command(21.0, LIM_ARR, 20.0, 0.0, DT), 0.25, rtol=1e-12)
     assert_allclose(cf.cruise_command(0.0, LIM_ARR, 20.0, -3.4, DT), LIM.a_min_mps2, rtol=1e-12)
@@ -137,7 +139,11 @@ def _naive_collides(beta, v_l, gap0, v_f0):
     x, v, a_prev = 0.0, v_f0, 0.0
     for k in range(v_l.size - 1):
         a = g[0] + g[1] * v_l[k] + g[2] * v + g[3] * (x_l[k] - x)
-        a = min(max(a, LIM.a_min_mps2, a_prev - LIM.jerk_max_mps3 * DT), LIM.a_max_mps2, a_prev + LIM.jerk_max_mps3 * DT)
+        a = min(
+            max(a, LIM.a_min_mps2, a_prev - LIM.jerk_max_mps3 * DT),
+            LIM.a_max_mps2,
+            a_prev + LIM.jerk_max_mps3 * DT,
+        )
         v_new = max(0.0, v + a * DT)
         x += 0.5 * (v + v_new) * DT
         a_prev, v = (v_new - v) / DT, v_new
@@ -174,7 +180,7 @@ def test_cut_in_closer_than_the_invariant_still_avoids_the_collision():
 @pytest.mark.parametrize("period_s", [10.0, 30.0])
 def test_oscillating_leader(period_s):
     t = np.arange(1200) * DT
-    # stop-and-go oscillation with decelerations up to 2π·12/period (≤ b_lead for period ≥ 9.5 s), clipped at 0
+    # stop-and-go oscillation, clipped at 0, decelerating at up to 2π·12/period (≤ b_lead for period ≥ 9.5 s)
     v_l = np.clip(12.0 + 12.0 * np.sin(2 * np.pi * t / period_s), 0.0, None)
     assert np.max(-np.diff(v_l) / DT) <= LIM.b_lead_mps2  # the leader respects the physical limit
     for beta in (HUMAN, AGGRESSIVE):
@@ -183,8 +189,11 @@ def test_oscillating_leader(period_s):
 
 def test_random_leaders_never_lead_to_a_collision():
     rng = np.random.default_rng(20261213)
-    lim_variants = [LIM, cf.AccLimits(reaction_s=0.0, s_min_m=0.5, ttc_min_s=0.0),
-                    cf.AccLimits(b_safe_mps2=6.0, b_lead_mps2=9.0, jerk_max_mps3=2.0)]
+    lim_variants = [
+        LIM,
+        cf.AccLimits(reaction_s=0.0, s_min_m=0.5, ttc_min_s=0.0),
+        cf.AccLimits(b_safe_mps2=6.0, b_lead_mps2=9.0, jerk_max_mps3=2.0),
+    ]
     for case in range(60):
         lim = lim_variants[case % len(lim_variants)]
         n_seg = 30
@@ -197,8 +206,12 @@ def test_random_leaders_never_lead_to_a_collision():
         b_f = min(lim.b_safe_mps2, lim.b_lead_mps2)
         s_edge = lim.s_min_m + v_f0**2 / (2 * b_f) - v_l[0] ** 2 / (2 * lim.b_lead_mps2)
         gap0 = max(s_edge, lim.s_min_m) + rng.choice([0.0, rng.uniform(0.0, 40.0)])
-        beta = cf.beta_from_physical(rng.uniform(0.3, 2.5), rng.uniform(0.5, 5.0),
-                                     gap_gain_per_s2=rng.uniform(0.02, 0.4), speed_gain_per_s=rng.uniform(0.0, 1.2))
+        beta = cf.beta_from_physical(
+            rng.uniform(0.3, 2.5),
+            rng.uniform(0.5, 5.0),
+            gap_gain_per_s2=rng.uniform(0.02, 0.4),
+            speed_gain_per_s=rng.uniform(0.0, 1.2),
+        )
         _assert_safe(beta, v_l, gap0, v_f0, lim)
 
 
@@ -239,8 +252,10 @@ DRIVERS = [
 ]
 
 
-@pytest.mark.parametrize(("free", "stride"), [((True, True, True, True), 1), ((False, True, True, True), 3),
-                                              ((True, True, True, False), 5)])
+@pytest.mark.parametrize(
+    ("free", "stride"),
+    [((True, True, True, True), 1), ((False, True, True, True), 3), ((True, True, True, False), 5)],
+)
 def test_learning_jacobian_matches_finite_differences(free, stride):
     """The forward-sensitivity Jacobian of the learning objective (replay residuals, log k_s, priors)."""
     beta = cf.beta_from_physical(1.2, 4.0, 0.15, 0.4)
@@ -256,10 +271,37 @@ def test_learning_jacobian_matches_finite_differences(free, stride):
     rows = 2 * ((n - 1) // stride) + 2
 
     def objective(x):
-        bufs = [np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, nf)),
-                np.empty((n, nf)), np.empty(rows), np.empty((rows, nf))]
-        cf._objective(x, packing.fixed, packing.index, packing.scale, packing.log3, LIM_ARR, x_l, v_l, a_l, v_f[0],
-                      0.0, DT, gap + 0.5, v_f, 1.0, 2.0, priors, stride, *bufs)
+        bufs = [
+            np.empty(n),
+            np.empty(n),
+            np.empty(n),
+            np.empty(n, dtype=np.int64),
+            np.empty((n, nf)),
+            np.empty((n, nf)),
+            np.empty(rows),
+            np.empty((rows, nf)),
+        ]
+        cf._objective(
+            x,
+            packing.fixed,
+            packing.index,
+            packing.scale,
+            packing.log3,
+            LIM_ARR,
+            x_l,
+            v_l,
+            a_l,
+            v_f[0],
+            0.0,
+            DT,
+            gap + 0.5,
+            v_f,
+            1.0,
+            2.0,
+            priors,
+            stride,
+            *bufs,
+        )
         return bufs[6], bufs[7]
 
     x0 = packing.pack(cf.gains_from_beta(beta, DT) * np.array([1.1, 0.9, 1.05, 1.2]))
@@ -295,8 +337,16 @@ def test_calibration_with_a_fixed_beta0():
     truth = DRIVERS[0]
     beta = cf.beta_from_physical(*truth)
     t, gap, v_l, v_f, _ = _synthetic_follower(beta, seed=5)
-    cal = cf.calibrate_window(t, gap, v_l, v_f, free=(False, True, True, True), beta_start=beta,
-                              standstill_prior_m=None, time_gap_prior_s=None)
+    cal = cf.calibrate_window(
+        t,
+        gap,
+        v_l,
+        v_f,
+        free=(False, True, True, True),
+        beta_start=beta,
+        standstill_prior_m=None,
+        time_gap_prior_s=None,
+    )
     assert cal.beta[0] == beta[0]
     assert abs(cal.time_gap_s - truth[0]) < 0.1
     with pytest.raises(ValueError, match="free"):
@@ -322,7 +372,9 @@ def test_constant_speed_window_is_refused_with_a_reason():
     rng = np.random.default_rng(2)
     v = np.full(600, 20.0) + rng.normal(0, 0.02, 600)
     cal = cf.calibrate_window(t, 32.0 + rng.normal(0, 0.1, 600), np.full(600, 20.0), v)
-    assert cal.refused is not None and "too little excitation" in cal.refused and "relative speed" in cal.refused
+    assert (
+        cal.refused is not None and "too little excitation" in cal.refused and "relative speed" in cal.refused
+    )
     assert np.isnan(cal.time_gap_s) and not cal.converged
     assert cal.to_dict()["beta"] is None
 
@@ -391,7 +443,10 @@ def test_openacc_followers_calibrate_to_plausible_acc_settings(follower):
     assert cals[-1].refused is not None and "contiguous" in cals[-1].refused
     median_t = float(np.median([c.time_gap_s for c in fitted]))
     median_rmse = float(np.median([c.rmse_gap_m for c in fitted]))
-    print(f"follower {follower}: median time gap {median_t:.2f} s, median window replay gap RMSE {median_rmse:.2f} m")
+    print(
+        f"follower {follower}: median time gap {median_t:.2f} s, "
+        f"median window replay gap RMSE {median_rmse:.2f} m"
+    )
     assert 1.0 <= median_t <= 2.5
     assert median_rmse < 3.0
     # the tutor never lets the simulated car collide on these inputs, whatever window's β drives it
