@@ -1,0 +1,461 @@
+"""Fuel-model use cases: the fleet's active model, stored fitted versions, and drivers' accumulated statistics.
+
+Stored params (``fuel_models.params``, JSON) come in two kinds:
+
+- ``"kind": "lmm"`` — an ``app.engine.lmm.LmmFit`` as written by :func:`fuel_model_params`: its ``to_dict()``
+  plus what a BLUP needs (``theta``, ``fixed_terms``, ``random_terms``, ``group``, ``random_cov``, ...).
+  :func:`fuel_model_from_params` rebuilds an ``LmmFit`` whose ``predict`` and ``lmm.blup`` equal the
+  original's, so ``pipeline.score_trip`` estimates each driver's random effects from their statistics.
+  A JSON written by ``ecoleaf fit-model --json`` (fixed effects, random SDs/correlations and σ, no θ) is
+  accepted too: θ is rebuilt from the relative covariance Δ = D/σ² (``LmmParams.from_delta``).
+- ``"kind": "linear"`` — an ``app.engine.fuel_models.LinearFuelModel`` (fixed effects, D, σ): scored with
+  zero random effects (the population model), like the thesis default.
+
+A fleet without an active fitted model is scored with ``fuel_models.thesis_default_model()`` (model 42,
+Tables 5 and 8). That use is recorded as the fleet's *built-in* row, version 0, method ``thesis-default``,
+never active, so driver statistics and effects computed while it was in use have a model row to belong
+to (and a first fleet fit of model 42 can reduce them).
+
+Driver statistics (``driver_stats.stats``) hold the driver's total ``GroupStats.to_dict()`` (so
+``GroupStats.from_dict(row.stats)`` reads them) plus ``trips``: each trip's own contribution by trip id.
+The total is always the sum of the per-trip contributions, so re-scoring a trip replaces its share
+instead of adding it twice.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.engine import fuel_models as engine_fuel_models
+from app.engine import lmm
+from app.engine.lmm.formula import INTERCEPT
+from app.engine.lmm.params import LmmParams
+from app.engine.lmm.stats import stat_columns
+from app.models import DriverStats, FuelModelVersion
+
+BUILTIN_VERSION = 0
+BUILTIN_METHOD = "thesis-default"
+BUILTIN_FORMULA = lmm.MODELS["42"].formula
+"""The formula of the thesis default model (42); its statistics are what a first fleet fit would use."""
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays turned into Python lists/numbers and NaN/±inf into None."""
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        x = float(value)
+        return x if math.isfinite(x) else None
+    return value
+
+
+def _num(x: Any) -> float:
+    return math.nan if x is None else float(x)
+
+
+def _variance_spec(variance: lmm.VarPower | None) -> str | None:
+    if variance is None:
+        return None
+    return "power" if variance.covariate is None else f"power:{variance.covariate}"
+
+
+def fuel_model_params(model: Any) -> dict[str, Any]:
+    """JSON-ready params of an ``LmmFit`` or a ``LinearFuelModel`` (the inverse of :func:`fuel_model_from_params`).
+
+    Parameters
+    ----------
+    model : lmm.LmmFit or fuel_models.LinearFuelModel
+    """
+    if isinstance(model, lmm.LmmFit):
+        out = dict(model.to_dict())
+        out.update(
+            kind="lmm",
+            variance_spec=_variance_spec(model.variance),
+            response=model.response,
+            fixed_terms=list(model.fixed_terms),
+            random_terms=list(model.random_terms),
+            group=model.group,
+            theta=np.asarray(model.theta, dtype=float).tolist(),
+            random_cov=np.asarray(model.random_cov, dtype=float).tolist(),
+            cov_fixed=np.asarray(model.cov_fixed, dtype=float).tolist(),
+            groups=list(model.groups),
+            blups={g: np.asarray(b, dtype=float).tolist() for g, b in model.blups.items()},
+            history=[list(h) for h in model.history],
+        )
+        return json_safe(out)
+    if isinstance(model, engine_fuel_models.LinearFuelModel):
+        return json_safe(
+            {
+                "kind": "linear",
+                "response": model.response,
+                "fixed_terms": list(model.fixed_terms),
+                "fixed_effects": dict(zip(model.fixed_terms, model.beta)),
+                "random_terms": list(model.random_terms),
+                "random_cov": [list(r) for r in model.random_cov],
+                "sigma": model.sigma,
+                "variance_power": model.variance_power,
+                "label": model.label,
+            }
+        )
+    raise ValueError(
+        f"model must be an lmm.LmmFit or a fuel_models.LinearFuelModel, got {type(model).__name__}"
+    )
+
+
+def _random_cov(params: Mapping[str, Any], terms: tuple[str, ...]) -> np.ndarray:
+    q = len(terms)
+    if params.get("random_cov") is not None:
+        cov = np.array([[_num(x) for x in row] for row in params["random_cov"]], dtype=float).reshape(q, q)
+        return cov
+    sd_map = params.get("random_sd") or {}
+    sd = np.array([_num(sd_map.get(t)) for t in terms], dtype=float)
+    cor = params.get("random_cor")
+    cor_m = np.eye(q) if cor is None else np.array([[_num(x) for x in row] for row in cor], dtype=float)
+    if cor_m.shape != (q, q) or not np.all(np.isfinite(cor_m)):
+        cor_m = np.eye(q)
+    return sd[:, None] * sd[None, :] * cor_m
+
+
+def _linear_from_params(formula: lmm.Formula | None, params: Mapping[str, Any], label: str):
+    fixed = params.get("fixed_effects")
+    if not isinstance(fixed, Mapping) or not fixed:
+        raise ValueError("fuel model params need a non-empty 'fixed_effects' object {term: value}")
+    terms = tuple(params.get("fixed_terms") or fixed)
+    random_terms = tuple(params.get("random_terms") or (params.get("random_sd") or {}))
+    cov = _random_cov(params, random_terms) if random_terms else np.zeros((0, 0))
+    response = str(params.get("response") or (formula.response if formula is not None else "FM"))
+    vp = params.get("variance_power")
+    return engine_fuel_models.LinearFuelModel(
+        response=response,
+        fixed_terms=terms,
+        beta=tuple(float(fixed[t]) for t in terms),
+        random_terms=random_terms,
+        random_cov=tuple(tuple(float(x) for x in row) for row in np.nan_to_num(cov)),
+        sigma=_num(params.get("sigma")),
+        variance_power=None if vp is None else float(vp),
+        label=str(params.get("label") or label),
+    )
+
+
+def _pairs(d: Mapping[str, Any] | None) -> dict[str, tuple[float, float]]:
+    return {str(k): (_num(v[0]), _num(v[1])) for k, v in (d or {}).items() if v is not None}
+
+
+def fuel_model_from_params(formula: str, params: Mapping[str, Any], *, label: str = "stored model") -> Any:
+    """An engine fuel model from stored params (module docstring).
+
+    Returns an ``lmm.LmmFit`` (the driver's BLUP is then estimated by ``pipeline.score_trip``) when the params
+    give θ, or random SDs with σ > 0; else a ``fuel_models.LinearFuelModel`` (population model).
+
+    Parameters
+    ----------
+    formula : str
+        The model's formula in the thesis notation, e.g. ``"FM ~ 1 + v2 + acc + GasPedal + (1 + acc || driver)"``.
+    params : mapping
+        Stored params (:func:`fuel_model_params`, or the JSON of ``ecoleaf fit-model --json``).
+    label : str
+        Name used for a linear model without one.
+    """
+    if not isinstance(params, Mapping):
+        raise TypeError(f"params must be a mapping, got {type(params).__name__}")
+    kind = params.get("kind")
+    text = str(params.get("formula") or formula or "")
+    if kind == "linear":
+        parsed = lmm.parse_formula(text) if "|" in text else None
+        return _linear_from_params(parsed, params, label)
+    try:
+        parsed = lmm.parse_formula(text)
+    except ValueError:
+        if kind == "lmm":
+            raise
+        return _linear_from_params(None, params, label)
+    fixed = params.get("fixed_effects")
+    if not isinstance(fixed, Mapping) or not fixed:
+        raise ValueError("fuel model params need a non-empty 'fixed_effects' object {term: value}")
+    fixed_terms = tuple(params.get("fixed_terms") or parsed.fixed)
+    random_terms = tuple(params.get("random_terms") or parsed.random)
+    missing = [t for t in fixed_terms if t not in fixed]
+    if missing:
+        raise ValueError(f"fixed_effects lacks the term(s) {missing} of formula {text!r}")
+    if random_terms != parsed.random:
+        raise ValueError(f"random_terms {random_terms} do not match formula {text!r} ({parsed.random})")
+    sigma = _num(params.get("sigma"))
+    cov = _random_cov(params, random_terms)
+    layout = LmmParams(len(random_terms), parsed.diagonal)
+    if params.get("theta") is not None:
+        theta = np.array([_num(x) for x in params["theta"]], dtype=float)
+    elif math.isfinite(sigma) and sigma > 0 and np.all(np.isfinite(cov)):
+        theta = layout.from_delta(cov / sigma**2)
+    else:
+        return _linear_from_params(parsed, params, label)
+    if theta.shape != (layout.n_theta,) or not np.all(np.isfinite(theta)):
+        raise ValueError(
+            f"theta must hold {layout.n_theta} finite numbers for {text!r}, got {params.get('theta')!r}"
+        )
+    q, p = len(random_terms), len(fixed_terms)
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cor = cov / (sd[:, None] * sd[None, :])
+    cor = np.where(np.isfinite(cor), cor, np.eye(q))
+    cov_fixed = params.get("cov_fixed")
+    cov_fixed_m = (
+        np.array([[_num(x) for x in row] for row in cov_fixed], dtype=float)
+        if cov_fixed is not None
+        else np.full((p, p), np.nan)
+    )
+    delta_ci = params.get("delta_ci")
+    return lmm.LmmFit(
+        formula=parsed,
+        method=str(params.get("method") or "REML"),
+        variance=lmm.parse_variance(params.get("variance_spec")),
+        response=str(params.get("response") or parsed.response),
+        fixed_terms=fixed_terms,
+        random_terms=random_terms,
+        group=str(params.get("group") or parsed.group),
+        fixed_effects={t: float(fixed[t]) for t in fixed_terms},
+        fixed_effects_se={str(k): _num(v) for k, v in (params.get("fixed_effects_se") or {}).items()},
+        cov_fixed=cov_fixed_m,
+        random_cov=cov,
+        random_cor=cor,
+        random_sd=dict(zip(random_terms, (float(s) for s in sd))),
+        random_sd_ci=_pairs(params.get("random_sd_ci")),
+        sigma=sigma,
+        sigma_ci=tuple(_num(x) for x in (params.get("sigma_ci") or (None, None))),
+        delta=None if params.get("delta") is None else float(params["delta"]),
+        delta_ci=None if delta_ci is None else (_num(delta_ci[0]), _num(delta_ci[1])),
+        loglik=_num(params.get("loglik")),
+        aic=_num(params.get("aic")),
+        bic=_num(params.get("bic")),
+        df=int(params.get("df") or 0),
+        n_obs=int(params.get("n_obs") or 0),
+        n_groups=int(params.get("n_groups") or 0),
+        groups=tuple(params.get("groups") or ()),
+        blups={
+            str(g): np.array([_num(x) for x in b], dtype=float)
+            for g, b in (params.get("blups") or {}).items()
+        },
+        residuals_marginal=None,
+        residuals_conditional=None,
+        fitted=None,
+        standardized_betas={str(k): _num(v) for k, v in (params.get("standardized_betas") or {}).items()},
+        theta=theta,
+        converged=bool(params.get("converged", True)),
+        message=str(params.get("message") or "rebuilt from stored params"),
+        nit=int(params.get("nit") or 0),
+        warnings=tuple(params.get("warnings") or ()),
+        seconds=_num(params.get("seconds")) if params.get("seconds") is not None else 0.0,
+        history=tuple((float(a), float(b)) for a, b in (params.get("history") or ())),
+    )
+
+
+@dataclass(frozen=True)
+class ActiveFuelModel:
+    """The model a fleet's trips are scored with: its row, the engine model, and whether it is the built-in."""
+
+    row: FuelModelVersion
+    model: Any
+    builtin: bool
+
+    @property
+    def formula(self) -> str:
+        """Formula whose sufficient statistics are kept for drivers under this model."""
+        return self.row.formula
+
+
+def builtin_fuel_model(session: Session, fleet_id: int) -> FuelModelVersion:
+    """The fleet's built-in row (version 0, the thesis default model 42), created on first use."""
+    query = select(FuelModelVersion).where(
+        FuelModelVersion.fleet_id == fleet_id, FuelModelVersion.version == BUILTIN_VERSION
+    )
+    row = session.scalars(query).first()
+    if row is not None:
+        return row
+    row = FuelModelVersion(
+        fleet_id=fleet_id,
+        version=BUILTIN_VERSION,
+        formula=BUILTIN_FORMULA,
+        method=BUILTIN_METHOD,
+        params=fuel_model_params(engine_fuel_models.thesis_default_model()),
+        active=False,
+    )
+    try:
+        with session.begin_nested():
+            session.add(row)
+            session.flush()
+    except IntegrityError:
+        # another worker created it first
+        row = session.scalars(query).first()
+        if row is None:
+            raise
+    return row
+
+
+def active_fuel_model(session: Session, fleet_id: int) -> ActiveFuelModel:
+    """The fleet's active fitted model, else the built-in thesis default (recorded as the fleet's version 0)."""
+    row = session.scalars(
+        select(FuelModelVersion)
+        .where(FuelModelVersion.fleet_id == fleet_id, FuelModelVersion.active.is_(True))
+        .order_by(FuelModelVersion.version.desc())
+    ).first()
+    if row is None or row.method == BUILTIN_METHOD:
+        row = row or builtin_fuel_model(session, fleet_id)
+        return ActiveFuelModel(row=row, model=engine_fuel_models.thesis_default_model(), builtin=True)
+    model = fuel_model_from_params(row.formula, row.params or {}, label=f"fleet model v{row.version}")
+    return ActiveFuelModel(row=row, model=model, builtin=False)
+
+
+def store_fuel_model(
+    session: Session, fleet_id: int, model: Any, *, activate: bool = True, method: str | None = None
+) -> FuelModelVersion:
+    """Store ``model`` (an ``LmmFit`` or ``LinearFuelModel``) as the fleet's next immutable version.
+
+    With ``activate`` the new version becomes the only active one of the fleet.
+    """
+    params = fuel_model_params(model)
+    if isinstance(model, lmm.LmmFit):
+        formula, default_method = str(model.formula.text), model.method
+    else:
+        formula, default_method = str(params.get("formula") or BUILTIN_FORMULA), "fixed"
+    version = (
+        session.scalar(
+            select(func.max(FuelModelVersion.version)).where(FuelModelVersion.fleet_id == fleet_id)
+        )
+        or 0
+    ) + 1
+    if activate:
+        session.execute(
+            update(FuelModelVersion)
+            .where(FuelModelVersion.fleet_id == fleet_id, FuelModelVersion.active.is_(True))
+            .values(active=False)
+        )
+    row = FuelModelVersion(
+        fleet_id=fleet_id,
+        version=version,
+        formula=formula,
+        method=method or default_method,
+        params=params,
+        active=activate,
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+# --- drivers' accumulated statistics ----------------------------------------------------------------------
+
+
+def _stats_of(d: Mapping[str, Any], columns: tuple[str, ...]) -> lmm.GroupStats:
+    return lmm.GroupStats(
+        columns, np.asarray(d["crossprod"], dtype=float), int(d["n"]), float(d.get("sum_log_w", 0.0))
+    )
+
+
+def _stats_row(
+    session: Session, driver_id: int, fuel_model_id: int, *, lock: bool = False
+) -> DriverStats | None:
+    query = select(DriverStats).where(
+        DriverStats.driver_id == driver_id, DriverStats.fuel_model_id == fuel_model_id
+    )
+    if lock:
+        query = query.with_for_update()
+    return session.scalars(query).first()
+
+
+def driver_stats_excluding(
+    session: Session, driver_id: int, fuel_model_id: int, formula: str, exclude_trip_id: int | None = None
+) -> lmm.GroupStats | None:
+    """The driver's accumulated statistics under a model, without the share of trip ``exclude_trip_id``.
+
+    Returns None when the driver has no statistics (or none over the formula's columns) besides that trip.
+    """
+    row = _stats_row(session, driver_id, fuel_model_id)
+    if row is None or not row.stats:
+        return None
+    columns = stat_columns(lmm.parse_formula(formula))
+    if tuple(row.stats.get("columns") or ()) != columns:
+        return None
+    trips = row.stats.get("trips") or {}
+    kept = [trips[k] for k in sorted(trips, key=int) if exclude_trip_id is None or int(k) != exclude_trip_id]
+    total: lmm.GroupStats | None = None
+    for d in kept:
+        s = _stats_of(d, columns)
+        total = s if total is None else total + s
+    return total
+
+
+def save_driver_trip_stats(
+    session: Session, driver_id: int, fuel_model_id: int, trip_id: int, trip_stats: lmm.GroupStats | None
+) -> DriverStats | None:
+    """Set trip ``trip_id``'s share of the driver's statistics (None removes it) and refresh the total."""
+    row = _stats_row(session, driver_id, fuel_model_id, lock=True)
+    if row is None:
+        if trip_stats is None:
+            return None
+        row = DriverStats(driver_id=driver_id, fuel_model_id=fuel_model_id, stats={}, n=0)
+        try:
+            with session.begin_nested():
+                session.add(row)
+                session.flush()
+        except IntegrityError:
+            row = _stats_row(session, driver_id, fuel_model_id, lock=True)
+            if row is None:
+                raise
+    old = dict(row.stats or {})
+    columns = tuple(old.get("columns") or (trip_stats.columns if trip_stats is not None else ()))
+    trips = dict(old.get("trips") or {})
+    if trip_stats is not None and trip_stats.columns != columns:
+        # the formula's columns changed under the same model row: restart from this trip
+        columns, trips = trip_stats.columns, {}
+    trips.pop(str(trip_id), None)
+    if trip_stats is not None:
+        d = trip_stats.to_dict()
+        trips[str(trip_id)] = {"crossprod": d["crossprod"], "n": d["n"], "sum_log_w": d["sum_log_w"]}
+    total: lmm.GroupStats | None = None
+    for key in sorted(trips, key=int):
+        s = _stats_of(trips[key], columns)
+        total = s if total is None else total + s
+    if total is None:
+        k = len(columns)
+        total = lmm.GroupStats(columns, np.zeros((k, k)), 0)
+    row.stats = json_safe({**total.to_dict(), "trips": trips})
+    row.n = int(total.n)
+    session.flush()
+    return row
+
+
+def random_effects_record(
+    model: Any, effects: np.ndarray | None, stats: lmm.GroupStats | None, trip_id: int
+) -> dict[str, Any]:
+    """What ``driver_effects.effects`` stores: terms, values, how they were obtained, rows behind them."""
+    terms = list(getattr(model, "random_terms", ()))
+    is_lmm = isinstance(model, lmm.LmmFit)
+    values = None if effects is None else [float(x) for x in np.asarray(effects, dtype=float)]
+    intercept = None
+    if values is not None and INTERCEPT in terms:
+        intercept = values[terms.index(INTERCEPT)]
+    return json_safe(
+        {
+            "terms": terms,
+            "values": values,
+            "intercept": intercept,
+            "method": "blup" if is_lmm and stats is not None else "population (zero random effects)",
+            "n_obs": None if stats is None else int(stats.n),
+            "last_trip_id": trip_id,
+        }
+    )

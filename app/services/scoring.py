@@ -1,0 +1,303 @@
+"""Scoring a stored trip: from a queued ``score_trip`` job to minute leaves, driver state and library candidates.
+
+``score_trip_job(session, trip_id)`` (registered for the ``score_trip`` job kind) loads the trip, its
+vehicle (profile, class) and driver, reads the canonical trace the upload stored (Parquet under
+``<data_dir>/traces``; the raw blob is re-parsed if the Parquet file is gone), loads the fleet's active
+fuel model (the thesis default model 42 when none, see :mod:`app.services.fuel_models`), the driver's
+accumulated statistics under it and the eco library of fleet + vehicle class, and runs the pure
+``app.engine.pipeline.score_trip``. Everything is then written in the caller's transaction (flush only;
+the job runner commits):
+
+- ``minute_scores`` and ``acc_calibrations`` of the trip: deleted, then inserted (re-scoring replaces);
+- ``driver_stats``: this trip's share of the driver's sufficient statistics replaced, total recomputed;
+- ``driver_effects``: the random effects used for this trip (BLUP with a fitted model, zeros with the
+  built-in one) upserted;
+- ``eco_library_entries``: the trip's candidates (minutes with ratio < 1.0) replaced;
+- ``trips``: status ``scored``, ``error`` cleared, scoring warnings in ``problems`` (prefixed
+  ``"scoring: "`` and replaced on every run).
+
+Trip totals (observed/eco litres, leaf counts) have no column; :func:`trip_summary` derives them from
+the minute rows. A trace that cannot be scored raises :class:`ScoringError` with the reason in plain words;
+the runner then marks both the job and the trip ``failed`` with that message.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
+
+from app.blobstore import BlobStore
+from app.config import get_settings
+from app.engine import lmm, pipeline, signals, vehicle
+from app.engine.eco_driver import ScoreConfig, TripScore
+from app.ingest import IngestError, read_trace
+from app.ingest.registry import READERS
+from app.jobs.registry import SCORE_TRIP, register_handler
+from app.models import AccCalibration, DriverEffects, MinuteScore, Trip, Vehicle
+from app.services import eco_library as eco_library_service
+from app.services import fuel_models as fuel_model_service
+from app.services.fuel_models import json_safe
+from app.services.trips import Storage
+
+PROBLEM_PREFIX = "scoring: "
+
+
+class ScoringError(ValueError):
+    """A trip that cannot be scored; the message says why in plain words."""
+
+
+def driver_label(trip: Trip) -> str:
+    """Group label of the trip's driver in the engine (statistics group and eco-library source)."""
+    return f"driver:{trip.driver_id}" if trip.driver_id is not None else f"vehicle:{trip.vehicle_id}"
+
+
+def read_stored_trace(storage: Storage, trip: Trip) -> pd.DataFrame:
+    """The trip's canonical trace: the stored Parquet, else the raw upload parsed again."""
+    path = storage.trace_path(trip.id)
+    if path.exists():
+        return pd.read_parquet(path)
+    if not storage.blobs.exists(trip.blob_sha256):
+        raise ScoringError(
+            f"The trace of trip {trip.id} is no longer stored (neither {path.name} nor the raw "
+            "upload exists), so it cannot be scored."
+        )
+    fmt = trip.source_format if trip.source_format in READERS else None
+    try:
+        return read_trace(storage.blobs.read(trip.blob_sha256), trip.filename, fmt).data
+    except IngestError as exc:
+        raise ScoringError(f"The raw upload of trip {trip.id} could not be read again: {exc.detail}") from exc
+
+
+def _plain_engine_error(exc: ValueError, trace_df: pd.DataFrame) -> str:
+    text = str(exc)
+    if "speed_mps" in text:
+        present = ", ".join(map(str, trace_df.columns)) or "none"
+        return (
+            f"The trace has no usable vehicle speed (speed_mps), which every minute's comparison needs; "
+            f"signals present: {present}."
+        )
+    return f"The trace could not be scored: {text}"
+
+
+def trip_fuel_stats(trace_df: pd.DataFrame, profile, formula: str, driver: str) -> tuple[Any, str | None]:
+    """This trip's sufficient statistics of the fuel-model dataset (thesis §3.3) over ``formula``'s columns.
+
+    Returns (``lmm.GroupStats`` or None, warning or None): None when the trace yields no fuel-model rows
+    (no fuel signal, no pedal, all rows filtered out).
+    """
+    try:
+        dataset = signals.build_fuel_dataset(
+            trace_df,
+            cylinders=int(profile.cylinders),
+            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+            driver=driver,
+        )
+    except ValueError as exc:
+        return None, f"driver statistics not updated: {exc}"
+    if dataset.n_out == 0:
+        return None, "driver statistics not updated: no fuel-model rows left after the filter rules"
+    parsed = lmm.parse_formula(formula)
+    try:
+        stats = lmm.group_stats(dataset.data.assign(**{parsed.group: driver}), parsed).get(driver)
+    except ValueError as exc:
+        return None, f"driver statistics not updated: {exc}"
+    return stats, None
+
+
+def _f(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _minute_rows(trip_id: int, result: TripScore, model_row) -> list[MinuteScore]:
+    rows = []
+    for m in result.minutes:
+        d = m.to_dict()
+        explanation = {
+            "reasons": d["explanation"],
+            "t_end_s": d["t_end_s"],
+            "predicted_observed_l": d["predicted_observed_l"],
+            "distance_m": d["distance_m"],
+            "eco_distance_m": d["eco_distance_m"],
+            "mean_speed_kmh": d["mean_speed_kmh"],
+            "min_eco_gap_m": d["min_eco_gap_m"],
+            "eco_entry": d["eco_entry"],
+            "candidate": d["candidate"] is not None,
+            "fuel_model": {"id": model_row.id, "version": model_row.version, "method": model_row.method},
+        }
+        rows.append(
+            MinuteScore(
+                trip_id=trip_id,
+                minute_index=int(m.index),
+                t_start_s=float(m.t_start_s),
+                observed_l=_f(m.observed_l),
+                eco_l=_f(m.eco_l),
+                model_ratio=_f(m.model_ratio),
+                ratio=_f(m.ratio),
+                leaf=m.leaf,
+                reason=m.reason,
+                explanation=json_safe(explanation),
+            )
+        )
+    return rows
+
+
+def _calibration_rows(trip_id: int, result: TripScore) -> list[AccCalibration]:
+    rows = []
+    for m in result.minutes:
+        cal = m.calibration
+        if cal is None:
+            continue
+        beta = None if cal.refused else [_f(b) for b in np.asarray(cal.beta, dtype=float)]
+        if beta is not None and any(b is None for b in beta):
+            beta = None
+        rows.append(
+            AccCalibration(
+                trip_id=trip_id,
+                minute_index=int(m.index),
+                window_start_s=float(cal.t_start_s),
+                window_s=float(cal.t_end_s - cal.t_start_s),
+                beta=beta,
+                time_gap_s=_f(cal.time_gap_s),
+                standstill_gap_m=_f(cal.standstill_gap_m),
+                rmse_m=_f(cal.rmse_gap_m),
+                refused=cal.refused,
+            )
+        )
+    return rows
+
+
+def _upsert_effects(session: Session, driver_id: int, fuel_model_id: int, effects: dict[str, Any]) -> None:
+    row = session.scalars(
+        select(DriverEffects).where(
+            DriverEffects.driver_id == driver_id, DriverEffects.fuel_model_id == fuel_model_id
+        )
+    ).first()
+    if row is None:
+        session.add(DriverEffects(driver_id=driver_id, fuel_model_id=fuel_model_id, effects=effects))
+    else:
+        row.effects = effects
+    session.flush()
+
+
+def score_stored_trip(
+    session: Session, storage: Storage, trip_id: int, config: ScoreConfig | None = None
+) -> TripScore:
+    """Score trip ``trip_id`` from its stored trace and persist the results in ``session`` (module docstring).
+
+    Raises
+    ------
+    ScoringError
+        The trip does not exist, its trace is gone, or the trace cannot be scored (reason in plain words).
+    """
+    trip = session.get(Trip, trip_id)
+    if trip is None:
+        raise ScoringError(f"Trip {trip_id} does not exist.")
+    car = session.get(Vehicle, trip.vehicle_id)
+    if car is None:
+        raise ScoringError(f"The vehicle of trip {trip_id} does not exist.")
+    try:
+        profile = vehicle.load_profile(car.profile)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        raise ScoringError(f"Vehicle {car.name!r} has the unknown profile {car.profile!r}: {exc}") from exc
+    trace_df = read_stored_trace(storage, trip)
+    active = fuel_model_service.active_fuel_model(session, trip.fleet_id)
+    label = driver_label(trip)
+    prior = None
+    if trip.driver_id is not None:
+        prior = fuel_model_service.driver_stats_excluding(
+            session, trip.driver_id, active.row.id, active.formula, exclude_trip_id=trip.id
+        )
+    library = eco_library_service.load_eco_library(
+        session, trip.fleet_id, car.vehicle_class, exclude_trip_id=trip.id
+    )
+    try:
+        result = pipeline.score_trip(
+            trace_df, profile, active.model, prior, library, driver=label, config=config or ScoreConfig()
+        )
+    except ValueError as exc:
+        raise ScoringError(_plain_engine_error(exc, trace_df)) from exc
+
+    warnings = list(result.warnings)
+    if trip.driver_id is not None:
+        trip_stats, warning = trip_fuel_stats(trace_df, profile, active.formula, label)
+        if warning is not None and not any(w.startswith("driver statistics not updated") for w in warnings):
+            warnings.append(warning)
+        fuel_model_service.save_driver_trip_stats(session, trip.driver_id, active.row.id, trip.id, trip_stats)
+        total = fuel_model_service.driver_stats_excluding(
+            session, trip.driver_id, active.row.id, active.formula
+        )
+        effects = fuel_model_service.random_effects_record(
+            active.model, result.random_effects, total, trip.id
+        )
+        _upsert_effects(session, trip.driver_id, active.row.id, effects)
+
+    session.execute(delete(MinuteScore).where(MinuteScore.trip_id == trip.id))
+    session.execute(delete(AccCalibration).where(AccCalibration.trip_id == trip.id))
+    session.flush()
+    session.add_all(_minute_rows(trip.id, result, active.row))
+    session.add_all(_calibration_rows(trip.id, result))
+    eco_library_service.replace_trip_candidates(
+        session,
+        fleet_id=trip.fleet_id,
+        vehicle_class=car.vehicle_class,
+        trip_id=trip.id,
+        candidates=[(m.index, m.candidate) for m in result.minutes if m.candidate is not None],
+    )
+
+    kept = [p for p in (trip.problems or []) if not str(p).startswith(PROBLEM_PREFIX)]
+    if active.builtin:
+        warnings.append("no fitted fuel model for this fleet: scored with the thesis default model (42)")
+    trip.problems = kept + [PROBLEM_PREFIX + w for w in dict.fromkeys(warnings)]
+    trip.status = "scored"
+    trip.error = None
+    session.flush()
+    return result
+
+
+@register_handler(SCORE_TRIP)
+def score_trip_job(session: Session, trip_id: int) -> None:
+    """Job handler of ``score_trip``: score the stored trip with the process settings' storage."""
+    settings = get_settings()
+    storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    score_stored_trip(session, storage, trip_id)
+
+
+@dataclass(frozen=True)
+class TripSummary:
+    """Totals of a scored trip derived from its minute rows (litres over scored minutes [l], leaf counts)."""
+
+    observed_l: float
+    eco_l: float
+    green: int
+    yellow: int
+    red: int
+    unscored: int
+
+    @property
+    def ratio(self) -> float | None:
+        """observed/eco over the scored minutes [-] (None when nothing was scored)."""
+        return self.observed_l / self.eco_l if self.eco_l > 0 else None
+
+
+def trip_summary(session: Session, trip_id: int) -> TripSummary:
+    """Totals of trip ``trip_id`` from its ``minute_scores`` (the same sums as ``TripScore.totals``)."""
+    rows = session.scalars(
+        select(MinuteScore).where(MinuteScore.trip_id == trip_id).order_by(MinuteScore.minute_index)
+    ).all()
+    counts = {leaf: 0 for leaf in ("green", "yellow", "red", "unscored")}
+    observed = eco = 0.0
+    for r in rows:
+        counts[r.leaf] += 1
+        if r.leaf != "unscored":
+            observed += r.observed_l or 0.0
+            eco += r.eco_l or 0.0
+    return TripSummary(observed_l=observed, eco_l=eco, **counts)
