@@ -299,10 +299,17 @@ class VTMicro:
 
     ``l_coef``/``m_coef`` are 4×4 tuples indexed [power of speed, power of acceleration] (v [km/h],
     a [km/h/s], ln F [l/s]). Use :meth:`published` for Ahn et al. (2002) or :meth:`fit` on data.
+
+    A cubic polynomial in an exponent explodes outside the data it was fitted on (one noisy IMU sample at
+    5 m/s² = 18 km/h/s gives fuel rates of 10³⁰ l/s), so inputs are clipped to ``speed_range_kmh`` and
+    ``acc_range_kmhps``: the calibration data's range after :meth:`fit`; for :meth:`published` an
+    assumed envelope of 0–120 km/h and ±5 km/h/s (no range ships with the matrices).
     """
 
     l_coef: tuple[tuple[float, ...], ...] | None = None
     m_coef: tuple[tuple[float, ...], ...] | None = None
+    speed_range_kmh: tuple[float, float] = (0.0, 120.0)
+    acc_range_kmhps: tuple[float, float] = (-5.0, 5.0)
     response: str = "fc_lps"
     random_terms: tuple[str, ...] = ()
     source: str = ""
@@ -314,6 +321,11 @@ class VTMicro:
         table = json.loads((_DATA / "vt_micro_ahn2002.json").read_text())
         return cls(l_coef=_matrix_tuple(table["L"]), m_coef=_matrix_tuple(table["M"]), source=table["source"])
 
+    @property
+    def is_fitted(self) -> bool:
+        """True when the coefficient matrices are set (published or fitted)."""
+        return self.l_coef is not None
+
     @staticmethod
     def _inputs(data: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
         return _term_column(data, "speed_kmh"), _term_column(data, "acc") * 3.6
@@ -323,6 +335,8 @@ class VTMicro:
         _require_fitted(self, self.l_coef)
         _no_random(self, random_effects)
         v, a = self._inputs(data)
+        v = np.clip(v, *self.speed_range_kmh)
+        a = np.clip(a, *self.acc_range_kmhps)
         return vt_micro_fuel_mlps(v, a, self.l_coef, self.m_coef) / 1000.0
 
     def fit(self, data: pd.DataFrame) -> VTMicro:
@@ -338,7 +352,10 @@ class VTMicro:
             coefs.append(_matrix_tuple(c.reshape(4, 4)))
             n_total += n
             warns += w
-        fitted = replace(self, l_coef=coefs[0], m_coef=coefs[1], source="least squares", info=None)
+        used = np.isfinite(ln_y) & np.isfinite(v) & np.isfinite(a)
+        fitted = replace(self, l_coef=coefs[0], m_coef=coefs[1], source="least squares", info=None,
+                         speed_range_kmh=(float(v[used].min()), float(v[used].max())),
+                         acc_range_kmhps=(float(a[used].min()), float(a[used].max())))
         resid = fitted.predict(data) - y
         return replace(fitted, info=_info(n_total, resid, warns))
 
@@ -390,6 +407,11 @@ class VTCPFM1:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0.0:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+    @property
+    def is_fitted(self) -> bool:
+        """True when α is set."""
+        return self.alpha is not None
 
     def power_kw(self, data: pd.DataFrame) -> np.ndarray:
         """Power demand P(t) of eq. 7 [kW]."""
@@ -474,6 +496,11 @@ class CMEM:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
     @property
+    def is_fitted(self) -> bool:
+        """True for a model returned by :meth:`fit` (the constructor's K0 and η are a-priori values)."""
+        return self.info is not None
+
+    @property
     def idle_rev_per_s(self) -> float:
         """N0 of eq. 5 [rev/s]."""
         return 30.0 * np.sqrt(3.0 / self.displacement_l)
@@ -548,6 +575,11 @@ class LeePolynomial:
             raise ValueError(f"coef must have {len(self.terms)} values for kind {self.kind!r}")
 
     @property
+    def is_fitted(self) -> bool:
+        """True when the coefficients are set."""
+        return self.coef is not None
+
+    @property
     def terms(self) -> tuple[str, ...]:
         """Names of the regressors, in the order of ``coef``."""
         return _LEE_TERMS[self.kind]
@@ -582,8 +614,9 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
     Parameters
     ----------
     models : dict[str, model] or sequence of models
-        Models with ``predict``; those with ``fit`` are fitted on ``calibration`` first (a fitted
-        mixed model, e.g. H3's ``LmmFit``, or :func:`thesis_default_model` is used as given).
+        Models with ``predict``. A baseline that is not fitted yet (``is_fitted`` False: no
+        coefficients, or a CMEM with a-priori constants) is fitted on ``calibration`` first; fitted
+        models (:meth:`VTMicro.published`, an ``LmmFit``, :func:`thesis_default_model`) are scored as given.
     calibration, control : pandas.DataFrame
         Fuel datasets (:func:`app.engine.signals.build_fuel_dataset`), with ``FM`` [mg], ``fc_lps`` [l/s]
         and ``RPM`` [1/min] besides each model's inputs.
@@ -611,10 +644,10 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
     rows = []
     for name, model in items:
         warns: tuple[str, ...] = ()
-        if hasattr(model, "fit"):
+        if hasattr(model, "fit") and not getattr(model, "is_fitted", False):
             model = model.fit(calibration)
-            info = getattr(model, "info", None)
-            warns = info.warnings if info is not None else ()
+        info = getattr(model, "info", None)
+        warns = info.warnings if info is not None else ()
         pred = np.asarray(model.predict(control), dtype=float)
         y = _term_column(control, model.response)
         if model.response == "FM":

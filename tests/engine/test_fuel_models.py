@@ -1,6 +1,7 @@
 """Fuel models: the thesis default (model 42) and the baselines."""
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -17,7 +18,9 @@ from app.engine.fuel_models import (
     thesis_heteroscedastic_model,
     vt_micro_fuel_mlps,
 )
-from app.engine.signals import design_frame, fuel_rate_lps_from_fm
+from app.engine.signals import build_fuel_dataset, design_frame, fuel_rate_lps_from_fm
+
+CARSCANNER = Path("/work/shared/data/carscanner-volvo-v40")
 
 
 def test_thesis_default_hand_computed_row():
@@ -91,7 +94,8 @@ def test_vt_micro_published_hand_computed():
 
 def test_vt_micro_fit_recovers_published_coefficients():
     frame, rng = _kinematic_panel()
-    truth = VTMicro.published()
+    # the truth without its input envelope, so the data follow eq. 1 exactly everywhere
+    truth = replace(VTMicro.published(), speed_range_kmh=(-np.inf, np.inf), acc_range_kmhps=(-np.inf, np.inf))
     frame["fc_lps"] = truth.predict(frame)
     fitted = VTMicro().fit(frame)
     assert_allclose(np.array(fitted.l_coef), np.array(truth.l_coef), rtol=1e-5, atol=1e-12)
@@ -197,3 +201,49 @@ def test_baselines_refuse_misuse():
         LeePolynomial(kind="tps").fit(pd.DataFrame({"GasPedal": [1.0, 2.0]}))
     with pytest.raises(ValueError, match="random"):
         VTMicro.published().predict(pd.DataFrame({"speed_kmh": [1.0], "acc": [0.0]}), np.zeros(1))
+
+
+def test_vt_micro_clips_to_its_envelope():
+    model = VTMicro.published()
+    hard = pd.DataFrame({"speed_kmh": [60.0, 60.0, 200.0], "acc": [18.0 / 3.6, 5.0 / 3.6, 0.0]})
+    edge = pd.DataFrame({"speed_kmh": [60.0, 60.0, 120.0], "acc": [5.0 / 3.6, 5.0 / 3.6, 0.0]})
+    assert_allclose(model.predict(hard), model.predict(edge), rtol=1e-12)
+    frame, _ = _kinematic_panel(seed=5)
+    frame["fc_lps"] = model.predict(frame)
+    fitted = VTMicro().fit(frame)
+    assert fitted.speed_range_kmh == (frame["speed_kmh"].min(), frame["speed_kmh"].max())
+    assert fitted.is_fitted and model.is_fitted and not VTMicro().is_fitted
+
+
+def test_rank_models_scores_fitted_models_as_given():
+    frame, _ = _kinematic_panel(n=3000, seed=6)
+    truth = replace(VTMicro.published(), speed_range_kmh=(-np.inf, np.inf), acc_range_kmhps=(-np.inf, np.inf))
+    frame["fc_lps"] = truth.predict(frame)
+    frame["FM"] = 10.0
+    frame["driver"] = "x"
+    shifted = frame.assign(fc_lps=frame["fc_lps"] * 1.1)
+    # calibrated on data 10 % higher: a refitted VT-Micro predicts 1.1x (MAPE 10 %), the given one stays exact
+    table = rank_models({"published": truth, "refit": VTMicro()}, shifted, frame)
+    rows = table.set_index("model")
+    assert rows.loc["published", "mape_fuel_pct"] < 1e-9
+    assert rows.loc["refit", "mape_fuel_pct"] == pytest.approx(10.0, rel=1e-6)
+
+
+@pytest.mark.skipif(not CARSCANNER.exists(), reason="shared Car Scanner data not present")
+def test_rank_baselines_on_real_phone_obd_data():
+    from app.ingest import read_trace
+
+    long_trip, short_trip = (build_fuel_dataset(read_trace(f).data, cylinders=4, fuel_density_g_per_l=832.0,
+                                                driver=f.stem).data
+                             for f in sorted(CARSCANNER.glob("*.csv")))
+    models = {"lee_rpm": LeePolynomial(kind="rpm"), "lee_tps": LeePolynomial(kind="tps"),
+              "lee_poly22": LeePolynomial(kind="poly22"), "cmem": CMEM(displacement_l=1.6, mass_kg=1400.0),
+              "vt_cpfm1": VTCPFM1(mass_kg=1400.0), "vt_micro_published": VTMicro.published(),
+              "thesis42": thesis_default_model()}
+    table = rank_models(models, long_trip, short_trip, cylinders=4, fuel_density_g_per_l=832.0)
+    assert len(short_trip) >= 20 and np.isfinite(table["mape_fuel_pct"]).all()
+    mape = table.set_index("model")["mape_fuel_pct"]
+    # the models calibrated on this car's own first trip predict its second trip better than the published
+    # VT-Micro of a US light-duty composite fleet
+    for name in ("lee_rpm", "lee_tps", "lee_poly22", "cmem", "vt_cpfm1"):
+        assert mape[name] < mape["vt_micro_published"], name
