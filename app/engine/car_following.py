@@ -5,6 +5,9 @@ desired change of gap over the next step is linear in leader speed, own speed an
 
     Δs*(t+Δt) = β0 + β1·v_L(t) + β2·v_F(t) + β3·s(t)                              (β0 [m], β1, β2 [s], β3 [-])
 
+§4.1 describes the model, the sampler/profiler/tutor blocks and the learning phase in words only (it has no
+numbered equations); the equations here follow Bifulco et al. (2011) and DESIGN.md "car_following.py".
+
 Equilibrium (Δs* = 0, v_L = v_F = v) gives ``s = s0 + T·v`` with the stand-still gap ``s0 = −β0/β3`` [m] and
 the time gap ``T = −(β1+β2)/β3`` [s]. β belongs to the step Δt it was identified at (0.1 s at 10 Hz).
 
@@ -747,7 +750,13 @@ def simulate_follower(
 # learning mode
 
 _DEFAULT_LIMITS = AccLimits()
-DEFAULT_HUMAN_BETA = beta_from_physical(1.5, 3.0, gap_gain_per_s2=0.1, speed_gain_per_s=0.6, dt_s=0.1)
+
+
+def _human_beta(dt_s: float) -> np.ndarray:
+    return beta_from_physical(1.5, 3.0, gap_gain_per_s2=0.1, speed_gain_per_s=0.6, dt_s=dt_s)
+
+
+DEFAULT_HUMAN_BETA = _human_beta(0.1)
 """Start value: a comfortable human driver at 10 Hz (T = 1.5 s, s0 = 3 m, k_s = 0.1 1/s², k_v = 0.6 1/s)."""
 
 # typical magnitudes of the gains γ (optimiser scaling) and the plausible ranges used for warnings
@@ -942,7 +951,8 @@ def calibrate_window(
     dt_s : sample step and model step [s].
     limits : profiler/tutor limits of the replay (default ``AccLimits()``).
     free : which of β0..β3 are fitted; the others stay at ``beta_start``.
-    beta_start : start (and fixed) β [m, s, s, -]; default ``DEFAULT_HUMAN_BETA`` converted to dt_s.
+    beta_start : start (and fixed) β [m, s, s, -]; default the driver of ``DEFAULT_HUMAN_BETA`` at dt_s; it must
+        imply a positive gap gain k_s when β3 is free.
     beta_warm : optional further start candidate β [m, s, s, -] (e.g. the previous window's fit).
     max_gap_m : gap above which the leader does not count as followed [m].
     min_speed_mps : own speed below which samples are not used [m/s].
@@ -1047,9 +1057,7 @@ def calibrate_window(
             dt_s,
         )
 
-    start = DEFAULT_HUMAN_BETA if beta_start is None else _as_vector4("beta_start", beta_start)
-    if beta_start is None and dt_s != 0.1:
-        start = beta_from_physical(1.5, 3.0, 0.1, 0.6, dt_s)
+    start = _human_beta(dt_s) if beta_start is None else _as_vector4("beta_start", beta_start)
     packing = _Packing(free, gains_from_beta(start, dt_s))
     lim = limits.as_array()
     x_l, a_l = _leader_kinematics(v_l, leader_position_from_gap(gap, v_f, dt_s), None, dt_s)
@@ -1257,7 +1265,7 @@ class RecursiveAccEstimator:
     ----------
     dt_s : sample step [s].
     forgetting : forgetting factor λ per sample (0 < λ ≤ 1; 0.998 ≈ a 50 s memory at 10 Hz) [-].
-    beta_prior : prior β [m, s, s, -]; default ``DEFAULT_HUMAN_BETA``.
+    beta_prior : prior β [m, s, s, -] at dt_s; default the driver of ``DEFAULT_HUMAN_BETA`` at dt_s.
     prior_weight : precision of the prior on the scaled gains (one sample at 20 m/s carries ~200) [-]; it only
         matters along directions the traffic does not excite.
     max_gap_m, min_speed_mps : samples outside (leader within max_gap_m [m], v_F > min_speed_mps [m/s]) are
@@ -1279,7 +1287,7 @@ class RecursiveAccEstimator:
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
         if not (np.isfinite(prior_weight) and prior_weight > 0.0):
             raise ValueError(f"prior_weight must be finite and > 0, got {prior_weight!r}")
-        prior = DEFAULT_HUMAN_BETA if beta_prior is None else _as_vector4("beta_prior", beta_prior)
+        prior = _human_beta(self.dt_s) if beta_prior is None else _as_vector4("beta_prior", beta_prior)
         self.forgetting = float(forgetting)
         self.max_gap_m = float(max_gap_m)
         self.min_speed_mps = float(min_speed_mps)

@@ -458,3 +458,19 @@ def test_openacc_followers_calibrate_to_plausible_acc_settings(follower):
     for beta in [c.beta for c in fitted] + [AGGRESSIVE]:
         run = cf.simulate_follower(beta, LIM, t[:stop], vl, v_f0_mps=vf[0], x_l_m=x_l)
         assert not run.collided and run.min_gap_m > LIM.s_min_m
+
+
+def test_calibration_at_5_hz_recovers_the_driver():
+    dt = 0.2
+    truth = DRIVERS[0]
+    beta = cf.beta_from_physical(*truth, dt_s=dt)
+    t = np.arange(300) * dt
+    v_l = 18.0 + 2.5 * np.sin(2 * np.pi * t / 23.0) + 1.2 * np.sin(2 * np.pi * t / 8.0)
+    run = cf.simulate_follower(beta, LIM, t, v_l, v_f0_mps=18.0, gap0_m=30.0, dt_s=dt)
+    cal = cf.calibrate_window(t, run.gap_m, v_l, run.speed_mps, dt_s=dt)
+    assert cal.refused is None and cal.n == 300 and cal.dt_s == dt
+    assert cal.time_gap_s == pytest.approx(truth[0], abs=0.05)
+    assert cal.standstill_gap_m == pytest.approx(truth[1], abs=0.5)
+    est = cf.RecursiveAccEstimator(dt_s=dt, forgetting=1.0, prior_weight=1e-6)
+    est.update_many(run.gap_m, v_l, run.speed_mps)
+    assert est.time_gap_s == pytest.approx(truth[0], abs=0.1)
