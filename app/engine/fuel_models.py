@@ -408,6 +408,15 @@ class VTCPFM1:
             if not np.isfinite(value) or value <= 0.0:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
+    @classmethod
+    def from_profile(cls, profile) -> VTCPFM1:
+        """Constants from a vehicle profile (``mass_kg``, ``cd``, ``frontal_area_m2``, ``cr``,
+        ``air_density_kgpm3``, as :class:`app.engine.vehicle.VehicleProfile`); its constant rolling
+        coefficient C_r becomes c_r0 = 1000·C_r, c_r1 = 0, c_r2 = 1 in eq. 8."""
+        return cls(mass_kg=float(profile.mass_kg), cd=float(profile.cd),
+                   frontal_area_m2=float(profile.frontal_area_m2), cr0=1000.0 * float(profile.cr), cr1=0.0,
+                   cr2=1.0, air_density_kg_per_m3=float(profile.air_density_kgpm3))
+
     @property
     def is_fitted(self) -> bool:
         """True when α is set."""
@@ -494,6 +503,16 @@ class CMEM:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0.0:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+    @classmethod
+    def from_profile(cls, profile) -> CMEM:
+        """Constants from a vehicle profile (as :class:`app.engine.vehicle.VehicleProfile`): road load
+        A = m g C_r, B = 0, C_t = ½ ρ C_d A_f; displacement and fuel density; K0 and η stay a priori."""
+        return cls(displacement_l=float(profile.displacement_l), mass_kg=float(profile.mass_kg),
+                   road_a_n=float(profile.mass_kg) * G_MPS2 * float(profile.cr), road_b_nspm=0.0,
+                   road_c_ns2pm2=0.5 * float(profile.air_density_kgpm3) * float(profile.cd)
+                   * float(profile.frontal_area_m2),
+                   fuel_density_g_per_l=float(profile.fuel_density_g_per_l))
 
     @property
     def is_fitted(self) -> bool:

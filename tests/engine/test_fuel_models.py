@@ -247,3 +247,19 @@ def test_rank_baselines_on_real_phone_obd_data():
     # VT-Micro of a US light-duty composite fleet
     for name in ("lee_rpm", "lee_tps", "lee_poly22", "cmem", "vt_cpfm1"):
         assert mape[name] < mape["vt_micro_published"], name
+
+
+def test_baseline_constants_from_a_vehicle_profile():
+    from app.engine.vehicle import load_profile
+
+    profile = load_profile("diesel_mpv")
+    cpfm = VTCPFM1.from_profile(profile)
+    cmem = CMEM.from_profile(profile)
+    row = pd.DataFrame({"speed_kmh": [90.0], "acc": [0.0], "RPM": [2200.0]})
+    v = 25.0
+    resist_n = profile.mass_kg * 9.81 * profile.cr + 0.5 * profile.air_density_kgpm3 * profile.cd \
+        * profile.frontal_area_m2 * v ** 2
+    # both power models reduce to the profile's road load at constant speed (VT-CPFM-1 adds eta_d)
+    assert_allclose(cpfm.power_kw(row), [resist_n * v / 1000 / cpfm.eta_d], rtol=1e-12)
+    assert_allclose(cmem.tractive_power_kw(row), [resist_n * v / 1000], rtol=1e-12)
+    assert cmem.fuel_density_g_per_l == profile.fuel_density_g_per_l and not cmem.is_fitted
