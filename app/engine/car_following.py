@@ -1256,10 +1256,12 @@ class RecursiveAccEstimator:
     The regression is the acceleration form of the one-step model,
     ``(v_F(t+Δt) − v_F(t))/Δt = γ·(1, v_L, v_F, s)(t)``, i.e. one-step least squares on a kinematically
     consistent Δs (double-differencing the radar gap instead is hopeless at 10 Hz). It costs O(1) per sample
-    and is the start value / live display of learning mode. Limitation: it is an equation-error (open-loop)
-    estimator — it ignores the profiler and tutor, is biased by noise in the regressors and by the noise of
-    differentiated speed, and its time gap wanders when the traffic does not excite the driver. The
-    closed-loop window fit :func:`calibrate_window` is the estimate to store.
+    and is the live estimate of learning mode (for a display, or as a start value: its batch form over the
+    window is one of :func:`calibrate_window`'s start candidates). Limitation: it is an equation-error
+    (open-loop) estimator — it ignores the profiler and tutor (samples where they acted bias it), is biased by
+    noise in the regressors and by the noise of differentiated speed, and its time gap wanders when the
+    traffic does not excite the driver. The closed-loop window fit :func:`calibrate_window` is the estimate to
+    store.
 
     Parameters
     ----------
