@@ -23,7 +23,8 @@ basis as FM (thesis: "milligrams of air flowing inside the combustion chamber fo
 
 Fuel-model dataset (thesis §3.3, :func:`build_fuel_dataset`):
 
-1. *1 Hz resampling.* The grid is the whole seconds ``t_k`` covered by the trace. Row ``k`` summarises
+1. *1 Hz resampling.* The grid is the whole seconds ``t_k`` from the first whose window lies inside the
+   trace to the last the trace reaches. Row ``k`` summarises
    the window ``(t_k − 1 s, t_k]``: acceleration is the mean of the samples in the window (at 10 Hz
    exactly "the average of the last ten values" of the thesis; at 2–5 Hz the last 2–5); every other
    signal takes the last valid sample in the window (sample-and-hold). A second with no sample is a
@@ -35,7 +36,7 @@ Fuel-model dataset (thesis §3.3, :func:`build_fuel_dataset`):
 3. *Refinement rules* applied in this order, each counting the rows it removes among those reaching
    it: ``missing`` (a required value is NaN: FM after smoothing, speed, acceleration, pedal, RPM and,
    when available, IntakeAir), ``speed_min`` (speed < 10 km/h, the stop-and-go regime), ``fm_min``
-   (FM < 8.62 mg), ``fc_max`` (FC_km > 0.12 l/km). The thesis lists the FM, FC and speed rules in
+   (FM < 8.62 mg), ``fc_max`` (FC_km > 0.12 l/km, from the smoothed FM by eq. 34). The thesis lists the FM, FC and speed rules in
    the order FM, FC, speed; speed comes first here so that FC_km is only evaluated where it is finite
    and the ``fc_max`` count reports implausible fuel readings rather than near-standstill rows.
 
