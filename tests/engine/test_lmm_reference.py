@@ -80,7 +80,7 @@ def assert_matches(fit, ref: dict, *, ll_tol: float = 1e-3) -> None:
 
 
 def test_panels_regenerate_bit_for_bit():
-    for case in ("homo", "powcov", "powfit", "m46", "powcov_nlmefail"):
+    for case in ("homo", "powcov", "powfit", "m46", "m46_raw", "powcov_nlmefail"):
         panel(case)
 
 

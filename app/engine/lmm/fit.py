@@ -474,7 +474,8 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
     nlme replaces the covariate by the new fitted values (step 1). When the parameters do not settle (the map
     can oscillate when some fitted values are near 0), the step towards the new fitted values is halved, down to
     1/16, which keeps the same fixed point. Stops when the relative change of every parameter (θ, δ) between
-    consecutive fits is ≤ 1e-6 (nlme's ``tolerance``).
+    consecutive fits is ≤ 1e-6 (nlme's ``tolerance``). If that never happens within ``max_outer`` updates the fit
+    is marked not converged and the update with the highest likelihood is returned (nlme returns its last).
     """
     delta = 0.0
     prev = np.append(res.theta, delta)
@@ -482,6 +483,7 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
     settled = False
     step = 1.0
     base = None
+    best: tuple[float, InnerResult, np.ndarray] | None = None
     k = 0
     for k in range(1, max_outer + 1):
         b = res.ev.blups if res.ev.blups is not None else _blups(res.ev, res.blk)
@@ -494,6 +496,8 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
         res = _fit_weighted(rows, f, par, reml, base, starts, res.theta, G, cols, labels)
         delta = res.delta
         history.append((delta, -0.5 * res.ev.deviance))
+        if best is None or -0.5 * res.ev.deviance > best[0]:
+            best = (-0.5 * res.ev.deviance, res, base)
         cur = np.append(res.theta, delta)
         denom = np.where(cur == 0, 1.0, cur)
         change = float(np.max(np.abs((prev - cur) / denom)))
@@ -503,6 +507,9 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
         if k > 2 and change > 0.5 * prev_change and step > 1.0 / 16:
             step *= 0.5
         prev, prev_change = cur, change
+    if not settled and best is not None:
+        notes.append(f"returned the covariate update with the highest likelihood ({best[0]:.6f}) of {k}")
+        _, res, base = best
     return res, base, k, settled
 
 

@@ -2,7 +2,7 @@
 #
 # Usage:  Rscript tests/data/lmm/make_references.R CASE CSV OUT_JSON
 # (driven by tests/data/lmm/make_references.py, which writes the seeded panels to CSV with %.17g and stores
-# the data checksum next to these numbers). CASE is one of: homo, powcov, powcov_nlmefail, powfit, m46, sleepstudy.
+# the data checksum next to these numbers). CASE is one of: homo, powcov, powcov_nlmefail, powfit, m46, m46_raw, sleepstudy.
 #
 # Exact calls (FM ~ 1 + v2 + acc + GasPedal is model 42; + IntakeAir is model 41; FM ~ 1 is model 40):
 #   nlme: lme(FM ~ 1, random = list(driver = pdDiag(~1)), method = "REML")                          # m40
@@ -140,7 +140,7 @@ if (case == "sleepstudy") {
     a <- timed(lme(FM ~ v2 + acc + GasPedal, random = list(driver = pdDiag(~acc + GasPedal)), data = d,
                    weights = varPower(form = ~speed_kmh), method = "ML", control = ctrl))
     result$nlme_powcov_ML <- nlme_summary(a$val, a$t)
-  } else if (case %in% c("powfit", "m46")) {
+  } else if (case %in% c("powfit", "m46", "m46_raw")) {
     a <- timed(lme(FM ~ v2 + acc + GasPedal, random = list(driver = pdDiag(~acc + GasPedal)), data = d,
                    weights = varPower(), method = "REML", control = ctrl))
     result$nlme_46_REML <- nlme_summary(a$val, a$t)

@@ -5,7 +5,7 @@
 Each case draws a seeded panel with ``app.engine.synth.panel.make_panel`` (spec in ``CASES``), writes it to a
 temporary CSV with 17 significant digits, runs ``make_references.R`` on it and stores R's numbers in
 ``<case>.json`` together with the spec and the data checksum, so the tests can regenerate the exact data.
-``m46`` (model 46 at thesis size, nlme needs about two minutes) is run on request only.
+``m46``/``m46_raw`` (model 46 at thesis size, nlme needs minutes) and ``powcov_nlmefail`` run on request only.
 """
 
 from __future__ import annotations
@@ -36,14 +36,20 @@ CASES = {
         "random_sd": THESIS_42["random_sd"], "sigma": 0.15, "delta": 0.8, "variance_covariate": "speed_kmh",
     },
     "powfit": {"seed": 4000, "n_groups": 10, "n_per_group": 200, **THESIS_46},
-    "m46": {"seed": 3004, "n_groups": 50, "n_per_group": 1717, **THESIS_46},
+    # model 46 at thesis size, after the thesis's first filter rule (FM >= 8.62 mg/injection, §3.3): without it
+    # fitted values near 0 make nlme's covariate update cycle (kept as m46_raw: nlme stops at its limit).
+    "m46": {"seed": 3004, "n_groups": 50, "n_per_group": 1717, **THESIS_46, "min_fm": 8.62},
+    "m46_raw": {"seed": 3004, "n_groups": 50, "n_per_group": 1717, **THESIS_46},
 }
 
 
 def panel_for(spec: dict):
     """The panel a case spec describes (same call in the tests)."""
-    kw = {k: v for k, v in spec.items() if k not in ("seed",)}
-    return make_panel(rng=np.random.default_rng(spec["seed"]), **kw)
+    kw = {k: v for k, v in spec.items() if k not in ("seed", "min_fm")}
+    data, truth = make_panel(rng=np.random.default_rng(spec["seed"]), **kw)
+    if "min_fm" in spec:
+        data = data[data["FM"] >= spec["min_fm"]].reset_index(drop=True)
+    return data, truth
 
 
 def run(case: str) -> None:
