@@ -474,3 +474,23 @@ def test_calibration_at_5_hz_recovers_the_driver():
     est = cf.RecursiveAccEstimator(dt_s=dt, forgetting=1.0, prior_weight=1e-6)
     est.update_many(run.gap_m, v_l, run.speed_mps)
     assert est.time_gap_s == pytest.approx(truth[0], abs=0.1)
+
+
+def test_acc_command_loop_reproduces_the_simulator():
+    """A caller stepping acc_command itself (as the eco-driver does) gets the simulator's trajectory."""
+    acc = np.r_[np.zeros(100), np.full(40, -6.0), np.zeros(100), np.full(60, 1.5), np.zeros(300)]
+    v_l = _leader_from_acc(25.0, acc)
+    t = np.arange(v_l.size) * DT
+    run = cf.simulate_follower(AGGRESSIVE, LIM, t, v_l, v_f0_mps=25.0, gap0_m=15.0)
+    x_l = run.gap_m + run.x_m
+    x, v, a_prev = 0.0, 25.0, 0.0
+    for k in range(v_l.size - 1):
+        a_l = (v_l[k] - v_l[k - 1]) / DT if k else 0.0
+        a = cf.acc_command(AGGRESSIVE, LIM_ARR, x_l[k] - x, v_l[k], v, a_l, a_prev, DT)
+        assert a == pytest.approx(run.acc_mps2[k], abs=1e-9) or run.speed_mps[k + 1] == 0.0
+        if v + a * DT < 0.0:
+            x, a_prev, v = x + (v * v / (-2.0 * a) if v > 0.0 else 0.0), -v / DT, 0.0
+        else:
+            x, a_prev, v = x + v * DT + 0.5 * a * DT * DT, a, v + a * DT
+        assert x == pytest.approx(run.x_m[k + 1], abs=1e-9)
+    assert set(np.unique(run.stage)) > {cf.STAGE_SAMPLER}  # the tutor or the limits acted somewhere
