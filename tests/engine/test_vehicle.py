@@ -47,11 +47,12 @@ def test_profiles_are_data_with_required_fields():
     assert (mpv.cylinders, mpv.displacement_l, len(mpv.gear_ratios)) == (4, 1.91, 5)
     assert 832 <= mpv.fuel_density_g_per_l <= 835
     assert V.load_profile("petrol_compact").fuel_density_g_per_l == pytest.approx(745.0)
-    # peak torque ~200 Nm and peak power ~85 kW from the full-load map
-    rpm = np.linspace(mpv.map_rpm[0], mpv.max_rpm, 2000)
-    torque = np.interp(rpm, mpv.map_rpm, mpv.full_load_torque_nm)
-    assert torque.max() == pytest.approx(203.0)
-    assert (torque * rpm * math.pi / 30).max() / 1e3 == pytest.approx(mpv.rated_power_kw, rel=0.05)
+    # the full-load maps give the rated figures: 203 Nm / 85 kW (diesel), 128 Nm / 70 kW (petrol)
+    for prof, peak_nm in ((mpv, 203.0), (V.load_profile("petrol_compact"), 128.0)):
+        rpm = np.linspace(prof.map_rpm[0], prof.max_rpm, 2000)
+        torque = np.interp(rpm, prof.map_rpm, prof.full_load_torque_nm)
+        assert torque.max() == pytest.approx(peak_nm)
+        assert (torque * rpm * math.pi / 30).max() / 1e3 == pytest.approx(prof.rated_power_kw, rel=0.05)
     p = mpv.kernel_params()
     assert isinstance(p, tuple) and all(a.dtype == np.float64 and a.flags.c_contiguous for a in p)
 
