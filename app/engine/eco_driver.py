@@ -474,8 +474,12 @@ def replay_observed(
     params : tuple, optional
         ``profile.kernel_params()``.
     """
-    v_ref = np.ascontiguousarray(np.nan_to_num(np.asarray(speed_mps, dtype=np.float64)))
+    v_ref = np.array(speed_mps, dtype=np.float64)
     n = v_ref.shape[0]
+    ok = np.isfinite(v_ref)
+    if not ok.any():
+        raise ValueError("speed_mps must hold at least one finite value")
+    v_ref = np.ascontiguousarray(np.interp(np.arange(n), np.flatnonzero(ok), v_ref[ok]))
     a_ref = np.ascontiguousarray(np.nan_to_num(np.broadcast_to(np.asarray(acc_mps2, dtype=np.float64), (n,))))
     grade = (
         np.zeros(n)
@@ -819,6 +823,20 @@ def _cruise_speed(speed_mps: np.ndarray, window_n: int, cap_mps: float) -> np.nd
     return np.minimum(smooth, cap_mps)
 
 
+def _litres(rate_lps: np.ndarray, dt_s: float, min_fraction: float) -> float:
+    """Σ q·Δt over a minute [l], the missing samples filled with the mean of the others; NaN below
+    ``min_fraction`` valid samples."""
+    ok = np.isfinite(rate_lps)
+    if ok.mean() < min_fraction:
+        return math.nan
+    return float(np.sum(rate_lps[ok]) * dt_s * rate_lps.size / ok.sum())
+
+
+def _first_finite(values: np.ndarray) -> float:
+    ok = np.flatnonzero(np.isfinite(values))
+    return float(values[ok[0]]) if ok.size else math.nan
+
+
 def _minute_slices(n: int, per_minute: int) -> list[slice]:
     return [slice(i, min(i + per_minute, n)) for i in range(0, n, per_minute)]
 
@@ -928,8 +946,8 @@ def score_minutes(
             kin.a_leader_mps2[sl],
             v_set[sl],
             x0_m=float(kin.x_m[first]),
-            v0_mps=max(float(kin.speed_mps[first]), 0.0),
-            a0_mps2=float(np.nan_to_num(kin.acc_mps2[first])),
+            v0_mps=max(_first_finite(kin.speed_mps[sl]), 0.0),
+            a0_mps2=float(np.nan_to_num(_first_finite(kin.acc_mps2[sl]))),
             grade_rad=kin.grade_rad[sl],
             limits_arr=limits,
             dt_control_s=dt,
@@ -1046,15 +1064,8 @@ def score_minutes(
         eco_l = float(np.sum(eco_q) * dt)
         scale = dist / eco_dist if eco_dist > 1.0 and dist > 1.0 else 1.0
         eco_l *= scale
-        obs_q = kin.fuel_rate_lps[sl]
-        has_fuel = np.isfinite(obs_q)
-        observed_l = (
-            float(np.sum(obs_q[has_fuel]) * dt * len(obs_q) / has_fuel.sum())
-            if has_fuel.mean() >= config.min_valid_fraction
-            else math.nan
-        )
-        p = pred_obs[sl]
-        pred_l = float(np.sum(p) * dt) if np.isfinite(p).all() else math.nan
+        observed_l = _litres(kin.fuel_rate_lps[sl], dt, config.min_valid_fraction)
+        pred_l = _litres(pred_obs[sl], dt, config.min_valid_fraction)
         ratio = observed_l / eco_l if math.isfinite(observed_l) and eco_l > 0 else math.nan
         model_ratio = pred_l / eco_l if math.isfinite(pred_l) and eco_l > 0 else math.nan
         gaps = eco_cols["gap_m"][sl]

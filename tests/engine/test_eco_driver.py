@@ -331,6 +331,19 @@ def test_unscored_reasons_and_model_ratio_without_fuel(eco_trip):
     assert res.minutes[-1].reason == ed.REASON_FEW  # 30 s left over
 
 
+def test_minute_starting_with_a_short_dropout_is_still_scored(eco_trip):
+    entry, tr = eco_trip
+    speed = tr.speed_mps.copy()
+    speed[1200:1215] = np.nan  # 1.5 s without speed at the start of minute 2
+    valid = np.isfinite(speed)
+    kin = dataclasses.replace(_kin_from_truth(tr, speed=speed), valid=valid)
+    res = ed.score_minutes(kin, PROFILE, MODEL, eco_library=_single_entry_library(entry))
+    m = res.minutes[2]
+    assert m.leaf == "green" and m.reason is None
+    assert_allclose(m.ratio, 1.0, atol=0.02)
+    assert math.isfinite(m.model_ratio)
+
+
 class _Calib:
     """An AccCalibration-like record (the fields score_minutes reads)."""
 
