@@ -51,7 +51,7 @@ def test_profiles_are_data_with_required_fields():
     for prof, peak_nm in ((mpv, 203.0), (V.load_profile("petrol_compact"), 128.0)):
         rpm = np.linspace(prof.map_rpm[0], prof.max_rpm, 2000)
         torque = np.interp(rpm, prof.map_rpm, prof.full_load_torque_nm)
-        assert torque.max() == pytest.approx(peak_nm)
+        assert torque.max() == pytest.approx(peak_nm, abs=0.05)  # sampled between map points
         assert (torque * rpm * math.pi / 30).max() / 1e3 == pytest.approx(prof.rated_power_kw, rel=0.05)
     p = mpv.kernel_params()
     assert isinstance(p, tuple) and all(a.dtype == np.float64 and a.flags.c_contiguous for a in p)
