@@ -62,6 +62,7 @@ import pandas as pd
 __all__ = [
     "CMEM",
     "VTCPFM1",
+    "FitInfo",
     "FuelModel",
     "LeePolynomial",
     "LinearFuelModel",
