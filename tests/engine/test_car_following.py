@@ -279,7 +279,7 @@ def test_learning_jacobian_matches_finite_differences(free, stride):
             np.empty((n, nf)),
             np.empty((n, nf)),
             np.empty(rows),
-            np.empty((rows, nf)),
+            np.empty((rows, nf), order="F"),  # the layout calibrate_window hands MINPACK
         ]
         cf._objective(
             x,
