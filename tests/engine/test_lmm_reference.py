@@ -191,3 +191,17 @@ def test_varpower_fitted_matches_nlme_where_it_converges():
     assert_allclose(fit.delta_ci, ref["delta_ci"], rtol=2e-3)
     b = np.array([fit.blups[g] for g in sorted(ref["blups"])])
     assert_allclose(b, np.array([ref["blups"][g] for g in sorted(ref["blups"])]), rtol=2e-3, atol=2e-4)
+
+
+def test_model_46_at_thesis_size_reaches_at_least_nlme_likelihood():
+    """Thesis-size model 46 (FM >= 8.62 as the thesis filters): nlme ends with the random intercept collapsed to
+    ~0 and a lower likelihood; the engine converges (nlme's covariate-update criterion) to a higher one."""
+    ref = reference("m46")["nlme_46_REML"]
+    data = panel("m46")
+    assert len(data) == 67_024
+    fit = fitted("m46", F42, "REML", "power")
+    assert fit.converged, fit.message
+    assert fit.loglik >= ref["loglik"]
+    assert fit.loglik > ref["loglik"] + 100.0
+    assert ref["random_sd"]["(Intercept)"] < 0.01 < fit.random_sd["(Intercept)"]
+    assert fit.delta == pytest.approx(ref["delta"], abs=0.02)

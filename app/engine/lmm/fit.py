@@ -358,23 +358,6 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
     return InnerResult(x[:-1], ev, ok, msg, nit, float(x[-1]), blk)
 
 
-def _numerical_hessian(f, x: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Central-difference Hessian of f at x with steps h."""
-    k = len(x)
-    H = np.empty((k, k))
-    f0 = f(x)
-    for i in range(k):
-        ei = np.zeros(k)
-        ei[i] = h[i]
-        H[i, i] = (f(x + ei) - 2.0 * f0 + f(x - ei)) / h[i] ** 2
-        for j in range(i):
-            ej = np.zeros(k)
-            ej[j] = h[j]
-            H[i, j] = H[j, i] = (f(x + ei + ej) - f(x + ei - ej) - f(x - ei + ej) + f(x - ei - ej)) / (
-                4.0 * h[i] * h[j])
-    return H
-
-
 def _single_thread_blas(func):
     """Run ``func`` with one BLAS thread: the algebra is many tiny matrices, where OpenBLAS threads only add
     start-up cost (several milliseconds per call on a loaded machine)."""
@@ -585,27 +568,33 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
     delta_ci = None if delta is None else (math.nan, math.nan)
     if intervals:
         phi = np.concatenate([res.theta, [math.log(sigma)], [] if delta is None else [delta]])
-        logb = None if base is None else np.log(np.abs(base))
+        logb = None if base is None else np.ascontiguousarray(np.log(np.abs(base)))
 
-        def dev_phi(x: np.ndarray) -> float:
+        def grad_phi(x: np.ndarray) -> np.ndarray:
+            """Analytic gradient of the deviance with σ not profiled, in φ = (θ, log σ[, δ])."""
             th, ls = x[: par.n_theta], x[par.n_theta]
-            b = blk
+            s2 = math.exp(2.0 * ls)
+            b, w = blk, None
             if delta is not None:
-                w = np.exp(-2.0 * x[-1] * logb)
-                cp, n, slw = stack_rows(rows.u, rows.codes, len(labels), w)
-                b = Blocks.from_stacked(StackedStats(st0.columns, cp, n, slw, labels), f)
-            return evaluate(th, b, par, reml, sigma2=math.exp(2 * ls), gradient=False).deviance
+                b, w = weighted_blocks(rows, f, logb, float(x[-1]), len(labels), st0.columns, labels)
+            e = evaluate(th, b, par, reml, sigma2=s2)
+            n_eff = b.n_obs - p if reml else b.n_obs
+            g = np.append(e.grad, 2.0 * n_eff - 2.0 * e.r2 / s2)
+            if delta is not None:
+                g = np.append(g, delta_pass(rows.X, rows.Z, rows.y, rows.codes, w, logb, e.P, b.ZX, e.beta,
+                                            e.blups, e.Cinv, s2, reml))
+            return g
 
         free = np.ones(len(phi), dtype=bool)
         free[: q] = ~bnd if par.diagonal else True
         idx = np.flatnonzero(free)
-
-        def dev_free(xf: np.ndarray) -> float:
-            x = phi.copy()
-            x[idx] = xf
-            return dev_phi(x)
-
-        H = _numerical_hessian(dev_free, phi[idx], np.full(idx.size, 1e-3))
+        H = np.empty((idx.size, idx.size))
+        for a, i in enumerate(idx):
+            hstep = 1e-5 * max(1.0, abs(phi[i]))
+            e_i = np.zeros(len(phi))
+            e_i[i] = hstep
+            H[:, a] = (grad_phi(phi + e_i)[idx] - grad_phi(phi - e_i)[idx]) / (2.0 * hstep)
+        H = 0.5 * (H + H.T)
         z = float(sps.norm.ppf(0.975))
         try:
             cov_phi = np.zeros((len(phi), len(phi)))
