@@ -131,20 +131,20 @@ def test_hard_launch_slip_bounded_and_traction_control_matters(mpv):
     assert run.speed_mps[-1] > spin.speed_mps[-1]  # controlled slip near the peak beats wheelspin
 
 
-def test_full_braking_from_130_abs_holds_target_slip(mpv):
+def test_full_braking_from_130_abs_holds_target_slip(profile):
     v0 = 130 / 3.6
-    run = V.simulate_pedals(mpv, np.zeros(80), 100.0, v0)
+    run = V.simulate_pedals(profile, np.zeros(80), 100.0, v0)
     assert np.all(np.isfinite(run.wheel_slip))
     stopped = np.flatnonzero(run.speed_mps <= 0.0)
     assert stopped.size
     distance_m = run.x_m[stopped[0]]
-    ideal_m = v0**2 / (2 * mpv.tyre_mu * G)  # 66.5 m at μ = 1
+    ideal_m = v0**2 / (2 * profile.tyre_mu * G)  # 66.5 m at μ = 1
     assert 0.95 * ideal_m <= distance_m <= 1.15 * ideal_m
-    abs_phase = (run.t_s > 0.3) & (run.speed_mps > mpv.abs_min_speed_mps + 1.0)
+    abs_phase = (run.t_s > 0.3) & (run.speed_mps > profile.abs_min_speed_mps + 1.0)
     assert abs_phase.sum() > 20
-    assert_allclose(run.wheel_slip[abs_phase], -mpv.abs_slip_target, atol=0.02)
+    assert_allclose(run.wheel_slip[abs_phase], -profile.abs_slip_target, atol=0.02)
     # without ABS the wheels lock (κ = -1) and the stop is longer
-    locked = V.simulate_pedals(_profile_with(mpv, abs_kp=0.0, abs_ki=0.0), np.zeros(80), 100.0, v0)
+    locked = V.simulate_pedals(_profile_with(profile, abs_kp=0.0, abs_ki=0.0), np.zeros(80), 100.0, v0)
     d_locked = locked.x_m[np.flatnonzero(locked.speed_mps <= 0.0)[0]]
     assert locked.wheel_slip[5:20].min() < -0.9
     assert d_locked > 1.05 * distance_m
