@@ -1,0 +1,122 @@
+"""Eco-library service: stored candidate rows become the engine library of a fleet and vehicle class."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from sqlalchemy import select
+
+from app.db import unit_of_work
+from app.engine import car_following
+from app.engine.eco_library import DEFAULT_ECO_LIBRARY, EcoEntry, eco_beta_for
+from app.models import EcoLibraryEntry, Trip
+from app.services import eco_library as svc
+
+
+def _entry(time_gap_s: float, band: int, ratio: float, source: str = "driver:1") -> EcoEntry:
+    beta = eco_beta_for(time_gap_s, 2.0, k_gap_per_s2=0.08, k_speed_per_s=0.45)
+    t, s0 = car_following.implied_equilibrium(beta)
+    return EcoEntry(
+        beta=tuple(beta),
+        band=band,
+        time_gap_s=t,
+        standstill_gap_m=s0,
+        source=source,
+        ratio=ratio,
+        n_minutes=1,
+    )
+
+
+def _trip(session, tenant, sha: str) -> int:
+    trip = Trip(
+        fleet_id=tenant.fleet_id,
+        vehicle_id=tenant.vehicle_id,
+        driver_id=tenant.driver_id,
+        status="scored",
+        source_format="csv",
+        filename="t.csv",
+        blob_sha256=sha,
+        size_bytes=1,
+        duration_s=60.0,
+    )
+    session.add(trip)
+    session.flush()
+    return trip.id
+
+
+def test_band_labels() -> None:
+    assert [svc.band_label(b) for b in range(4)] == ["0-30", "30-60", "60-90", "90+"]
+    with pytest.raises(ValueError, match="band"):
+        svc.band_label(4)
+
+
+def test_candidates_become_the_fleet_library_and_replace_per_trip(
+    session_factory, tenant, other_tenant
+) -> None:
+    with unit_of_work(session_factory) as session:
+        t1, t2, t3 = (_trip(session, tenant, c * 64) for c in "abc")
+        # trip 1: three minutes of one driver in the 60-90 km/h band (enough support), trip 2: one more
+        svc.replace_trip_candidates(
+            session,
+            fleet_id=tenant.fleet_id,
+            vehicle_class="diesel_mpv",
+            trip_id=t1,
+            candidates=[(0, _entry(2.4, 2, 0.90)), (1, _entry(2.6, 2, 0.80)), (2, _entry(2.5, 2, 0.85))],
+        )
+        svc.replace_trip_candidates(
+            session,
+            fleet_id=tenant.fleet_id,
+            vehicle_class="diesel_mpv",
+            trip_id=t2,
+            candidates=[(4, _entry(2.3, 2, 0.95))],
+        )
+        # another vehicle class does not leak in
+        svc.replace_trip_candidates(
+            session,
+            fleet_id=tenant.fleet_id,
+            vehicle_class="petrol_compact",
+            trip_id=t3,
+            candidates=[(0, _entry(3.0, 2, 0.5))],
+        )
+    with unit_of_work(session_factory) as session:
+        rows = session.scalars(select(EcoLibraryEntry).order_by(EcoLibraryEntry.id)).all()
+        assert [(r.source_trip_id, r.source_minute, r.speed_band) for r in rows] == [
+            (t1, 0, "60-90"),
+            (t1, 1, "60-90"),
+            (t1, 2, "60-90"),
+            (t2, 4, "60-90"),
+            (t3, 0, "60-90"),
+        ]
+        lib = svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv")
+        assert len(lib.entries) == 1
+        merged = lib.entries[0]
+        assert merged.n_minutes == 4 and merged.source == "driver:1"
+        assert merged.ratio == pytest.approx((0.90 + 0.80 + 0.85 + 0.95) / 4, rel=1e-12)
+        betas = np.array([_entry(t, 2, 0.9).beta for t in (2.4, 2.6, 2.5, 2.3)])
+        assert_allclose(merged.beta, betas.mean(axis=0), rtol=1e-12)
+        # supported (>= 3 minutes): selected for its band and the neighbours, defaults elsewhere
+        assert lib.select(75.0) == merged and lib.select(45.0) == merged
+        assert lib.select(15.0) == DEFAULT_ECO_LIBRARY.select(15.0)
+        # leaving trip 1 out (it is being re-scored): one minute of support, the default is used
+        without = svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv", exclude_trip_id=t1)
+        assert without.entries[0].n_minutes == 1
+        assert without.select(75.0) == DEFAULT_ECO_LIBRARY.select(75.0)
+        assert svc.load_eco_library(session, other_tenant.fleet_id, "diesel_mpv").entries == ()
+        petrol = svc.load_eco_library(session, tenant.fleet_id, "petrol_compact").entries
+        assert [e.time_gap_s for e in petrol] == [pytest.approx(3.0)]
+        # re-scoring trip 1 with fewer candidates replaces its rows
+        svc.replace_trip_candidates(
+            session,
+            fleet_id=tenant.fleet_id,
+            vehicle_class="diesel_mpv",
+            trip_id=t1,
+            candidates=[(3, _entry(2.0, 1, 0.7)), (5, _entry(2.0, 1, math.nan))],
+        )
+    with session_factory() as session:
+        rows = session.scalars(select(EcoLibraryEntry).order_by(EcoLibraryEntry.id)).all()
+        assert sorted((r.source_trip_id, r.source_minute) for r in rows) == [(t1, 3), (t2, 4), (t3, 0)]
+        entry = svc.entry_of_row(next(r for r in rows if r.source_trip_id == t1))
+        assert entry == _entry(2.0, 1, 0.7)
