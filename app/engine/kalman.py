@@ -413,6 +413,9 @@ def _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, s
     reset = ~leader
     x, var, loglik = _kalman_pass(t, z, noise.measurement_sd(), noise.jerk_psd_follower,
                                   noise.jerk_psd_leader, reset, _DIFFUSE, smooth)
+    if not (np.isfinite(x[:, 1:3]).all() and np.isfinite(loglik)):
+        raise FloatingPointError("the Kalman recursion lost positive definiteness (non-finite follower "
+                                 f"states) with noise {noise}; use larger measurement SDs or jerk intensities")
     sd = np.sqrt(np.maximum(var, 0.0))
     for col in (0, 3, 4):
         x[~leader, col] = np.nan
