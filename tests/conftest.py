@@ -103,13 +103,9 @@ def migrated_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPa
 def _truncate(url: str) -> None:
     engine = make_engine(url)
     try:
-        with engine.begin() as conn:
-            if conn.dialect.name == "postgresql":
-                names = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-                conn.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
-            else:
-                for table in reversed(Base.metadata.sorted_tables):
-                    conn.execute(table.delete())
+        with engine.begin() as conn:  # DELETE, not TRUNCATE: far cheaper on PostgreSQL for tiny tables
+            for table in reversed(Base.metadata.sorted_tables):
+                conn.execute(table.delete())
     finally:
         engine.dispose()
 

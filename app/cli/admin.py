@@ -181,7 +181,13 @@ def cmd_token_revoke(args: argparse.Namespace, session) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    return run_demo(host=args.host, port=args.port, serve=not args.no_serve, as_json=args.json)
+    return run_demo(
+        host=args.host,
+        port=args.port,
+        serve=not args.no_serve,
+        as_json=args.json,
+        synthetic=not args.no_synthetic,
+    )
 
 
 def _json_flag(parser: argparse.ArgumentParser) -> None:
@@ -214,6 +220,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--no-serve", action="store_true", help="stop after uploading instead of serving")
+    p.add_argument("--no-synthetic", action="store_true", help="upload only the real captures")
     _json_flag(p)
     p.set_defaults(func=cmd_demo)
 
@@ -270,7 +277,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_token_revoke)
 
 
-def run_demo(*, host: str, port: int, serve: bool, as_json: bool) -> int:
+def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: bool = True) -> int:
     """Migrate, seed the demo fleet, start uvicorn, upload the demo files over HTTP, then keep serving."""
     import time
 
@@ -299,7 +306,7 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool) -> int:
     base = f"http://{host}:{port}"
     uploads = []
     with httpx.Client(base_url=base, timeout=300) as client:
-        for i, item in enumerate(demo_files()):
+        for i, item in enumerate(demo_files(settings.data_dir / "demo", synthetic=synthetic)):
             token = demo.vehicle_tokens[item.vehicle_index]
             r = client.post(
                 "/api/v1/trips",

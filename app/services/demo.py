@@ -97,34 +97,39 @@ def shared_data_dir() -> Path:
     return Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
-def synthetic_files() -> list[DemoFile]:
-    """Two seeded synthetic car-following trips (highway, urban) from the engine's traffic generator."""
-    import numpy as np
+def synthetic_files(cache_dir: Path) -> list[DemoFile]:
+    """Two seeded synthetic car-following trips (highway, urban) from the engine's traffic generator.
 
-    from app.engine.synth.traffic import make_trip
-
+    They are generated once into ``cache_dir`` and re-read on later runs, so a re-run uploads the same
+    bytes (and is answered 200) even after the generator changed.
+    """
     files = []
     for i, road in enumerate(("highway", "urban")):
-        trace, _truth = make_trip(
-            road, 600.0, profile=DEMO_VEHICLES[0][1], rng=np.random.default_rng(100 + i)
-        )
-        buffer = io.StringIO()
-        trace.to_csv(buffer, index_label="t_s", float_format="%.6g")
-        files.append(DemoFile(f"synthetic-{road}.csv", buffer.getvalue().encode(), 0))
+        path = cache_dir / f"synthetic-{road}.csv"
+        if not path.exists():
+            import numpy as np
+
+            from app.engine.synth.traffic import make_trip
+
+            rng = np.random.default_rng(100 + i)
+            trace, _truth = make_trip(road, 600.0, profile=DEMO_VEHICLES[0][1], rng=rng)
+            buffer = io.StringIO()
+            trace.to_csv(buffer, index_label="t_s", float_format="%.6g")
+            cache_dir.mkdir(parents=True, exist_ok=True)
+            path.write_text(buffer.getvalue())
+        files.append(DemoFile(path.name, path.read_bytes(), 0))
     return files
 
 
-def demo_files(data_dir: Path | None = None) -> list[DemoFile]:
-    """Real captures from the shared data folder (when present) plus the synthetic trips."""
+def demo_files(cache_dir: Path, *, data_dir: Path | None = None, synthetic: bool = True) -> list[DemoFile]:
+    """Real captures from the shared data folder (when present) plus, optionally, the synthetic trips."""
     root = data_dir or shared_data_dir()
     files: list[DemoFile] = []
     for pattern, vehicle_index in (("obd-can-capture/*.log", 0), ("carscanner-volvo-v40/*.csv", 1)):
         for path in sorted(root.glob(pattern)):
             files.append(DemoFile(path.name, path.read_bytes(), vehicle_index))
     if not files:
-        log.warning("no real demo data under %s; uploading synthetic trips only", root)
-    try:
-        files.extend(synthetic_files())
-    except ImportError as exc:
-        log.warning("synthetic demo trips unavailable: %s", exc)
+        log.warning("no real demo data under %s", root)
+    if synthetic:
+        files.extend(synthetic_files(cache_dir))
     return files

@@ -161,22 +161,21 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
     data = cli_env / "shared"
     (data / "carscanner-volvo-v40").mkdir(parents=True)
     (data / "carscanner-volvo-v40" / "drive.csv").write_bytes(canonical_csv())
+    (data / "obd-can-capture").mkdir()
+    (data / "obd-can-capture" / "bad.log").write_bytes(b"(1600000000.000000) can0 123#01\n")
     monkeypatch.setenv("ECOLEAF_DEMO_DATA", str(data))
+    argv = ("demo", "--no-serve", "--no-synthetic", "--json")
 
-    code, first = run(capsys, "demo", "--no-serve", "--port", str(_free_port()), "--json")
-    assert code == 0
-    assert [u["status_code"] for u in first["uploads"]] == [202, 202, 202]
-    assert [u["file"] for u in first["uploads"]] == [
-        "drive.csv",
-        "synthetic-highway.csv",
-        "synthetic-urban.csv",
-    ]
-    code, second = run(capsys, "demo", "--no-serve", "--port", str(_free_port()), "--json")
-    assert code == 0
-    assert [u["status_code"] for u in second["uploads"]] == [200, 200, 200]
-    assert [u["id"] for u in second["uploads"]] == [u["id"] for u in first["uploads"]]
+    code, first = run(capsys, *argv, "--port", str(_free_port()))
+    assert code == 1  # a rejected demo file is reported, not hidden
+    assert [(u["file"], u["status_code"]) for u in first["uploads"]] == [("bad.log", 422), ("drive.csv", 202)]
+    assert first["uploads"][0]["code"] == "no-obd-responses"
+    code, second = run(capsys, *argv, "--port", str(_free_port()))
+    assert [u["status_code"] for u in second["uploads"]] == [422, 200]
+    assert second["uploads"][1]["id"] == first["uploads"][1]["id"]
+    assert second["url"].startswith("http://127.0.0.1:")
     with _session() as session:
-        assert len(session.scalars(select(Trip)).all()) == 3
+        assert len(session.scalars(select(Trip)).all()) == 1
         admin = session.scalars(select(User).where(User.email == "admin@demo.ecoleaf")).one()
         assert verify_password(second["login"]["password"], admin.password_hash)
         assert not verify_password(first["login"]["password"], admin.password_hash)

@@ -32,6 +32,8 @@ def celery_module(database_url, monkeypatch):
     yield module
     JOB_HANDLERS.clear()
     JOB_HANDLERS.update(saved)
+    if module._factory.cache_info().currsize:
+        module._factory().kw["bind"].dispose()  # close the task's pooled connections
     module._factory.cache_clear()
     get_settings.cache_clear()
 
