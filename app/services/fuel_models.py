@@ -449,8 +449,15 @@ def random_effects_record(
     intercept = None
     if values is not None and INTERCEPT in terms:
         intercept = values[terms.index(INTERCEPT)]
+    note = None
+    if is_lmm and model.variance is not None:
+        note = (
+            "varPower fit: the BLUP uses unweighted statistics of the driver's data (an approximation; "
+            "exact only for homoscedastic fits)"
+        )
     return json_safe(
         {
+            "note": note,
             "terms": terms,
             "values": values,
             "intercept": intercept,

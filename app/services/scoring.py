@@ -209,7 +209,10 @@ def score_stored_trip(
     except (ValueError, KeyError, FileNotFoundError) as exc:
         raise ScoringError(f"Vehicle {car.name!r} has the unknown profile {car.profile!r}: {exc}") from exc
     trace_df = read_stored_trace(storage, trip)
-    active = fuel_model_service.active_fuel_model(session, trip.fleet_id)
+    try:
+        active = fuel_model_service.active_fuel_model(session, trip.fleet_id)
+    except (TypeError, ValueError) as exc:
+        raise ScoringError(f"The fleet's active fuel model cannot be used: {exc}") from exc
     label = driver_label(trip)
     prior = None
     if trip.driver_id is not None:

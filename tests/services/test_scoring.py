@@ -1,0 +1,124 @@
+"""Scoring service without HTTP: stored statistics feed the next trip's BLUP, the raw blob is a fallback for
+a lost Parquet trace, and unscoreable trips raise ScoringError in plain words."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from sqlalchemy import select
+
+from app.blobstore import BlobStore
+from app.db import unit_of_work
+from app.engine import lmm, signals, vehicle
+from app.engine.synth.panel import THESIS_42, make_panel
+from app.engine.synth.traffic import make_trip, write_canonical_csv
+from app.ingest import read_trace
+from app.models import Driver, DriverEffects, DriverStats, FuelModelVersion, MinuteScore, Trip, Vehicle
+from app.services import fuel_models as fuel_model_service
+from app.services.scoring import ScoringError, score_stored_trip
+from app.services.trips import Storage, accept_upload
+
+F42 = lmm.MODELS["42"].formula
+
+
+@pytest.fixture(scope="module")
+def trips_csv(tmp_path_factory) -> list[bytes]:
+    out = []
+    for seed in (11, 12):
+        trace, _ = make_trip("rural", 180.0, rng=np.random.default_rng(seed))
+        out.append(write_canonical_csv(trace, tmp_path_factory.mktemp("t") / f"t{seed}.csv").read_bytes())
+    return out
+
+
+@pytest.fixture(scope="module")
+def fit():
+    panel, _ = make_panel(8, 120, rng=np.random.default_rng(31), **THESIS_42)
+    return lmm.fit_lmm(panel, F42, intervals=False)
+
+
+@pytest.fixture
+def storage(settings) -> Storage:
+    return Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+
+
+def _upload(session_factory, storage, tenant, data: bytes, name: str, *, driver: bool = True) -> int:
+    with unit_of_work(session_factory) as session:
+        car = session.get(Vehicle, tenant.vehicle_id)
+        who = session.get(Driver, tenant.driver_id) if driver else None
+        return accept_upload(session, storage, vehicle=car, data=data, filename=name, driver=who).trip.id
+
+
+def _stats(data: bytes):
+    profile = vehicle.load_profile("diesel_mpv")
+    ds = signals.build_fuel_dataset(
+        read_trace(data, "t.csv").data,
+        cylinders=profile.cylinders,
+        fuel_density_g_per_l=profile.fuel_density_g_per_l,
+        driver="x",
+    )
+    return lmm.group_stats(ds.data, F42)["x"]
+
+
+def test_stored_statistics_feed_the_next_trips_blup(session_factory, storage, tenant, trips_csv, fit) -> None:
+    with unit_of_work(session_factory) as session:
+        model_id = fuel_model_service.store_fuel_model(session, tenant.fleet_id, fit).id
+    ids = [_upload(session_factory, storage, tenant, d, f"t{i}.csv") for i, d in enumerate(trips_csv)]
+    results = []
+    for trip_id in ids:
+        with unit_of_work(session_factory) as session:
+            results.append(score_stored_trip(session, storage, trip_id))
+    s1, s2 = (_stats(d) for d in trips_csv)
+    # trip 1 alone, then trip 2 on top of trip 1's stored statistics (eq. 33 from accumulated statistics)
+    assert_allclose(results[0].random_effects, lmm.blup(fit, s1), rtol=1e-9, atol=1e-12)
+    assert_allclose(results[1].random_effects, lmm.blup(fit, s1 + s2), rtol=1e-9, atol=1e-12)
+    with session_factory() as session:
+        row = session.scalars(select(DriverStats)).one()
+        assert row.fuel_model_id == model_id and row.n == s1.n + s2.n
+        assert_allclose(lmm.GroupStats.from_dict(row.stats).crossprod, (s1 + s2).crossprod, rtol=1e-10)
+        eff = session.scalars(select(DriverEffects)).one()
+        assert_allclose(eff.effects["values"], lmm.blup(fit, s1 + s2), rtol=1e-9)
+        assert eff.effects["last_trip_id"] == ids[1] and eff.effects["n_obs"] == s1.n + s2.n
+    # re-scoring trip 1 now sees trip 2's statistics but not its own twice
+    with unit_of_work(session_factory) as session:
+        again = score_stored_trip(session, storage, ids[0])
+    assert_allclose(again.random_effects, lmm.blup(fit, s1 + s2), rtol=1e-9, atol=1e-12)
+    with session_factory() as session:
+        assert session.scalars(select(DriverStats)).one().n == s1.n + s2.n
+
+
+def test_lost_parquet_is_rebuilt_from_the_raw_upload(session_factory, storage, tenant, trips_csv) -> None:
+    trip_id = _upload(session_factory, storage, tenant, trips_csv[0], "t.csv", driver=False)
+    with unit_of_work(session_factory) as session:
+        first = score_stored_trip(session, storage, trip_id)
+    storage.trace_path(trip_id).unlink()
+    with unit_of_work(session_factory) as session:
+        second = score_stored_trip(session, storage, trip_id)
+    assert [m.leaf for m in second.minutes] == [m.leaf for m in first.minutes]
+    assert_allclose([m.observed_l for m in second.minutes], [m.observed_l for m in first.minutes], rtol=1e-12)
+    with session_factory() as session:
+        assert session.get(Trip, trip_id).status == "scored"
+        assert len(session.scalars(select(MinuteScore)).all()) == len(first.minutes)
+        assert session.scalars(select(DriverStats)).all() == []  # no driver: nothing to accumulate
+    storage.blobs.delete(session_factory().get(Trip, trip_id).blob_sha256)
+    with unit_of_work(session_factory) as session, pytest.raises(ScoringError, match="no longer stored"):
+        score_stored_trip(session, storage, trip_id)
+
+
+def test_unscoreable_trips_raise_plain_words(session_factory, storage, tenant, trips_csv) -> None:
+    with unit_of_work(session_factory) as session, pytest.raises(ScoringError, match="does not exist"):
+        score_stored_trip(session, storage, 987654)
+    trip_id = _upload(session_factory, storage, tenant, trips_csv[1], "t.csv")
+    with unit_of_work(session_factory) as session:
+        session.add(
+            FuelModelVersion(
+                fleet_id=tenant.fleet_id,
+                version=1,
+                formula=F42,
+                method="REML",
+                params={"kind": "lmm", "theta": [0.0]},
+                active=True,
+            )
+        )
+    with unit_of_work(session_factory) as session, pytest.raises(ScoringError, match="active fuel model"):
+        score_stored_trip(session, storage, trip_id)
