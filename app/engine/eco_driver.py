@@ -25,7 +25,13 @@ For each minute m of a trip on the uniform control grid t_k = t_0 + k·Δt (Δt 
 6. ratio = observed / eco; model_ratio = predicted(observed) / eco (free of OBD sensor bias).
    Leaf (thesis §4.2): ratio < 1.1 green, 1.1 ≤ ratio ≤ 1.5 yellow, ratio > 1.5 red. A minute with
    ratio < 1.0 makes the driver's calibrated ACC parameters of that minute an eco-library candidate.
-7. *Unscored* minutes (reason given): too few valid samples, sensor gaps, mean speed below 10 km/h
+7. *Vehicle check*: the eco car is the vehicle profile, the observed car is real. Up to six minutes spread
+   over the trip are replayed through the profile (:func:`replay_observed`) and the fuel model is applied to
+   both the observed engine signals and the replay's; when the totals differ by more than
+   ``vehicle_tolerance`` (10 %) the profile is not this car (e.g. another gearbox or engine) and the eco
+   litres are scaled by k = Σ predicted(observed signals) / Σ predicted(replay), with a warning. Within the
+   tolerance nothing is changed (the replay of the same car agrees to a few per cent).
+8. *Unscored* minutes (reason given): too few valid samples, sensor gaps, mean speed below 10 km/h
    (stop-and-go), no fuel signal (the simulation and model_ratio are still produced then).
 
 Explanation (``explain_minute``)
@@ -151,6 +157,11 @@ class ScoreConfig:
         The observed mean gap is "short" below this share of the eco mean gap [-].
     calibrate : bool
         Calibrate the driver's ACC per minute (needed for library candidates).
+    vehicle_check_minutes : int
+        Minutes (spread over the trip) replayed to check the vehicle profile against the car (0: no check).
+    vehicle_tolerance : float
+        The eco litres are rescaled when the profile's replay needs more than this relative difference of
+        predicted fuel than the observed engine signals [-].
     """
 
     minute_s: float = 60.0
@@ -169,6 +180,8 @@ class ScoreConfig:
     idle_speed_mps: float = 0.5
     short_gap_share: float = 0.85
     calibrate: bool = True
+    vehicle_check_minutes: int = 6
+    vehicle_tolerance: float = 0.10
 
     def __post_init__(self) -> None:
         for name in (
@@ -795,6 +808,10 @@ class TripScore:
         The driver's random effects used (full vector, ordered as the model's random_terms).
     driver_stats : object or None
         The driver's accumulated fuel-model statistics after this trip (``lmm.GroupStats``), if any.
+    calibrations : tuple
+        The driver's ACC calibration per minute (``car_following.AccCalibration`` or None).
+    vehicle_factor : float
+        Scale applied to the eco litres because the vehicle profile did not match the car (1.0: none).
     """
 
     minutes: tuple[MinuteScore, ...]
@@ -805,6 +822,7 @@ class TripScore:
     random_effects: np.ndarray | None = None
     driver_stats: Any = None
     calibrations: tuple[Any, ...] = field(default=())
+    vehicle_factor: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly summary: ``minutes`` and ``totals`` (the CLI's output)."""
@@ -835,6 +853,46 @@ def _litres(rate_lps: np.ndarray, dt_s: float, min_fraction: float) -> float:
 def _first_finite(values: np.ndarray) -> float:
     ok = np.flatnonzero(np.isfinite(values))
     return float(values[ok[0]]) if ok.size else math.nan
+
+
+def _vehicle_factor(kin, profile, params, fuel_model, b, sim_idx, pred_obs, config) -> float:
+    """Σ predicted fuel on the observed engine signals / Σ predicted fuel of the profile replaying the same
+    speed, over up to ``config.vehicle_check_minutes`` simulated minutes with pedal and RPM (NaN if none)."""
+    usable = [
+        idx
+        for idx in sim_idx
+        if np.isfinite(kin.gas_pedal_pct[idx]).all()
+        and np.isfinite(kin.rpm[idx]).all()
+        and np.isfinite(pred_obs[idx]).all()
+    ]
+    if not usable or config.vehicle_check_minutes < 1:
+        return math.nan
+    pick = np.unique(np.linspace(0, len(usable) - 1, min(config.vehicle_check_minutes, len(usable))).round())
+    num = den = 0.0
+    for i in pick.astype(int):
+        idx = usable[i]
+        rep = replay_observed(
+            profile,
+            kin.speed_mps[idx],
+            kin.acc_mps2[idx],
+            grade_rad=kin.grade_rad[idx],
+            dt_control_s=config.dt_s,
+            dt_s=config.vehicle_dt_s,
+            params=params,
+        )
+        q = predict_fuel_rate_lps(
+            fuel_model,
+            kin.speed_mps[idx],
+            np.nan_to_num(kin.acc_mps2[idx]),
+            rep.throttle_pct,
+            rep.rpm,
+            b,
+            cylinders=int(profile.cylinders),
+            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+        )
+        num += float(np.sum(pred_obs[idx]))
+        den += float(np.sum(q))
+    return num / den if den > 0.0 else math.nan
 
 
 def _minute_slices(n: int, per_minute: int) -> list[slice]:
@@ -1013,9 +1071,19 @@ def score_minutes(
             fuel_density_g_per_l=rho,
         )
 
+    factor = _vehicle_factor(kin, profile, params, fuel_model, b_eco, sim_idx, pred_obs, config)
+    warnings: list[str] = []
+    if math.isfinite(factor) and abs(factor - 1.0) > config.vehicle_tolerance:
+        eco_cols["fuel_rate_lps"] *= factor
+        warnings.append(
+            f"vehicle profile {getattr(profile, 'name', '')!r} does not match this car: driving the observed "
+            f"speed, the profile needs {1 / factor:.2f}x the predicted fuel of the observed engine signals; "
+            f"eco litres scaled by {factor:.3f}"
+        )
+    else:
+        factor = 1.0
     minutes: list[MinuteScore] = []
     candidates: list[EcoEntry] = []
-    warnings: list[str] = []
     if replayed:
         warnings.append(
             f"{replayed} minute(s) without pedal/RPM: reconstructed by replaying the observed speed "
@@ -1151,4 +1219,5 @@ def score_minutes(
         candidates=tuple(candidates),
         random_effects=None if random_effects is None else np.asarray(random_effects, dtype=float),
         calibrations=tuple(calibrations or ()),
+        vehicle_factor=factor,
     )

@@ -218,6 +218,28 @@ def test_model_ratio_without_pedal_and_rpm_comes_from_the_replay():
         assert_allclose(b.model_ratio, a.model_ratio, rtol=0.05)
 
 
+def test_vehicle_profile_mismatch_is_detected_and_corrected():
+    """A petrol compact scored with the diesel MPV profile: the replay check rescales the eco litres."""
+    entry = el.DEFAULT_ECO_LIBRARY.defaults[2]
+    df, _ = traffic.make_trip(
+        "rural", 240.0, beta=entry.beta_array(), profile="petrol_compact", rng=np.random.default_rng(3)
+    )
+    right = score_trip(df, "petrol_compact", None, eco_library=_single(entry))
+    assert right.vehicle_factor == 1.0 and not any("does not match" in w for w in right.warnings)
+    wrong = score_trip(df, "diesel_mpv", None, eco_library=_single(entry))
+    raw = score_trip(
+        df, "diesel_mpv", None, eco_library=_single(entry), config=ScoreConfig(vehicle_check_minutes=0)
+    )
+    assert any("does not match this car" in w for w in wrong.warnings)
+    assert wrong.vehicle_factor > 1.2
+    r_right = np.array([m.ratio for m in right.minutes])
+    r_wrong = np.array([m.ratio for m in wrong.minutes])
+    r_raw = np.array([m.ratio for m in raw.minutes])
+    assert_allclose(r_right, 1.0, atol=0.03)
+    assert abs(r_wrong.mean() - 1.0) < 0.1 < abs(r_raw.mean() - 1.0)
+    assert_allclose(r_raw / r_wrong, wrong.vehicle_factor, rtol=1e-9)
+
+
 def test_input_validation():
     df, _ = traffic.make_trip("rural", 30.0, rng=np.random.default_rng(1))
     with pytest.raises(ValueError, match="speed_mps"):
