@@ -240,6 +240,19 @@ def test_vehicle_profile_mismatch_is_detected_and_corrected():
     assert_allclose(r_raw / r_wrong, wrong.vehicle_factor, rtol=1e-9)
 
 
+def test_free_flow_minutes_use_the_eco_cruise_and_the_band_of_own_speed():
+    df, truth = traffic.make_trip("rural", 240.0, rng=np.random.default_rng(5))
+    res = score_trip(df.drop(columns=["leader_gap_m", "leader_rel_speed_mps"]), PROFILE, None)
+    assert np.isnan(res.eco.gap_m).all()
+    assert all(c is None for c in res.calibrations)  # nothing to calibrate without a leader
+    for m in res.minutes:
+        assert m.leaf in ("green", "yellow", "red")
+        assert 0.9 < m.ratio < 1.3  # the cruise rides the traffic's smoothed speed: a little smoother
+        assert m.eco_entry is el.DEFAULT_ECO_LIBRARY.defaults[el.band_of(m.mean_speed_kmh)]
+        assert_allclose(m.eco_distance_m, m.distance_m, rtol=0.05)
+    assert np.nanmean(np.abs(res.eco.speed_mps - truth.speed_mps)) < 1.0
+
+
 def test_input_validation():
     df, _ = traffic.make_trip("rural", 30.0, rng=np.random.default_rng(1))
     with pytest.raises(ValueError, match="speed_mps"):
