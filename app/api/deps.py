@@ -41,19 +41,26 @@ def get_session(request: Request) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 
 
+def _rate_limited(request: Request, key: object, what: str) -> None:
+    wait_s = request.app.state.rate_limiter.check(key)
+    if wait_s is not None:
+        raise TooManyRequests(f"Too many {what}; slow down.", headers={"Retry-After": str(int(wait_s))})
+
+
 def get_principal(request: Request, session: SessionDep) -> Principal:
+    """The caller behind the bearer token; failed attempts are rate-limited per client address."""
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
-        raise Unauthorized()
-    principal = authenticate_token(session, token.strip())
+    principal = None
+    if scheme.lower() == "bearer" and token.strip():
+        principal = authenticate_token(session, token.strip())
     if principal is None:
+        client = request.client.host if request.client else "unknown"
+        _rate_limited(request, ("failed-auth", client), "failed authentication attempts from this address")
+        if scheme.lower() != "bearer" or not token.strip():
+            raise Unauthorized()
         raise Unauthorized("The bearer token is unknown or revoked.")
-    wait_s = request.app.state.rate_limiter.check(principal.token_id)
-    if wait_s is not None:
-        raise TooManyRequests(
-            "Too many requests for this token; slow down.", headers={"Retry-After": str(int(wait_s))}
-        )
+    _rate_limited(request, ("token", principal.token_id), "requests for this token")
     return principal
 
 

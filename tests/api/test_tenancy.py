@@ -176,6 +176,10 @@ def test_rate_limit(settings, tenant) -> None:
         r = client.get("/api/v1/me", headers=tenant.auth("viewer"))
         assert r.json()["code"] == "rate-limited" and 1 <= int(r.headers["retry-after"]) <= 60
         assert client.get("/api/v1/me", headers=tenant.auth("admin")).status_code == 200  # per token
+        bogus = {"Authorization": "Bearer ecl_guess"}
+        statuses = [client.get("/api/v1/me", headers=bogus).status_code for _ in range(4)]
+        assert statuses == [401, 401, 401, 429]  # guessing tokens is limited per client address
+        assert client.get("/api/v1/me", headers=tenant.auth("manager")).status_code == 200
 
 
 def test_openapi_describes_every_schema_field(client) -> None:
