@@ -99,7 +99,6 @@ def main() -> int:
     ap.add_argument("--no-r", action="store_true", help="skip the R peers")
     ap.add_argument("--r-46", action="store_true", help="also time nlme on model 46 (minutes)")
     args = ap.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     use_r = not (args.quick or args.no_r) and shutil.which("Rscript") is not None
     print(f"machine: nproc {os.cpu_count()}; R peers: {'yes' if use_r else 'no'}")
 

@@ -4,7 +4,7 @@ Model (DESIGN.md "lmm.py"): ``y_i = X_i β + Z_i b_i + ε_i``, ``b_i ~ N(0, σ²
 With L the Cholesky factor of Δ and, per group, A_i = Z_iᵀW_iZ_i, M_i = I + LᵀA_iL (Woodbury / determinant lemma)::
 
     log|V_i| = log|M_i| − Σ_t log w_it,        V_i = W_i⁻¹ + Z_iΔZ_iᵀ
-    XᵀV⁻¹X = Σ_i X_iᵀW_iX_i − B_iᵀM_i⁻¹B_i,   B_i = LᵀZ_iᵀW_iX_i    (likewise XᵀV⁻¹y, yᵀV⁻¹y)
+    XᵀV⁻¹X = Σ_i (X_iᵀW_iX_i − B_iᵀM_i⁻¹B_i),   B_i = LᵀZ_iᵀW_iX_i    (likewise XᵀV⁻¹y, yᵀV⁻¹y)
     β̂(θ) = (XᵀV⁻¹X)⁻¹XᵀV⁻¹y,  r²(θ) = yᵀV⁻¹y − β̂ᵀXᵀV⁻¹y
 
 so that the profiled deviances (σ² profiled out, eqs. 28–33) cost O(groups·(p+q)³), independent of the rows::
@@ -19,12 +19,21 @@ C = XᵀV⁻¹X, s² = r²/N (ML) or r²/(N−p) (REML)::
 
 mapped to θ in :mod:`app.engine.lmm.params`. BLUPs are b̂_i = P_i Z_iᵀW_i(y_i − X_iβ̂) (eq. 33).
 
-Variance function ``varPower`` (eq. 47): w_it = |v_it|^(−2δ). For a covariate v the weighted statistics are
-recomputed for each δ and δ is profiled with Brent's method around the θ-optimisation. For ``~fitted(.)`` we do what
-nlme 3.1 does (``lme.formula``, ``update.varFunc``, ``fitted.lmeStruct(level = Q)``): v are the *within-group
-(conditional) fitted values* X_itβ̂ + Z_it b̂_i of the previous iterate, held fixed while (θ, δ) are optimised; the
-covariate is then updated and the loop repeats until the relative change of every parameter is ≤ 1e-6 (nlme's
-``tolerance``), at most ``max_outer`` times. The reported likelihood is that of the last optimisation, as in nlme.
+Variance function ``varPower`` (eq. 47): w_it = |v_it|^(−2δ). For a fixed covariate v the weighted statistics
+are recomputed (one numba pass over the rows) at every evaluation and (θ, δ) are optimised jointly with the
+analytic δ-gradient (w' = ∂w/∂δ = −2 log|v|·w, h_t = x_t − z_tᵀP_iZ_iᵀW_iX_i, ε̂ the conditional residuals)::
+
+    ∂(−2ℓ)/∂δ = Σ_t w'_t (z_tᵀP_i z_t + ε̂_t²/s² [+ h_tᵀC⁻¹h_t, REML]) + 2 Σ_t log|v_t|
+
+For ``~fitted(.)`` we do what nlme 3.1 does (``lme.formula``, ``update.varFunc``, ``fitted.lmeStruct(level = Q)``):
+v are the *within-group (conditional) fitted values* X_itβ̂ + Z_it b̂_i of the previous fit, held fixed while
+(θ, δ) are optimised; then the covariate is updated and the loop repeats until the relative change of every
+parameter is ≤ 1e-6 (nlme's ``tolerance``), at most ``max_outer`` times. The reported likelihood is that of the
+last optimisation, as in nlme.
+
+Every optimisation ends with Newton steps on a finite-difference Hessian of the analytic gradient; ``converged``
+means that Hessian is positive definite and the Newton decrement ½gᵀH⁻¹g is below 1e-6 (the deviance cannot be
+lowered by more), with SDs at the lower bound (e^−20 relative to σ) treated as boundary estimates and reported.
 """
 
 from __future__ import annotations
@@ -42,7 +51,7 @@ from scipy import stats as sps
 from threadpoolctl import threadpool_limits
 
 from app.engine.lmm.formula import Formula, VarPower, parse_formula, parse_variance
-from app.engine.lmm.kernels import delta_pass, gradient_pass, group_pass
+from app.engine.lmm.kernels import delta_pass, fitted_rows, profiled
 from app.engine.lmm.params import LmmParams
 from app.engine.lmm.results import LmmFit
 from app.engine.lmm.stats import (
@@ -106,36 +115,13 @@ def evaluate(theta: np.ndarray, blk: Blocks, par: LmmParams, reml: bool, *, sigm
              gradient: bool = True) -> Evaluation:
     """Deviance −2ℓ at θ (σ² profiled out, or fixed at ``sigma2``) and its analytic gradient in θ."""
     L = par.cholesky(theta)
-    G, q = blk.Zy.shape
-    p = blk.XX.shape[0]
-    C = blk.XX.copy()
-    Xy_v = blk.Xy.copy()
-    P = np.empty((G, q, q))
-    logdet_m, yq, ok = group_pass(L, blk.A, blk.ZX, blk.Zy, C, Xy_v, P)
-    bad = Evaluation(math.inf, None, np.full(p, np.nan), math.nan, C, P)
+    ok, dev, beta, r2, s2, C, Cinv, P, gd, blups = profiled(
+        L, blk.A, blk.ZX, blk.Zy, blk.XX, blk.Xy, blk.yy, blk.n_obs, blk.sum_log_w, reml,
+        -1.0 if sigma2 is None else float(sigma2), gradient)
     if not ok:
-        return bad
-    try:
-        cf = np.linalg.cholesky(C)
-    except np.linalg.LinAlgError:
-        return bad
-    beta = np.linalg.solve(C, Xy_v)
-    r2 = blk.yy - yq - float(beta @ Xy_v)
-    n_eff = blk.n_obs - p if reml else blk.n_obs
-    if not r2 > 0:
-        return bad
-    logdet_c = 2.0 * float(np.log(np.diag(cf)).sum()) if reml else 0.0
-    if sigma2 is None:
-        s2 = r2 / n_eff
-        dev = logdet_m - blk.sum_log_w + logdet_c + n_eff * (1.0 + LOG_2PI + math.log(s2))
-    else:
-        s2 = sigma2
-        dev = logdet_m - blk.sum_log_w + logdet_c + n_eff * (LOG_2PI + math.log(s2)) + r2 / s2
+        return Evaluation(math.inf, None, beta, r2, C, P)
     if not gradient:
-        return Evaluation(float(dev), None, beta, r2, C, P, s2=s2)
-    Cinv = np.linalg.inv(C)
-    sw, suu, sgg, blups = gradient_pass(blk.A, blk.ZX, blk.Zy, P, beta, Cinv, reml)
-    gd = sw - suu / s2 - (sgg if reml else 0.0)
+        return Evaluation(float(dev), None, beta, r2, C, P, None, Cinv, s2)
     grad = par.gradient(theta, 0.5 * (gd + gd.T))
     return Evaluation(float(dev), grad, beta, r2, C, P, blups, Cinv, s2)
 
@@ -258,7 +244,7 @@ def _optimise(blk: Blocks, par: LmmParams, reml: bool, theta0: np.ndarray) -> In
 def _conditional_fitted(X: np.ndarray, Z: np.ndarray, codes: np.ndarray, beta: np.ndarray,
                         b: np.ndarray) -> np.ndarray:
     """X β + Z b_group per row (nlme fitted level Q)."""
-    return X @ beta + np.einsum("ij,ij->i", Z, b[codes])
+    return fitted_rows(X, Z, codes, np.ascontiguousarray(beta), np.ascontiguousarray(b))
 
 
 @dataclass(frozen=True)

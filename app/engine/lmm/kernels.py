@@ -232,3 +232,75 @@ def delta_pass(X: np.ndarray, Z: np.ndarray, y: np.ndarray, codes: np.ndarray, w
             term += hch
         total += wd * term + 2.0 * logv[t]
     return total
+
+
+@njit(cache=True)
+def profiled(L: np.ndarray, A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, XX: np.ndarray, Xy: np.ndarray,
+             yy: float, n_obs: int, sum_log_w: float, reml: bool, sigma2: float, want_grad: bool):
+    """One likelihood evaluation (fit.py docstring) in a single compiled call.
+
+    ``sigma2`` ≤ 0 profiles σ² out. Returns (ok, deviance, beta, r2, s2, C, Cinv, P, grad_delta (q, q), blups).
+    """
+    G, q, p = ZX.shape
+    C = XX.copy()
+    Xy_v = Xy.copy()
+    P = np.empty((G, q, q))
+    beta = np.zeros(p)
+    Cinv = np.zeros((p, p))
+    gd = np.zeros((q, q))
+    blups = np.zeros((G, q))
+    logdet_m, yq, ok = group_pass(L, A, ZX, Zy, C, Xy_v, P)
+    if not ok:
+        return False, np.inf, beta, np.nan, np.nan, C, Cinv, P, gd, blups
+    R = C.copy()
+    if not _chol_inplace(R):
+        return False, np.inf, beta, np.nan, np.nan, C, Cinv, P, gd, blups
+    rhs = np.empty((p, 1 + p))
+    for i in range(p):
+        rhs[i, 0] = Xy_v[i]
+        for j in range(p):
+            rhs[i, 1 + j] = 1.0 if i == j else 0.0
+    _chol_solve(R, rhs)
+    r2 = yy - yq
+    for i in range(p):
+        beta[i] = rhs[i, 0]
+        r2 -= beta[i] * Xy_v[i]
+        for j in range(p):
+            Cinv[i, j] = rhs[i, 1 + j]
+    n_eff = n_obs - p if reml else n_obs
+    if not r2 > 0.0:
+        return False, np.inf, beta, r2, np.nan, C, Cinv, P, gd, blups
+    logdet_c = 0.0
+    if reml:
+        for i in range(p):
+            logdet_c += 2.0 * np.log(R[i, i])
+    log2pi = np.log(2.0 * np.pi)
+    if sigma2 <= 0.0:
+        s2 = r2 / n_eff
+        dev = logdet_m - sum_log_w + logdet_c + n_eff * (1.0 + log2pi + np.log(s2))
+    else:
+        s2 = sigma2
+        dev = logdet_m - sum_log_w + logdet_c + n_eff * (log2pi + np.log(s2)) + r2 / s2
+    if want_grad:
+        sw, suu, sgg, blups = gradient_pass(A, ZX, Zy, P, beta, Cinv, reml)
+        for i in range(q):
+            for j in range(q):
+                gd[i, j] = sw[i, j] - suu[i, j] / s2 - (sgg[i, j] if reml else 0.0)
+    return True, dev, beta, r2, s2, C, Cinv, P, gd, blups
+
+
+@njit(cache=True)
+def fitted_rows(X: np.ndarray, Z: np.ndarray, codes: np.ndarray, beta: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Conditional fitted values X_t β + Z_t b_{group(t)} per row."""
+    n, p = X.shape
+    q = Z.shape[1]
+    out = np.empty(n)
+    for t in range(n):
+        s = 0.0
+        for c in range(p):
+            s += X[t, c] * beta[c]
+        g = codes[t]
+        for i in range(q):
+            s += Z[t, i] * b[g, i]
+        out[t] = s
+    return out
