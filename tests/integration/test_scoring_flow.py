@@ -127,7 +127,8 @@ def test_upload_is_scored_by_the_local_worker_and_rescoring_replaces(
     minutes = _rows(session_factory, MinuteScore, trip_id)
     _assert_minutes_equal(minutes, expected)
     assert sum(r.leaf != "unscored" for r in minutes) >= 8
-    summary = trip_summary(session_factory(), trip_id)
+    with session_factory() as session:
+        summary = trip_summary(session, trip_id)
     assert summary.observed_l == pytest.approx(expected.totals["observed_l"], rel=1e-9)
     assert summary.eco_l == pytest.approx(expected.totals["eco_l"], rel=1e-9)
     assert (summary.green, summary.yellow, summary.red, summary.unscored) == tuple(

@@ -100,7 +100,8 @@ def test_lost_parquet_is_rebuilt_from_the_raw_upload(session_factory, storage, t
         assert session.get(Trip, trip_id).status == "scored"
         assert len(session.scalars(select(MinuteScore)).all()) == len(first.minutes)
         assert session.scalars(select(DriverStats)).all() == []  # no driver: nothing to accumulate
-    storage.blobs.delete(session_factory().get(Trip, trip_id).blob_sha256)
+    with session_factory() as session:
+        storage.blobs.delete(session.get(Trip, trip_id).blob_sha256)
     with unit_of_work(session_factory) as session, pytest.raises(ScoringError, match="no longer stored"):
         score_stored_trip(session, storage, trip_id)
 
