@@ -80,11 +80,27 @@ def migrate(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
+def _once_on(session: Session, happens: str, cancelled_by: str, callback) -> None:
+    """Call ``callback()`` once if the transaction ends with ``happens``; ending the other way cancels it."""
+
+    def fire(*_args) -> None:
+        event.remove(session, cancelled_by, cancel)
+        callback()
+
+    def cancel(*_args) -> None:
+        event.remove(session, happens, fire)
+
+    event.listen(session, happens, fire, once=True)
+    event.listen(session, cancelled_by, cancel, once=True)
+
+
 def after_commit(session: Session, callback) -> None:
-    """Run ``callback()`` once the session's current transaction has committed (files, job dispatch)."""
-    event.listen(session, "after_commit", lambda _s: callback(), once=True)
+    """Run ``callback()`` once the session's current transaction has committed (files, job dispatch);
+    a rollback drops it."""
+    _once_on(session, "after_commit", "after_soft_rollback", callback)
 
 
 def after_rollback(session: Session, callback) -> None:
-    """Run ``callback()`` if the session's current transaction rolls back (undo file writes)."""
-    event.listen(session, "after_soft_rollback", lambda _s, _t: callback(), once=True)
+    """Run ``callback()`` if the session's current transaction rolls back (undo file writes); a commit
+    drops it."""
+    _once_on(session, "after_soft_rollback", "after_commit", callback)
