@@ -48,7 +48,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize
 from scipy import stats as sps
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from app.engine.lmm.formula import Formula, VarPower, parse_formula, parse_variance
 from app.engine.lmm.kernels import delta_pass, fitted_rows, profiled
@@ -344,12 +344,18 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
     return InnerResult(x[:-1], ev, ok, msg, nit, float(x[-1]), blk)
 
 
+@functools.cache
+def _blas_controller() -> ThreadpoolController:
+    """The process's thread-pool controller (scanning the loaded libraries once)."""
+    return ThreadpoolController()
+
+
 def _single_thread_blas(func):
     """Run ``func`` with one BLAS thread: the algebra is many tiny matrices, where OpenBLAS threads only add
     start-up cost (several milliseconds per call on a loaded machine)."""
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
+        with _blas_controller().limit(limits=1, user_api="blas"):
             return func(*args, **kwargs)
 
     return wrapper

@@ -46,7 +46,9 @@ class LmmParams:
         theta = np.asarray(theta, dtype=np.float64)
         if theta.shape != (self.n_theta,):
             raise ValueError(f"theta must have shape ({self.n_theta},), got {theta.shape}")
-        L = np.diag(np.exp(theta[: self.q]))
+        L = np.zeros((self.q, self.q))
+        d = np.arange(self.q)
+        L[d, d] = np.exp(theta[: self.q])
         if not self.diagonal:
             r, c = self._tril()
             L[r, c] = theta[self.q:]

@@ -25,19 +25,20 @@ CHUNK_ROWS = 1 << 18
 
 
 @njit(cache=True)
-def _accumulate(u: np.ndarray, codes: np.ndarray, w: np.ndarray, out: np.ndarray, n: np.ndarray,
+def _accumulate(u: np.ndarray, codes: np.ndarray, w: np.ndarray, weighted: bool, out: np.ndarray, n: np.ndarray,
                 slw: np.ndarray) -> None:
     """out[g] += w·u uᵀ (upper triangle, mirrored later), n[g] += 1, slw[g] += log w, for each row."""
     k = u.shape[1]
     for r in range(u.shape[0]):
         g = codes[r]
-        wr = w[r]
+        wr = w[r] if weighted else 1.0
         for a in range(k):
             ua = u[r, a] * wr
             for b in range(a, k):
                 out[g, a, b] += ua * u[r, b]
         n[g] += 1
-        slw[g] += np.log(wr)
+        if weighted:
+            slw[g] += np.log(wr)
 
 
 @dataclass(frozen=True)
@@ -151,10 +152,11 @@ def stack_rows(u: np.ndarray, codes: np.ndarray, n_groups: int, weights: np.ndar
     out = np.zeros((n_groups, k, k))
     n = np.zeros(n_groups, dtype=np.int64)
     slw = np.zeros(n_groups)
-    w = np.ones(len(u)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    weighted = weights is not None
+    w = np.ascontiguousarray(weights, dtype=np.float64) if weighted else np.ones(1)
     for start in range(0, len(u), CHUNK_ROWS):
         sl = slice(start, start + CHUNK_ROWS)
-        _accumulate(np.ascontiguousarray(u[sl]), codes[sl], w[sl], out, n, slw)
+        _accumulate(u[sl], codes[sl], w[sl] if weighted else w, weighted, out, n, slw)
     iu = np.triu_indices(k, 1)
     out[:, iu[1], iu[0]] = out[:, iu[0], iu[1]]
     return out, n, slw
