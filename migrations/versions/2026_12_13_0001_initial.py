@@ -131,7 +131,7 @@ def upgrade() -> None:
         sa.Column("source_format", sa.String(length=40), nullable=False),
         sa.Column("filename", sa.String(length=255), nullable=False),
         sa.Column("blob_sha256", sa.String(length=64), nullable=False),
-        sa.Column("size_bytes", sa.Integer(), nullable=False),
+        sa.Column("size_bytes", sa.BigInteger(), nullable=False),
         sa.Column("idempotency_key", sa.String(length=255), nullable=True),
         sa.Column("started_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("duration_s", sa.Float(), nullable=False),
