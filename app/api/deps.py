@@ -1,5 +1,6 @@
 """Request dependencies as ``Annotated`` aliases: settings, session (one transaction per request),
-the authenticated principal, role guards and the job dispatcher."""
+the authenticated principal, role guards, the job dispatcher, and path loaders (``TripDep``,
+``VehicleDep``, ``DriverDep``) that return the visible row or raise NotFound."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from app.api.errors import Forbidden, TooManyRequests, Unauthorized
 from app.blobstore import BlobStore
 from app.config import Settings
 from app.jobs.executor import Executor
+from app.models import Driver, Trip, Vehicle
+from app.services import tenancy, trips
 from app.services.auth import Principal, authenticate_token
 from app.services.trips import Storage
 
@@ -93,3 +96,21 @@ def get_executor(request: Request) -> Executor:
 
 
 ExecutorDep = Annotated[Executor, Depends(get_executor)]
+
+
+def load_trip(trip_id: int, session: SessionDep, principal: CurrentPrincipal) -> Trip:
+    """Path loader: the trip the caller may see, else 404 (also for another fleet's id)."""
+    return trips.get_trip(session, principal, trip_id)
+
+
+def load_vehicle(vehicle_id: int, session: SessionDep, principal: CurrentPrincipal) -> Vehicle:
+    return tenancy.get_vehicle(session, principal, vehicle_id)
+
+
+def load_driver(driver_id: int, session: SessionDep, principal: CurrentPrincipal) -> Driver:
+    return tenancy.get_driver(session, principal, driver_id)
+
+
+TripDep = Annotated[Trip, Depends(load_trip)]
+VehicleDep = Annotated[Vehicle, Depends(load_vehicle)]
+DriverDep = Annotated[Driver, Depends(load_driver)]

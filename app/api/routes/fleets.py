@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from app.api.deps import CurrentPrincipal, SessionDep
+from app.api.deps import CurrentPrincipal, DriverDep, SessionDep, VehicleDep
 from app.schemas.common import PROBLEM_RESPONSES
 from app.schemas.tenancy import DriverList, DriverRead, FleetRead, MeRead, VehicleList, VehicleRead
 from app.services import tenancy
@@ -49,8 +49,9 @@ def list_vehicles(
 @router.get(
     "/vehicles/{vehicle_id}", response_model=VehicleRead, responses=PROBLEM_RESPONSES, summary="Get a vehicle"
 )
-def get_vehicle(vehicle_id: int, session: SessionDep, principal: CurrentPrincipal) -> VehicleRead:
-    return VehicleRead.model_validate(tenancy.get_vehicle(session, principal, vehicle_id))
+def get_vehicle(vehicle: VehicleDep) -> VehicleRead:
+    """One vehicle of the fleet."""
+    return VehicleRead.model_validate(vehicle)
 
 
 @router.get("/drivers", response_model=DriverList, responses=PROBLEM_RESPONSES, summary="List drivers")
@@ -65,5 +66,6 @@ def list_drivers(
 @router.get(
     "/drivers/{driver_id}", response_model=DriverRead, responses=PROBLEM_RESPONSES, summary="Get a driver"
 )
-def get_driver(driver_id: int, session: SessionDep, principal: CurrentPrincipal) -> DriverRead:
-    return DriverRead.model_validate(tenancy.get_driver(session, principal, driver_id))
+def get_driver(driver: DriverDep) -> DriverRead:
+    """One driver of the fleet."""
+    return DriverRead.model_validate(driver)

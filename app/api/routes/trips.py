@@ -7,7 +7,15 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response, status
 
-from app.api.deps import AdminPrincipal, CurrentPrincipal, ExecutorDep, SessionDep, SettingsDep, StorageDep
+from app.api.deps import (
+    AdminPrincipal,
+    CurrentPrincipal,
+    ExecutorDep,
+    SessionDep,
+    SettingsDep,
+    StorageDep,
+    TripDep,
+)
 from app.api.errors import Forbidden, UnprocessableContent
 from app.api.uploads import UploadDep
 from app.schemas.common import PROBLEM_RESPONSES, Problem
@@ -193,9 +201,9 @@ def list_trips(
 
 
 @router.get("/{trip_id}", response_model=TripRead, responses=PROBLEM_RESPONSES, summary="Get one trip")
-def get_trip(trip_id: int, session: SessionDep, principal: CurrentPrincipal) -> TripRead:
+def get_trip(trip: TripDep) -> TripRead:
     """One trip with its status, signals and reader problems."""
-    return TripRead.model_validate(trips.get_trip(session, principal, trip_id))
+    return TripRead.model_validate(trip)
 
 
 @router.delete(
