@@ -250,6 +250,13 @@ def test_explain_as_good_as_eco():
     assert out == ((ed.MSG_ECO, -0.004),)
 
 
+def test_explain_same_kinematics_but_more_fuel_points_at_the_engine():
+    v, a = _profile(N, 15.0, [(10, 20, 0.8), (30, 40, -0.8)])
+    gap = np.full(N, 30.0)
+    out = ed.explain_minute(DT, v, a, gap, v, a, gap, 0.01, eco_l=0.1, **EXPL)
+    assert out == ((ed.MSG_OTHER, 0.01),)
+
+
 # ---------------------------------------------------------------------------------------------- closed loop
 
 
