@@ -181,3 +181,63 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
         assert not verify_password(first["login"]["password"], admin.password_hash)
         assert authenticate_token(session, first["admin_token"]) is None  # rotated
         assert authenticate_token(session, second["admin_token"]).role == "admin"
+
+
+@pytest.mark.slow
+def test_worker_process_runs_queued_jobs_and_stops_on_sigterm(cli_env, capsys) -> None:
+    """`ecoleaf worker` picks up a queued job with the registered handler, records its failure, exits on TERM."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from app.db import unit_of_work
+    from app.jobs import enqueue
+    from app.models import Fleet, Job, Vehicle
+
+    assert main(["migrate"]) == 0
+    factory = make_session_factory(make_engine(get_settings().sqlalchemy_url))
+    with unit_of_work(factory) as session:
+        fleet = Fleet(name="F")
+        session.add(fleet)
+        session.flush()
+        vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
+        session.add(vehicle)
+        session.flush()
+        trip = Trip(
+            fleet_id=fleet.id,
+            vehicle_id=vehicle.id,
+            source_format="csv",
+            filename="gone.csv",
+            blob_sha256="f" * 64,
+            size_bytes=1,
+            duration_s=60.0,
+        )
+        session.add(trip)
+        session.flush()
+        job_id = enqueue(session, "score_trip", trip.id).id  # its trace and blob do not exist
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "app", "worker", "--threads", "1"],
+        env=dict(os.environ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 180
+        status = "queued"
+        while status in ("queued", "running") and time.monotonic() < deadline and worker.poll() is None:
+            time.sleep(0.2)
+            with factory() as session:
+                status = session.get(Job, job_id).status
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        output, _ = worker.communicate(timeout=60)
+    assert worker.returncode == 0, output
+    assert "ecoleaf worker: 1 thread(s)" in output
+    with factory() as session:
+        job = session.get(Job, job_id)
+        assert (job.status, job.attempts) == ("failed", 1)
+        assert job.error
+        assert session.get(Trip, trip.id).status == "failed"
