@@ -185,7 +185,7 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
 
 @pytest.mark.slow
 def test_worker_process_runs_queued_jobs_and_stops_on_sigterm(cli_env, capsys) -> None:
-    """`ecoleaf worker` picks up a queued job with the registered handler, records its failure, exits on TERM."""
+    """`ecoleaf worker` runs a queued job with the registered handler, records its failure, exits on TERM."""
     import os
     import signal
     import subprocess
