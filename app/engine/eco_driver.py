@@ -301,8 +301,14 @@ class SimRun:
 
 @njit(cache=True)
 def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out):
-    """Eco ACC → vehicle closed loop over len(x_l) control steps; writes rows of ``out`` (see SimRun)."""
+    """Eco ACC → vehicle closed loop over len(x_l) control steps; writes rows of ``out`` (see SimRun).
+
+    A leader that (re)appears at or behind the simulated car (the observed car was further back, e.g. a
+    cut-in between the two) is not ahead of the eco car: it is ignored (free-flow cruise, gap NaN) until it
+    is ahead. Once followed, a leader stays followed (and its gap recorded) until the radar loses it.
+    """
     a_prev = state[vehicle.S_A_MPS2]
+    tracked = False
     for k in range(x_l.shape[0]):
         x = state[vehicle.S_X_M]
         v = state[vehicle.S_V_MPS]
@@ -313,8 +319,12 @@ def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, gra
         out[k, 4] = state[vehicle.S_THROTTLE_PCT]
         out[k, 5] = state[vehicle.S_BRAKE_PCT]
         out[k, 6] = state[vehicle.S_GEAR]
-        if leader[k]:
-            s = x_l[k] - x
+        s = x_l[k] - x
+        if leader[k] and not tracked:
+            tracked = s > 0.0
+        elif not leader[k]:
+            tracked = False
+        if tracked:
             out[k, 7] = s
             a_cmd = car_following.acc_command(beta, limits, s, v_l[k], v, a_l[k], a_prev, dt_control_s)
         else:

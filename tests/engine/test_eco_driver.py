@@ -447,6 +447,36 @@ def test_no_collision_on_cut_in_and_radar_dropouts():
     assert np.isnan(run.gap_m[:100]).all() and np.isnan(run.gap_m[300:320]).all()
 
 
+@pytest.mark.parametrize("v_cut_mps", [25.0, 35.0])
+def test_leader_appearing_behind_the_eco_car_is_not_followed_until_ahead(v_cut_mps):
+    """The observed car was further back: a car cutting in ahead of it appears behind the simulated car."""
+    n = 600
+    t = np.arange(n) * DT
+    x_l = np.where(t >= 10.0, 30.0 * 10.0 - 5.0 + v_cut_mps * (t - 10.0), np.nan)  # 5 m behind at t = 10 s
+    v_l = np.full(n, v_cut_mps)
+    run = ed.simulate_closed_loop(
+        PROFILE,
+        el.DEFAULT_ECO_BETA,
+        x_l,
+        v_l,
+        np.zeros(n),
+        np.full(n, 30.0),
+        x0_m=0.0,
+        v0_mps=30.0,
+        limits_arr=el.ECO_LIMITS.as_array(),
+    )
+    gap = x_l - run.x_m
+    assert gap[100] < 0  # it really appeared behind
+    followed = np.isfinite(run.gap_m)
+    assert not followed[:100].any() and not followed[gap <= 0].any()
+    assert_allclose(run.gap_m[followed], gap[followed])
+    if v_cut_mps > 30.0:  # it overtakes the eco car, then is followed, without collision
+        assert followed[-100:].all() and run.gap_m[followed].min() > 0
+    else:  # it stays behind: the eco car cruises on
+        assert not followed.any()
+        assert_allclose(run.speed_mps[-50:], 30.0, atol=0.3)
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_no_collision_behind_a_random_erratic_leader(seed):
     rng = np.random.default_rng(seed)
