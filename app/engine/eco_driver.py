@@ -10,7 +10,8 @@ For each minute m of a trip on the uniform control grid t_k = t_0 + k·Δt (Δt 
    ``car_following.acc_command`` (sampler → profiler → tutor) while a leader is seen, else
    ``car_following.cruise_command`` towards the free-flow eco cruise speed v_set (the observed speed
    smoothed over ``cruise_window_s`` and capped at ``cruise_cap_mps``: the speed the traffic allowed);
-   then ``vehicle.step_control`` integrates the powertrain at 1 ms for one control step.
+   then ``vehicle.step_control`` integrates the powertrain at 1 ms for one control step. A leader that
+   (re)appears at or behind the simulated car is not followed until it is ahead of it.
 4. *Fuel*: the simulated speed, acceleration, RPM and throttle (= the fuel model's GasPedal) form the
    design frame (``signals.design_frame``); FM [mg/injection] = fuel_model.predict(X, b) with b holding
    only the driver's random intercept (the offset of this car and driver; DESIGN.md), clipped at 0
