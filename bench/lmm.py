@@ -153,6 +153,16 @@ def main() -> int:
                   f"warnings {r46.get('warnings')}")
     line(f"model 46 (varPower fitted), {len(hdata)} rows after FM >= 8.62", t46, peers, extra)
 
+    raw_ref = ROOT / "tests" / "data" / "lmm" / "m46_raw.json"
+    if not args.quick and raw_ref.exists():
+        rraw = json.loads(raw_ref.read_text())["nlme_46_REML"]
+        raw, _ = make_panel(50, 1717, rng=np.random.default_rng(3004), **spec)
+        t_raw, fraw = best_of(lambda: fit_lmm(raw, F42, variance="power", max_outer=50), 1)
+        line(f"model 46 without the FM filter, {len(raw)} rows (fitted values near 0)", t_raw,
+             {"nlme (frozen)": rraw["seconds"]},
+             f"engine logLik {fraw.loglik:.4f} (converged {fraw.converged}: {fraw.message[:60]}...); nlme last "
+             f"iterate {rraw['loglik']:.4f} after {rraw.get('num_iter')} iterations, {rraw.get('warnings')}")
+
     n_drv = 1000 if args.quick else 10_000
     many, _ = make_panel(n_drv, 30, rng=np.random.default_rng(3006), **THESIS_42)
     stats = group_stats(many, F42)

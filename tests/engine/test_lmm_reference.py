@@ -205,3 +205,12 @@ def test_model_46_at_thesis_size_reaches_at_least_nlme_likelihood():
     assert fit.loglik > ref["loglik"] + 100.0
     assert ref["random_sd"]["(Intercept)"] < 0.01 < fit.random_sd["(Intercept)"]
     assert fit.delta == pytest.approx(ref["delta"], abs=0.02)
+
+
+def test_null_model_icc_is_the_between_driver_share():
+    """DESIGN.md errata: ICC = σ_b² / (σ_b² + σ²), not the thesis's residual share."""
+    ref = reference("homo")["nlme_40_REML"]
+    fit = fitted("homo", F40, "REML")
+    vb, ve = ref["random_sd"]["(Intercept)"] ** 2, ref["sigma"] ** 2
+    assert fit.icc == pytest.approx(vb / (vb + ve), rel=1e-3)
+    assert fit.icc < 0.5 < ve / (vb + ve)

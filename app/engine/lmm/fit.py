@@ -51,7 +51,7 @@ from scipy import stats as sps
 from threadpoolctl import ThreadpoolController
 
 from app.engine.lmm.formula import Formula, VarPower, parse_formula, parse_variance
-from app.engine.lmm.kernels import delta_pass, fitted_rows, profiled
+from app.engine.lmm.kernels import delta_gradient, fitted_rows, profiled
 from app.engine.lmm.params import LmmParams
 from app.engine.lmm.results import LmmFit
 from app.engine.lmm.stats import (
@@ -62,6 +62,7 @@ from app.engine.lmm.stats import (
     rows_matrix,
     stack_group_stats,
     stack_rows,
+    stack_rows_pair,
     stat_columns,
 )
 
@@ -261,25 +262,42 @@ class _Rows:
 DELTA_BOUNDS = (-4.0, 4.0)
 
 
+@dataclass(frozen=True)
+class WeightedBlocks:
+    """Blocks of the varPower-weighted statistics at one δ and what the δ-gradient needs."""
+
+    blk: Blocks
+    cpd: np.ndarray        # (G, k, k) Σ ∂w/∂δ u uᵀ
+    sum_log_v: float
+    xi: np.ndarray
+    zi: np.ndarray
+    yi: int
+
+
 def weighted_blocks(rows: _Rows, formula: Formula, logv: np.ndarray, delta: float, n_groups: int,
-                    cols: tuple, labels: tuple) -> tuple[Blocks, np.ndarray]:
-    """Blocks of the statistics weighted by w = |v|^(−2δ) (one pass over the rows) and w."""
-    w = np.exp(-2.0 * delta * logv)
-    cp, n, slw = stack_rows(rows.u, rows.codes, n_groups, w)
-    return Blocks.from_stacked(StackedStats(cols, cp, n, slw, labels), formula), w
+                    cols: tuple, labels: tuple) -> WeightedBlocks:
+    """Statistics weighted by w = |v|^(−2δ) and their δ-derivative, in one pass over the rows."""
+    cp, cpd, n, slw = stack_rows_pair(rows.u, rows.codes, n_groups, float(delta), logv)
+    st = StackedStats(cols, cp, n, slw, labels)
+    return WeightedBlocks(Blocks.from_stacked(st, formula), cpd, float(logv.sum()), st.index(formula.fixed),
+                          st.index(formula.random), int(st.index([formula.response])[0]))
+
+
+def delta_derivative(wb: WeightedBlocks, ev: Evaluation, reml: bool) -> float:
+    """∂(−2ℓ)/∂δ at the evaluation ``ev`` of the weighted blocks (σ² = ev.s2)."""
+    return delta_gradient(wb.cpd, wb.xi, wb.zi, wb.yi, ev.P, wb.blk.ZX, ev.beta, ev.blups, ev.Cinv, ev.s2,
+                          reml) + 2.0 * wb.sum_log_v
 
 
 def deviance_delta(x: np.ndarray, rows: _Rows, formula: Formula, par: LmmParams, reml: bool, logv: np.ndarray,
                    n_groups: int, cols: tuple, labels: tuple) -> tuple[float, np.ndarray, Evaluation, Blocks]:
     """Profiled deviance at x = (θ, δ) for a fixed variance covariate and its analytic gradient."""
     theta, delta = x[:-1], float(x[-1])
-    blk, w = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels)
-    ev = evaluate(theta, blk, par, reml)
+    wb = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels)
+    ev = evaluate(theta, wb.blk, par, reml)
     if not math.isfinite(ev.deviance):
-        return 1e300, np.zeros_like(x), ev, blk
-    dd = delta_pass(rows.X, rows.Z, rows.y, rows.codes, w, logv, ev.P, blk.ZX, ev.beta, ev.blups, ev.Cinv,
-                    ev.s2, reml)
-    return ev.deviance, np.append(ev.grad, dd), ev, blk
+        return 1e300, np.zeros_like(x), ev, wb.blk
+    return ev.deviance, np.append(ev.grad, delta_derivative(wb, ev, reml)), ev, wb.blk
 
 
 def moment_delta(resid: np.ndarray, base: np.ndarray) -> float:
@@ -326,12 +344,12 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
             best = (x, fx, ok, msg)
     if not best[2]:
         def profile(delta: float) -> float:
-            blk, _ = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels)
+            blk = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels).blk
             return _optimise(blk, par, reml, theta0).ev.deviance
 
         opt = optimize.minimize_scalar(profile, bounds=DELTA_BOUNDS, method="bounded",
                                        options={"xatol": 1e-6})
-        blk, _ = weighted_blocks(rows, formula, logv, float(opt.x), n_groups, cols, labels)
+        blk = weighted_blocks(rows, formula, logv, float(opt.x), n_groups, cols, labels).blk
         th = _optimise(blk, par, reml, theta0).theta
         x, fx, _, ok, msg, it = _minimise(fun, np.append(th, opt.x), bounds, free_of)
         nit += it + int(opt.nfev)
@@ -566,15 +584,15 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
             """Analytic gradient of the deviance with σ not profiled, in φ = (θ, log σ[, δ])."""
             th, ls = x[: par.n_theta], x[par.n_theta]
             s2 = math.exp(2.0 * ls)
-            b, w = blk, None
+            b, wb = blk, None
             if delta is not None:
-                b, w = weighted_blocks(rows, f, logb, float(x[-1]), len(labels), st0.columns, labels)
+                wb = weighted_blocks(rows, f, logb, float(x[-1]), len(labels), st0.columns, labels)
+                b = wb.blk
             e = evaluate(th, b, par, reml, sigma2=s2)
             n_eff = b.n_obs - p if reml else b.n_obs
             g = np.append(e.grad, 2.0 * n_eff - 2.0 * e.r2 / s2)
-            if delta is not None:
-                g = np.append(g, delta_pass(rows.X, rows.Z, rows.y, rows.codes, w, logb, e.P, b.ZX, e.beta,
-                                            e.blups, e.Cinv, s2, reml))
+            if wb is not None:
+                g = np.append(g, delta_derivative(wb, e, reml))
             return g
 
         free = np.ones(len(phi), dtype=bool)

@@ -2,7 +2,7 @@
 
 ``group_pass`` accumulates, over groups, log|M_i|, XᵀV⁻¹X, XᵀV⁻¹y, yᵀV⁻¹y and stores P_i = L M_i⁻¹ Lᵀ;
 ``gradient_pass`` accumulates Σ(A_i − A_iP_iA_i), Σ u_iu_iᵀ and Σ G_iC⁻¹G_iᵀ for the analytic gradient;
-``delta_pass`` is the row pass for ∂(−2ℓ)/∂δ of varPower (fit.py docstring). Small dense algebra is written out
+``delta_gradient`` gives ∂(−2ℓ)/∂δ of varPower from the δ-derivative cross-products (fit.py docstring). Small dense algebra is written out
 (q and p are a handful), so a likelihood evaluation is a few microseconds per group.
 """
 
@@ -185,52 +185,61 @@ def gradient_pass(A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, P: np.ndarray, 
 
 
 @njit(cache=True)
-def delta_pass(X: np.ndarray, Z: np.ndarray, y: np.ndarray, codes: np.ndarray, w: np.ndarray, logv: np.ndarray,
-               P: np.ndarray, ZX: np.ndarray, beta: np.ndarray, blup: np.ndarray, Cinv: np.ndarray,
-               s2: float, reml: bool) -> float:
-    """∂(−2ℓ)/∂δ for varPower weights w = exp(−2δ·logv) (fit.py): Σ w'(zᵀPz + hᵀC⁻¹h + ε̂²/s²) + 2Σ logv."""
-    n, p = X.shape
-    q = Z.shape[1]
-    G = P.shape[0]
-    PZX = np.empty((G, q, p))
-    for g in range(G):
-        for i in range(q):
-            for c in range(p):
-                s = 0.0
-                for k in range(q):
-                    s += P[g, i, k] * ZX[g, k, c]
-                PZX[g, i, c] = s
-    h = np.empty(p)
+def delta_gradient(cpd: np.ndarray, xi: np.ndarray, zi: np.ndarray, yi: int, P: np.ndarray, ZX: np.ndarray,
+                   beta: np.ndarray, blups: np.ndarray, Cinv: np.ndarray, s2: float, reml: bool) -> float:
+    """Σ_t w'_t (z_tᵀP z_t + ε̂_t²/s² [+ h_tᵀC⁻¹h_t]) from S'_i = Σ_t w'_t u_t u_tᵀ (fit.py docstring).
+
+    With u-space vectors c_i (ε̂_t = c_iᵀu_t) and H_i (h_t = H_iᵀu_t) each sum is a quadratic form in S'_i.
+    The constant 2Σ log|v| is added by the caller.
+    """
+    G, k, _ = cpd.shape
+    q = zi.shape[0]
+    p = xi.shape[0]
     total = 0.0
-    for t in range(n):
-        g = codes[t]
-        wd = -2.0 * logv[t] * w[t]
-        zpz = 0.0
+    c = np.empty(k)
+    H = np.empty((k, p))
+    SH = np.empty((k, p))
+    for g in range(G):
+        for a in range(q):
+            for b in range(q):
+                total += P[g, a, b] * cpd[g, zi[b], zi[a]]
+        for a in range(k):
+            c[a] = 0.0
+        c[yi] += 1.0
+        for j in range(p):
+            c[xi[j]] -= beta[j]
         for i in range(q):
+            c[zi[i]] -= blups[g, i]
+        e2 = 0.0
+        for a in range(k):
             s = 0.0
-            for k in range(q):
-                s += P[g, i, k] * Z[t, k]
-            zpz += Z[t, i] * s
-        e = y[t]
-        for c in range(p):
-            e -= X[t, c] * beta[c]
-        for i in range(q):
-            e -= Z[t, i] * blup[g, i]
-        term = zpz + e * e / s2
+            for b in range(k):
+                s += cpd[g, a, b] * c[b]
+            e2 += c[a] * s
+        total += e2 / s2
         if reml:
-            for c in range(p):
-                s = X[t, c]
+            for a in range(k):
+                for j in range(p):
+                    H[a, j] = 0.0
+            for j in range(p):
+                H[xi[j], j] += 1.0
                 for i in range(q):
-                    s -= Z[t, i] * PZX[g, i, c]
-                h[c] = s
-            hch = 0.0
-            for a in range(p):
-                s = 0.0
-                for b in range(p):
-                    s += Cinv[a, b] * h[b]
-                hch += h[a] * s
-            term += hch
-        total += wd * term + 2.0 * logv[t]
+                    s = 0.0
+                    for m in range(q):
+                        s += P[g, i, m] * ZX[g, m, j]
+                    H[zi[i], j] -= s
+            for a in range(k):
+                for j in range(p):
+                    s = 0.0
+                    for b in range(k):
+                        s += cpd[g, a, b] * H[b, j]
+                    SH[a, j] = s
+            for j in range(p):
+                for m in range(p):
+                    s = 0.0
+                    for a in range(k):
+                        s += H[a, j] * SH[a, m]
+                    total += Cinv[m, j] * s
     return total
 
 

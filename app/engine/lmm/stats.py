@@ -146,6 +146,41 @@ def group_codes(data: pd.DataFrame, group: str) -> tuple[np.ndarray, tuple[str, 
     return codes.astype(np.int64), tuple(str(x) for x in labels)
 
 
+@njit(cache=True)
+def _accumulate_pair(u: np.ndarray, codes: np.ndarray, delta: float, lv: np.ndarray, out: np.ndarray,
+                     outd: np.ndarray, n: np.ndarray, slw: np.ndarray) -> None:
+    """out[g] += w·u uᵀ and outd[g] += w'·u uᵀ, w = exp(−2δ·lv), w' = ∂w/∂δ = −2·lv·w (upper triangles)."""
+    k = u.shape[1]
+    for r in range(u.shape[0]):
+        g = codes[r]
+        wr = np.exp(-2.0 * delta * lv[r])
+        wd = -2.0 * lv[r] * wr
+        for a in range(k):
+            ua = u[r, a]
+            for b in range(a, k):
+                uab = ua * u[r, b]
+                out[g, a, b] += wr * uab
+                outd[g, a, b] += wd * uab
+        n[g] += 1
+        slw[g] += -2.0 * delta * lv[r]
+
+
+def stack_rows_pair(u: np.ndarray, codes: np.ndarray, n_groups: int, delta: float, log_v: np.ndarray) -> tuple:
+    """(Σ w u uᵀ, Σ ∂w/∂δ u uᵀ, n, Σ log w) per group for varPower weights w = exp(−2δ·log_v), one pass."""
+    k = u.shape[1]
+    out = np.zeros((n_groups, k, k))
+    outd = np.zeros((n_groups, k, k))
+    n = np.zeros(n_groups, dtype=np.int64)
+    slw = np.zeros(n_groups)
+    for start in range(0, len(u), CHUNK_ROWS):
+        sl = slice(start, start + CHUNK_ROWS)
+        _accumulate_pair(u[sl], codes[sl], delta, log_v[sl], out, outd, n, slw)
+    iu = np.triu_indices(k, 1)
+    out[:, iu[1], iu[0]] = out[:, iu[0], iu[1]]
+    outd[:, iu[1], iu[0]] = outd[:, iu[0], iu[1]]
+    return out, outd, n, slw
+
+
 def stack_rows(u: np.ndarray, codes: np.ndarray, n_groups: int, weights: np.ndarray | None = None) -> tuple:
     """(crossprod (G,k,k), n (G,), sum_log_w (G,)) of rows ``u`` (n, k) with group ``codes``, in chunks."""
     k = u.shape[1]
