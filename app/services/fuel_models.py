@@ -373,7 +373,9 @@ def _stats_row(
         DriverStats.driver_id == driver_id, DriverStats.fuel_model_id == fuel_model_id
     )
     if lock:
-        query = query.with_for_update()
+        # FOR UPDATE (PostgreSQL) serialises concurrent trips of one driver; populate_existing refreshes a row
+        # this session read before, so the share is added to the latest committed total
+        query = query.with_for_update().execution_options(populate_existing=True)
     return session.scalars(query).first()
 
 
@@ -403,6 +405,15 @@ def save_driver_trip_stats(
     session: Session, driver_id: int, fuel_model_id: int, trip_id: int, trip_stats: lmm.GroupStats | None
 ) -> DriverStats | None:
     """Set trip ``trip_id``'s share of the driver's statistics (None removes it) and refresh the total."""
+    if session.get_bind().dialect.name == "sqlite":
+        # SQLite has no FOR UPDATE: a no-op UPDATE takes the database write lock before the total is read,
+        # so two workers scoring trips of one driver cannot both add to the same old total
+        session.execute(
+            update(DriverStats)
+            .where(DriverStats.driver_id == driver_id, DriverStats.fuel_model_id == fuel_model_id)
+            .values(n=DriverStats.n)
+            .execution_options(synchronize_session=False)
+        )
     row = _stats_row(session, driver_id, fuel_model_id, lock=True)
     if row is None:
         if trip_stats is None:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from sqlalchemy import delete, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.blobstore import BlobStore
@@ -176,15 +177,20 @@ def _calibration_rows(trip_id: int, result: TripScore) -> list[AccCalibration]:
 
 
 def _upsert_effects(session: Session, driver_id: int, fuel_model_id: int, effects: dict[str, Any]) -> None:
-    row = session.scalars(
-        select(DriverEffects).where(
-            DriverEffects.driver_id == driver_id, DriverEffects.fuel_model_id == fuel_model_id
-        )
-    ).first()
+    query = select(DriverEffects).where(
+        DriverEffects.driver_id == driver_id, DriverEffects.fuel_model_id == fuel_model_id
+    )
+    row = session.scalars(query.with_for_update()).first()
     if row is None:
-        session.add(DriverEffects(driver_id=driver_id, fuel_model_id=fuel_model_id, effects=effects))
-    else:
-        row.effects = effects
+        try:
+            with session.begin_nested():
+                session.add(DriverEffects(driver_id=driver_id, fuel_model_id=fuel_model_id, effects=effects))
+                session.flush()
+            return
+        except IntegrityError:
+            # another worker stored this driver's effects first: overwrite them with this trip's
+            row = session.scalars(query.with_for_update()).one()
+    row.effects = effects
     session.flush()
 
 

@@ -250,3 +250,33 @@ def test_trace_without_speed_fails_in_plain_words(app_client, tenant, session_fa
         job = session.scalars(select(Job).where(Job.trip_id == trip_id)).one()
         assert job.status == "failed" and "no usable vehicle speed" in job.error
     assert _rows(session_factory, MinuteScore, trip_id) == []
+
+
+def test_two_workers_scoring_one_drivers_trips_at_once_keep_both_shares(
+    worker_settings, tenant, session_factory, tmp_path
+) -> None:
+    """Two local worker threads score two trips of the same driver concurrently: the stored statistics hold
+    both trips' shares (no lost update, no duplicate row)."""
+    from app.main import create_app
+
+    blobs = []
+    for seed in (21, 22):
+        trace, _ = make_trip("rural", 120.0, rng=np.random.default_rng(seed))
+        blobs.append(write_canonical_csv(trace, tmp_path / f"c{seed}.csv").read_bytes())
+    with TestClient(create_app(worker_settings.model_copy(update={"workers": 2}))) as client:
+        ids = [_upload(client, tenant, f"c{i}.csv", b, tenant.driver_id) for i, b in enumerate(blobs)]
+        trips = [_wait(session_factory, i) for i in ids]
+    assert [t.status for t in trips] == ["scored", "scored"], [t.error for t in trips]
+    profile = vehicle.load_profile("diesel_mpv")
+    want = 0
+    for b in blobs:
+        ds = signals.build_fuel_dataset(
+            read_trace(b, "c.csv").data,
+            cylinders=profile.cylinders,
+            fuel_density_g_per_l=profile.fuel_density_g_per_l,
+        )
+        want += ds.n_out
+    with session_factory() as session:
+        row = session.scalars(select(DriverStats)).one()
+        assert row.n == want > 0
+        assert sorted(map(int, row.stats["trips"])) == sorted(ids)
