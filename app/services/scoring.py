@@ -16,9 +16,14 @@ the job runner commits):
 - ``trips``: status ``scored``, ``error`` cleared, scoring warnings in ``problems`` (prefixed
   ``"scoring: "`` and replaced on every run).
 
+``minute_scores.explanation`` (JSON, no NaN) holds ``reasons`` [{message, litres [l]}], ``t_end_s`` [s],
+``predicted_observed_l`` [l], ``distance_m`` and ``eco_distance_m`` [m], ``mean_speed_kmh`` [km/h],
+``min_eco_gap_m`` [m] (None without a leader: free-flow eco cruise), ``eco_entry`` (the eco ACC parameters
+used, ``EcoEntry.to_dict()``), ``candidate`` (bool) and ``fuel_model`` {id, version, method}.
+
 Trip totals (observed/eco litres, leaf counts) have no column; :func:`trip_summary` derives them from
 the minute rows. A trace that cannot be scored raises :class:`ScoringError` with the reason in plain words;
-the runner then marks both the job and the trip ``failed`` with that message.
+the runner then marks both the job and the trip ``failed`` with that message (after the class name).
 """
 
 from __future__ import annotations

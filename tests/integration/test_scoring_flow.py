@@ -3,6 +3,7 @@ equals what ``pipeline.score_trip`` returns for the same bytes run directly in t
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -89,6 +90,8 @@ def _count(session_factory, model) -> int:
 
 
 def _assert_minutes_equal(stored, expected) -> None:
+    for r in stored:  # JSON columns never hold NaN (PostgreSQL would refuse it; SQLite would store it)
+        json.dumps(r.explanation, allow_nan=False)
     assert [r.minute_index for r in stored] == [m.index for m in expected.minutes]
     assert [r.leaf for r in stored] == [m.leaf for m in expected.minutes]
     assert [r.reason for r in stored] == [m.reason for m in expected.minutes]
@@ -166,6 +169,7 @@ def test_upload_is_scored_by_the_local_worker_and_rescoring_replaces(
         assert row.driver_id == tenant.driver_id and row.n == want_stats.n > 100
         assert_allclose(lmm.GroupStats.from_dict(row.stats).crossprod, want_stats.crossprod, rtol=1e-10)
         effects = session.scalars(select(DriverEffects)).one()
+        json.dumps([row.stats, effects.effects], allow_nan=False)
         assert effects.effects["values"] == [0.0, 0.0, 0.0]  # the built-in model is the population model
         model_row = session.get(fuel_model_service.FuelModelVersion, row.fuel_model_id)
         assert (model_row.version, model_row.method) == (0, "thesis-default")
