@@ -320,6 +320,18 @@ def active_fuel_model(session: Session, fleet_id: int) -> ActiveFuelModel:
     return ActiveFuelModel(row=row, model=model, builtin=False)
 
 
+def linear_formula(model: engine_fuel_models.LinearFuelModel, group: str = "driver") -> str:
+    """The thesis-notation formula of a linear model's terms, e.g. ``FM ~ 1 + v2 + (1 + acc || driver)``."""
+
+    def side(terms: tuple[str, ...]) -> str:
+        return " + ".join("1" if t == INTERCEPT else t for t in terms)
+
+    fixed = side(model.fixed_terms) if INTERCEPT in model.fixed_terms else "0 + " + side(model.fixed_terms)
+    if not model.random_terms:
+        return f"{model.response} ~ {fixed}"
+    return f"{model.response} ~ {fixed} + ({side(model.random_terms)} || {group})"
+
+
 def store_fuel_model(
     session: Session, fleet_id: int, model: Any, *, activate: bool = True, method: str | None = None
 ) -> FuelModelVersion:
@@ -331,7 +343,7 @@ def store_fuel_model(
     if isinstance(model, lmm.LmmFit):
         formula, default_method = str(model.formula.text), model.method
     else:
-        formula, default_method = str(params.get("formula") or BUILTIN_FORMULA), "fixed"
+        formula, default_method = linear_formula(model), "fixed"
     version = (
         session.scalar(
             select(func.max(FuelModelVersion.version)).where(FuelModelVersion.fleet_id == fleet_id)

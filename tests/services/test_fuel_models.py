@@ -12,7 +12,7 @@ from sqlalchemy import select
 
 from app.db import unit_of_work
 from app.engine import fuel_models as engine_fuel_models
-from app.engine.lmm import MODELS, GroupStats, LmmFit, blup, fit_lmm, group_stats
+from app.engine.lmm import MODELS, GroupStats, LmmFit, blup, fit_lmm, group_stats, parse_formula
 from app.engine.synth.panel import THESIS_42, make_panel
 from app.models import DriverStats, FuelModelVersion
 from app.services import fuel_models as svc
@@ -85,6 +85,15 @@ def test_linear_model_round_trip_is_the_population_model() -> None:
     no_sigma = {"fixed_effects": {"(Intercept)": 6.8, "v2": 0.77, "acc": 12.95, "GasPedal": 0.23}}
     assert isinstance(
         svc.fuel_model_from_params(svc.BUILTIN_FORMULA, no_sigma), engine_fuel_models.LinearFuelModel
+    )
+
+
+def test_linear_formula_is_the_thesis_notation() -> None:
+    assert svc.linear_formula(engine_fuel_models.thesis_default_model()) == F42
+    assert parse_formula(svc.linear_formula(engine_fuel_models.thesis_default_model())).random == (
+        "(Intercept)",
+        "acc",
+        "GasPedal",
     )
 
 
