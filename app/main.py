@@ -9,7 +9,7 @@ from fastapi import FastAPI
 
 from app.api.errors import install_error_handlers
 from app.api.ratelimit import RateLimiter
-from app.api.routes import fleets, health, trips
+from app.api.routes import docs, fleets, health, trips
 from app.config import Settings, get_settings
 from app.db import make_engine, make_session_factory
 from app.jobs import load_handlers, make_executor
@@ -39,8 +39,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         summary="Per-minute fuel leaves for fleet drivers against a simulated eco-driver.",
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
     )
     install_error_handlers(app)
     for module in (health, fleets, trips):
         app.include_router(module.router)
+    docs.install(app)
     return app
