@@ -23,6 +23,7 @@ from sqlalchemy.exc import OperationalError
 from app.config import Settings
 from app.db import make_engine, make_session_factory, migrate
 from app.models import Base
+from tests.shared_data import SHARED_DATA
 
 with warnings.catch_warnings():
     # Starlette's TestClient warns at import that httpx is deprecated in favour of httpx2; the
@@ -31,6 +32,12 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 POSTGRES_ENV = "ECOLEAF_TEST_POSTGRES_URL"
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Under CI the real public logs must be there: their tests may not skip silently."""
+    if os.environ.get("CI") and not SHARED_DATA.is_dir():
+        pytest.exit(f"CI run without the shared real data at {SHARED_DATA} (set ECOLEAF_SHARED_DATA)", returncode=3)
 
 
 def _postgres_url() -> str | None:

@@ -11,8 +11,9 @@ import pytest
 
 from app.cli import main
 from app.engine import car_following as cf
+from tests.shared_data import SHARED_DATA
 
-OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
 
 
 @pytest.mark.skipif(not OPENACC.exists(), reason="OpenACC sample not present")

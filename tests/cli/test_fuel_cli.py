@@ -1,7 +1,6 @@
 """``ecoleaf fuel-dataset`` on a canonical CSV and on a real Car Scanner export."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -9,8 +8,9 @@ import pytest
 
 from app.cli import main
 from app.engine.signals import build_fuel_dataset
+from tests.shared_data import SHARED_DATA
 
-CARSCANNER = Path("/work/shared/data/carscanner-volvo-v40/2019-03-06 07-14-35.csv")
+CARSCANNER = SHARED_DATA / "carscanner-volvo-v40/2019-03-06 07-14-35.csv"
 
 
 def _trace():

@@ -1,7 +1,6 @@
 """``ecoleaf score`` end to end on canonical CSV and OpenACC files."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +9,9 @@ from numpy.testing import assert_allclose
 from app.cli import main
 from app.engine import lmm
 from app.engine.synth import panel, traffic
+from tests.shared_data import SHARED_DATA
 
-OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
 MINUTE_KEYS = {"index", "t_start_s", "observed_l", "eco_l", "ratio", "leaf", "reason"}
 TOTAL_KEYS = {"observed_l", "eco_l", "distance_km", "green", "yellow", "red", "unscored"}
 

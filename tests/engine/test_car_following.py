@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
 from app.engine import car_following as cf
+from tests.shared_data import SHARED_DATA
 
 DT = 0.1
 LIM = cf.AccLimits()
@@ -422,7 +421,7 @@ def test_recursive_estimator_converges_and_tracks_a_new_driver():
 
 # --- real data: JRC OpenACC ZalaZone platoon (ACC "medium" distance setting) ------------------------------
 
-OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
 
 
 def _openacc_follower(i: int):

@@ -1,7 +1,6 @@
 """Fuel models: the thesis default (model 42) and the baselines."""
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -19,8 +18,9 @@ from app.engine.fuel_models import (
     vt_micro_fuel_mlps,
 )
 from app.engine.signals import build_fuel_dataset, design_frame, fuel_rate_lps_from_fm
+from tests.shared_data import SHARED_DATA
 
-CARSCANNER = Path("/work/shared/data/carscanner-volvo-v40")
+CARSCANNER = SHARED_DATA / "carscanner-volvo-v40"
 
 
 def test_thesis_default_hand_computed_row():

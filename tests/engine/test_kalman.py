@@ -1,6 +1,5 @@
 """Kalman filter / RTS smoother of car-following kinematics, on synthetic truth and on OpenACC."""
 
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -15,8 +14,9 @@ from app.engine.kalman import (
     smooth_kinematics,
     tune_noise,
 )
+from tests.shared_data import SHARED_DATA
 
-OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
 DT = 0.1
 SD = {"gap": 0.5, "rel": 0.3, "speed": 0.2, "acc": 0.15}
 

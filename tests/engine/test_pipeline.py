@@ -14,8 +14,9 @@ from app.engine.eco_driver import REASON_SLOW, ScoreConfig
 from app.engine.pipeline import preprocess, score_trip
 from app.engine.synth import panel, traffic
 from app.ingest import read_trace
+from tests.shared_data import SHARED_DATA
 
-OPENACC = Path("/work/shared/data/openacc-zalazone/dynamic_part8.csv")
+OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
 if not OPENACC.exists():
     OPENACC = (
         Path(__file__).resolve().parents[2].parent

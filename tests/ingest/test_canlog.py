@@ -14,8 +14,9 @@ import pytest
 from numpy.testing import assert_allclose
 
 from app.ingest import IngestError, read_trace
+from tests.shared_data import SHARED_DATA
 
-SHARED_CAPTURES = sorted(Path("/work/shared/data/obd-can-capture").glob("*.log"))
+SHARED_CAPTURES = sorted((SHARED_DATA / "obd-can-capture").glob("*.log"))
 EXCERPT = Path(__file__).parents[1] / "data" / "ingest" / "obd_can_capture_excerpt.log"
 CAPTURES = [EXCERPT, *SHARED_CAPTURES]
 LINE = re.compile(r"^\((?P<t>[\d.]+)\) (?P<ifc>\S+) (?P<id>[0-9A-F]+)#(?P<data>[0-9A-F]*)")

@@ -8,8 +8,9 @@ import pandas as pd
 import pytest
 
 from app.ingest import READERS, IngestError, detect_format, read_trace
+from tests.shared_data import SHARED_DATA
 
-SHARED = Path("/work/shared/data")
+SHARED = SHARED_DATA
 
 
 def _head(path: Path, n: int = 8192) -> bytes:
