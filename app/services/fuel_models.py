@@ -195,6 +195,8 @@ def fuel_model_from_params(formula: str, params: Mapping[str, Any], *, label: st
         raise ValueError(f"fixed_effects lacks the term(s) {missing} of formula {text!r}")
     if random_terms != parsed.random:
         raise ValueError(f"random_terms {random_terms} do not match formula {text!r} ({parsed.random})")
+    if not random_terms:
+        return _linear_from_params(parsed, params, label)
     sigma = _num(params.get("sigma"))
     cov = _random_cov(params, random_terms)
     layout = LmmParams(len(random_terms), parsed.diagonal)

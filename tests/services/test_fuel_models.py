@@ -88,6 +88,14 @@ def test_linear_model_round_trip_is_the_population_model() -> None:
     )
 
 
+def test_fixed_only_model_is_linear() -> None:
+    model = svc.fuel_model_from_params(
+        "FM ~ 1 + v2", {"fixed_effects": {"(Intercept)": 1.0, "v2": 2.0}, "sigma": 1.0}
+    )
+    assert isinstance(model, engine_fuel_models.LinearFuelModel) and model.random_terms == ()
+    assert model.beta == (1.0, 2.0)
+
+
 def test_linear_formula_is_the_thesis_notation() -> None:
     assert svc.linear_formula(engine_fuel_models.thesis_default_model()) == F42
     assert parse_formula(svc.linear_formula(engine_fuel_models.thesis_default_model())).random == (
