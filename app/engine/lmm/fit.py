@@ -165,14 +165,16 @@ class InnerResult:
     blk: Blocks | None = None
 
 
-def _minimise(fun, x0: np.ndarray, bounds: list, free_of) -> tuple[np.ndarray, float, np.ndarray, bool, str, int]:
+def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15
+              ) -> tuple[np.ndarray, float, np.ndarray, bool, str, int]:
     """L-BFGS-B with the analytic gradient, then Newton polish on a finite-difference Hessian of the gradient.
 
     ``free_of(x)`` marks coordinates not stuck at a bound. Converged when the Newton decrement ½gᵀH⁻¹g over the
     free coordinates is below 1e-6 (the deviance cannot drop by more than that) and H is positive definite.
+    A looser ``ftol`` hands over to Newton earlier (used where each evaluation costs a pass over the rows).
     """
     res = optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                            options={"maxiter": 2000, "ftol": 1e-15, "gtol": 1e-9, "maxcor": 20})
+                            options={"maxiter": 2000, "ftol": ftol, "gtol": 1e-9, "maxcor": 20})
     x = np.asarray(res.x, dtype=np.float64)
     nit = int(res.nit)
     f, g = fun(x)
@@ -290,10 +292,20 @@ def delta_derivative(wb: WeightedBlocks, ev: Evaluation, reml: bool) -> float:
 
 
 def deviance_delta(x: np.ndarray, rows: _Rows, formula: Formula, par: LmmParams, reml: bool, logv: np.ndarray,
-                   n_groups: int, cols: tuple, labels: tuple) -> tuple[float, np.ndarray, Evaluation, Blocks]:
-    """Profiled deviance at x = (θ, δ) for a fixed variance covariate and its analytic gradient."""
+                   n_groups: int, cols: tuple, labels: tuple, cache: dict | None = None
+                   ) -> tuple[float, np.ndarray, Evaluation, Blocks]:
+    """Profiled deviance at x = (θ, δ) for a fixed variance covariate and its analytic gradient.
+
+    ``cache`` (δ → weighted blocks, a few entries) skips the pass over the rows when only θ moves.
+    """
     theta, delta = x[:-1], float(x[-1])
-    wb = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels)
+    wb = None if cache is None else cache.get(delta)
+    if wb is None:
+        wb = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels)
+        if cache is not None:
+            if len(cache) >= 4:
+                cache.pop(next(iter(cache)))
+            cache[delta] = wb
     ev = evaluate(theta, wb.blk, par, reml)
     if not math.isfinite(ev.deviance):
         return 1e300, np.zeros_like(x), ev, wb.blk
@@ -324,9 +336,10 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
         raise ValueError(f"variance covariate has {int(np.sum(base == 0))} zero and "
                          f"{int(np.sum(~np.isfinite(base)))} non-finite values; varPower needs finite |v| > 0")
     logv = np.ascontiguousarray(np.log(np.abs(base)))
+    cache: dict[float, WeightedBlocks] = {}
 
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-        d, g, _, _ = deviance_delta(x, rows, formula, par, reml, logv, n_groups, cols, labels)
+        d, g, _, _ = deviance_delta(x, rows, formula, par, reml, logv, n_groups, cols, labels, cache)
         return d, g
 
     def free_of(x: np.ndarray) -> np.ndarray:
@@ -338,7 +351,7 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
     best = None
     nit = 0
     for d0 in starts:
-        x, fx, _, ok, msg, it = _minimise(fun, np.append(theta0, d0), bounds, free_of)
+        x, fx, _, ok, msg, it = _minimise(fun, np.append(theta0, d0), bounds, free_of, ftol=1e-11)
         nit += it
         if best is None or (ok, -fx) > (best[2], -best[1]):
             best = (x, fx, ok, msg)
@@ -351,12 +364,12 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
                                        options={"xatol": 1e-6})
         blk = weighted_blocks(rows, formula, logv, float(opt.x), n_groups, cols, labels).blk
         th = _optimise(blk, par, reml, theta0).theta
-        x, fx, _, ok, msg, it = _minimise(fun, np.append(th, opt.x), bounds, free_of)
+        x, fx, _, ok, msg, it = _minimise(fun, np.append(th, opt.x), bounds, free_of, ftol=1e-11)
         nit += it + int(opt.nfev)
         if (ok, -fx) > (best[2], -best[1]):
             best = (x, fx, ok, "after a profile search over delta: " + msg)
     x, _, ok, msg = best
-    _, _, ev, blk = deviance_delta(x, rows, formula, par, reml, logv, n_groups, cols, labels)
+    _, _, ev, blk = deviance_delta(x, rows, formula, par, reml, logv, n_groups, cols, labels, cache)
     if abs(x[-1]) >= DELTA_BOUNDS[1] - 1e-6:
         ok, msg = False, f"delta at its bound {x[-1]:g}; " + msg
     return InnerResult(x[:-1], ev, ok, msg, nit, float(x[-1]), blk)
@@ -580,13 +593,18 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
         phi = np.concatenate([res.theta, [math.log(sigma)], [] if delta is None else [delta]])
         logb = None if base is None else np.ascontiguousarray(np.log(np.abs(base)))
 
+        wb_cache: dict[float, WeightedBlocks] = {}
+
         def grad_phi(x: np.ndarray) -> np.ndarray:
             """Analytic gradient of the deviance with σ not profiled, in φ = (θ, log σ[, δ])."""
             th, ls = x[: par.n_theta], x[par.n_theta]
             s2 = math.exp(2.0 * ls)
             b, wb = blk, None
             if delta is not None:
-                wb = weighted_blocks(rows, f, logb, float(x[-1]), len(labels), st0.columns, labels)
+                wb = wb_cache.get(float(x[-1]))
+                if wb is None:
+                    wb = weighted_blocks(rows, f, logb, float(x[-1]), len(labels), st0.columns, labels)
+                    wb_cache[float(x[-1])] = wb
                 b = wb.blk
             e = evaluate(th, b, par, reml, sigma2=s2)
             n_eff = b.n_obs - p if reml else b.n_obs
