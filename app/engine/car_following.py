@@ -58,7 +58,7 @@ the simulated gap and speed against the observed ones::
     min_γ  Σ_k ((s_sim,k − s_k)/σ_s)² + ((v_sim,k − v_F,k)/σ_v)² + ((s0(γ) − s̄0)/σ_s0)² + ((T(γ) − T̄)/σ_T)²
 
 over the samples k = r, 2r, ... (r = ``residual_stride``, default 5: the replay runs at 10 Hz and is compared
-at 2 Hz), with Levenberg–Marquardt (scipy ``least_squares(method="lm")``) and an exact Jacobian from forward
+at 2 Hz), with Levenberg–Marquardt (MINPACK lmder through scipy ``leastsq``) and an exact Jacobian from forward
 sensitivity equations carried through the loop. The gap gain is optimised as log k_s (a fitted driver always
 closes an opening gap, so T is defined). The two weak priors (s0 ≈ 3 ± 2 m, T ≈ 1.5 ± 1 s) only decide what
 the data cannot: at an almost constant speed ``s ≈ s0 + T·v`` is one equation in two unknowns. Only genuine
@@ -76,7 +76,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 __all__ = [
     "DEFAULT_HUMAN_BETA",
@@ -1125,6 +1125,13 @@ def calibrate_window(
         last_x[:] = x
         return res_buf.copy()
 
+    def fun(x: np.ndarray) -> np.ndarray:
+        # MINPACK asks again for points it has just had (x0 after the start-value comparison, the
+        # solution after a rejected trial step): the replay is deterministic, so reuse it
+        if np.array_equal(last_x, x):
+            return res_buf.copy()
+        return run(x)
+
     def jac(x: np.ndarray) -> np.ndarray:
         if not np.array_equal(last_x, x):
             run(x)
@@ -1142,17 +1149,22 @@ def calibrate_window(
     costs = [float(np.sum(run(c) ** 2)) for c in candidates]
     x0 = candidates[int(np.argmin(costs))]
 
-    res = least_squares(run, x0, jac=jac, method="lm", ftol=ftol, xtol=xtol, max_nfev=max_nfev)
-    run(res.x)
-    gains = packing.unpack(res.x)
+    # MINPACK lmder directly: the same call, arguments and defaults as least_squares(method="lm", x_scale="jac",
+    # gtol=1e-8) makes (identical iterates), without its per-evaluation wrappers
+    x_opt, _, info, mesg, ier = leastsq(
+        fun, x0, Dfun=jac, full_output=True, ftol=ftol, xtol=xtol, gtol=1e-8, maxfev=max_nfev
+    )
+    converged = ier in (1, 2, 3, 4)
+    fun(x_opt)
+    gains = packing.unpack(x_opt)
     beta = beta_from_gains(gains, dt_s)
     time_gap, standstill = implied_equilibrium(beta)
     rmse_gap = float(np.sqrt(np.mean((x_l - x_sim - gap) ** 2)))
     rmse_speed = float(np.sqrt(np.mean((v_sim - v_f) ** 2)))
     limited = float(np.mean(stage[:-1] != STAGE_SAMPLER))
     notes = []
-    if not res.success:
-        notes.append(f"optimiser did not converge: {res.message}")
+    if not converged:
+        notes.append(f"optimiser did not converge: {mesg}")
     if not (_PLAUSIBLE_TIME_GAP_S[0] <= time_gap <= _PLAUSIBLE_TIME_GAP_S[1]):
         notes.append(f"implied time gap {time_gap:.2f} s outside the plausible {_PLAUSIBLE_TIME_GAP_S} s")
     if not (_PLAUSIBLE_STANDSTILL_M[0] <= standstill <= _PLAUSIBLE_STANDSTILL_M[1]):
@@ -1179,9 +1191,9 @@ def calibrate_window(
         rmse_speed_mps=rmse_speed,
         n=n,
         refused=None,
-        converged=bool(res.success),
-        message=str(res.message),
-        nit=int(res.njev or 0),
+        converged=converged,
+        message=str(mesg),
+        nit=int(info.get("njev", 0)),
         warnings=tuple(notes),
         dt_s=dt_s,
         limited_share=limited,
