@@ -45,7 +45,8 @@ from app.engine.eco_driver import ScoreConfig, TripScore
 from app.ingest import IngestError, read_trace
 from app.ingest.registry import READERS
 from app.jobs.registry import SCORE_TRIP, register_handler
-from app.models import AccCalibration, DriverEffects, MinuteScore, Trip, Vehicle
+from app.jobs.runner import enqueue
+from app.models import AccCalibration, DriverEffects, Job, MinuteScore, Trip, Vehicle
 from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
 from app.services.fuel_models import json_safe
@@ -283,6 +284,25 @@ def score_trip_job(session: Session, trip_id: int) -> None:
     settings = get_settings()
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
     score_stored_trip(session, storage, trip_id)
+
+
+def enqueue_rescoring(
+    session: Session, fleet_id: int, *, trip_ids: list[int] | None = None, dispatch=None
+) -> list[int]:
+    """Queue a ``score_trip`` job for the fleet's trips (all, or ``trip_ids``) that have none queued or running.
+
+    Use after a new fuel model is activated or the eco library has grown; ``dispatch(job_id)`` (an
+    executor's ``submit``) runs once the caller commits. Returns the new job ids.
+    """
+    busy = select(Job.trip_id).where(Job.status.in_(("queued", "running")), Job.trip_id.is_not(None))
+    query = select(Trip.id).where(
+        Trip.fleet_id == fleet_id, Trip.status.in_(("scored", "failed")), Trip.id.not_in(busy)
+    )
+    if trip_ids is not None:
+        query = query.where(Trip.id.in_(trip_ids))
+    return [
+        enqueue(session, SCORE_TRIP, tid, dispatch).id for tid in session.scalars(query.order_by(Trip.id))
+    ]
 
 
 @dataclass(frozen=True)

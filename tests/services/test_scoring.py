@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from app.blobstore import BlobStore
 from app.db import unit_of_work
@@ -14,9 +14,9 @@ from app.engine import lmm, signals, vehicle
 from app.engine.synth.panel import THESIS_42, make_panel
 from app.engine.synth.traffic import make_trip, write_canonical_csv
 from app.ingest import read_trace
-from app.models import Driver, DriverEffects, DriverStats, FuelModelVersion, MinuteScore, Trip, Vehicle
+from app.models import Driver, DriverEffects, DriverStats, FuelModelVersion, Job, MinuteScore, Trip, Vehicle
 from app.services import fuel_models as fuel_model_service
-from app.services.scoring import ScoringError, score_stored_trip
+from app.services.scoring import ScoringError, enqueue_rescoring, score_stored_trip
 from app.services.trips import Storage, accept_upload
 
 F42 = lmm.MODELS["42"].formula
@@ -123,3 +123,23 @@ def test_unscoreable_trips_raise_plain_words(session_factory, storage, tenant, t
         )
     with unit_of_work(session_factory) as session, pytest.raises(ScoringError, match="active fuel model"):
         score_stored_trip(session, storage, trip_id)
+
+
+def test_enqueue_rescoring_skips_trips_already_queued(session_factory, storage, tenant, trips_csv) -> None:
+    ids = [_upload(session_factory, storage, tenant, d, f"r{i}.csv") for i, d in enumerate(trips_csv)]
+    with unit_of_work(session_factory) as session:  # both uploads still have their queued job
+        assert enqueue_rescoring(session, tenant.fleet_id) == []
+    with unit_of_work(session_factory) as session:  # trip 0 is scored and its job done; trip 1 still queued
+        score_stored_trip(session, storage, ids[0])
+        session.execute(update(Job).where(Job.trip_id == ids[0]).values(status="done"))
+    dispatched: list[int] = []
+    with unit_of_work(session_factory) as session:
+        new = enqueue_rescoring(session, tenant.fleet_id, dispatch=dispatched.append)
+        assert len(new) == 1 and dispatched == []  # dispatched only once the caller commits
+    assert dispatched == new
+    with unit_of_work(session_factory) as session:
+        assert enqueue_rescoring(session, tenant.fleet_id) == []  # trip 0 has its queued job now
+        assert enqueue_rescoring(session, tenant.fleet_id + 1000) == []
+    with session_factory() as session:
+        job = session.get(Job, new[0])
+        assert (job.trip_id, job.kind, job.status) == (ids[0], "score_trip", "queued")
