@@ -477,24 +477,20 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
                       labels: tuple, max_outer: int, notes: list, history: list):
     """nlme's scheme for varPower(~fitted(.)): covariate = conditional fitted values of the previous fit.
 
-    nlme replaces the covariate by the new fitted values (step 1). When the parameters do not settle (the map
-    can oscillate when some fitted values are near 0), the step towards the new fitted values is halved, down to
-    1/16, which keeps the same fixed point. Stops when the relative change of every parameter (θ, δ) between
-    consecutive fits is ≤ 1e-6 (nlme's ``tolerance``). If that never happens within ``max_outer`` updates the fit
+    Like nlme, the covariate is replaced by the new fitted values, and the loop stops when the relative change of
+    every parameter (θ, δ) between consecutive fits is ≤ 1e-6 (nlme's ``tolerance``). If that never happens within
+    ``max_outer`` updates (fitted values near 0 can make the map cycle; damping the update did not help) the fit
     is marked not converged and the update with the highest likelihood is returned (nlme returns its last).
     """
     delta = 0.0
     prev = np.append(res.theta, delta)
-    prev_change = math.inf
     settled = False
-    step = 1.0
     base = None
     best: tuple[float, InnerResult, np.ndarray] | None = None
     k = 0
     for k in range(1, max_outer + 1):
         b = res.ev.blups if res.ev.blups is not None else _blups(res.ev, res.blk)
-        target = _conditional_fitted(rows.X, rows.Z, rows.codes, res.ev.beta, b)
-        base = target if base is None else base + step * (target - base)
+        base = _conditional_fitted(rows.X, rows.Z, rows.codes, res.ev.beta, b)
         if np.any(base == 0):
             base = np.where(base == 0, 1e-12, base)
             notes.append("some fitted values were exactly 0; |fitted| was floored at 1e-12 for varPower")
@@ -510,9 +506,7 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
         if change <= 1e-6:
             settled = True
             break
-        if k > 2 and change > 0.5 * prev_change and step > 1.0 / 16:
-            step *= 0.5
-        prev, prev_change = cur, change
+        prev = cur
     if not settled and best is not None:
         notes.append(f"returned the covariate update with the highest likelihood ({best[0]:.6f}) of {k}")
         _, res, base = best
@@ -577,7 +571,7 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
     sd = np.sqrt(np.diag(cov_re))
     cov_beta = sigma2 * np.linalg.inv(ev.C)
     warnings_: list[str] = list(notes)
-    if not res.converged:
+    if not res.converged and res.message not in warnings_:
         warnings_.append(f"optimiser did not converge: {res.message}")
     bnd = par.at_boundary(res.theta)
     for name in np.array(f.random)[bnd]:
