@@ -29,7 +29,8 @@ For ``~fitted(.)`` we do what nlme 3.1 does (``lme.formula``, ``update.varFunc``
 v are the *within-group (conditional) fitted values* X_itβ̂ + Z_it b̂_i of the previous fit, held fixed while
 (θ, δ) are optimised; then the covariate is updated and the loop repeats until the relative change of every
 parameter is ≤ 1e-6 (nlme's ``tolerance``), at most ``max_outer`` times. The reported likelihood is that of the
-last optimisation, as in nlme.
+last optimisation, as in nlme; if the updates never settle the fit is flagged not converged and the update with
+the highest likelihood is returned.
 
 Every optimisation ends with Newton steps on a finite-difference Hessian of the analytic gradient; ``converged``
 means that Hessian is positive definite and the Newton decrement ½gᵀH⁻¹g is below 1e-6 (the deviance cannot be
@@ -165,29 +166,19 @@ class InnerResult:
     blk: Blocks | None = None
 
 
-def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15
-              ) -> tuple[np.ndarray, float, np.ndarray, bool, str, int]:
-    """L-BFGS-B with the analytic gradient, then Newton polish on a finite-difference Hessian of the gradient.
+def _newton(fun, x: np.ndarray, f: float, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, free_of,
+            max_steps: int = 8) -> tuple[np.ndarray, float, np.ndarray, float, bool, int]:
+    """Newton steps on a finite-difference Hessian of the analytic gradient over the free coordinates.
 
-    ``free_of(x)`` marks coordinates not stuck at a bound. Converged when the Newton decrement ½gᵀH⁻¹g over the
-    free coordinates is below 1e-6 (the deviance cannot drop by more than that) and H is positive definite.
-    A looser ``ftol`` hands over to Newton earlier (used where each evaluation costs a pass over the rows).
+    Returns (x, f, g, decrement ½gᵀH⁻¹g at the last Hessian, Hessian positive definite, steps taken).
     """
-    res = optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                            options={"maxiter": 2000, "ftol": ftol, "gtol": 1e-9, "maxcor": 20})
-    x = np.asarray(res.x, dtype=np.float64)
-    nit = int(res.nit)
-    f, g = fun(x)
-    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
-    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
     decrement = math.inf
     pd_ok = False
-    for _ in range(8):
-        free = free_of(x)
-        idx = np.flatnonzero(free)
+    steps = 0
+    for _ in range(max_steps):
+        idx = np.flatnonzero(free_of(x))
         if idx.size == 0:
-            decrement, pd_ok = 0.0, True
-            break
+            return x, f, g, 0.0, True, steps
         H = np.empty((idx.size, idx.size))
         for a, i in enumerate(idx):
             h = 1e-5 * max(1.0, abs(x[i]))
@@ -198,8 +189,7 @@ def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15
         try:
             cf = np.linalg.cholesky(H)
         except np.linalg.LinAlgError:
-            pd_ok = False
-            break
+            return x, f, g, decrement, False, steps
         pd_ok = True
         step = np.linalg.solve(cf.T, np.linalg.solve(cf, g[idx]))
         decrement = 0.5 * float(g[idx] @ step)
@@ -216,7 +206,33 @@ def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15
             t *= 0.5
         else:
             break
-        nit += 1
+        steps += 1
+    return x, f, g, decrement, pd_ok, steps
+
+
+def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15, newton_first: bool = False
+              ) -> tuple[np.ndarray, float, np.ndarray, bool, str, int]:
+    """L-BFGS-B with the analytic gradient, then Newton polish on a finite-difference Hessian of the gradient.
+
+    ``free_of(x)`` marks coordinates not stuck at a bound. Converged when the Newton decrement ½gᵀH⁻¹g over the
+    free coordinates is below 1e-6 (the deviance cannot drop by more than that) and H is positive definite.
+    A looser ``ftol`` hands over to Newton earlier (used where each evaluation costs a pass over the rows);
+    ``newton_first`` tries Newton from a warm start x0 and runs L-BFGS-B only if that does not converge.
+    """
+    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
+    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
+    if newton_first:
+        f0, g0 = fun(x0)
+        if math.isfinite(f0) and f0 < 1e299:
+            x, f, g, dec, pd_ok, steps = _newton(fun, x0, f0, g0, lo, hi, free_of, max_steps=4)
+            if pd_ok and dec < 1e-6:
+                return x, f, g, True, f"converged: Newton decrement {dec:.2g} from the warm start", steps
+    res = optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+                            options={"maxiter": 2000, "ftol": ftol, "gtol": 1e-9, "maxcor": 20})
+    x = np.asarray(res.x, dtype=np.float64)
+    f, g = fun(x)
+    x, f, g, decrement, pd_ok, steps = _newton(fun, x, f, g, lo, hi, free_of)
+    nit = int(res.nit) + steps
     converged = bool(math.isfinite(f) and f < 1e299 and pd_ok and decrement < 1e-6)
     if converged:
         msg = f"converged: Newton decrement {decrement:.2g} after L-BFGS-B ({res.message})"
@@ -325,7 +341,7 @@ def moment_delta(resid: np.ndarray, base: np.ndarray) -> float:
 
 def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, base: np.ndarray,
                   starts: Sequence[float], theta0: np.ndarray, n_groups: int, cols: tuple,
-                  labels: tuple) -> InnerResult:
+                  labels: tuple, warm: bool = False) -> InnerResult:
     """Minimise the deviance jointly over (θ, δ) for a fixed variance covariate ``base``.
 
     Joint L-BFGS-B + Newton from each δ in ``starts``; the best converged end point wins. If none converges
@@ -351,7 +367,8 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
     best = None
     nit = 0
     for d0 in starts:
-        x, fx, _, ok, msg, it = _minimise(fun, np.append(theta0, d0), bounds, free_of, ftol=1e-11)
+        x, fx, _, ok, msg, it = _minimise(fun, np.append(theta0, d0), bounds, free_of, ftol=1e-11,
+                                          newton_first=warm)
         nit += it
         if best is None or (ok, -fx) > (best[2], -best[1]):
             best = (x, fx, ok, msg)
@@ -495,7 +512,7 @@ def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: 
             base = np.where(base == 0, 1e-12, base)
             notes.append("some fitted values were exactly 0; |fitted| was floored at 1e-12 for varPower")
         starts = [moment_delta(rows.y - base, base)] if k == 1 else [delta]
-        res = _fit_weighted(rows, f, par, reml, base, starts, res.theta, G, cols, labels)
+        res = _fit_weighted(rows, f, par, reml, base, starts, res.theta, G, cols, labels, warm=k > 1)
         delta = res.delta
         history.append((delta, -0.5 * res.ev.deviance))
         if best is None or -0.5 * res.ev.deviance > best[0]:
