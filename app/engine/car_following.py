@@ -1128,12 +1128,12 @@ def calibrate_window(
     def fun(x: np.ndarray) -> np.ndarray:
         # MINPACK asks again for points it has just had (x0 after the start-value comparison, the
         # solution after a rejected trial step): the replay is deterministic, so reuse it
-        if np.array_equal(last_x, x):
+        if last_x.tobytes() == x.tobytes():
             return res_buf.copy()
         return run(x)
 
     def jac(x: np.ndarray) -> np.ndarray:
-        if not np.array_equal(last_x, x):
+        if last_x.tobytes() != x.tobytes():
             run(x)
         return jac_buf.copy(order="F")
 
