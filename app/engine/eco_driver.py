@@ -879,7 +879,7 @@ def _vehicle_factor(kin, profile, params, fuel_model, b, sim_idx, pred_obs, conf
     if not usable or config.vehicle_check_minutes < 1:
         return math.nan
     pick = np.unique(np.linspace(0, len(usable) - 1, min(config.vehicle_check_minutes, len(usable))).round())
-    num = den = 0.0
+    rows, throttle, rpm = [], [], []
     for i in pick.astype(int):
         idx = usable[i]
         rep = replay_observed(
@@ -891,18 +891,22 @@ def _vehicle_factor(kin, profile, params, fuel_model, b, sim_idx, pred_obs, conf
             dt_s=config.vehicle_dt_s,
             params=params,
         )
-        q = predict_fuel_rate_lps(
-            fuel_model,
-            kin.speed_mps[idx],
-            np.nan_to_num(kin.acc_mps2[idx]),
-            rep.throttle_pct,
-            rep.rpm,
-            b,
-            cylinders=int(profile.cylinders),
-            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
-        )
-        num += float(np.sum(pred_obs[idx]))
-        den += float(np.sum(q))
+        rows.append(idx)
+        throttle.append(rep.throttle_pct)
+        rpm.append(rep.rpm)
+    idx = np.concatenate(rows)
+    q = predict_fuel_rate_lps(  # one model call for all replayed minutes (its cost is mostly per call)
+        fuel_model,
+        kin.speed_mps[idx],
+        np.nan_to_num(kin.acc_mps2[idx]),
+        np.concatenate(throttle),
+        np.concatenate(rpm),
+        b,
+        cylinders=int(profile.cylinders),
+        fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+    )
+    num = float(np.sum(pred_obs[idx]))
+    den = float(np.sum(q))
     return num / den if den > 0.0 else math.nan
 
 
