@@ -149,20 +149,48 @@ def group_codes(data: pd.DataFrame, group: str) -> tuple[np.ndarray, tuple[str, 
 @njit(cache=True)
 def _accumulate_pair(u: np.ndarray, codes: np.ndarray, delta: float, lv: np.ndarray, out: np.ndarray,
                      outd: np.ndarray, n: np.ndarray, slw: np.ndarray) -> None:
-    """out[g] += w·u uᵀ and outd[g] += w'·u uᵀ, w = exp(−2δ·lv), w' = ∂w/∂δ = −2·lv·w (upper triangles)."""
+    """out[g] += w·u uᵀ and outd[g] += w'·u uᵀ, w = exp(−2δ·lv), w' = ∂w/∂δ = −2·lv·w (upper triangles).
+
+    Sums run in a local buffer flushed when the group changes (rows of a driver are usually contiguous).
+    """
     k = u.shape[1]
-    for r in range(u.shape[0]):
-        g = codes[r]
-        wr = np.exp(-2.0 * delta * lv[r])
-        wd = -2.0 * lv[r] * wr
+    m = k * (k + 1) // 2
+    acc = np.zeros(m)
+    accd = np.zeros(m)
+    cur = -1
+    cnt = 0
+    sl = 0.0
+    for r in range(u.shape[0] + 1):
+        g = codes[r] if r < u.shape[0] else -2
+        if g != cur:
+            if cur >= 0:
+                j = 0
+                for a in range(k):
+                    for b in range(a, k):
+                        out[cur, a, b] += acc[j]
+                        outd[cur, a, b] += accd[j]
+                        acc[j] = 0.0
+                        accd[j] = 0.0
+                        j += 1
+                n[cur] += cnt
+                slw[cur] += sl
+            if g == -2:
+                break
+            cur, cnt, sl = g, 0, 0.0
+        lr = lv[r]
+        wr = np.exp(-2.0 * delta * lr)
+        wd = -2.0 * lr * wr
+        j = 0
         for a in range(k):
             ua = u[r, a]
+            wa = wr * ua
+            wda = wd * ua
             for b in range(a, k):
-                uab = ua * u[r, b]
-                out[g, a, b] += wr * uab
-                outd[g, a, b] += wd * uab
-        n[g] += 1
-        slw[g] += -2.0 * delta * lv[r]
+                acc[j] += wa * u[r, b]
+                accd[j] += wda * u[r, b]
+                j += 1
+        cnt += 1
+        sl += -2.0 * delta * lr
 
 
 def stack_rows_pair(u: np.ndarray, codes: np.ndarray, n_groups: int, delta: float, log_v: np.ndarray) -> tuple:
