@@ -260,3 +260,14 @@ def test_format_table_lays_out_like_table_5(small):
     het = format_table(fit_lmm(make_panel(10, 200, rng=np.random.default_rng(4000), **THESIS_46)[0], F42,
                                variance="power"), "(46)")
     assert "Power(Fitted^δ)" in het
+
+
+def test_row_order_does_not_matter(hetero):
+    data, _ = hetero
+    shuffled = data.sample(frac=1.0, random_state=0).reset_index(drop=True)
+    for variance in (None, "power:speed_kmh"):
+        a = fit_lmm(data, F42, variance=variance, intervals=False)
+        b = fit_lmm(shuffled, F42, variance=variance, intervals=False)
+        assert b.loglik == pytest.approx(a.loglik, abs=1e-6)
+        assert_allclose(b.beta, a.beta, rtol=1e-7)
+        assert_allclose(b.blups["d03"], a.blups["d03"], rtol=1e-6, atol=1e-9)
