@@ -1,8 +1,8 @@
 """``ecoleaf fit-model DATA --formula "..."``: fit a linear mixed fuel model (thesis eqs. 40–47) from a table.
 
 DATA is a CSV or Parquet table holding the formula's columns and the group column. Any other file that
-``app.ingest.read_trace`` understands (an upload format) is turned into the thesis's 1 Hz fuel-model dataset
-first with ``app.engine.signals.build_fuel_dataset`` (vehicle profile from ``--vehicle``; the whole file is one
+``app.ingest.read_trace`` understands (an upload format, including a CSV trace without those columns) is turned
+into the thesis's 1 Hz fuel-model dataset first with ``app.engine.signals.build_fuel_dataset`` (vehicle profile from ``--vehicle``; the whole file is one
 driver, so a grouped model needs a table). ``--model 42`` picks a thesis spec instead of ``--formula``.
 Prints a table laid out like the thesis's Tables 3/5/10, or ``--json``.
 """
@@ -34,18 +34,26 @@ def _clean(value):
     return value
 
 
-def _load(path: Path, group: str, vehicle: str | None) -> pd.DataFrame:
+def _load(path: Path, columns: tuple[str, ...], group: str, vehicle: str | None) -> pd.DataFrame:
+    """The table itself if it holds the formula's columns, else the fuel dataset built from it as a trace."""
     reader = TABLE_SUFFIXES.get(path.suffix.lower())
     if reader is not None:
         data = reader(path)
-        if group in data.columns:
+        if all(c in data.columns for c in (*columns, group)):
             data[group] = data[group].astype(str)
-        return data
+            return data
+        if path.suffix.lower() != ".csv":
+            return data  # fit_lmm names the missing columns
     from app.engine.signals import build_fuel_dataset
     from app.engine.vehicle import DEFAULT_PROFILE, load_profile
-    from app.ingest import read_trace
+    from app.ingest import IngestError, read_trace
 
-    trace = read_trace(path)
+    try:
+        trace = read_trace(path)
+    except IngestError as exc:
+        if reader is not None:
+            return data  # a table that is not a trace either: fit_lmm names the missing columns
+        raise ValueError(f"{path.name} is neither a table with the formula's columns nor a trace: {exc}") from exc
     profile = load_profile(vehicle or DEFAULT_PROFILE)
     ds = build_fuel_dataset(trace.data, cylinders=int(profile.cylinders),
                             fuel_density_g_per_l=float(profile.fuel_density_g_per_l), driver=path.stem)
@@ -72,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         formula = parse_formula(formula_text)
         if args.group is not None:
             formula = formula.with_group(args.group)
-        data = _load(Path(args.data), formula.group, args.vehicle)
+        data = _load(Path(args.data), formula.columns, formula.group, args.vehicle)
         t0 = time.perf_counter()
         fit = fit_lmm(data, formula, method=args.method, variance=variance)
         seconds = time.perf_counter() - t0
