@@ -168,7 +168,7 @@ class InnerResult:
 
 def _newton(fun, x: np.ndarray, f: float, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, free_of,
             max_steps: int = 8) -> tuple[np.ndarray, float, np.ndarray, float, bool, int]:
-    """Newton steps on a finite-difference Hessian of the analytic gradient over the free coordinates.
+    """Newton steps on a forward-difference Hessian of the analytic gradient over the free coordinates.
 
     Returns (x, f, g, decrement ½gᵀH⁻¹g at the last Hessian, Hessian positive definite, steps taken).
     """
@@ -180,11 +180,13 @@ def _newton(fun, x: np.ndarray, f: float, g: np.ndarray, lo: np.ndarray, hi: np.
         if idx.size == 0:
             return x, f, g, 0.0, True, steps
         H = np.empty((idx.size, idx.size))
-        for a, i in enumerate(idx):
+        for a, i in enumerate(idx):  # forward differences: one extra gradient per coordinate
             h = 1e-5 * max(1.0, abs(x[i]))
+            if x[i] + h > hi[i]:
+                h = -h
             e = np.zeros_like(x)
             e[i] = h
-            H[:, a] = (fun(x + e)[1][idx] - fun(x - e)[1][idx]) / (2.0 * h)
+            H[:, a] = (fun(x + e)[1][idx] - g[idx]) / h
         H = 0.5 * (H + H.T)
         try:
             cf = np.linalg.cholesky(H)
