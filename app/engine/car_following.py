@@ -1155,6 +1155,7 @@ def calibrate_window(
         fun, x0, Dfun=jac, full_output=True, ftol=ftol, xtol=xtol, gtol=1e-8, maxfev=max_nfev
     )
     converged = ier in (1, 2, 3, 4)
+    mesg = " ".join(str(mesg).split())  # MINPACK's message on one line
     fun(x_opt)
     gains = packing.unpack(x_opt)
     beta = beta_from_gains(gains, dt_s)
@@ -1192,7 +1193,7 @@ def calibrate_window(
         n=n,
         refused=None,
         converged=converged,
-        message=str(mesg),
+        message=mesg,
         nit=int(info.get("njev", 0)),
         warnings=tuple(notes),
         dt_s=dt_s,
