@@ -138,7 +138,7 @@ def main() -> int:
     hdata, _ = make_panel(n_groups, n_per, rng=np.random.default_rng(3004), **spec)
     hdata = hdata[hdata["FM"] >= 8.62].reset_index(drop=True)
     fit_lmm(hdata.iloc[:2000], F42, variance="power")
-    t46, f46 = best_of(lambda: fit_lmm(hdata, F42, variance="power"), 1 if not args.quick else args.repeat)
+    t46, f46 = best_of(lambda: fit_lmm(hdata, F42, variance="power"), args.repeat)
     peers, extra = {}, f"engine logLik {f46.loglik:.4f}, converged {f46.converged}, delta {f46.delta:.4f}"
     ref = ROOT / "tests" / "data" / "lmm" / "m46.json"
     if not args.quick and ref.exists():
