@@ -24,6 +24,15 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor.close()
 
 
+def _sqlite_savepoint(connection, _name) -> None:
+    # pysqlite opens a transaction by itself only before INSERT/UPDATE/DELETE. A SAVEPOINT issued
+    # outside one becomes the transaction, and its RELEASE then commits: the outer rollback could no
+    # longer undo it. Open the real transaction first (SQLite: a deferred BEGIN, as pysqlite's own).
+    dbapi_connection = connection.connection.dbapi_connection
+    if not dbapi_connection.in_transaction:
+        dbapi_connection.execute("BEGIN")
+
+
 def make_engine(url: str) -> Engine:
     """Create an engine for ``url``; for a SQLite file, create its folder and enable WAL."""
     parsed = make_url(url)
@@ -32,6 +41,7 @@ def make_engine(url: str) -> Engine:
             Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 10})
         event.listen(engine, "connect", _sqlite_pragmas)
+        event.listen(engine, "savepoint", _sqlite_savepoint)
         return engine
     return create_engine(url, pool_pre_ping=True)
 
