@@ -55,3 +55,43 @@ class TripRead(BaseModel):
 class TripList(BaseModel):
     items: list[TripRead] = Field(description="One page of trips, newest first.")
     total: int = Field(description="Number of trips matching the filters.")
+
+
+Leaf = Literal["green", "yellow", "red", "unscored"]
+
+
+class MinuteRead(BaseModel):
+    """One minute of a scored trip: the driver against the eco-driver in the same traffic."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    minute_index: int = Field(description="Minute number from the trip start (0 = first minute).")
+    t_start_s: float = Field(description="Start of the minute in trip time [s].")
+    observed_l: float | None = Field(description="Fuel the driver used in the minute, from OBD [l].")
+    eco_l: float | None = Field(description="Fuel the simulated eco-driver used over the same distance [l].")
+    ratio: float | None = Field(description="observed_l / eco_l [-]; the leaf is read from it.")
+    model_ratio: float | None = Field(
+        description="Fuel model's prediction for the observed driving over its prediction for the eco-driver "
+        "[-]: free of OBD sensor bias, available even without a fuel signal."
+    )
+    leaf: Leaf = Field(description="green < 1.1 ≤ yellow ≤ 1.5 < red (configurable); unscored with a reason.")
+    reason: str | None = Field(description="Why the minute is unscored, in plain words.")
+    explanation: dict = Field(
+        description="Plain-words reasons with the litres each cost (`reasons`: [{message, litres}]), the eco "
+        "parameters used (`eco_entry`), distances [m], mean speed [km/h], smallest simulated gap [m]."
+    )
+
+
+class TripTotals(BaseModel):
+    observed_l: float = Field(description="Observed fuel over the scored minutes [l].")
+    eco_l: float = Field(description="Eco-driver fuel over the scored minutes [l].")
+    ratio: float | None = Field(description="observed_l / eco_l over the scored minutes [-].")
+    green: int = Field(description="Number of green minutes.")
+    yellow: int = Field(description="Number of yellow minutes.")
+    red: int = Field(description="Number of red minutes.")
+    unscored: int = Field(description="Number of minutes the model does not apply to.")
+
+
+class MinuteList(BaseModel):
+    items: list[MinuteRead] = Field(description="The trip's minutes in time order (empty until it is scored).")
+    totals: TripTotals = Field(description="Sums and leaf counts over the minutes.")

@@ -21,7 +21,7 @@ the job runner commits):
 ``min_eco_gap_m`` [m] (None without a leader: free-flow eco cruise), ``eco_entry`` (the eco ACC parameters
 used, ``EcoEntry.to_dict()``), ``candidate`` (bool) and ``fuel_model`` {id, version, method}.
 
-Trip totals (observed/eco litres, leaf counts) have no column; :func:`trip_summary` derives them from
+Trip totals (observed/eco litres, leaf counts) have no column; :func:`app.services.trips.trip_summary` derives them from
 the minute rows. A trace that cannot be scored raises :class:`ScoringError` with the reason in plain words;
 the runner then marks both the job and the trip ``failed`` with that message (after the class name).
 """
@@ -29,7 +29,6 @@ the runner then marks both the job and the trip ``failed`` with that message (af
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -303,35 +302,3 @@ def enqueue_rescoring(
     return [
         enqueue(session, SCORE_TRIP, tid, dispatch).id for tid in session.scalars(query.order_by(Trip.id))
     ]
-
-
-@dataclass(frozen=True)
-class TripSummary:
-    """Totals of a scored trip derived from its minute rows (litres over scored minutes [l], leaf counts)."""
-
-    observed_l: float
-    eco_l: float
-    green: int
-    yellow: int
-    red: int
-    unscored: int
-
-    @property
-    def ratio(self) -> float | None:
-        """observed/eco over the scored minutes [-] (None when nothing was scored)."""
-        return self.observed_l / self.eco_l if self.eco_l > 0 else None
-
-
-def trip_summary(session: Session, trip_id: int) -> TripSummary:
-    """Totals of trip ``trip_id`` from its ``minute_scores`` (the same sums as ``TripScore.totals``)."""
-    rows = session.scalars(
-        select(MinuteScore).where(MinuteScore.trip_id == trip_id).order_by(MinuteScore.minute_index)
-    ).all()
-    counts = {leaf: 0 for leaf in ("green", "yellow", "red", "unscored")}
-    observed = eco = 0.0
-    for r in rows:
-        counts[r.leaf] += 1
-        if r.leaf != "unscored":
-            observed += r.observed_l or 0.0
-            eco += r.eco_l or 0.0
-    return TripSummary(observed_l=observed, eco_l=eco, **counts)

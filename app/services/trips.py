@@ -24,7 +24,7 @@ from app.db import after_commit, after_rollback
 from app.ingest import IngestError, Trace, read_trace
 from app.jobs.registry import SCORE_TRIP
 from app.jobs.runner import Dispatch, enqueue
-from app.models import Driver, Trip, Vehicle
+from app.models import Driver, MinuteScore, Trip, Vehicle
 from app.services.auth import Principal
 
 
@@ -204,3 +204,40 @@ def delete_trip(session: Session, storage: Storage, principal: Principal, trip_i
             storage.blobs.delete(sha256)
 
     after_commit(session, remove_files)
+
+
+def list_minutes(session: Session, trip: Trip) -> Sequence[MinuteScore]:
+    """The minute scores of a trip the caller may see (load it with :func:`get_trip`), in time order."""
+    return session.scalars(
+        select(MinuteScore).where(MinuteScore.trip_id == trip.id).order_by(MinuteScore.minute_index)
+    ).all()
+
+
+@dataclass(frozen=True)
+class TripSummary:
+    """Totals of a scored trip derived from its minute rows (litres over scored minutes [l], leaf counts)."""
+
+    observed_l: float
+    eco_l: float
+    green: int
+    yellow: int
+    red: int
+    unscored: int
+
+    @property
+    def ratio(self) -> float | None:
+        """observed/eco over the scored minutes [-] (None when nothing was scored)."""
+        return self.observed_l / self.eco_l if self.eco_l > 0 else None
+
+
+def trip_summary(session: Session, trip_id: int) -> TripSummary:
+    """Totals of trip ``trip_id`` from its ``minute_scores`` (the same sums as ``TripScore.totals``)."""
+    rows = session.scalars(select(MinuteScore).where(MinuteScore.trip_id == trip_id)).all()
+    counts = {leaf: 0 for leaf in ("green", "yellow", "red", "unscored")}
+    observed = eco = 0.0
+    for r in rows:
+        counts[r.leaf] += 1
+        if r.leaf != "unscored":
+            observed += r.observed_l or 0.0
+            eco += r.eco_l or 0.0
+    return TripSummary(observed_l=observed, eco_l=eco, **counts)

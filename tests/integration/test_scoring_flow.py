@@ -22,11 +22,13 @@ from app.ingest import read_trace
 from app.jobs import enqueue
 from app.models import AccCalibration, DriverEffects, DriverStats, EcoLibraryEntry, Job, MinuteScore, Trip
 from app.services import fuel_models as fuel_model_service
-from app.services.scoring import PROBLEM_PREFIX, trip_summary
-from tests.conftest import TestClient
+from app.services.scoring import PROBLEM_PREFIX
+from app.services.trips import trip_summary
+from tests.conftest import TestClient, make_tenant
+from tests.shared_data import SHARED_DATA
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "ingest"
-VOLVO = Path("/work/shared/data/carscanner-volvo-v40/2019-03-22 07-20-09.csv")
+VOLVO = SHARED_DATA / "carscanner-volvo-v40/2019-03-22 07-20-09.csv"
 F42 = lmm.MODELS["42"].formula
 
 
@@ -139,6 +141,19 @@ def test_upload_is_scored_by_the_local_worker_and_rescoring_replaces(
     )
     assert any(p.startswith(PROBLEM_PREFIX) and "thesis default model" in p for p in trip.problems)
     first_problems = list(trip.problems)
+
+    # the same minutes through the API, for the fleet's manager and the driver; another fleet gets 404
+    for who in ("manager", "driver"):
+        r = app_client.get(f"/api/v1/trips/{trip_id}/minutes", headers=tenant.auth(who))
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert [i["leaf"] for i in body["items"]] == [m.leaf for m in expected.minutes]
+        assert [i["minute_index"] for i in body["items"]] == [m.index for m in expected.minutes]
+        assert body["totals"]["green"] == expected.totals["green"]
+        assert body["totals"]["eco_l"] == pytest.approx(expected.totals["eco_l"], rel=1e-9)
+    stranger = make_tenant(session_factory, "Gamma Fleet")
+    r = app_client.get(f"/api/v1/trips/{trip_id}/minutes", headers=stranger.auth("admin"))
+    assert r.status_code == 404 and r.headers["content-type"].startswith("application/problem+json")
 
     # per-minute ACC calibrations and the library candidates of the minutes that beat the eco-driver
     cals = _rows(session_factory, AccCalibration, trip_id)

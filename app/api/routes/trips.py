@@ -19,7 +19,7 @@ from app.api.deps import (
 from app.api.errors import Forbidden, UnprocessableContent
 from app.api.uploads import UploadDep
 from app.schemas.common import PROBLEM_RESPONSES, Problem
-from app.schemas.trip import TripCreated, TripList, TripRead
+from app.schemas.trip import MinuteList, MinuteRead, TripCreated, TripList, TripRead, TripTotals
 from app.services import tenancy, trips
 from app.services.auth import Principal
 
@@ -204,6 +204,19 @@ def list_trips(
 def get_trip(trip: TripDep) -> TripRead:
     """One trip with its status, signals and reader problems."""
     return TripRead.model_validate(trip)
+
+
+@router.get(
+    "/{trip_id}/minutes", response_model=MinuteList, responses=PROBLEM_RESPONSES, summary="A trip's minute leaves"
+)
+def list_minutes(trip: TripDep, session: SessionDep) -> MinuteList:
+    """Each minute's fuel against the eco-driver, its leaf and the plain-words reasons, with the trip totals."""
+    summary = trips.trip_summary(session, trip.id)
+    totals = TripTotals(
+        observed_l=summary.observed_l, eco_l=summary.eco_l, ratio=summary.ratio,
+        green=summary.green, yellow=summary.yellow, red=summary.red, unscored=summary.unscored,
+    )
+    return MinuteList(items=[MinuteRead.model_validate(r) for r in trips.list_minutes(session, trip)], totals=totals)
 
 
 @router.delete(
