@@ -202,3 +202,20 @@ def client(settings: Settings) -> Iterator:
 
     with TestClient(create_app(settings)) as test_client:
         yield test_client
+
+
+def add_bare_trip(session, *, filename: str = "t.csv", blob_sha256: str = "0" * 64):
+    """A fleet, a vehicle and a trip row with no stored trace behind it (for job-machinery tests); flushed."""
+    from app.models import Fleet, Trip, Vehicle
+
+    fleet = Fleet(name="F")
+    session.add(fleet)
+    session.flush()
+    vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
+    session.add(vehicle)
+    session.flush()
+    trip = Trip(fleet_id=fleet.id, vehicle_id=vehicle.id, source_format="csv", filename=filename,
+                blob_sha256=blob_sha256, size_bytes=1, duration_s=60.0)
+    session.add(trip)
+    session.flush()
+    return trip

@@ -16,6 +16,7 @@ from app.models import ApiToken, Trip, User
 from app.services.auth import authenticate_token
 from app.services.security import verify_password
 from tests.api.helpers import canonical_csv
+from tests.conftest import add_bare_trip
 
 
 @pytest.fixture
@@ -194,28 +195,12 @@ def test_worker_process_runs_queued_jobs_and_stops_on_sigterm(cli_env, capsys) -
 
     from app.db import unit_of_work
     from app.jobs import enqueue
-    from app.models import Fleet, Job, Vehicle
+    from app.models import Job
 
     assert main(["migrate"]) == 0
     factory = make_session_factory(make_engine(get_settings().sqlalchemy_url))
     with unit_of_work(factory) as session:
-        fleet = Fleet(name="F")
-        session.add(fleet)
-        session.flush()
-        vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
-        session.add(vehicle)
-        session.flush()
-        trip = Trip(
-            fleet_id=fleet.id,
-            vehicle_id=vehicle.id,
-            source_format="csv",
-            filename="gone.csv",
-            blob_sha256="f" * 64,
-            size_bytes=1,
-            duration_s=60.0,
-        )
-        session.add(trip)
-        session.flush()
+        trip = add_bare_trip(session, filename="gone.csv", blob_sha256="f" * 64)
         job_id = enqueue(session, "score_trip", trip.id).id  # its trace and blob do not exist
     worker = subprocess.Popen(
         [sys.executable, "-m", "app", "worker", "--threads", "1"],

@@ -9,8 +9,9 @@ import pytest
 
 from app.config import get_settings
 from app.db import unit_of_work
-from app.jobs import JOB_HANDLERS, CeleryExecutor, enqueue
-from app.models import Fleet, Job, Trip, Vehicle
+from app.jobs import JOB_HANDLERS, CeleryExecutor, enqueue, load_handlers
+from app.models import Job, Trip
+from tests.conftest import add_bare_trip
 
 REDIS_ENV = "ECOLEAF_TEST_REDIS_URL"
 
@@ -27,6 +28,7 @@ def celery_module(database_url, monkeypatch):
     from app.jobs import celery_app as module
 
     module._factory.cache_clear()
+    load_handlers()  # import the real handlers now, so the task's own load_handlers() cannot replace the test's
     saved = dict(JOB_HANDLERS)
     JOB_HANDLERS.clear()
     yield module
@@ -40,23 +42,7 @@ def celery_module(database_url, monkeypatch):
 
 def _queued_job(session_factory) -> int:
     with unit_of_work(session_factory) as session:
-        fleet = Fleet(name="F")
-        session.add(fleet)
-        session.flush()
-        vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
-        session.add(vehicle)
-        session.flush()
-        trip = Trip(
-            fleet_id=fleet.id,
-            vehicle_id=vehicle.id,
-            source_format="csv",
-            filename="t.csv",
-            blob_sha256="0" * 64,
-            size_bytes=1,
-            duration_s=60.0,
-        )
-        session.add(trip)
-        session.flush()
+        trip = add_bare_trip(session)
         return enqueue(session, "score_trip", trip.id).id
 
 

@@ -9,7 +9,8 @@ from sqlalchemy import select
 
 from app.db import unit_of_work
 from app.jobs import JOB_HANDLERS, InlineExecutor, LocalExecutor, enqueue, reconcile, run_job
-from app.models import Fleet, Job, Trip, Vehicle
+from app.models import Job, Trip
+from tests.conftest import add_bare_trip
 
 
 @pytest.fixture
@@ -24,23 +25,7 @@ def handlers():
 @pytest.fixture
 def trip_id(session_factory) -> int:
     with unit_of_work(session_factory) as session:
-        fleet = Fleet(name="F")
-        session.add(fleet)
-        session.flush()
-        vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
-        session.add(vehicle)
-        session.flush()
-        trip = Trip(
-            fleet_id=fleet.id,
-            vehicle_id=vehicle.id,
-            source_format="csv",
-            filename="t.csv",
-            blob_sha256="0" * 64,
-            size_bytes=1,
-            duration_s=60.0,
-        )
-        session.add(trip)
-        session.flush()
+        trip = add_bare_trip(session)
         return trip.id
 
 
