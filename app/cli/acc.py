@@ -8,20 +8,16 @@ RMSE, and the reason when a window is refused.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
 import numpy as np
 
+from app.cli.common import load_trace, print_json
 from app.engine.car_following import AccCalibration, calibrate_trace
-from app.ingest import READERS, IngestError, read_trace
+from app.ingest import READERS
 
 REQUIRED = ("speed_mps", "leader_gap_m", "leader_rel_speed_mps")
-
-
-def _num(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
 
 
 def _median(values: list[float]) -> float | None:
@@ -43,13 +39,8 @@ def summarise(cals: list[AccCalibration]) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     options = {"follower": args.follower} if args.follower is not None else None
-    try:
-        trace = read_trace(args.data, format=args.format, options=options)
-    except IngestError as exc:
-        print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
-        print(f"ecoleaf calibrate-acc: {exc}", file=sys.stderr)
+    trace = load_trace("calibrate-acc", args.data, json_output=args.json, format=args.format, options=options)
+    if trace is None:
         return 2
     data = trace.data
     missing = [c for c in REQUIRED if c not in data.columns]
@@ -88,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                     "warnings": row["warnings"],
                 }
             )
-        print(json.dumps({"windows": windows, "summary": summary}, indent=2))
+        print_json({"windows": windows, "summary": summary})
         return 0
     print(f"{'t_start_s':>9}  {'time_gap_s':>10}  {'standstill_m':>12}  {'rmse_m':>7}  {'n':>5}  note")
     for c in cals:

@@ -10,28 +10,16 @@ Prints a table laid out like the thesis's Tables 3/5/10, or ``--json``.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import time
 from pathlib import Path
 
 import pandas as pd
 
+from app.cli.common import print_json
 from app.engine.lmm import MODELS, fit_lmm, format_table, parse_formula, parse_variance
 
 TABLE_SUFFIXES = {".csv": pd.read_csv, ".parquet": pd.read_parquet, ".pq": pd.read_parquet}
-
-
-def _clean(value):
-    """JSON-safe: NaN/inf → null, tuples → lists."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    return value
 
 
 def _load(path: Path, columns: tuple[str, ...], group: str, vehicle: str | None) -> pd.DataFrame:
@@ -93,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         out = fit.to_dict()
         out["seconds"] = seconds
-        print(json.dumps(_clean(out), indent=2))
+        print_json(out)
     else:
         print(format_table(fit, label))
         print(f"fitted in {seconds:.3f} s")

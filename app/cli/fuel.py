@@ -7,28 +7,18 @@ Prints how many rows each refinement rule removed and where FM, IntakeAir and ac
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 from pathlib import Path
 
+from app.cli.common import load_trace, print_json
 from app.engine.signals import RULE_ORDER, FilterRules, build_fuel_dataset
 from app.engine.vehicle import DEFAULT_PROFILE, PROFILES, load_profile
-from app.ingest import READERS, IngestError, read_trace
-
-
-def _finite(value: float) -> float | None:
-    return value if math.isfinite(value) else None
+from app.ingest import READERS
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        trace = read_trace(args.file, format=args.format)
-    except IngestError as exc:
-        print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
-        print(f"ecoleaf fuel-dataset: {exc}", file=sys.stderr)
+    trace = load_trace("fuel-dataset", args.file, json_output=args.json, format=args.format)
+    if trace is None:
         return 2
     profile = load_profile(args.vehicle)
     cylinders = args.cylinders if args.cylinders is not None else int(profile.cylinders)
@@ -55,11 +45,11 @@ def run(args: argparse.Namespace) -> int:
         "removed": ds.removed,
         "sources": ds.sources,
         "warnings": list(ds.warnings),
-        "mean_fm_mg": _finite(float(ds.data["FM"].mean())) if ds.n_out else None,
+        "mean_fm_mg": float(ds.data["FM"].mean()) if ds.n_out else None,
         "out": args.out,
     }
     if args.json:
-        print(json.dumps(body, indent=2))
+        print_json(body)
         return 0
     print(f"{args.file}: {ds.n_in} s on the 1 Hz grid, {ds.n_out} rows kept")
     for rule in RULE_ORDER:

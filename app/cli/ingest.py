@@ -3,22 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import sys
 
-from app.ingest import READERS, IngestError, read_trace
-
-
-def _clean(value):
-    """JSON-safe: NaN/inf become null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    return value
+from app.cli.common import load_trace, print_json
+from app.ingest import READERS
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,13 +14,8 @@ def run(args: argparse.Namespace) -> int:
         options["follower"] = args.follower
     if args.grid_hz is not None:
         options["grid_hz"] = args.grid_hz
-    try:
-        trace = read_trace(args.file, format=args.format, dbc=args.dbc, options=options)
-    except IngestError as exc:
-        print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError) as exc:  # no such file, or a bad option value
-        print(f"ecoleaf ingest: {exc}", file=sys.stderr)
+    trace = load_trace("ingest", args.file, json_output=args.json, format=args.format, dbc=args.dbc, options=options)
+    if trace is None:
         return 2
     meta = trace.meta
     body = {
@@ -49,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
         "problems": meta.problems,
     }
     if args.json:
-        print(json.dumps(_clean(body), indent=2))
+        print_json(body)
         return 0
     print(
         f"{args.file}: {meta.source_format}, {len(trace.data)} rows at {meta.sample_rate_hz:.3g} Hz, "

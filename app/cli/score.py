@@ -17,15 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from app.cli.common import load_trace, print_json
 from app.engine import fuel_models, vehicle
 from app.engine.pipeline import score_trip
-from app.ingest import READERS, IngestError, read_trace
+from app.ingest import READERS
 
 MINUTE_KEYS = ("index", "t_start_s", "observed_l", "eco_l", "ratio", "leaf", "reason")
-
-
-def _num(x):
-    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
 def load_fuel_model(path: str | Path) -> fuel_models.LinearFuelModel:
@@ -77,23 +74,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"ecoleaf score: {exc}", file=sys.stderr)
         return 2
     options = {"follower": args.follower} if args.follower is not None else None
-    try:
-        trace = read_trace(args.data, format=args.format, options=options)
-    except IngestError as exc:
-        print(json.dumps(exc.to_problem(), indent=2), file=sys.stdout if args.json else sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
-        print(f"ecoleaf score: {exc}", file=sys.stderr)
+    trace = load_trace("score", args.data, json_output=args.json, format=args.format, options=options)
+    if trace is None:
         return 2
     try:
         result = score_trip(trace.data, profile, model)
     except ValueError as exc:
         print(f"ecoleaf score: {exc}", file=sys.stderr)
         return 2
-    minutes = [{k: _num(m.to_dict()[k]) for k in MINUTE_KEYS} for m in result.minutes]
-    totals = {k: _num(v) for k, v in result.totals.items()}
+    minutes = [{k: m.to_dict()[k] for k in MINUTE_KEYS} for m in result.minutes]
+    totals = dict(result.totals)
     if args.json:
-        print(json.dumps({"minutes": minutes, "totals": totals, "warnings": list(result.warnings)}, indent=2))
+        print_json({"minutes": minutes, "totals": totals, "warnings": list(result.warnings)})
         return 0
     print(f"{args.data}: {len(minutes)} minutes, {totals['distance_km']:.2f} km, vehicle {profile.name}")
     print(

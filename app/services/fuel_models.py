@@ -40,29 +40,12 @@ from app.engine.lmm.formula import INTERCEPT
 from app.engine.lmm.params import LmmParams
 from app.engine.lmm.stats import stat_columns
 from app.models import DriverStats, FuelModelVersion
+from app.serialize import json_safe
 
 BUILTIN_VERSION = 0
 BUILTIN_METHOD = "thesis-default"
 BUILTIN_FORMULA = lmm.MODELS["42"].formula
 """The formula of the thesis default model (42); its statistics are what a first fleet fit would use."""
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays turned into Python lists/numbers and NaN/±inf into None."""
-    if isinstance(value, Mapping):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        x = float(value)
-        return x if math.isfinite(x) else None
-    return value
 
 
 def _num(x: Any) -> float:

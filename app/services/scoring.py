@@ -46,9 +46,9 @@ from app.ingest.registry import READERS
 from app.jobs.registry import SCORE_TRIP, register_handler
 from app.jobs.runner import enqueue
 from app.models import AccCalibration, DriverEffects, Job, MinuteScore, Trip, Vehicle
+from app.serialize import json_safe
 from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
-from app.services.fuel_models import json_safe
 from app.services.trips import Storage
 
 PROBLEM_PREFIX = "scoring: "

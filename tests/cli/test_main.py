@@ -9,9 +9,12 @@ import app.cli as cli
 
 
 def _registered(module: str) -> set[str]:
+    register = getattr(importlib.import_module(f"app.cli.{module}"), "register", None)
+    if register is None:  # a helper module such as app.cli.common
+        return set()
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers()
-    importlib.import_module(f"app.cli.{module}").register(sub)
+    register(sub)
     return set(sub.choices)
 
 
