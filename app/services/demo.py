@@ -97,24 +97,47 @@ def shared_data_dir() -> Path:
     return Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
+SYNTHETIC_TRIPS = (
+    # file name, road, seed, driving style
+    ("synthetic-highway.csv", "highway", 100, "eco"),
+    ("synthetic-urban.csv", "urban", 101, "eco"),
+    ("synthetic-urban-harsh.csv", "urban", 102, "harsh"),
+)
+
+
+def _synthetic_trace(road: str, seed: int, style: str):
+    """A seeded 10-minute trip; ``harsh`` = short gap, stiff gains and a fuel-hungry driver (yellow/red leaves)."""
+    import numpy as np
+
+    from app.engine import car_following
+    from app.engine import eco_library as el
+    from app.engine.synth.traffic import make_trip
+
+    options = {}
+    if style == "harsh":
+        options = {
+            "beta": el.eco_beta_for(0.7, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1),
+            "limits": car_following.AccLimits(a_min_mps2=-6.0, a_max_mps2=3.5, jerk_max_mps3=15.0),
+            # random slopes on acc and pedal (+1.6 and +1.4 SD of the thesis's Table 8): the eco-driver keeps
+            # only the driver's random intercept, so this driver's style costs fuel
+            "random_effects": np.array([0.5, 15.0, 0.1]),
+        }
+    trace, _truth = make_trip(road, 600.0, profile=DEMO_VEHICLES[0][1], rng=np.random.default_rng(seed), **options)
+    return trace
+
+
 def synthetic_files(cache_dir: Path) -> list[DemoFile]:
-    """Two seeded synthetic car-following trips (highway, urban) from the engine's traffic generator.
+    """Seeded synthetic car-following trips (:data:`SYNTHETIC_TRIPS`) from the engine's traffic generator.
 
     They are generated once into ``cache_dir`` and re-read on later runs, so a re-run uploads the same
     bytes (and is answered 200) even after the generator changed.
     """
     files = []
-    for i, road in enumerate(("highway", "urban")):
-        path = cache_dir / f"synthetic-{road}.csv"
+    for name, road, seed, style in SYNTHETIC_TRIPS:
+        path = cache_dir / name
         if not path.exists():
-            import numpy as np
-
-            from app.engine.synth.traffic import make_trip
-
-            rng = np.random.default_rng(100 + i)
-            trace, _truth = make_trip(road, 600.0, profile=DEMO_VEHICLES[0][1], rng=rng)
             buffer = io.StringIO()
-            trace.to_csv(buffer, index_label="t_s", float_format="%.6g")
+            _synthetic_trace(road, seed, style).to_csv(buffer, index_label="t_s", float_format="%.6g")
             cache_dir.mkdir(parents=True, exist_ok=True)
             path.write_text(buffer.getvalue())
         files.append(DemoFile(path.name, path.read_bytes(), 0))
