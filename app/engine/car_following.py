@@ -73,6 +73,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -889,7 +890,10 @@ def _acceleration_form_ls(gap, v_l, v_f, dt_s, packing: _Packing) -> np.ndarray 
     y = a_obs - phi[:, ~packing.mask] @ packing.fixed[~packing.mask]
     cols = phi[:, packing.mask] / packing.scale
     gram = cols.T @ cols
-    if np.linalg.cond(gram) > 1e12:
+    sv = np.linalg.svd(gram, compute_uv=False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = sv[0] / sv[-1]  # the 2-norm condition number, as np.linalg.cond (0/0 → NaN → rejected)
+    if not cond <= 1e12:
         return None
     gains = packing.fixed.copy()
     gains[packing.mask] = np.linalg.solve(gram, cols.T @ y) / packing.scale
@@ -972,17 +976,79 @@ def calibrate_window(
     ftol, xtol : relative tolerances of the optimiser on the cost and on the (scaled) parameters [-].
     max_nfev : optimiser budget [-].
     """
-    dt_s = _check_dt(dt_s)
+    setup = _fit_setup(
+        dt_s=dt_s,
+        limits=limits,
+        free=free,
+        beta_start=beta_start,
+        max_gap_m=max_gap_m,
+        min_speed_mps=min_speed_mps,
+        min_valid_s=min_valid_s,
+        min_rel_speed_std_mps=min_rel_speed_std_mps,
+        min_speed_std_mps=min_speed_std_mps,
+        sigma_gap_m=sigma_gap_m,
+        sigma_speed_mps=sigma_speed_mps,
+        standstill_prior_m=standstill_prior_m,
+        time_gap_prior_s=time_gap_prior_s,
+        residual_stride=residual_stride,
+        ftol=ftol,
+        xtol=xtol,
+        max_nfev=max_nfev,
+    )
     t = np.asarray(t_s, dtype=float)
-    arrays = {"gap_m": gap_m, "v_l_mps": v_l_mps, "v_f_mps": v_f_mps}
     if t.ndim != 1:
         raise ValueError(f"t_s must be 1-D, got shape {t.shape}")
-    arrs = {}
-    for name, value in arrays.items():
+    arrs = []
+    for name, value in (("gap_m", gap_m), ("v_l_mps", v_l_mps), ("v_f_mps", v_f_mps)):
         arr = np.asarray(value, dtype=float)
         if arr.shape != t.shape:
             raise ValueError(f"{name} must be shaped like t_s {t.shape}, got {arr.shape}")
-        arrs[name] = arr
+        arrs.append(arr)
+    return _calibrate_clean(setup, t, *arrs, beta_warm)
+
+
+class _FitSetup(NamedTuple):
+    """The validated options of :func:`calibrate_window`, shared by all windows fitted with them."""
+
+    dt_s: float
+    lim: np.ndarray
+    packing: _Packing
+    max_gap_m: float
+    min_speed_mps: float
+    min_valid_s: float
+    min_rel_speed_std_mps: float
+    min_speed_std_mps: float
+    w_s: float
+    w_v: float
+    priors: np.ndarray
+    residual_stride: int
+    ftol: float
+    xtol: float
+    max_nfev: int
+
+
+def _fit_setup(
+    *,
+    dt_s: float = 0.1,
+    limits: AccLimits | None = None,
+    free=(True, True, True, True),
+    beta_start=None,
+    max_gap_m: float = 120.0,
+    min_speed_mps: float = 2.0,
+    min_valid_s: float = 30.0,
+    min_rel_speed_std_mps: float = 0.15,
+    min_speed_std_mps: float = 0.1,
+    sigma_gap_m: float = 1.0,
+    sigma_speed_mps: float = 0.5,
+    standstill_prior_m: tuple[float, float] | None = (3.0, 2.0),
+    time_gap_prior_s: tuple[float, float] | None = (1.5, 1.0),
+    residual_stride: int = 5,
+    ftol: float = 1e-3,
+    xtol: float = 1e-3,
+    max_nfev: int = 100,
+) -> _FitSetup:
+    """Check the options of :func:`calibrate_window` (same names, units and defaults) once."""
+    dt_s = _check_dt(dt_s)
     for name, value in (
         ("max_gap_m", max_gap_m),
         ("min_valid_s", min_valid_s),
@@ -1003,7 +1069,43 @@ def calibrate_window(
     if int(max_nfev) < 1:
         raise ValueError(f"max_nfev must be >= 1, got {max_nfev!r}")
     limits = _DEFAULT_LIMITS if limits is None else limits
-    gap, v_l, v_f = arrs["gap_m"], arrs["v_l_mps"], arrs["v_f_mps"]
+    start = _human_beta(dt_s) if beta_start is None else _as_vector4("beta_start", beta_start)
+    priors = np.zeros(6)
+    for p, (name, prior) in enumerate(
+        (("standstill_prior_m", standstill_prior_m), ("time_gap_prior_s", time_gap_prior_s))
+    ):
+        if prior is not None:
+            mean, sd = (float(v) for v in prior)
+            if not (np.isfinite(mean) and np.isfinite(sd) and sd > 0.0):
+                raise ValueError(f"{name} must be (finite mean, sd > 0), got {prior!r}")
+            priors[3 * p : 3 * p + 3] = (1.0, mean, sd)
+    return _FitSetup(
+        dt_s=dt_s,
+        lim=limits.as_array(),
+        packing=_Packing(free, gains_from_beta(start, dt_s)),
+        max_gap_m=max_gap_m,
+        min_speed_mps=min_speed_mps,
+        min_valid_s=min_valid_s,
+        min_rel_speed_std_mps=min_rel_speed_std_mps,
+        min_speed_std_mps=min_speed_std_mps,
+        w_s=1.0 / sigma_gap_m,
+        w_v=1.0 / sigma_speed_mps,
+        priors=priors,
+        residual_stride=residual_stride,
+        ftol=ftol,
+        xtol=xtol,
+        max_nfev=max_nfev,
+    )
+
+
+def _calibrate_clean(
+    setup: _FitSetup, t: np.ndarray, gap: np.ndarray, v_l: np.ndarray, v_f: np.ndarray, beta_warm=None
+) -> AccCalibration:
+    """:func:`calibrate_window` on float 1-D arrays of equal shape with options checked by :func:`_fit_setup`."""
+    dt_s, max_gap_m, min_speed_mps = setup.dt_s, setup.max_gap_m, setup.min_speed_mps
+    min_valid_s = setup.min_valid_s
+    min_rel_speed_std_mps, min_speed_std_mps = setup.min_rel_speed_std_mps, setup.min_speed_std_mps
+    residual_stride = setup.residual_stride
     if t.size == 0:
         return _refused(float("nan"), float("nan"), 0, "empty window", dt_s)
     t0, t1 = float(t[0]), float(t[-1])
@@ -1057,9 +1159,7 @@ def calibrate_window(
             dt_s,
         )
 
-    start = _human_beta(dt_s) if beta_start is None else _as_vector4("beta_start", beta_start)
-    packing = _Packing(free, gains_from_beta(start, dt_s))
-    lim = limits.as_array()
+    packing, lim = setup.packing, setup.lim
     x_l, a_l = _leader_kinematics(v_l, leader_position_from_gap(gap, v_f, dt_s), None, dt_s)
     a_f0 = float((v_f[1] - v_f[0]) / dt_s)
     x_sim = np.empty(n)
@@ -1069,7 +1169,6 @@ def calibrate_window(
     nf = packing.index.size
     jac_s = np.empty((n, nf))
     jac_v = np.empty((n, nf))
-    w_s, w_v = 1.0 / sigma_gap_m, 1.0 / sigma_speed_mps
     v_f0 = float(v_f[0])
     last_x = np.full(nf, np.nan)
     stride = int(residual_stride)
@@ -1077,17 +1176,10 @@ def calibrate_window(
         raise ValueError(
             f"residual_stride must be an integer in [1, {(n - 1) // 4}], got {residual_stride!r}"
         )
-    w_s, w_v = w_s * math.sqrt(stride), w_v * math.sqrt(stride)  # the same total weight against the priors
+    # the same total weight against the priors
+    w_s, w_v = setup.w_s * math.sqrt(stride), setup.w_v * math.sqrt(stride)
     m = 2 * ((n - 1) // stride)
-    priors = np.zeros(6)
-    for p, (name, prior) in enumerate(
-        (("standstill_prior_m", standstill_prior_m), ("time_gap_prior_s", time_gap_prior_s))
-    ):
-        if prior is not None:
-            mean, sd = (float(v) for v in prior)
-            if not (np.isfinite(mean) and np.isfinite(sd) and sd > 0.0):
-                raise ValueError(f"{name} must be (finite mean, sd > 0), got {prior!r}")
-            priors[3 * p : 3 * p + 3] = (1.0, mean, sd)
+    priors = setup.priors
     n_rows = m + int(priors[0] + priors[3])
     res_buf = np.zeros(n_rows)
     jac_buf = np.zeros((n_rows, nf), order="F")  # MINPACK's layout: no copy per iteration
@@ -1152,7 +1244,7 @@ def calibrate_window(
     # MINPACK lmder directly: the same call, arguments and defaults as least_squares(method="lm", x_scale="jac",
     # gtol=1e-8) makes (identical iterates), without its per-evaluation wrappers
     x_opt, _, info, mesg, ier = leastsq(
-        fun, x0, Dfun=jac, full_output=True, ftol=ftol, xtol=xtol, gtol=1e-8, maxfev=max_nfev
+        fun, x0, Dfun=jac, full_output=True, ftol=setup.ftol, xtol=setup.xtol, gtol=1e-8, maxfev=setup.max_nfev
     )
     converged = ier in (1, 2, 3, 4)
     mesg = " ".join(str(mesg).split())  # MINPACK's message on one line

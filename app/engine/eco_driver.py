@@ -300,6 +300,34 @@ class SimRun:
     a_cmd_mps2: np.ndarray
 
 
+def _steps(values, n: int) -> np.ndarray:
+    """``values`` as a contiguous float64 array of shape (n,) (a scalar or length-1 input is broadcast)."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.shape != (n,):
+        arr = np.broadcast_to(arr, (n,))
+    return np.ascontiguousarray(arr)
+
+
+def _zero_nan(values, n: int | None = None) -> np.ndarray:
+    """``np.nan_to_num`` of ``values`` (NaN → 0, ±inf → ± the largest float) as a contiguous float64 array,
+    broadcast to (n,) when ``n`` is given; an all-finite input is returned without the conversion's copies."""
+    arr = np.asarray(values, dtype=np.float64) if n is None else _steps(values, n)
+    if np.isfinite(arr).all():
+        return np.ascontiguousarray(arr)
+    return np.nan_to_num(arr)
+
+
+def _zero_nan_scalar(value: float) -> float:
+    """``float(np.nan_to_num(value))`` for one number."""
+    return value if math.isfinite(value) else float(np.nan_to_num(value))
+
+
+def _sim_run(out: np.ndarray) -> SimRun:
+    """The rows of a kernel's (n, 9) output as a SimRun (one transposed copy, one contiguous row per signal)."""
+    cols = np.ascontiguousarray(out.T)
+    return SimRun(*cols)
+
+
 @njit(cache=True)
 def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out):
     """Eco ACC → vehicle closed loop over len(x_l) control steps; writes rows of ``out`` (see SimRun).
@@ -389,18 +417,9 @@ def simulate_closed_loop(
     """
     x_l = np.ascontiguousarray(x_leader_m, dtype=np.float64)
     n = x_l.shape[0]
-    arrays = {"v_leader_mps": v_leader_mps, "a_leader_mps2": a_leader_mps2, "v_set_mps": v_set_mps}
-    conv = {
-        k: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)))
-        for k, a in arrays.items()
-    }
-    grade = (
-        np.zeros(n)
-        if grade_rad is None
-        else np.ascontiguousarray(
-            np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,))
-        )
-    )
+    v_lead = _steps(v_leader_mps, n)
+    a_lead = _steps(a_leader_mps2, n)
+    grade = np.zeros(n) if grade_rad is None else _zero_nan(grade_rad, n)
     b = np.ascontiguousarray(beta, dtype=np.float64)
     if b.shape != (4,):
         raise ValueError(f"beta must have 4 elements, got shape {b.shape}")
@@ -408,11 +427,11 @@ def simulate_closed_loop(
         raise ValueError(f"v0_mps must be finite and >= 0, got {v0_mps!r}")
     if not math.isfinite(x0_m):
         raise ValueError(f"x0_m must be finite, got {x0_m!r}")
-    leader = np.isfinite(x_l) & np.isfinite(conv["v_leader_mps"])
-    v_l = np.where(leader, conv["v_leader_mps"], 0.0)
-    a_l = np.where(leader & np.isfinite(conv["a_leader_mps2"]), conv["a_leader_mps2"], 0.0)
+    leader = np.isfinite(x_l) & np.isfinite(v_lead)
+    v_l = np.where(leader, v_lead, 0.0)
+    a_l = np.where(leader & np.isfinite(a_lead), a_lead, 0.0)
     x_l = np.where(leader, x_l, 0.0)
-    v_set = np.nan_to_num(conv["v_set_mps"], nan=0.0)
+    v_set = _zero_nan(v_set_mps, n)
     if params is None:
         params = profile.kernel_params()
     limits = car_following.AccLimits().as_array() if limits_arr is None else limits_arr
@@ -436,18 +455,7 @@ def simulate_closed_loop(
         state[vehicle.S_THROTTLE_PCT] = min(max(throttle0_pct, 0.0), 100.0)
     out = np.empty((n, 9))
     _closed_loop(state, params, b, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out)
-    gap = out[:, 7].copy()
-    return SimRun(
-        x_m=out[:, 0].copy(),
-        speed_mps=out[:, 1].copy(),
-        acc_mps2=out[:, 2].copy(),
-        rpm=out[:, 3].copy(),
-        throttle_pct=out[:, 4].copy(),
-        brake_pct=out[:, 5].copy(),
-        gear=out[:, 6].copy(),
-        gap_m=gap,
-        a_cmd_mps2=out[:, 8].copy(),
-    )
+    return _sim_run(out)
 
 
 @njit(cache=True)
@@ -504,30 +512,14 @@ def replay_observed(
     if not ok.any():
         raise ValueError("speed_mps must hold at least one finite value")
     v_ref = np.ascontiguousarray(np.interp(np.arange(n), np.flatnonzero(ok), v_ref[ok]))
-    a_ref = np.ascontiguousarray(np.nan_to_num(np.broadcast_to(np.asarray(acc_mps2, dtype=np.float64), (n,))))
-    grade = (
-        np.zeros(n)
-        if grade_rad is None
-        else np.ascontiguousarray(
-            np.broadcast_to(np.nan_to_num(np.asarray(grade_rad, dtype=np.float64)), (n,))
-        )
-    )
+    a_ref = _zero_nan(acc_mps2, n)
+    grade = np.zeros(n) if grade_rad is None else _zero_nan(grade_rad, n)
     if params is None:
         params = profile.kernel_params()
     state = vehicle.init_state(params, float(max(v_ref[0], 0.0)), float(a_ref[0]))
     out = np.empty((n, 9))
     _replay_loop(state, params, v_ref, a_ref, grade, float(k_track_per_s), dt_control_s, dt_s, out)
-    return SimRun(
-        x_m=out[:, 0].copy(),
-        speed_mps=out[:, 1].copy(),
-        acc_mps2=out[:, 2].copy(),
-        rpm=out[:, 3].copy(),
-        throttle_pct=out[:, 4].copy(),
-        brake_pct=out[:, 5].copy(),
-        gear=out[:, 6].copy(),
-        gap_m=out[:, 7].copy(),
-        a_cmd_mps2=out[:, 8].copy(),
-    )
+    return _sim_run(out)
 
 
 def observed_gear(profile, speed_mps: float, rpm_rpm: float) -> int:
@@ -662,14 +654,14 @@ def explain_minute(
     tuple of (message, litres)
         Sorted by litres, largest first; ``(MSG_ECO, excess_l)`` when the minute was as good as eco.
     """
-    vo = np.nan_to_num(np.asarray(obs_speed_mps, dtype=float))
-    ao = np.nan_to_num(np.asarray(obs_acc_mps2, dtype=float))
-    go = np.asarray(obs_gap_m, dtype=float)
-    ve = np.nan_to_num(np.asarray(eco_speed_mps, dtype=float))
-    ae = np.nan_to_num(np.asarray(eco_acc_mps2, dtype=float))
-    ge = np.asarray(eco_gap_m, dtype=float)
     if not math.isfinite(excess_l) or excess_l <= max(0.02 * eco_l, 1e-6):
         return ((MSG_ECO, float(excess_l) if math.isfinite(excess_l) else 0.0),)
+    vo = _zero_nan(obs_speed_mps)
+    ao = _zero_nan(obs_acc_mps2)
+    go = np.asarray(obs_gap_m, dtype=float)
+    ve = _zero_nan(eco_speed_mps)
+    ae = _zero_nan(eco_acc_mps2)
+    ge = np.asarray(eco_gap_m, dtype=float)
     j_to_l = mass_kg / (_ETA_TANK_TO_WHEEL * fuel_lhv_j_per_l)
     f = float(distance_scale)
     e_pos = float(np.sum(np.maximum(ao, 0) * vo) - f * np.sum(np.maximum(ae, 0) * ve)) * dt_s
@@ -862,8 +854,9 @@ def _litres(rate_lps: np.ndarray, dt_s: float, min_fraction: float) -> float:
 
 
 def _first_finite(values: np.ndarray) -> float:
-    ok = np.flatnonzero(np.isfinite(values))
-    return float(values[ok[0]]) if ok.size else math.nan
+    ok = np.isfinite(values)
+    k = int(np.argmax(ok)) if ok.size else 0
+    return float(values[k]) if ok.size and ok[k] else math.nan
 
 
 def _vehicle_factor(kin, profile, params, fuel_model, b, sim_idx, pred_obs, config) -> float:
@@ -1020,7 +1013,7 @@ def score_minutes(
             v_set[sl],
             x0_m=float(kin.x_m[first]),
             v0_mps=max(_first_finite(kin.speed_mps[sl]), 0.0),
-            a0_mps2=float(np.nan_to_num(_first_finite(kin.acc_mps2[sl]))),
+            a0_mps2=_zero_nan_scalar(_first_finite(kin.acc_mps2[sl])),
             grade_rad=kin.grade_rad[sl],
             limits_arr=limits,
             dt_control_s=dt,
@@ -1111,7 +1104,7 @@ def score_minutes(
         calib = None if calibrations is None else calibrations[plan["index"]]
         dist = (
             float(kin.x_m[sl.stop - 1] - kin.x_m[sl.start])
-            + float(np.nan_to_num(kin.speed_mps[sl.stop - 1])) * dt
+            + _zero_nan_scalar(float(kin.speed_mps[sl.stop - 1])) * dt
         )
         common = {
             "index": plan["index"],

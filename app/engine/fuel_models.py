@@ -90,7 +90,10 @@ def _term_column(data: pd.DataFrame, term: str) -> np.ndarray:
         return np.ones(len(data))
     if term not in data.columns:
         raise ValueError(f"data lacks column {term!r} needed by the model; has {list(data.columns)}")
-    return pd.to_numeric(data[term], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+    column = data[term]
+    if column.dtype == np.float64:  # already numeric (design_frame): to_numeric would return it unchanged
+        return column.to_numpy()
+    return pd.to_numeric(column, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
 
 
 def _matrix(data: pd.DataFrame, terms: tuple[str, ...]) -> np.ndarray:

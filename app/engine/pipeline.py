@@ -199,19 +199,25 @@ def driver_random_effects(
 
 
 def _calibrations(kin: TripKinematics, config: ScoreConfig) -> list[Any]:
+    """``car_following.calibrate_window`` with its defaults on each minute with a leader at least half of it:
+    the options are checked once for the trip and the float grid arrays passed as they are (its private
+    entry after the checks, the same computation)."""
     per_minute = round(config.minute_s / config.dt_s)
+    setup = car_following._fit_setup(dt_s=config.dt_s)
+    t = np.asarray(kin.t_s, dtype=float)
+    gap = np.asarray(kin.gap_m, dtype=float)
+    v_l = np.asarray(kin.v_leader_mps, dtype=float)
+    v_f = np.asarray(kin.speed_mps, dtype=float)
+    lead = np.isfinite(gap) & np.isfinite(v_l) & np.isfinite(v_f)
+    starts = range(0, len(t), per_minute)
+    lead_n = np.add.reduceat(lead.astype(np.int64), np.asarray(starts, dtype=np.int64)) if len(t) else []
     out: list[Any] = []
-    for start in range(0, len(kin.t_s), per_minute):
-        sl = slice(start, min(start + per_minute, len(kin.t_s)))
-        lead = np.isfinite(kin.gap_m[sl]) & np.isfinite(kin.v_leader_mps[sl]) & np.isfinite(kin.speed_mps[sl])
-        if lead.sum() < 0.5 * per_minute:
+    for start, n_lead in zip(starts, lead_n):
+        if n_lead < 0.5 * per_minute:
             out.append(None)
             continue
-        out.append(
-            car_following.calibrate_window(
-                kin.t_s[sl], kin.gap_m[sl], kin.v_leader_mps[sl], kin.speed_mps[sl], dt_s=config.dt_s
-            )
-        )
+        sl = slice(start, min(start + per_minute, len(t)))
+        out.append(car_following._calibrate_clean(setup, t[sl], gap[sl], v_l[sl], v_f[sl]))
     return out
 
 
