@@ -982,17 +982,23 @@ def score_minutes(
         )[0]
     )
 
+    # per-minute counts for the whole trip at once; a minute's mean speed is its nanmean (the same sum of the
+    # NaN-zeroed samples over the count of finite ones)
+    speed_ok = np.isfinite(kin.speed_mps)
+    speed_zeroed = np.where(speed_ok, kin.speed_mps, 0.0)
+    starts = np.array([sl.start for sl in slots], dtype=np.int64)
+    n_finite = np.add.reduceat(speed_ok.astype(np.int64), starts)
+    n_valid = np.add.reduceat((kin.valid & speed_ok).astype(np.int64), starts)
     plans: list[dict[str, Any]] = []
     sim_idx: list[np.ndarray] = []
     for m, sl in enumerate(slots):
         t0 = float(kin.t_s[sl.start])
         t1 = t0 + config.minute_s
         seg_n = sl.stop - sl.start
-        valid = kin.valid[sl] & np.isfinite(kin.speed_mps[sl])
         plan: dict[str, Any] = {"index": m, "sl": sl, "t0": t0, "t1": t1, "reason": None, "entry": None}
-        mean_v = float(np.nanmean(kin.speed_mps[sl])) if np.isfinite(kin.speed_mps[sl]).any() else math.nan
+        mean_v = float(np.sum(speed_zeroed[sl]) / n_finite[m]) if n_finite[m] else math.nan
         plan["mean_speed_kmh"] = mean_v * 3.6
-        if int(valid.sum()) < config.min_valid_fraction * per_minute:
+        if int(n_valid[m]) < config.min_valid_fraction * per_minute:
             plan["reason"] = REASON_GAPS if seg_n >= config.min_valid_fraction * per_minute else REASON_FEW
         elif not mean_v * 3.6 >= config.min_mean_speed_kmh:
             plan["reason"] = REASON_SLOW
