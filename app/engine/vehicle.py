@@ -466,6 +466,30 @@ def _gearbox(state: np.ndarray, params, throttle: float) -> None:
         state[S_N_SHIFTS] += 1.0
 
 
+@njit(cache=True, inline="always")
+def _slip_pi(active, on, integ, engage, err, kp, ki, dt):
+    """One step of the slip controller shared by ABS and traction control (module docstring).
+
+    Returns (on, integral, u): the factor u in [0, 1] on the brake (ABS) or throttle (TCS) command. Inactive
+    (no brake / no throttle) resets it; it engages when ``engage`` and releases once the integral has wound
+    back to 0 with the slip error ``err`` positive (conditional-integration anti-windup).
+    """
+    if not active:
+        return False, 0.0, 1.0
+    if not on and engage:
+        on = True
+        integ = 0.0
+    u = 1.0
+    if on:
+        u_raw = 1.0 + kp * err + integ
+        if (u_raw > 0.0 or err > 0.0) and (u_raw < 1.0 or err < 0.0):
+            integ = min(max(integ + ki * err * dt, -1.0), 0.0)
+        u = min(max(1.0 + kp * err + integ, 0.0), 1.0)
+        if integ >= 0.0 and err > 0.0:
+            on = False
+    return on, integ, u
+
+
 @njit(cache=True, fastmath=True)
 def _substeps(
     state: np.ndarray, params, throttle: float, brake: float, grade_rad: float, n_sub: int, dt: float
@@ -547,39 +571,15 @@ def _substeps(
             dphi = bb * (1.0 - ee + ee / (1.0 + x * x))
             k = d_max * math.sqrt(max(1.0 - s_mf * s_mf, 0.0)) * cc / (1.0 + phi * phi) * dphi * inv_d
         # ABS on the driven axle: PI on slip toward -target once |κ| exceeded the threshold
-        u_abs = 1.0
-        if brake > 0.0 and v > p[P_ABS_V_MIN_MPS]:
-            if not abs_on and kappa < -threshold:
-                abs_on = True
-                abs_int = 0.0
-            if abs_on:
-                err = kappa + target
-                u_raw = 1.0 + kp_slip * err + abs_int
-                if (u_raw > 0.0 or err > 0.0) and (u_raw < 1.0 or err < 0.0):
-                    abs_int = min(max(abs_int + ki_slip * err * dt, -1.0), 0.0)
-                u_abs = min(max(1.0 + kp_slip * err + abs_int, 0.0), 1.0)
-                if abs_int >= 0.0 and err > 0.0:
-                    abs_on = False
-        else:
-            abs_on = False
-            abs_int = 0.0
+        abs_on, abs_int, u_abs = _slip_pi(
+            brake > 0.0 and v > p[P_ABS_V_MIN_MPS], abs_on, abs_int, kappa < -threshold,
+            kappa + target, kp_slip, ki_slip, dt,
+        )
         # traction control: the same PI law trims the throttle toward +target
-        u_tcs = 1.0
-        if throttle > 0.0 and gear >= 1:
-            if not tcs_on and kappa > threshold:
-                tcs_on = True
-                tcs_int = 0.0
-            if tcs_on:
-                err = target - kappa
-                u_raw = 1.0 + kp_slip * err + tcs_int
-                if (u_raw > 0.0 or err > 0.0) and (u_raw < 1.0 or err < 0.0):
-                    tcs_int = min(max(tcs_int + ki_slip * err * dt, -1.0), 0.0)
-                u_tcs = min(max(1.0 + kp_slip * err + tcs_int, 0.0), 1.0)
-                if tcs_int >= 0.0 and err > 0.0:
-                    tcs_on = False
-        else:
-            tcs_on = False
-            tcs_int = 0.0
+        tcs_on, tcs_int, u_tcs = _slip_pi(
+            throttle > 0.0 and gear >= 1, tcs_on, tcs_int, kappa > threshold,
+            target - kappa, kp_slip, ki_slip, dt,
+        )
         # clutch and engine
         n_ws = w * i_tot * rad_to_rpm
         if gear < 1 or abs_on:
