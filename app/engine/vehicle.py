@@ -45,6 +45,9 @@ keeps κ finite: at standstill κ = ω r / v_eps is a slip velocity in units of 
 at zero (no reverse). Energy is booked with midpoint speeds, so the discrete balance closes to rounding:
 ∫T_shaft ω = Δ(½ m_eq v² + ½ J_d ω²) + ∫(F_aero + F_roll + F_grade) v + ∫(T_bd ω + F_bu v)
 + ∫F_x (ω r - v) + standstill clamp, where T_shaft = T_in - J_refl dω/dt reaches the wheels.
+The magic formula and its slope come from a table of quintic Hermite cells built from the closed form per
+profile (2e-12 of D at most, see ``magic_formula_table``): two ``atan`` and a ``sin`` per 1 ms step were half
+of the kernel's time, a table lookup and two Horner polynomials are a fifth of that.
 
 The kernel is numba ``@njit(cache=True)``: ``step_control`` (controller, then round(dt_control/dt)
 substeps) and ``advance`` (open-loop pedals) act in place on the state vector of ``init_state``;
@@ -158,7 +161,17 @@ P_CTRL_KP = 37
 P_CTRL_KI = 38
 P_HOLD_BRAKE = 39
 P_MF_AT_TARGET = 40
-N_PARAMS = 41
+P_MF_X_PEAK = 41  # |B κ| of the force peak: the tyre slope is positive below it [-]
+N_PARAMS = 42
+
+# ---- tabulated magic formula (params[5]) ------------------------------------------------------------------
+# Per cell of width _MF_STEP on x = B κ in [-_MF_X_MAX, _MF_X_MAX]: the six coefficients of the quintic
+# Hermite interpolant of g(x) = sin(C atan(x - E (x - atan x))) in u = (x - x_i)/_MF_STEP, matching g, g'
+# and g'' at both nodes. Max error on g (in units of D): 4e-13 for the shipped profiles (C 1.6, E 0.4),
+# below 2e-12 for C ≤ 1.9, E ≤ 1; on g' 1e-10 (tests/engine/test_vehicle.py). |x| beyond the table
+# (|κ| > 2.9 at B = 14, a spinning or locked wheel at crawl speed) falls back to the closed form.
+_MF_X_MAX = 40.0
+_MF_STEP = 1.0 / 64.0
 
 
 @njit(cache=True)
@@ -166,6 +179,60 @@ def magic_formula(kappa: float, b: float, c: float, e: float) -> float:
     """Normalised Pacejka force F_x / D at slip ``kappa`` [-] for shape factors B, C, E [-]."""
     x = b * kappa
     return math.sin(c * math.atan(x - e * (x - math.atan(x))))
+
+
+def _magic_formula_derivatives(
+    x: np.ndarray, c: float, e: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """g, g', g'' of g(x) = sin(C atan(φ)), φ = x - E (x - atan x), in closed form (x = B κ)."""
+    phi = x - e * (x - np.arctan(x))
+    d1 = 1.0 - e + e / (1.0 + x * x)
+    d2 = -2.0 * e * x / (1.0 + x * x) ** 2
+    theta = np.arctan(phi)
+    q = 1.0 + phi * phi
+    t1 = d1 / q
+    t2 = d2 / q - 2.0 * phi * d1 * d1 / (q * q)
+    s, co = np.sin(c * theta), np.cos(c * theta)
+    return s, c * co * t1, -c * c * s * t1 * t1 + c * co * t2
+
+
+def magic_formula_table(c: float, e: float) -> np.ndarray:
+    """Flat (n_cells × 6) quintic Hermite coefficients of g(x) on the grid of ``_MF_STEP`` (see above)."""
+    h = _MF_STEP
+    n = round(2.0 * _MF_X_MAX / h)
+    g, g1, g2 = _magic_formula_derivatives(-_MF_X_MAX + h * np.arange(n + 1), c, e)
+    p0, dp = g[:-1], np.diff(g)
+    d0, d1 = h * g1[:-1], h * g1[1:]
+    s0, s1 = h * h * g2[:-1], h * h * g2[1:]
+    coef = np.stack(
+        [
+            p0,
+            d0,
+            0.5 * s0,
+            10.0 * dp - 6.0 * d0 - 4.0 * d1 - 1.5 * s0 + 0.5 * s1,
+            -15.0 * dp + 8.0 * d0 + 7.0 * d1 + 1.5 * s0 - s1,
+            6.0 * dp - 3.0 * d0 - 3.0 * d1 - 0.5 * s0 + 0.5 * s1,
+        ],
+        axis=1,
+    )
+    return np.ascontiguousarray(coef.ravel())
+
+
+def magic_formula_peak(c: float, e: float) -> float:
+    """x = B κ > 0 where C atan(φ(x)) reaches π/2 (the force peak); inf when C ≤ 1 (no peak). Needs E ≤ 1."""
+    if c <= 1.0:
+        return math.inf
+    target = math.tan(0.5 * math.pi / c)
+    lo, hi = 0.0, 1.0
+    while hi - e * (hi - math.atan(hi)) < target:  # φ increases with x for E ≤ 1
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid - e * (mid - math.atan(mid)) < target:
+            lo = mid
+        else:
+            hi = mid
+    return hi
 
 
 @dataclass(frozen=True)
@@ -321,6 +388,10 @@ class VehicleProfile:
                     f"shift lines at {100 * k}% throttle must satisfy idle_rpm <= downshift < "
                     f"upshift*{step:.3f} and upshift < max_rpm, got up={up}, down={dn}"
                 )
+        if not (isinstance(self.pacejka_e, (int, float)) and -np.inf < self.pacejka_e <= 1.0):
+            raise ValueError(
+                f"pacejka_e must be finite and <= 1 (Pacejka's curvature limit), got {self.pacejka_e!r}"
+            )
         if self.driven_axle not in ("front", "rear"):
             raise ValueError(f"driven_axle must be 'front' or 'rear', got {self.driven_axle!r}")
         for n in ("static_front_fraction", "brake_front_fraction"):
@@ -374,17 +445,21 @@ class VehicleProfile:
         p[P_MF_AT_TARGET] = magic_formula(
             self.abs_slip_target, self.pacejka_b, self.pacejka_c, self.pacejka_e
         )
+        p[P_MF_X_PEAK] = magic_formula_peak(self.pacejka_c, self.pacejka_e)
         n_grid = round((self.map_rpm[-1] - self.map_rpm[0]) / _MAP_STEP_RPM) + 1
         grid = self.map_rpm[0] + _MAP_STEP_RPM * np.arange(n_grid)
         t_full = np.interp(grid, self.map_rpm, self.full_load_torque_nm)
         t_closed = np.interp(grid, self.map_rpm, self.closed_throttle_torque_nm)
-        arrays = (p, np.asarray(self.gear_ratios), np.asarray(self.gear_efficiency), t_full, t_closed)
+        mf = magic_formula_table(self.pacejka_c, self.pacejka_e)
+        arrays = (p, np.asarray(self.gear_ratios), np.asarray(self.gear_efficiency), t_full, t_closed, mf)
         return tuple(np.ascontiguousarray(a, dtype=np.float64) for a in arrays)
 
     def kernel_params(self) -> tuple[np.ndarray, ...]:
-        """Numba-passable parameters: (scalars P_*, gear ratios, gear efficiencies, T_fl grid, T_ct grid).
+        """Numba-passable parameters: (scalars P_*, gear ratios, gear efficiencies, T_fl grid, T_ct grid,
+        magic-formula table).
 
-        The torque maps are resampled to a uniform 25 rpm grid (linear interpolation of the JSON points).
+        The torque maps are resampled to a uniform 25 rpm grid (linear interpolation of the JSON points); the
+        tyre's magic formula is tabulated as quintic Hermite cells (``magic_formula_table``).
         """
         return self._params
 
@@ -467,6 +542,30 @@ def _gearbox(state: np.ndarray, params, throttle: float) -> None:
 
 
 @njit(cache=True, inline="always")
+def _tyre(mf: np.ndarray, x: float, c: float, e: float, x_peak: float) -> tuple:
+    """(g(x), g'(x) on the rising branch |x| < x_peak else 0) of the normalised magic formula at x = B κ.
+
+    Inside the table one quintic Hermite cell (module header: ``magic_formula_table``), beyond it the closed
+    form; the slope feeds the linearly implicit slip step, which needs it only where it is positive.
+    """
+    if abs(x) < _MF_X_MAX:
+        t = (x + _MF_X_MAX) * (1.0 / _MF_STEP)
+        i = int(t)
+        u = t - i
+        j = 6 * i
+        c1, c2, c3, c4, c5 = mf[j + 1], mf[j + 2], mf[j + 3], mf[j + 4], mf[j + 5]
+        g = mf[j] + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
+        if abs(x) >= x_peak:
+            return g, 0.0
+        return g, (c1 + u * (2.0 * c2 + u * (3.0 * c3 + u * (4.0 * c4 + u * 5.0 * c5)))) * (1.0 / _MF_STEP)
+    phi = x - e * (x - math.atan(x))
+    c_at = c * math.atan(phi)
+    if abs(x) >= x_peak:
+        return math.sin(c_at), 0.0
+    return math.sin(c_at), c * math.cos(c_at) / (1.0 + phi * phi) * (1.0 - e + e / (1.0 + x * x))
+
+
+@njit(cache=True, inline="always")
 def _slip_pi(active, on, integ, engage, err, kp, ki, dt):
     """One step of the slip controller shared by ABS and traction control (module docstring).
 
@@ -503,6 +602,8 @@ def _substeps(
     bb = p[P_PAC_B]
     cc = p[P_PAC_C]
     ee = p[P_PAC_E]
+    x_peak = p[P_MF_X_PEAK]
+    mf = params[5]
     v_eps = p[P_V_EPS_MPS]
     idle = p[P_IDLE_RPM]
     target = p[P_ABS_TARGET]
@@ -510,7 +611,6 @@ def _substeps(
     kp_slip = p[P_ABS_KP]
     ki_slip = p[P_ABS_KI]
     rad_to_rpm = 30.0 / math.pi
-    half_pi = 0.5 * math.pi
     dt_rpm_to_rad = dt * math.pi / 30.0
     cos_t = math.cos(grade_rad)
     f_grade = m * G_MPS2 * math.sin(grade_rad)
@@ -561,24 +661,30 @@ def _substeps(
         # tyre: magic formula and its slope
         inv_d = 1.0 / max(abs(v), v_eps)
         kappa = (w * r - v) * inv_d
-        x = bb * kappa
-        phi = x - ee * (x - math.atan(x))
-        c_at = cc * math.atan(phi)
-        s_mf = math.sin(c_at)
-        f_x = d_max * s_mf
-        k = 0.0
-        if abs(c_at) < half_pi:  # rising branch: dF/dκ > 0
-            dphi = bb * (1.0 - ee + ee / (1.0 + x * x))
-            k = d_max * math.sqrt(max(1.0 - s_mf * s_mf, 0.0)) * cc / (1.0 + phi * phi) * dphi * inv_d
+        g, g1 = _tyre(mf, bb * kappa, cc, ee, x_peak)
+        f_x = d_max * g
+        k = d_max * g1 * bb * inv_d
         # ABS on the driven axle: PI on slip toward -target once |κ| exceeded the threshold
         abs_on, abs_int, u_abs = _slip_pi(
-            brake > 0.0 and v > p[P_ABS_V_MIN_MPS], abs_on, abs_int, kappa < -threshold,
-            kappa + target, kp_slip, ki_slip, dt,
+            brake > 0.0 and v > p[P_ABS_V_MIN_MPS],
+            abs_on,
+            abs_int,
+            kappa < -threshold,
+            kappa + target,
+            kp_slip,
+            ki_slip,
+            dt,
         )
         # traction control: the same PI law trims the throttle toward +target
         tcs_on, tcs_int, u_tcs = _slip_pi(
-            throttle > 0.0 and gear >= 1, tcs_on, tcs_int, kappa > threshold,
-            target - kappa, kp_slip, ki_slip, dt,
+            throttle > 0.0 and gear >= 1,
+            tcs_on,
+            tcs_int,
+            kappa > threshold,
+            target - kappa,
+            kp_slip,
+            ki_slip,
+            dt,
         )
         # clutch and engine
         n_ws = w * i_tot * rad_to_rpm

@@ -70,6 +70,8 @@ def test_profile_validation_names_the_field(mpv):
     assert flat.kernel_params()[0][V.P_CG_H_M] == 0.0
     with pytest.raises(ValueError, match="mass_kg"):
         _profile_with(mpv, mass_kg=-1.0)
+    with pytest.raises(ValueError, match="pacejka_e"):  # E > 1 folds the curve back: not a magic formula
+        _profile_with(mpv, pacejka_e=1.2)
     raw = json.loads((V.DATA_DIR / "diesel_mpv.json").read_text())
     assert V.VehicleProfile.from_dict(raw) == mpv and V.VehicleProfile.from_dict(mpv.to_dict()) == mpv
     raw["spoiler"] = 1
@@ -81,6 +83,42 @@ def test_profile_validation_names_the_field(mpv):
         V.simulate(mpv, np.zeros(3), -1.0)
     with pytest.raises(ValueError, match="whole multiple"):
         V.simulate(mpv, np.zeros(3), 10.0, dt_control_s=0.1005)
+
+
+# ---- tyre -----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _tyre_on(mf, x, c, e, x_peak):
+    g = np.empty(x.size)
+    g1 = np.empty(x.size)
+    for i in range(x.size):
+        g[i], g1[i] = V._tyre(mf, x[i], c, e, x_peak)
+    return g, g1
+
+
+def _closed_form_slope(x, c, e):
+    """dg/dx of sin(C atan(φ)) by the chain rule, written out independently of vehicle.py."""
+    phi = x - e * (x - np.arctan(x))
+    return c * np.cos(c * np.arctan(phi)) / (1 + phi**2) * (1 - e + e / (1 + x**2))
+
+
+@pytest.mark.parametrize("c, e", [(1.6, 0.4), (1.3, -0.5), (1.9, 1.0), (0.9, 0.2), (1.65, 0.97)])
+def test_tabulated_magic_formula_matches_the_closed_form(c, e):
+    """The kernel's quintic Hermite table of the magic formula (and its slope) against the closed form."""
+    rng = np.random.default_rng(7)
+    x = np.r_[rng.uniform(-3, 3, 60_000), rng.uniform(-V._MF_X_MAX, V._MF_X_MAX, 30_000), -55.0, 47.5, 0.0]
+    x_peak = V.magic_formula_peak(c, e)
+    g, g1 = _tyre_on(V.magic_formula_table(c, e), x, c, e, x_peak)
+    exact = np.array([V.magic_formula.py_func(xi, 1.0, c, e) for xi in x])
+    assert np.max(np.abs(g - exact)) < 2e-12  # in units of D = μ F_z: ~1e-8 N; 4e-13 for C 1.6, E 0.4
+    rising = np.abs(x) < x_peak
+    slope = _closed_form_slope(x, c, e)
+    assert np.max(np.abs(g1[rising] - slope[rising])) < 1e-9
+    assert np.all(g1[~rising] == 0.0) and np.all(g1[rising] > 0.0)
+    if c > 1:  # the peak: g = 1 and zero slope there, and the table's branch switch sits on it
+        assert V.magic_formula.py_func(x_peak, 1.0, c, e) == pytest.approx(1.0, abs=1e-14)
+        assert abs(_closed_form_slope(x_peak, c, e)) < 1e-7
+    else:
+        assert x_peak == math.inf and rising.all()
 
 
 # ---- physics --------------------------------------------------------------------------------------------
