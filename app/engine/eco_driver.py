@@ -360,7 +360,7 @@ def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, gra
             out[k, 7] = np.nan
             a_cmd = car_following.cruise_command(v_set[k], limits, v, a_prev, dt_control_s)
         out[k, 8] = a_cmd
-        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s)
+        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s, False)
         a_prev = a_cmd
 
 
@@ -473,7 +473,7 @@ def _replay_loop(state, vparams, v_ref, a_ref, grade, k_track, dt_control_s, dt_
         out[k, 7] = np.nan
         a_cmd = a_ref[k] + k_track * (v_ref[k] - v)
         out[k, 8] = a_cmd
-        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s)
+        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s, False)
 
 
 def replay_observed(

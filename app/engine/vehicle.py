@@ -591,9 +591,20 @@ def _slip_pi(active, on, integ, engage, err, kp, ki, dt):
 
 @njit(cache=True, fastmath=True)
 def _substeps(
-    state: np.ndarray, params, throttle: float, brake: float, grade_rad: float, n_sub: int, dt: float
+    state: np.ndarray,
+    params,
+    throttle: float,
+    brake: float,
+    grade_rad: float,
+    n_sub: int,
+    dt: float,
+    energy: bool,
 ) -> None:
-    """Integrate ``n_sub`` steps of ``dt`` [s] with fixed pedals (throttle, brake in [0, 1])."""
+    """Integrate ``n_sub`` steps of ``dt`` [s] with fixed pedals (throttle, brake in [0, 1]).
+
+    ``energy`` books the work integrals ``S_E_*`` (off, they stay as they are; the trajectory is the same
+    to rounding, fastmath may contract the two loop bodies differently; about a seventh of the step).
+    """
     p = params[0]
     m = p[P_MASS_KG]
     m_eq = p[P_M_EQ_KG]
@@ -729,21 +740,22 @@ def _substeps(
         t_shaft = t_in - j_refl * dw_dt
         v_mid = v + 0.5 * dv
         w_mid = w + 0.5 * dw
-        e_drive += t_shaft * w_mid * dt
-        e_aero += f_aero * v_mid * dt
-        e_roll += f_roll * v_mid * dt
-        e_grade += f_grade * v_mid * dt
-        e_brake += (t_bd * w_mid + f_bu * v_mid) * dt
-        e_slip += f_eff * (w_mid * r - v_mid) * dt
-        e_engine += t_e * n_e * dt_rpm_to_rad
+        if energy:
+            e_drive += t_shaft * w_mid * dt
+            e_aero += f_aero * v_mid * dt
+            e_roll += f_roll * v_mid * dt
+            e_grade += f_grade * v_mid * dt
+            e_brake += (t_bd * w_mid + f_bu * v_mid) * dt
+            e_slip += f_eff * (w_mid * r - v_mid) * dt
+            e_engine += t_e * n_e * dt_rpm_to_rad
         x_m += max(v_mid, 0.0) * dt  # a stopping step ends at v = 0: no backward travel
         v += dv
         w += dw
         if v < 0.0:
-            e_clamp += 0.5 * m_eq * v * v
+            e_clamp += 0.5 * m_eq * v * v if energy else 0.0
             v = 0.0
         if w < 0.0:
-            e_clamp += 0.5 * j_d * w * w
+            e_clamp += 0.5 * j_d * w * w if energy else 0.0
             w = 0.0
     state[S_X_M] = x_m
     state[S_V_MPS] = v
@@ -782,12 +794,16 @@ def advance(
     grade_rad: float,
     n_sub: int,
     dt_s: float,
+    energy: bool = True,
 ) -> None:
-    """Open-loop pedals: gearbox decision, then ``n_sub`` steps of ``dt_s`` [s] at throttle/brake [%]."""
+    """Open-loop pedals: gearbox decision, then ``n_sub`` steps of ``dt_s`` [s] at throttle/brake [%].
+
+    ``energy``: book the work integrals ``S_E_*`` (see ``step_control``).
+    """
     throttle = min(max(throttle_pct / 100.0, 0.0), 1.0)
     brake = min(max(brake_pct / 100.0, 0.0), 1.0)
     _gearbox(state, params, throttle)
-    _substeps(state, params, throttle, brake, grade_rad, n_sub, dt_s)
+    _substeps(state, params, throttle, brake, grade_rad, n_sub, dt_s, energy)
 
 
 @njit(cache=True)
@@ -824,13 +840,21 @@ def _pedals_for_force(state: np.ndarray, params, f_cmd: float) -> tuple:
 
 @njit(cache=True)
 def step_control(
-    state: np.ndarray, params, a_desired_mps2: float, grade_rad: float, dt_control_s: float, dt_s: float
+    state: np.ndarray,
+    params,
+    a_desired_mps2: float,
+    grade_rad: float,
+    dt_control_s: float,
+    dt_s: float,
+    energy: bool = True,
 ) -> None:
     """Advance ``state`` in place by one control step of ``dt_control_s`` [s].
 
     The gearbox decides first (on the previous throttle), then the PI acceleration controller with
     feed-forward turns ``a_desired_mps2`` [m/s²] into throttle and brake for the whole control step, then
     round(dt_control_s / dt_s) substeps of ``dt_s`` [s] run on road grade ``grade_rad`` [rad].
+    ``energy=False`` skips the work integrals ``S_E_*`` (for callers that read none of them, such as the
+    eco-driver's closed loop); the trajectory is the same to rounding either way.
     """
     if not (math.isfinite(a_desired_mps2) and math.isfinite(grade_rad)):
         raise ValueError("step_control: a_desired_mps2 and grade_rad must be finite")
@@ -840,7 +864,7 @@ def step_control(
     v = state[S_V_MPS]
     if v < 0.1 and a_desired_mps2 <= 0.0:
         state[S_CTRL_INT_MPS2] = 0.0
-        _substeps(state, params, 0.0, p[P_HOLD_BRAKE], grade_rad, n_sub, dt_s)
+        _substeps(state, params, 0.0, p[P_HOLD_BRAKE], grade_rad, n_sub, dt_s, energy)
         return
     r = p[P_R_M]
     m = p[P_MASS_KG]
@@ -863,7 +887,7 @@ def step_control(
     if not (saturated_hi or saturated_lo):
         integ += p[P_CTRL_KI] * err * dt_control_s
         state[S_CTRL_INT_MPS2] = min(max(integ, -3.0), 3.0)
-    _substeps(state, params, throttle, brake, grade_rad, n_sub, dt_s)
+    _substeps(state, params, throttle, brake, grade_rad, n_sub, dt_s, energy)
 
 
 @njit(cache=True)

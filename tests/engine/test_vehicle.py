@@ -266,18 +266,29 @@ def test_rpm_follows_wheel_speed_when_clutch_locked(mpv):
 
 
 @njit(cache=True)
-def _closed_loop_caller(params, a, dt_c, dt):
+def _closed_loop_caller(params, a, dt_c, dt, energy=True):
     state = V.init_state(params, 10.0)
     out = np.empty(a.shape[0])
     for k in range(a.shape[0]):
-        V.step_control(state, params, a[k], 0.0, dt_c, dt)
+        V.step_control(state, params, a[k], 0.0, dt_c, dt, energy)
         out[k] = state[V.S_V_MPS]
-    return out
+    return out, state
+
+
+def test_energy_bookkeeping_off_leaves_the_trajectory_and_skips_the_integrals(mpv):
+    """The eco loop runs with ``energy=False``: same speeds (to rounding), no work integrals booked."""
+    a = np.r_[np.full(80, 1.5), np.full(60, -4.0), np.full(60, 0.3)]  # launch, hard stop, creep
+    v_on, s_on = _closed_loop_caller(mpv.kernel_params(), a, 0.1, 0.001, True)
+    v_off, s_off = _closed_loop_caller(mpv.kernel_params(), a, 0.1, 0.001, False)
+    assert_allclose(v_off, v_on, rtol=0, atol=1e-12)
+    booked = [V.S_E_DRIVE_J, V.S_E_AERO_J, V.S_E_ROLL_J, V.S_E_BRAKE_J, V.S_E_SLIP_J, V.S_E_ENGINE_J]
+    assert np.all(s_on[booked] != 0.0) and np.all(s_off[booked] == 0.0)
+    assert s_on[V.S_E_CLAMP_J] >= 0.0 and s_off[V.S_E_CLAMP_J] == 0.0
 
 
 def test_step_control_is_callable_from_njit_and_matches_simulate(mpv):
     a = np.r_[np.full(50, 0.8), np.full(50, -0.8)]
-    v_njit = _closed_loop_caller(mpv.kernel_params(), a, 0.1, 0.001)
+    v_njit, _ = _closed_loop_caller(mpv.kernel_params(), a, 0.1, 0.001)
     run = V.simulate(mpv, a, 10.0)
     assert_allclose(v_njit, run.speed_mps[1:], rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="must be finite"):  # a NaN command never poisons the state silently
