@@ -44,4 +44,4 @@ def _factory() -> sessionmaker[Session]:
 @celery_app.task(name="ecoleaf.run_job")
 def run_job_task(job_id: int) -> str:
     """Run job ``job_id`` in this worker process; returns its final status."""
-    return run_job(_factory(), job_id)
+    return run_job(_factory(), job_id, get_settings())

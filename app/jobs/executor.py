@@ -6,7 +6,9 @@
   or before a restart is picked up);
 - :class:`CeleryExecutor` sends the job id to the Celery task of :mod:`app.jobs.celery_app`.
 
-All of them call :func:`app.jobs.runner.run_job`, the one implementation of running a job.
+All of them call :func:`app.jobs.runner.run_job`, the one implementation of running a job, with the
+settings they were made with (so a job runs against the same storage as the app that queued it; a Celery
+worker uses its own process settings).
 """
 
 from __future__ import annotations
@@ -48,15 +50,16 @@ class NullExecutor:
 class InlineExecutor:
     """Run each job in the caller's thread, right after its row commits."""
 
-    def __init__(self, factory: sessionmaker[Session]) -> None:
+    def __init__(self, factory: sessionmaker[Session], settings: Settings | None = None) -> None:
         self.factory = factory
+        self.settings = settings
 
     def start(self) -> None:
         for job_id in reconcile(self.factory):
-            run_job(self.factory, job_id)
+            run_job(self.factory, job_id, self.settings)
 
     def submit(self, job_id: int) -> None:
-        run_job(self.factory, job_id)
+        run_job(self.factory, job_id, self.settings)
 
     def shutdown(self) -> None:
         return None
@@ -65,10 +68,18 @@ class InlineExecutor:
 class LocalExecutor:
     """A pool of worker threads in this process."""
 
-    def __init__(self, factory: sessionmaker[Session], workers: int, *, poll_s: float = 2.0) -> None:
+    def __init__(
+        self,
+        factory: sessionmaker[Session],
+        workers: int,
+        *,
+        poll_s: float = 2.0,
+        settings: Settings | None = None,
+    ) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.factory = factory
+        self.settings = settings
         self.workers = workers
         self.poll_s = poll_s
         self._queue: queue.Queue[int] = queue.Queue()
@@ -95,7 +106,7 @@ class LocalExecutor:
                     self._queue.put(queued)
                 continue
             try:
-                run_job(self.factory, job_id)
+                run_job(self.factory, job_id, self.settings)
             except Exception:
                 log.exception("worker could not run job %s", job_id)
 
@@ -128,9 +139,9 @@ class CeleryExecutor:
 def make_executor(settings: Settings, factory: sessionmaker[Session]) -> Executor:
     """The executor the settings ask for (inline, celery, a local pool, or none when workers=0)."""
     if settings.jobs_inline:
-        return InlineExecutor(factory)
+        return InlineExecutor(factory, settings)
     if settings.job_backend == "celery":
         return CeleryExecutor(factory)
     if settings.workers > 0:
-        return LocalExecutor(factory, settings.workers)
+        return LocalExecutor(factory, settings.workers, settings=settings)
     return NullExecutor()

@@ -1,8 +1,9 @@
 """Job kinds and their handlers.
 
 A service registers the function that does a kind of work: ``JOB_HANDLERS["score_trip"] = fn`` where
-``fn(session, trip_id)`` runs inside one transaction (it only flushes; the runner commits). The runner
-looks the handler up when a job runs, so the job machinery does not import the services.
+``fn(session, trip_id, settings)`` runs inside one transaction (it only flushes; the runner commits) with the
+settings of the executor that runs it (the app's, or the worker process's). The runner looks the handler up
+when a job runs, so the job machinery does not import the services.
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ from collections.abc import Callable
 
 from sqlalchemy.orm import Session
 
-JobHandler = Callable[[Session, int], None]
+from app.config import Settings
+
+JobHandler = Callable[[Session, int, Settings], None]
 
 SCORE_TRIP = "score_trip"
 

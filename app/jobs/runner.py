@@ -13,6 +13,7 @@ from collections.abc import Callable
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.config import Settings, get_settings
 from app.db import after_commit, unit_of_work
 from app.jobs.registry import JOB_HANDLERS
 from app.models import Job, Trip, utcnow
@@ -53,8 +54,12 @@ def _claim(factory: sessionmaker[Session], job_id: int) -> Job | None:
         return job
 
 
-def run_job(factory: sessionmaker[Session], job_id: int) -> str:
-    """Run job ``job_id`` if it is queued and its kind has a handler; returns the job's status after."""
+def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | None = None) -> str:
+    """Run job ``job_id`` if it is queued and its kind has a handler; returns the job's status after.
+
+    The handler gets ``settings`` (storage folders and the like); None means this process's
+    :func:`app.config.get_settings`.
+    """
     with factory() as session:
         job = session.get(Job, job_id)
         if job is None:
@@ -73,7 +78,7 @@ def run_job(factory: sessionmaker[Session], job_id: int) -> str:
         return "claimed-elsewhere"
     try:
         with unit_of_work(factory) as session:
-            handler(session, job.trip_id)
+            handler(session, job.trip_id, settings if settings is not None else get_settings())
             session.execute(
                 update(Job).where(Job.id == job_id).values(status="done", finished_at=utcnow(), error=None)
             )

@@ -1,6 +1,6 @@
 """Scoring a stored trip: from a queued ``score_trip`` job to minute leaves, driver state and library candidates.
 
-``score_trip_job(session, trip_id)`` (registered for the ``score_trip`` job kind) loads the trip, its
+``score_trip_job(session, trip_id, settings)`` (registered for the ``score_trip`` job kind) loads the trip, its
 vehicle (profile, class) and driver, reads the canonical trace the upload stored (Parquet under
 ``<data_dir>/traces``; the raw blob is re-parsed if the Parquet file is gone), loads the fleet's active
 fuel model (the thesis default model 42 when none, see :mod:`app.services.fuel_models`), the driver's
@@ -38,7 +38,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.blobstore import BlobStore
-from app.config import get_settings
+from app.config import Settings
 from app.engine import lmm, pipeline, signals, vehicle
 from app.engine.eco_driver import ScoreConfig, TripScore
 from app.ingest import IngestError, read_trace
@@ -278,9 +278,8 @@ def score_stored_trip(
 
 
 @register_handler(SCORE_TRIP)
-def score_trip_job(session: Session, trip_id: int) -> None:
-    """Job handler of ``score_trip``: score the stored trip with the process settings' storage."""
-    settings = get_settings()
+def score_trip_job(session: Session, trip_id: int, settings: Settings) -> None:
+    """Job handler of ``score_trip``: score the stored trip with the storage of ``settings``."""
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
     score_stored_trip(session, storage, trip_id)
 

@@ -33,14 +33,11 @@ F42 = lmm.MODELS["42"].formula
 
 
 @pytest.fixture
-def worker_settings(settings: Settings, monkeypatch: pytest.MonkeyPatch) -> Settings:
-    """The test settings with one local worker thread; the job handler reads the same data folder."""
-    s = settings.model_copy(update={"workers": 1, "jobs_inline": False})
-    monkeypatch.setenv("ECOLEAF_DATA_DIR", str(s.data_dir))
-    monkeypatch.setenv("ECOLEAF_DATABASE_URL", str(s.database_url))
-    get_settings.cache_clear()
-    yield s
-    get_settings.cache_clear()
+def worker_settings(settings: Settings) -> Settings:
+    """The test settings with one local worker thread. Nothing is put in the environment: the job handler
+    must read the app's data folder from the settings it is run with, not from ``get_settings()``."""
+    assert get_settings().data_dir != settings.data_dir
+    return settings.model_copy(update={"workers": 1, "jobs_inline": False})
 
 
 @pytest.fixture

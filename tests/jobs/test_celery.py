@@ -46,7 +46,7 @@ def _queued_job(session_factory) -> int:
         return enqueue(session, "score_trip", trip.id).id
 
 
-def _score(session, trip_id: int) -> None:
+def _score(session, trip_id: int, settings) -> None:
     session.get(Trip, trip_id).status = "scored"
     session.flush()
 

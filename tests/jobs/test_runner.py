@@ -41,7 +41,7 @@ def _state(session_factory, job_id: int) -> tuple[str, int, str | None, str]:
         return job.status, job.attempts, job.error, trip.status
 
 
-def _mark_scored(session, trip_id: int) -> None:
+def _mark_scored(session, trip_id: int, settings) -> None:
     session.get(Trip, trip_id).status = "scored"
     session.flush()
 
@@ -56,7 +56,7 @@ def test_success(session_factory, trip_id, handlers) -> None:
 
 
 def test_failure_is_recorded_and_rolled_back(session_factory, trip_id, handlers) -> None:
-    def broken(session, tid: int) -> None:
+    def broken(session, tid: int, settings) -> None:
         session.get(Trip, tid).filename = "changed.csv"
         session.flush()
         raise RuntimeError("fuel model missing")
@@ -132,10 +132,12 @@ def test_upload_runs_registered_handler_inline(settings, tenant, handlers) -> No
     from tests.api.helpers import canonical_csv
 
     seen: list[int] = []
+    data_dirs: list = []
 
-    def handler(session, tid: int) -> None:
+    def handler(session, tid: int, handler_settings) -> None:
         seen.append(tid)
-        _mark_scored(session, tid)
+        data_dirs.append(handler_settings.data_dir)
+        _mark_scored(session, tid, handler_settings)
 
     handlers["score_trip"] = handler
     with TestClient(create_app(settings.model_copy(update={"jobs_inline": True}))) as client:
@@ -145,4 +147,5 @@ def test_upload_runs_registered_handler_inline(settings, tenant, handlers) -> No
         assert r.status_code == 202
         trip = client.get(r.headers["location"], headers=tenant.auth("vehicle")).json()
     assert seen == [r.json()["id"]]
+    assert data_dirs == [settings.data_dir]  # the app's settings, not the process environment's
     assert trip["status"] == "scored"
