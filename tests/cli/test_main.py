@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-import app.cli as cli
+from app import cli
 
 
 def _registered(module: str) -> set[str]:
