@@ -4,6 +4,11 @@ Accepts ``multipart/form-data`` (file in field ``file``, other fields as form fi
 (``?filename=`` and the other fields as query parameters). ``Content-Encoding: gzip``, ``.gz`` files
 and single-file ``.zip`` archives are inflated through a bounded reader: past ``max_inflated_bytes``
 the upload is refused with 413 before the whole output is produced.
+
+The request body itself is bounded while it streams in, with or without ``Content-Length``: a raw
+body stops at ``max_upload_bytes``, a multipart body (parsed from the ASGI messages through a
+counting ``receive``) at ``max_upload_bytes + MULTIPART_OVERHEAD``, so a chunked upload is never
+spooled past the limit.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from starlette.datastructures import UploadFile
+from starlette.types import Message, Receive
 
 from app.api.deps import SettingsDep
 from app.api.errors import PayloadTooLarge, UnprocessableContent
@@ -120,6 +126,28 @@ async def _read_limited(stream, limit: int) -> bytes:
     return bytes(out)
 
 
+class _LimitedReceive:
+    """An ASGI ``receive`` that counts the body bytes it passes on and raises 413 past ``limit_bytes``.
+
+    The error is raised before the message that crosses the limit reaches the form parser, so the
+    parser (and its spooled temporary files) never sees more than ``limit_bytes`` of the body.
+    """
+
+    def __init__(self, receive: Receive, limit_bytes: int, max_upload_bytes: int) -> None:
+        self._receive = receive
+        self.limit_bytes = limit_bytes
+        self.max_upload_bytes = max_upload_bytes
+        self.received_bytes = 0
+
+    async def __call__(self) -> Message:
+        message = await self._receive()
+        if message["type"] == "http.request":
+            self.received_bytes += len(message.get("body", b""))
+            if self.received_bytes > self.limit_bytes:
+                raise _too_large(self.max_upload_bytes, "upload")
+        return message
+
+
 async def read_upload(request: Request, settings: SettingsDep) -> UploadBody:
     """Dependency: the upload's bytes (decompressed, within limits), file name and fields."""
     limit = settings.max_upload_bytes
@@ -128,7 +156,10 @@ async def read_upload(request: Request, settings: SettingsDep) -> UploadBody:
         raise _too_large(limit, "upload")
     content_type = request.headers.get("content-type", "")
     if content_type.startswith("multipart/form-data"):
-        form = await request.form(max_files=1, max_fields=20)
+        # Parse from a Request on the same scope whose receive stops at the limit: Starlette's form
+        # parser spools the whole body before returning, whatever Content-Length says.
+        limited = Request(request.scope, _LimitedReceive(request.receive, limit + MULTIPART_OVERHEAD, limit))
+        form = await limited.form(max_files=1, max_fields=20)
         try:
             upload = form.get("file")
             if not isinstance(upload, UploadFile):
