@@ -550,7 +550,7 @@ def _tyre(mf: np.ndarray, x: float, c: float, e: float, x_peak: float) -> tuple:
     """
     if abs(x) < _MF_X_MAX:
         t = (x + _MF_X_MAX) * (1.0 / _MF_STEP)
-        i = int(t)
+        i = min(int(t), mf.shape[0] // 6 - 1)  # x just below _MF_X_MAX may round to the table's end
         u = t - i
         j = 6 * i
         c1, c2, c3, c4, c5 = mf[j + 1], mf[j + 2], mf[j + 3], mf[j + 4], mf[j + 5]

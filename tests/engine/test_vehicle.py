@@ -86,7 +86,7 @@ def test_profile_validation_names_the_field(mpv):
 
 
 # ---- tyre -----------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit  # not cached: it inlines V._tyre, and numba would not see an edit of vehicle.py in a cached copy
 def _tyre_on(mf, x, c, e, x_peak):
     g = np.empty(x.size)
     g1 = np.empty(x.size)
@@ -105,7 +105,8 @@ def _closed_form_slope(x, c, e):
 def test_tabulated_magic_formula_matches_the_closed_form(c, e):
     """The kernel's quintic Hermite table of the magic formula (and its slope) against the closed form."""
     rng = np.random.default_rng(7)
-    x = np.r_[rng.uniform(-3, 3, 60_000), rng.uniform(-V._MF_X_MAX, V._MF_X_MAX, 30_000), -55.0, 47.5, 0.0]
+    edges = [np.nextafter(V._MF_X_MAX, 0.0), np.nextafter(-V._MF_X_MAX, 0.0), V._MF_X_MAX, -V._MF_X_MAX]
+    x = np.r_[rng.uniform(-3, 3, 60_000), rng.uniform(-V._MF_X_MAX, V._MF_X_MAX, 30_000), -55.0, 47.5, 0.0, edges]
     x_peak = V.magic_formula_peak(c, e)
     g, g1 = _tyre_on(V.magic_formula_table(c, e), x, c, e, x_peak)
     exact = np.array([V.magic_formula.py_func(xi, 1.0, c, e) for xi in x])
