@@ -4,8 +4,9 @@
 ``ecoleaf demo`` · ``ecoleaf fleet create NAME`` · ``ecoleaf vehicle create --fleet NAME --name NAME
 [--profile P]`` · ``ecoleaf driver create --fleet NAME --name NAME`` · ``ecoleaf user create --fleet NAME
 --email E --role R [--driver-id ID] --password-stdin`` · ``ecoleaf token create (--vehicle ID | --user
-EMAIL)`` · ``ecoleaf token revoke (--vehicle ID | --user EMAIL)``. Each takes ``--json`` and then prints
-one JSON object on stdout (a problem+json object and exit code 1 on failure).
+EMAIL)`` · ``ecoleaf token revoke (--vehicle ID | --user EMAIL)`` · ``ecoleaf gc-blobs [--older-than-s S]
+[--delete]``. Each takes ``--json`` and then prints one JSON object on stdout (a problem+json object and
+exit code 1 on failure).
 """
 
 from __future__ import annotations
@@ -180,6 +181,41 @@ def cmd_token_revoke(args: argparse.Namespace, session) -> int:
     return _emit(args, {"revoked": revoked}, f"{revoked} token(s) revoked")
 
 
+@_with_session
+def cmd_gc_blobs(args: argparse.Namespace, session) -> int:
+    from app.blobstore import BlobStore
+    from app.services import trips
+
+    settings = get_settings()
+    storage = trips.Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    orphans = trips.find_orphan_files(session, storage, args.older_than_s)
+    if args.delete:
+        trips.delete_orphan_files(storage, orphans)
+    payload = {
+        "orphans": [{"path": str(f.path), "bytes": f.size_bytes, "kind": f.kind} for f in orphans.files],
+        "deleted": args.delete,
+        "bytes": orphans.size_bytes,
+    }
+    lines = [f"  {f.kind:5} {f.size_bytes:>12} {f.path}" for f in orphans.files]
+    verb = "deleted" if args.delete else "found (dry run; --delete removes them)"
+    lines.append(
+        f"{len(orphans.files)} orphan file(s), {orphans.size_bytes} bytes, older than {args.older_than_s:g} s {verb}"
+    )
+    return _emit(args, payload, "\n".join(lines))
+
+
+def _grace_s(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--older-than-s must be a number of seconds, got {text!r}"
+        ) from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"--older-than-s must be finite and >= 0, got {text!r}")
+    return value
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(
         host=args.host,
@@ -275,6 +311,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _owner_flags(p)
     _json_flag(p)
     p.set_defaults(func=cmd_token_revoke)
+
+    p = subparsers.add_parser(
+        "gc-blobs",
+        help="list (or --delete) raw blobs and trace files no trip references (dry run by default)",
+    )
+    p.add_argument(
+        "--older-than-s",
+        type=_grace_s,
+        default=3600.0,
+        metavar="S",
+        help="only files last modified more than S seconds ago, so uploads in flight are spared (default 3600)",
+    )
+    p.add_argument("--delete", action="store_true", help="remove the orphans instead of only listing them")
+    _json_flag(p)
+    p.set_defaults(func=cmd_gc_blobs)
 
 
 def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: bool = True) -> int:

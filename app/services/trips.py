@@ -9,10 +9,13 @@ is queued in the same transaction as the trip.
 from __future__ import annotations
 
 import hashlib
+import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
+from typing import Literal
 
 from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
@@ -192,8 +195,12 @@ def list_trips(
 
 def delete_trip(session: Session, storage: Storage, principal: Principal, trip_id: int) -> None:
     """Remove the trip and its results; its blob goes too unless another trip has the same bytes."""
+    from app.services.fuel_models import remove_trip_stats
+
     trip = get_trip(session, principal, trip_id)
     sha256, trace_path = trip.blob_sha256, storage.trace_path(trip.id)
+    # the cascade would drop the trip's statistics rows but not their shares in the drivers' totals
+    remove_trip_stats(session, trip.id)
     session.execute(delete(Trip).where(Trip.id == trip.id))
     session.expunge(trip)
     others = _blob_referenced(session, sha256)
@@ -204,6 +211,117 @@ def delete_trip(session: Session, storage: Storage, principal: Principal, trip_i
             storage.blobs.delete(sha256)
 
     after_commit(session, remove_files)
+
+
+_HEX = frozenset("0123456789abcdef")
+_ORPHAN_BATCH = 500
+
+
+@dataclass(frozen=True)
+class OrphanFile:
+    """A stored file no trip references: a raw blob, a canonical trace, or a temporary file left by a crash."""
+
+    path: Path
+    size_bytes: int
+    kind: Literal["blob", "trace", "temp"]
+
+
+@dataclass(frozen=True)
+class OrphanFiles:
+    """The orphans found by :func:`find_orphan_files`, in path order."""
+
+    files: tuple[OrphanFile, ...]
+
+    @property
+    def size_bytes(self) -> int:
+        """Total size of the orphans [bytes]."""
+        return sum(f.size_bytes for f in self.files)
+
+
+def _blob_sha256(path: Path, root: Path) -> str | None:
+    """The SHA-256 a blob path stands for (``<root>/ab/<62 hex>``), None for a file not named like a blob."""
+    if path.parent.parent != root:
+        return None
+    sha256 = path.parent.name + path.name
+    return sha256 if len(sha256) == 64 and set(sha256) <= _HEX else None
+
+
+def _trace_trip_id(path: Path) -> int | None:
+    """The trip id of a trace file ``<trip_id>.parquet``, None for any other name."""
+    stem = path.name.removesuffix(".parquet")
+    return int(stem) if path.suffix == ".parquet" and stem.isdigit() and stem.isascii() else None
+
+
+def _referenced(session: Session, column, values: list) -> set:
+    """The subset of ``values`` present in ``column`` of the trips table (queried in batches)."""
+    found: set = set()
+    for start in range(0, len(values), _ORPHAN_BATCH):
+        batch = values[start : start + _ORPHAN_BATCH]
+        found.update(session.scalars(select(column).where(column.in_(batch)).distinct()))
+    return found
+
+
+def find_orphan_files(
+    session: Session, storage: Storage, older_than_s: float, now: float | None = None
+) -> OrphanFiles:
+    """Stored files no trip references whose mtime is more than ``older_than_s`` before ``now``.
+
+    A blob is an orphan when no trip of any fleet has its SHA-256 (blobs are content-addressed and
+    shared across fleets); a trace ``<trip_id>.parquet`` when no trip has that id; a ``.tmp-*`` file
+    in either store is what a crash inside a durable write leaves. Files younger than the grace
+    period are never listed, so uploads in flight (blob written, trip not yet committed) are safe.
+    Files named otherwise are not the stores' and are left alone.
+
+    Parameters
+    ----------
+    older_than_s : grace period [s], finite and >= 0.
+    now : the current time as a POSIX timestamp [s] (default: ``time.time()``).
+    """
+    if not (math.isfinite(older_than_s) and older_than_s >= 0):
+        raise ValueError(f"older_than_s must be a finite number >= 0, got {older_than_s!r}")
+    cutoff_s = (time.time() if now is None else now) - older_than_s
+
+    def old_size(path: Path) -> int | None:
+        try:
+            stat = path.stat()
+        except FileNotFoundError:  # removed meanwhile (a trip deleted, a temp file renamed)
+            return None
+        return stat.st_size if stat.st_mtime < cutoff_s else None
+
+    blobs: dict[str, tuple[Path, int]] = {}
+    traces: dict[int, tuple[Path, int]] = {}
+    found: list[OrphanFile] = []
+    root = storage.blobs.root
+    for path in storage.blobs.files():
+        sha256 = _blob_sha256(path, root)
+        if sha256 is not None and (size := old_size(path)) is not None:
+            blobs[sha256] = (path, size)
+    if storage.trace_dir.is_dir():
+        for path in storage.trace_dir.iterdir():
+            trip_id = _trace_trip_id(path)
+            if trip_id is not None and path.is_file() and (size := old_size(path)) is not None:
+                traces[trip_id] = (path, size)
+    temps = [*root.glob("*/.tmp-*"), *storage.trace_dir.glob(".tmp-*")]
+    for path in temps:
+        if path.is_file() and (size := old_size(path)) is not None:
+            found.append(OrphanFile(path, size, "temp"))
+
+    kept = _referenced(session, Trip.blob_sha256, sorted(blobs))
+    found += [OrphanFile(*blobs[sha], "blob") for sha in blobs if sha not in kept]
+    kept = _referenced(session, Trip.id, sorted(traces))
+    found += [OrphanFile(*traces[i], "trace") for i in traces if i not in kept]
+    return OrphanFiles(tuple(sorted(found, key=lambda f: str(f.path))))
+
+
+def delete_orphan_files(storage: Storage, orphans: OrphanFiles) -> None:
+    """Remove the files :func:`find_orphan_files` listed (blobs through the blob store)."""
+    root = storage.blobs.root
+    for orphan in orphans.files:
+        sha256 = _blob_sha256(orphan.path, root) if orphan.kind == "blob" else None
+        if sha256 is not None:
+            storage.blobs.delete(sha256)
+        else:
+            orphan.path.unlink(missing_ok=True)
 
 
 def list_minutes(session: Session, trip: Trip) -> Sequence[MinuteScore]:
