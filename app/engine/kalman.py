@@ -24,7 +24,26 @@ sequential scalar updates so any subset works and the innovation log-likelihood 
 Leader segments: where no gap and no relative speed is measured for longer than ``leader_hold_s`` the
 leader part (s, v_L, a_L) is reset to a diffuse prior at every such sample (this decouples it from the
 follower exactly, so a trace without any leader runs the 3-state follower filter by masking) and its
-outputs are NaN there. A leader that changes without a NaN gap in between (cut-in) is not detected.
+outputs are NaN there.
+
+Leader changes (a car cutting in, or the followed car leaving the lane) make the radar gap jump by metres
+between two samples while the relative speed stays finite. They are detected from the measurements before
+filtering, between consecutive samples k−1, k that both have a gap, by the gap's continuity residual::
+
+    r_k = z_gap,k − z_gap,k−1 − Δt·(z_rel,k + z_rel,k−1)/2       (one rel measurement missing: the other)
+    σ_k² = 2·sd_gap² + Δt²·sd_rel²/n_rel                          (n_rel = 2 or 1 rel measurements used)
+    change at k  ⇔  |r_k| > max(cut_in_gap_m, 5·σ_k)
+
+(no test where neither relative speed is measured). At a change the leader part is reset to the diffuse
+prior exactly like at the start of a leader segment, so neither pass connects the two leaders; the
+follower part is untouched. For a genuine leader the residual is measurement noise (the trapezoid error
+Δt³·j_rel/12 is below a millimetre at 10 Hz): on OpenACC ZalaZone (followers 2–5) its largest value is
+0.12 m, on the synthetic traffic of ``synth.traffic`` (radar noise 0.15 m, 0.1 m rounding) its SD is
+0.22 m and its largest value over 16 ten-minute trips 0.92 m. The default ``cut_in_gap_m`` = 2.5 m is
+2.7× that maximum (11σ of the synthetic radar) and about half a car's length, while a car cutting in
+(or leaving) changes the gap by at least its own length (≈ 4.5 m); with the default noise 5σ_k is
+2.1 m, so the 2.5 m floor decides. Detection is causal (samples k−1 and k only). A single outlier gap
+sample gives two changes (out and back).
 
 One implementation of the recursion (:func:`_kalman_pass`, numba) serves the causal filter
 (:func:`filter_kinematics`), the RTS smoother (:func:`smooth_kinematics`) and the likelihood that
@@ -39,11 +58,23 @@ import numpy as np
 from numba import njit
 from scipy import optimize
 
-__all__ = ["DEFAULT_NOISE", "KalmanNoise", "Kinematics", "NoiseTuning", "filter_kinematics",
-           "innovation_loglik", "smooth_kinematics", "tune_noise"]
+__all__ = [
+    "DEFAULT_NOISE",
+    "KalmanNoise",
+    "Kinematics",
+    "NoiseTuning",
+    "filter_kinematics",
+    "innovation_loglik",
+    "smooth_kinematics",
+    "tune_noise",
+]
 
 _N = 5
 _DIFFUSE = np.array([1.0e6, 1.0e4, 1.0e2, 1.0e4, 1.0e2])
+#: Leader-change threshold in SDs of the gap continuity residual (module docstring): 5σ is a per-sample
+#: Gaussian false-alarm probability of 6e-7, 0.02 per hour at 10 Hz.
+_CUT_IN_SIGMAS = 5.0
+_SEGMENTATION_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -103,6 +134,8 @@ class Kinematics:
     Attributes: ``t_s`` [s]; ``gap_m`` [m], ``v_f_mps``, ``v_l_mps`` [m/s], ``a_f_mps2``, ``a_l_mps2``
     [m/s²] and their posterior SDs ``*_sd``; leader quantities are NaN outside leader segments.
     ``loglik`` is the innovation log-likelihood of the measurements; ``smoothed`` tells RTS from filter.
+    ``leader_change`` (bool) is True at the first sample of a new leader segment that starts with a gap
+    jump (cut-in or cut-out, module docstring), not at segments that start after missing measurements.
     """
 
     t_s: np.ndarray
@@ -118,6 +151,7 @@ class Kinematics:
     a_l_sd_mps2: np.ndarray
     loglik: float
     smoothed: bool
+    leader_change: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -174,11 +208,11 @@ def _apply_transition(m, out, dt, reset, transpose):
 @njit(cache=True)
 def _fill_process_noise(q, dt, q_f, q_l, reset, diffuse):
     """Q = T·blockdiag(q_F·B, q_L·B)·Tᵀ written out (B the white-jerk block, T: s = p_L − p_F)."""
-    b00 = dt ** 5 / 20.0
-    b01 = dt ** 4 / 8.0
-    b02 = dt ** 3 / 6.0
-    b11 = dt ** 3 / 3.0
-    b12 = dt ** 2 / 2.0
+    b00 = dt**5 / 20.0
+    b01 = dt**4 / 8.0
+    b02 = dt**3 / 6.0
+    b11 = dt**3 / 3.0
+    b12 = dt**2 / 2.0
     b22 = dt
     for i in range(_N):
         for j in range(_N):
@@ -294,8 +328,8 @@ def _kalman_pass(t_s, z, sd, q_f, q_l, reset, diffuse, smooth):
                 xn[i] = acc
             for i in range(_N):
                 x[i] = xn[i]
-            _apply_transition(p, tmp, dt, reset[k], False)   # F P
-            _apply_transition(tmp, p, dt, reset[k], True)    # F (F P)ᵀ = F P Fᵀ
+            _apply_transition(p, tmp, dt, reset[k], False)  # F P
+            _apply_transition(tmp, p, dt, reset[k], True)  # F (F P)ᵀ = F P Fᵀ
             for i in range(_N):
                 for j in range(_N):
                     p[i, j] += q[i, j]
@@ -375,7 +409,8 @@ def _as_series(name: str, values, n: int) -> np.ndarray:
     return arr
 
 
-def _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s):
+def _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s, cut_in_gap_m, noise):
+    """Checked arrays: times, measurements (n×4), leader-segment mask, leader changes (module docstring)."""
     t = np.asarray(t_s, dtype=float)
     if t.ndim != 1 or t.size < 2:
         raise ValueError(f"t_s must be 1-D with at least 2 samples, got shape {t.shape}")
@@ -383,14 +418,43 @@ def _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s):
         raise ValueError("t_s must be finite and strictly increasing")
     if not np.isfinite(leader_hold_s) or leader_hold_s < 0.0:
         raise ValueError(f"leader_hold_s must be a finite non-negative number, got {leader_hold_s!r}")
+    if cut_in_gap_m is not None and not (np.isfinite(cut_in_gap_m) and cut_in_gap_m > 0.0):
+        raise ValueError(f"cut_in_gap_m must be a positive finite number or None, got {cut_in_gap_m!r}")
     n = t.size
-    z = np.column_stack([_as_series("gap_m", gap_m, n), _as_series("rel_speed_mps", rel_speed_mps, n),
-                         _as_series("speed_mps", speed_mps, n), _as_series("acc_mps2", acc_mps2, n)])
+    z = np.column_stack(
+        [
+            _as_series("gap_m", gap_m, n),
+            _as_series("rel_speed_mps", rel_speed_mps, n),
+            _as_series("speed_mps", speed_mps, n),
+            _as_series("acc_mps2", acc_mps2, n),
+        ]
+    )
     if np.isnan(z[:, 2:]).all():
         raise ValueError("speed_mps or acc_mps2 must hold at least one measurement")
     seen = ~np.isnan(z[:, 0]) | ~np.isnan(z[:, 1])
     leader = _near_measurement(t, seen, leader_hold_s)
-    return t, np.ascontiguousarray(z), leader
+    if cut_in_gap_m is None or not seen.any():
+        change = np.zeros(n, dtype=bool)
+    else:
+        change = _leader_changes(t, z, noise.sd_gap_m, noise.sd_rel_speed_mps, float(cut_in_gap_m))
+    return t, np.ascontiguousarray(z), leader, change
+
+
+def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m):
+    """True at sample k where the gap jumps from k−1 (continuity residual test, module docstring)."""
+    gap, rel = z[:, 0], z[:, 1]
+    dt = np.diff(t)
+    rel_prev, rel_next = rel[:-1], rel[1:]
+    has_prev, has_next = ~np.isnan(rel_prev), ~np.isnan(rel_next)
+    rel_mean = np.where(
+        has_prev & has_next, 0.5 * (rel_prev + rel_next), np.where(has_prev, rel_prev, rel_next)
+    )
+    n_rel = np.maximum(has_prev.astype(float) + has_next, 1.0)
+    resid = gap[1:] - gap[:-1] - dt * rel_mean  # NaN where a gap or both relative speeds are missing
+    sigma = np.sqrt(2.0 * sd_gap_m**2 + dt * dt * sd_rel_speed_mps**2 / n_rel)
+    change = np.zeros(t.size, dtype=bool)
+    change[1:] = np.abs(resid) > np.maximum(cut_in_gap_m, _CUT_IN_SIGMAS * sigma)  # NaN compares False
+    return change
 
 
 def _near_measurement(t: np.ndarray, seen: np.ndarray, hold_s: float) -> np.ndarray:
@@ -406,28 +470,42 @@ def _near_measurement(t: np.ndarray, seen: np.ndarray, hold_s: float) -> np.ndar
     return on | between
 
 
-def _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, smooth):
+def _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, cut_in_gap_m, smooth):
     if not isinstance(noise, KalmanNoise):
         raise ValueError(f"noise must be a KalmanNoise, got {type(noise).__name__}")
-    t, z, leader = _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s)
-    reset = ~leader
-    x, var, loglik = _kalman_pass(t, z, noise.measurement_sd(), noise.jerk_psd_follower,
-                                  noise.jerk_psd_leader, reset, _DIFFUSE, smooth)
+    t, z, leader, change = _prepare(
+        t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s, cut_in_gap_m, noise
+    )
+    reset = ~leader | change
+    x, var, loglik = _kalman_pass(
+        t, z, noise.measurement_sd(), noise.jerk_psd_follower, noise.jerk_psd_leader, reset, _DIFFUSE, smooth
+    )
     if not (np.isfinite(x[:, 1:3]).all() and np.isfinite(loglik)):
-        raise FloatingPointError("the Kalman recursion lost positive definiteness (non-finite follower "
-                                 f"states) with noise {noise}; use larger measurement SDs or jerk intensities")
+        raise FloatingPointError(
+            "the Kalman recursion lost positive definiteness (non-finite follower "
+            f"states) with noise {noise}; use larger measurement SDs or jerk intensities"
+        )
     sd = np.sqrt(np.maximum(var, 0.0))
     for col in (0, 3, 4):
         x[~leader, col] = np.nan
         sd[~leader, col] = np.nan
     arrays = [t.copy(), *(x[:, i].copy() for i in range(_N)), *(sd[:, i].copy() for i in range(_N))]
-    for a in arrays:
+    for a in (*arrays, change):
         a.flags.writeable = False
-    return Kinematics(*arrays, loglik=float(loglik), smoothed=smooth)
+    return Kinematics(*arrays, loglik=float(loglik), smoothed=smooth, leader_change=change)
 
 
-def smooth_kinematics(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
-                      noise: KalmanNoise = DEFAULT_NOISE, leader_hold_s: float = 2.0) -> Kinematics:
+def smooth_kinematics(
+    t_s,
+    *,
+    gap_m=None,
+    rel_speed_mps=None,
+    speed_mps=None,
+    acc_mps2=None,
+    noise: KalmanNoise = DEFAULT_NOISE,
+    leader_hold_s: float = 2.0,
+    cut_in_gap_m: float | None = 2.5,
+) -> Kinematics:
     """Offline RTS-smoothed gap, speeds and accelerations (uses past and future samples).
 
     Parameters
@@ -446,36 +524,76 @@ def smooth_kinematics(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, ac
         Process and measurement noise.
     leader_hold_s : float
         Longest stretch without leader measurements bridged by the filter [s].
+    cut_in_gap_m : float or None
+        Smallest gap jump between consecutive samples taken as a leader change [m] (the threshold is the
+        larger of this and 5 SDs of the measurement noise, module docstring); None turns detection off.
 
     Returns
     -------
     Kinematics
         Smoothed states and SDs.
     """
-    return _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, True)
+    return _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, cut_in_gap_m, True)
 
 
-def filter_kinematics(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
-                      noise: KalmanNoise = DEFAULT_NOISE, leader_hold_s: float = 2.0) -> Kinematics:
+def filter_kinematics(
+    t_s,
+    *,
+    gap_m=None,
+    rel_speed_mps=None,
+    speed_mps=None,
+    acc_mps2=None,
+    noise: KalmanNoise = DEFAULT_NOISE,
+    leader_hold_s: float = 2.0,
+    cut_in_gap_m: float | None = 2.5,
+) -> Kinematics:
     """Causal Kalman-filtered kinematics for live data (sample k uses samples ≤ k only).
 
     Parameters are those of :func:`smooth_kinematics`. The leader segmentation looks ahead at most
     ``leader_hold_s`` to decide whether a stretch without leader measurements is bridged; with
-    ``leader_hold_s=0`` the filter is strictly causal.
+    ``leader_hold_s=0`` the filter is strictly causal (the leader-change test is causal always).
     """
-    return _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, False)
+    return _run(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, noise, leader_hold_s, cut_in_gap_m, False)
 
 
-def innovation_loglik(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
-                      noise: KalmanNoise = DEFAULT_NOISE, leader_hold_s: float = 2.0) -> float:
+def innovation_loglik(
+    t_s,
+    *,
+    gap_m=None,
+    rel_speed_mps=None,
+    speed_mps=None,
+    acc_mps2=None,
+    noise: KalmanNoise = DEFAULT_NOISE,
+    leader_hold_s: float = 2.0,
+    cut_in_gap_m: float | None = 2.5,
+) -> float:
     """Innovation (prediction-error) log-likelihood of the measurements under ``noise`` [-]."""
-    return filter_kinematics(t_s, gap_m=gap_m, rel_speed_mps=rel_speed_mps, speed_mps=speed_mps,
-                             acc_mps2=acc_mps2, noise=noise, leader_hold_s=leader_hold_s).loglik
+    return filter_kinematics(
+        t_s,
+        gap_m=gap_m,
+        rel_speed_mps=rel_speed_mps,
+        speed_mps=speed_mps,
+        acc_mps2=acc_mps2,
+        noise=noise,
+        leader_hold_s=leader_hold_s,
+        cut_in_gap_m=cut_in_gap_m,
+    ).loglik
 
 
-def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=None,
-               initial: KalmanNoise = DEFAULT_NOISE, tune: tuple[str, ...] | None = None,
-               leader_hold_s: float = 2.0, sd_floor: float = 0.01, maxiter: int = 400) -> NoiseTuning:
+def tune_noise(
+    t_s,
+    *,
+    gap_m=None,
+    rel_speed_mps=None,
+    speed_mps=None,
+    acc_mps2=None,
+    initial: KalmanNoise = DEFAULT_NOISE,
+    tune: tuple[str, ...] | None = None,
+    leader_hold_s: float = 2.0,
+    cut_in_gap_m: float | None = 2.5,
+    sd_floor: float = 0.01,
+    maxiter: int = 400,
+) -> NoiseTuning:
     """Pick the noise maximising the innovation log-likelihood (L-BFGS-B on bounded log parameters).
 
     Parameters
@@ -489,6 +607,11 @@ def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=
         measurement present in the data (a measurement that is absent carries no information on its SD).
     leader_hold_s : float
         As in :func:`smooth_kinematics` [s].
+    cut_in_gap_m : float or None
+        As in :func:`smooth_kinematics` [m]. The leader changes are detected with the SDs of ``initial``
+        and the noise tuned on those segments; if the tuned SDs move the changes, they are detected again
+        and the noise re-tuned (at most 3 rounds, a warning if they still move), so the result is tuned
+        on the segmentation its own SDs give.
     sd_floor : float
         Lower bound of every measurement SD [m, m/s, m/s²]. Pre-processed logs (OpenACC's GPS-derived
         speeds and gaps) carry almost no white noise, and without a floor the likelihood drives the
@@ -502,7 +625,11 @@ def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=
     NoiseTuning
         Tuned noise, its log-likelihood and the optimiser's status.
     """
-    t, z, leader = _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s)
+    if not isinstance(initial, KalmanNoise):
+        raise ValueError(f"initial must be a KalmanNoise, got {type(initial).__name__}")
+    t, z, leader, change = _prepare(
+        t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s, cut_in_gap_m, initial
+    )
     names = [f.name for f in fields(KalmanNoise)]
     if tune is None:
         present = ~np.isnan(z).all(axis=0)
@@ -513,7 +640,6 @@ def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=
     unknown = [n for n in tune if n not in names]
     if unknown or not tune:
         raise ValueError(f"tune must name KalmanNoise fields {names}, got {tune!r}")
-    reset = ~leader
     start = asdict(initial)
 
     def noise_of(theta):
@@ -521,18 +647,50 @@ def tune_noise(t_s, *, gap_m=None, rel_speed_mps=None, speed_mps=None, acc_mps2=
 
     if not np.isfinite(sd_floor) or sd_floor <= 0.0:
         raise ValueError(f"sd_floor must be a positive finite number, got {sd_floor!r}")
-    bounds = [(np.log(1e-4), np.log(1e3)) if n.startswith("jerk") else (np.log(sd_floor), np.log(10.0))
-              for n in tune]
+    bounds = [
+        (np.log(1e-4), np.log(1e3)) if n.startswith("jerk") else (np.log(sd_floor), np.log(10.0))
+        for n in tune
+    ]
 
-    def objective(theta):
+    def objective(theta, reset):
         nz = noise_of(theta)
-        ll = _kalman_pass(t, z, nz.measurement_sd(), nz.jerk_psd_follower, nz.jerk_psd_leader,
-                          reset, _DIFFUSE, False)[2]
+        ll = _kalman_pass(
+            t, z, nz.measurement_sd(), nz.jerk_psd_follower, nz.jerk_psd_leader, reset, _DIFFUSE, False
+        )[2]
         return -ll if np.isfinite(ll) else np.inf
 
-    theta0 = np.clip(np.log([start[n] for n in tune]), [b[0] for b in bounds], [b[1] for b in bounds])
-    res = optimize.minimize(objective, theta0, method="L-BFGS-B", bounds=bounds,
-                            options={"maxiter": int(maxiter), "ftol": 1e-10, "gtol": 1e-5})
-    warns = () if res.success else (f"optimizer stopped: {res.message}",)
-    return NoiseTuning(noise=noise_of(res.x), loglik=float(-res.fun), converged=bool(res.success),
-                       message=str(res.message), nit=int(res.nit), warnings=warns)
+    theta = np.clip(np.log([start[n] for n in tune]), [b[0] for b in bounds], [b[1] for b in bounds])
+    nit = 0
+    warns: tuple[str, ...] = ()
+    # The leader changes depend on the gap noise (5σ rule): re-detect with the tuned SDs and re-tune until
+    # the segmentation is that of the noise it was tuned with.
+    for _ in range(_SEGMENTATION_ROUNDS):
+        res = optimize.minimize(
+            objective,
+            theta,
+            args=(~leader | change,),
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": int(maxiter), "ftol": 1e-10, "gtol": 1e-5},
+        )
+        theta, nit = res.x, nit + int(res.nit)
+        if cut_in_gap_m is None or np.isnan(z[:, 0]).all():
+            break
+        tuned = noise_of(theta)
+        again = _leader_changes(t, z, tuned.sd_gap_m, tuned.sd_rel_speed_mps, float(cut_in_gap_m))
+        if np.array_equal(again, change):
+            break
+        change = again
+    else:
+        moved = f"leader changes still moved after {_SEGMENTATION_ROUNDS} tuning rounds"
+        warns += (f"{moved} ({int(change.sum())} at the tuned noise)",)
+    if not res.success:
+        warns += (f"optimizer stopped: {res.message}",)
+    return NoiseTuning(
+        noise=noise_of(theta),
+        loglik=float(-res.fun),
+        converged=bool(res.success),
+        message=str(res.message),
+        nit=nit,
+        warnings=warns,
+    )

@@ -1,11 +1,11 @@
 """Kalman filter / RTS smoother of car-following kinematics, on synthetic truth and on OpenACC."""
 
-
 import numpy as np
 import pandas as pd
 import pytest
 from numpy.testing import assert_allclose
 
+from app.engine import kalman
 from app.engine.kalman import (
     DEFAULT_NOISE,
     KalmanNoise,
@@ -14,6 +14,7 @@ from app.engine.kalman import (
     smooth_kinematics,
     tune_noise,
 )
+from app.engine.synth import traffic
 from tests.shared_data import SHARED_DATA
 
 OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
@@ -42,8 +43,14 @@ def _truth(n=3000, seed=0):
     return t, truth, meas
 
 
-NOISE = KalmanNoise(jerk_psd_follower=0.02, jerk_psd_leader=0.02, sd_gap_m=SD["gap"],
-                    sd_rel_speed_mps=SD["rel"], sd_speed_mps=SD["speed"], sd_acc_mps2=SD["acc"])
+NOISE = KalmanNoise(
+    jerk_psd_follower=0.02,
+    jerk_psd_leader=0.02,
+    sd_gap_m=SD["gap"],
+    sd_rel_speed_mps=SD["rel"],
+    sd_speed_mps=SD["speed"],
+    sd_acc_mps2=SD["acc"],
+)
 
 
 def _rmse(a, b):
@@ -80,7 +87,7 @@ def test_speeds_integrate_to_gaps():
     rel = k.v_l_mps - k.v_f_mps
     for start in range(0, 2400, 300):
         stop = start + 600  # 60 s windows
-        integral = np.trapezoid(rel[start:stop + 1], t[start:stop + 1])
+        integral = np.trapezoid(rel[start : stop + 1], t[start : stop + 1])
         assert abs((k.gap_m[stop] - k.gap_m[start]) - integral) < 0.15
     # the raw relative speed does not: its integral drifts from the raw gap difference by metres
     raw = meas["rel_speed_mps"]
@@ -112,8 +119,8 @@ def test_nan_gaps_bridged_and_long_losses_masked():
     meas["gap_m"][drop] = np.nan
     meas["rel_speed_mps"][drop] = np.nan
     meas["speed_mps"][rng.random(t.size) < 0.2] = np.nan
-    meas["gap_m"][1000:1010] = meas["rel_speed_mps"][1000:1010] = np.nan        # 1 s: bridged
-    meas["gap_m"][2000:2150] = meas["rel_speed_mps"][2000:2150] = np.nan        # 15 s: leader lost
+    meas["gap_m"][1000:1010] = meas["rel_speed_mps"][1000:1010] = np.nan  # 1 s: bridged
+    meas["gap_m"][2000:2150] = meas["rel_speed_mps"][2000:2150] = np.nan  # 15 s: leader lost
     k = smooth_kinematics(t, **meas, noise=NOISE, leader_hold_s=2.0)
     assert np.isfinite(k.gap_m[1000:1010]).all()
     assert np.isnan(k.gap_m[2001:2149]).all() and np.isnan(k.v_l_mps[2001:2149]).all()
@@ -144,6 +151,17 @@ def test_tune_noise_recovers_measurement_noise():
     assert_allclose(res.noise.sd_speed_mps, SD["speed"], rtol=0.1)
     assert_allclose(res.noise.sd_acc_mps2, SD["acc"], rtol=0.1)
     assert res.loglik >= innovation_loglik(t, **meas, noise=NOISE) - 1e-6
+    # the start noise's 0.3 m gap SD flags three noise samples of this 0.5 m radar as jumps; the tuning
+    # re-detects with its tuned SDs, which flag none
+    assert smooth_kinematics(t, **meas, noise=DEFAULT_NOISE).leader_change.sum() == 3
+    assert not smooth_kinematics(t, **meas, noise=res.noise).leader_change.any()
+
+
+def test_tune_noise_warns_when_the_segmentation_does_not_settle(monkeypatch):
+    t, _, meas = _truth(n=3000, seed=7)
+    monkeypatch.setattr(kalman, "_SEGMENTATION_ROUNDS", 1)  # no round left to re-tune after re-detecting
+    res = tune_noise(t, **meas, initial=DEFAULT_NOISE)
+    assert res.warnings == ("leader changes still moved after 1 tuning rounds (0 at the tuned noise)",)
 
 
 @pytest.mark.skipif(not OPENACC.exists(), reason="shared OpenACC data not present")
@@ -174,8 +192,9 @@ def test_openacc_speeds_integrate_to_measured_gaps():
         stop = start + 600
         seg = slice(start, stop + 1)
         raw_err.append(abs(gap[stop] - gap[start] - np.trapezoid((v_l - v_f)[seg], t[seg])))
-        smooth_err.append(abs(k.gap_m[stop] - k.gap_m[start]
-                              - np.trapezoid((k.v_l_mps - k.v_f_mps)[seg], t[seg])))
+        smooth_err.append(
+            abs(k.gap_m[stop] - k.gap_m[start] - np.trapezoid((k.v_l_mps - k.v_f_mps)[seg], t[seg]))
+        )
     # the measured GPS speeds drift from the measured gap by metres per minute; the smoothed ones do not,
     # while the smoothed gap stays within decimetres of the measured one
     assert max(raw_err) > 2.0
@@ -183,12 +202,15 @@ def test_openacc_speeds_integrate_to_measured_gaps():
     assert _rmse(k.gap_m, gap) < 0.15
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"t_s": np.array([0.0, 0.0, 0.1])}, "t_s"),
-    ({"speed_mps": np.ones(2)}, "speed_mps"),
-    ({"speed_mps": None}, "speed_mps or acc_mps2"),
-    ({"leader_hold_s": -1.0}, "leader_hold_s"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"t_s": np.array([0.0, 0.0, 0.1])}, "t_s"),
+        ({"speed_mps": np.ones(2)}, "speed_mps"),
+        ({"speed_mps": None}, "speed_mps or acc_mps2"),
+        ({"leader_hold_s": -1.0}, "leader_hold_s"),
+    ],
+)
 def test_bad_input(kwargs, match):
     args = {"t_s": np.arange(3) * 0.1, "speed_mps": np.ones(3)} | kwargs
     with pytest.raises(ValueError, match=match):
@@ -203,8 +225,171 @@ def test_irregular_phone_rate_sampling():
     t = np.cumsum(rng.uniform(0.2, 0.5, 1200))
     a_f = 0.5 * np.sin(t / 6.0 + 1.0) + 0.25 * np.sin(t / 2.3)
     # speed as the exact integral of a_f
-    v_f = 15.0 + (-6.0 * 0.5 * np.cos(t / 6.0 + 1.0) - 2.3 * 0.25 * np.cos(t / 2.3)) \
+    v_f = (
+        15.0
+        + (-6.0 * 0.5 * np.cos(t / 6.0 + 1.0) - 2.3 * 0.25 * np.cos(t / 2.3))
         - (-6.0 * 0.5 * np.cos(t[0] / 6.0 + 1.0) - 2.3 * 0.25 * np.cos(t[0] / 2.3))
+    )
     k = smooth_kinematics(t, speed_mps=v_f + rng.normal(0, SD["speed"], t.size), noise=NOISE)
     assert _rmse(k.v_f_mps, v_f) < 0.4 * SD["speed"]
     assert _rmse(k.a_f_mps2[20:-20], a_f[20:-20]) < 0.1
+
+
+# --- leader changes (cut-in / cut-out) -------------------------------------------------------------------
+
+
+def _cut_in_truth(seed=0, n=900):
+    """Follower behind leader A (gap 25 → 30 m over 90 s); B cuts in at 12 m at t = 30 s (sample 300) and
+    leaves at t = 60 s (sample 600), where the gap jumps back to A at 28.75 m."""
+    t = np.arange(n) * DT
+    a_f = 0.3 * np.sin(t / 6.0)
+    v_f = 20.0 + np.cumsum(a_f) * DT
+    gap_a = 25.0 + 2.5 * (1.0 - np.cos(np.pi * t / 90.0))
+    rel_a = 2.5 * np.pi / 90.0 * np.sin(np.pi * t / 90.0)
+    gap_b = 12.0 + 0.1 * (t - 30.0) + np.sin((t - 30.0) / 4.0)
+    rel_b = 0.1 + 0.25 * np.cos((t - 30.0) / 4.0)
+    on_b = (t >= 30.0) & (t < 60.0)
+    gap = np.where(on_b, gap_b, gap_a)
+    rel = np.where(on_b, rel_b, rel_a)
+    rng = np.random.default_rng(seed)
+    meas = {
+        "gap_m": gap + rng.normal(0, SD["gap"], n),
+        "rel_speed_mps": rel + rng.normal(0, SD["rel"], n),
+        "speed_mps": v_f + rng.normal(0, SD["speed"], n),
+        "acc_mps2": a_f + rng.normal(0, SD["acc"], n),
+    }
+    return t, {"gap_m": gap, "v_l_mps": v_f + rel, "v_f_mps": v_f}, meas
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_cut_in_and_cut_out_detected_at_the_jump(seed):
+    t, truth, meas = _cut_in_truth(seed)
+    assert (
+        truth["gap_m"][299] - truth["gap_m"][300] > 14.0 and truth["gap_m"][600] - truth["gap_m"][599] > 12.5
+    )
+    for run in (smooth_kinematics, filter_kinematics):
+        k = run(t, **meas, noise=NOISE)
+        assert np.flatnonzero(k.leader_change).tolist() == [300, 600], run.__name__
+        assert k.leader_change.dtype == bool and not k.leader_change.flags.writeable
+        # a leader change is a new segment, not a lost leader: the outputs stay finite through it
+        assert np.isfinite(k.gap_m).all() and np.isfinite(k.v_l_mps).all()
+        assert not run(t, **meas, noise=NOISE, cut_in_gap_m=None).leader_change.any()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_reset_at_cut_in_keeps_each_leader_apart(seed):
+    t, truth, meas = _cut_in_truth(seed)
+    on = smooth_kinematics(t, **meas, noise=NOISE)
+    off = smooth_kinematics(t, **meas, noise=NOISE, cut_in_gap_m=None)
+    for change in (300, 600):
+        near = slice(change - 20, change + 20)  # ±2 s around the change
+        # the smoothed leader speed follows A before and B after (and back); without the reset the smoother
+        # turns the jump into a leader speed pulse of metres per second
+        assert np.max(np.abs(on.v_l_mps[near] - truth["v_l_mps"][near])) < 0.4
+        assert np.max(np.abs(off.v_l_mps[near] - truth["v_l_mps"][near])) > 2.0
+        # no ramp between the two gap levels: the samples on either side of the jump are on their own level
+        assert np.max(np.abs(on.gap_m[near] - truth["gap_m"][near])) < 0.5
+        assert np.max(np.abs(off.gap_m[near] - truth["gap_m"][near])) > 4.0
+        assert np.max(np.abs(on.a_l_mps2[near])) < 1.0  # the true |a_L| is below 0.32 m/s² here
+    # away from the changes both runs agree with the truth equally well
+    calm = slice(100, 200)
+    assert _rmse(on.gap_m[calm], truth["gap_m"][calm]) < 0.3 * SD["gap"]
+    assert _rmse(on.v_l_mps[calm], truth["v_l_mps"][calm]) < 0.15
+
+
+def test_cut_in_threshold_scales_with_the_gap_noise():
+    t, _, meas = _cut_in_truth(0)
+    meas = {k: v.copy() for k, v in meas.items()}
+    meas["gap_m"][450:] += 6.0  # a 6 m step at sample 450
+    # NOISE (sd_gap 0.5 m): threshold max(2.5, 5·√(2·0.5² + 0.1²·0.3²/2)) = 3.54 m
+    assert np.flatnonzero(smooth_kinematics(t, **meas, noise=NOISE).leader_change).tolist() == [300, 450, 600]
+    # sd_gap 1.2 m: 5·√(2·1.2² + 0.1²·0.3²/2) = 8.49 m, the 6 m step is noise, the leader changes are not
+    noisy = KalmanNoise(**{**NOISE.__dict__, "sd_gap_m": 1.2})
+    assert np.flatnonzero(smooth_kinematics(t, **meas, noise=noisy).leader_change).tolist() == [300, 600]
+    # a floor above the step and below the leader changes (12.8 and 14.2 m) decides alone
+    k = smooth_kinematics(t, **meas, noise=NOISE, cut_in_gap_m=9.5)
+    assert np.flatnonzero(k.leader_change).tolist() == [300, 600]
+    # no test across a missing gap: the new leader then starts a segment as after any sensor gap
+    meas["gap_m"][300] = np.nan
+    assert np.flatnonzero(smooth_kinematics(t, **meas, noise=NOISE).leader_change).tolist() == [450, 600]
+    for bad in (0.0, -1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="cut_in_gap_m"):
+            smooth_kinematics(t, **meas, noise=NOISE, cut_in_gap_m=bad)
+
+
+@pytest.mark.parametrize("road", ["highway", "rural", "urban", "congested"])
+def test_no_false_leader_changes_in_genuine_following(road):
+    """Ten minutes of genuine following per road and seed (make_trip's radar: N(0, 0.15 m), 0.1 m
+    rounding, relative speed N(0, 0.1 m/s)): the continuity residual has SD 0.22 m and stays below 0.95 m
+    (measured: at most 0.92 m over 16 such trips), far below the 2.5 m threshold of the default noise —
+    zero detections, and then the outputs are bitwise those without detection."""
+    for seed in (1, 2):
+        df, _ = traffic.make_trip(road, 600.0, rng=np.random.default_rng(seed))
+        args = {
+            "gap_m": df["leader_gap_m"].to_numpy(),
+            "rel_speed_mps": df["leader_rel_speed_mps"].to_numpy(),
+            "speed_mps": df["speed_mps"].to_numpy(),
+            "acc_mps2": df["acc_mps2"].to_numpy(),
+        }
+        t = df.index.to_numpy()
+        resid = np.diff(args["gap_m"]) - DT * 0.5 * (args["rel_speed_mps"][1:] + args["rel_speed_mps"][:-1])
+        assert np.max(np.abs(resid)) < 0.95
+        k = smooth_kinematics(t, **args)
+        assert int(k.leader_change.sum()) == 0
+        off = smooth_kinematics(t, **args, cut_in_gap_m=None)
+        assert np.array_equal(k.gap_m, off.gap_m) and np.array_equal(k.a_l_mps2, off.a_l_mps2)
+
+
+@pytest.mark.skipif(not OPENACC.exists(), reason="shared OpenACC data not present")
+@pytest.mark.parametrize("follower", [2, 3, 4, 5])
+def test_openacc_platoon_has_no_leader_change(follower):
+    """The ZalaZone platoon keeps its order for the whole run: no cut-in happens, and none is detected. The
+    largest continuity residual of the raw gap is 0.12 m (follower 4), 20× below the threshold."""
+    df = pd.read_csv(OPENACC, skiprows=5)
+    t = df["Time"].to_numpy(float)
+    gap = df[f"IVS{follower - 1}"].to_numpy(float)
+    rel = df[f"Speed{follower - 1}"].to_numpy(float) - df[f"Speed{follower}"].to_numpy(float)
+    resid = np.diff(gap) - np.diff(t) * 0.5 * (rel[1:] + rel[:-1])
+    assert np.nanmax(np.abs(resid)) < 0.13
+    k = smooth_kinematics(t, gap_m=gap, rel_speed_mps=rel, speed_mps=df[f"Speed{follower}"].to_numpy(float))
+    assert int(k.leader_change.sum()) == 0
+
+
+@pytest.mark.skipif(not OPENACC.exists(), reason="shared OpenACC data not present")
+def test_openacc_cut_out_made_of_real_traces_is_detected_once():
+    """A cut-out assembled from real data: follower 3 follows vehicle 2 until sample 2000, then vehicle 2
+    leaves the lane and follower 3 follows vehicle 1, whose gap is IVS1 + 4.5 m (vehicle 2's length, not
+    in the file; any constant) + IVS2 — a jump of about 22 m with the real relative speeds on both sides."""
+    df = pd.read_csv(OPENACC, skiprows=5).iloc[1000:3000].reset_index(drop=True)  # no empty cells here
+    t = df["Time"].to_numpy(float)
+    v_1, v_2, v_3 = (df[f"Speed{i}"].to_numpy(float) for i in (1, 2, 3))
+    second = np.arange(t.size) >= 1000
+    gap = np.where(second, df["IVS1"] + 4.5 + df["IVS2"], df["IVS2"]).astype(float)
+    rel = np.where(second, v_1 - v_3, v_2 - v_3)
+    assert gap[1000] - gap[999] > 20.0
+    on = smooth_kinematics(t, gap_m=gap, rel_speed_mps=rel, speed_mps=v_3)
+    off = smooth_kinematics(t, gap_m=gap, rel_speed_mps=rel, speed_mps=v_3, cut_in_gap_m=None)
+    assert np.flatnonzero(on.leader_change).tolist() == [1000]
+    near = slice(980, 1020)
+    v_leader = np.where(second, v_1, v_2)[near]
+    assert np.max(np.abs(on.v_l_mps[near] - v_leader)) < 0.2
+    assert np.max(np.abs(off.v_l_mps[near] - v_leader)) > 2.0
+    # the smoothed gap stays on each level (within the 0.25 m the real GPS speeds and gaps disagree by
+    # anyway, test_openacc_speeds_integrate_to_measured_gaps); without the reset it ramps over metres
+    assert np.max(np.abs(on.gap_m[near] - gap[near])) < 0.4
+    assert np.max(np.abs(off.gap_m[near] - gap[near])) > 3.0
+
+
+def test_tune_noise_on_a_trip_with_leader_changes():
+    """The two gap jumps would otherwise be fitted as noise: without detection the tuned gap SD doubles."""
+    t, _, meas = _cut_in_truth(0, n=3000)
+    res = tune_noise(t, **meas, initial=DEFAULT_NOISE)
+    assert res.converged and res.warnings == ()
+    assert_allclose(res.noise.sd_gap_m, SD["gap"], rtol=0.05)
+    assert_allclose(res.noise.sd_rel_speed_mps, SD["rel"], rtol=0.05)
+    # tuned on the segmentation its own SDs give
+    k = filter_kinematics(t, **meas, noise=res.noise)
+    assert np.flatnonzero(k.leader_change).tolist() == [300, 600]
+    assert_allclose(res.loglik, k.loglik, rtol=1e-9)
+    blind = tune_noise(t, **meas, initial=DEFAULT_NOISE, cut_in_gap_m=None)
+    assert blind.noise.sd_gap_m > 1.8 * SD["gap"] and blind.loglik < res.loglik - 3000
