@@ -2,7 +2,7 @@
 
 from app.models.acc import AccCalibration, EcoLibraryEntry
 from app.models.base import Base, UtcDateTime, utcnow
-from app.models.fuel_model import DriverEffects, DriverStats, FuelModelVersion
+from app.models.fuel_model import DriverEffects, DriverStats, DriverTripStats, FuelModelVersion
 from app.models.job import JOB_STATUSES, Job
 from app.models.pems import PemsValidation
 from app.models.tenancy import ROLES, ApiToken, Driver, Fleet, User, Vehicle
@@ -19,6 +19,7 @@ __all__ = [
     "Driver",
     "DriverEffects",
     "DriverStats",
+    "DriverTripStats",
     "EcoLibraryEntry",
     "Fleet",
     "FuelModelVersion",

@@ -25,7 +25,10 @@ class FuelModelVersion(CreatedMixin, Base):
 
 
 class DriverStats(TimestampMixin, Base):
-    """Additive sufficient statistics of one driver's data for one fuel model (serialised GroupStats)."""
+    """Additive sufficient statistics of one driver's data for one fuel model (serialised GroupStats).
+
+    The total over the driver's trips; each trip's share is a ``driver_trip_stats`` row.
+    """
 
     __tablename__ = "driver_stats"
     __table_args__ = (UniqueConstraint("driver_id", "fuel_model_id"),)
@@ -33,6 +36,24 @@ class DriverStats(TimestampMixin, Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     driver_id: Mapped[int] = mapped_column(ForeignKey("drivers.id", ondelete="CASCADE"))
     fuel_model_id: Mapped[int] = mapped_column(ForeignKey("fuel_models.id", ondelete="CASCADE"), index=True)
+    stats: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    n: Mapped[int] = mapped_column(default=0)
+
+
+class DriverTripStats(TimestampMixin, Base):
+    """One trip's share of a driver's statistics under one fuel model (serialised GroupStats).
+
+    ``driver_stats`` holds the sum of these rows; the unique constraint's index, led by (driver_id,
+    fuel_model_id), serves the lookups of one driver's rows under one model.
+    """
+
+    __tablename__ = "driver_trip_stats"
+    __table_args__ = (UniqueConstraint("driver_id", "fuel_model_id", "trip_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    driver_id: Mapped[int] = mapped_column(ForeignKey("drivers.id", ondelete="CASCADE"))
+    fuel_model_id: Mapped[int] = mapped_column(ForeignKey("fuel_models.id", ondelete="CASCADE"), index=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
     stats: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     n: Mapped[int] = mapped_column(default=0)
 

@@ -16,10 +16,19 @@ Tables 5 and 8). That use is recorded as the fleet's *built-in* row, version 0, 
 never active, so driver statistics and effects computed while it was in use have a model row to belong
 to (and a first fleet fit of model 42 can reduce them).
 
-Driver statistics (``driver_stats.stats``) hold the driver's total ``GroupStats.to_dict()`` (so
-``GroupStats.from_dict(row.stats)`` reads them) plus ``trips``: each trip's own contribution by trip id.
-The total is always the sum of the per-trip contributions, so re-scoring a trip replaces its share
-instead of adding it twice.
+Driver statistics are kept per driver and fuel model in two tables, both holding a serialised
+``GroupStats.to_dict()`` (``GroupStats.from_dict(row.stats)`` reads them):
+
+- ``driver_trip_stats``: one row per scored trip, that trip's own share (UNIQUE driver, model, trip);
+- ``driver_stats``: the driver's total, the sum of those rows (its size does not grow with the trips).
+
+Scoring a trip upserts its row and updates the total as total − old share + new share, under a lock of
+the total's row (PostgreSQL ``FOR UPDATE``; SQLite: a no-op UPDATE takes the write lock first), so
+re-scoring replaces a share instead of adding it twice and concurrent trips of one driver both count.
+The total is recomputed from the rows only when that is not possible (the formula's columns changed,
+the total is unreadable, or its n is not the rows' Σ n). ``driver_stats_excluding`` is the total minus
+one trip's row. Deleting a trip takes its shares out of the totals (:func:`remove_trip_stats`, called by
+``app.services.trips.delete_trip``); n is clamped at 0 and an emptied total is reset to zeros.
 """
 
 from __future__ import annotations
@@ -39,7 +48,7 @@ from app.engine import lmm
 from app.engine.lmm.formula import INTERCEPT
 from app.engine.lmm.params import LmmParams
 from app.engine.lmm.stats import stat_columns
-from app.models import DriverStats, FuelModelVersion
+from app.models import DriverStats, DriverTripStats, FuelModelVersion
 from app.serialize import json_safe
 
 BUILTIN_VERSION = 0
@@ -363,6 +372,31 @@ def _stats_of(d: Mapping[str, Any], columns: tuple[str, ...]) -> lmm.GroupStats:
     )
 
 
+def _zero_stats(columns: tuple[str, ...]) -> lmm.GroupStats:
+    k = len(columns)
+    return lmm.GroupStats(columns, np.zeros((k, k)), 0)
+
+
+def _stored_stats(d: Mapping[str, Any] | None, columns: tuple[str, ...]) -> lmm.GroupStats | None:
+    """A stored serialised GroupStats if it is over ``columns`` and readable, else None."""
+    if not d or not columns or tuple(d.get("columns") or ()) != columns:
+        return None
+    try:
+        return _stats_of(d, columns)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _minus(total: lmm.GroupStats, share: lmm.GroupStats) -> lmm.GroupStats:
+    """``total`` without ``share``; n clamped at 0, and zeros once nothing is left (no floating residue)."""
+    n = total.n - share.n
+    if n <= 0:
+        return _zero_stats(total.columns)
+    return lmm.GroupStats(
+        total.columns, total.crossprod - share.crossprod, n, total.sum_log_w - share.sum_log_w
+    )
+
+
 def _stats_row(
     session: Session, driver_id: int, fuel_model_id: int, *, lock: bool = False
 ) -> DriverStats | None:
@@ -376,32 +410,90 @@ def _stats_row(
     return session.scalars(query).first()
 
 
+def _share_row(
+    session: Session, driver_id: int, fuel_model_id: int, trip_id: int, *, fresh: bool = False
+) -> DriverTripStats | None:
+    query = select(DriverTripStats).where(
+        DriverTripStats.driver_id == driver_id,
+        DriverTripStats.fuel_model_id == fuel_model_id,
+        DriverTripStats.trip_id == trip_id,
+    )
+    if fresh:
+        query = query.execution_options(populate_existing=True)
+    return session.scalars(query).first()
+
+
+def _shares_n(session: Session, driver_id: int, fuel_model_id: int) -> int:
+    """Σ n over the driver's trip shares under the model (a consistency check of the stored total's n)."""
+    return int(
+        session.scalar(
+            select(func.coalesce(func.sum(DriverTripStats.n), 0)).where(
+                DriverTripStats.driver_id == driver_id, DriverTripStats.fuel_model_id == fuel_model_id
+            )
+        )
+    )
+
+
+def _recomputed_total(
+    session: Session, driver_id: int, fuel_model_id: int, columns: tuple[str, ...]
+) -> lmm.GroupStats:
+    """The sum of all trip shares over ``columns`` (trip-id order); shares over other columns are deleted.
+
+    ``columns`` empty (not known from the total or a new share): the columns of the latest trip's share.
+    """
+    rows = session.scalars(
+        select(DriverTripStats)
+        .where(DriverTripStats.driver_id == driver_id, DriverTripStats.fuel_model_id == fuel_model_id)
+        .order_by(DriverTripStats.trip_id)
+        .execution_options(populate_existing=True)
+    ).all()
+    if not columns and rows:
+        columns = tuple((rows[-1].stats or {}).get("columns") or ())
+    total = _zero_stats(columns)
+    for r in rows:
+        share = _stored_stats(r.stats, columns)
+        if share is None:
+            # a share over other columns (the formula changed under the same model row): restart without it
+            session.delete(r)
+        else:
+            total = total + share
+    session.flush()
+    return total
+
+
 def driver_stats_excluding(
     session: Session, driver_id: int, fuel_model_id: int, formula: str, exclude_trip_id: int | None = None
 ) -> lmm.GroupStats | None:
     """The driver's accumulated statistics under a model, without the share of trip ``exclude_trip_id``.
 
-    Returns None when the driver has no statistics (or none over the formula's columns) besides that trip.
+    The stored total minus that trip's row (two rows read, however many trips the driver has). Returns
+    None when the driver has no statistics (or none over the formula's columns) besides that trip.
     """
     row = _stats_row(session, driver_id, fuel_model_id)
-    if row is None or not row.stats:
+    if row is None:
         return None
     columns = stat_columns(lmm.parse_formula(formula))
-    if tuple(row.stats.get("columns") or ()) != columns:
+    total = _stored_stats(row.stats, columns)
+    if total is None:
         return None
-    trips = row.stats.get("trips") or {}
-    kept = [trips[k] for k in sorted(trips, key=int) if exclude_trip_id is None or int(k) != exclude_trip_id]
-    total: lmm.GroupStats | None = None
-    for d in kept:
-        s = _stats_of(d, columns)
-        total = s if total is None else total + s
-    return total
+    if exclude_trip_id is not None:
+        share_row = _share_row(session, driver_id, fuel_model_id, exclude_trip_id)
+        share = None if share_row is None else _stored_stats(share_row.stats, columns)
+        if share is not None:
+            total = _minus(total, share)
+    return total if total.n > 0 else None
 
 
 def save_driver_trip_stats(
     session: Session, driver_id: int, fuel_model_id: int, trip_id: int, trip_stats: lmm.GroupStats | None
 ) -> DriverStats | None:
-    """Set trip ``trip_id``'s share of the driver's statistics (None removes it) and refresh the total."""
+    """Set trip ``trip_id``'s share of the driver's statistics (None removes it) and refresh the total.
+
+    The share is an upsert of its ``driver_trip_stats`` row; the total becomes total − old share + new
+    share. It is recomputed from all rows instead when it cannot be updated so: the columns changed (shares
+    over other columns are then dropped), the stored total is unreadable, or its n differs from the rows'
+    (a share went missing, e.g. a trip row deleted without :func:`remove_trip_stats`).
+    """
     if session.get_bind().dialect.name == "sqlite":
         # SQLite has no FOR UPDATE: a no-op UPDATE takes the database write lock before the total is read,
         # so two workers scoring trips of one driver cannot both add to the same old total
@@ -412,8 +504,13 @@ def save_driver_trip_stats(
             .execution_options(synchronize_session=False)
         )
     row = _stats_row(session, driver_id, fuel_model_id, lock=True)
+    # the total's row lock also guards the driver's share rows: every writer of them takes it first
+    share_row = _share_row(session, driver_id, fuel_model_id, trip_id, fresh=True)
     if row is None:
         if trip_stats is None:
+            if share_row is not None:
+                session.delete(share_row)
+                session.flush()
             return None
         row = DriverStats(driver_id=driver_id, fuel_model_id=fuel_model_id, stats={}, n=0)
         try:
@@ -421,30 +518,63 @@ def save_driver_trip_stats(
                 session.add(row)
                 session.flush()
         except IntegrityError:
+            # another worker created it first; wait for its lock, then read its shares again
             row = _stats_row(session, driver_id, fuel_model_id, lock=True)
             if row is None:
                 raise
-    old = dict(row.stats or {})
-    columns = tuple(old.get("columns") or (trip_stats.columns if trip_stats is not None else ()))
-    trips = dict(old.get("trips") or {})
-    if trip_stats is not None and trip_stats.columns != columns:
-        # the formula's columns changed under the same model row: restart from this trip
-        columns, trips = trip_stats.columns, {}
-    trips.pop(str(trip_id), None)
-    if trip_stats is not None:
-        d = trip_stats.to_dict()
-        trips[str(trip_id)] = {"crossprod": d["crossprod"], "n": d["n"], "sum_log_w": d["sum_log_w"]}
-    total: lmm.GroupStats | None = None
-    for key in sorted(trips, key=int):
-        s = _stats_of(trips[key], columns)
-        total = s if total is None else total + s
-    if total is None:
-        k = len(columns)
-        total = lmm.GroupStats(columns, np.zeros((k, k)), 0)
-    row.stats = json_safe({**total.to_dict(), "trips": trips})
+            share_row = _share_row(session, driver_id, fuel_model_id, trip_id, fresh=True)
+    columns = trip_stats.columns if trip_stats is not None else tuple((row.stats or {}).get("columns") or ())
+    total = _stored_stats(row.stats, columns)
+    old = None if share_row is None else _stored_stats(share_row.stats, columns)
+    incremental = (
+        total is not None
+        and (share_row is None or old is not None)
+        and total.n == _shares_n(session, driver_id, fuel_model_id)
+    )
+    if trip_stats is None:
+        if share_row is not None:
+            session.delete(share_row)
+    else:
+        share = json_safe(trip_stats.to_dict())
+        if share_row is None:
+            session.add(
+                DriverTripStats(
+                    driver_id=driver_id,
+                    fuel_model_id=fuel_model_id,
+                    trip_id=trip_id,
+                    stats=share,
+                    n=int(trip_stats.n),
+                )
+            )
+        else:
+            share_row.stats, share_row.n = share, int(trip_stats.n)
+    session.flush()
+    if incremental:
+        if old is not None:
+            total = _minus(total, old)
+        if trip_stats is not None:
+            total = total + trip_stats
+    else:
+        total = _recomputed_total(session, driver_id, fuel_model_id, columns)
+    row.stats = json_safe(total.to_dict())
     row.n = int(total.n)
     session.flush()
     return row
+
+
+def remove_trip_stats(session: Session, trip_id: int) -> int:
+    """Take trip ``trip_id``'s shares out of its drivers' totals (call before deleting the trip row).
+
+    Returns the number of shares removed (one per driver and fuel model the trip was scored under).
+    """
+    keys = session.execute(
+        select(DriverTripStats.driver_id, DriverTripStats.fuel_model_id)
+        .where(DriverTripStats.trip_id == trip_id)
+        .order_by(DriverTripStats.driver_id, DriverTripStats.fuel_model_id)
+    ).all()
+    for driver_id, fuel_model_id in keys:
+        save_driver_trip_stats(session, driver_id, fuel_model_id, trip_id, None)
+    return len(keys)
 
 
 def random_effects_record(

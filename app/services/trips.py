@@ -195,8 +195,12 @@ def list_trips(
 
 def delete_trip(session: Session, storage: Storage, principal: Principal, trip_id: int) -> None:
     """Remove the trip and its results; its blob goes too unless another trip has the same bytes."""
+    from app.services.fuel_models import remove_trip_stats
+
     trip = get_trip(session, principal, trip_id)
     sha256, trace_path = trip.blob_sha256, storage.trace_path(trip.id)
+    # the cascade would drop the trip's statistics rows but not their shares in the drivers' totals
+    remove_trip_stats(session, trip.id)
     session.execute(delete(Trip).where(Trip.id == trip.id))
     session.expunge(trip)
     others = _blob_referenced(session, sha256)
