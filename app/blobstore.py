@@ -51,10 +51,19 @@ class BlobStore:
         return self.root / sha256[:2] / sha256[2:]
 
     def put(self, data: bytes) -> tuple[str, bool]:
-        """Store ``data``; returns its SHA-256 and whether a new file was written."""
+        """Store ``data``; returns its SHA-256 and whether a new file was written.
+
+        Storing bytes that already exist touches the file (mtime = now), so a sweeper with a grace period
+        (``ecoleaf gc-blobs``) never takes a blob that an upload in flight has just reused.
+        """
         sha256 = hashlib.sha256(data).hexdigest()
         path = self.path(sha256)
         if path.exists():
+            try:
+                os.utime(path)
+            except FileNotFoundError:  # swept between the check and the touch: write it again
+                write_durably(path, lambda fh: fh.write(data))
+                return sha256, True
             return sha256, False
         write_durably(path, lambda fh: fh.write(data))
         return sha256, True

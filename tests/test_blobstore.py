@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import time
 
 import pytest
 
@@ -14,8 +16,10 @@ def test_layout_and_idempotence(tmp_path) -> None:
     data = b"(1625042000.000000) can0 7E8#03410D3200000000\n"
     sha = hashlib.sha256(data).hexdigest()
     assert store.put(data) == (sha, True)
-    assert store.put(data) == (sha, False)
     path = tmp_path / "blobs" / sha[:2] / sha[2:]
+    os.utime(path, (1_000_000_000, 1_000_000_000))  # an old blob (2001) ...
+    assert store.put(data) == (sha, False)
+    assert path.stat().st_mtime > time.time() - 60  # ... is touched when the same bytes come again
     assert path.read_bytes() == data and store.read(sha) == data
     assert store.files() == [path]
     store.delete(sha)

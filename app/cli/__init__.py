@@ -21,6 +21,7 @@ COMMAND_MODULES: dict[str, str] = {
     "calibrate-acc": "acc",
     "migrate": "admin", "serve": "admin", "worker": "admin", "demo": "admin",
     "fleet": "admin", "vehicle": "admin", "driver": "admin", "user": "admin", "token": "admin",
+    "gc-blobs": "admin",
     "fit-model": "fit",
     "fuel-dataset": "fuel",
     "ingest": "ingest",

@@ -82,6 +82,16 @@ def test_upload_over_the_size_limit(small_client, tenant, settings, session_fact
     assert counts(session_factory, settings.data_dir) == NOTHING
 
 
+def test_unauthenticated_upload_is_refused_before_the_body_is_read(small_client, settings, session_factory):
+    """Authentication comes first: an over-limit body from an unknown caller gets 401, not 413."""
+    big = canonical_csv(n=3000)
+    for headers in ({}, {"Authorization": "Bearer not-a-token"}):
+        r = small_client.post("/api/v1/trips", files={"file": ("big.csv", big)}, headers=headers)
+        assert r.status_code == 401, r.text
+        assert r.headers["content-type"] == "application/problem+json"
+    assert counts(session_factory, settings.data_dir) == NOTHING
+
+
 def _zip(data: bytes) -> bytes:
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:

@@ -133,10 +133,10 @@ def _upload_vehicle(session, principal: Principal, vehicle_id: int | None):
     summary="Upload a trip trace",
 )
 def upload_trip(
+    principal: CurrentPrincipal,  # first: an unknown caller is refused before any of the body is read
     body: UploadDep,
     response: Response,
     session: SessionDep,
-    principal: CurrentPrincipal,
     storage: StorageDep,
     executor: ExecutorDep,
     settings: SettingsDep,
