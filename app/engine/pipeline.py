@@ -72,6 +72,12 @@ def preprocess(
 ) -> tuple[TripKinematics, list[str]]:
     """Canonical trace → :class:`eco_driver.TripKinematics` on the control grid (module docstring, steps 1–3).
 
+    Where the smoother detects a leader change (a cut-in or cut-out: the radar gap jumps between two grid
+    samples, ``kalman.Kinematics.leader_change``) the gap, leader speed and leader acceleration are NaN at
+    that one sample, so downstream sees two leader segments: the per-minute calibration keeps the longest
+    contiguous stretch (one side of the change) and the eco loop follows the new leader only once it is
+    ahead of the simulated car. The count goes into the warnings.
+
     Parameters
     ----------
     trace_df : pandas.DataFrame
@@ -119,7 +125,14 @@ def preprocess(
     a_f = np.asarray(smooth.a_f_mps2, dtype=float)
     x_f = np.concatenate([[0.0], np.cumsum(0.5 * (v_f[1:] + v_f[:-1]) * dt)])
     if has_leader:
-        leader_seen = np.isfinite(gap_raw)
+        changes = np.asarray(smooth.leader_change, dtype=bool)
+        leader_seen = np.isfinite(gap_raw) & ~changes
+        n_changes = int(np.count_nonzero(changes))
+        if n_changes:
+            warnings.append(
+                f"{n_changes} leader change(s) (cut-in or cut-out: the radar gap jumped); "
+                "the leader is taken as a new one from there"
+            )
         gap = np.where(leader_seen, np.asarray(smooth.gap_m, dtype=float), np.nan)
         v_l = np.where(leader_seen, np.maximum(np.asarray(smooth.v_l_mps, dtype=float), 0.0), np.nan)
         a_l = np.where(leader_seen, np.asarray(smooth.a_l_mps2, dtype=float), np.nan)

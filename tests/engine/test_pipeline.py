@@ -201,6 +201,7 @@ def test_openacc_followers_never_collide(follower):
     gap = res.eco.gap_m[np.isfinite(res.eco.gap_m)]
     assert gap.size > 3000 and gap.min() > 0.5
     assert not any("simulated gap" in w for w in res.warnings)
+    assert not any("leader change" in w for w in res.warnings)  # the platoon keeps its order (test_kalman)
     assert len(res.calibrations) == len(res.minutes)  # one learning-mode window per minute
     assert any(c is not None and c.refused is None for c in res.calibrations)
 
@@ -262,3 +263,54 @@ def test_input_validation():
         score_trip(df.iloc[::-1], PROFILE, None)
     with pytest.raises(ValueError, match="trace_df"):
         score_trip(df.to_numpy(), PROFILE, None)
+
+
+def _cut_in_trip():
+    """A rural eco follower (known β); car B cuts in 15 m ahead of it at t = 105 s (sample 1050, moving
+    0.1 m/s faster than A) and leaves at t = 150 s (sample 1500): radar gap jumps of −15.2 m and +10.6 m."""
+    df, truth = traffic.make_trip("rural", 180.0, rng=np.random.default_rng(21))
+    t = df.index.to_numpy()
+    on_b = (t >= 105.0) & (t < 150.0)
+    cut = df.copy()
+    cut.loc[on_b, "leader_gap_m"] = df.loc[on_b, "leader_gap_m"] - 15.0 + 0.1 * (t[on_b] - 105.0)
+    cut.loc[on_b, "leader_rel_speed_mps"] = df.loc[on_b, "leader_rel_speed_mps"] + 0.1
+    true_gap = np.where(on_b, truth.gap_m - 15.0 + 0.1 * (t - 105.0), truth.gap_m)
+    return df, cut, truth, true_gap
+
+
+def test_cut_in_splits_the_leader_and_the_minute_calibration():
+    df, cut, truth, true_gap = _cut_in_trip()
+    gap_obs = cut["leader_gap_m"].to_numpy()
+    assert gap_obs[1050] - gap_obs[1049] < -15.0 and gap_obs[1500] - gap_obs[1499] > 10.0
+    kin, warnings = preprocess(cut, PROFILE)
+    msg = "2 leader change(s) (cut-in or cut-out: the radar gap jumped); the leader is taken as a new one from there"
+    assert msg in warnings
+    for name in ("gap_m", "v_leader_mps", "a_leader_mps2"):
+        values = getattr(kin, name)
+        assert np.flatnonzero(np.isnan(values)).tolist() == [1050, 1500], name
+    # each side of a change is on its own leader: no ramp between the gap levels
+    sides = [1040, 1049, 1051, 1060, 1490, 1499, 1501, 1510]
+    assert_allclose(kin.gap_m[sides], true_gap[sides], atol=0.3)
+    base_kin, base_warnings = preprocess(df, PROFILE)
+    assert not any("leader change" in w for w in base_warnings) and np.isfinite(base_kin.gap_m).all()
+
+    res = score_trip(cut, PROFILE, None)
+    base = score_trip(df, PROFILE, None)
+    assert msg in res.warnings
+    assert [m.leaf for m in res.minutes] == ["green"] * 3
+    # minute 1 (samples 600-1199): the longest contiguous stretch is leader A's, samples 600-1049
+    cal, cal_base = res.calibrations[1], base.calibrations[1]
+    assert cal.refused is None and cal.converged and cal_base.n == 600
+    assert cal.n == 450 and cal.warnings == (
+        "used the longest contiguous car-following stretch: 450 of 600 samples",
+    )
+    assert_allclose(cal.time_gap_s, truth.time_gap_s, rtol=0.05)  # A's side: the follower's true time gap
+    # the eco car follows B from the sample after the cut-in (B is ahead of it): its gap drops by B's jump,
+    # then opens to its own equilibrium s0 + T·v behind B; after the cut-out it follows A again
+    eco_gap = np.asarray(res.eco.gap_m)
+    assert np.flatnonzero(np.isnan(eco_gap[1000:1600])).tolist() == [50, 500]
+    assert_allclose(eco_gap[1051] - eco_gap[1049], kin.gap_m[1051] - kin.gap_m[1049], atol=0.5)
+    assert res.minutes[1].min_eco_gap_m < 20.0 < base.minutes[1].min_eco_gap_m
+    equilibrium = truth.standstill_gap_m + truth.time_gap_s * np.asarray(res.eco.speed_mps)
+    assert abs(eco_gap[1490] - equilibrium[1490]) < 2.0
+    assert_allclose(eco_gap[1501] - eco_gap[1499], kin.gap_m[1501] - kin.gap_m[1499], atol=0.5)
