@@ -440,20 +440,37 @@ def _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s, cut_
     return t, np.ascontiguousarray(z), leader, change
 
 
+@njit(cache=True)
 def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m):
-    """True at sample k where the gap jumps from k−1 (continuity residual test, module docstring)."""
-    gap, rel = z[:, 0], z[:, 1]
-    dt = np.diff(t)
-    rel_prev, rel_next = rel[:-1], rel[1:]
-    has_prev, has_next = ~np.isnan(rel_prev), ~np.isnan(rel_next)
-    rel_mean = np.where(
-        has_prev & has_next, 0.5 * (rel_prev + rel_next), np.where(has_prev, rel_prev, rel_next)
-    )
-    n_rel = np.maximum(has_prev.astype(float) + has_next, 1.0)
-    resid = gap[1:] - gap[:-1] - dt * rel_mean  # NaN where a gap or both relative speeds are missing
-    sigma = np.sqrt(2.0 * sd_gap_m**2 + dt * dt * sd_rel_speed_mps**2 / n_rel)
-    change = np.zeros(t.size, dtype=bool)
-    change[1:] = np.abs(resid) > np.maximum(cut_in_gap_m, _CUT_IN_SIGMAS * sigma)  # NaN compares False
+    """True at sample k where the gap jumps from k−1 (continuity residual test, module docstring).
+
+    One pass without temporaries (numba): a vectorised numpy version costs ~1 ms per hour of 10 Hz data,
+    6 % of the causal filter.
+    """
+    n = t.shape[0]
+    change = np.zeros(n, dtype=np.bool_)
+    var_gap = 2.0 * sd_gap_m * sd_gap_m
+    var_rel = sd_rel_speed_mps * sd_rel_speed_mps
+    floor2 = cut_in_gap_m * cut_in_gap_m
+    k2 = _CUT_IN_SIGMAS * _CUT_IN_SIGMAS
+    for k in range(1, n):
+        g0 = z[k - 1, 0]
+        g1 = z[k, 0]
+        if np.isnan(g0) or np.isnan(g1):
+            continue
+        r0 = z[k - 1, 1]
+        r1 = z[k, 1]
+        dt = t[k] - t[k - 1]
+        if np.isnan(r0) and np.isnan(r1):
+            continue
+        if np.isnan(r0):
+            rel, n_rel = r1, 1.0
+        elif np.isnan(r1):
+            rel, n_rel = r0, 1.0
+        else:
+            rel, n_rel = 0.5 * (r0 + r1), 2.0
+        resid = g1 - g0 - dt * rel
+        change[k] = resid * resid > max(floor2, k2 * (var_gap + dt * dt * var_rel / n_rel))
     return change
 
 
