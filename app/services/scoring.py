@@ -9,7 +9,8 @@ accumulated statistics under it and the eco library of fleet + vehicle class, an
 the job runner commits):
 
 - ``minute_scores`` and ``acc_calibrations`` of the trip: deleted, then inserted (re-scoring replaces);
-- ``driver_stats``: this trip's share of the driver's sufficient statistics replaced, total recomputed;
+- ``driver_stats``: this trip's share of the driver's sufficient statistics upserted (its ``driver_trip_stats``
+  row) and the total updated by the difference;
 - ``driver_effects``: the random effects used for this trip (BLUP with a fitted model, zeros with the
   built-in one) upserted;
 - ``eco_library_entries``: the trip's candidates (minutes with ratio < 1.0) replaced;

@@ -20,7 +20,16 @@ from app.engine.synth.panel import THESIS_42, make_panel
 from app.engine.synth.traffic import make_trip, write_canonical_csv
 from app.ingest import read_trace
 from app.jobs import enqueue
-from app.models import AccCalibration, DriverEffects, DriverStats, EcoLibraryEntry, Job, MinuteScore, Trip
+from app.models import (
+    AccCalibration,
+    DriverEffects,
+    DriverStats,
+    DriverTripStats,
+    EcoLibraryEntry,
+    Job,
+    MinuteScore,
+    Trip,
+)
 from app.services import fuel_models as fuel_model_service
 from app.services.scoring import PROBLEM_PREFIX
 from app.services.trips import trip_summary
@@ -295,4 +304,7 @@ def test_two_workers_scoring_one_drivers_trips_at_once_keep_both_shares(
     with session_factory() as session:
         row = session.scalars(select(DriverStats)).one()
         assert row.n == want > 0
-        assert sorted(map(int, row.stats["trips"])) == sorted(ids)
+        shares = session.scalars(
+            select(DriverTripStats).where(DriverTripStats.driver_id == tenant.driver_id)
+        ).all()
+        assert sorted(r.trip_id for r in shares) == sorted(ids) and "trips" not in row.stats
