@@ -59,6 +59,7 @@ from numba import njit
 from scipy import optimize
 
 __all__ = [
+    "DEFAULT_CUT_IN_GAP_M",
     "DEFAULT_NOISE",
     "KalmanNoise",
     "Kinematics",
@@ -74,6 +75,8 @@ _DIFFUSE = np.array([1.0e6, 1.0e4, 1.0e2, 1.0e4, 1.0e2])
 #: Leader-change threshold in SDs of the gap continuity residual (module docstring): 5σ is a per-sample
 #: Gaussian false-alarm probability of 6e-7, 0.02 per hour at 10 Hz.
 _CUT_IN_SIGMAS = 5.0
+#: Default ``cut_in_gap_m`` [m]: the smallest gap jump taken as a leader change (module docstring).
+DEFAULT_CUT_IN_GAP_M = 2.5
 _SEGMENTATION_ROUNDS = 3
 
 
@@ -521,7 +524,7 @@ def smooth_kinematics(
     acc_mps2=None,
     noise: KalmanNoise = DEFAULT_NOISE,
     leader_hold_s: float = 2.0,
-    cut_in_gap_m: float | None = 2.5,
+    cut_in_gap_m: float | None = DEFAULT_CUT_IN_GAP_M,
 ) -> Kinematics:
     """Offline RTS-smoothed gap, speeds and accelerations (uses past and future samples).
 
@@ -562,7 +565,7 @@ def filter_kinematics(
     acc_mps2=None,
     noise: KalmanNoise = DEFAULT_NOISE,
     leader_hold_s: float = 2.0,
-    cut_in_gap_m: float | None = 2.5,
+    cut_in_gap_m: float | None = DEFAULT_CUT_IN_GAP_M,
 ) -> Kinematics:
     """Causal Kalman-filtered kinematics for live data (sample k uses samples ≤ k only).
 
@@ -582,7 +585,7 @@ def innovation_loglik(
     acc_mps2=None,
     noise: KalmanNoise = DEFAULT_NOISE,
     leader_hold_s: float = 2.0,
-    cut_in_gap_m: float | None = 2.5,
+    cut_in_gap_m: float | None = DEFAULT_CUT_IN_GAP_M,
 ) -> float:
     """Innovation (prediction-error) log-likelihood of the measurements under ``noise`` [-]."""
     return filter_kinematics(
@@ -607,7 +610,7 @@ def tune_noise(
     initial: KalmanNoise = DEFAULT_NOISE,
     tune: tuple[str, ...] | None = None,
     leader_hold_s: float = 2.0,
-    cut_in_gap_m: float | None = 2.5,
+    cut_in_gap_m: float | None = DEFAULT_CUT_IN_GAP_M,
     sd_floor: float = 0.01,
     maxiter: int = 400,
 ) -> NoiseTuning:

@@ -76,7 +76,10 @@ def preprocess(
     samples, ``kalman.Kinematics.leader_change``) the gap, leader speed and leader acceleration are NaN at
     that one sample, so downstream sees two leader segments: the per-minute calibration keeps the longest
     contiguous stretch (one side of the change) and the eco loop follows the new leader only once it is
-    ahead of the simulated car. The count goes into the warnings.
+    ahead of the simulated car. The count goes into the warnings. A radar sampled off the grid (another rate,
+    jittered timestamps) is first tested on its own samples with the same rule (``kalman.DEFAULT_NOISE``,
+    ``kalman.DEFAULT_CUT_IN_GAP_M``): the grid points between the two raw samples of a change take the
+    nearer sample's leader (extrapolated with its relative speed) instead of a blend of the two leaders.
 
     Parameters
     ----------
@@ -110,6 +113,28 @@ def preprocess(
     speed_raw_ok = np.isfinite(speed)
     gap_raw = on_grid("leader_gap_m")
     rel_raw = on_grid("leader_rel_speed_mps")
+    gap_col = _column(trace_df, "leader_gap_m")
+    if gap_col is not None and not (t.shape == grid.shape and np.array_equal(t, grid)):
+        # A radar sampled off the grid: a grid point between the two raw samples of a leader change would
+        # interpolate between the two leaders. Put the jump between grid points instead: such a point
+        # takes the nearer raw sample's leader, extrapolated with its relative speed.
+        rel_col = _column(trace_df, "leader_rel_speed_mps")
+        ok = np.isfinite(gap_col)
+        t_g, g = t[ok], gap_col[ok]
+        r = np.full(g.shape, np.nan) if rel_col is None else rel_col[ok]
+        z = np.column_stack([g, r, np.full((g.size, 2), np.nan)])
+        sd_gap, sd_rel = kalman.DEFAULT_NOISE.sd_gap_m, kalman.DEFAULT_NOISE.sd_rel_speed_mps
+        raw_changes = np.flatnonzero(
+            kalman._leader_changes(t_g, z, sd_gap, sd_rel, kalman.DEFAULT_CUT_IN_GAP_M)
+        )
+        for j in raw_changes:
+            inside = np.arange(
+                np.searchsorted(grid, t_g[j - 1], "right"), np.searchsorted(grid, t_g[j], "left")
+            )
+            inside = inside[np.isfinite(gap_raw[inside])]
+            near = np.where(grid[inside] - t_g[j - 1] <= t_g[j] - grid[inside], j - 1, j)
+            gap_raw[inside] = g[near] + np.nan_to_num(r[near]) * (grid[inside] - t_g[near])
+            rel_raw[inside] = r[near]
     gap_raw[gap_raw > config.max_leader_gap_m] = np.nan
     rel_raw[~np.isfinite(gap_raw)] = np.nan
     acc_raw = on_grid("acc_mps2")

@@ -5,6 +5,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from numpy.testing import assert_allclose
 
@@ -314,3 +315,30 @@ def test_cut_in_splits_the_leader_and_the_minute_calibration():
     equilibrium = truth.standstill_gap_m + truth.time_gap_s * np.asarray(res.eco.speed_mps)
     assert abs(eco_gap[1490] - equilibrium[1490]) < 2.0
     assert_allclose(eco_gap[1501] - eco_gap[1499], kin.gap_m[1501] - kin.gap_m[1499], atol=0.5)
+
+
+def test_cut_in_of_a_radar_sampled_off_the_grid_is_one_clean_step():
+    """The cut-in trip with every sample's time jittered by up to ±0.04 s (a CAN logger's timestamps): plain
+    interpolation would put a grid point between the two leaders; preprocess puts the jump between grid
+    points, so each side stays on its own leader and each change is one detection."""
+    _, cut, truth, _ = _cut_in_trip()
+    rng = np.random.default_rng(5)
+    t_raw = cut.index.to_numpy() + rng.uniform(-0.04, 0.04, len(cut))
+    jittered = cut.set_axis(pd.Index(t_raw, name="t_s"), axis=0)
+    kin, warnings = preprocess(jittered, PROFILE)
+    grid = np.asarray(kin.t_s)
+    gap_a = np.interp(grid, truth.t_s, truth.gap_m)
+    gap_b = np.where((grid > 104.8) & (grid < 150.2), gap_a - 15.0 + 0.1 * (grid - 105.0), np.inf)
+
+    def off_both_leaders(gap):
+        return np.minimum(np.abs(gap - gap_a), np.abs(gap - gap_b))
+
+    # the scenario exercises the blend: plain interpolation leaves grid points metres from both leaders
+    blended = np.interp(grid, t_raw, cut["leader_gap_m"].to_numpy())
+    assert off_both_leaders(blended).max() > 2.5
+    msg = "2 leader change(s) (cut-in or cut-out: the radar gap jumped); the leader is taken as a new one from there"
+    assert msg in warnings
+    changes = np.flatnonzero(np.isnan(kin.gap_m))
+    assert changes.size == 2 and abs(changes[0] - 1050) <= 1 and abs(changes[1] - 1500) <= 1
+    # every smoothed gap sample is on one leader's level
+    assert np.nanmax(off_both_leaders(np.asarray(kin.gap_m))) < 0.5
