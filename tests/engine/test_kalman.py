@@ -393,3 +393,21 @@ def test_tune_noise_on_a_trip_with_leader_changes():
     assert_allclose(res.loglik, k.loglik, rtol=1e-9)
     blind = tune_noise(t, **meas, initial=DEFAULT_NOISE, cut_in_gap_m=None)
     assert blind.noise.sd_gap_m > 1.8 * SD["gap"] and blind.loglik < res.loglik - 3000
+
+
+def test_leader_change_rule_at_its_boundary():
+    """|r_k| > max(2.5 m, 5σ_k) with the residual's one-sided form where one relative speed is missing."""
+    t = np.array([0.0, 0.1, 0.3, 0.4])
+    speed = np.full(4, 20.0)
+
+    def changes(gap, rel):
+        k = filter_kinematics(t, gap_m=np.array(gap), rel_speed_mps=np.array(rel), speed_mps=speed)
+        return np.flatnonzero(k.leader_change).tolist()
+
+    # k = 2: rel only at k (1.0 m/s over Δt = 0.2 s): r = Δgap − 0.2 m
+    assert changes([10.0, 10.0, 12.6, 12.7], [0.0, np.nan, 1.0, 1.0]) == []  # r = 2.4 m
+    assert changes([10.0, 10.0, 12.8, 12.9], [0.0, np.nan, 1.0, 1.0]) == [2]  # r = 2.6 m
+    # both relative speeds missing: not tested, whatever the jump
+    assert changes([10.0, 10.0, 30.0, 30.0], [0.0, np.nan, np.nan, 0.0]) == []
+    # a jump down counts as well (cut-in): r = −2.6 m with the mean of both relative speeds
+    assert changes([10.0, 10.0, 7.5, 7.6], [0.5, 0.5, 0.5, 1.0]) == [2]
