@@ -8,7 +8,10 @@
    invalid — "sensor gaps").
 2. *Kinematic smoothing*: ``kalman.smooth_kinematics`` (RTS) fuses radar gap, relative speed, OBD/GPS speed
    and IMU acceleration into consistent gap, follower and leader speed/acceleration (constant-acceleration
-   model; with no radar it smooths the follower alone). Position x_F = ∫ v_F dt (trapezoid).
+   model; with no radar it smooths the follower alone). Position x_F = ∫ v_F dt (trapezoid). A leader
+   change (cut-in or cut-out: the radar gap jumps against the relative speed, ``kalman``'s rule) starts a
+   new leader segment: gap, v_L and a_L are NaN at that sample, so the calibration and the eco loop see
+   two leaders, and a warning counts the changes.
 3. *Fuel signal*: ``fuel_rate_lps`` when present, else eq. 34 from ``fuel_mg_per_injection`` and RPM.
 4. *Driver random effects*: with an LMM fit (``lmm.LmmFit``) the driver's BLUP from the accumulated
    statistics ``driver_stats`` plus this trip's (``lmm.group_stats`` of ``signals.build_fuel_dataset``);
