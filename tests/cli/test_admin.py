@@ -19,16 +19,6 @@ from tests.api.helpers import canonical_csv
 from tests.conftest import add_bare_trip
 
 
-@pytest.fixture
-def cli_env(tmp_path, monkeypatch):
-    monkeypatch.setenv("ECOLEAF_DATA_DIR", str(tmp_path / "var"))
-    monkeypatch.delenv("ECOLEAF_DATABASE_URL", raising=False)
-    monkeypatch.setenv("ECOLEAF_WORKERS", "0")
-    get_settings.cache_clear()
-    yield tmp_path
-    get_settings.cache_clear()
-
-
 def run(capsys, *argv: str, stdin: str | None = None, monkeypatch=None) -> tuple[int, dict]:
     if stdin is not None:
         monkeypatch.setattr("sys.stdin", io.StringIO(stdin))

@@ -125,16 +125,6 @@ def test_empty_stores_and_bad_grace(session_factory, storage) -> None:
                 trips.find_orphan_files(session, storage, bad)
 
 
-@pytest.fixture
-def cli_env(tmp_path, monkeypatch):
-    monkeypatch.setenv("ECOLEAF_DATA_DIR", str(tmp_path / "var"))
-    monkeypatch.delenv("ECOLEAF_DATABASE_URL", raising=False)
-    monkeypatch.setenv("ECOLEAF_WORKERS", "0")
-    get_settings.cache_clear()
-    yield tmp_path
-    get_settings.cache_clear()
-
-
 def _gc(capsys, *argv: str) -> tuple[int, str]:
     code = main(["gc-blobs", *argv])
     return code, capsys.readouterr().out
