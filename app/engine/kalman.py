@@ -250,7 +250,12 @@ def _matmul(a, b, out):
 
 @njit(cache=True)
 def _cholesky_solve(a, b, chol, out):
-    """Solve a·out = b for symmetric positive-definite 5×5 ``a`` (b and out 5×5)."""
+    """Solve a·out = b for symmetric positive-definite 5×5 ``a`` (b and out 5×5).
+
+    lmm/kernels.py has the generic q × q twin; calling it here instead was measured 30 % slower for the
+    smoother (48 → 62 ms per hour of 10 Hz data, alternating A/B, 2026-12-13): these loops run to the
+    constant ``_N`` and numba unrolls them.
+    """
     for j in range(_N):
         d = a[j, j]
         for k in range(j):
