@@ -37,7 +37,17 @@ POSTGRES_ENV = "ECOLEAF_TEST_POSTGRES_URL"
 def pytest_sessionstart(session: pytest.Session) -> None:
     """Under CI the real public logs must be there: their tests may not skip silently."""
     if os.environ.get("CI") and not SHARED_DATA.is_dir():
-        pytest.exit(f"CI run without the shared real data at {SHARED_DATA} (set ECOLEAF_SHARED_DATA)", returncode=3)
+        pytest.exit(
+            f"CI run without the shared real data at {SHARED_DATA} (set ECOLEAF_SHARED_DATA)", returncode=3
+        )
+
+
+def skip_unless_ci(reason: str) -> None:
+    """Skip for a missing service (PostgreSQL, Redis) on a developer machine; fail under CI, which provides them
+    (.ci/run), so that a broken service start there cannot turn its tests into silent skips."""
+    if os.environ.get("CI"):
+        pytest.fail(f"CI run, but {reason}", pytrace=False)
+    pytest.skip(reason)
 
 
 def _postgres_url() -> str | None:
@@ -62,7 +72,7 @@ def postgres_url() -> str:
         reason = (
             f"{POSTGRES_ENV} unset" if not os.environ.get(POSTGRES_ENV) else f"{POSTGRES_ENV} unreachable"
         )
-        pytest.skip(f"PostgreSQL tests need a server: {reason}")
+        skip_unless_ci(f"PostgreSQL tests need a server: {reason}")
     return url
 
 
@@ -214,8 +224,15 @@ def add_bare_trip(session, *, filename: str = "t.csv", blob_sha256: str = "0" * 
     vehicle = Vehicle(fleet_id=fleet.id, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv")
     session.add(vehicle)
     session.flush()
-    trip = Trip(fleet_id=fleet.id, vehicle_id=vehicle.id, source_format="csv", filename=filename,
-                blob_sha256=blob_sha256, size_bytes=1, duration_s=60.0)
+    trip = Trip(
+        fleet_id=fleet.id,
+        vehicle_id=vehicle.id,
+        source_format="csv",
+        filename=filename,
+        blob_sha256=blob_sha256,
+        size_bytes=1,
+        duration_s=60.0,
+    )
     session.add(trip)
     session.flush()
     return trip

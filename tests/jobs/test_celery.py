@@ -11,7 +11,7 @@ from app.config import get_settings
 from app.db import unit_of_work
 from app.jobs import JOB_HANDLERS, CeleryExecutor, enqueue, load_handlers
 from app.models import Job, Trip
-from tests.conftest import add_bare_trip
+from tests.conftest import add_bare_trip, skip_unless_ci
 
 REDIS_ENV = "ECOLEAF_TEST_REDIS_URL"
 
@@ -72,20 +72,20 @@ def test_celery_executor_eager(celery_module, session_factory) -> None:
 def test_celery_worker_on_redis(celery_module, session_factory, database_url) -> None:
     url = os.environ.get(REDIS_ENV)
     if not url:
-        pytest.skip(f"{REDIS_ENV} unset: no Redis server for a real Celery worker")
+        skip_unless_ci(f"{REDIS_ENV} unset: no Redis server for a real Celery worker")
     import redis
     from celery.contrib.testing.worker import start_worker
 
     try:
         redis.Redis.from_url(url, socket_connect_timeout=2).ping()
     except redis.RedisError:
-        pytest.skip(f"{REDIS_ENV} unreachable")
+        skip_unless_ci(f"{REDIS_ENV} unreachable")
     if not database_url.startswith("sqlite"):
         pytest.skip("one database backend is enough for the broker round trip")
     JOB_HANDLERS["score_trip"] = _score
     app = celery_module.celery_app
     if app.conf.broker_url != url:
-        pytest.skip("app.jobs.celery_app was imported before the test broker was configured")
+        skip_unless_ci("app.jobs.celery_app was imported before the test broker was configured")
     job_id = _queued_job(session_factory)
     with start_worker(app, pool="solo", perform_ping_check=False, shutdown_timeout=20):
         CeleryExecutor(session_factory).submit(job_id)
