@@ -258,9 +258,13 @@ def test_candump_capture_without_fuel_signal_is_scored_unscored_minutes(
     trip = _wait(session_factory, trip_id)
     assert trip.status == "scored", trip.error
     minutes = _rows(session_factory, MinuteScore, trip_id)
-    assert minutes and all(r.leaf == "unscored" for r in minutes)
-    assert "no fuel signal" in {r.reason for r in minutes}
-    assert any(r.model_ratio is not None and r.model_ratio > 0 for r in minutes)
+    # what is stored is what the engine returns for the same bytes (the module's promise), not just "some
+    # positive model ratio": a worker that dropped the vehicle-model replay or scored a different trace fails
+    _assert_minutes_equal(minutes, score_trip(read_trace(data, "capture.log").data, "diesel_mpv"))
+    assert [r.reason for r in minutes] == ["no fuel signal", "too few valid samples"]
+    assert (
+        minutes[0].model_ratio is not None and minutes[0].eco_l is not None and minutes[0].observed_l is None
+    )
     assert any("no fuel signal" in p for p in trip.problems)
     assert _count(session_factory, DriverStats) == 0  # no fuel-model rows from this trace
 
