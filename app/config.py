@@ -41,6 +41,10 @@ class Settings(BaseSettings):
     rate_limit_per_minute: int = Field(
         120, ge=0, description="Requests per minute allowed for one API token (0 disables the limit)."
     )
+    rate_limit_backend: Literal["memory", "redis"] = Field(
+        "memory",
+        description="Where the rate limit counts: this process, or Redis at redis_url (shared by all).",
+    )
     workers: int = Field(1, ge=0, description="In-process job threads of the local executor (0: none).")
     job_backend: Literal["local", "celery"] = Field("local", description="Where jobs run: threads or Celery.")
     jobs_inline: bool = Field(

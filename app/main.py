@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from app.api.errors import install_error_handlers
-from app.api.ratelimit import RateLimiter
+from app.api.ratelimit import make_rate_limiter
 from app.api.routes import docs, fleets, health, trips
 from app.config import Settings, get_settings
 from app.db import make_engine, make_session_factory
@@ -24,7 +24,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         engine = make_engine(resolved.sqlalchemy_url)
         app.state.settings = resolved
         app.state.session_factory = make_session_factory(engine)
-        app.state.rate_limiter = RateLimiter(resolved.rate_limit_per_minute)
+        app.state.rate_limiter = make_rate_limiter(resolved)
         load_handlers()
         app.state.executor = make_executor(resolved, app.state.session_factory)
         app.state.executor.start()
