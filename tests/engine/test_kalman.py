@@ -66,9 +66,12 @@ def test_smoothed_error_well_below_raw_noise():
     assert _rmse(k.a_f_mps2, truth["a_f_mps2"]) < 0.5 * SD["acc"]
     # the leader's acceleration is never measured, yet it is recovered from gap and relative speed
     assert _rmse(k.a_l_mps2, truth["a_l_mps2"]) < 0.15
-    # the posterior SD is honest: the actual speed error is within a factor of 2 of it
-    ratio = _rmse(k.v_f_mps, truth["v_f_mps"]) / float(np.mean(k.v_f_sd_mps))
-    assert 0.5 < ratio < 2.0
+    # the posterior SD is honest: the errors normalised by it have an RMS near 1 (0.87-1.09 over seeds 0-3 for
+    # speed, 0.91-1.01 for gap). Reporting the forward filter's SD instead of the smoother's (1.5x larger)
+    # gives 0.72 here, and an SD off by a factor of 2 either way falls far outside.
+    for est, sd, true in ((k.v_f_mps, k.v_f_sd_mps, truth["v_f_mps"]), (k.gap_m, k.gap_sd_m, truth["gap_m"])):
+        z = (np.asarray(est) - true) / np.asarray(sd)
+        assert 0.8 < np.sqrt(np.mean(z**2)) < 1.25
     assert k.smoothed and not k.gap_m.flags.writeable
 
 
