@@ -50,7 +50,9 @@ services:
   api:
     build: .
     command: ["ecoleaf", "serve", "--host", "0.0.0.0", "--port", "8000"]
-    environment: *ecoleaf-env
+    environment:
+      <<: *ecoleaf-env
+      ECOLEAF_RATE_LIMIT_BACKEND: redis  # one budget for every api process and replica
     ports:
       - "8000:8000"
     volumes:
