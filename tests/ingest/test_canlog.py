@@ -14,6 +14,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from app.ingest import IngestError, read_trace
+from app.ingest.canlog import read_candump
 from tests.shared_data import SHARED_DATA
 
 SHARED_CAPTURES = sorted((SHARED_DATA / "obd-can-capture").glob("*.log"))
@@ -110,11 +111,14 @@ def test_real_capture_other_pids_by_hand(path):
         assert meta.signals[column]["n"] == values.size, column
         assert meta.signals[column]["min"] == pytest.approx(values.min()), column
         assert meta.signals[column]["max"] == pytest.approx(values.max()), column
-    # one frame decoded in full by hand: "(1627275000.149650) can1 7E8#04410C1820000000"
-    assert (0x18 * 256 + 0x20) / 4 == 1544.0
-    t_rpm, rpm_bytes = _raw_pid(path, 0x0C)
-    k = int(np.argmin(np.abs(t_rpm - 1627275000.149650)))
-    assert rpm_bytes[k][:2] == (0x18, 0x20)
+    # one frame decoded in full by hand: line 20, "(1627275000.149650) can1 7E8#04410C1820000000" is
+    # PID 0x0C, (0x18·256 + 0x20)/4 = 1544 rpm; the reader's own source sample at that instant must say so
+    # (was: the arithmetic on constants and the test's own parser only, which no reader bug could fail)
+    raw = read_candump(path.read_bytes(), path.name, {})
+    rpm = raw.signals["rpm"]
+    k = int(np.argmin(np.abs(rpm.t_s - 1627275000.149650)))
+    assert rpm.t_s[k] == pytest.approx(1627275000.149650, abs=1e-6)
+    assert rpm.values[k] == 1544.0 and raw.locate(int(rpm.rows[k])) == f"{path.name} frame 20"
 
 
 def _frames():
