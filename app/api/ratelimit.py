@@ -9,7 +9,8 @@ requests in any 60 s window; ``per_minute = 0`` disables the limit.
 - :class:`RedisRateLimiter` keeps one sorted set of request timestamps per key in Redis, trimmed, counted
   and appended atomically by a Lua script on Redis's own clock (``TIME``), so every process shares one
   budget. If Redis cannot be reached it fails open: requests are allowed, a warning is logged at most
-  once a minute, and Redis is not asked again for ``retry_after_failure_s``.
+  once a minute, and Redis is not asked again for ``retry_after_failure_s``; once it answers again an
+  info line says how many requests went unchecked.
 
 :func:`make_rate_limiter` picks one from the settings (``ECOLEAF_RATE_LIMIT_BACKEND``).
 """
@@ -36,7 +37,8 @@ KEY_PREFIX = "ecoleaf:rl:"
 # KEYS[1] the key's sorted set; ARGV: per_minute, window [s], a unique member, TTL [s].
 # Scores are Redis server time in whole microseconds, built as strings: Lua's number-to-string
 # conversion keeps only 14 significant digits, too few for a 16-digit microsecond timestamp.
-# Returns -1 when the request is allowed (and recorded), else the age of the oldest request [us].
+# Returns -1 when the request is allowed (and recorded), else the age of the oldest request [us]
+# (at least 0, even if a failover left stamps from a server whose clock ran ahead).
 _SLIDING_WINDOW_LUA = """
 local t = redis.call('TIME')
 local us = string.format('%06d', tonumber(t[2]))
@@ -45,7 +47,7 @@ local cutoff_us = (tonumber(t[1]) - tonumber(ARGV[2])) .. us
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', cutoff_us)
 if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then
   local oldest = redis.call('ZRANGE', KEYS[1], 0, 0, 'WITHSCORES')
-  return tonumber(now_us) - tonumber(oldest[2])
+  return math.max(0, tonumber(now_us) - tonumber(oldest[2]))
 end
 redis.call('ZADD', KEYS[1], now_us, ARGV[3])
 redis.call('EXPIRE', KEYS[1], tonumber(ARGV[4]))
@@ -132,7 +134,8 @@ class RedisRateLimiter:
         self._lock = threading.Lock()
         self._skip_until_s = -math.inf
         self._last_warning_s = -math.inf
-        self._unchecked = 0
+        self._since_warning = 0  # requests allowed unchecked since the last warning
+        self._outage = 0  # requests allowed unchecked since Redis last answered
 
     @classmethod
     def from_url(cls, per_minute: int, url: str, **kwargs: Any) -> RedisRateLimiter:
@@ -168,17 +171,20 @@ class RedisRateLimiter:
         except self._errors as exc:
             self._failed_open(exc)
             return None
+        if self._outage:
+            self._recovered()
         return None if age_us < 0 else _wait_s(age_us / 1e6)
 
     def _failed_open(self, exc: BaseException | None) -> None:
         now = self.clock()
         with self._lock:
-            self._unchecked += 1
+            self._since_warning += 1
+            self._outage += 1
             if exc is not None:
                 self._skip_until_s = now + self.retry_after_failure_s
             if exc is None or now - self._last_warning_s < self.warn_every_s:
                 return
-            self._last_warning_s, unchecked, self._unchecked = now, self._unchecked, 0
+            self._last_warning_s, unchecked, self._since_warning = now, self._since_warning, 0
         log.warning(
             "Rate limiter: Redis unreachable (%s: %s); requests are allowed unchecked "
             "(%d since the last warning)",
@@ -186,6 +192,12 @@ class RedisRateLimiter:
             exc,
             unchecked,
         )
+
+    def _recovered(self) -> None:
+        with self._lock:
+            unchecked, self._outage = self._outage, 0
+        if unchecked:
+            log.info("Rate limiter: Redis answers again after %d requests allowed unchecked", unchecked)
 
     def close(self) -> None:
         """Close the client's connections."""

@@ -235,6 +235,44 @@ def test_redis_keys_expire_and_the_window_runs_on_server_time(make_limiter) -> N
     assert 58 <= limiter.client.ttl(name) <= 60
 
 
+class FlakyRedis(redis.Redis):
+    """A client to a live server that fails like an unreachable one while ``down`` is set."""
+
+    down = False
+
+    def evalsha(self, *args, **kwargs):
+        if self.down:
+            raise redis.ConnectionError("simulated outage")
+        return super().evalsha(*args, **kwargs)
+
+
+def test_redis_outage_allows_unchecked_then_counts_again(redis_url, prefix, caplog) -> None:
+    clock = FakeClock(0.0)
+    client = FlakyRedis.from_url(redis_url)
+    limiter = RedisRateLimiter(2, client, prefix=prefix, retry_after_failure_s=5.0, clock=clock)
+    caplog.set_level(logging.INFO, logger="app.api.ratelimit")
+    try:
+        assert [limiter.check(("token", 1)) for _ in range(2)] == [None, None]
+        client.down = True
+        assert [limiter.check(("token", 1)) for _ in range(3)] == [None] * 3  # over budget, unchecked
+        client.down = False
+        clock.now_s = 4.9  # Redis is back, but the back-off still skips it
+        assert limiter.check(("token", 1)) is None
+        clock.now_s = 5.1
+        wait_s = limiter.check(("token", 1))
+        assert wait_s is not None and 59.0 <= wait_s <= 60.0  # the two counted before still count
+        assert client.zcard(limiter.redis_key(("token", 1))) == 2
+        logged = [(r.levelno, r.getMessage()) for r in caplog.records if r.name == "app.api.ratelimit"]
+        assert len(logged) == 2
+        assert logged[0][0] == logging.WARNING and "ConnectionError: simulated outage" in logged[0][1]
+        assert logged[1] == (
+            logging.INFO,
+            "Rate limiter: Redis answers again after 4 requests allowed unchecked",
+        )
+    finally:
+        limiter.close()
+
+
 def test_two_apps_share_the_per_token_budget(settings, tenant, redis_url, prefix) -> None:
     shared = settings.model_copy(
         update={"rate_limit_per_minute": 3, "rate_limit_backend": "redis", "redis_url": redis_url}
