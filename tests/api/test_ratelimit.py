@@ -21,7 +21,7 @@ from pydantic import ValidationError
 from app.api.ratelimit import RateLimiter, RedisRateLimiter, make_rate_limiter, redis_key
 from app.config import Settings
 from app.main import create_app
-from tests.conftest import TestClient
+from tests.conftest import TestClient, skip_unless_ci
 
 REDIS_ENV = "ECOLEAF_TEST_REDIS_URL"
 
@@ -159,9 +159,7 @@ def redis_url() -> str:
         with redis.Redis.from_url(url, socket_connect_timeout=2) as client:
             client.ping()
     except redis.RedisError:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI run, but {REDIS_ENV} unreachable", pytrace=False)
-        pytest.skip(f"{REDIS_ENV} unreachable")
+        skip_unless_ci(f"{REDIS_ENV} unreachable")
     return url
 
 
