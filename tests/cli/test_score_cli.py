@@ -7,8 +7,10 @@ import pytest
 from numpy.testing import assert_allclose
 
 from app.cli import main
-from app.engine import lmm
+from app.engine import fuel_models, lmm
+from app.engine.pipeline import score_trip
 from app.engine.synth import panel, traffic
+from app.ingest import read_trace
 from tests.shared_data import SHARED_DATA
 
 OPENACC = SHARED_DATA / "openacc-zalazone/dynamic_part8.csv"
@@ -37,9 +39,15 @@ def test_score_json_on_canonical_csv(capsys, trip_csv):
     assert all(set(m) == MINUTE_KEYS for m in body["minutes"])
     assert set(body["totals"]) == TOTAL_KEYS
     first, second, last = body["minutes"]
-    for m in (first, second):  # the default synthetic follower drives the default eco β
-        assert m["leaf"] in ("green", "yellow", "red") and m["reason"] is None
+    for m in (first, second):  # the default synthetic follower drives the default eco β: ratio 1, green
+        # (measured 0.9999 and 1.0008; a harsh follower is above 1.02, test_pipeline), not merely "a leaf"
+        assert m["leaf"] == "green" and m["reason"] is None
+        assert_allclose(m["ratio"], 1.0, atol=0.01)
         assert_allclose(m["ratio"], m["observed_l"] / m["eco_l"])
+    # the command prints what the engine computes for the same file (same keys, same numbers)
+    expected = score_trip(read_trace(path).data, "diesel_mpv")
+    assert [m["leaf"] for m in body["minutes"]] == [m.leaf for m in expected.minutes]
+    assert_allclose([first["eco_l"], second["eco_l"]], [m.eco_l for m in expected.minutes[:2]], rtol=1e-12)
     assert last["leaf"] == "unscored" and last["reason"] == "too few valid samples"  # 30 s left over
     totals = body["totals"]
     assert totals["green"] + totals["yellow"] + totals["red"] + totals["unscored"] == 3
@@ -71,10 +79,17 @@ def test_score_with_fitted_fuel_model_json(capsys, tmp_path, trip_csv):
     assert code == 0
     code, default = _run_json(capsys, path)
     # a different model changes the eco litres, and the fitted effects are close to the thesis's
-    eco_fit = fitted["minutes"][0]["eco_l"]
-    eco_default = default["minutes"][0]["eco_l"]
+    eco_fit = [m["eco_l"] for m in fitted["minutes"][:2]]
+    eco_default = [m["eco_l"] for m in default["minutes"][:2]]
     assert eco_fit != eco_default
     assert_allclose(eco_fit, eco_default, rtol=0.15)
+    # ... and they are exactly the population model of the file's fixed effects (no driver: no BLUP).
+    # "within 15 %" alone passes a command that mis-maps β to the terms or reads only some of them.
+    population = fuel_models.LinearFuelModel(
+        response="FM", fixed_terms=tuple(fit.fixed_effects), beta=tuple(fit.fixed_effects.values())
+    )
+    want = score_trip(read_trace(path).data, "diesel_mpv", population)
+    assert_allclose(eco_fit, [m.eco_l for m in want.minutes[:2]], rtol=1e-12)
 
 
 def test_score_openacc_has_no_fuel_signal(capsys):
