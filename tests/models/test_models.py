@@ -72,30 +72,47 @@ def test_idempotency_key_and_blob_unique_per_vehicle(session_factory, fleet_vehi
         session.add(_trip(fleet, other, idempotency_key="k1"))  # same key, other vehicle: allowed
         session.add(_trip(fleet, vehicle, blob_sha256="b" * 64))  # no key twice (NULLs distinct)
         session.commit()
+        # each refusal must come from the constraint under test (PostgreSQL names it, SQLite lists its
+        # columns), not from any other IntegrityError such as a NOT NULL column the row happens to miss
         session.add(_trip(fleet, vehicle, idempotency_key="k1", blob_sha256="c" * 64))
-        with pytest.raises(IntegrityError):
+        with pytest.raises(IntegrityError, match=_unique("vehicle_id", "idempotency_key")):
             session.commit()
         session.rollback()
         session.add(_trip(fleet, vehicle, blob_sha256="a" * 64))
-        with pytest.raises(IntegrityError):
+        with pytest.raises(IntegrityError, match=_unique("vehicle_id", "blob_sha256")):
             session.commit()
 
 
+def _unique(*columns: str) -> str:
+    """The message of a violated trips unique constraint on SQLite or PostgreSQL."""
+    return (
+        f"uq_trips_{'_'.join(columns)}|UNIQUE constraint failed: {', '.join(f'trips.{c}' for c in columns)}"
+    )
+
+
 @pytest.mark.parametrize(
-    "row",
+    "row, constraint",
     [
-        lambda f, v: User(fleet_id=f.id, email="x@y.z", role="root"),
-        lambda f, v: User(fleet_id=f.id, email="x@y.z", role="driver", driver_id=None),
-        lambda f, v: ApiToken(
-            fleet_id=f.id, token_hash="h" * 64, prefix="ecl_x", user_id=None, vehicle_id=None
+        (lambda f, v: User(fleet_id=f.id, email="x@y.z", role="root"), "ck_users_role"),
+        (
+            lambda f, v: User(fleet_id=f.id, email="x@y.z", role="driver", driver_id=None),
+            "ck_users_driver_has_driver_id",
         ),
-        lambda f, v: _trip(f, v, status="done"),
+        (
+            lambda f, v: ApiToken(
+                fleet_id=f.id, token_hash="h" * 64, prefix="ecl_x", user_id=None, vehicle_id=None
+            ),
+            "ck_api_tokens_one_owner",
+        ),
+        (lambda f, v: _trip(f, v, status="done"), "ck_trips_status"),
     ],
     ids=["unknown-role", "driver-without-driver", "token-without-owner", "bad-trip-status"],
 )
-def test_check_constraints(session_factory, fleet_vehicle, row) -> None:
+def test_check_constraints(session_factory, fleet_vehicle, row, constraint) -> None:
+    """The named CHECK refuses the row (both backends put the name in the message): a bare IntegrityError
+    would also pass if the check were dropped and some other constraint refused the row instead."""
     fleet, vehicle = fleet_vehicle
     with session_factory() as session:
         session.add(row(fleet, vehicle))
-        with pytest.raises(IntegrityError):
+        with pytest.raises(IntegrityError, match=rf"\b{constraint}\b"):
             session.commit()
