@@ -72,5 +72,7 @@ def test_calibrate_acc_rejects_a_trace_without_leader(tmp_path, capsys):
     pd.DataFrame({"t_s": np.arange(100) * 0.1, "speed_mps": np.full(100, 10.0)}).to_csv(path, index=False)
     assert main(["calibrate-acc", str(path)]) == 2
     assert "leader_gap_m" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exc:  # a usage error (2) naming the option, not any exit (--help is 0)
         main(["calibrate-acc", str(path), "--window-s", "-5"])
+    assert exc.value.code == 2
+    assert "argument --window-s: must be a positive number, got '-5'" in capsys.readouterr().err

@@ -107,5 +107,7 @@ def test_score_errors(capsys, tmp_path, trip_csv):
     bad.write_text("{}")
     assert main(["score", str(path), "--fuel-model", str(bad)]) == 2
     assert "fixed_effects" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exc:  # a usage error (2) naming the option, not any exit (--help is 0)
         main(["score", str(path), "--vehicle", "tractor"])
+    assert exc.value.code == 2
+    assert "argument --vehicle: invalid choice: 'tractor'" in capsys.readouterr().err
