@@ -42,8 +42,19 @@ follower part is untouched. For a genuine leader the residual is measurement noi
 0.22 m and its largest value over 16 ten-minute trips 0.92 m. The default ``cut_in_gap_m`` = 2.5 m is
 2.7× that maximum (11σ of the synthetic radar) and about half a car's length, while a car cutting in
 (or leaving) changes the gap by at least its own length (≈ 4.5 m); with the default noise 5σ_k is
-2.1 m, so the 2.5 m floor decides. Detection is causal (samples k−1 and k only). A single outlier gap
-sample gives two changes (out and back).
+2.1 m, so the 2.5 m floor decides. A single outlier gap sample gives two changes (out and back).
+
+Across a radar dropout (no gap between samples j and k, t_k − t_j ≤ ``leader_hold_s``, the stretch the filter
+bridges as one leader) the same test compares z_gap,k with z_gap,j, the relative speed integrated by the
+trapezoid over the rel measurements in [t_j, t_k] (the first and last held to the ends)::
+
+    r_k = z_gap,k − z_gap,j − ∫ z_rel dt,    σ_k² = 2·sd_gap² + (t_k − t_j)²·sd_rel²/n_rel
+    change at k  ⇔  |r_k| > max(cut_in_gap_m, 5·σ_k) + a_rel,max·(Σ τ_end²/2 + Σ τ_in²/8)
+
+where τ_end are the stretches held at the ends and τ_in those bridged between two rel measurements (the
+error bound of holding / interpolating a relative speed whose rate is at most a_rel,max = 4 m/s²). A radar
+that loses its target during a cut-in (a common way they report one) is so caught; with the relative speed
+measured through the dropout the allowance vanishes. Detection is causal (samples ≤ k).
 
 One implementation of the recursion (:func:`_kalman_pass`, numba) serves the causal filter
 (:func:`filter_kinematics`), the RTS smoother (:func:`smooth_kinematics`) and the likelihood that
@@ -75,6 +86,8 @@ _DIFFUSE = np.array([1.0e6, 1.0e4, 1.0e2, 1.0e4, 1.0e2])
 #: Leader-change threshold in SDs of the gap continuity residual (module docstring): 5σ is a per-sample
 #: Gaussian false-alarm probability of 6e-7, 0.02 per hour at 10 Hz.
 _CUT_IN_SIGMAS = 5.0
+#: Bound on the relative acceleration [m/s²] while the relative speed is not measured (module docstring).
+_REL_ACC_MAX_MPS2 = 4.0
 #: Default ``cut_in_gap_m`` [m]: the smallest gap jump taken as a leader change (module docstring).
 DEFAULT_CUT_IN_GAP_M = 2.5
 _SEGMENTATION_ROUNDS = 3
@@ -444,13 +457,16 @@ def _prepare(t_s, gap_m, rel_speed_mps, speed_mps, acc_mps2, leader_hold_s, cut_
     if cut_in_gap_m is None or not seen.any():
         change = np.zeros(n, dtype=bool)
     else:
-        change = _leader_changes(t, z, noise.sd_gap_m, noise.sd_rel_speed_mps, float(cut_in_gap_m))
+        change = _leader_changes(
+            t, z, noise.sd_gap_m, noise.sd_rel_speed_mps, float(cut_in_gap_m), float(leader_hold_s)
+        )
     return t, np.ascontiguousarray(z), leader, change
 
 
 @njit(cache=True)
-def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m):
-    """True at sample k where the gap jumps from k−1 (continuity residual test, module docstring).
+def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m, hold_s):
+    """True at sample k where the gap jumps from the previous gap sample (continuity residual test, module
+    docstring): the sample before, or the last one before a dropout of at most ``hold_s`` [s].
 
     One pass without temporaries (numba): a vectorised numpy version costs ~1 ms per hour of 10 Hz data,
     6 % of the causal filter.
@@ -461,11 +477,19 @@ def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m):
     var_rel = sd_rel_speed_mps * sd_rel_speed_mps
     floor2 = cut_in_gap_m * cut_in_gap_m
     k2 = _CUT_IN_SIGMAS * _CUT_IN_SIGMAS
-    for k in range(1, n):
-        g0 = z[k - 1, 0]
+    last = -1
+    for k in range(n):
         g1 = z[k, 0]
-        if np.isnan(g0) or np.isnan(g1):
+        if np.isnan(g1):
             continue
+        j = last
+        last = k
+        if j < 0:
+            continue
+        if j < k - 1:
+            change[k] = _dropout_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m, hold_s)
+            continue
+        g0 = z[k - 1, 0]
         r0 = z[k - 1, 1]
         r1 = z[k, 1]
         dt = t[k] - t[k - 1]
@@ -480,6 +504,41 @@ def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m):
         resid = g1 - g0 - dt * rel
         change[k] = resid * resid > max(floor2, k2 * (var_gap + dt * dt * var_rel / n_rel))
     return change
+
+
+@njit(cache=True)
+def _dropout_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m, hold_s):
+    """The leader-change test between gap samples j < k − 1 across a dropout (module docstring)."""
+    span = t[k] - t[j]
+    if span > hold_s:
+        return False  # not bridged: the filter starts a new leader segment there anyway
+    integ = 0.0
+    n_rel = 0
+    bound = 0.0  # Σ τ_end²/2 + Σ τ_in²/8 [s²]
+    prev = -1
+    for i in range(j, k + 1):
+        r = z[i, 1]
+        if np.isnan(r):
+            continue
+        if prev < 0:
+            tau = t[i] - t[j]
+            integ += r * tau
+            bound += 0.5 * tau * tau
+        else:
+            tau = t[i] - t[prev]
+            integ += 0.5 * (r + z[prev, 1]) * tau
+            if i > prev + 1:
+                bound += 0.125 * tau * tau
+        prev = i
+        n_rel += 1
+    if prev < 0:
+        return False  # no relative speed at all: nothing to compare with
+    tau = t[k] - t[prev]
+    integ += z[prev, 1] * tau
+    bound += 0.5 * tau * tau
+    resid = z[k, 0] - z[j, 0] - integ
+    sigma = np.sqrt(var_gap + span * span * var_rel / n_rel)
+    return abs(resid) > max(cut_in_gap_m, _CUT_IN_SIGMAS * sigma) + _REL_ACC_MAX_MPS2 * bound
 
 
 def _near_measurement(t: np.ndarray, seen: np.ndarray, hold_s: float) -> np.ndarray:
@@ -702,7 +761,9 @@ def tune_noise(
         if cut_in_gap_m is None or np.isnan(z[:, 0]).all():
             break
         tuned = noise_of(theta)
-        again = _leader_changes(t, z, tuned.sd_gap_m, tuned.sd_rel_speed_mps, float(cut_in_gap_m))
+        again = _leader_changes(
+            t, z, tuned.sd_gap_m, tuned.sd_rel_speed_mps, float(cut_in_gap_m), float(leader_hold_s)
+        )
         if np.array_equal(again, change):
             break
         change = again

@@ -128,7 +128,8 @@ def preprocess(
         z = np.column_stack([g, r, np.full((g.size, 2), np.nan)])
         sd_gap, sd_rel = kalman.DEFAULT_NOISE.sd_gap_m, kalman.DEFAULT_NOISE.sd_rel_speed_mps
         raw_changes = np.flatnonzero(
-            kalman._leader_changes(t_g, z, sd_gap, sd_rel, kalman.DEFAULT_CUT_IN_GAP_M)
+            # the rows are the gap samples only, so each is tested against the one before (no dropout test)
+            kalman._leader_changes(t_g, z, sd_gap, sd_rel, kalman.DEFAULT_CUT_IN_GAP_M, 0.0)
         )
         for j in raw_changes:
             inside = np.arange(

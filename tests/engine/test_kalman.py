@@ -312,9 +312,9 @@ def test_cut_in_threshold_scales_with_the_gap_noise():
     # a floor above the step and below the leader changes (12.8 and 14.2 m) decides alone
     k = smooth_kinematics(t, **meas, noise=NOISE, cut_in_gap_m=9.5)
     assert np.flatnonzero(k.leader_change).tolist() == [300, 600]
-    # no test across a missing gap: the new leader then starts a segment as after any sensor gap
+    # across a missing gap sample the first gap after it is tested against the last one before it
     meas["gap_m"][300] = np.nan
-    assert np.flatnonzero(smooth_kinematics(t, **meas, noise=NOISE).leader_change).tolist() == [450, 600]
+    assert np.flatnonzero(smooth_kinematics(t, **meas, noise=NOISE).leader_change).tolist() == [301, 450, 600]
     for bad in (0.0, -1.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="cut_in_gap_m"):
             smooth_kinematics(t, **meas, noise=NOISE, cut_in_gap_m=bad)
