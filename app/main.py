@@ -32,6 +32,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             app.state.executor.shutdown()
+            app.state.rate_limiter.close()
             engine.dispose()
 
     app = FastAPI(
