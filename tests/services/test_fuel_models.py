@@ -16,6 +16,7 @@ from app.blobstore import BlobStore
 from app.db import unit_of_work
 from app.engine import fuel_models as engine_fuel_models
 from app.engine.lmm import MODELS, GroupStats, LmmFit, blup, fit_lmm, group_stats, parse_formula
+from app.engine.signals import design_frame
 from app.engine.synth.panel import THESIS_42, make_panel
 from app.models import DriverStats, DriverTripStats, FuelModelVersion, Trip
 from app.services import fuel_models as svc
@@ -88,10 +89,14 @@ def test_linear_model_round_trip_is_the_population_model() -> None:
     assert isinstance(model, engine_fuel_models.LinearFuelModel)
     assert model == default
     # params without σ cannot give a BLUP: a linear (population) model
-    no_sigma = {"fixed_effects": {"(Intercept)": 6.8, "v2": 0.77, "acc": 12.95, "GasPedal": 0.23}}
-    assert isinstance(
-        svc.fuel_model_from_params(svc.BUILTIN_FORMULA, no_sigma), engine_fuel_models.LinearFuelModel
-    )
+    # (effects other than the default's, so that falling back to the built-in model would fail)
+    no_sigma = {"fixed_effects": {"(Intercept)": 5.0, "v2": 1.0, "acc": 10.0, "GasPedal": 0.2}}
+    population = svc.fuel_model_from_params(svc.BUILTIN_FORMULA, no_sigma)
+    assert isinstance(population, engine_fuel_models.LinearFuelModel)
+    # ... with the given effects on the right terms, by hand at 25 m/s, 0.4 m/s², 30 % pedal (v2 = 6.25):
+    # 5.0 + 1.0·6.25 + 10.0·0.4 + 0.2·30 = 21.25 mg; "isinstance" alone passed any linear model
+    assert population.fixed_effects == no_sigma["fixed_effects"]
+    assert_allclose(population.predict(design_frame([25.0], [0.4], [30.0])), [21.25], rtol=1e-12)
 
 
 def test_fixed_only_model_is_linear() -> None:
