@@ -138,7 +138,8 @@ def test_admin_commands(cli_env, capsys, monkeypatch) -> None:
     assert code == 0 and revoked == {"revoked": 1}
     with _session() as session:
         assert authenticate_token(session, ut["token"]) is None
-        assert authenticate_token(session, vt["token"]) is not None
+        still = authenticate_token(session, vt["token"])  # revoking the user's tokens left the vehicle's
+        assert (still.kind, still.vehicle_id) == ("vehicle", 1)
 
 
 def _free_port() -> int:
@@ -214,5 +215,10 @@ def test_worker_process_runs_queued_jobs_and_stops_on_sigterm(cli_env, capsys) -
     with factory() as session:
         job = session.get(Job, job_id)
         assert (job.status, job.attempts) == ("failed", 1)
-        assert job.error
-        assert session.get(Trip, trip.id).status == "failed"
+        # the registered scoring handler's own refusal, in plain words (a crash of the worker or of a wrong
+        # handler, e.g. an ImportError or TypeError, also fails the job but not with this message)
+        assert job.error.startswith(f"ScoringError: The trace of trip {trip.id} is no longer stored"), (
+            job.error
+        )
+        failed = session.get(Trip, trip.id)
+        assert (failed.status, failed.error) == ("failed", job.error)
