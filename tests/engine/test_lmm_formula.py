@@ -7,14 +7,21 @@ import pytest
 from app.engine.lmm import MODELS, VarPower, parse_formula, parse_variance
 
 
+def _structure(f):
+    """What a formula means (its ``text`` is kept as written, so equal meanings may differ there)."""
+    return (f.response, f.fixed, f.random, f.group, f.diagonal)
+
+
 def test_thesis_model_42():
     f = parse_formula("FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)")
     assert f.response == "FM" and f.group == "driver" and f.diagonal
     assert f.fixed == ("(Intercept)", "v2", "acc", "GasPedal")
     assert f.random == ("(Intercept)", "acc", "GasPedal")
     assert f.columns == ("v2", "acc", "GasPedal", "FM")
-    assert parse_formula(str(f)) == parse_formula(str(f))
-    assert parse_formula(str(f)).fixed == f.fixed
+    # str() gives the thesis notation back and parses to the same formula (was: the parse of str(f) compared
+    # with itself, which holds for any str)
+    assert str(f) == "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)"
+    assert _structure(parse_formula(str(f))) == _structure(f)
 
 
 @pytest.mark.parametrize(("text", "fixed", "random", "diagonal"), [
@@ -27,6 +34,8 @@ def test_thesis_model_42():
 def test_intercept_rules_and_bars(text, fixed, random, diagonal):
     f = parse_formula(text)
     assert (f.fixed, f.random, f.diagonal, f.group) == (fixed, random, diagonal, "g")
+    # the round trip keeps a dropped intercept and the || (a str() writing "1 +" or "|" always would fail)
+    assert _structure(parse_formula(str(f))) == _structure(f)
 
 
 @pytest.mark.parametrize("text", [
