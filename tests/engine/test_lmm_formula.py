@@ -24,13 +24,16 @@ def test_thesis_model_42():
     assert _structure(parse_formula(str(f))) == _structure(f)
 
 
-@pytest.mark.parametrize(("text", "fixed", "random", "diagonal"), [
-    ("y ~ x + (x | g)", ("(Intercept)", "x"), ("(Intercept)", "x"), False),
-    ("y ~ 0 + x + (1 | g)", ("x",), ("(Intercept)",), False),
-    ("y ~ x - 1 + (0 + x || g)", ("x",), ("x",), True),
-    ("y ~ (1|g) + x", ("(Intercept)", "x"), ("(Intercept)",), False),
-    ("y ~ 1 + (1 + a + b || g)", ("(Intercept)",), ("(Intercept)", "a", "b"), True),
-])
+@pytest.mark.parametrize(
+    ("text", "fixed", "random", "diagonal"),
+    [
+        ("y ~ x + (x | g)", ("(Intercept)", "x"), ("(Intercept)", "x"), False),
+        ("y ~ 0 + x + (1 | g)", ("x",), ("(Intercept)",), False),
+        ("y ~ x - 1 + (0 + x || g)", ("x",), ("x",), True),
+        ("y ~ (1|g) + x", ("(Intercept)", "x"), ("(Intercept)",), False),
+        ("y ~ 1 + (1 + a + b || g)", ("(Intercept)",), ("(Intercept)", "a", "b"), True),
+    ],
+)
 def test_intercept_rules_and_bars(text, fixed, random, diagonal):
     f = parse_formula(text)
     assert (f.fixed, f.random, f.diagonal, f.group) == (fixed, random, diagonal, "g")
@@ -38,10 +41,18 @@ def test_intercept_rules_and_bars(text, fixed, random, diagonal):
     assert _structure(parse_formula(str(f))) == _structure(f)
 
 
-@pytest.mark.parametrize("text", [
-    "y ~ x", "y ~ x + (1 | g) + (x | h)", "y x (1|g)", "y ~ log(x) + (1 | g)", "y ~ x + (0 | g)",
-    "y ~ x + (1 | y)", "1y ~ x + (1 | g)",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "y ~ x",
+        "y ~ x + (1 | g) + (x | h)",
+        "y x (1|g)",
+        "y ~ log(x) + (1 | g)",
+        "y ~ x + (0 | g)",
+        "y ~ x + (1 | y)",
+        "1y ~ x + (1 | g)",
+    ],
+)
 def test_bad_formulas_raise(text):
     with pytest.raises(ValueError, match="formula"):
         parse_formula(text)
