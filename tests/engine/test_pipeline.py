@@ -89,8 +89,8 @@ def test_harsh_fuel_hungry_driver_scores_yellow_or_red():
 
 
 def test_stop_and_go_minute_is_unscored_with_reason():
-    df, _ = traffic.make_trip("rural", 180.0, rng=np.random.default_rng(4))
-    df = df.copy()
+    untouched, _ = traffic.make_trip("rural", 180.0, rng=np.random.default_rng(4))
+    df = untouched.copy()
     t = df.index.to_numpy()
     slow = t < 60.0
     df.loc[slow, "speed_mps"] = (
@@ -99,8 +99,12 @@ def test_stop_and_go_minute_is_unscored_with_reason():
     res = score_trip(df, PROFILE, None)
     assert res.minutes[0].leaf == "unscored" and res.minutes[0].reason == REASON_SLOW
     assert math.isnan(res.minutes[0].ratio)
-    assert [m.leaf for m in res.minutes[1:]] != ["unscored", "unscored"]
-    assert res.totals["unscored"] >= 1
+    # only that minute is unscored (was: "not both others unscored", "at least one unscored"): the rural
+    # minutes after it are scored, and the last one, a minute away from the edit, exactly as without it
+    assert [m.reason for m in res.minutes[1:]] == [None, None] and res.totals["unscored"] == 1
+    assert res.minutes[2].ratio == pytest.approx(
+        score_trip(untouched, PROFILE, None).minutes[2].ratio, rel=1e-9
+    )
 
 
 def test_candidates_only_for_minutes_below_one():
