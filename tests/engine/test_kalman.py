@@ -149,10 +149,13 @@ def test_tune_noise_recovers_measurement_noise():
     t, _, meas = _truth(n=3000, seed=7)
     res = tune_noise(t, **meas, initial=DEFAULT_NOISE)
     assert res.converged, res.message
-    assert_allclose(res.noise.sd_gap_m, SD["gap"], rtol=0.1)
-    assert_allclose(res.noise.sd_rel_speed_mps, SD["rel"], rtol=0.1)
-    assert_allclose(res.noise.sd_speed_mps, SD["speed"], rtol=0.1)
-    assert_allclose(res.noise.sd_acc_mps2, SD["acc"], rtol=0.1)
+    # within 5 %: measured 0.8-2.2 % here, at most 4.3 % over seeds 1, 2 and 7 (3000 samples each); the old
+    # 10 % let through a tuner whose SDs are biased by 5-10 % (e.g. innovations not deflated by the prediction
+    # variance in a stretch where it matters)
+    assert_allclose(res.noise.sd_gap_m, SD["gap"], rtol=0.05)
+    assert_allclose(res.noise.sd_rel_speed_mps, SD["rel"], rtol=0.05)
+    assert_allclose(res.noise.sd_speed_mps, SD["speed"], rtol=0.05)
+    assert_allclose(res.noise.sd_acc_mps2, SD["acc"], rtol=0.05)
     assert res.loglik >= innovation_loglik(t, **meas, noise=NOISE) - 1e-6
     # the start noise's 0.3 m gap SD flags three noise samples of this 0.5 m radar as jumps; the tuning
     # re-detects with its tuned SDs, which flag none
