@@ -102,14 +102,25 @@ def test_follower_obeys_its_acc_and_the_fuel_model(trip):
     assert 5.0 < l_per_100km < 10.0
 
 
-def test_calibration_recovers_the_generating_time_gap():
+@pytest.mark.parametrize(
+    "road, atol_s, max_rmse_m",
+    [
+        # a smooth rural minute is the linear law's home ground: measured T = 1.386 s, gap replay RMSE 0.012 m
+        ("rural", 0.05, 0.05),
+        # stop-and-go: the vehicle model's launch and stand-still phases are not the point-mass linear law the
+        # calibration fits, measured T = 1.235 s and RMSE 0.77 m; a looser, stated bound
+        ("congested", 0.2, 1.0),
+    ],
+)
+def test_calibration_recovers_the_generating_time_gap(road, atol_s, max_rmse_m):
     beta = el.eco_beta_for(1.4, 2.5, k_gap_per_s2=0.15, k_speed_per_s=0.6)
-    _, truth = traffic.make_trip("congested", 60.0, beta=beta, rng=np.random.default_rng(4), noise=False)
+    _, truth = traffic.make_trip(road, 60.0, beta=beta, rng=np.random.default_rng(4), noise=False)
     cal = car_following.calibrate_window(
         truth.t_s, truth.gap_m, truth.leader_speed_mps, truth.speed_mps, dt_s=DT
     )
     assert cal.refused is None and cal.converged
-    assert_allclose(cal.time_gap_s, 1.4, atol=0.2)
+    assert_allclose(cal.time_gap_s, 1.4, atol=atol_s)
+    assert cal.rmse_gap_m < max_rmse_m
 
 
 def test_driver_random_effects_change_the_fuel():
