@@ -181,6 +181,11 @@ def test_lmm_fit_gives_driver_blup_and_accumulates_stats():
     expected = lmm.blup(fit, lmm.group_stats(ds.data, fit.formula)["anna"])
     assert_allclose(res1.random_effects, expected)
     assert res1.random_effects[0] > 0.5  # the driver's higher intercept is seen
+    # ... and, as known truth, its size: the trip's rows put the driver's offset Z̄·b at the generating +2.0 mg
+    # (shrunk by ~n·D/(n·D + σ²) ≈ 0.95; measured 1.94 here, 1.81-1.94 over four seeds). Intercept and pedal
+    # slope share it (b ≈ [0.95, -2.2, 0.037] at a mean pedal of ~25 %), so b0 alone is not the check.
+    z_mean = np.array([1.0, ds.data["acc"].mean(), ds.data["GasPedal"].mean()])
+    assert abs(z_mean @ res1.random_effects - 2.0) < 0.3
     res2 = score_trip(df, PROFILE, fit, driver_stats=res1.driver_stats, driver="anna")
     assert res2.driver_stats.n == 2 * res1.driver_stats.n
     # only the intercept enters the fuel predictions
