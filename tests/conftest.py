@@ -42,6 +42,24 @@ def pytest_sessionstart(session: pytest.Session) -> None:
         )
 
 
+#: Skips that stay skips under CI: deliberate choices of a test, not something missing from the machine.
+CI_ALLOWED_SKIPS = ("one database backend is enough",)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    """Under CI every skip but the deliberate ones is a failure: the shared folder existing (checked above) does
+    not mean each real file a ``skipif(not PATH.exists())`` looks for is there, nor that Chromium is installed."""
+    outcome = yield
+    report = outcome.get_result()
+    if not (os.environ.get("CI") and report.skipped) or hasattr(report, "wasxfail"):
+        return
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    if not any(allowed in reason for allowed in CI_ALLOWED_SKIPS):
+        report.outcome = "failed"
+        report.longrepr = f"CI run, but {item.nodeid} was skipped: {reason}"
+
+
 def skip_unless_ci(reason: str) -> None:
     """Skip for a missing service (PostgreSQL, Redis) on a developer machine; fail under CI, which provides them
     (.ci/run), so that a broken service start there cannot turn its tests into silent skips."""
