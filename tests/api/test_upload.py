@@ -37,7 +37,7 @@ def test_multipart_upload_is_stored_durably_and_queued(client, tenant, settings,
         # speed cycles 50..56 km/h; distance = trapezoid of speed over 59.9 s
         assert_allclose(trip.signals["speed_mps"]["min"], 50 / 3.6, rtol=1e-9)
         assert_allclose(trip.signals["speed_mps"]["max"], 56 / 3.6, rtol=1e-9)
-        # independent trapezoid of the CSV's speeds: a rectangle sum (+0.16 %) or a km/h-m/s slip would fail
+        # independent trapezoid of the CSV's speeds: a rectangle sum (0.006-0.16 % off) or a unit slip fails
         speed_mps = np.array([50 + i % 7 for i in range(600)]) / 3.6
         assert_allclose(trip.distance_km, np.trapezoid(speed_mps, dx=0.1) / 1000, rtol=1e-9)
         assert trip.fuel_l is None

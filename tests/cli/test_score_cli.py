@@ -44,7 +44,7 @@ def test_score_json_on_canonical_csv(capsys, trip_csv):
         assert m["leaf"] == "green" and m["reason"] is None
         assert_allclose(m["ratio"], 1.0, atol=0.01)
         assert_allclose(m["ratio"], m["observed_l"] / m["eco_l"])
-    # the command prints what the engine computes for the same file (same keys, same numbers)
+    # the command prints what the engine computes for the same file (same leaves, same litres)
     expected = score_trip(read_trace(path).data, "diesel_mpv")
     assert [m["leaf"] for m in body["minutes"]] == [m.leaf for m in expected.minutes]
     assert_allclose([first["eco_l"], second["eco_l"]], [m.eco_l for m in expected.minutes[:2]], rtol=1e-12)
