@@ -241,7 +241,8 @@ def test_explain_idling_and_stop_and_go():
     out = ed.explain_minute(
         DT, v_o, a_o, np.full(N, np.nan), v_e, a_e, np.full(N, np.nan), 0.01, eco_l=0.05, **EXPL
     )
-    assert out[0][0] == ed.MSG_IDLE
+    # the whole extra 0.01 l goes to the one reason (was: only the first message's name was checked)
+    assert out == ((ed.MSG_IDLE, pytest.approx(0.01)),)
 
 
 def test_explain_as_good_as_eco():
