@@ -106,7 +106,9 @@ def test_tabulated_magic_formula_matches_the_closed_form(c, e):
     """The kernel's quintic Hermite table of the magic formula (and its slope) against the closed form."""
     rng = np.random.default_rng(7)
     edges = [np.nextafter(V._MF_X_MAX, 0.0), np.nextafter(-V._MF_X_MAX, 0.0), V._MF_X_MAX, -V._MF_X_MAX]
-    x = np.r_[rng.uniform(-3, 3, 60_000), rng.uniform(-V._MF_X_MAX, V._MF_X_MAX, 30_000), -55.0, 47.5, 0.0, edges]
+    x = np.r_[
+        rng.uniform(-3, 3, 60_000), rng.uniform(-V._MF_X_MAX, V._MF_X_MAX, 30_000), -55.0, 47.5, 0.0, edges
+    ]
     x_peak = V.magic_formula_peak(c, e)
     g, g1 = _tyre_on(V.magic_formula_table(c, e), x, c, e, x_peak)
     exact = np.array([V.magic_formula.py_func(xi, 1.0, c, e) for xi in x])
@@ -162,6 +164,12 @@ def test_hard_launch_slip_bounded_and_traction_control_matters(mpv):
     run = V.simulate_pedals(wet, np.full(80, 100.0), 0.0, 0.0)
     assert np.all(np.isfinite(run.speed_mps)) and np.all(np.isfinite(run.wheel_slip))
     assert np.abs(run.wheel_slip).max() < 0.25
+    # "near target", as a number: from 0.4 s to 3.5 s (first to third gear) the slip sits on the target
+    # (measured median 0.1098, largest deviation 0.0105 at a shift). A TCS without its integral term holds
+    # 0.21, twice the target, and still passed the bound above; one without its P term deviates 0.027.
+    controlled = run.wheel_slip[4:36]
+    assert np.median(controlled) == pytest.approx(mpv.abs_slip_target, abs=0.005)
+    assert np.abs(controlled - mpv.abs_slip_target).max() < 0.02
     no_tcs = _profile_with(wet, abs_kp=0.0, abs_ki=0.0)  # PI gains 0: no slip control
     spin = V.simulate_pedals(no_tcs, np.full(80, 100.0), 0.0, 0.0)
     assert np.all(np.isfinite(spin.wheel_slip)) and spin.wheel_slip.max() > 0.5  # spinning, but finite
