@@ -182,6 +182,16 @@ def _trips(session_factory, tenant, count: int) -> list[int]:
         return [r.id for r in rows]
 
 
+def _two_trips_saved(session_factory, tenant, a, b) -> tuple[int, int, int]:
+    """Two trips of the tenant's driver with shares ``a`` and ``b`` saved under the built-in model (committed)."""
+    t1, t2 = _trips(session_factory, tenant, 2)
+    with unit_of_work(session_factory) as session:
+        model_id = svc.builtin_fuel_model(session, tenant.fleet_id).id
+        svc.save_driver_trip_stats(session, tenant.driver_id, model_id, t1, a)
+        svc.save_driver_trip_stats(session, tenant.driver_id, model_id, t2, b)
+    return model_id, t1, t2
+
+
 def _total(session, model_id: int) -> GroupStats:
     return GroupStats.from_dict(
         session.scalars(select(DriverStats).where(DriverStats.fuel_model_id == model_id)).one().stats
@@ -297,11 +307,7 @@ def test_excluding_reads_the_total_and_one_share_only(session_factory, tenant, s
 
 def test_deleting_a_trip_takes_its_share_out_of_the_total(session_factory, settings, tenant, shares) -> None:
     a, b, _, _ = shares
-    t1, t2 = _trips(session_factory, tenant, 2)
-    with unit_of_work(session_factory) as session:
-        model_id = svc.builtin_fuel_model(session, tenant.fleet_id).id
-        svc.save_driver_trip_stats(session, tenant.driver_id, model_id, t1, a)
-        svc.save_driver_trip_stats(session, tenant.driver_id, model_id, t2, b)
+    model_id, t1, t2 = _two_trips_saved(session_factory, tenant, a, b)
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
     admin = Principal(kind="user", fleet_id=tenant.fleet_id, token_id=None, role="admin")
     with unit_of_work(session_factory) as session:
@@ -323,11 +329,7 @@ def test_deleting_a_trip_takes_its_share_out_of_the_total(session_factory, setti
 
 def test_delete_through_the_api_corrects_the_total(client, session_factory, tenant, shares) -> None:
     a, b, _, _ = shares
-    t1, t2 = _trips(session_factory, tenant, 2)
-    with unit_of_work(session_factory) as session:
-        model_id = svc.builtin_fuel_model(session, tenant.fleet_id).id
-        svc.save_driver_trip_stats(session, tenant.driver_id, model_id, t1, a)
-        svc.save_driver_trip_stats(session, tenant.driver_id, model_id, t2, b)
+    model_id, t1, t2 = _two_trips_saved(session_factory, tenant, a, b)
     response = client.delete(f"/api/v1/trips/{t2}", headers=tenant.auth("admin"))
     assert response.status_code == 204
     with session_factory() as session:
