@@ -70,8 +70,9 @@ def run_r(data, which: list[str]) -> dict:
         csv, script, out = Path(tmp) / "d.csv", Path(tmp) / "b.R", Path(tmp) / "o.json"
         data.to_csv(csv, index=False, float_format="%.17g")
         script.write_text(R_SCRIPT)
-        subprocess.run(["Rscript", str(script), str(csv), ",".join(which), str(out)], check=True,
-                       capture_output=True)
+        subprocess.run(
+            ["Rscript", str(script), str(csv), ",".join(which), str(out)], check=True, capture_output=True
+        )
         return json.loads(out.read_text())
 
 
@@ -81,15 +82,24 @@ def statsmodels_42(data) -> tuple[float, float]:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        model = smf.mixedlm("FM ~ v2 + acc + GasPedal", data, groups=data["driver"], re_formula="1",
-                            vc_formula={"acc": "0 + acc", "GasPedal": "0 + GasPedal"})
+        model = smf.mixedlm(
+            "FM ~ v2 + acc + GasPedal",
+            data,
+            groups=data["driver"],
+            re_formula="1",
+            vc_formula={"acc": "0 + acc", "GasPedal": "0 + GasPedal"},
+        )
         res = model.fit(reml=True, method=["lbfgs"])
     return time.perf_counter() - t0, float(res.llf)
 
 
 def line(name: str, seconds: float, peers: dict[str, float], extra: str = "") -> None:
     ratios = ", ".join(f"{k} {v:.3f} s ({v / seconds:.0f}x)" for k, v in peers.items())
-    print(f"{name}: engine {seconds:.4f} s" + (f"; {ratios}" if ratios else "") + (f"; {extra}" if extra else ""))
+    print(
+        f"{name}: engine {seconds:.4f} s"
+        + (f"; {ratios}" if ratios else "")
+        + (f"; {extra}" if extra else "")
+    )
 
 
 def main() -> int:
@@ -130,9 +140,13 @@ def main() -> int:
         if use_r:
             r = run_r(big, ["nlme42"])
             peers["nlme"] = r["nlme42"]["seconds"]
-        line(f"model 42, {len(big)} rows / 200 drivers", t_big, peers,
-             f"without intervals {t_nostat:.4f} s; peak traced memory {peak / 2**20:.0f} MiB; converged "
-             f"{fb.converged}; target < 0.3 s")
+        line(
+            f"model 42, {len(big)} rows / 200 drivers",
+            t_big,
+            peers,
+            f"without intervals {t_nostat:.4f} s; peak traced memory {peak / 2**20:.0f} MiB; converged "
+            f"{fb.converged}; target < 0.3 s",
+        )
 
     spec = dict(THESIS_46)
     hdata, _ = make_panel(n_groups, n_per, rng=np.random.default_rng(3004), **spec)
@@ -149,8 +163,10 @@ def main() -> int:
         else:
             src = "frozen in tests/data/lmm/m46.json"
         peers["nlme"] = r46["seconds"]
-        extra += (f"; nlme ({src}) logLik {r46['loglik']:.4f}, iterations {r46.get('num_iter')}, "
-                  f"warnings {r46.get('warnings')}")
+        extra += (
+            f"; nlme ({src}) logLik {r46['loglik']:.4f}, iterations {r46.get('num_iter')}, "
+            f"warnings {r46.get('warnings')}"
+        )
     line(f"model 46 (varPower fitted), {len(hdata)} rows after FM >= 8.62", t46, peers, extra)
 
     raw_ref = ROOT / "tests" / "data" / "lmm" / "m46_raw.json"
@@ -158,10 +174,13 @@ def main() -> int:
         rraw = json.loads(raw_ref.read_text())["nlme_46_REML"]
         raw, _ = make_panel(50, 1717, rng=np.random.default_rng(3004), **spec)
         t_raw, fraw = best_of(lambda: fit_lmm(raw, F42, variance="power", max_outer=50), 1)
-        line(f"model 46 without the FM filter, {len(raw)} rows (fitted values near 0)", t_raw,
-             {"nlme (frozen)": rraw["seconds"]},
-             f"engine logLik {fraw.loglik:.4f} (converged {fraw.converged}: {fraw.message[:60]}...); nlme last "
-             f"iterate {rraw['loglik']:.4f} after {rraw.get('num_iter')} iterations, {rraw.get('warnings')}")
+        line(
+            f"model 46 without the FM filter, {len(raw)} rows (fitted values near 0)",
+            t_raw,
+            {"nlme (frozen)": rraw["seconds"]},
+            f"engine logLik {fraw.loglik:.4f} (converged {fraw.converged}: {fraw.message[:60]}...); nlme last "
+            f"iterate {rraw['loglik']:.4f} after {rraw.get('num_iter')} iterations, {rraw.get('warnings')}",
+        )
 
     n_drv = 1000 if args.quick else 10_000
     many, _ = make_panel(n_drv, 30, rng=np.random.default_rng(3006), **THESIS_42)
@@ -170,8 +189,12 @@ def main() -> int:
     t_st, fs = best_of(lambda: fit_from_stats(stats, F42), args.repeat)
     t_st_ni, _ = best_of(lambda: fit_from_stats(stats, F42, intervals=False), args.repeat)
     t_rows, _ = best_of(lambda: fit_lmm(many, F42), 1)
-    line(f"refit from stored statistics, {n_drv} drivers", t_st, {"engine from rows": t_rows},
-         f"without intervals {t_st_ni:.4f} s; converged {fs.converged}; target < 1 s")
+    line(
+        f"refit from stored statistics, {n_drv} drivers",
+        t_st,
+        {"engine from rows": t_rows},
+        f"without intervals {t_st_ni:.4f} s; converged {fs.converged}; target < 1 s",
+    )
     return 0
 
 

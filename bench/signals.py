@@ -29,8 +29,12 @@ def _trace(rng):
     v_l = 20.0 + np.cumsum(a_l) * DT
     v_f = 19.0 + np.cumsum(a_f) * DT
     gap = 30.0 + np.cumsum(v_l - v_f) * DT
-    meas = {"gap_m": gap + rng.normal(0, 0.3, N), "rel_speed_mps": v_l - v_f + rng.normal(0, 0.2, N),
-            "speed_mps": v_f + rng.normal(0, 0.15, N), "acc_mps2": a_f + rng.normal(0, 0.1, N)}
+    meas = {
+        "gap_m": gap + rng.normal(0, 0.3, N),
+        "rel_speed_mps": v_l - v_f + rng.normal(0, 0.2, N),
+        "speed_mps": v_f + rng.normal(0, 0.15, N),
+        "acc_mps2": a_f + rng.normal(0, 0.1, N),
+    }
     return t, meas
 
 
@@ -51,8 +55,13 @@ def numpy_peer(t, z, noise: kalman.KalmanNoise):
             f = np.eye(5)
             f[0, 1:] = [-dt, -dt * dt / 2, dt, dt * dt / 2]
             f[1, 2] = f[3, 4] = dt
-            b = np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2],
-                          [dt**3 / 6, dt**2 / 2, dt]])
+            b = np.array(
+                [
+                    [dt**5 / 20, dt**4 / 8, dt**3 / 6],
+                    [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                    [dt**3 / 6, dt**2 / 2, dt],
+                ]
+            )
             q6 = np.zeros((6, 6))
             q6[:3, :3] = noise.jerk_psd_follower * b
             q6[3:, 3:] = noise.jerk_psd_leader * b
@@ -99,24 +108,38 @@ def main() -> int:
     z = np.column_stack([meas["gap_m"], meas["rel_speed_mps"], meas["speed_mps"], meas["acc_mps2"]])
     peer_s, peer = _best(lambda: numpy_peer(t, z, noise), 1, clock)
     diff = float(np.max(np.abs(peer[:, 1] - k.v_f_mps)))
-    print(f"kalman smooth_kinematics, 1 h @ 10 Hz ({N} samples): {smooth_s * 1e3:.1f} ms "
-          f"({N / smooth_s / 1e6:.2f} M samples/s)")
+    print(
+        f"kalman smooth_kinematics, 1 h @ 10 Hz ({N} samples): {smooth_s * 1e3:.1f} ms "
+        f"({N / smooth_s / 1e6:.2f} M samples/s)"
+    )
     print(f"kalman filter_kinematics, 1 h @ 10 Hz: {filter_s * 1e3:.1f} ms")
-    print(f"numpy per-step peer (filter + RTS): {peer_s:.2f} s; ratio peer/numba = {peer_s / smooth_s:.0f}x; "
-          f"max |v_F peer - numba| = {diff:.1e} m/s")
+    print(
+        f"numpy per-step peer (filter + RTS): {peer_s:.2f} s; ratio peer/numba = {peer_s / smooth_s:.0f}x; "
+        f"max |v_F peer - numba| = {diff:.1e} m/s"
+    )
 
     tune_t = t[:6000]
     tune_s, res = _best(lambda: kalman.tune_noise(tune_t, **{k: v[:6000] for k, v in meas.items()}), 1, clock)
-    print(f"tune_noise, 10 min @ 10 Hz, 6 parameters: {tune_s:.2f} s ({res.nit} iterations, "
-          f"converged={res.converged})")
+    print(
+        f"tune_noise, 10 min @ 10 Hz, 6 parameters: {tune_s:.2f} s ({res.nit} iterations, "
+        f"converged={res.converged})"
+    )
 
-    trace = pd.DataFrame({"speed_mps": meas["speed_mps"], "rpm": 900 + 60 * meas["speed_mps"],
-                          "gas_pedal_pct": np.clip(20 + 10 * meas["acc_mps2"], 0, 100),
-                          "fuel_mg_per_injection": 15 + rng.normal(0, 2, N), "acc_mps2": meas["acc_mps2"]},
-                         index=pd.Index(t, name="t_s"))
+    trace = pd.DataFrame(
+        {
+            "speed_mps": meas["speed_mps"],
+            "rpm": 900 + 60 * meas["speed_mps"],
+            "gas_pedal_pct": np.clip(20 + 10 * meas["acc_mps2"], 0, 100),
+            "fuel_mg_per_injection": 15 + rng.normal(0, 2, N),
+            "acc_mps2": meas["acc_mps2"],
+        },
+        index=pd.Index(t, name="t_s"),
+    )
     ds_s, ds = _best(lambda: build_fuel_dataset(trace, cylinders=4, fuel_density_g_per_l=825.0), 5, clock)
-    print(f"build_fuel_dataset, 1 h @ 10 Hz -> {ds.n_in} s grid: {ds_s * 1e3:.1f} ms "
-          f"({3600 / ds_s:,.0f}x real time)")
+    print(
+        f"build_fuel_dataset, 1 h @ 10 Hz -> {ds.n_in} s grid: {ds_s * 1e3:.1f} ms "
+        f"({3600 / ds_s:,.0f}x real time)"
+    )
     return 0
 
 

@@ -19,8 +19,15 @@ from collections.abc import Iterable, Sequence
 
 COMMAND_MODULES: dict[str, str] = {
     "calibrate-acc": "acc",
-    "migrate": "admin", "serve": "admin", "worker": "admin", "demo": "admin",
-    "fleet": "admin", "vehicle": "admin", "driver": "admin", "user": "admin", "token": "admin",
+    "migrate": "admin",
+    "serve": "admin",
+    "worker": "admin",
+    "demo": "admin",
+    "fleet": "admin",
+    "vehicle": "admin",
+    "driver": "admin",
+    "user": "admin",
+    "token": "admin",
     "gc-blobs": "admin",
     "fit-model": "fit",
     "fuel-dataset": "fuel",

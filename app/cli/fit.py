@@ -41,10 +41,16 @@ def _load(path: Path, columns: tuple[str, ...], group: str, vehicle: str | None)
     except IngestError as exc:
         if reader is not None:
             return data  # a table that is not a trace either: fit_lmm names the missing columns
-        raise ValueError(f"{path.name} is neither a table with the formula's columns nor a trace: {exc}") from exc
+        raise ValueError(
+            f"{path.name} is neither a table with the formula's columns nor a trace: {exc}"
+        ) from exc
     profile = load_profile(vehicle or DEFAULT_PROFILE)
-    ds = build_fuel_dataset(trace.data, cylinders=int(profile.cylinders),
-                            fuel_density_g_per_l=float(profile.fuel_density_g_per_l), driver=path.stem)
+    ds = build_fuel_dataset(
+        trace.data,
+        cylinders=int(profile.cylinders),
+        fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+        driver=path.stem,
+    )
     return ds.data
 
 

@@ -25,8 +25,9 @@ def run(args: argparse.Namespace) -> int:
     density = args.fuel_density if args.fuel_density is not None else float(profile.fuel_density_g_per_l)
     try:
         rules = FilterRules(fm_min_mg=args.fm_min, fc_max_l_per_km=args.fc_max, speed_min_kmh=args.speed_min)
-        ds = build_fuel_dataset(trace.data, cylinders=cylinders, fuel_density_g_per_l=density,
-                                driver=args.driver, rules=rules)
+        ds = build_fuel_dataset(
+            trace.data, cylinders=cylinders, fuel_density_g_per_l=density, driver=args.driver, rules=rules
+        )
     except ValueError as exc:
         print(f"ecoleaf fuel-dataset: {exc}", file=sys.stderr)
         return 2
@@ -64,11 +65,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("fuel-dataset", help="build the 1 Hz fuel-model dataset of a trace (thesis §3.3)")
+    p = subparsers.add_parser(
+        "fuel-dataset", help="build the 1 Hz fuel-model dataset of a trace (thesis §3.3)"
+    )
     p.add_argument("file", help="trace file in any format the ingest layer reads")
     p.add_argument("--format", choices=sorted(READERS), help="skip format detection")
-    p.add_argument("--vehicle", default=DEFAULT_PROFILE, choices=PROFILES,
-                   help="vehicle profile giving cylinders and fuel density")
+    p.add_argument(
+        "--vehicle",
+        default=DEFAULT_PROFILE,
+        choices=PROFILES,
+        help="vehicle profile giving cylinders and fuel density",
+    )
     p.add_argument("--cylinders", type=int, help="override the profile's number of cylinders")
     p.add_argument("--fuel-density", type=float, help="override the profile's fuel density [g/l]")
     p.add_argument("--driver", default="driver", help="group label written to the driver column")

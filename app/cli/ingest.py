@@ -14,7 +14,9 @@ def run(args: argparse.Namespace) -> int:
         options["follower"] = args.follower
     if args.grid_hz is not None:
         options["grid_hz"] = args.grid_hz
-    trace = load_trace("ingest", args.file, json_output=args.json, format=args.format, dbc=args.dbc, options=options)
+    trace = load_trace(
+        "ingest", args.file, json_output=args.json, format=args.format, dbc=args.dbc, options=options
+    )
     if trace is None:
         return 2
     meta = trace.meta

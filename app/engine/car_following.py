@@ -1244,7 +1244,14 @@ def _calibrate_clean(
     # MINPACK lmder directly: the same call, arguments and defaults as least_squares(method="lm", x_scale="jac",
     # gtol=1e-8) makes (identical iterates), without its per-evaluation wrappers
     x_opt, _, info, mesg, ier = leastsq(
-        fun, x0, Dfun=jac, full_output=True, ftol=setup.ftol, xtol=setup.xtol, gtol=1e-8, maxfev=setup.max_nfev
+        fun,
+        x0,
+        Dfun=jac,
+        full_output=True,
+        ftol=setup.ftol,
+        xtol=setup.xtol,
+        gtol=1e-8,
+        maxfev=setup.max_nfev,
     )
     converged = ier in (1, 2, 3, 4)
     mesg = " ".join(str(mesg).split())  # MINPACK's message on one line

@@ -160,8 +160,10 @@ class LinearFuelModel:
         if random_effects is not None:
             b = np.asarray(random_effects, dtype=float)
             if b.shape != (len(self.random_terms),):
-                raise ValueError(f"random_effects must have shape ({len(self.random_terms)},) "
-                                 f"ordered as {self.random_terms}, got {b.shape}")
+                raise ValueError(
+                    f"random_effects must have shape ({len(self.random_terms)},) "
+                    f"ordered as {self.random_terms}, got {b.shape}"
+                )
             y = y + _matrix(data, self.random_terms) @ b
         return y
 
@@ -222,10 +224,12 @@ def _lstsq(x: np.ndarray, y: np.ndarray, model: str) -> tuple[np.ndarray, int, t
     if ok.sum() < p:
         raise ValueError(f"{model}.fit: needs at least {p} complete rows, got {int(ok.sum())}")
     xs, ys = x[ok], y[ok]
-    scale = np.sqrt(np.mean(xs ** 2, axis=0))
+    scale = np.sqrt(np.mean(xs**2, axis=0))
     scale[scale == 0.0] = 1.0
     coef, _, rank, _ = np.linalg.lstsq(xs / scale, ys, rcond=None)
-    warns = () if rank == p else (f"design matrix has rank {rank} < {p}: some coefficients are not identified",)
+    warns = (
+        () if rank == p else (f"design matrix has rank {rank} < {p}: some coefficients are not identified",)
+    )
     return coef / scale, int(ok.sum()), warns
 
 
@@ -242,10 +246,11 @@ class FitInfo:
 
 
 def _info(n: int, resid: np.ndarray, warns: tuple[str, ...]) -> FitInfo:
-    rmse = float(np.sqrt(np.nanmean(resid ** 2)))
+    rmse = float(np.sqrt(np.nanmean(resid**2)))
     ok = not warns
-    return FitInfo(n=n, rmse=rmse, converged=ok, message="least squares solved" if ok else warns[0],
-                   warnings=warns)
+    return FitInfo(
+        n=n, rmse=rmse, converged=ok, message="least squares solved" if ok else warns[0], warnings=warns
+    )
 
 
 def _require_fitted(model, coef) -> None:
@@ -255,15 +260,18 @@ def _require_fitted(model, coef) -> None:
 
 def _no_random(model, random_effects) -> None:
     if random_effects is not None and np.size(random_effects) != 0:
-        raise ValueError(f"{type(model).__name__} has no random terms, got random_effects of size "
-                         f"{np.size(random_effects)}")
+        raise ValueError(
+            f"{type(model).__name__} has no random terms, got random_effects of size "
+            f"{np.size(random_effects)}"
+        )
 
 
 # ---------------------------------------------------------------- VT-Micro (eq. 1)
 
+
 def _vt_micro_design(speed_kmh: np.ndarray, acc_kmhps: np.ndarray) -> np.ndarray:
     """16 monomials v^i a^j, column 4·i + j."""
-    return np.column_stack([speed_kmh ** i * acc_kmhps ** j for i in range(4) for j in range(4)])
+    return np.column_stack([speed_kmh**i * acc_kmhps**j for i in range(4) for j in range(4)])
 
 
 def vt_micro_fuel_mlps(speed_kmh, acc_kmhps, l_coef, m_coef) -> np.ndarray:
@@ -357,14 +365,21 @@ class VTMicro:
             n_total += n
             warns += w
         used = np.isfinite(ln_y) & np.isfinite(v) & np.isfinite(a)
-        fitted = replace(self, l_coef=coefs[0], m_coef=coefs[1], source="least squares", info=None,
-                         speed_range_kmh=(float(v[used].min()), float(v[used].max())),
-                         acc_range_kmhps=(float(a[used].min()), float(a[used].max())))
+        fitted = replace(
+            self,
+            l_coef=coefs[0],
+            m_coef=coefs[1],
+            source="least squares",
+            info=None,
+            speed_range_kmh=(float(v[used].min()), float(v[used].max())),
+            acc_range_kmhps=(float(a[used].min()), float(a[used].max())),
+        )
         resid = fitted.predict(data) - y
         return replace(fitted, info=_info(n_total, resid, warns))
 
 
 # ---------------------------------------------------------------- VT-CPFM-1 (eqs. 6–8)
+
 
 @dataclass(frozen=True)
 class VTCPFM1:
@@ -417,9 +432,15 @@ class VTCPFM1:
         """Constants from a vehicle profile (``mass_kg``, ``cd``, ``frontal_area_m2``, ``cr``,
         ``air_density_kgpm3``, as :class:`app.engine.vehicle.VehicleProfile`); its constant rolling
         coefficient C_r becomes c_r0 = 1000·C_r, c_r1 = 0, c_r2 = 1 in eq. 8."""
-        return cls(mass_kg=float(profile.mass_kg), cd=float(profile.cd),
-                   frontal_area_m2=float(profile.frontal_area_m2), cr0=1000.0 * float(profile.cr), cr1=0.0,
-                   cr2=1.0, air_density_kg_per_m3=float(profile.air_density_kgpm3))
+        return cls(
+            mass_kg=float(profile.mass_kg),
+            cd=float(profile.cd),
+            frontal_area_m2=float(profile.frontal_area_m2),
+            cr0=1000.0 * float(profile.cr),
+            cr1=0.0,
+            cr2=1.0,
+            air_density_kg_per_m3=float(profile.air_density_kgpm3),
+        )
 
     @property
     def is_fitted(self) -> bool:
@@ -431,14 +452,16 @@ class VTCPFM1:
         v = _term_column(data, "speed_kmh")
         a = _term_column(data, "acc")
         grade = _term_column(data, "grade") if "grade" in data.columns else np.zeros(len(data))
-        resistance_n = (self.air_density_kg_per_m3 / 25.92 * self.cd * self.ch * self.frontal_area_m2 * v ** 2
-                        + self.mass_kg * G_MPS2 * self.cr0 / 1000.0 * (self.cr1 * v + self.cr2)
-                        + self.mass_kg * G_MPS2 * grade)
+        resistance_n = (
+            self.air_density_kg_per_m3 / 25.92 * self.cd * self.ch * self.frontal_area_m2 * v**2
+            + self.mass_kg * G_MPS2 * self.cr0 / 1000.0 * (self.cr1 * v + self.cr2)
+            + self.mass_kg * G_MPS2 * grade
+        )
         return (resistance_n + 1.04 * self.mass_kg * a) / (3600.0 * self.eta_d) * v
 
     def _design(self, data: pd.DataFrame) -> np.ndarray:
         p = np.maximum(self.power_kw(data), 0.0)
-        return np.column_stack([np.ones(len(data)), p, p ** 2])
+        return np.column_stack([np.ones(len(data)), p, p**2])
 
     def predict(self, data: pd.DataFrame, random_effects: np.ndarray | None = None) -> np.ndarray:
         """Fuel rate [l/s]: α0 + α1 P + α2 P² for P ≥ 0, α0 for P < 0."""
@@ -455,6 +478,7 @@ class VTCPFM1:
 
 
 # ---------------------------------------------------------------- CMEM (eqs. 2–5)
+
 
 @dataclass(frozen=True)
 class CMEM:
@@ -512,11 +536,17 @@ class CMEM:
     def from_profile(cls, profile) -> CMEM:
         """Constants from a vehicle profile (as :class:`app.engine.vehicle.VehicleProfile`): road load
         A = m g C_r, B = 0, C_t = ½ ρ C_d A_f; displacement and fuel density; K0 and η stay a priori."""
-        return cls(displacement_l=float(profile.displacement_l), mass_kg=float(profile.mass_kg),
-                   road_a_n=float(profile.mass_kg) * G_MPS2 * float(profile.cr), road_b_nspm=0.0,
-                   road_c_ns2pm2=0.5 * float(profile.air_density_kgpm3) * float(profile.cd)
-                   * float(profile.frontal_area_m2),
-                   fuel_density_g_per_l=float(profile.fuel_density_g_per_l))
+        return cls(
+            displacement_l=float(profile.displacement_l),
+            mass_kg=float(profile.mass_kg),
+            road_a_n=float(profile.mass_kg) * G_MPS2 * float(profile.cr),
+            road_b_nspm=0.0,
+            road_c_ns2pm2=0.5
+            * float(profile.air_density_kgpm3)
+            * float(profile.cd)
+            * float(profile.frontal_area_m2),
+            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+        )
 
     @property
     def is_fitted(self) -> bool:
@@ -533,8 +563,12 @@ class CMEM:
         v = _term_column(data, "speed_kmh") / 3.6
         a = _term_column(data, "acc")
         theta = _term_column(data, "grade_rad") if "grade_rad" in data.columns else np.zeros(len(data))
-        force = (self.road_a_n + self.road_b_nspm * v + self.road_c_ns2pm2 * v ** 2
-                 + self.mass_kg * (a + G_MPS2 * np.sin(theta)))
+        force = (
+            self.road_a_n
+            + self.road_b_nspm * v
+            + self.road_c_ns2pm2 * v**2
+            + self.mass_kg * (a + G_MPS2 * np.sin(theta))
+        )
         return force * v / 1000.0
 
     def _terms(self, data: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -543,7 +577,7 @@ class CMEM:
         dn = n - self.idle_rev_per_s
         friction = n * self.displacement_l * (1.0 + self.c_friction * dn)
         power = np.maximum(self.tractive_power_kw(data) / self.drivetrain_eff + self.accessory_kw, 0.0)
-        return friction, power, 1.0 + self.b1 * dn ** 2
+        return friction, power, 1.0 + self.b1 * dn**2
 
     def predict(self, data: pd.DataFrame, random_effects: np.ndarray | None = None) -> np.ndarray:
         """Fuel rate [l/s] (eq. 2 divided by the fuel density)."""
@@ -559,8 +593,10 @@ class CMEM:
         target = y * self.fuel_density_g_per_l * 43.2 / factor
         coef, n, warns = _lstsq(np.column_stack([friction, power]), target, "CMEM")
         if coef[1] <= 0.0:
-            raise ValueError(f"CMEM.fit: the fitted 1/eta is not positive ({coef[1]!r}); the data do not "
-                             "show fuel rising with power")
+            raise ValueError(
+                f"CMEM.fit: the fitted 1/eta is not positive ({coef[1]!r}); the data do not "
+                "show fuel rising with power"
+            )
         fitted = replace(self, k0_kj_per_rev_l=float(coef[0]), eta=float(1.0 / coef[1]))
         return replace(fitted, info=_info(n, fitted.predict(data) - y, warns))
 
@@ -630,8 +666,15 @@ class LeePolynomial:
 
 # ---------------------------------------------------------------- ranking
 
-def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cylinders: int = 4,
-                fuel_density_g_per_l: float = 825.0) -> pd.DataFrame:
+
+def rank_models(
+    models,
+    calibration: pd.DataFrame,
+    control: pd.DataFrame,
+    *,
+    cylinders: int = 4,
+    fuel_density_g_per_l: float = 825.0,
+) -> pd.DataFrame:
     """Fit each model on the calibration drivers and score it on the control drivers (thesis eqs. 49–51).
 
     Parameters
@@ -663,7 +706,9 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
     if not isinstance(control, pd.DataFrame) or len(control) == 0:
         raise ValueError("control must be a non-empty DataFrame")
     fuel = _term_column(control, "fc_lps")
-    groups = control["driver"].astype(str).to_numpy() if "driver" in control.columns else np.zeros(len(control))
+    groups = (
+        control["driver"].astype(str).to_numpy() if "driver" in control.columns else np.zeros(len(control))
+    )
     rows = []
     for name, model in items:
         warns: tuple[str, ...] = ()
@@ -674,22 +719,26 @@ def rank_models(models, calibration: pd.DataFrame, control: pd.DataFrame, *, cyl
         pred = np.asarray(model.predict(control), dtype=float)
         y = _term_column(control, model.response)
         if model.response == "FM":
-            pred_fuel = fuel_rate_lps_from_fm(pred, _term_column(control, "RPM"), cylinders, fuel_density_g_per_l)
+            pred_fuel = fuel_rate_lps_from_fm(
+                pred, _term_column(control, "RPM"), cylinders, fuel_density_g_per_l
+            )
         elif model.response == "fc_lps":
             pred_fuel = pred
         else:
             pred_fuel = np.full(len(control), np.nan)
-        rows.append({
-            "model": str(name),
-            "response": model.response,
-            "n_control": len(control),
-            "rmse": _rmse(pred, y),
-            "mape_pct": _mape(pred, y),
-            "rmse_fuel_lps": _rmse(pred_fuel, fuel),
-            "mape_fuel_pct": _mape(pred_fuel, fuel),
-            "err_aggr_pct": _err_aggr_pct(pred_fuel, fuel, groups),
-            "fit_warnings": "; ".join(warns),
-        })
+        rows.append(
+            {
+                "model": str(name),
+                "response": model.response,
+                "n_control": len(control),
+                "rmse": _rmse(pred, y),
+                "mape_pct": _mape(pred, y),
+                "rmse_fuel_lps": _rmse(pred_fuel, fuel),
+                "mape_fuel_pct": _mape(pred_fuel, fuel),
+                "err_aggr_pct": _err_aggr_pct(pred_fuel, fuel, groups),
+                "fit_warnings": "; ".join(warns),
+            }
+        )
     table = pd.DataFrame(rows)
     return table.sort_values("mape_fuel_pct", kind="stable", na_position="last").reset_index(drop=True)
 

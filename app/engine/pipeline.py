@@ -53,7 +53,9 @@ def _grid_signal(t: np.ndarray, values: np.ndarray, grid: np.ndarray, max_gap_s:
     if not ok.any():
         return np.full(grid.shape, np.nan)
     if t.shape == grid.shape and ok.all() and np.array_equal(t, grid):
-        return values.copy()  # already complete on the grid: the interpolation below would return it unchanged
+        return (
+            values.copy()
+        )  # already complete on the grid: the interpolation below would return it unchanged
     ts, vs = t[ok], values[ok]
     out = np.interp(grid, ts, vs)
     pos = np.searchsorted(ts, grid)

@@ -75,7 +75,17 @@ __all__ = [
 
 #: Columns of a fuel-model dataset, in order (IntakeAir only when the trace has a source for it).
 DATASET_COLUMNS = (
-    "t_s", "FM", "v2", "acc", "GasPedal", "IntakeAir", "RPM", "speed_kmh", "fc_lps", "fc_l_per_km", "driver",
+    "t_s",
+    "FM",
+    "v2",
+    "acc",
+    "GasPedal",
+    "IntakeAir",
+    "RPM",
+    "speed_kmh",
+    "fc_lps",
+    "fc_l_per_km",
+    "driver",
 )
 
 _MS_TO_KMH = 3.6
@@ -395,7 +405,9 @@ def build_fuel_dataset(
         fm = fm_from_fuel_rate_lps(_column(trace_df, "fuel_rate_lps"), rpm, cyl, rho)
         sources["FM"] = "fuel_rate_lps via inverse eq. 34"
     else:
-        raise ValueError("trace_df needs 'fuel_mg_per_injection' or 'fuel_rate_lps' for the fuel-model dataset")
+        raise ValueError(
+            "trace_df needs 'fuel_mg_per_injection' or 'fuel_rate_lps' for the fuel-model dataset"
+        )
 
     intake = None
     if "intake_air_mg_per_cycle" in trace_df.columns:
@@ -418,10 +430,17 @@ def build_fuel_dataset(
 
     median_dt = float(np.median(np.diff(t)))
     if median_dt > 1.0:
-        warnings.append(f"sample interval {median_dt:.3g} s is longer than the 1 s grid; empty seconds are missing")
+        warnings.append(
+            f"sample interval {median_dt:.3g} s is longer than the 1 s grid; empty seconds are missing"
+        )
 
-    columns = {"speed_mps": speed, "rpm": rpm, "gas_pedal_pct": _column(trace_df, "gas_pedal_pct"),
-               "fm_mg": fm, "acc_mps2": acc}
+    columns = {
+        "speed_mps": speed,
+        "rpm": rpm,
+        "gas_pedal_pct": _column(trace_df, "gas_pedal_pct"),
+        "fm_mg": fm,
+        "acc_mps2": acc,
+    }
     if intake is not None:
         columns["intake_mg"] = intake
     native = pd.DataFrame(columns, index=pd.Index(t, name="t_s"))
@@ -431,13 +450,15 @@ def build_fuel_dataset(
     speed_kmh = per_s["speed_mps"].to_numpy() * _MS_TO_KMH
     rpm_s = per_s["rpm"].to_numpy()
     fc = fuel_rate_lps_from_fm(fm_s, rpm_s, cyl, rho)
-    data = pd.DataFrame({
-        "t_s": per_s.index.to_numpy(dtype=float),
-        "FM": fm_s,
-        "v2": per_s["speed_mps"].to_numpy() ** 2 / 100.0,
-        "acc": per_s["acc_mps2"].to_numpy(),
-        "GasPedal": per_s["gas_pedal_pct"].to_numpy(),
-    })
+    data = pd.DataFrame(
+        {
+            "t_s": per_s.index.to_numpy(dtype=float),
+            "FM": fm_s,
+            "v2": per_s["speed_mps"].to_numpy() ** 2 / 100.0,
+            "acc": per_s["acc_mps2"].to_numpy(),
+            "GasPedal": per_s["gas_pedal_pct"].to_numpy(),
+        }
+    )
     if intake is not None:
         data["IntakeAir"] = per_s["intake_mg"].to_numpy()
     data["RPM"] = rpm_s
@@ -462,8 +483,9 @@ def build_fuel_dataset(
         keep &= ~hit
     out = data.loc[keep].reset_index(drop=True)
     out["driver"] = pd.Series([str(driver)] * len(out), dtype="string")
-    return FuelDataset(data=out, removed=removed, n_in=n_in, n_out=len(out), sources=sources,
-                       warnings=tuple(warnings))
+    return FuelDataset(
+        data=out, removed=removed, n_in=n_in, n_out=len(out), sources=sources, warnings=tuple(warnings)
+    )
 
 
 def design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg=None) -> pd.DataFrame:
@@ -487,20 +509,27 @@ def design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg
     pandas.DataFrame
         Columns ``v2`` [(m/s)²/100], ``acc``, ``GasPedal``, ``speed_kmh`` and ``RPM``/``IntakeAir`` when given.
     """
-    arrays = {"speed_mps": speed_mps, "acc_mps2": acc_mps2, "gas_pedal_pct": gas_pedal_pct,
-              "rpm_rpm": rpm_rpm, "intake_air_mg": intake_air_mg}
+    arrays = {
+        "speed_mps": speed_mps,
+        "acc_mps2": acc_mps2,
+        "gas_pedal_pct": gas_pedal_pct,
+        "rpm_rpm": rpm_rpm,
+        "intake_air_mg": intake_air_mg,
+    }
     values = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in arrays.items() if v is not None}
     n = len(values["speed_mps"])
     for name, arr in values.items():
         if arr.ndim != 1 or len(arr) != n:
             raise ValueError(f"{name} must be 1-D with {n} samples like speed_mps, got shape {arr.shape}")
     v = values["speed_mps"]
-    frame = pd.DataFrame({
-        "v2": v ** 2 / 100.0,
-        "acc": values["acc_mps2"],
-        "GasPedal": values["gas_pedal_pct"],
-        "speed_kmh": v * _MS_TO_KMH,
-    })
+    frame = pd.DataFrame(
+        {
+            "v2": v**2 / 100.0,
+            "acc": values["acc_mps2"],
+            "GasPedal": values["gas_pedal_pct"],
+            "speed_kmh": v * _MS_TO_KMH,
+        }
+    )
     if "rpm_rpm" in values:
         frame["RPM"] = values["rpm_rpm"]
     if "intake_air_mg" in values:

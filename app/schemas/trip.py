@@ -93,5 +93,7 @@ class TripTotals(BaseModel):
 
 
 class MinuteList(BaseModel):
-    items: list[MinuteRead] = Field(description="The trip's minutes in time order (empty until it is scored).")
+    items: list[MinuteRead] = Field(
+        description="The trip's minutes in time order (empty until it is scored)."
+    )
     totals: TripTotals = Field(description="Sums and leaf counts over the minutes.")

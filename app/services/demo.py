@@ -122,7 +122,9 @@ def _synthetic_trace(road: str, seed: int, style: str):
             # only the driver's random intercept, so this driver's style costs fuel
             "random_effects": np.array([0.5, 15.0, 0.1]),
         }
-    trace, _truth = make_trip(road, 600.0, profile=DEMO_VEHICLES[0][1], rng=np.random.default_rng(seed), **options)
+    trace, _truth = make_trip(
+        road, 600.0, profile=DEMO_VEHICLES[0][1], rng=np.random.default_rng(seed), **options
+    )
     return trace
 
 

@@ -54,7 +54,7 @@ def test_thesis_model_46_hand_computed():
     # 6.98 + 0.72*6.25 + 13.07*0.4 + 0.24*30 = 6.98 + 4.5 + 5.228 + 7.2 = 23.908 mg
     assert_allclose(model.predict(frame), [23.908], rtol=1e-12)
     # residual SD at that mean: 0.58 * 23.908**0.63 (Table 10: sigma 0.58, delta 0.63)
-    assert_allclose(model.residual_sd([23.908]), [0.58 * 23.908 ** 0.63], rtol=1e-12)
+    assert_allclose(model.residual_sd([23.908]), [0.58 * 23.908**0.63], rtol=1e-12)
     assert_allclose(np.diag(model.random_cov), [1.38, 86.62, 0.005])
     # Table 11's D agrees with Table 10's SDs (1.17, 9.36, 0.07) as printed to 2 decimals, except
     # sqrt(86.62) = 9.307 against 9.36 (0.6 %)
@@ -82,10 +82,15 @@ def test_vt_micro_published_hand_computed():
     assert_allclose(ln_f, -6.22549, atol=1e-5)
     frame = pd.DataFrame({"speed_kmh": [90.0, 60.0], "acc": [0.0, -1.0 / 3.6]})
     # 60 km/h decelerating at 1 km/h/s: M column sums, a = -1
-    ln_m = (-7.73452 + 0.02804 * 60 - 0.00021988 * 3600 + 1.08e-6 * 216000
-            - (-0.01799 + 0.00772 * 60 - 0.00005219 * 3600 + 2.47e-7 * 216000)
-            + (-0.00427 + 0.00083744 * 60 - 7.44e-6 * 3600 + 4.87e-8 * 216000)
-            - (0.00018829 - 0.00003387 * 60 + 2.77e-7 * 3600 + 3.79e-10 * 216000))
+    ln_m = (
+        -7.73452
+        + 0.02804 * 60
+        - 0.00021988 * 3600
+        + 1.08e-6 * 216000
+        - (-0.01799 + 0.00772 * 60 - 0.00005219 * 3600 + 2.47e-7 * 216000)
+        + (-0.00427 + 0.00083744 * 60 - 7.44e-6 * 3600 + 4.87e-8 * 216000)
+        - (0.00018829 - 0.00003387 * 60 + 2.77e-7 * 3600 + 3.79e-10 * 216000)
+    )
     assert_allclose(model.predict(frame), np.exp([ln_f, ln_m]), rtol=1e-12)
     # 7.1 l/h at 90 km/h = 7.9 l/100 km: a plausible light-duty figure
     assert 7.0 < model.predict(frame)[0] * 3600 < 7.3
@@ -114,11 +119,11 @@ def test_vt_cpfm1_recovers_alpha_and_power_equation():
     base = VTCPFM1(mass_kg=1600.0, cd=0.33, frontal_area_m2=2.5)
     # eq. 7-8 by hand for one row: 72 km/h, 0.5 m/s^2, flat
     row = pd.DataFrame({"speed_kmh": [72.0], "acc": [0.5]})
-    r_n = 1.2256 / 25.92 * 0.33 * 1.0 * 2.5 * 72 ** 2 + 1600 * 9.81 * 1.75 / 1000 * (0.0328 * 72 + 4.575)
+    r_n = 1.2256 / 25.92 * 0.33 * 1.0 * 2.5 * 72**2 + 1600 * 9.81 * 1.75 / 1000 * (0.0328 * 72 + 4.575)
     p_kw = (r_n + 1.04 * 1600 * 0.5) / (3600 * 0.92) * 72
     assert_allclose(base.power_kw(row), [p_kw], rtol=1e-12)
     # aerodynamic force at 20 m/s: 0.5*rho*Cd*A*v^2 = 0.5*1.2256*0.33*2.5*400 = 202.2 N, same as the km/h form
-    assert_allclose(1.2256 / 25.92 * 0.33 * 2.5 * 72 ** 2, 0.5 * 1.2256 * 0.33 * 2.5 * 20 ** 2, rtol=1e-12)
+    assert_allclose(1.2256 / 25.92 * 0.33 * 2.5 * 72**2, 0.5 * 1.2256 * 0.33 * 2.5 * 20**2, rtol=1e-12)
     truth = replace(base, alpha=(4.0e-4, 9.0e-5, 4.0e-7))
     frame["fc_lps"] = truth.predict(frame) + rng.normal(0, 2e-6, len(frame))
     fitted = base.fit(frame)
@@ -129,12 +134,21 @@ def test_vt_cpfm1_recovers_alpha_and_power_equation():
 
 
 def test_cmem_hand_computed_and_recovery():
-    model = CMEM(displacement_l=1.9, mass_kg=1500.0, road_a_n=150.0, road_b_nspm=2.0, road_c_ns2pm2=0.45,
-                 k0_kj_per_rev_l=0.2, eta=0.45, drivetrain_eff=0.9, fuel_density_g_per_l=825.0)
+    model = CMEM(
+        displacement_l=1.9,
+        mass_kg=1500.0,
+        road_a_n=150.0,
+        road_b_nspm=2.0,
+        road_c_ns2pm2=0.45,
+        k0_kj_per_rev_l=0.2,
+        eta=0.45,
+        drivetrain_eff=0.9,
+        fuel_density_g_per_l=825.0,
+    )
     row = pd.DataFrame({"speed_kmh": [72.0], "acc": [0.3], "RPM": [2400.0]})
     v, a, n = 20.0, 0.3, 40.0
     n0 = 30 * np.sqrt(3.0 / 1.9)
-    p_tract = (150 + 2 * v + 0.45 * v ** 2 + 1500 * a) * v / 1000          # 20.6 kW (eq. 4b, SI)
+    p_tract = (150 + 2 * v + 0.45 * v**2 + 1500 * a) * v / 1000  # 20.6 kW (eq. 4b, SI)
     p = p_tract / 0.9
     k = 0.2 * (1 + 0.00125 * (n - n0))
     fr = (k * n * 1.9 + p / 0.45) / 43.2 * (1 + 1e-4 * (n - n0) ** 2)
@@ -147,11 +161,14 @@ def test_cmem_hand_computed_and_recovery():
     assert_allclose(fitted.eta, 0.45, rtol=0.02)
 
 
-@pytest.mark.parametrize(("kind", "coef"), [
-    ("rpm", (3.0, 2.0e-3, 1.5e-6)),
-    ("tps", (5.0, 0.4)),
-    ("poly22", (2.0, 3.0e-3, 0.3, 5.0e-7, 2.0e-5, -1.0e-3)),
-])
+@pytest.mark.parametrize(
+    ("kind", "coef"),
+    [
+        ("rpm", (3.0, 2.0e-3, 1.5e-6)),
+        ("tps", (5.0, 0.4)),
+        ("poly22", (2.0, 3.0e-3, 0.3, 5.0e-7, 2.0e-5, -1.0e-3)),
+    ],
+)
 def test_lee_polynomials_recover_coefficients(kind, coef):
     frame, rng = _kinematic_panel(seed=3)
     truth = LeePolynomial(kind=kind, coef=coef)
@@ -168,8 +185,16 @@ def test_rank_models_puts_the_generating_model_first():
     frame["fc_lps"] = fuel_rate_lps_from_fm(frame["FM"], frame["RPM"], 4, 825.0)
     frame["driver"] = np.repeat([f"d{i}" for i in range(12)], 500)
     calibration, control = frame.iloc[:4000], frame.iloc[4000:]
-    table = rank_models({"poly22": LeePolynomial(kind="poly22"), "tps": LeePolynomial(kind="tps"),
-                         "vt-micro": VTMicro(), "thesis": thesis_default_model()}, calibration, control)
+    table = rank_models(
+        {
+            "poly22": LeePolynomial(kind="poly22"),
+            "tps": LeePolynomial(kind="tps"),
+            "vt-micro": VTMicro(),
+            "thesis": thesis_default_model(),
+        },
+        calibration,
+        control,
+    )
     assert table["model"].iloc[0] == "poly22"
     assert set(table["model"]) == {"poly22", "tps", "vt-micro", "thesis"}
     best = table.iloc[0]
@@ -177,16 +202,22 @@ def test_rank_models_puts_the_generating_model_first():
     assert 0 <= best["err_aggr_pct"] < 0.5
     # eq. 51 by hand for the worst model: per control driver |C - C_hat| / C, averaged
     worst = table.iloc[-1]
-    model = {"poly22": LeePolynomial(kind="poly22"), "tps": LeePolynomial(kind="tps"),
-             "vt-micro": VTMicro(), "thesis": thesis_default_model()}[worst["model"]]
+    model = {
+        "poly22": LeePolynomial(kind="poly22"),
+        "tps": LeePolynomial(kind="tps"),
+        "vt-micro": VTMicro(),
+        "thesis": thesis_default_model(),
+    }[worst["model"]]
     model = model.fit(calibration) if worst["model"] != "thesis" else model
     pred = model.predict(control)
     if model.response == "FM":
         pred = fuel_rate_lps_from_fm(pred, control["RPM"], 4, 825.0)
     drivers = control["driver"].to_numpy()
     obs = control["fc_lps"].to_numpy()
-    errs = [abs(obs[drivers == d].sum() - pred[drivers == d].sum()) / obs[drivers == d].sum()
-            for d in np.unique(drivers)]
+    errs = [
+        abs(obs[drivers == d].sum() - pred[drivers == d].sum()) / obs[drivers == d].sum()
+        for d in np.unique(drivers)
+    ]
     assert len(errs) == 4
     assert worst["err_aggr_pct"] == pytest.approx(100 * np.mean(errs), rel=1e-10)
     assert (table["mape_fuel_pct"].diff().dropna() >= 0).all()
@@ -233,13 +264,19 @@ def test_rank_models_scores_fitted_models_as_given():
 def test_rank_baselines_on_real_phone_obd_data():
     from app.ingest import read_trace
 
-    long_trip, short_trip = (build_fuel_dataset(read_trace(f).data, cylinders=4, fuel_density_g_per_l=832.0,
-                                                driver=f.stem).data
-                             for f in sorted(CARSCANNER.glob("*.csv")))
-    models = {"lee_rpm": LeePolynomial(kind="rpm"), "lee_tps": LeePolynomial(kind="tps"),
-              "lee_poly22": LeePolynomial(kind="poly22"), "cmem": CMEM(displacement_l=1.6, mass_kg=1400.0),
-              "vt_cpfm1": VTCPFM1(mass_kg=1400.0), "vt_micro_published": VTMicro.published(),
-              "thesis42": thesis_default_model()}
+    long_trip, short_trip = (
+        build_fuel_dataset(read_trace(f).data, cylinders=4, fuel_density_g_per_l=832.0, driver=f.stem).data
+        for f in sorted(CARSCANNER.glob("*.csv"))
+    )
+    models = {
+        "lee_rpm": LeePolynomial(kind="rpm"),
+        "lee_tps": LeePolynomial(kind="tps"),
+        "lee_poly22": LeePolynomial(kind="poly22"),
+        "cmem": CMEM(displacement_l=1.6, mass_kg=1400.0),
+        "vt_cpfm1": VTCPFM1(mass_kg=1400.0),
+        "vt_micro_published": VTMicro.published(),
+        "thesis42": thesis_default_model(),
+    }
     table = rank_models(models, long_trip, short_trip, cylinders=4, fuel_density_g_per_l=832.0)
     assert len(short_trip) >= 20 and np.isfinite(table["mape_fuel_pct"]).all()
     mape = table.set_index("model")["mape_fuel_pct"]
@@ -257,8 +294,10 @@ def test_baseline_constants_from_a_vehicle_profile():
     cmem = CMEM.from_profile(profile)
     row = pd.DataFrame({"speed_kmh": [90.0], "acc": [0.0], "RPM": [2200.0]})
     v = 25.0
-    resist_n = profile.mass_kg * 9.81 * profile.cr + 0.5 * profile.air_density_kgpm3 * profile.cd \
-        * profile.frontal_area_m2 * v ** 2
+    resist_n = (
+        profile.mass_kg * 9.81 * profile.cr
+        + 0.5 * profile.air_density_kgpm3 * profile.cd * profile.frontal_area_m2 * v**2
+    )
     # both power models reduce to the profile's road load at constant speed (VT-CPFM-1 adds eta_d)
     assert_allclose(cpfm.power_kw(row), [resist_n * v / 1000 / cpfm.eta_d], rtol=1e-12)
     assert_allclose(cmem.tractive_power_kw(row), [resist_n * v / 1000], rtol=1e-12)

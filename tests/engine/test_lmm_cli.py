@@ -13,12 +13,33 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "lmm"
 
 
 def test_fit_model_json_matches_nlme_on_sleepstudy(capsys):
-    rc = main(["fit-model", str(DATA / "sleepstudy.csv"), "--formula", "Reaction ~ Days + (Days || Subject)",
-               "--method", "ML", "--json"])
+    rc = main(
+        [
+            "fit-model",
+            str(DATA / "sleepstudy.csv"),
+            "--formula",
+            "Reaction ~ Days + (Days || Subject)",
+            "--method",
+            "ML",
+            "--json",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("fixed_effects", "fixed_effects_se", "random_sd", "sigma", "delta", "loglik", "aic", "bic",
-                "n_obs", "n_groups", "converged", "seconds"):
+    for key in (
+        "fixed_effects",
+        "fixed_effects_se",
+        "random_sd",
+        "sigma",
+        "delta",
+        "loglik",
+        "aic",
+        "bic",
+        "n_obs",
+        "n_groups",
+        "converged",
+        "seconds",
+    ):
         assert key in out
     ref = json.loads((DATA / "sleepstudy.json").read_text())["nlme_diag_ML"]
     assert out["loglik"] == pytest.approx(ref["loglik"], abs=1e-3)

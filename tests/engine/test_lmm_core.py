@@ -75,15 +75,17 @@ def test_analytic_delta_gradient_matches_numerical(hetero, reml, covariate):
     codes, labels = group_codes(data, f.group)
     cols = stat_columns(f)
     u = rows_matrix(data, cols)
-    rows = fitmod._Rows(u, codes, u[:, [cols.index(t) for t in f.fixed]], u[:, [cols.index(t) for t in f.random]],
-                        u[:, -1])
+    rows = fitmod._Rows(
+        u, codes, u[:, [cols.index(t) for t in f.fixed]], u[:, [cols.index(t) for t in f.random]], u[:, -1]
+    )
     base = data["FM"].to_numpy() if covariate is None else data[covariate].to_numpy()
     logv = np.log(np.abs(base))
     par = LmmParams(3, True)
     for x in (np.array([-1.0, 0.5, -3.0, 0.3]), np.array([-2.0, 1.0, -4.0, 0.8])):
         _, g, _, _ = fitmod.deviance_delta(x, rows, f, par, reml, logv, len(labels), cols, labels)
-        num = _numgrad(lambda y: fitmod.deviance_delta(y, rows, f, par, reml, logv, len(labels), cols, labels)[0],
-                       x)
+        num = _numgrad(
+            lambda y: fitmod.deviance_delta(y, rows, f, par, reml, logv, len(labels), cols, labels)[0], x
+        )
         assert_allclose(g, num, rtol=1e-5, atol=1e-5 * np.abs(num).max())
 
 
@@ -146,7 +148,9 @@ def test_residuals_predict_and_fitted_are_consistent(small):
     assert_allclose(fit.residuals_marginal, y - fit.predict(data), rtol=1e-10, atol=1e-9)
     assert_allclose(fit.residuals_conditional, y - fit.predict_groups(data), rtol=1e-10, atol=1e-9)
     one = data[data["driver"] == "d03"]
-    assert_allclose(fit.predict(one, fit.blups["d03"]), fit.fitted[data["driver"].to_numpy() == "d03"], rtol=1e-12)
+    assert_allclose(
+        fit.predict(one, fit.blups["d03"]), fit.fitted[data["driver"].to_numpy() == "d03"], rtol=1e-12
+    )
     # BLUP mean-zero-ish and conditional residuals orthogonal to Z within each group (normal equations)
     Z = rows_matrix(one, ["(Intercept)", "acc", "GasPedal"])
     rc = fit.residuals_conditional[data["driver"].to_numpy() == "d03"]
@@ -171,13 +175,21 @@ def test_standardized_betas(small):
     fit = fit_lmm(data, F42)
     sy = data["FM"].std(ddof=0)
     for t in ("v2", "acc", "GasPedal"):
-        assert fit.standardized_betas[t] == pytest.approx(fit.fixed_effects[t] * data[t].std(ddof=0) / sy, rel=1e-9)
+        assert fit.standardized_betas[t] == pytest.approx(
+            fit.fixed_effects[t] * data[t].std(ddof=0) / sy, rel=1e-9
+        )
 
 
 def test_boundary_random_effect_is_reported_not_hidden():
     beta = THESIS_42["beta"]
-    data, _ = make_panel(15, 200, beta=beta, random_sd={"(Intercept)": 1.0, "acc": 5.0, "GasPedal": 0.0},
-                         sigma=3.0, rng=np.random.default_rng(5))
+    data, _ = make_panel(
+        15,
+        200,
+        beta=beta,
+        random_sd={"(Intercept)": 1.0, "acc": 5.0, "GasPedal": 0.0},
+        sigma=3.0,
+        rng=np.random.default_rng(5),
+    )
     fit = fit_lmm(data, F42)
     assert fit.converged
     if fit.random_sd["GasPedal"] < 1e-4:
@@ -254,11 +266,23 @@ def test_input_errors_name_the_argument(small):
 def test_format_table_lays_out_like_table_5(small):
     data, _ = small
     text = format_table(fit_lmm(data, F42), "(42)")
-    for needle in ("Model Label", "(42)", "AIC", "BIC", "logLik", "Fixed effect", "Intercept", "reStruct(driver)",
-                   "SD(b_i0)", "Scale"):
+    for needle in (
+        "Model Label",
+        "(42)",
+        "AIC",
+        "BIC",
+        "logLik",
+        "Fixed effect",
+        "Intercept",
+        "reStruct(driver)",
+        "SD(b_i0)",
+        "Scale",
+    ):
         assert needle in text
-    het = format_table(fit_lmm(make_panel(10, 200, rng=np.random.default_rng(4000), **THESIS_46)[0], F42,
-                               variance="power"), "(46)")
+    het = format_table(
+        fit_lmm(make_panel(10, 200, rng=np.random.default_rng(4000), **THESIS_46)[0], F42, variance="power"),
+        "(46)",
+    )
     assert "Power(Fitted^δ)" in het
 
 

@@ -69,9 +69,12 @@ def assert_matches(fit, ref: dict, *, ll_tol: float = 1e-3) -> None:
     assert fit.aic == pytest.approx(ref["aic"], abs=2 * ll_tol)
     names = list(ref["fixed_effects"])
     assert list(fit.fixed_effects) == names
-    assert_allclose([fit.fixed_effects[k] for k in names], [ref["fixed_effects"][k] for k in names], rtol=1e-4)
-    assert_allclose([fit.fixed_effects_se[k] for k in names], [ref["fixed_effects_se"][k] for k in names],
-                    rtol=1e-3)
+    assert_allclose(
+        [fit.fixed_effects[k] for k in names], [ref["fixed_effects"][k] for k in names], rtol=1e-4
+    )
+    assert_allclose(
+        [fit.fixed_effects_se[k] for k in names], [ref["fixed_effects_se"][k] for k in names], rtol=1e-3
+    )
     sds = list(ref["random_sd"])
     assert_allclose([fit.random_sd[k] for k in sds], [ref["random_sd"][k] for k in sds], rtol=1e-3)
     assert fit.sigma == pytest.approx(ref["sigma"], rel=1e-3)
@@ -84,15 +87,18 @@ def test_panels_regenerate_bit_for_bit():
         panel(case)
 
 
-@pytest.mark.parametrize(("key", "formula", "method"), [
-    ("nlme_40_REML", F40, "REML"),
-    ("lme4_40_REML", F40, "REML"),
-    ("nlme_42_REML", F42, "REML"),
-    ("lme4_42_REML", F42, "REML"),
-    ("nlme_42_ML", F42, "ML"),
-    ("nlme_41_ML", F41, "ML"),
-    ("nlme_42full_REML", F42_FULL, "REML"),
-])
+@pytest.mark.parametrize(
+    ("key", "formula", "method"),
+    [
+        ("nlme_40_REML", F40, "REML"),
+        ("lme4_40_REML", F40, "REML"),
+        ("nlme_42_REML", F42, "REML"),
+        ("lme4_42_REML", F42, "REML"),
+        ("nlme_42_ML", F42, "ML"),
+        ("nlme_41_ML", F41, "ML"),
+        ("nlme_42full_REML", F42_FULL, "REML"),
+    ],
+)
 def test_thesis_size_panel_matches_r(key, formula, method):
     ref = reference("homo")[key]
     fit = fitted("homo", formula, method)
@@ -108,8 +114,9 @@ def test_full_covariance_correlations_match_nlme():
     assert_allclose(fit.random_cov, ref, rtol=2e-3, atol=1e-6 * np.abs(ref).max())
 
 
-@pytest.mark.parametrize(("key", "formula", "method"), [
-    ("lme4_42_ML", F42, "ML"), ("lme4_42full_REML", F42_FULL, "REML")])
+@pytest.mark.parametrize(
+    ("key", "formula", "method"), [("lme4_42_ML", F42, "ML"), ("lme4_42full_REML", F42_FULL, "REML")]
+)
 def test_at_least_lme4_likelihood_where_its_optimizer_stops_short(key, formula, method):
     ref = reference("homo")[key]
     fit = fitted("homo", formula, method)
@@ -144,8 +151,19 @@ def test_random_sd_intervals_of_acc_and_sigma_match_nlme():
     assert_allclose(fit.sigma_ci, ref["sigma_ci"], rtol=1e-4)
 
 
-@pytest.mark.parametrize("key", ["lme4_diag_REML", "lme4_full_REML", "lme4_diag_ML", "lme4_full_ML",
-                                 "nlme_diag_REML", "nlme_full_REML", "nlme_diag_ML", "nlme_full_ML"])
+@pytest.mark.parametrize(
+    "key",
+    [
+        "lme4_diag_REML",
+        "lme4_full_REML",
+        "lme4_diag_ML",
+        "lme4_full_ML",
+        "nlme_diag_REML",
+        "nlme_full_REML",
+        "nlme_diag_ML",
+        "nlme_full_ML",
+    ],
+)
 def test_sleepstudy_matches_r(key):
     _, struct, method = key.split("_")
     formula = "Reaction ~ Days + (Days " + ("||" if struct == "diag" else "|") + " Subject)"

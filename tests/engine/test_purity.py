@@ -37,7 +37,9 @@ def test_engine_imports_nothing_forbidden():
     assert bad == []
 
 
-@pytest.mark.parametrize("source", ["import fastapi", "from sqlalchemy import select", "from app.db import x"])
+@pytest.mark.parametrize(
+    "source", ["import fastapi", "from sqlalchemy import select", "from app.db import x"]
+)
 def test_checker_catches_forbidden_imports(tmp_path, source):
     module = tmp_path / "bad.py"
     module.write_text(source + "\n")

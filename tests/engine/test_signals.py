@@ -68,12 +68,20 @@ def _synthetic_trace(rate_hz=10, duration_s=120, seed=1):
     rpm = 900.0 + 40.0 * speed_kmh
     pedal = np.clip(20.0 + rng.normal(0, 5, n), 0, 100)
     fm = 15.0 + rng.normal(0, 2.0, n)
-    fm[(t > 40) & (t <= 50)] = 5.0           # implausibly low readings
-    fm[(t > 70) & (t <= 73)] = 400.0          # spike: FC far above 0.12 l/km
-    fm[(t > 90) & (t <= 92)] = np.nan         # drop-out
-    df = pd.DataFrame({"speed_mps": speed, "rpm": rpm, "gas_pedal_pct": pedal,
-                       "fuel_mg_per_injection": fm, "acc_mps2": acc, "maf_gps": 0.01 * rpm},
-                      index=pd.Index(t, name="t_s"))
+    fm[(t > 40) & (t <= 50)] = 5.0  # implausibly low readings
+    fm[(t > 70) & (t <= 73)] = 400.0  # spike: FC far above 0.12 l/km
+    fm[(t > 90) & (t <= 92)] = np.nan  # drop-out
+    df = pd.DataFrame(
+        {
+            "speed_mps": speed,
+            "rpm": rpm,
+            "gas_pedal_pct": pedal,
+            "fuel_mg_per_injection": fm,
+            "acc_mps2": acc,
+            "maf_gps": 0.01 * rpm,
+        },
+        index=pd.Index(t, name="t_s"),
+    )
     return df
 
 
@@ -81,13 +89,13 @@ def _reference(df, rate_hz, rules, cylinders=4, density=825.0):
     """Independent computation: reshape to seconds, convolve, loop over rules."""
     t = df.index.to_numpy()
     seconds = np.arange(1, int(t[-1]) + 1)
-    idx_end = seconds * rate_hz                       # sample at t = k
+    idx_end = seconds * rate_hz  # sample at t = k
     acc = df["acc_mps2"].to_numpy()
-    acc_1hz = np.array([acc[i - rate_hz + 1:i + 1].mean() for i in idx_end])
+    acc_1hz = np.array([acc[i - rate_hz + 1 : i + 1].mean() for i in idx_end])
     fm_raw = df["fuel_mg_per_injection"].to_numpy()[idx_end]
     w = rules.fm_window_s
     fm_s = np.full(seconds.size, np.nan)
-    fm_s[w // 2: seconds.size - w // 2] = np.convolve(fm_raw, np.ones(w) / w, mode="valid")
+    fm_s[w // 2 : seconds.size - w // 2] = np.convolve(fm_raw, np.ones(w) / w, mode="valid")
     speed_kmh = df["speed_mps"].to_numpy()[idx_end] * 3.6
     rpm = df["rpm"].to_numpy()[idx_end]
     fc_km = 3600 * cylinders * rpm * fm_s / (2 * 1000 * 60 * density) / speed_kmh
@@ -132,8 +140,9 @@ def test_fuel_dataset_matches_independent_reference_at_10hz():
 def test_each_rule_counted_on_rows_reaching_it():
     # with a speed rule that removes everything, later rules see no rows and count zero
     df = _synthetic_trace()
-    ds = build_fuel_dataset(df, cylinders=4, fuel_density_g_per_l=825.0,
-                            rules=FilterRules(speed_min_kmh=1000.0))
+    ds = build_fuel_dataset(
+        df, cylinders=4, fuel_density_g_per_l=825.0, rules=FilterRules(speed_min_kmh=1000.0)
+    )
     assert ds.removed["fm_min"] == 0 and ds.removed["fc_max"] == 0 and ds.n_out == 0
     assert ds.removed["missing"] + ds.removed["speed_min"] == ds.n_in
 
@@ -161,9 +170,12 @@ def test_phone_rate_trace_4hz():
 
 def test_trailing_window_option():
     df = _synthetic_trace()
-    ds = build_fuel_dataset(df, cylinders=4, fuel_density_g_per_l=825.0,
-                            rules=FilterRules(fm_centred=False, speed_min_kmh=0.0, fm_min_mg=0.0,
-                                              fc_max_l_per_km=1e9))
+    ds = build_fuel_dataset(
+        df,
+        cylinders=4,
+        fuel_density_g_per_l=825.0,
+        rules=FilterRules(fm_centred=False, speed_min_kmh=0.0, fm_min_mg=0.0, fc_max_l_per_km=1e9),
+    )
     fm_raw = df["fuel_mg_per_injection"].to_numpy()[np.arange(1, 121) * 10]
     trailing = np.convolve(fm_raw, np.ones(5) / 5, mode="valid")  # value at second k uses k-4..k
     expected = pd.Series(trailing, index=np.arange(5, 121)).dropna()
@@ -173,12 +185,20 @@ def test_trailing_window_option():
 
 def test_acceleration_derived_from_speed_when_no_imu():
     t = np.arange(0, 60.01, 0.1)
-    speed = 12.0 + 0.5 * t                          # constant 0.5 m/s^2
+    speed = 12.0 + 0.5 * t  # constant 0.5 m/s^2
     rng = np.random.default_rng(5)
-    df = pd.DataFrame({"speed_mps": speed + rng.normal(0, 0.05, t.size), "rpm": 1500.0,
-                       "gas_pedal_pct": 30.0, "fuel_mg_per_injection": 20.0}, index=pd.Index(t, name="t_s"))
-    ds = build_fuel_dataset(df, cylinders=4, fuel_density_g_per_l=825.0,
-                            rules=FilterRules(fc_max_l_per_km=1.0))
+    df = pd.DataFrame(
+        {
+            "speed_mps": speed + rng.normal(0, 0.05, t.size),
+            "rpm": 1500.0,
+            "gas_pedal_pct": 30.0,
+            "fuel_mg_per_injection": 20.0,
+        },
+        index=pd.Index(t, name="t_s"),
+    )
+    ds = build_fuel_dataset(
+        df, cylinders=4, fuel_density_g_per_l=825.0, rules=FilterRules(fc_max_l_per_km=1.0)
+    )
     assert "IntakeAir" not in ds.data.columns
     assert ds.sources["acc"].startswith("derived")
     err = ds.data["acc"].to_numpy()[3:-3] - 0.5
@@ -188,10 +208,20 @@ def test_acceleration_derived_from_speed_when_no_imu():
 
 def test_imu_gaps_filled_from_speed():
     t = np.round(np.arange(0, 60.01, 0.1), 1)
-    df = pd.DataFrame({"speed_mps": 12.0 + 0.5 * t, "rpm": 1500.0, "gas_pedal_pct": 30.0,
-                       "fuel_mg_per_injection": 20.0, "acc_mps2": 0.5}, index=pd.Index(t, name="t_s"))
+    df = pd.DataFrame(
+        {
+            "speed_mps": 12.0 + 0.5 * t,
+            "rpm": 1500.0,
+            "gas_pedal_pct": 30.0,
+            "fuel_mg_per_injection": 20.0,
+            "acc_mps2": 0.5,
+        },
+        index=pd.Index(t, name="t_s"),
+    )
     df.loc[(df.index > 20) & (df.index <= 30), "acc_mps2"] = np.nan
-    ds = build_fuel_dataset(df, cylinders=4, fuel_density_g_per_l=825.0, rules=FilterRules(fc_max_l_per_km=1.0))
+    ds = build_fuel_dataset(
+        df, cylinders=4, fuel_density_g_per_l=825.0, rules=FilterRules(fc_max_l_per_km=1.0)
+    )
     assert ds.removed["missing"] == 4  # only the incomplete FM windows at the ends
     assert "100 missing samples derived" in ds.sources["acc"]
     assert_allclose(ds.data["acc"], 0.5, atol=0.02)
@@ -203,9 +233,9 @@ def test_resample_keeps_empty_seconds_as_nan():
     out = resample_1hz(df)
     assert_allclose(out.index, np.arange(1.0, 11.0))
     assert np.isnan(out.loc[6.0, "x"]) and np.isnan(out.loc[7.0, "x"])
-    assert_allclose(out.loc[3.0, "x"], 6.0)          # last sample of (2, 3]
+    assert_allclose(out.loc[3.0, "x"], 6.0)  # last sample of (2, 3]
     assert_allclose(out.loc[3.0, "acc_mps2"], 2.75)  # mean of 2.5 and 3.0
-    assert_allclose(out.loc[8.0, "acc_mps2"], 8.0)   # only the sample at 8.0 lies in (7, 8]
+    assert_allclose(out.loc[8.0, "acc_mps2"], 8.0)  # only the sample at 8.0 lies in (7, 8]
 
 
 def test_build_rejects_bad_input():

@@ -25,8 +25,15 @@ def test_response_follows_the_stated_model():
     data, truth = make_panel(4, 4000, rng=np.random.default_rng(3), **THESIS_42)
     b = np.array([truth.beta[k] for k in ("(Intercept)", "v2", "acc", "GasPedal")])
     re = np.stack([truth.random_effects[g] for g in data["driver"]])
-    mu = (b[0] + b[1] * data["v2"] + b[2] * data["acc"] + b[3] * data["GasPedal"]
-          + re[:, 0] + re[:, 1] * data["acc"] + re[:, 2] * data["GasPedal"])
+    mu = (
+        b[0]
+        + b[1] * data["v2"]
+        + b[2] * data["acc"]
+        + b[3] * data["GasPedal"]
+        + re[:, 0]
+        + re[:, 1] * data["acc"]
+        + re[:, 2] * data["GasPedal"]
+    )
     eps = data["FM"] - mu
     assert eps.std() == pytest.approx(THESIS_42["sigma"], rel=0.03)
     assert abs(eps.mean()) < 0.1
@@ -38,8 +45,15 @@ def test_heteroscedastic_residuals_scale_as_power(covariate):
     data, truth = make_panel(5, 4000, rng=np.random.default_rng(4), variance_covariate=covariate, **kw)
     b = np.array([truth.beta[k] for k in ("(Intercept)", "v2", "acc", "GasPedal")])
     re = np.stack([truth.random_effects[g] for g in data["driver"]])
-    mu = (b[0] + b[1] * data["v2"] + b[2] * data["acc"] + b[3] * data["GasPedal"]
-          + re[:, 0] + re[:, 1] * data["acc"] + re[:, 2] * data["GasPedal"]).to_numpy()
+    mu = (
+        b[0]
+        + b[1] * data["v2"]
+        + b[2] * data["acc"]
+        + b[3] * data["GasPedal"]
+        + re[:, 0]
+        + re[:, 1] * data["acc"]
+        + re[:, 2] * data["GasPedal"]
+    ).to_numpy()
     v = np.abs(mu) if covariate is None else data[covariate].to_numpy()
     z = (data["FM"].to_numpy() - mu) / (truth.sigma * v**truth.delta)
     assert z.std() == pytest.approx(1.0, rel=0.03)
@@ -50,13 +64,28 @@ def test_heteroscedastic_residuals_scale_as_power(covariate):
 
 def test_input_errors_name_the_argument():
     with pytest.raises(ValueError, match="beta"):
-        make_panel(2, 10, beta={"v2": 1.0}, random_sd=THESIS_42["random_sd"], sigma=1.0,
-                   rng=np.random.default_rng(0))
+        make_panel(
+            2, 10, beta={"v2": 1.0}, random_sd=THESIS_42["random_sd"], sigma=1.0, rng=np.random.default_rng(0)
+        )
     with pytest.raises(ValueError, match="sigma"):
-        make_panel(2, 10, beta=THESIS_42["beta"], random_sd=THESIS_42["random_sd"], sigma=-1.0,
-                   rng=np.random.default_rng(0))
+        make_panel(
+            2,
+            10,
+            beta=THESIS_42["beta"],
+            random_sd=THESIS_42["random_sd"],
+            sigma=-1.0,
+            rng=np.random.default_rng(0),
+        )
     with pytest.raises(ValueError, match="rng"):
         make_panel(2, 10, rng=1, **THESIS_42)
     with pytest.raises(ValueError, match="variance_covariate"):
-        make_panel(2, 10, rng=np.random.default_rng(0), variance_covariate="x", delta=0.5,
-                   beta=THESIS_42["beta"], random_sd=THESIS_42["random_sd"], sigma=1.0)
+        make_panel(
+            2,
+            10,
+            rng=np.random.default_rng(0),
+            variance_covariate="x",
+            delta=0.5,
+            beta=THESIS_42["beta"],
+            random_sd=THESIS_42["random_sd"],
+            sigma=1.0,
+        )

@@ -207,16 +207,26 @@ def get_trip(trip: TripDep) -> TripRead:
 
 
 @router.get(
-    "/{trip_id}/minutes", response_model=MinuteList, responses=PROBLEM_RESPONSES, summary="A trip's minute leaves"
+    "/{trip_id}/minutes",
+    response_model=MinuteList,
+    responses=PROBLEM_RESPONSES,
+    summary="A trip's minute leaves",
 )
 def list_minutes(trip: TripDep, session: SessionDep) -> MinuteList:
     """Each minute's fuel against the eco-driver, its leaf and the plain-words reasons, with the trip totals."""
     summary = trips.trip_summary(session, trip.id)
     totals = TripTotals(
-        observed_l=summary.observed_l, eco_l=summary.eco_l, ratio=summary.ratio,
-        green=summary.green, yellow=summary.yellow, red=summary.red, unscored=summary.unscored,
+        observed_l=summary.observed_l,
+        eco_l=summary.eco_l,
+        ratio=summary.ratio,
+        green=summary.green,
+        yellow=summary.yellow,
+        red=summary.red,
+        unscored=summary.unscored,
     )
-    return MinuteList(items=[MinuteRead.model_validate(r) for r in trips.list_minutes(session, trip)], totals=totals)
+    return MinuteList(
+        items=[MinuteRead.model_validate(r) for r in trips.list_minutes(session, trip)], totals=totals
+    )
 
 
 @router.delete(

@@ -26,9 +26,29 @@ from app.engine.lmm.stats import GroupStats, group_stats
 from app.engine.lmm.validate import ValidationReport, validate
 
 __all__ = [
-    "MODELS", "Formula", "GroupStats", "LmmFit", "LmmParams", "LrtResult", "ModelSpec", "ValidationMetrics",
-    "ValidationReport", "VarPower", "blup", "evaluate", "fit_from_stats", "fit_lmm", "fit_model", "format_table",
-    "group_stats", "lrt", "parse_formula", "parse_variance", "split_groups", "validate", "validation_metrics",
+    "MODELS",
+    "Formula",
+    "GroupStats",
+    "LmmFit",
+    "LmmParams",
+    "LrtResult",
+    "ModelSpec",
+    "ValidationMetrics",
+    "ValidationReport",
+    "VarPower",
+    "blup",
+    "evaluate",
+    "fit_from_stats",
+    "fit_lmm",
+    "fit_model",
+    "format_table",
+    "group_stats",
+    "lrt",
+    "parse_formula",
+    "parse_variance",
+    "split_groups",
+    "validate",
+    "validation_metrics",
 ]
 
 

@@ -75,12 +75,12 @@ LOG_2PI = math.log(2.0 * math.pi)
 class Blocks:
     """Sub-blocks of stacked statistics for one formula (G groups, p fixed, q random terms)."""
 
-    A: np.ndarray      # (G, q, q)  ZᵀWZ
-    ZX: np.ndarray     # (G, q, p)  ZᵀWX
-    Zy: np.ndarray     # (G, q)     ZᵀWy
-    XX: np.ndarray     # (p, p)     Σ XᵀWX
-    Xy: np.ndarray     # (p,)       Σ XᵀWy
-    yy: float          # Σ yᵀWy
+    A: np.ndarray  # (G, q, q)  ZᵀWZ
+    ZX: np.ndarray  # (G, q, p)  ZᵀWX
+    Zy: np.ndarray  # (G, q)     ZᵀWy
+    XX: np.ndarray  # (p, p)     Σ XᵀWX
+    Xy: np.ndarray  # (p,)       Σ XᵀWy
+    yy: float  # Σ yᵀWy
     n_obs: int
     sum_log_w: float
 
@@ -92,9 +92,14 @@ class Blocks:
         cp = st.crossprod
         c = np.ascontiguousarray
         return cls(
-            A=c(cp[:, zi][:, :, zi]), ZX=c(cp[:, zi][:, :, xi]), Zy=c(cp[:, zi, yi]),
-            XX=cp[:, xi][:, :, xi].sum(axis=0), Xy=cp[:, xi, yi].sum(axis=0), yy=float(cp[:, yi, yi].sum()),
-            n_obs=int(st.n.sum()), sum_log_w=float(st.sum_log_w.sum()),
+            A=c(cp[:, zi][:, :, zi]),
+            ZX=c(cp[:, zi][:, :, xi]),
+            Zy=c(cp[:, zi, yi]),
+            XX=cp[:, xi][:, :, xi].sum(axis=0),
+            Xy=cp[:, xi, yi].sum(axis=0),
+            yy=float(cp[:, yi, yi].sum()),
+            n_obs=int(st.n.sum()),
+            sum_log_w=float(st.sum_log_w.sum()),
         )
 
 
@@ -113,13 +118,31 @@ class Evaluation:
     s2: float = math.nan
 
 
-def evaluate(theta: np.ndarray, blk: Blocks, par: LmmParams, reml: bool, *, sigma2: float | None = None,
-             gradient: bool = True) -> Evaluation:
+def evaluate(
+    theta: np.ndarray,
+    blk: Blocks,
+    par: LmmParams,
+    reml: bool,
+    *,
+    sigma2: float | None = None,
+    gradient: bool = True,
+) -> Evaluation:
     """Deviance −2ℓ at θ (σ² profiled out, or fixed at ``sigma2``) and its analytic gradient in θ."""
     L = par.cholesky(theta)
     ok, dev, beta, r2, s2, C, Cinv, P, gd, blups = profiled(
-        L, blk.A, blk.ZX, blk.Zy, blk.XX, blk.Xy, blk.yy, blk.n_obs, blk.sum_log_w, reml,
-        -1.0 if sigma2 is None else float(sigma2), gradient)
+        L,
+        blk.A,
+        blk.ZX,
+        blk.Zy,
+        blk.XX,
+        blk.Xy,
+        blk.yy,
+        blk.n_obs,
+        blk.sum_log_w,
+        reml,
+        -1.0 if sigma2 is None else float(sigma2),
+        gradient,
+    )
     if not ok:
         return Evaluation(math.inf, None, beta, r2, C, P)
     if not gradient:
@@ -166,8 +189,9 @@ class InnerResult:
     blk: Blocks | None = None
 
 
-def _newton(fun, x: np.ndarray, f: float, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, free_of,
-            max_steps: int = 8) -> tuple[np.ndarray, float, np.ndarray, float, bool, int]:
+def _newton(
+    fun, x: np.ndarray, f: float, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, free_of, max_steps: int = 8
+) -> tuple[np.ndarray, float, np.ndarray, float, bool, int]:
     """Newton steps on a forward-difference Hessian of the analytic gradient over the free coordinates.
 
     Returns (x, f, g, decrement ½gᵀH⁻¹g at the last Hessian, Hessian positive definite, steps taken).
@@ -212,8 +236,9 @@ def _newton(fun, x: np.ndarray, f: float, g: np.ndarray, lo: np.ndarray, hi: np.
     return x, f, g, decrement, pd_ok, steps
 
 
-def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15, newton_first: bool = False
-              ) -> tuple[np.ndarray, float, np.ndarray, bool, str, int]:
+def _minimise(
+    fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15, newton_first: bool = False
+) -> tuple[np.ndarray, float, np.ndarray, bool, str, int]:
     """L-BFGS-B with the analytic gradient, then Newton polish on a finite-difference Hessian of the gradient.
 
     ``free_of(x)`` marks coordinates not stuck at a bound. Converged when the Newton decrement ½gᵀH⁻¹g over the
@@ -229,8 +254,14 @@ def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15, n
             x, f, g, dec, pd_ok, steps = _newton(fun, x0, f0, g0, lo, hi, free_of, max_steps=4)
             if pd_ok and dec < 1e-6:
                 return x, f, g, True, f"converged: Newton decrement {dec:.2g} from the warm start", steps
-    res = optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                            options={"maxiter": 2000, "ftol": ftol, "gtol": 1e-9, "maxcor": 20})
+    res = optimize.minimize(
+        fun,
+        x0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=bounds,
+        options={"maxiter": 2000, "ftol": ftol, "gtol": 1e-9, "maxcor": 20},
+    )
     x = np.asarray(res.x, dtype=np.float64)
     f, g = fun(x)
     x, f, g, decrement, pd_ok, steps = _newton(fun, x, f, g, lo, hi, free_of)
@@ -247,6 +278,7 @@ def _minimise(fun, x0: np.ndarray, bounds: list, free_of, ftol: float = 1e-15, n
 
 def _optimise(blk: Blocks, par: LmmParams, reml: bool, theta0: np.ndarray) -> InnerResult:
     """Minimise the profiled deviance over θ (analytic gradient)."""
+
     def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
         ev = evaluate(th, blk, par, reml)
         if not math.isfinite(ev.deviance):
@@ -262,8 +294,9 @@ def _optimise(blk: Blocks, par: LmmParams, reml: bool, theta0: np.ndarray) -> In
     return InnerResult(theta, evaluate(theta, blk, par, reml), ok, msg, nit, None, blk)
 
 
-def _conditional_fitted(X: np.ndarray, Z: np.ndarray, codes: np.ndarray, beta: np.ndarray,
-                        b: np.ndarray) -> np.ndarray:
+def _conditional_fitted(
+    X: np.ndarray, Z: np.ndarray, codes: np.ndarray, beta: np.ndarray, b: np.ndarray
+) -> np.ndarray:
     """X β + Z b_group per row (nlme fitted level Q)."""
     return fitted_rows(X, Z, codes, np.ascontiguousarray(beta), np.ascontiguousarray(b))
 
@@ -287,31 +320,49 @@ class WeightedBlocks:
     """Blocks of the varPower-weighted statistics at one δ and what the δ-gradient needs."""
 
     blk: Blocks
-    cpd: np.ndarray        # (G, k, k) Σ ∂w/∂δ u uᵀ
+    cpd: np.ndarray  # (G, k, k) Σ ∂w/∂δ u uᵀ
     sum_log_v: float
     xi: np.ndarray
     zi: np.ndarray
     yi: int
 
 
-def weighted_blocks(rows: _Rows, formula: Formula, logv: np.ndarray, delta: float, n_groups: int,
-                    cols: tuple, labels: tuple) -> WeightedBlocks:
+def weighted_blocks(
+    rows: _Rows, formula: Formula, logv: np.ndarray, delta: float, n_groups: int, cols: tuple, labels: tuple
+) -> WeightedBlocks:
     """Statistics weighted by w = |v|^(−2δ) and their δ-derivative, in one pass over the rows."""
     cp, cpd, n, slw = stack_rows_pair(rows.u, rows.codes, n_groups, float(delta), logv)
     st = StackedStats(cols, cp, n, slw, labels)
-    return WeightedBlocks(Blocks.from_stacked(st, formula), cpd, float(logv.sum()), st.index(formula.fixed),
-                          st.index(formula.random), int(st.index([formula.response])[0]))
+    return WeightedBlocks(
+        Blocks.from_stacked(st, formula),
+        cpd,
+        float(logv.sum()),
+        st.index(formula.fixed),
+        st.index(formula.random),
+        int(st.index([formula.response])[0]),
+    )
 
 
 def delta_derivative(wb: WeightedBlocks, ev: Evaluation, reml: bool) -> float:
     """∂(−2ℓ)/∂δ at the evaluation ``ev`` of the weighted blocks (σ² = ev.s2)."""
-    return delta_gradient(wb.cpd, wb.xi, wb.zi, wb.yi, ev.P, wb.blk.ZX, ev.beta, ev.blups, ev.Cinv, ev.s2,
-                          reml) + 2.0 * wb.sum_log_v
+    return (
+        delta_gradient(wb.cpd, wb.xi, wb.zi, wb.yi, ev.P, wb.blk.ZX, ev.beta, ev.blups, ev.Cinv, ev.s2, reml)
+        + 2.0 * wb.sum_log_v
+    )
 
 
-def deviance_delta(x: np.ndarray, rows: _Rows, formula: Formula, par: LmmParams, reml: bool, logv: np.ndarray,
-                   n_groups: int, cols: tuple, labels: tuple, cache: dict | None = None
-                   ) -> tuple[float, np.ndarray, Evaluation, Blocks]:
+def deviance_delta(
+    x: np.ndarray,
+    rows: _Rows,
+    formula: Formula,
+    par: LmmParams,
+    reml: bool,
+    logv: np.ndarray,
+    n_groups: int,
+    cols: tuple,
+    labels: tuple,
+    cache: dict | None = None,
+) -> tuple[float, np.ndarray, Evaluation, Blocks]:
     """Profiled deviance at x = (θ, δ) for a fixed variance covariate and its analytic gradient.
 
     ``cache`` (δ → weighted blocks, a few entries) skips the pass over the rows when only θ moves.
@@ -341,9 +392,19 @@ def moment_delta(resid: np.ndarray, base: np.ndarray) -> float:
     return float(np.clip(0.5 * slope, DELTA_BOUNDS[0] + 0.5, DELTA_BOUNDS[1] - 0.5))
 
 
-def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, base: np.ndarray,
-                  starts: Sequence[float], theta0: np.ndarray, n_groups: int, cols: tuple,
-                  labels: tuple, warm: bool = False) -> InnerResult:
+def _fit_weighted(
+    rows: _Rows,
+    formula: Formula,
+    par: LmmParams,
+    reml: bool,
+    base: np.ndarray,
+    starts: Sequence[float],
+    theta0: np.ndarray,
+    n_groups: int,
+    cols: tuple,
+    labels: tuple,
+    warm: bool = False,
+) -> InnerResult:
     """Minimise the deviance jointly over (θ, δ) for a fixed variance covariate ``base``.
 
     Joint L-BFGS-B + Newton from each δ in ``starts``; the best converged end point wins. If none converges
@@ -351,8 +412,10 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
     each δ) and the joint problem is polished from there.
     """
     if np.any(base == 0) or not np.all(np.isfinite(base)):
-        raise ValueError(f"variance covariate has {int(np.sum(base == 0))} zero and "
-                         f"{int(np.sum(~np.isfinite(base)))} non-finite values; varPower needs finite |v| > 0")
+        raise ValueError(
+            f"variance covariate has {int(np.sum(base == 0))} zero and "
+            f"{int(np.sum(~np.isfinite(base)))} non-finite values; varPower needs finite |v| > 0"
+        )
     logv = np.ascontiguousarray(np.log(np.abs(base)))
     cache: dict[float, WeightedBlocks] = {}
 
@@ -369,18 +432,21 @@ def _fit_weighted(rows: _Rows, formula: Formula, par: LmmParams, reml: bool, bas
     best = None
     nit = 0
     for d0 in starts:
-        x, fx, _, ok, msg, it = _minimise(fun, np.append(theta0, d0), bounds, free_of, ftol=1e-11,
-                                          newton_first=warm)
+        x, fx, _, ok, msg, it = _minimise(
+            fun, np.append(theta0, d0), bounds, free_of, ftol=1e-11, newton_first=warm
+        )
         nit += it
         if best is None or (ok, -fx) > (best[2], -best[1]):
             best = (x, fx, ok, msg)
     if not best[2]:
+
         def profile(delta: float) -> float:
             blk = weighted_blocks(rows, formula, logv, delta, n_groups, cols, labels).blk
             return _optimise(blk, par, reml, theta0).ev.deviance
 
-        opt = optimize.minimize_scalar(profile, bounds=DELTA_BOUNDS, method="bounded",
-                                       options={"xatol": 1e-6})
+        opt = optimize.minimize_scalar(
+            profile, bounds=DELTA_BOUNDS, method="bounded", options={"xatol": 1e-6}
+        )
         blk = weighted_blocks(rows, formula, logv, float(opt.x), n_groups, cols, labels).blk
         th = _optimise(blk, par, reml, theta0).theta
         x, fx, _, ok, msg, it = _minimise(fun, np.append(th, opt.x), bounds, free_of, ftol=1e-11)
@@ -403,6 +469,7 @@ def _blas_controller() -> ThreadpoolController:
 def _single_thread_blas(func):
     """Run ``func`` with one BLAS thread: the algebra is many tiny matrices, where OpenBLAS threads only add
     start-up cost (several milliseconds per call on a loaded machine)."""
+
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         with _blas_controller().limit(limits=1, user_api="blas"):
@@ -423,9 +490,16 @@ def _as_formula(formula: Formula | str) -> Formula:
 
 
 @_single_thread_blas
-def fit_lmm(data: pd.DataFrame, formula: Formula | str, *, method: str = "REML",
-            variance: VarPower | str | None = None, group: str | None = None, intervals: bool = True,
-            max_outer: int = 50) -> LmmFit:
+def fit_lmm(
+    data: pd.DataFrame,
+    formula: Formula | str,
+    *,
+    method: str = "REML",
+    variance: VarPower | str | None = None,
+    group: str | None = None,
+    intervals: bool = True,
+    max_outer: int = 50,
+) -> LmmFit:
     """Fit a linear mixed model to the rows of ``data``.
 
     Parameters
@@ -473,27 +547,60 @@ def fit_lmm(data: pd.DataFrame, formula: Formula | str, *, method: str = "REML",
         if var.covariate is not None:
             base = design(data, [var.covariate])[:, 0]
             if np.any(base == 0):
-                raise ValueError(f"variance covariate {var.covariate!r} has {int(np.sum(base == 0))} zero values; "
-                                 "varPower needs |v| > 0")
+                raise ValueError(
+                    f"variance covariate {var.covariate!r} has {int(np.sum(base == 0))} zero values; "
+                    "varPower needs |v| > 0"
+                )
             resid = rows.y - _conditional_fitted(rows.X, rows.Z, codes, res.ev.beta, res.ev.blups)
-            res = _fit_weighted(rows, f, par, reml, base, [moment_delta(resid, base)], res.theta, G, cols,
-                                labels)
+            res = _fit_weighted(
+                rows, f, par, reml, base, [moment_delta(resid, base)], res.theta, G, cols, labels
+            )
             nit += res.nit
         else:
-            res, base, n_out, settled = _fit_power_fitted(rows, f, par, reml, res, G, cols, labels, max_outer,
-                                                          notes, history)
+            res, base, n_out, settled = _fit_power_fitted(
+                rows, f, par, reml, res, G, cols, labels, max_outer, notes, history
+            )
             nit += n_out
             if not settled:
-                notes.append(f"varPower(fitted): {max_outer} covariate updates without the parameters settling "
-                             "to 1e-6 relative (nlme's tolerance)")
+                notes.append(
+                    f"varPower(fitted): {max_outer} covariate updates without the parameters settling "
+                    "to 1e-6 relative (nlme's tolerance)"
+                )
                 res = InnerResult(res.theta, res.ev, False, notes[-1], res.nit, res.delta, res.blk)
         delta, blk = res.delta, res.blk
-    return _assemble(f, m, var, par, res, blk, st0, labels, nit, notes, delta, base, rows, intervals,
-                     time.perf_counter() - t0, tuple(history))
+    return _assemble(
+        f,
+        m,
+        var,
+        par,
+        res,
+        blk,
+        st0,
+        labels,
+        nit,
+        notes,
+        delta,
+        base,
+        rows,
+        intervals,
+        time.perf_counter() - t0,
+        tuple(history),
+    )
 
 
-def _fit_power_fitted(rows: _Rows, f: Formula, par: LmmParams, reml: bool, res: InnerResult, G: int, cols: tuple,
-                      labels: tuple, max_outer: int, notes: list, history: list):
+def _fit_power_fitted(
+    rows: _Rows,
+    f: Formula,
+    par: LmmParams,
+    reml: bool,
+    res: InnerResult,
+    G: int,
+    cols: tuple,
+    labels: tuple,
+    max_outer: int,
+    notes: list,
+    history: list,
+):
     """nlme's scheme for varPower(~fitted(.)): covariate = conditional fitted values of the previous fit.
 
     Like nlme, the covariate is replaced by the new fitted values, and the loop stops when the relative change of
@@ -536,7 +643,9 @@ def _check_identifiable(st: StackedStats, f: Formula) -> None:
     blk = Blocks.from_stacked(st, f)
     p = blk.XX.shape[0]
     if np.linalg.matrix_rank(blk.XX) < p:
-        raise ValueError(f"fixed-effect design {f.fixed} is rank deficient (rank {np.linalg.matrix_rank(blk.XX)} < {p})")
+        raise ValueError(
+            f"fixed-effect design {f.fixed} is rank deficient (rank {np.linalg.matrix_rank(blk.XX)} < {p})"
+        )
     if blk.n_obs <= p:
         raise ValueError(f"need more rows than fixed effects: n_obs={blk.n_obs}, p={p}")
     if len(st.groups) < 2:
@@ -550,8 +659,13 @@ def _blups(ev: Evaluation, blk: Blocks) -> np.ndarray:
 
 
 @_single_thread_blas
-def fit_from_stats(stats: Mapping[str, GroupStats] | Sequence[GroupStats], formula: Formula | str,
-                   method: str = "REML", *, intervals: bool = True) -> LmmFit:
+def fit_from_stats(
+    stats: Mapping[str, GroupStats] | Sequence[GroupStats],
+    formula: Formula | str,
+    method: str = "REML",
+    *,
+    intervals: bool = True,
+) -> LmmFit:
     """Refit the homoscedastic model from stored per-group statistics (no rows needed).
 
     Parameters
@@ -571,14 +685,43 @@ def fit_from_stats(stats: Mapping[str, GroupStats] | Sequence[GroupStats], formu
     par = LmmParams(len(f.random), f.diagonal)
     blk = Blocks.from_stacked(st, f)
     res = _optimise(blk, par, m == "REML", _start_theta(blk, par))
-    return _assemble(f, m, None, par, res, blk, st, st.groups, res.nit, [], None, None, None, intervals,
-                     time.perf_counter() - t0)
+    return _assemble(
+        f,
+        m,
+        None,
+        par,
+        res,
+        blk,
+        st,
+        st.groups,
+        res.nit,
+        [],
+        None,
+        None,
+        None,
+        intervals,
+        time.perf_counter() - t0,
+    )
 
 
-def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res: InnerResult, blk: Blocks,
-              st0: StackedStats, labels: tuple, nit: int, notes: list, delta: float | None,
-              base: np.ndarray | None, rows: _Rows | None, intervals: bool, seconds: float,
-              history: tuple = ()) -> LmmFit:
+def _assemble(
+    f: Formula,
+    method: str,
+    var: VarPower | None,
+    par: LmmParams,
+    res: InnerResult,
+    blk: Blocks,
+    st0: StackedStats,
+    labels: tuple,
+    nit: int,
+    notes: list,
+    delta: float | None,
+    base: np.ndarray | None,
+    rows: _Rows | None,
+    intervals: bool,
+    seconds: float,
+    history: tuple = (),
+) -> LmmFit:
     reml = method == "REML"
     ev = res.ev
     p, q = len(f.fixed), len(f.random)
@@ -627,7 +770,7 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
             return g
 
         free = np.ones(len(phi), dtype=bool)
-        free[: q] = ~bnd if par.diagonal else True
+        free[:q] = ~bnd if par.diagonal else True
         idx = np.flatnonzero(free)
         H = np.empty((idx.size, idx.size))
         for a, i in enumerate(idx):
@@ -649,17 +792,23 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
                 J[:, j] = (par.log_sd(phi + e) - par.log_sd(phi - e)) / 2e-6
             se_lsd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov_phi, J), 0.0))
             lsd = par.log_sd(phi)
-            sd_ci = {t: ((0.0, math.nan) if bnd[i] else
-                         (float(np.exp(lsd[i] - z * se_lsd[i])), float(np.exp(lsd[i] + z * se_lsd[i]))))
-                     for i, t in enumerate(f.random)}
+            sd_ci = {
+                t: (
+                    (0.0, math.nan)
+                    if bnd[i]
+                    else (float(np.exp(lsd[i] - z * se_lsd[i])), float(np.exp(lsd[i] + z * se_lsd[i])))
+                )
+                for i, t in enumerate(f.random)
+            }
             se_ls = math.sqrt(cov_phi[par.n_theta, par.n_theta])
             sigma_ci = (sigma * math.exp(-z * se_ls), sigma * math.exp(z * se_ls))
             if delta is not None:
                 se_d = math.sqrt(cov_phi[-1, -1])
                 delta_ci = (delta - z * se_d, delta + z * se_d)
         except np.linalg.LinAlgError:
-            warnings_.append("approximate Hessian of the variance parameters is not positive definite; "
-                             "intervals are NaN")
+            warnings_.append(
+                "approximate Hessian of the variance parameters is not positive definite; intervals are NaN"
+            )
     b = _blups(ev, blk)
     resid_m = resid_c = fitted = None
     std_betas: dict[str, float] = {}
@@ -671,16 +820,43 @@ def _assemble(f: Formula, method: str, var: VarPower | None, par: LmmParams, res
     sd_safe = np.where(sd > 0, sd, 1.0)
     cor = cov_re / np.outer(sd_safe, sd_safe)
     return LmmFit(
-        formula=f, method=method, variance=var, response=f.response, fixed_terms=f.fixed, random_terms=f.random,
-        group=f.group, fixed_effects=dict(zip(f.fixed, ev.beta.tolist())),
-        fixed_effects_se=dict(zip(f.fixed, np.sqrt(np.diag(cov_beta)).tolist())), cov_fixed=cov_beta,
-        random_cov=cov_re, random_cor=cor, random_sd=dict(zip(f.random, sd.tolist())), random_sd_ci=sd_ci,
-        sigma=sigma, sigma_ci=sigma_ci, delta=delta, delta_ci=delta_ci, loglik=loglik,
-        aic=-2 * loglik + 2 * df, bic=-2 * loglik + df * math.log(nobs_bic), df=df, n_obs=blk.n_obs,
-        n_groups=len(labels), groups=tuple(labels), blups={g: b[i].copy() for i, g in enumerate(labels)},
-        residuals_marginal=resid_m, residuals_conditional=resid_c, fitted=fitted,
-        standardized_betas=std_betas, theta=res.theta.copy(), converged=bool(res.converged),
-        message=res.message, nit=int(nit), warnings=tuple(warnings_), seconds=seconds, history=history,
+        formula=f,
+        method=method,
+        variance=var,
+        response=f.response,
+        fixed_terms=f.fixed,
+        random_terms=f.random,
+        group=f.group,
+        fixed_effects=dict(zip(f.fixed, ev.beta.tolist())),
+        fixed_effects_se=dict(zip(f.fixed, np.sqrt(np.diag(cov_beta)).tolist())),
+        cov_fixed=cov_beta,
+        random_cov=cov_re,
+        random_cor=cor,
+        random_sd=dict(zip(f.random, sd.tolist())),
+        random_sd_ci=sd_ci,
+        sigma=sigma,
+        sigma_ci=sigma_ci,
+        delta=delta,
+        delta_ci=delta_ci,
+        loglik=loglik,
+        aic=-2 * loglik + 2 * df,
+        bic=-2 * loglik + df * math.log(nobs_bic),
+        df=df,
+        n_obs=blk.n_obs,
+        n_groups=len(labels),
+        groups=tuple(labels),
+        blups={g: b[i].copy() for i, g in enumerate(labels)},
+        residuals_marginal=resid_m,
+        residuals_conditional=resid_c,
+        fitted=fitted,
+        standardized_betas=std_betas,
+        theta=res.theta.copy(),
+        converged=bool(res.converged),
+        message=res.message,
+        nit=int(nit),
+        warnings=tuple(warnings_),
+        seconds=seconds,
+        history=history,
     )
 
 

@@ -50,8 +50,14 @@ class Formula:
         """The same formula grouped by another column."""
         if not _NAME.match(group):
             raise ValueError(f"group must be a column name, got {group!r}")
-        return Formula(self.response, self.fixed, self.random, group, self.diagonal,
-                       self.text.replace(f"| {self.group})", f"| {group})"))
+        return Formula(
+            self.response,
+            self.fixed,
+            self.random,
+            group,
+            self.diagonal,
+            self.text.replace(f"| {self.group})", f"| {group})"),
+        )
 
     def __str__(self) -> str:
         fixed = " + ".join("1" if t == INTERCEPT else t for t in self.fixed) if self.fixed else "0"
@@ -99,10 +105,12 @@ def parse_formula(text: str) -> Formula:
         raise ValueError(f"formula {text!r}: response {lhs!r} is not a column name")
     found = list(_RANDOM.finditer(rhs))
     if len(found) != 1:
-        raise ValueError(f"formula {text!r}: need exactly one random-effects term like (1 + x || group), "
-                         f"found {len(found)}")
+        raise ValueError(
+            f"formula {text!r}: need exactly one random-effects term like (1 + x || group), "
+            f"found {len(found)}"
+        )
     m = found[0]
-    fixed_text = (rhs[: m.start()] + rhs[m.end():]).strip()
+    fixed_text = (rhs[: m.start()] + rhs[m.end() :]).strip()
     fixed_text = re.sub(r"\+\s*$", "", re.sub(r"^\s*\+", "", re.sub(r"\+\s*\+", "+", fixed_text))).strip()
     if "(" in fixed_text or ")" in fixed_text or "|" in fixed_text:
         raise ValueError(f"formula {text!r}: unsupported term in the fixed part {fixed_text!r}")
@@ -129,7 +137,9 @@ class VarPower:
             raise ValueError(f"covariate must be a column name or None, got {self.covariate!r}")
 
     def __str__(self) -> str:
-        return "varPower(form = ~fitted(.))" if self.covariate is None else f"varPower(form = ~{self.covariate})"
+        return (
+            "varPower(form = ~fitted(.))" if self.covariate is None else f"varPower(form = ~{self.covariate})"
+        )
 
 
 def parse_variance(text: str | None) -> VarPower | None:
@@ -153,12 +163,24 @@ class ModelSpec:
 
 MODELS: dict[str, ModelSpec] = {
     "40": ModelSpec("FM ~ 1 + (1 | driver)", None, "null model, random intercept (eq. 40)"),
-    "41": ModelSpec("FM ~ 1 + v2 + acc + GasPedal + IntakeAir + (1 + acc + GasPedal || driver)", None,
-                    "full model with IntakeAir (eq. 41, Table 3)"),
-    "42": ModelSpec("FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)", None,
-                    "reduced model (eq. 42, Table 5)"),
-    "43": ModelSpec("FM ~ 1 + GasPedal + (1 + acc + GasPedal || driver)", None,
-                    "Lee et al. throttle form (eq. 43, Table 9)"),
-    "46": ModelSpec("FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)", VarPower(None),
-                    "reduced model with varPower of the fitted values (eqs. 46-47, Table 10)"),
+    "41": ModelSpec(
+        "FM ~ 1 + v2 + acc + GasPedal + IntakeAir + (1 + acc + GasPedal || driver)",
+        None,
+        "full model with IntakeAir (eq. 41, Table 3)",
+    ),
+    "42": ModelSpec(
+        "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)",
+        None,
+        "reduced model (eq. 42, Table 5)",
+    ),
+    "43": ModelSpec(
+        "FM ~ 1 + GasPedal + (1 + acc + GasPedal || driver)",
+        None,
+        "Lee et al. throttle form (eq. 43, Table 9)",
+    ),
+    "46": ModelSpec(
+        "FM ~ 1 + v2 + acc + GasPedal + (1 + acc + GasPedal || driver)",
+        VarPower(None),
+        "reduced model with varPower of the fitted values (eqs. 46-47, Table 10)",
+    ),
 }

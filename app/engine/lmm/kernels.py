@@ -52,8 +52,15 @@ def _chol_solve(R: np.ndarray, B: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def group_pass(L: np.ndarray, A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, C: np.ndarray, Xy_v: np.ndarray,
-               P: np.ndarray) -> tuple[float, float, bool]:
+def group_pass(
+    L: np.ndarray,
+    A: np.ndarray,
+    ZX: np.ndarray,
+    Zy: np.ndarray,
+    C: np.ndarray,
+    Xy_v: np.ndarray,
+    P: np.ndarray,
+) -> tuple[float, float, bool]:
     """Subtract the Woodbury terms of every group from C (XᵀWX) and Xy_v (XᵀWy) in place, fill P.
 
     Returns (Σ log|M_i|, Σ c_iᵀM_i⁻¹c_i, ok).
@@ -120,8 +127,15 @@ def group_pass(L: np.ndarray, A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, C: 
 
 
 @njit(cache=True)
-def gradient_pass(A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, P: np.ndarray, beta: np.ndarray,
-                  Cinv: np.ndarray, reml: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def gradient_pass(
+    A: np.ndarray,
+    ZX: np.ndarray,
+    Zy: np.ndarray,
+    P: np.ndarray,
+    beta: np.ndarray,
+    Cinv: np.ndarray,
+    reml: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(ΣW_i, Σu_iu_iᵀ, ΣG_iC⁻¹G_iᵀ, b̂ (G, q)) with W_i = A_i − A_iP_iA_i, u_i = Z_iᵀV_i⁻¹r_i, G_i = Z_iᵀV_i⁻¹X_i."""
     G, q, p = ZX.shape
     sw = np.zeros((q, q))
@@ -185,8 +199,19 @@ def gradient_pass(A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, P: np.ndarray, 
 
 
 @njit(cache=True)
-def delta_gradient(cpd: np.ndarray, xi: np.ndarray, zi: np.ndarray, yi: int, P: np.ndarray, ZX: np.ndarray,
-                   beta: np.ndarray, blups: np.ndarray, Cinv: np.ndarray, s2: float, reml: bool) -> float:
+def delta_gradient(
+    cpd: np.ndarray,
+    xi: np.ndarray,
+    zi: np.ndarray,
+    yi: int,
+    P: np.ndarray,
+    ZX: np.ndarray,
+    beta: np.ndarray,
+    blups: np.ndarray,
+    Cinv: np.ndarray,
+    s2: float,
+    reml: bool,
+) -> float:
     """Σ_t w'_t (z_tᵀP z_t + ε̂_t²/s² [+ h_tᵀC⁻¹h_t]) from S'_i = Σ_t w'_t u_t u_tᵀ (fit.py docstring).
 
     With u-space vectors c_i (ε̂_t = c_iᵀu_t) and H_i (h_t = H_iᵀu_t) each sum is a quadratic form in S'_i.
@@ -244,8 +269,20 @@ def delta_gradient(cpd: np.ndarray, xi: np.ndarray, zi: np.ndarray, yi: int, P: 
 
 
 @njit(cache=True)
-def profiled(L: np.ndarray, A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, XX: np.ndarray, Xy: np.ndarray,
-             yy: float, n_obs: int, sum_log_w: float, reml: bool, sigma2: float, want_grad: bool):
+def profiled(
+    L: np.ndarray,
+    A: np.ndarray,
+    ZX: np.ndarray,
+    Zy: np.ndarray,
+    XX: np.ndarray,
+    Xy: np.ndarray,
+    yy: float,
+    n_obs: int,
+    sum_log_w: float,
+    reml: bool,
+    sigma2: float,
+    want_grad: bool,
+):
     """One likelihood evaluation (fit.py docstring) in a single compiled call.
 
     ``sigma2`` ≤ 0 profiles σ² out. Returns (ok, deviance, beta, r2, s2, C, Cinv, P, grad_delta (q, q), blups).
@@ -299,7 +336,9 @@ def profiled(L: np.ndarray, A: np.ndarray, ZX: np.ndarray, Zy: np.ndarray, XX: n
 
 
 @njit(cache=True)
-def fitted_rows(X: np.ndarray, Z: np.ndarray, codes: np.ndarray, beta: np.ndarray, b: np.ndarray) -> np.ndarray:
+def fitted_rows(
+    X: np.ndarray, Z: np.ndarray, codes: np.ndarray, beta: np.ndarray, b: np.ndarray
+) -> np.ndarray:
     """Conditional fitted values X_t β + Z_t b_{group(t)} per row."""
     n, p = X.shape
     q = Z.shape[1]

@@ -51,7 +51,7 @@ class LmmParams:
         L[d, d] = np.exp(theta[: self.q])
         if not self.diagonal:
             r, c = self._tril()
-            L[r, c] = theta[self.q:]
+            L[r, c] = theta[self.q :]
         return L
 
     def delta(self, theta: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ class LmmParams:
         out[: self.q] = np.diag(gl) * np.diag(L)
         if not self.diagonal:
             r, c = self._tril()
-            out[self.q:] = gl[r, c]
+            out[self.q :] = gl[r, c]
         return out
 
     def bounds(self) -> list[tuple[float | None, float | None]]:

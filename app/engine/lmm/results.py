@@ -79,8 +79,9 @@ class LmmFit:
     def icc(self) -> float:
         """Between-group share of the variance of a random-intercept-only model: σ_b² / (σ_b² + σ²)."""
         if self.random_terms != (INTERCEPT,):
-            raise ValueError(f"ICC is defined for the null model (1 | {self.group}); random terms are "
-                             f"{self.random_terms}")
+            raise ValueError(
+                f"ICC is defined for the null model (1 | {self.group}); random terms are {self.random_terms}"
+            )
         vb = self.random_sd[INTERCEPT] ** 2
         return vb / (vb + self.sigma**2)
 
@@ -97,7 +98,9 @@ class LmmFit:
             b = np.asarray(random_effects, dtype=np.float64)
             q = len(self.random_terms)
             if b.shape not in ((q,), (len(data), q)):
-                raise ValueError(f"random_effects must have shape ({q},) or ({len(data)}, {q}), got {b.shape}")
+                raise ValueError(
+                    f"random_effects must have shape ({q},) or ({len(data)}, {q}), got {b.shape}"
+                )
             Z = design(data, self.random_terms)
             out = out + (Z @ b if b.ndim == 1 else np.einsum("ij,ij->i", Z, b))
         return out
@@ -114,17 +117,30 @@ class LmmFit:
     def to_dict(self) -> dict:
         """JSON-ready summary (the CLI's ``--json`` keys and more)."""
         return {
-            "formula": str(self.formula), "method": self.method,
+            "formula": str(self.formula),
+            "method": self.method,
             "variance": None if self.variance is None else str(self.variance),
-            "fixed_effects": dict(self.fixed_effects), "fixed_effects_se": dict(self.fixed_effects_se),
+            "fixed_effects": dict(self.fixed_effects),
+            "fixed_effects_se": dict(self.fixed_effects_se),
             "random_sd": dict(self.random_sd),
             "random_sd_ci": {k: list(v) for k, v in self.random_sd_ci.items()},
-            "random_cor": self.random_cor.tolist(), "sigma": self.sigma, "sigma_ci": list(self.sigma_ci),
-            "delta": self.delta, "delta_ci": None if self.delta_ci is None else list(self.delta_ci),
-            "loglik": self.loglik, "aic": self.aic, "bic": self.bic, "df": self.df, "n_obs": self.n_obs,
-            "n_groups": self.n_groups, "standardized_betas": dict(self.standardized_betas),
-            "converged": self.converged, "message": self.message, "nit": self.nit,
-            "warnings": list(self.warnings), "seconds": self.seconds,
+            "random_cor": self.random_cor.tolist(),
+            "sigma": self.sigma,
+            "sigma_ci": list(self.sigma_ci),
+            "delta": self.delta,
+            "delta_ci": None if self.delta_ci is None else list(self.delta_ci),
+            "loglik": self.loglik,
+            "aic": self.aic,
+            "bic": self.bic,
+            "df": self.df,
+            "n_obs": self.n_obs,
+            "n_groups": self.n_groups,
+            "standardized_betas": dict(self.standardized_betas),
+            "converged": self.converged,
+            "message": self.message,
+            "nit": self.nit,
+            "warnings": list(self.warnings),
+            "seconds": self.seconds,
         }
 
 
@@ -169,16 +185,24 @@ def lrt(fit_small: LmmFit, fit_big: LmmFit) -> LrtResult:
     """Likelihood-ratio test of nested ML fits: L.Ratio = 2(ℓ_big − ℓ_small), p from χ²(df_big − df_small)."""
     for name, f in (("fit_small", fit_small), ("fit_big", fit_big)):
         if f.method != "ML":
-            raise ValueError(f"{name} must be fitted by ML for a likelihood-ratio test of fixed effects, "
-                             f"got method={f.method!r}")
+            raise ValueError(
+                f"{name} must be fitted by ML for a likelihood-ratio test of fixed effects, "
+                f"got method={f.method!r}"
+            )
     if fit_small.n_obs != fit_big.n_obs:
         raise ValueError(f"fits use different data: n_obs {fit_small.n_obs} vs {fit_big.n_obs}")
     if fit_small.df >= fit_big.df:
         raise ValueError(f"fit_small must have fewer parameters: df {fit_small.df} vs {fit_big.df}")
     lr = 2.0 * (fit_big.loglik - fit_small.loglik)
     p = float(sps.chi2.sf(max(lr, 0.0), fit_big.df - fit_small.df))
-    return LrtResult((fit_small.df, fit_big.df), (fit_small.aic, fit_big.aic), (fit_small.bic, fit_big.bic),
-                     (fit_small.loglik, fit_big.loglik), lr, p)
+    return LrtResult(
+        (fit_small.df, fit_big.df),
+        (fit_small.aic, fit_big.aic),
+        (fit_small.bic, fit_big.bic),
+        (fit_small.loglik, fit_big.loglik),
+        lr,
+        p,
+    )
 
 
 @dataclass(frozen=True)
@@ -200,8 +224,9 @@ class ValidationMetrics:
     n_zero: int
 
 
-def validation_metrics(observed: np.ndarray, predicted: np.ndarray, groups: np.ndarray,
-                       rate: np.ndarray | None = None) -> ValidationMetrics:
+def validation_metrics(
+    observed: np.ndarray, predicted: np.ndarray, groups: np.ndarray, rate: np.ndarray | None = None
+) -> ValidationMetrics:
     """ERR_inst (48), RMSE (49), MAPE (50) per row and ERR_aggr (51) per group.
 
     Parameters
@@ -215,8 +240,9 @@ def validation_metrics(observed: np.ndarray, predicted: np.ndarray, groups: np.n
     xh = np.asarray(predicted, dtype=np.float64)
     g = np.asarray(groups).astype(str)
     if x.shape != xh.shape or x.shape != g.shape or x.ndim != 1:
-        raise ValueError(f"observed, predicted and groups must be 1-D of one length, got {x.shape}, {xh.shape}, "
-                         f"{g.shape}")
+        raise ValueError(
+            f"observed, predicted and groups must be 1-D of one length, got {x.shape}, {xh.shape}, {g.shape}"
+        )
     if len(x) == 0:
         raise ValueError("observed is empty")
     r = np.ones_like(x) if rate is None else np.asarray(rate, dtype=np.float64)
@@ -230,15 +256,20 @@ def validation_metrics(observed: np.ndarray, predicted: np.ndarray, groups: np.n
     with np.errstate(divide="ignore", invalid="ignore"):
         ea = np.abs((c - ch) / c)
     return ValidationMetrics(
-        err_inst=err, rmse=float(np.sqrt(np.mean((x - xh) ** 2))), mape=float(err.mean()) if err.size else math.nan,
-        err_aggr={str(k): float(v) for k, v in zip(labels, ea)}, rmse_aggr=float(np.sqrt(np.mean((c - ch) ** 2))),
-        mape_aggr=float(np.nanmean(ea)) if np.any(np.isfinite(ea)) else math.nan, n_obs=len(x),
+        err_inst=err,
+        rmse=float(np.sqrt(np.mean((x - xh) ** 2))),
+        mape=float(err.mean()) if err.size else math.nan,
+        err_aggr={str(k): float(v) for k, v in zip(labels, ea)},
+        rmse_aggr=float(np.sqrt(np.mean((c - ch) ** 2))),
+        mape_aggr=float(np.nanmean(ea)) if np.any(np.isfinite(ea)) else math.nan,
+        n_obs=len(x),
         n_zero=int((~nz).sum()),
     )
 
 
-def split_groups(labels, *, calibration_fraction: float = 0.5, rng: np.random.Generator
-                 ) -> tuple[tuple[str, ...], tuple[str, ...]]:
+def split_groups(
+    labels, *, calibration_fraction: float = 0.5, rng: np.random.Generator
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """Seeded random split of drivers into calibration and control groups (the thesis halves its 100 drivers).
 
     Parameters
@@ -265,17 +296,28 @@ def _fmt(x: float, digits: int = 4) -> str:
 
 def format_table(fit: LmmFit, label: str = "") -> str:
     """The fit laid out like the thesis's Tables 3/5/10 (estimate (SE) and SD (95 % CI))."""
-    rows: list[tuple[str, str, str]] = [("Parameter", "", fit.response), ("Model Label", "", label or "-"),
-                                        ("AIC", "", _fmt(fit.aic, 1)), ("BIC", "", _fmt(fit.bic, 1)),
-                                        ("logLik", "", _fmt(fit.loglik, 1)), ("Fixed effect", "", "")]
+    rows: list[tuple[str, str, str]] = [
+        ("Parameter", "", fit.response),
+        ("Model Label", "", label or "-"),
+        ("AIC", "", _fmt(fit.aic, 1)),
+        ("BIC", "", _fmt(fit.bic, 1)),
+        ("logLik", "", _fmt(fit.loglik, 1)),
+        ("Fixed effect", "", ""),
+    ]
     for j, t in enumerate(fit.fixed_terms):
-        rows.append(("Intercept" if t == INTERCEPT else t, f"β{j}",
-                     f"{_fmt(fit.fixed_effects[t])} ({_fmt(fit.fixed_effects_se[t])})"))
+        rows.append(
+            (
+                "Intercept" if t == INTERCEPT else t,
+                f"β{j}",
+                f"{_fmt(fit.fixed_effects[t])} ({_fmt(fit.fixed_effects_se[t])})",
+            )
+        )
     rows.append((f"reStruct({fit.group})", "", ""))
     for j, t in enumerate(fit.random_terms):
         lo, hi = fit.random_sd_ci[t]
-        rows.append((f"SD(b_i{j}) {t}", f"√d{j + 1}{j + 1}",
-                     f"{_fmt(fit.random_sd[t])} ({_fmt(lo)}; {_fmt(hi)})"))
+        rows.append(
+            (f"SD(b_i{j}) {t}", f"√d{j + 1}{j + 1}", f"{_fmt(fit.random_sd[t])} ({_fmt(lo)}; {_fmt(hi)})")
+        )
     if fit.delta is not None:
         lo, hi = fit.delta_ci if fit.delta_ci is not None else (math.nan, math.nan)
         what = "Fitted" if fit.variance is None or fit.variance.covariate is None else fit.variance.covariate
@@ -285,7 +327,9 @@ def format_table(fit: LmmFit, label: str = "") -> str:
     w0 = max(len(r[0]) for r in rows) + 2
     w1 = max(len(r[1]) for r in rows) + 2
     lines = [f"{a:<{w0}}{b:<{w1}}{c}" for a, b, c in rows]
-    lines.append(f"n_obs {fit.n_obs}, groups {fit.n_groups}, method {fit.method}, converged {fit.converged}"
-                 + (f" ({fit.message})" if not fit.converged else ""))
+    lines.append(
+        f"n_obs {fit.n_obs}, groups {fit.n_groups}, method {fit.method}, converged {fit.converged}"
+        + (f" ({fit.message})" if not fit.converged else "")
+    )
     lines += [f"warning: {w}" for w in fit.warnings]
     return "\n".join(lines)

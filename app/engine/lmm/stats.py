@@ -25,8 +25,15 @@ CHUNK_ROWS = 1 << 18
 
 
 @njit(cache=True)
-def _accumulate(u: np.ndarray, codes: np.ndarray, w: np.ndarray, weighted: bool, out: np.ndarray, n: np.ndarray,
-                slw: np.ndarray) -> None:
+def _accumulate(
+    u: np.ndarray,
+    codes: np.ndarray,
+    w: np.ndarray,
+    weighted: bool,
+    out: np.ndarray,
+    n: np.ndarray,
+    slw: np.ndarray,
+) -> None:
     """out[g] += w·u uᵀ (upper triangle, mirrored later), n[g] += 1, slw[g] += log w, for each row."""
     k = u.shape[1]
     for r in range(u.shape[0]):
@@ -91,13 +98,18 @@ class GroupStats:
             return NotImplemented
         if other.columns != self.columns:
             raise ValueError(f"cannot add statistics over {self.columns} and {other.columns}")
-        return GroupStats(self.columns, self.crossprod + other.crossprod, self.n + other.n,
-                          self.sum_log_w + other.sum_log_w)
+        return GroupStats(
+            self.columns, self.crossprod + other.crossprod, self.n + other.n, self.sum_log_w + other.sum_log_w
+        )
 
     def to_dict(self) -> dict:
         """JSON-ready dict (lists of floats)."""
-        return {"columns": list(self.columns), "crossprod": self.crossprod.tolist(), "n": int(self.n),
-                "sum_log_w": float(self.sum_log_w)}
+        return {
+            "columns": list(self.columns),
+            "crossprod": self.crossprod.tolist(),
+            "n": int(self.n),
+            "sum_log_w": float(self.sum_log_w),
+        }
 
     @classmethod
     def from_dict(cls, d: Mapping) -> GroupStats:
@@ -105,8 +117,12 @@ class GroupStats:
         for key in ("columns", "crossprod", "n"):
             if key not in d:
                 raise ValueError(f"GroupStats dict lacks {key!r}: keys {sorted(d)}")
-        return cls(tuple(d["columns"]), np.asarray(d["crossprod"], dtype=np.float64), int(d["n"]),
-                   float(d.get("sum_log_w", 0.0)))
+        return cls(
+            tuple(d["columns"]),
+            np.asarray(d["crossprod"], dtype=np.float64),
+            int(d["n"]),
+            float(d.get("sum_log_w", 0.0)),
+        )
 
 
 def stat_columns(formula: Formula) -> tuple[str, ...]:
@@ -147,8 +163,16 @@ def group_codes(data: pd.DataFrame, group: str) -> tuple[np.ndarray, tuple[str, 
 
 
 @njit(cache=True)
-def _accumulate_pair(u: np.ndarray, codes: np.ndarray, delta: float, lv: np.ndarray, out: np.ndarray,
-                     outd: np.ndarray, n: np.ndarray, slw: np.ndarray) -> None:
+def _accumulate_pair(
+    u: np.ndarray,
+    codes: np.ndarray,
+    delta: float,
+    lv: np.ndarray,
+    out: np.ndarray,
+    outd: np.ndarray,
+    n: np.ndarray,
+    slw: np.ndarray,
+) -> None:
     """out[g] += w·u uᵀ and outd[g] += w'·u uᵀ, w = exp(−2δ·lv), w' = ∂w/∂δ = −2·lv·w (upper triangles).
 
     Sums run in a local buffer flushed when the group changes (rows of a driver are usually contiguous).
@@ -193,7 +217,9 @@ def _accumulate_pair(u: np.ndarray, codes: np.ndarray, delta: float, lv: np.ndar
         sl += -2.0 * delta * lr
 
 
-def stack_rows_pair(u: np.ndarray, codes: np.ndarray, n_groups: int, delta: float, log_v: np.ndarray) -> tuple:
+def stack_rows_pair(
+    u: np.ndarray, codes: np.ndarray, n_groups: int, delta: float, log_v: np.ndarray
+) -> tuple:
     """(Σ w u uᵀ, Σ ∂w/∂δ u uᵀ, n, Σ log w) per group for varPower weights w = exp(−2δ·log_v), one pass."""
     k = u.shape[1]
     out = np.zeros((n_groups, k, k))
@@ -238,13 +264,16 @@ def stacked_stats(data: pd.DataFrame, formula: Formula, weights: np.ndarray | No
     return StackedStats(cols, cp, n, slw, labels)
 
 
-def group_stats(data: pd.DataFrame, formula: Formula | str, weights: np.ndarray | None = None
-                ) -> dict[str, GroupStats]:
+def group_stats(
+    data: pd.DataFrame, formula: Formula | str, weights: np.ndarray | None = None
+) -> dict[str, GroupStats]:
     """Per-group :class:`GroupStats` of ``data`` for ``formula`` (keyed by group label)."""
     f = parse_formula(formula) if isinstance(formula, str) else formula
     st = stacked_stats(data, f, weights)
-    return {g: GroupStats(st.columns, st.crossprod[i], int(st.n[i]), float(st.sum_log_w[i]))
-            for i, g in enumerate(st.groups)}
+    return {
+        g: GroupStats(st.columns, st.crossprod[i], int(st.n[i]), float(st.sum_log_w[i]))
+        for i, g in enumerate(st.groups)
+    }
 
 
 def stack_group_stats(stats: Mapping[str, GroupStats] | Sequence[GroupStats]) -> StackedStats:

@@ -28,9 +28,16 @@ class ValidationReport:
     control: ValidationMetrics
 
 
-def validate(data: pd.DataFrame, formula: Formula | str, *, rng: np.random.Generator, method: str = "REML",
-             variance: VarPower | str | None = None, calibration_fraction: float = 0.5,
-             rate_column: str | None = None) -> ValidationReport:
+def validate(
+    data: pd.DataFrame,
+    formula: Formula | str,
+    *,
+    rng: np.random.Generator,
+    method: str = "REML",
+    variance: VarPower | str | None = None,
+    calibration_fraction: float = 0.5,
+    rate_column: str | None = None,
+) -> ValidationReport:
     """Fit on a seeded calibration share of the drivers and score both groups.
 
     Parameters
@@ -55,8 +62,16 @@ def validate(data: pd.DataFrame, formula: Formula | str, *, rng: np.random.Gener
     def rate(d: pd.DataFrame) -> np.ndarray | None:
         return None if rate_column is None else d[rate_column].to_numpy(dtype=np.float64)
 
-    m_cal = validation_metrics(d_cal[f.response].to_numpy(np.float64), fit.predict_groups(d_cal),
-                               d_cal[f.group].astype(str).to_numpy(), rate(d_cal))
-    m_ctl = validation_metrics(d_ctl[f.response].to_numpy(np.float64), fit.predict(d_ctl),
-                               d_ctl[f.group].astype(str).to_numpy(), rate(d_ctl))
+    m_cal = validation_metrics(
+        d_cal[f.response].to_numpy(np.float64),
+        fit.predict_groups(d_cal),
+        d_cal[f.group].astype(str).to_numpy(),
+        rate(d_cal),
+    )
+    m_ctl = validation_metrics(
+        d_ctl[f.response].to_numpy(np.float64),
+        fit.predict(d_ctl),
+        d_ctl[f.group].astype(str).to_numpy(),
+        rate(d_ctl),
+    )
     return ValidationReport(fit, cal, ctl, m_cal, m_ctl)

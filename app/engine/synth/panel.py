@@ -130,7 +130,9 @@ def make_panel(
     speed_kmh = np.clip(cruise_kmh + _ar1(rng, g, n, 0.995, 25.0), 10.0, 130.0)
     acc = np.clip(_ar1(rng, g, n, 0.7, 0.45), -3.0, 3.0)
     pedal = np.clip(
-        8.0 + 0.25 * speed_kmh + 9.0 * acc + _ar1(rng, g, n, 0.8, 6.0) + rng.uniform(-3, 3, (g, 1)), 0.0, 100.0
+        8.0 + 0.25 * speed_kmh + 9.0 * acc + _ar1(rng, g, n, 0.8, 6.0) + rng.uniform(-3, 3, (g, 1)),
+        0.0,
+        100.0,
     )
     v2 = (speed_kmh / 3.6) ** 2 / 100.0
     intake = 150.0 + 6.0 * pedal + 0.5 * speed_kmh + rng.standard_normal((g, n)) * 15.0
@@ -147,7 +149,9 @@ def make_panel(
         elif variance_covariate in cov:
             base = cov[variance_covariate]
         else:
-            raise ValueError(f"variance_covariate must be None or one of {tuple(cov)}, got {variance_covariate!r}")
+            raise ValueError(
+                f"variance_covariate must be None or one of {tuple(cov)}, got {variance_covariate!r}"
+            )
         scale = float(sigma) * np.abs(base) ** float(delta)
     fm = mu + rng.standard_normal((g, n)) * scale
 

@@ -27,13 +27,25 @@ HERE = Path(__file__).resolve().parent
 CASES = {
     "homo": {"seed": 3001, "n_groups": 50, "n_per_group": 1717, **THESIS_42},
     "powcov": {
-        "seed": 5000, "n_groups": 30, "n_per_group": 400, "beta": THESIS_42["beta"],
-        "random_sd": THESIS_42["random_sd"], "sigma": 0.05, "delta": 1.0, "variance_covariate": "speed_kmh",
+        "seed": 5000,
+        "n_groups": 30,
+        "n_per_group": 400,
+        "beta": THESIS_42["beta"],
+        "random_sd": THESIS_42["random_sd"],
+        "sigma": 0.05,
+        "delta": 1.0,
+        "variance_covariate": "speed_kmh",
     },
     # nlme stops at a worse local optimum here (random-intercept SD -> 0); kept as a "peer fails" case.
     "powcov_nlmefail": {
-        "seed": 3002, "n_groups": 30, "n_per_group": 400, "beta": THESIS_42["beta"],
-        "random_sd": THESIS_42["random_sd"], "sigma": 0.15, "delta": 0.8, "variance_covariate": "speed_kmh",
+        "seed": 3002,
+        "n_groups": 30,
+        "n_per_group": 400,
+        "beta": THESIS_42["beta"],
+        "random_sd": THESIS_42["random_sd"],
+        "sigma": 0.15,
+        "delta": 0.8,
+        "variance_covariate": "speed_kmh",
     },
     "powfit": {"seed": 4000, "n_groups": 10, "n_per_group": 200, **THESIS_46},
     # model 46 at thesis size, after the thesis's first filter rule (FM >= 8.62 mg/injection, §3.3): without it
