@@ -28,33 +28,27 @@ outputs are NaN there.
 
 Leader changes (a car cutting in, or the followed car leaving the lane) make the radar gap jump by metres
 between two samples while the relative speed stays finite. They are detected from the measurements before
-filtering, between consecutive samples k−1, k that both have a gap, by the gap's continuity residual::
+filtering, between each gap sample k and the previous one j (k − 1, or the last before a dropout of at most
+``leader_hold_s``, the stretch the filter bridges as one leader), by the gap's continuity residual::
 
-    r_k = z_gap,k − z_gap,k−1 − Δt·(z_rel,k + z_rel,k−1)/2       (one rel measurement missing: the other)
-    σ_k² = 2·sd_gap² + Δt²·sd_rel²/n_rel                          (n_rel = 2 or 1 rel measurements used)
-    change at k  ⇔  |r_k| > max(cut_in_gap_m, 5·σ_k)
-
-(no test where neither relative speed is measured). At a change the leader part is reset to the diffuse
-prior exactly like at the start of a leader segment, so neither pass connects the two leaders; the
-follower part is untouched. For a genuine leader the residual is measurement noise (the trapezoid error
-Δt³·j_rel/12 is below a millimetre at 10 Hz): on OpenACC ZalaZone (followers 2–5) its largest value is
-0.12 m, on the synthetic traffic of ``synth.traffic`` (radar noise 0.15 m, 0.1 m rounding) its SD is
-0.22 m and its largest value over 16 ten-minute trips 0.92 m. The default ``cut_in_gap_m`` = 2.5 m is
-2.7× that maximum (11σ of the synthetic radar) and about half a car's length, while a car cutting in
-(or leaving) changes the gap by at least its own length (≈ 4.5 m); with the default noise 5σ_k is
-2.1 m, so the 2.5 m floor decides. A single outlier gap sample gives two changes (out and back).
-
-Across a radar dropout (no gap between samples j and k, t_k − t_j ≤ ``leader_hold_s``, the stretch the filter
-bridges as one leader) the same test compares z_gap,k with z_gap,j, the relative speed integrated by the
-trapezoid over the rel measurements in [t_j, t_k] (the first and last held to the ends)::
-
-    r_k = z_gap,k − z_gap,j − ∫ z_rel dt,    σ_k² = 2·sd_gap² + (t_k − t_j)²·sd_rel²/n_rel
+    r_k = z_gap,k − z_gap,j − ∫ z_rel dt          (trapezoid over the rel measurements in [t_j, t_k],
+                                                    the first and last held to the ends)
+    σ_k² = 2·sd_gap² + (t_k − t_j)²·sd_rel²/n_rel   (n_rel rel measurements used)
     change at k  ⇔  |r_k| > max(cut_in_gap_m, 5·σ_k) + a_rel,max·(Σ τ_end²/2 + Σ τ_in²/8)
 
 where τ_end are the stretches held at the ends and τ_in those bridged between two rel measurements (the
-error bound of holding / interpolating a relative speed whose rate is at most a_rel,max = 4 m/s²). A radar
-that loses its target during a cut-in (a common way they report one) is so caught; with the relative speed
-measured through the dropout the allowance vanishes. Detection is causal (samples ≤ k).
+error bound of holding / interpolating a relative speed whose rate is at most a_rel,max = 4 m/s²; zero when
+the relative speed is measured at every sample, 0.02 m when one of two neighbours lacks it). No test where
+no relative speed is measured. At a change the leader part is reset to the diffuse prior exactly like at the
+start of a leader segment, so neither pass connects the two leaders; the follower part is untouched. For a
+genuine leader the residual is measurement noise (the trapezoid error Δt³·j_rel/12 is below a millimetre at
+10 Hz): on OpenACC ZalaZone (followers 2–5) its largest value is 0.12 m, on the synthetic traffic of
+``synth.traffic`` (radar noise 0.15 m, 0.1 m rounding) its SD is 0.22 m and its largest value over 16
+ten-minute trips 0.92 m. The default ``cut_in_gap_m`` = 2.5 m is 2.7× that maximum (11σ of the synthetic
+radar) and about half a car's length, while a car cutting in (or leaving) changes the gap by at least its own
+length (≈ 4.5 m); with the default noise 5σ_k is 2.1 m, so the 2.5 m floor decides. A radar that loses its
+target during a cut-in (a common way they report one) is caught across the dropout. A single outlier gap
+sample gives two changes (out and back). Detection is causal (samples ≤ k).
 
 One implementation of the recursion (:func:`_kalman_pass`, numba) serves the causal filter
 (:func:`filter_kinematics`), the RTS smoother (:func:`smooth_kinematics`) and the likelihood that
@@ -475,43 +469,23 @@ def _leader_changes(t, z, sd_gap_m, sd_rel_speed_mps, cut_in_gap_m, hold_s):
     change = np.zeros(n, dtype=np.bool_)
     var_gap = 2.0 * sd_gap_m * sd_gap_m
     var_rel = sd_rel_speed_mps * sd_rel_speed_mps
-    floor2 = cut_in_gap_m * cut_in_gap_m
-    k2 = _CUT_IN_SIGMAS * _CUT_IN_SIGMAS
     last = -1
     for k in range(n):
-        g1 = z[k, 0]
-        if np.isnan(g1):
+        if np.isnan(z[k, 0]):
             continue
         j = last
         last = k
-        if j < 0:
-            continue
-        if j < k - 1:
-            change[k] = _dropout_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m, hold_s)
-            continue
-        g0 = z[k - 1, 0]
-        r0 = z[k - 1, 1]
-        r1 = z[k, 1]
-        dt = t[k] - t[k - 1]
-        if np.isnan(r0) and np.isnan(r1):
-            continue
-        if np.isnan(r0):
-            rel, n_rel = r1, 1.0
-        elif np.isnan(r1):
-            rel, n_rel = r0, 1.0
-        else:
-            rel, n_rel = 0.5 * (r0 + r1), 2.0
-        resid = g1 - g0 - dt * rel
-        change[k] = resid * resid > max(floor2, k2 * (var_gap + dt * dt * var_rel / n_rel))
+        if j < 0 or (j < k - 1 and t[k] - t[j] > hold_s):
+            continue  # a dropout longer than the hold: the filter starts a new leader segment there anyway
+        change[k] = _gap_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m)
     return change
 
 
 @njit(cache=True)
-def _dropout_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m, hold_s):
-    """The leader-change test between gap samples j < k − 1 across a dropout (module docstring)."""
-    span = t[k] - t[j]
-    if span > hold_s:
-        return False  # not bridged: the filter starts a new leader segment there anyway
+def _gap_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m):
+    """The leader-change test between gap samples j < k (module docstring): the gap residual after the
+    relative speed integrated by the trapezoid over [t_j, t_k], its first and last measurements held to the
+    ends, against the noise threshold plus the allowance for the stretches without relative speed."""
     integ = 0.0
     n_rel = 0
     bound = 0.0  # Σ τ_end²/2 + Σ τ_in²/8 [s²]
@@ -536,6 +510,7 @@ def _dropout_jump(t, z, j, k, var_gap, var_rel, cut_in_gap_m, hold_s):
     tau = t[k] - t[prev]
     integ += z[prev, 1] * tau
     bound += 0.5 * tau * tau
+    span = t[k] - t[j]
     resid = z[k, 0] - z[j, 0] - integ
     sigma = np.sqrt(var_gap + span * span * var_rel / n_rel)
     return abs(resid) > max(cut_in_gap_m, _CUT_IN_SIGMAS * sigma) + _REL_ACC_MAX_MPS2 * bound
