@@ -9,6 +9,7 @@ x-ecoleaf-env: &ecoleaf-env
   ECOLEAF_DATA_DIR: /data
   ECOLEAF_JOB_BACKEND: celery
   ECOLEAF_REDIS_URL: redis://redis:6379/0
+  ECOLEAF_LIVE_BACKEND: redis  # live leaves reach the SSE clients of every api process through Redis pub/sub
   ECOLEAF_WORKERS: "2"
   ECOLEAF_MAX_UPLOAD_BYTES: "209715200"
   ECOLEAF_RATE_LIMIT_PER_MINUTE: "120"

@@ -70,6 +70,36 @@ class Settings(BaseSettings):
     login_lockout_minutes: float = Field(
         15.0, gt=0, description="How long a locked account refuses every sign-in [min]."
     )
+    # streaming and live leaves (docs/api.md "Streaming", docs/operations.md "Live trips")
+    stream_max_batch_bytes: int = Field(
+        8 * MIB,
+        gt=0,
+        description="Largest stream batch, on the wire and once decompressed [bytes]; 413 beyond.",
+    )
+    stream_idle_timeout_s: float = Field(
+        120.0, gt=0, description="A live trip closes when no new sample arrived for this long [s]."
+    )
+    stream_engine_off_s: float = Field(
+        180.0, gt=0, description="A live trip closes when its samples show rpm 0 at standstill this long [s]."
+    )
+    live_backend: Literal["database", "redis"] = Field(
+        "database",
+        description="How live events reach the SSE clients of every API process: polling the database, or "
+        "Redis pub/sub at redis_url.",
+    )
+    live_poll_s: float = Field(0.25, gt=0, description="How often an API process polls for live events [s].")
+    live_sweep_s: float = Field(
+        5.0, ge=0, description="How often an API process closes idle live trips [s] (0: never, tests)."
+    )
+    live_max_minute_age_s: float = Field(
+        600.0,
+        ge=0,
+        description="A minute is scored live only if it ended less than this long ago [s]; older ones (a backlog, "
+        "a replayed log) wait for the whole-trip score.",
+    )
+    live_event_retention_s: float = Field(
+        86400.0, gt=0, description="Live events older than this are deleted by the sweeper [s]."
+    )
 
     @model_validator(mode="after")
     def _refuse_default_secret_in_production(self) -> Settings:

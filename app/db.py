@@ -15,12 +15,22 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+SQLITE_MMAP_BYTES = 1 << 31
+"""SQLite reads the database file through a memory map of up to this size [bytes] (clamped to the library's
+``SQLITE_MAX_MMAP_SIZE``, 2 GiB in common builds), not ``read()`` calls into its page cache: a scan of the trips
+table for the fleet reports (a few KiB of JSON per row, one row a page) runs about 6× faster
+(``bench/dashboard.py``). Address space only; the OS page cache holds the pages either way. Temporary b-trees
+(sorts, ``GROUP BY``, materialized CTEs) are kept in memory (``temp_store=MEMORY``) instead of temporary files:
+the fleet overview's grouping took half its time writing them."""
+
 
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=10000")
+    cursor.execute(f"PRAGMA mmap_size={SQLITE_MMAP_BYTES}")
+    cursor.execute("PRAGMA temp_store=MEMORY")
     cursor.close()
 
 

@@ -9,12 +9,29 @@ from fastapi import FastAPI
 
 from app.api.errors import install_error_handlers
 from app.api.ratelimit import make_rate_limiter
-from app.api.routes import column_mappings, docs, exports, fleets, health, library, reports, trips
+from app.api.routes import (
+    column_mappings,
+    docs,
+    exports,
+    fleets,
+    fuel_models,
+    health,
+    library,
+    live,
+    pems,
+    reports,
+    stream,
+    traccar,
+    trajectories,
+    trips,
+)
 from app.api.security_headers import SecurityHeadersMiddleware
 from app.config import Settings, get_settings
 from app.db import make_engine, make_session_factory
 from app.frontend import pages
 from app.jobs import load_handlers, make_executor
+from app.services.live import LiveSweeper
+from app.services.live_hub import LiveHub
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -31,9 +48,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         load_handlers()
         app.state.executor = make_executor(resolved, app.state.session_factory)
         app.state.executor.start()
+        app.state.live_hub = LiveHub(app.state.session_factory, resolved)
+        app.state.live_sweeper = LiveSweeper(app.state.session_factory, resolved, app.state.executor.submit)
+        app.state.live_sweeper.start()
         try:
             yield
         finally:
+            app.state.live_sweeper.shutdown()
+            app.state.live_hub.close()
             app.state.executor.shutdown()
             app.state.rate_limiter.close()
             app.state.login_rate_limiter.close()
@@ -49,7 +71,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     app.add_middleware(SecurityHeadersMiddleware)
-    for module in (health, fleets, trips, column_mappings, reports, library, exports):
+    for module in (health, fleets, trips, pems, column_mappings, reports, trajectories, library, exports):
+        app.include_router(module.router)
+    app.include_router(fuel_models.router)
+    for module in (stream, live, traccar):  # streaming, live leaves (SSE), the Traccar bridge
         app.include_router(module.router)
     docs.install(app)
     pages.install(app)

@@ -26,7 +26,7 @@ def _tables(url: str) -> set[str]:
 def test_upgrade_downgrade_upgrade_without_drift(backend, tmp_path, request) -> None:
     url = empty_database_url(backend, tmp_path, request)
     expected = set(Base.metadata.tables)
-    assert len(expected) == 17
+    assert len(expected) == 19
 
     migrate(url)
     assert _tables(url) == expected

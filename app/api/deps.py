@@ -169,6 +169,19 @@ def get_principal(request: Request, session: SessionDep, form_csrf_token: FormCs
 CurrentPrincipal = Annotated[Principal, Depends(get_principal)]
 
 
+def principal_from_token(request: Request, session: Session, token: str | None) -> Principal:
+    """The owner of the bearer token, else of ``token`` handed over another way (the Traccar bridge's ``?token=``
+    for clients that can send only a URL, app/api/routes/traccar.py); no cookie. The failed-attempt and
+    per-token limits are get_principal's."""
+    token = _bearer_token(request) or token
+    principal = authenticate_token(session, token) if token else None
+    if principal is None:
+        _failed_attempt(request)
+        raise Unauthorized("A valid vehicle token is required (Authorization: Bearer, or ?token=).")
+    _rate_limited(request, principal.credential, "requests for this token")
+    return principal
+
+
 def require_roles(*roles: str):
     """A dependency admitting only users with one of ``roles`` (vehicles never)."""
 
@@ -181,6 +194,7 @@ def require_roles(*roles: str):
 
 
 AdminPrincipal = Annotated[Principal, Depends(require_roles("admin"))]
+ManagerPrincipal = Annotated[Principal, Depends(require_roles("admin", "manager"))]
 
 
 def get_storage(settings: SettingsDep) -> Storage:

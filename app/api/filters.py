@@ -47,5 +47,11 @@ def date_range(
     return TripFilter(_aware("from", date_from), _aware("to", date_to), vehicle_id, None)
 
 
+def period(date_from: DateFrom = None, date_to: DateTo = None) -> TripFilter:
+    """Only a date range (for reports on one vehicle)."""
+    return TripFilter(_aware("from", date_from), _aware("to", date_to))
+
+
 TripFilterDep = Annotated[TripFilter, Depends(trip_filter)]
 DateRangeDep = Annotated[TripFilter, Depends(date_range)]
+PeriodDep = Annotated[TripFilter, Depends(period)]

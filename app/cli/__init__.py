@@ -19,6 +19,7 @@ from collections.abc import Iterable, Sequence
 
 COMMAND_MODULES: dict[str, str] = {
     "calibrate-acc": "acc",
+    "calibrate-vehicle": "calibrate",
     "migrate": "admin",
     "serve": "admin",
     "worker": "admin",
@@ -30,6 +31,7 @@ COMMAND_MODULES: dict[str, str] = {
     "token": "admin",
     "session": "admin",
     "gc-blobs": "admin",
+    "backfill-trip-totals": "backfill",
     "feed": "feed",
     "sim-ecu": "feed",
     "fit-model": "fit",

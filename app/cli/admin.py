@@ -80,7 +80,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"error: invalid settings: {exc.errors()[0]['msg']}", file=sys.stderr)
         return 2
-    uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, log_level=args.log_level)
+    # SSE streams (live leaves) never finish by themselves: cut them 10 s into a shutdown (clients reconnect)
+    uvicorn.run(
+        "app.main:create_app",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=10,
+    )
     return 0
 
 
@@ -344,8 +352,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_gc_blobs)
 
 
+def _wait_until_scored(
+    client, admin_token: str, *, as_json: bool, wait: bool = True, timeout_s: float = 600.0
+) -> dict[str, int]:
+    """Poll the trip list until no demo trip is queued or processing (or ``timeout_s`` passed; at once unless
+    ``wait``); the number of trips per status."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    headers = {"Authorization": f"Bearer {admin_token}"}
+    shown = None
+    while True:
+        items = client.get("/api/v1/trips", params={"limit": 500}, headers=headers).json()["items"]
+        counts: dict[str, int] = {}
+        for trip in items:
+            counts[trip["status"]] = counts.get(trip["status"], 0) + 1
+        busy = counts.get("queued", 0) + counts.get("processing", 0)
+        if not as_json and busy and busy != shown:
+            print(f"  scoring: {busy} of {len(items)} trips to go", flush=True)
+            shown = busy
+        if not busy or not wait or time.monotonic() > deadline:
+            if busy and not wait and not as_json:
+                print(
+                    f"  {busy} trips wait for a worker: run `ecoleaf worker` (ECOLEAF_WORKERS=0)", flush=True
+                )
+            return counts
+        time.sleep(0.5)
+
+
 def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: bool = True) -> int:
-    """Migrate, seed the demo fleet, start uvicorn, upload the demo files over HTTP, then keep serving."""
+    """Migrate, seed the demo fleet, start uvicorn, upload the demo files over HTTP, wait until they are scored,
+    then keep serving."""
     import time
 
     import httpx
@@ -354,6 +391,7 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
     from app.main import create_app
     from app.services.demo import demo_files, seed_demo_fleet
 
+    began = time.monotonic()
     settings = get_settings()
     migrate(settings.sqlalchemy_url)
     engine = make_engine(settings.sqlalchemy_url)
@@ -373,12 +411,15 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
     base = f"http://{host}:{port}"
     uploads = []
     with httpx.Client(base_url=base, timeout=300) as client:
-        for i, item in enumerate(demo_files(settings.data_dir / "demo", synthetic=synthetic)):
+        for item in demo_files(settings.data_dir / "demo", synthetic=synthetic):
             token = demo.vehicle_tokens[item.vehicle_index]
+            fields = {"driver_id": str(demo.driver_ids[item.driver_index % len(demo.driver_ids)])}
+            if item.started_at is not None:
+                fields["started_at"] = item.started_at.isoformat()
             r = client.post(
                 "/api/v1/trips",
                 files={"file": (item.filename, item.data)},
-                data={"driver_id": str(demo.driver_ids[i % len(demo.driver_ids)])},
+                data=fields,
                 headers={"Authorization": f"Bearer {token}", "Idempotency-Key": f"demo-{item.filename}"},
             )
             body = r.json()
@@ -391,6 +432,9 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
                 else:
                     outcome = body.get("detail")
                 print(f"  {item.filename}: {r.status_code} {outcome}", flush=True)
+        # a worker of this process scores them (or Celery's); with ECOLEAF_WORKERS=0 a separate `ecoleaf worker` does
+        scoring_here = settings.jobs_inline or settings.job_backend == "celery" or settings.workers > 0
+        statuses = _wait_until_scored(client, demo.admin_token, as_json=as_json, wait=scoring_here)
     summary = {
         "url": base,
         "docs": f"{base}/docs",
@@ -398,12 +442,17 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
         "admin_token": demo.admin_token,
         "vehicle_tokens": dict(zip(map(str, demo.vehicle_ids), demo.vehicle_tokens, strict=True)),
         "uploads": uploads,
+        "trips": statuses,
+        "drivers": len(demo.driver_ids),
+        "duration_s": round(time.monotonic() - began, 1),
     }
     if as_json:
         print(json.dumps(summary), flush=True)
     else:
+        scored = ", ".join(f"{n} {status}" for status, n in sorted(statuses.items()))
         print(
-            f"\necoleaf demo ready at {base}  (API docs: {base}/docs)\n"
+            f"\n{len(demo.driver_ids)} drivers, trips {scored or 'none'}; ready in {summary['duration_s']:.0f} s"
+            f"\necoleaf demo ready at {base}  (dashboard: {base}/fleet, API docs: {base}/docs)\n"
             f"  sign in:     {base}/login  as {demo.admin_email} / {demo.admin_password}\n"
             f"  admin token: {demo.admin_token}\n"
             f"  try:         curl -H 'Authorization: Bearer {demo.admin_token}' {base}/api/v1/trips\n",

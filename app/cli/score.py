@@ -1,5 +1,5 @@
 """``ecoleaf score DATA [--vehicle PROFILE] [--fuel petrol|diesel] [--displacement-l L] [--fuel-model FILE] [--format F]
-[--json]``: offline scoring.
+[--vehicle-calibration FILE | --self-calibrate] [--json]``: offline scoring.
 
 DATA is any format ``app.ingest`` reads. ``--fuel-model`` is the JSON of a fitted model as printed by
 ``ecoleaf fit-model --json`` (``formula``, ``fixed_effects``, ``random_sd`` and optionally ``random_cor``
@@ -9,6 +9,9 @@ pressure). The JSON output has ``fuel_source`` (where the observed fuel comes fr
 [{index, t_start_s, observed_l, eco_l, ratio, leaf, reason, fuel_source}], ``totals`` {observed_l, eco_l,
 distance_km, segments, green, yellow, red, unscored} and ``segments`` [{t_start_s, t_end_s, distance_km, fuel_l}]
 (the stretches of continuous recording ingest found; minutes restart at each, and ``distance_km`` is their sum).
+``--vehicle-calibration FILE`` (``ecoleaf calibrate-vehicle --out``) scores with the vehicle's own calibration,
+``--self-calibrate`` with one fitted on this trip (provisional; opt-in so the default output stays as it was):
+minutes then also have ``model_ratio``, ``provisional`` and ``calibration_version``, totals ``replay_error_pct``.
 """
 
 from __future__ import annotations
@@ -27,6 +30,27 @@ from app.engine.pipeline import score_trip
 from app.ingest import FUELS, READERS
 
 MINUTE_KEYS = ("index", "t_start_s", "observed_l", "eco_l", "ratio", "leaf", "reason", "fuel_source")
+CALIBRATED_KEYS = ("model_ratio", "provisional", "calibration_version")
+
+
+def _calibration(args: argparse.Namespace, trace, segments):
+    """The vehicle calibration to score with: ``--vehicle-calibration FILE``, or with ``--self-calibrate``
+    the trip's own (provisional), else None (the profile and fuel model as given)."""
+    if args.vehicle_calibration:
+        from app.engine.calibration import VehicleCalibration
+
+        try:
+            body = json.loads(Path(args.vehicle_calibration).read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--vehicle-calibration {args.vehicle_calibration}: not JSON ({exc})") from exc
+        return VehicleCalibration.from_dict(body)
+    if args.self_calibrate:
+        from app.engine.calibration import calibrate_vehicle
+
+        return calibrate_vehicle(
+            [trace.data], segments=[segments], fuel_sources=[trace.meta.fuel_source], fuel_type=args.fuel
+        )
+    return None
 
 
 def load_fuel_model(path: str | Path) -> fuel_models.LinearFuelModel:
@@ -88,18 +112,22 @@ def run(args: argparse.Namespace) -> int:
     trace = load_trace("score", args.data, json_output=args.json, format=args.format, options=options)
     if trace is None:
         return 2
+    segments = [(s.t_start_s, s.t_end_s) for s in trace.meta.segments] or None
     try:
+        calibration = _calibration(args, trace, segments)
         result = score_trip(
             trace.data,
             profile,
             model,
             fuel_source=trace.meta.fuel_source,
-            segments=[(s.t_start_s, s.t_end_s) for s in trace.meta.segments] or None,
+            segments=segments,
+            calibration=calibration,
         )
-    except ValueError as exc:
+    except (OSError, ValueError) as exc:
         print(f"ecoleaf score: {exc}", file=sys.stderr)
         return 2
-    minutes = [{k: m.to_dict()[k] for k in MINUTE_KEYS} for m in result.minutes]
+    keys = MINUTE_KEYS if calibration is None else MINUTE_KEYS + CALIBRATED_KEYS
+    minutes = [{k: m.to_dict()[k] for k in keys} for m in result.minutes]
     totals = dict(result.totals)
     if args.json:
         print_json(
@@ -173,6 +201,19 @@ def register(subparsers) -> None:
         dest="fuel_model",
         default=None,
         help="JSON of a fitted fuel model (ecoleaf fit-model --json); default the thesis model (42)",
+    )
+    p.add_argument(
+        "--vehicle-calibration",
+        dest="vehicle_calibration",
+        default=None,
+        help="JSON of ecoleaf calibrate-vehicle --out: the eco car and both fuels are the calibrated vehicle's "
+        "(minutes gain model_ratio, provisional, calibration_version; totals replay_error_pct)",
+    )
+    p.add_argument(
+        "--self-calibrate",
+        dest="self_calibrate",
+        action="store_true",
+        help="without --vehicle-calibration: calibrate the vehicle on this trip itself (minutes provisional)",
     )
     p.add_argument("--format", default=None, choices=sorted(READERS), help="skip format detection")
     p.add_argument("--follower", type=int, default=None, help="OpenACC: position of the follower (2..n)")

@@ -103,7 +103,12 @@ def _segment_rows(t: np.ndarray, segments, config: ScoreConfig) -> np.ndarray:
 
 
 def preprocess(
-    trace_df: pd.DataFrame, profile, config: ScoreConfig = DEFAULT_CONFIG, segments=None
+    trace_df: pd.DataFrame,
+    profile,
+    config: ScoreConfig = DEFAULT_CONFIG,
+    segments=None,
+    *,
+    causal: bool = False,
 ) -> tuple[TripKinematics, list[str]]:
     """Canonical trace → :class:`eco_driver.TripKinematics` on the control grid (module docstring, steps 1–3).
 
@@ -132,6 +137,9 @@ def preprocess(
         (k, 2) ``(t_start_s, t_end_s)`` [s] of the recording segments as ingest found them
         (``TraceMeta.segments``); rows outside them are left out. Default: the segments of the index by the
         rule of :mod:`app.engine.segments` (floor ``config.recording_gap_s``).
+    causal : bool
+        Filter only (``kalman.filter_kinematics``: each grid point from the samples up to it) instead of the RTS
+        smoother, for live minutes (:mod:`app.engine.live_minute`).
     """
     if not isinstance(trace_df, pd.DataFrame):
         raise ValueError(f"trace_df must be a pandas DataFrame, got {type(trace_df).__name__}")
@@ -198,7 +206,7 @@ def preprocess(
     rel_raw[~np.isfinite(gap_raw)] = np.nan
     acc_raw = on_grid("acc_mps2")
     has_leader = bool(np.isfinite(gap_raw).any())
-    smooth = kalman.smooth_kinematics(
+    smooth = (kalman.filter_kinematics if causal else kalman.smooth_kinematics)(
         grid,
         gap_m=gap_raw if has_leader else None,
         rel_speed_mps=rel_raw if has_leader else None,
@@ -353,6 +361,7 @@ def score_trip(
     random_effects=None,
     fuel_source: str | None = None,
     segments=None,
+    calibration=None,
     config: ScoreConfig = DEFAULT_CONFIG,
 ) -> TripScore:
     """Score a trip minute by minute against the eco-driver (module docstring).
@@ -380,6 +389,13 @@ def score_trip(
     segments : array_like, optional
         (k, 2) ``(t_start_s, t_end_s)`` [s] of the recording segments (``TraceMeta.segments`` of the ingest;
         :func:`preprocess`). Default: found on the index by the rule of :mod:`app.engine.segments`.
+    calibration : calibration.VehicleCalibration, optional
+        The vehicle's own calibration: the eco car is its calibrated profile and both sides of the ratio use
+        its fuel model (the vehicle's fixed effects plus this driver's random intercept); ``vehicle_profile``
+        and ``fuel_model`` are then ignored. Minutes carry ``provisional`` and ``calibration_version``; the
+        totals gain ``replay_error_pct`` = 100·(Σ predicted_observed − Σ observed)/Σ observed over the scored
+        minutes (the calibrated model on the observed driving, replayed through the calibrated car where
+        pedal or RPM is missing).
     config : ScoreConfig
 
     Returns
@@ -387,6 +403,18 @@ def score_trip(
     TripScore
         With ``driver_stats`` = the driver's statistics after this trip.
     """
+    if calibration is not None:
+        return _score_calibrated(
+            trace_df,
+            calibration,
+            driver_stats,
+            eco_library,
+            driver,
+            random_effects,
+            fuel_source,
+            segments,
+            config,
+        )
     if vehicle_profile is None or isinstance(vehicle_profile, str):
         profile = vehicle.load_profile(vehicle_profile or vehicle.DEFAULT_PROFILE)
     else:
@@ -411,3 +439,49 @@ def score_trip(
         config=config,
     )
     return replace(result, warnings=tuple(warnings) + result.warnings, driver_stats=stats)
+
+
+def _score_calibrated(
+    trace_df, calibration, driver_stats, eco_library, driver, random_effects, fuel_source, segments, config
+) -> TripScore:
+    """``score_trip`` with a vehicle calibration (its docstring, ``calibration``)."""
+    profile = calibration.profile()
+    model = calibration.fuel_model
+    b = calibration.driver_effect(driver) if random_effects is None else np.asarray(random_effects, float)
+    if "gas_pedal_pct" not in trace_df.columns and "throttle_pct" in trace_df.columns:
+        trace_df = trace_df.assign(gas_pedal_pct=trace_df["throttle_pct"])
+    kin, warnings = preprocess(trace_df, profile, config, segments)
+    result = score_minutes(
+        kin,
+        profile,
+        model,
+        random_effects=b,
+        eco_library=eco_library,
+        calibrations=_calibrations(kin, config) if config.calibrate else None,
+        source=str(driver),
+        fuel_source=_fuel_source(trace_df) if fuel_source is None else _checked_source(fuel_source),
+        config=config,
+    )
+    minutes = tuple(
+        replace(m, provisional=bool(calibration.provisional), calibration_version=str(calibration.version))
+        for m in result.minutes
+    )
+    scored = [m for m in minutes if m.leaf != "unscored" and math.isfinite(m.predicted_observed_l)]
+    obs = sum(m.observed_l for m in scored)
+    pred = sum(m.predicted_observed_l for m in scored)
+    totals = dict(result.totals)
+    totals["replay_error_pct"] = 100.0 * (pred - obs) / obs if obs > 0 else math.nan
+    totals["calibration_version"] = str(calibration.version)
+    totals["provisional"] = bool(calibration.provisional)
+    if calibration.provisional:
+        warnings.append(
+            f"vehicle calibration {calibration.version} is provisional ({calibration.n_minutes:.0f} minutes)"
+        )
+    return replace(
+        result,
+        minutes=minutes,
+        totals=totals,
+        warnings=tuple(warnings) + result.warnings,
+        driver_stats=driver_stats,
+        random_effects=b,
+    )

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DEFAULT_MAX_GAP_S", "GAP_SAMPLING_FACTOR", "max_gap_of", "segments_of"]
+__all__ = ["DEFAULT_MAX_GAP_S", "GAP_SAMPLING_FACTOR", "max_gap_of", "segments_and_gap_of", "segments_of"]
 
 #: Default floor of the largest step inside a segment [s] (module docstring).
 DEFAULT_MAX_GAP_S = 5.0
@@ -36,13 +36,28 @@ DEFAULT_MAX_GAP_S = 5.0
 GAP_SAMPLING_FACTOR = 2.5
 
 
-def _times(t_s) -> np.ndarray:
+def _steps(t_s) -> tuple[np.ndarray, np.ndarray]:
+    """Clock ``t_s`` as float and its steps [s], once checked."""
     t = np.asarray(t_s, dtype=float)
     if t.ndim != 1 or t.size == 0:
         raise ValueError(f"t_s must be a non-empty 1-D array of times [s], got shape {t.shape}")
-    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0.0):
+    if not np.all(np.isfinite(t)):
         raise ValueError("t_s must be finite and strictly increasing [s]")
-    return t
+    step = np.diff(t)
+    if np.any(step <= 0.0):
+        raise ValueError("t_s must be finite and strictly increasing [s]")
+    return t, step
+
+
+def _check_floor(max_gap_s: float) -> None:
+    if not (np.isfinite(max_gap_s) and max_gap_s > 0):
+        raise ValueError(f"max_gap_s must be a positive number [s], got {max_gap_s!r}")
+
+
+def _gap(step: np.ndarray, max_gap_s: float) -> float:
+    if step.size == 0:
+        return float(max_gap_s)
+    return max(float(max_gap_s), GAP_SAMPLING_FACTOR * float(np.median(step)))
 
 
 def max_gap_of(t_s, max_gap_s: float = DEFAULT_MAX_GAP_S) -> float:
@@ -55,12 +70,8 @@ def max_gap_of(t_s, max_gap_s: float = DEFAULT_MAX_GAP_S) -> float:
     max_gap_s : float
         Floor of the gap [s], positive.
     """
-    if not (np.isfinite(max_gap_s) and max_gap_s > 0):
-        raise ValueError(f"max_gap_s must be a positive number [s], got {max_gap_s!r}")
-    t = _times(t_s)
-    if t.size < 2:
-        return float(max_gap_s)
-    return max(float(max_gap_s), GAP_SAMPLING_FACTOR * float(np.median(np.diff(t))))
+    _check_floor(max_gap_s)
+    return _gap(_steps(t_s)[1], max_gap_s)
 
 
 def segments_of(t_s, max_gap_s: float = DEFAULT_MAX_GAP_S) -> np.ndarray:
@@ -78,8 +89,17 @@ def segments_of(t_s, max_gap_s: float = DEFAULT_MAX_GAP_S) -> np.ndarray:
     numpy.ndarray
         (k, 2) int64: segment j holds samples ``start_j ≤ i < stop_j``; the rows cover ``0 … n`` in order.
     """
-    t = _times(t_s)
-    gap = max_gap_of(t, max_gap_s)
-    starts = np.concatenate([[0], np.flatnonzero(np.diff(t) > gap) + 1]).astype(np.int64)
+    return segments_and_gap_of(t_s, max_gap_s)[0]
+
+
+def segments_and_gap_of(t_s, max_gap_s: float = DEFAULT_MAX_GAP_S) -> tuple[np.ndarray, float]:
+    """:func:`segments_of` and :func:`max_gap_of` of clock ``t_s`` [s] in one pass over its steps.
+
+    Returns the (k, 2) int64 segment rows and the gap g [s].
+    """
+    t, step = _steps(t_s)
+    _check_floor(max_gap_s)
+    gap = _gap(step, max_gap_s)
+    starts = np.concatenate([[0], np.flatnonzero(step > gap) + 1]).astype(np.int64)
     stops = np.concatenate([starts[1:], [t.size]]).astype(np.int64)
-    return np.column_stack([starts, stops])
+    return np.column_stack([starts, stops]), gap

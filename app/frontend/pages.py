@@ -14,7 +14,18 @@ from fastapi.responses import RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import SessionDep
-from app.frontend import login
+from app.frontend import (
+    live,
+    login,
+    page_errors,
+    plotly_assets,
+    routes_drivers,
+    routes_fleet,
+    routes_library,
+    routes_trips,
+    routes_uploads,
+    routes_vehicles,
+)
 from app.frontend.shell import (
     HERE,
     STATIC,
@@ -29,7 +40,18 @@ from app.frontend.shell import (
 router = APIRouter(include_in_schema=False)
 
 #: Every router of the browser pages, in the order they are included.
-ROUTERS = (router, login.router)
+ROUTERS = (
+    router,
+    login.router,
+    plotly_assets.router,
+    routes_fleet.router,
+    routes_drivers.router,
+    routes_trips.router,
+    routes_library.router,
+    routes_uploads.router,
+    routes_vehicles.router,
+    live.router,
+)
 
 
 @router.get("/")
@@ -46,5 +68,6 @@ def install(app: FastAPI) -> None:
     """Mount the static assets, the page routes, and the redirect of pages to /login."""
     app.mount(STATIC, StaticFiles(directory=HERE / "static"), name="ecoleaf-static")
     app.add_exception_handler(LoginRequired, redirect_to_login)
+    page_errors.install(app)  # after the API's error handlers (app/main.py): pages get HTML error pages
     for page_router in ROUTERS:
         app.include_router(page_router)

@@ -22,11 +22,14 @@ SPEED_COLUMNS: tuple[str, ...] = ("speed_mps", "gps_speed_mps")
 _MISSING_WORDS = ("nan", "na", "null", "none")
 
 
-def parse_numbers(series: pd.Series) -> tuple[np.ndarray, int | None]:
+def parse_numbers(series: np.ndarray | pd.Series) -> tuple[np.ndarray, int | None]:
     """``series`` as float64 [its own unit] and the position of its first cell that is not a number.
 
-    Empty cells and the words nan, NA, null, none are missing values (NaN), not bad ones.
+    A numpy array holds numbers already (a numeric column read without pandas: NaN where missing). Empty
+    cells and the words nan, NA, null, none are missing values (NaN), not bad ones.
     """
+    if isinstance(series, np.ndarray):
+        return series.astype(np.float64, copy=False), None
     if pd.api.types.is_bool_dtype(series.dtype) or pd.api.types.is_numeric_dtype(series.dtype):
         return series.to_numpy(np.float64, na_value=np.nan), None
     text = series.astype("string").str.strip()

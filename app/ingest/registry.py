@@ -140,7 +140,7 @@ def read_trace(
     else:
         filename_inner = filename
     raw_bytes = _inflate(raw_bytes, max_bytes, filename)
-    if not raw_bytes.strip():
+    if not raw_bytes or raw_bytes.isspace():  # no copy of the file, unlike strip()
         raise IngestError(422, "empty-file", f"{filename or 'the upload'} is empty", filename=filename)
     fmt = format or detect_format(raw_bytes, filename_inner)
     if fmt not in READERS:

@@ -13,16 +13,24 @@ a column with an unknown or wrong-dimension unit or a cell that is not a number 
 problems with its line; only a bad time or an unusable speed rejects the file. Columns that name no known
 quantity are ignored and listed in the problems and in ``extra["unmapped"]`` (``{"column", "guess"}``: the
 quantity its unit or words suggest, for a person to map).
+
+The files are read with pyarrow into a pyarrow Table (a CSV exactly as ``pandas.read_csv(engine="pyarrow")``
+reads it, a Parquet file as ``pandas.read_parquet``); a numeric column becomes a numpy array without pandas,
+and only the other columns that map onto a signal (text to parse, time stamps, booleans) go through pandas.
 """
 
 from __future__ import annotations
 
-import io
+import json
 from collections.abc import Mapping
 from datetime import UTC, datetime
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pa_csv
+import pyarrow.json as pa_json
+import pyarrow.parquet as pa_parquet
 
 from app.ingest.degrade import LeftOut, parse_numbers
 from app.ingest.errors import IngestError, bad_content
@@ -38,11 +46,30 @@ from app.ingest.units import (
 )
 
 _FLAG_WORDS = {"true": 1.0, "false": 0.0, "on": 1.0, "off": 0.0, "yes": 1.0, "no": 0.0, "1": 1.0, "0": 0.0}
+#: Cells a CSV reader takes for missing values: pandas.read_csv's defaults (``keep_default_na``).
+_CSV_NULLS = (
+    "", "#N/A", "#N/A N/A", "#NA", "-1.#IND", "-1.#QNAN", "-NaN", "-nan", "1.#IND", "1.#QNAN", "<NA>", "N/A",
+    "NA", "NULL", "NaN", "None", "n/a", "nan", "null",
+)  # fmt: skip
 
 
-def _flags(series: pd.Series, column: str, locate, first_line: int) -> tuple[np.ndarray, IngestError | None]:
-    """0/1 values of an on/off column, and the error of its first cell that is not one."""
-    if pd.api.types.is_bool_dtype(series.dtype) or pd.api.types.is_numeric_dtype(series.dtype):
+def _cells(table: pa.Table, i: int) -> np.ndarray | pd.Series:
+    """Column ``i`` of ``table``: float64 [its own unit] when it holds numbers (missing ones NaN; no copy of a
+    float column without them), else the pandas Series pandas would read (text to parse or to report with its
+    line, time stamps, booleans): the only columns that go through pandas."""
+    column = table.column(i)
+    if pa.types.is_integer(column.type) or pa.types.is_floating(column.type):
+        return column.to_numpy().astype(np.float64, copy=False)
+    return table.select([i]).to_pandas().iloc[:, 0]
+
+
+def _flags(
+    series: np.ndarray | pd.Series, column: str, locate, first_line: int
+) -> tuple[np.ndarray, IngestError | None]:
+    """0/1 values of an on/off column (its :func:`_cells`), and the error of its first cell that is not one."""
+    if isinstance(series, np.ndarray):
+        values = series
+    elif pd.api.types.is_bool_dtype(series.dtype) or pd.api.types.is_numeric_dtype(series.dtype):
         values = series.to_numpy(np.float64, na_value=np.nan)
     else:
         text = series.astype("string").str.strip().str.lower()
@@ -60,10 +87,11 @@ def _flags(series: pd.Series, column: str, locate, first_line: int) -> tuple[np.
     return values, None
 
 
-def _headers(columns, column_map: Mapping[str, str] | None) -> list[tuple[str, str]]:
-    """(source header, header to map) pairs: the mapped columns first, then the others in file order."""
+def _headers(names: list[str], column_map: Mapping[str, str] | None) -> list[tuple[int, str, str]]:
+    """(position, source header, header to map) of each column: the mapped columns first, then the others in
+    file order."""
     if column_map is None:
-        return [(c, c) for c in columns]
+        return [(i, c, c) for i, c in enumerate(names)]
     if not isinstance(column_map, Mapping):
         raise ValueError(f"options['column_map'] must map source headers to targets, got {column_map!r}")
     for source, target in column_map.items():
@@ -71,18 +99,17 @@ def _headers(columns, column_map: Mapping[str, str] | None) -> list[tuple[str, s
             check_target(target)
         except ValueError as exc:
             raise ValueError(f"options['column_map'][{source!r}]: {exc}") from exc
-    mapped = [(c, column_map[c]) for c in columns if c in column_map]
-    return mapped + [(c, c) for c in columns if c not in column_map]
+    mapped = [(i, c, column_map[c]) for i, c in enumerate(names) if c in column_map]
+    return mapped + [(i, c, c) for i, c in enumerate(names) if c not in column_map]
 
 
-def _time(table: pd.DataFrame, tname: str, header: str, locate, first_line: int):
+def _time(col: np.ndarray | pd.Series, tname: str, header: str, locate, first_line: int):
     """Relative times [s], and the start as a datetime when the column is absolute."""
     kind = time_header(header)
     if kind.problem:
         raise bad_content("unknown-unit", kind.problem, location=f"column {tname!r}")
-    col = table[tname]
     if kind.kind == "iso":
-        if pd.api.types.is_numeric_dtype(col.dtype):
+        if isinstance(col, np.ndarray) or pd.api.types.is_numeric_dtype(col.dtype):
             raise bad_content(
                 "unknown-unit",
                 f"time column {tname!r} is numeric: say whether it is unix_s or unix_ms",
@@ -120,7 +147,7 @@ def _time(table: pd.DataFrame, tname: str, header: str, locate, first_line: int)
 
 
 def from_table(
-    table: pd.DataFrame,
+    table: pa.Table,
     source_format: str,
     locate,
     first_line: int,
@@ -129,29 +156,30 @@ def from_table(
 ) -> RawSignals:
     """Map a wide table (one row per instant) onto canonical signals sharing its clock.
 
-    ``first_line`` is the source line (or row) number of the table's first row and ``header_location`` where
-    its header is, for error locations; ``column_map`` renames source headers before the mapping (module
-    docstring).
+    ``table`` is a pyarrow Table whose pandas metadata (if any) lists no index; numeric columns are taken as
+    numpy, the others through pandas (:func:`_cells`). ``first_line`` is the source line (or row) number of
+    the table's first row and ``header_location`` where its header is, for error locations; ``column_map``
+    renames source headers before the mapping (module docstring).
     """
-    if table.shape[0] == 0:
+    if table.num_rows == 0:
         raise bad_content("empty", "the table has a header but no rows", location=locate(first_line))
-    headers = _headers([str(c) for c in table.columns], column_map)
-    time_col = next(((s, h) for s, h in headers if time_header(h) is not None), None)
+    headers = _headers(table.column_names, column_map)
+    time_col = next(((i, s, h) for i, s, h in headers if time_header(h) is not None), None)
     if time_col is None:
         raise bad_content(
             "no-time",
             "no time column; name one t_s, time_s, time_ms, 'Time [s]', unix_s, epoch_ms or timestamp (ISO 8601)",
             location="header",
         )
-    tname = time_col[0]
-    t, started_at, problems = _time(table, tname, time_col[1], locate, first_line)
+    tpos, tname, theader = time_col
+    t, started_at, problems = _time(_cells(table, tpos), tname, theader, locate, first_line)
     rows = np.arange(t.size, dtype=np.int64) + first_line
 
     signals: dict[str, Signal] = {}
     left = LeftOut()
     ignored: list[str] = []
     unmapped: list[dict[str, str | None]] = []
-    for source, header in headers:
+    for position, source, header in headers:
         if source == tname or time_header(header) is not None:
             continue
         shown = source if source == header else f"{source} (mapped to {header})"
@@ -169,13 +197,14 @@ def from_table(
         if conv.column in signals:
             problems.append(f"column {shown!r} is a second source of {conv.column}; the first one is used")
             continue
+        cells = _cells(table, position)
         if conv.column in FLAG_COLUMNS:
-            values, error = _flags(table[source], source, locate, first_line)
+            values, error = _flags(cells, source, locate, first_line)
         else:
-            values, bad = parse_numbers(table[source])
+            values, bad = parse_numbers(cells)
             error = None
             if bad is not None:
-                detail = f"column {source!r} ({conv.column}) holds {table[source].iloc[bad]!r}, not a number"
+                detail = f"column {source!r} ({conv.column}) holds {cells.iloc[bad]!r}, not a number"
                 error = bad_content("bad-number", detail, location=locate(first_line + bad))
         if error is not None:
             left.add(conv.column, error)
@@ -198,43 +227,116 @@ def from_table(
     )
 
 
-def _parse_error(fmt: str, name: str, exc: Exception) -> IngestError:
-    return bad_content(f"bad-{fmt}", f"{name} does not parse as {fmt.upper()}: {exc}", location=name)
+def _parse_error(fmt: str, name: str, reason: Exception | str) -> IngestError:
+    return bad_content(f"bad-{fmt}", f"{name} does not parse as {fmt.upper()}: {reason}", location=name)
+
+
+def _csv_names(header: list[str]) -> list[str]:
+    """The column names pandas.read_csv gives ``header``: an empty one is ``Unnamed: <position>``, a repeated
+    one gets ``.1``, ``.2``... (skipping a name the header already has; the named columns first)."""
+    names = [name or f"Unnamed: {i}" for i, name in enumerate(header)]
+    if len(set(names)) == len(names):
+        return names
+    unnamed = [i for i, name in enumerate(header) if not name]
+    counts: dict[str, int] = {}
+    for i in [i for i in range(len(names)) if header[i]] + unnamed:
+        col = old = names[i]
+        count = counts.get(col, 0)
+        while count > 0:
+            counts[old] = count + 1
+            col = f"{old}.{count}"
+            count = count + 1 if col in names else counts.get(col, 0)
+        names[i] = col
+        counts[col] = 1
+    return names
 
 
 def read_csv(data: bytes, name: str, options: dict) -> RawSignals:
+    """A delimited table (``,`` or ``;``, whichever the header has more of), parsed as pandas.read_csv with
+    ``engine="pyarrow"`` parses it: the same pyarrow parser and options, missing cells and column names."""
     head = data[:4096].decode("utf-8", errors="replace").lstrip("\ufeff").split("\n", 1)[0]
     sep = ";" if head.count(";") > head.count(",") else ","
     try:
-        table = pd.read_csv(io.BytesIO(data), sep=sep, engine="pyarrow")
+        table = pa_csv.read_csv(
+            pa.BufferReader(data),
+            parse_options=pa_csv.ParseOptions(delimiter=sep),
+            convert_options=pa_csv.ConvertOptions(null_values=_CSV_NULLS, strings_can_be_null=True),
+        )
+        names = _csv_names(table.column_names)
     except Exception as exc:  # pyarrow raises ArrowInvalid and friends
-        raise _parse_error("csv", name, exc) from exc
+        reason = "No columns to parse from file" if "Empty CSV file" in str(exc) else exc  # as pandas says it
+        raise _parse_error("csv", name, reason) from exc
+    # a column with no value at all is NaN, as pandas reads it
+    columns = [pa.nulls(len(c), pa.float64()) if pa.types.is_null(c.type) else c for c in table.columns]
     return from_table(
-        table, "csv", lambda r: f"{name} line {r}", 2, options.get("column_map"), f"{name} line 1"
+        pa.table(columns, names=names),
+        "csv",
+        lambda r: f"{name} line {r}",
+        2,
+        options.get("column_map"),
+        f"{name} line 1",
     )
+
+
+def _without_index(table: pa.Table) -> pa.Table:
+    """``table`` with the columns ``pandas.read_parquet(...).reset_index(drop=index.name is None)`` has: the
+    index a ``DataFrame.to_parquet`` wrote (a trace keeps t_s as its index) comes first when it is one level
+    with a name, and is dropped otherwise; the pandas metadata then lists no index.
+
+    Pandas metadata that pandas cannot read (a damaged file) raises, as in pandas.read_parquet.
+    """
+    meta = table.schema.pandas_metadata
+    if not meta or not meta["index_columns"]:
+        return table
+    table.schema.empty_table().to_pandas()  # raises on metadata pandas.read_parquet would refuse
+    labels = {c.get("field_name", c["name"]): c["name"] for c in meta["columns"]}
+    stored = [level for level in meta["index_columns"] if isinstance(level, str)]
+    levels = []  # (label, values) of each index level the file holds, as pyarrow rebuilds them
+    for level in meta["index_columns"]:
+        if isinstance(level, str):
+            if level in table.column_names:
+                levels.append((labels[level], table.column(level)))
+        elif len(rows := range(level["start"], level["stop"], level["step"])) == table.num_rows:
+            levels.append((level["name"], pa.array(np.asarray(rows, dtype=np.int64))))
+    keep = [i for i, c in enumerate(table.column_names) if c not in stored]
+    names = [table.column_names[i] for i in keep]
+    columns = [table.column(i) for i in keep]
+    if len(levels) == 1 and levels[0][0] is not None:
+        names.insert(0, str(levels[0][0]))
+        columns.insert(0, levels[0][1])
+    metadata = {**table.schema.metadata, b"pandas": json.dumps({**meta, "index_columns": []}).encode()}
+    return pa.table(columns, names=names, metadata=metadata)
 
 
 def read_parquet(data: bytes, name: str, options: dict) -> RawSignals:
     try:
-        table = pd.read_parquet(io.BytesIO(data))
+        table = _without_index(pa_parquet.read_table(pa.BufferReader(data)))
+        names = table.column_names  # decoded here: a name that is not UTF-8 is a parse error
     except Exception as exc:  # pyarrow raises ArrowInvalid and friends
         raise _parse_error("parquet", name, exc) from exc
-    # a trace saved with DataFrame.to_parquet keeps t_s as its index: bring it back as a column
-    table = table.reset_index(drop=table.index.name is None)
     return from_table(
-        table, "parquet", lambda r: f"{name} row {r}", 1, options.get("column_map"), f"{name} schema"
+        table.rename_columns(names),
+        "parquet",
+        lambda r: f"{name} row {r}",
+        1,
+        options.get("column_map"),
+        f"{name} schema",
     )
 
 
 def read_ndjson(data: bytes, name: str, options: dict) -> RawSignals:
-    import pyarrow.json as pj
-
     try:
-        table = pj.read_json(io.BytesIO(data)).to_pandas()
+        table = pa_json.read_json(pa.BufferReader(data))
+        names = table.column_names  # decoded here: a key that is not UTF-8 is a parse error
     except Exception as exc:  # pyarrow raises ArrowInvalid and friends
         raise _parse_error("ndjson", name, exc) from exc
     return from_table(
-        table, "ndjson", lambda r: f"{name} line {r}", 1, options.get("column_map"), f"{name} keys"
+        table.rename_columns(names),
+        "ndjson",
+        lambda r: f"{name} line {r}",
+        1,
+        options.get("column_map"),
+        f"{name} keys",
     )
 
 

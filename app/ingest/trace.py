@@ -41,7 +41,7 @@ from itertools import pairwise
 import numpy as np
 import pandas as pd
 
-from app.engine.segments import DEFAULT_MAX_GAP_S, max_gap_of, segments_of
+from app.engine.segments import DEFAULT_MAX_GAP_S, max_gap_of, segments_and_gap_of
 from app.ingest.errors import bad_content
 from app.ingest.fuel import derive_fuel_rate
 from app.ingest.units import CORE_SIGNALS, FLAG_COLUMNS
@@ -354,8 +354,7 @@ def _segment_spans(
     middle of the pause (a sample exactly there stays with the earlier segment); the first and the last
     segment reach the trace's first and last samples (module docstring, step 4).
     """
-    bounds = segments_of(clock, max_gap_s)
-    gap = max_gap_of(clock, max_gap_s)
+    bounds, gap = segments_and_gap_of(clock, max_gap_s)
     if len(bounds) == 1:
         first = min(float(s.t_s[0]) for s in signals.values())
         last = max(float(s.t_s[-1]) for s in signals.values())

@@ -4,6 +4,9 @@ A service registers the function that does a kind of work: ``JOB_HANDLERS["score
 ``fn(session, trip_id, settings)`` runs inside one transaction (it only flushes; the runner commits) with the
 settings of the executor that runs it (the app's, or the worker process's). The runner looks the handler up
 when a job runs, so the job machinery does not import the services.
+
+Work that is not about one trip (a fleet's fuel-model fit) registers with ``by_job_id=True``: its handler gets
+the job's own id instead of its ``trip_id`` and finds its subject from that (``JOB_ID_KINDS``).
 """
 
 from __future__ import annotations
@@ -19,13 +22,20 @@ JobHandler = Callable[[Session, int, Settings], None]
 SCORE_TRIP = "score_trip"
 
 JOB_HANDLERS: dict[str, JobHandler] = {}
+#: kinds whose handler is called with the job's id instead of its trip id
+JOB_ID_KINDS: set[str] = set()
 
 
-def register_handler(kind: str) -> Callable[[JobHandler], JobHandler]:
-    """Decorator: ``@register_handler("score_trip")`` makes the function the handler of that kind."""
+def register_handler(kind: str, *, by_job_id: bool = False) -> Callable[[JobHandler], JobHandler]:
+    """Decorator: ``@register_handler("score_trip")`` makes the function the handler of that kind;
+    ``by_job_id=True`` passes the handler the job's id instead of its trip id."""
 
     def decorate(fn: JobHandler) -> JobHandler:
         JOB_HANDLERS[kind] = fn
+        if by_job_id:
+            JOB_ID_KINDS.add(kind)
+        else:
+            JOB_ID_KINDS.discard(kind)
         return fn
 
     return decorate
@@ -35,7 +45,7 @@ def load_handlers() -> None:
     """Import the service modules that register handlers (a missing optional module is skipped)."""
     import importlib
 
-    for module in ("app.services.scoring",):
+    for module in ("app.services.scoring", "app.services.fuel_model_fits", "app.services.live"):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as exc:

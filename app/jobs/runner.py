@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings, get_settings
 from app.db import after_commit, unit_of_work
-from app.jobs.registry import JOB_HANDLERS
+from app.jobs.registry import JOB_HANDLERS, JOB_ID_KINDS
 from app.models import Job, Trip, utcnow
 
 log = logging.getLogger(__name__)
@@ -78,7 +78,8 @@ def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | No
         return "claimed-elsewhere"
     try:
         with unit_of_work(factory) as session:
-            handler(session, job.trip_id, settings if settings is not None else get_settings())
+            subject = job_id if job.kind in JOB_ID_KINDS else job.trip_id
+            handler(session, subject, settings if settings is not None else get_settings())
             session.execute(
                 update(Job).where(Job.id == job_id).values(status="done", finished_at=utcnow(), error=None)
             )

@@ -5,12 +5,14 @@ from app.models.base import Base, UtcDateTime, utcnow
 from app.models.fuel_model import DriverEffects, DriverStats, DriverTripStats, FuelModelVersion
 from app.models.job import JOB_STATUSES, Job
 from app.models.pems import PemsValidation
+from app.models.stream import LIVE_EVENT_KINDS, LiveEvent, StreamSample
 from app.models.tenancy import ROLES, ApiToken, ColumnMapping, Driver, Fleet, User, UserSession, Vehicle
 from app.models.trip import LEAVES, TRIP_STATUSES, MinuteScore, Trip
 
 __all__ = [
     "JOB_STATUSES",
     "LEAVES",
+    "LIVE_EVENT_KINDS",
     "ROLES",
     "TRIP_STATUSES",
     "AccCalibration",
@@ -25,8 +27,10 @@ __all__ = [
     "Fleet",
     "FuelModelVersion",
     "Job",
+    "LiveEvent",
     "MinuteScore",
     "PemsValidation",
+    "StreamSample",
     "Trip",
     "User",
     "UserSession",

@@ -8,6 +8,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     CheckConstraint,
     Float,
     ForeignKey,
@@ -32,6 +33,8 @@ class Trip(TimestampMixin, Base):
         UniqueConstraint("vehicle_id", "idempotency_key"),
         UniqueConstraint("vehicle_id", "blob_sha256"),
         Index("ix_trips_fleet_id_started_at", "fleet_id", "started_at"),
+        Index("ix_trips_vehicle_id_feeder_id_feeder_session", "vehicle_id", "feeder_id", "feeder_session"),
+        Index("ix_trips_live_last_sample_at", "live", "last_sample_at"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -67,6 +70,17 @@ class Trip(TimestampMixin, Base):
     #: data-quality grade A-D and its reasons and per-signal figures (app.engine.quality)
     quality_grade: Mapped[str | None] = mapped_column(String(1))
     quality: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    # a streamed trip (app/services/stream.py): the feeder and recording it comes from, whether it is still live
+    # (samples arriving, minutes scored as they close), the distinct samples stored, and what the live rules read
+    live: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
+    feeder_id: Mapped[str | None] = mapped_column(String(64))
+    feeder_session: Mapped[int | None] = mapped_column(BigInteger)
+    samples_received: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
+    #: server time of the last new sample (the idle timeout)
+    last_sample_at: Mapped[datetime | None] = mapped_column(UtcDateTime())
+    #: the latest sample time stamp, and the start of the trailing run of rpm 0 at standstill [Unix s]
+    last_sample_unix_s: Mapped[float | None] = mapped_column(Float)
+    engine_off_since_unix_s: Mapped[float | None] = mapped_column(Float)
 
 
 class MinuteScore(CreatedMixin, Base):

@@ -7,6 +7,7 @@ definitions.
 from __future__ import annotations
 
 from datetime import date, datetime
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -201,3 +202,39 @@ class DriverProfile(BaseModel):
     totals: Totals = Field(description="Totals over the driver's trips in the range.")
     trips: list[DriverTrip] = Field(description="The driver's trips in the range, newest first (one page).")
     trips_total: int = Field(description="Number of the driver's trips in the range.")
+
+
+class QualityFindingCount(BaseModel):
+    check: str = Field(
+        description="The check that found it (missing, coverage, rate, stuck, quantised, fuel, ...)."
+    )
+    signal: str | None = Field(description="The canonical signal concerned, if one.")
+    grade: Literal["B", "C", "D"] = Field(description="The most severe grade this finding capped a trip at.")
+    trips: int = Field(description="Number of the vehicle's graded trips with this finding.")
+    example: str = Field(description="The finding in words, as on the latest of those trips.")
+
+
+class PeriodFilters(BaseModel):
+    date_from: datetime | None = Field(alias="from", description="Start of the range (inclusive), as given.")
+    date_to: datetime | None = Field(alias="to", description="End of the range (exclusive), as given.")
+
+    model_config = ConfigDict(validate_by_name=True, serialize_by_alias=True)
+
+
+class VehicleQuality(BaseModel):
+    """The data quality of a vehicle's trips: how many got each grade, and what lowered them most often."""
+
+    vehicle_id: int = Field(description="The vehicle.")
+    name: str = Field(description="Its name.")
+    filters: PeriodFilters = Field(description="The date range applied (on the trips' starts).")
+    trips: int = Field(description="The vehicle's visible trips in the range (any status).")
+    grades: dict[Literal["A", "B", "C", "D"], int] = Field(
+        description="Trips per data-quality grade (all four keys, zeros included)."
+    )
+    ungraded: int = Field(
+        description="Trips without a grade: not scored yet, failed, or scored before grades were stored and "
+        "not backfilled."
+    )
+    findings: list[QualityFindingCount] = Field(
+        description="The most common findings (at most 10), by the number of trips with them, then severity."
+    )

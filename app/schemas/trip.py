@@ -49,6 +49,67 @@ class SignalStats(BaseModel):
     max: float = Field(description="Largest source value, in the canonical column's unit.")
 
 
+QualityGrade = Literal["A", "B", "C", "D"]
+
+
+class QualityFinding(BaseModel):
+    grade: Literal["B", "C", "D"] = Field(description="The grade this finding caps the trip at.")
+    check: str = Field(
+        description="Which check found it: missing, fuel_source, coverage, rate, stuck, quantised, fuel, "
+        "fuel_counter, speed_vs_gps, clock."
+    )
+    signal: str | None = Field(description="The canonical signal concerned, if one.")
+    text: str = Field(description="The finding in plain words, with its figures.")
+
+
+class SignalQualityRead(BaseModel):
+    n: int = Field(description="Values of the signal inside the recording segments.")
+    coverage: float = Field(description="Share of the recorded rows where the signal has a value [-].")
+    gaps: int = Field(description="Runs without a value inside a segment (a pause between segments is none).")
+    longest_gap_s: float = Field(description="Longest of those runs [s].")
+    rate_hz: float | None = Field(description="Source sample rate [Hz], as the upload measured it.")
+    min: float | None = Field(description="Smallest value, in the canonical column's unit.")
+    max: float | None = Field(description="Largest value, in the canonical column's unit.")
+    stuck_s: float | None = Field(
+        description="Longest stretch in which the value does not change while the car moves and its state "
+        "does [s]; null where not examined."
+    )
+    stuck_share: float | None = Field(description="Share of the moving time in stuck stretches ≥ 60 s [-].")
+    resolution: float | None = Field(description="Quantisation step found on the held values, if any.")
+    levels: float | None = Field(description="Values the signal can take over its range at that step.")
+
+
+class UnscoredMinuteQuality(BaseModel):
+    index: int = Field(description="Minute number from the trip start.")
+    t_start_s: float = Field(description="Start of the minute [s].")
+    t_end_s: float = Field(description="End of the minute [s].")
+    reason: str | None = Field(description="The scoring's reason for leaving it unscored.")
+    issues: list[str] = Field(description="Data problems found inside the minute, in plain words.")
+
+
+class TripQualityRead(BaseModel):
+    """The data-quality report of a trip (app.engine.quality), made when the trip is scored."""
+
+    grade: QualityGrade = Field(
+        description="A: no finding; B: a minor caveat; C: usable in part; D: not usable for fuel (the "
+        "lowest cap of the findings)."
+    )
+    reasons: list[str] = Field(description="Why not A, most severe first: '<grade>: <finding in words>'.")
+    findings: list[QualityFinding] = Field(description="The findings behind the reasons, most severe first.")
+    signals: dict[str, SignalQualityRead] = Field(description="Figures per canonical signal.")
+    checks: dict[str, dict] = Field(
+        description="Figures of each check (fuel, speed_vs_gps, clock, segments), with `status` ok, fault or "
+        "unchecked."
+    )
+    unscored: list[UnscoredMinuteQuality] = Field(
+        description="The unscored minutes and the data problems in each."
+    )
+    unchecked: list[str] = Field(
+        description="Checks that could not run (no GPS, no counter, too short) and why."
+    )
+    warnings: list[str] = Field(description="Warnings of the assessment.")
+
+
 class TripRead(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -81,6 +142,32 @@ class TripRead(BaseModel):
         description="Repairs and gaps the reader reported (the file was still accepted)."
     )
     error: str | None = Field(description="Why scoring failed, when status is failed.")
+    quality_grade: QualityGrade | None = Field(
+        description="Data-quality grade A–D of the trace, made when the trip is scored (quality.grade); null "
+        "before scoring, when the trace could not be graded, or for a trip scored before grades were stored "
+        "and not backfilled."
+    )
+    quality: TripQualityRead | None = Field(
+        description="The data-quality report behind quality_grade: reasons, findings, per-signal figures, "
+        "checks, unscored minutes."
+    )
+    live: bool = Field(
+        description="A streamed trip still receiving samples: its minutes are scored as they close (live, with "
+        "the causal filter) and replaced by the whole-trip score once it closes (idle timeout, engine off, or "
+        "the feeder's end). False for uploads and closed streams."
+    )
+    samples_received: int = Field(
+        description="Distinct stream samples stored for this trip (a resend counts once); 0 for uploads."
+    )
+    feeder_id: str | None = Field(
+        description="The feeder a streamed trip comes from (its header's feeder, or traccar:<uniqueId>, "
+        "osmand:<id>); null for uploads."
+    )
+    feeder_session: int | None = Field(description="The feeder's recording (session) of a streamed trip.")
+    last_sample_at: datetime | None = Field(
+        description="When the server stored the trip's last new sample (UTC); a live trip closes after "
+        "ECOLEAF_STREAM_IDLE_TIMEOUT_S without one."
+    )
     created_at: datetime = Field(description="When the upload was accepted (UTC).")
     updated_at: datetime = Field(description="Last status change (UTC).")
 

@@ -12,6 +12,7 @@ import logging
 import os
 import secrets
 from dataclasses import dataclass
+from datetime import UTC, date, datetime, time, timedelta
 from pathlib import Path
 
 from sqlalchemy import select
@@ -26,7 +27,36 @@ log = logging.getLogger(__name__)
 DEMO_FLEET = "Demo Fleet"
 DEMO_ADMIN = "admin@demo.ecoleaf"
 DEMO_VEHICLES = (("Multipla 1.9 JTD", "diesel_mpv"), ("Compact 1.4", "petrol_compact"))
-DEMO_DRIVERS = ("Anna Rossi", "Marco Bianchi", "Giulia Esposito")
+
+
+@dataclass(frozen=True)
+class DemoDriver:
+    """A demo driver: name, driving style (a level from 0 = the eco-driver's own ACC to 1 = harsh, see
+    :func:`style_options`) and the demo vehicle (index) they drive."""
+
+    name: str
+    style: str
+    level: float
+    vehicle_index: int
+
+
+#: 13 drivers: eco-like, normal and harsh, on the diesel MPV (0) and the petrol compact (1)
+DEMO_ROSTER = (
+    DemoDriver("Anna Rossi", "eco", 0.0, 0),
+    DemoDriver("Marco Bianchi", "normal", 0.25, 1),
+    DemoDriver("Giulia Esposito", "harsh", 0.8, 0),
+    DemoDriver("Luca Romano", "eco", 0.0, 1),
+    DemoDriver("Sara Colombo", "eco", 0.05, 0),
+    DemoDriver("Paolo Ricci", "eco", 0.1, 1),
+    DemoDriver("Elena Marino", "normal", 0.3, 0),
+    DemoDriver("Davide Greco", "normal", 0.35, 1),
+    DemoDriver("Chiara Bruno", "normal", 0.4, 0),
+    DemoDriver("Matteo Gallo", "normal", 0.45, 1),
+    DemoDriver("Simone Conti", "harsh", 0.85, 1),
+    DemoDriver("Federica De Luca", "harsh", 1.0, 0),
+    DemoDriver("Andrea Costa", "harsh", 0.9, 1),
+)
+DEMO_DRIVERS = tuple(d.name for d in DEMO_ROSTER)
 
 
 @dataclass(frozen=True)
@@ -42,11 +72,14 @@ class DemoFleet:
 
 @dataclass(frozen=True)
 class DemoFile:
-    """One trace to upload: its bytes, file name, and which demo vehicle (index) sends it."""
+    """One trace to upload: its bytes, file name, which demo vehicle (index) sends it, which demo driver
+    (index into :data:`DEMO_ROSTER`) drove it, and when it started (the upload's ``started_at``)."""
 
     filename: str
     data: bytes
     vehicle_index: int
+    driver_index: int = 0
+    started_at: datetime | None = None
 
 
 def seed_demo_fleet(session: Session) -> DemoFleet:
@@ -100,52 +133,170 @@ def sample_data_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "data" / "samples"
 
 
-SYNTHETIC_TRIPS = (
-    # file name, road, seed, driving style
-    ("synthetic-highway.csv", "highway", 100, "eco"),
-    ("synthetic-urban.csv", "urban", 101, "eco"),
-    ("synthetic-urban-harsh.csv", "urban", 102, "harsh"),
-)
+DEMO_ROADS = ("highway", "rural", "urban")
+TRIPS_PER_DRIVER = 4
+DEMO_DAYS = 28
+"""Every demo driver drives :data:`TRIPS_PER_DRIVER` trips, one a week, over the :data:`DEMO_DAYS` days before
+the day the demo's files were first made."""
 
 
-def _synthetic_trace(road: str, seed: int, style: str):
-    """A seeded 10-minute trip; ``harsh`` = short gap, stiff gains and a fuel-hungry driver (yellow/red leaves)."""
+@dataclass(frozen=True)
+class SyntheticTrip:
+    """A seeded synthetic trip of the demo: its file, road, seed, driver (index), length [s], and the day
+    before the demo's first run [days] and hour [h, UTC] it starts."""
+
+    filename: str
+    road: str
+    seed: int
+    driver_index: int
+    duration_s: float
+    days_before: int
+    hour: float
+
+
+def _synthetic_plan() -> tuple[SyntheticTrip, ...]:
+    plan = []
+    for k, driver in enumerate(DEMO_ROSTER):
+        slug = driver.name.lower().replace(" ", "-")
+        for j in range(TRIPS_PER_DRIVER):
+            road = DEMO_ROADS[(k + j) % len(DEMO_ROADS)]
+            plan.append(
+                SyntheticTrip(
+                    filename=f"demo-{slug}-{j + 1}-{road}.csv",
+                    road=road,
+                    seed=1000 + 10 * k + j,
+                    driver_index=k,
+                    duration_s=480.0 + 60.0 * ((3 * k + j) % 6),
+                    days_before=DEMO_DAYS - 1 - (7 * j + (k + 3 * j) % 7),
+                    hour=6.5 + (k * 7 + j * 3) % 12,
+                )
+            )
+    return tuple(plan)
+
+
+SYNTHETIC_TRIPS = _synthetic_plan()
+"""Every synthetic demo trip: 13 drivers × 4 trips on highway, rural and urban roads (about 50)."""
+
+STYLE_LEVELS = {"eco": 0.0, "normal": 0.35, "harsh": 1.0}
+
+
+def style_options(level: float) -> dict:
+    """``make_trip`` options of a driving style ``level`` in [0, 1]: 0 is the eco-driver itself (its ACC and
+    limits, no fuel random effects, green leaves), 1 the harsh driver (0.7 s time gap, stiff gap gain,
+    −6/+3.5 m/s² and 15 m/s³, random slopes on acceleration and pedal of +1.6 and +1.4 SD of the thesis's Table 8:
+    the eco-driver keeps only the driver's random intercept, so this style costs fuel; yellow and red leaves);
+    in between, everything is interpolated linearly."""
     import numpy as np
 
     from app.engine import car_following
     from app.engine import eco_library as el
+
+    if not 0.0 <= level <= 1.0:
+        raise ValueError(f"level must be in [0, 1], got {level!r}")
+    if level == 0.0:
+        return {}
+
+    def lerp(eco: float, harsh: float) -> float:
+        return eco + (harsh - eco) * level
+
+    return {
+        "beta": el.eco_beta_for(
+            lerp(2.0, 0.7), lerp(3.0, 2.0), k_gap_per_s2=lerp(0.07, 0.8), k_speed_per_s=lerp(0.45, 0.1)
+        ),
+        "limits": car_following.AccLimits(
+            a_min_mps2=lerp(-3.0, -6.0), a_max_mps2=lerp(1.5, 3.5), jerk_max_mps3=lerp(2.5, 15.0)
+        ),
+        "random_effects": level * np.array([0.5, 15.0, 0.1]),
+    }
+
+
+#: where the demo's GPS tracks start: a depot near Naples [deg]
+DEPOT_LAT_LON = (40.8518, 14.2681)
+#: (length of a stretch of constant curvature [m], largest curvature [1/m], share of straight stretches)
+_ROAD_BENDS = {
+    "highway": (900.0, 1 / 2500.0, 0.5),
+    "rural": (350.0, 1 / 300.0, 0.3),
+    "urban": (120.0, 1 / 40.0, 0.6),
+}
+
+
+def add_gps_track(trace, road: str, rng) -> None:
+    """Add ``lat_deg``/``lon_deg`` to a synthetic trace: the distance driven laid along a seeded road of bends
+    (stretches of constant curvature) from near :data:`DEPOT_LAT_LON` (spherical earth, 6371 km)."""
+    import numpy as np
+
+    t = trace.index.to_numpy(dtype=float)
+    ds = trace["speed_mps"].to_numpy(dtype=float) * np.gradient(t)
+    s = np.cumsum(ds)
+    stretch_m, k_max, straight = _ROAD_BENDS[road]
+    n = int(s[-1] // stretch_m) + 1
+    curvature = rng.uniform(-k_max, k_max, n) * (rng.random(n) >= straight)
+    heading = rng.uniform(0.0, 2.0 * np.pi) + np.cumsum(curvature[(s // stretch_m).astype(int)] * ds)
+    east, north = np.cumsum(ds * np.cos(heading)), np.cumsum(ds * np.sin(heading))
+    lat0 = DEPOT_LAT_LON[0] + rng.uniform(-0.05, 0.05)
+    lon0 = DEPOT_LAT_LON[1] + rng.uniform(-0.05, 0.05)
+    metres_per_deg = 6_371_000.0 * np.pi / 180.0
+    trace["lat_deg"] = np.round(lat0 + north / metres_per_deg, 6)
+    trace["lon_deg"] = np.round(lon0 + east / (metres_per_deg * np.cos(np.radians(lat0))), 6)
+
+
+def _synthetic_trace(
+    road: str, seed: int, style: str | float, *, profile: str | None = None, duration_s: float = 600.0
+):
+    """A seeded synthetic trip of a driving style (a name of :data:`STYLE_LEVELS` or a level, see
+    :func:`style_options`) with a GPS track; the diesel MPV's unless ``profile`` names another."""
+    import numpy as np
+
     from app.engine.synth.traffic import make_trip
 
-    options = {}
-    if style == "harsh":
-        options = {
-            "beta": el.eco_beta_for(0.7, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1),
-            "limits": car_following.AccLimits(a_min_mps2=-6.0, a_max_mps2=3.5, jerk_max_mps3=15.0),
-            # random slopes on acc and pedal (+1.6 and +1.4 SD of the thesis's Table 8): the eco-driver keeps
-            # only the driver's random intercept, so this driver's style costs fuel
-            "random_effects": np.array([0.5, 15.0, 0.1]),
-        }
+    level = STYLE_LEVELS[style] if isinstance(style, str) else float(style)
+    rng = np.random.default_rng(seed)
     trace, _truth = make_trip(
-        road, 600.0, profile=DEMO_VEHICLES[0][1], rng=np.random.default_rng(seed), **options
+        road, duration_s, profile=profile or DEMO_VEHICLES[0][1], rng=rng, **style_options(level)
     )
+    add_gps_track(trace, road, rng)
     return trace
 
 
-def synthetic_files(cache_dir: Path) -> list[DemoFile]:
+def demo_anchor(cache_dir: Path, today: date | None = None) -> date:
+    """The day the demo's trips count back from: the day of its first run (``today``, default the current UTC
+    date), kept in ``cache_dir/first-run.txt`` so that a re-run dates them as before."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    anchor_file = cache_dir / "first-run.txt"
+    if anchor_file.exists():
+        return date.fromisoformat(anchor_file.read_text().strip())
+    anchor = today or datetime.now(UTC).date()
+    anchor_file.write_text(anchor.isoformat() + "\n")
+    return anchor
+
+
+def synthetic_files(cache_dir: Path, *, today: date | None = None) -> list[DemoFile]:
     """Seeded synthetic car-following trips (:data:`SYNTHETIC_TRIPS`) from the engine's traffic generator.
 
     They are generated once into ``cache_dir`` and re-read on later runs, so a re-run uploads the same
-    bytes (and is answered 200) even after the generator changed.
+    bytes (and is answered 200) even after the generator changed. Their start times count back from the day
+    of the first run (``today``, default the current UTC date), kept in ``cache_dir/first-run.txt``.
     """
+    midnight = datetime.combine(demo_anchor(cache_dir, today), time(0, 0), tzinfo=UTC)
     files = []
-    for name, road, seed, style in SYNTHETIC_TRIPS:
-        path = cache_dir / name
+    for trip in SYNTHETIC_TRIPS:
+        driver = DEMO_ROSTER[trip.driver_index]
+        path = cache_dir / trip.filename
         if not path.exists():
+            trace = _synthetic_trace(
+                trip.road,
+                trip.seed,
+                driver.level,
+                profile=DEMO_VEHICLES[driver.vehicle_index][1],
+                duration_s=trip.duration_s,
+            )
             buffer = io.StringIO()
-            _synthetic_trace(road, seed, style).to_csv(buffer, index_label="t_s", float_format="%.6g")
-            cache_dir.mkdir(parents=True, exist_ok=True)
+            trace.to_csv(buffer, index_label="t_s", float_format="%.9g")
             path.write_text(buffer.getvalue())
-        files.append(DemoFile(path.name, path.read_bytes(), 0))
+        started_at = midnight - timedelta(days=trip.days_before) + timedelta(hours=trip.hour)
+        files.append(
+            DemoFile(path.name, path.read_bytes(), driver.vehicle_index, trip.driver_index, started_at)
+        )
     return files
 
 
@@ -157,10 +308,17 @@ def demo_files(cache_dir: Path, *, data_dir: Path | None = None, synthetic: bool
     fuel be estimated from manifold pressure; the Car Scanner drives are a diesel Volvo D2's, with a fuel rate.
     """
     root = data_dir or sample_data_dir()
+    midnight = datetime.combine(demo_anchor(cache_dir), time(0, 0), tzinfo=UTC)
     files: list[DemoFile] = []
     for pattern, vehicle_index in (("obd-can-capture/*.log", 1), ("carscanner-volvo-v40/*.csv", 0)):
-        for path in sorted(root.glob(pattern)):
-            files.append(DemoFile(path.name, path.read_bytes(), vehicle_index))
+        drivers = [
+            k for k, d in enumerate(DEMO_ROSTER) if d.vehicle_index == vehicle_index and d.style == "normal"
+        ]
+        for i, path in enumerate(sorted(root.glob(pattern))):
+            started_at = midnight - timedelta(days=1 + 3 * i, hours=24 - 7.5 - 2 * vehicle_index)
+            files.append(
+                DemoFile(path.name, path.read_bytes(), vehicle_index, drivers[i % len(drivers)], started_at)
+            )
     if not files:
         log.warning("no real demo data under %s", root)
     if synthetic:

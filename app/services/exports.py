@@ -27,7 +27,6 @@ from app.errors import BadRequest
 from app.models import MinuteScore, Trip
 from app.services import reports
 from app.services.auth import Principal
-from app.services.trips import visible_trips
 
 MAX_EXPORT_ROWS = 200_000
 """Most rows one export builds in memory (≈ 140 days of one vehicle's minutes, or 200,000 trips)."""
@@ -99,16 +98,7 @@ def _num(x: Any) -> float | None:
 
 
 def _filtered(query, principal: Principal, where: reports.TripFilter):
-    query = visible_trips(query, principal)
-    if where.vehicle_id is not None:
-        query = query.where(Trip.vehicle_id == where.vehicle_id)
-    if where.driver_id is not None:
-        query = query.where(Trip.driver_id == where.driver_id)
-    if where.date_from is not None:
-        query = query.where(reports.TRIP_WHEN >= where.date_from)
-    if where.date_to is not None:
-        query = query.where(reports.TRIP_WHEN < where.date_to)
-    return query
+    return reports.filtered_trips(query, principal, where)
 
 
 def reasons_text(explanation: dict[str, Any] | None) -> str:
@@ -237,11 +227,10 @@ def drivers_table(session: Session, principal: Principal, where: reports.TripFil
         select(func.count()).select_from(_filtered(select(Trip.id), principal, where).subquery())
     )
     _bounded(n or 0, "trips")
-    frame = reports.trip_totals(session, principal, where)
     header = ("rank", "driver_id", "driver", "trips", *(h for h, _ in TOTAL_COLUMNS))
     rows = [
         (d.rank, d.driver_id, d.name, d.totals.trips, *_totals_cells(d.totals))
-        for d in reports.rank_drivers(session, frame)
+        for d in reports.driver_ranking(session, principal, where)
     ]
     return Table("drivers", header, rows)
 

@@ -12,27 +12,44 @@ minutes that have both the driver's and the eco-driver's litres):
   type of its profile in ``app/engine/data/vehicles``); null for a profile of unknown fuel;
 - ``green_share`` = green / scored minutes [-].
 
-Sums over many trips (the overview, a driver's weeks) are made in SQL: one ``GROUP BY trips.id`` over
-``minute_scores`` joined to the visible trips (:func:`trip_totals`), rolled up per driver, vehicle and day by
-pandas on the one-row-per-trip result. A day or ISO week is that of the trip's start (UTC; the upload time when
-the start is unknown, as in the trip list's date filter). Tenancy is the trip list's
-(:func:`app.services.trips.visible_trips`): a driver user's figures cover only their own trips, a vehicle's only
-its own.
+A trip's summary sums its minute rows (:func:`app.services.trip_totals.minute_totals`); the scoring job stores the
+same sums on the trip row when it writes the minutes, and every report over many trips sums those stored trip
+totals in SQL (:func:`grouped_totals`: a ``GROUP BY`` over ``trips`` per driver, vehicle or UTC day; no minute
+row is read). The fleet overview is one statement (the matching trips read once, grouped three ways), the grand
+total the sum of its days; a driver's ISO weeks are the sums of their days. A day or ISO week is that of the
+trip's start (UTC; the upload time when the start is unknown, as in the trip list's date filter). Tenancy is the
+trip list's (:func:`app.services.trips.visible_trips`): a driver user's figures cover only their own trips, a
+vehicle's only its own.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import date, datetime
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import case, func, select
+from sqlalchemy import (
+    Date,
+    String,
+    and_,
+    case,
+    cast,
+    func,
+    literal,
+    literal_column,
+    null,
+    or_,
+    select,
+    union_all,
+)
+from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.functions import FunctionElement
 
 from app.engine import fuel_models as engine_fuel_models
 from app.engine import lmm
@@ -50,6 +67,7 @@ from app.models import (
 )
 from app.services import fuel_models as fuel_model_service
 from app.services.auth import Principal
+from app.services.trip_totals import SCORED_LEAVES, minute_totals
 from app.services.trips import visible_trips
 
 CO2_KG_PER_L: dict[str, float] = {"diesel": 2.64, "petrol": 2.31}
@@ -59,8 +77,6 @@ From the fuel's chemistry, full combustion of fossil fuel without biofuel share:
 with ρ the density and w_C the carbon mass fraction — diesel (EN 590) 0.832 kg/l × 0.865 × 3.664 ≈ 2.64 kg/l,
 petrol (EN 228) 0.745 kg/l × 0.847 × 3.664 ≈ 2.31 kg/l; the same values (2.639 and 2.304 kg/l) are the ones
 UK fleet tools quote (comcar.co.uk, "CO2 per litre"). Exhaust only: no well-to-tank share, no blend credit."""
-
-SCORED_LEAVES = ("green", "yellow", "red")
 
 #: the instant a trip is dated by: its start, else the upload time (the trip list's date filter)
 TRIP_WHEN = func.coalesce(Trip.started_at, Trip.created_at)
@@ -121,6 +137,26 @@ class Totals:
     def saved_l_per_100km(self) -> float | None:
         return _per_100km(self.saved_l, self.distance_km)
 
+    @classmethod
+    def combine(cls, parts: Iterable[Totals]) -> Totals:
+        """The totals of disjoint sets of trips added up (CO₂ None only when no part has one)."""
+        parts = list(parts)
+        co2 = [p.co2_kg for p in parts if p.co2_kg is not None]
+        saved_co2 = [p.saved_co2_kg for p in parts if p.saved_co2_kg is not None]
+        return cls(
+            trips=sum(p.trips for p in parts),
+            green=sum(p.green for p in parts),
+            yellow=sum(p.yellow for p in parts),
+            red=sum(p.red for p in parts),
+            unscored=sum(p.unscored for p in parts),
+            fuel_l=math.fsum(p.fuel_l for p in parts),
+            eco_l=math.fsum(p.eco_l for p in parts),
+            saved_l=math.fsum(p.saved_l for p in parts),
+            distance_km=math.fsum(p.distance_km for p in parts),
+            co2_kg=math.fsum(co2) if co2 else None,
+            saved_co2_kg=math.fsum(saved_co2) if saved_co2 else None,
+        )
+
     def as_dict(self) -> dict[str, Any]:
         """Every field and derived figure, for the read schemas."""
         return {
@@ -165,11 +201,6 @@ class TripReport:
     reasons: tuple[ReasonTotal, ...]
 
 
-def _minute_distance_m(explanation: Mapping[str, Any] | None) -> float:
-    value = (explanation or {}).get("distance_m")
-    return float(value) if value is not None and math.isfinite(float(value)) else 0.0
-
-
 def trip_report(session: Session, trip: Trip) -> TripReport:
     """The summary of ``trip`` (load it with ``trips.get_trip`` for the caller) from its minute rows."""
     vehicle = session.get(Vehicle, trip.vehicle_id)
@@ -178,31 +209,27 @@ def trip_report(session: Session, trip: Trip) -> TripReport:
     rows = session.scalars(
         select(MinuteScore).where(MinuteScore.trip_id == trip.id).order_by(MinuteScore.minute_index)
     ).all()
-    counts = dict.fromkeys(("green", "yellow", "red", "unscored"), 0)
-    fuel = eco = saved = distance_m = 0.0
+    sums = minute_totals(rows)  # the sums the scoring job stores on the trip, over the same rows
     reasons: dict[str, list[float]] = {}
     for r in rows:
-        counts[r.leaf] += 1
         if r.leaf not in SCORED_LEAVES:
             continue
-        observed, eco_l = float(r.observed_l or 0.0), float(r.eco_l or 0.0)
-        fuel += observed
-        eco += eco_l
-        saved += max(observed - eco_l, 0.0)
-        distance_m += _minute_distance_m(r.explanation)
         for reason in (r.explanation or {}).get("reasons") or ():
             acc = reasons.setdefault(str(reason["message"]), [0.0, 0])
             acc[0] += float(reason.get("litres") or 0.0)
             acc[1] += 1
     totals = Totals(
         trips=1,
-        **counts,
-        fuel_l=fuel,
-        eco_l=eco,
-        saved_l=saved,
-        distance_km=distance_m / 1000.0,
-        co2_kg=None if factor is None else factor * fuel,
-        saved_co2_kg=None if factor is None else factor * saved,
+        green=sums.green,
+        yellow=sums.yellow,
+        red=sums.red,
+        unscored=sums.unscored,
+        fuel_l=sums.fuel_l,
+        eco_l=sums.eco_l,
+        saved_l=sums.saved_l,
+        distance_km=sums.distance_km,
+        co2_kg=None if factor is None else factor * sums.fuel_l,
+        saved_co2_kg=None if factor is None else factor * sums.saved_l,
     )
     ranked = sorted(
         (ReasonTotal(message, litres, int(n)) for message, (litres, n) in reasons.items()),
@@ -211,7 +238,7 @@ def trip_report(session: Session, trip: Trip) -> TripReport:
     return TripReport(trip, fuel_type(profile), factor, totals, tuple(ranked))
 
 
-# --- many trips: one SQL pass ----------------------------------------------------------------------------
+# --- many trips: sums of the stored trip totals in SQL ----------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -224,6 +251,29 @@ class TripFilter:
     vehicle_id: int | None = None
     driver_id: int | None = None
 
+
+class utc_day(FunctionElement):
+    """The UTC calendar day of a stored timestamp, as a date (SQLite keeps UTC text, PostgreSQL timestamptz)."""
+
+    type = Date()
+    name = "utc_day"
+    inherit_cache = True
+
+
+@compiles(utc_day)
+def _utc_day_sqlite(element, compiler, **kw) -> str:
+    # UtcDateTime stores 'YYYY-MM-DD HH:MM:SS.ffffff' in UTC on SQLite: the day is the first ten characters
+    return f"substr({compiler.process(element.clauses, **kw)}, 1, 10)"
+
+
+@compiles(utc_day, "postgresql")
+def _utc_day_postgresql(element, compiler, **kw) -> str:
+    return f"CAST(({compiler.process(element.clauses, **kw)}) AT TIME ZONE 'UTC' AS DATE)"
+
+
+#: a trip's stored totals (app.services.trip_totals); NULL litres (not scored yet) count 0
+_COUNTS = (Trip.minutes_green, Trip.minutes_yellow, Trip.minutes_red, Trip.minutes_unscored)
+_LITRES = (Trip.scored_fuel_l, Trip.scored_eco_l, Trip.saved_l, Trip.scored_distance_km)
 
 TRIP_COLUMNS = (
     "trip_id",
@@ -238,51 +288,56 @@ TRIP_COLUMNS = (
     "fuel_l",
     "eco_l",
     "saved_l",
-    "distance_m",
+    "distance_km",
 )
 
 
-def _count(leaf: str):
-    return func.coalesce(func.sum(case((MinuteScore.leaf == leaf, 1), else_=0)), 0)
+def _in_range(column, date_from: datetime | None, date_to: datetime | None) -> list:
+    bounds = []
+    if date_from is not None:
+        bounds.append(column >= date_from)
+    if date_to is not None:
+        bounds.append(column < date_to)
+    return bounds
 
 
-def trip_totals_query(principal: Principal, where: TripFilter):
-    """``SELECT`` one row per visible trip matching ``where`` with its sums over the minute rows
-    (:data:`TRIP_COLUMNS`; trips without minutes have zeros), newest first."""
-    m = MinuteScore
-    scored = m.leaf.in_(SCORED_LEAVES)
-    query = (
-        select(
-            Trip.id,
-            Trip.driver_id,
-            Trip.vehicle_id,
-            TRIP_WHEN,
-            Trip.status,
-            _count("green"),
-            _count("yellow"),
-            _count("red"),
-            _count("unscored"),
-            func.coalesce(func.sum(case((scored, m.observed_l))), 0.0),
-            func.coalesce(func.sum(case((scored, m.eco_l))), 0.0),
-            func.coalesce(
-                func.sum(case((scored & (m.observed_l > m.eco_l), m.observed_l - m.eco_l), else_=0.0)), 0.0
-            ),
-            func.coalesce(func.sum(case((scored, m.explanation["distance_m"].as_float()))), 0.0),
-        )
-        .select_from(Trip)
-        .outerjoin(m, m.trip_id == Trip.id)
-        .group_by(Trip.id)
+def when_in_range(date_from: datetime | None, date_to: datetime | None):
+    """:data:`TRIP_WHEN` in [``date_from``, ``date_to``) (either bound optional; None without both), written as
+    ``started_at`` in range, or no start and ``created_at`` in range: the same trips, but planners estimate it from
+    the columns' statistics and can use the start index (a condition on ``coalesce(...)`` they cannot: PostgreSQL
+    then expected 150 of 30,000 trips and joined the vehicles row by row)."""
+    if date_from is None and date_to is None:
+        return None
+    return or_(
+        and_(*_in_range(Trip.started_at, date_from, date_to)),
+        and_(Trip.started_at.is_(None), *_in_range(Trip.created_at, date_from, date_to)),
     )
+
+
+def filtered_trips(query, principal: Principal, where: TripFilter):
+    """``query`` (over ``trips``) cut to the trips ``principal`` may see that match ``where``."""
     query = visible_trips(query, principal)
     if where.vehicle_id is not None:
         query = query.where(Trip.vehicle_id == where.vehicle_id)
     if where.driver_id is not None:
         query = query.where(Trip.driver_id == where.driver_id)
-    if where.date_from is not None:
-        query = query.where(TRIP_WHEN >= where.date_from)
-    if where.date_to is not None:
-        query = query.where(TRIP_WHEN < where.date_to)
-    return query.order_by(TRIP_WHEN.desc(), Trip.id.desc())
+    when = when_in_range(where.date_from, where.date_to)
+    return query if when is None else query.where(when)
+
+
+def trip_totals_query(principal: Principal, where: TripFilter):
+    """``SELECT`` one row per visible trip matching ``where`` with its stored totals (:data:`TRIP_COLUMNS`;
+    a trip not scored yet has zeros), newest first."""
+    query = select(
+        Trip.id,
+        Trip.driver_id,
+        Trip.vehicle_id,
+        TRIP_WHEN,
+        Trip.status,
+        *_COUNTS,
+        *(func.coalesce(c, 0.0) for c in _LITRES),
+    )
+    return filtered_trips(query, principal, where).order_by(TRIP_WHEN.desc(), Trip.id.desc())
 
 
 def vehicle_names(session: Session, fleet_id: int) -> dict[int, tuple[str, str, float | None]]:
@@ -293,22 +348,22 @@ def vehicle_names(session: Session, fleet_id: int) -> dict[int, tuple[str, str, 
     return {vid: (name, profile, co2_factor(profile)) for vid, name, profile in rows}
 
 
-def trip_totals(session: Session, principal: Principal, where: TripFilter) -> pd.DataFrame:
-    """The per-trip sums of :func:`trip_totals_query` as a DataFrame, with ``factor`` (CO₂ [kg/l] of the
-    vehicle's fuel, NaN when unknown), ``co2_kg``, ``saved_co2_kg`` and ``day`` / ``week`` (ISO, of the start)."""
-    rows = session.execute(trip_totals_query(principal, where)).all()
+def trip_totals(
+    session: Session, principal: Principal, where: TripFilter, *, limit: int | None = None
+) -> pd.DataFrame:
+    """The per-trip totals of :func:`trip_totals_query` (the newest ``limit``, default all) as a DataFrame,
+    with ``factor`` (CO₂ [kg/l] of the vehicle's fuel, NaN when unknown), ``co2_kg`` and ``saved_co2_kg``."""
+    query = trip_totals_query(principal, where)
+    rows = session.execute(query if limit is None else query.limit(limit)).all()
     frame = pd.DataFrame([tuple(r) for r in rows], columns=list(TRIP_COLUMNS))
     factors = {vid: f for vid, (_, _, f) in vehicle_names(session, principal.fleet_id).items()}
     frame["factor"] = frame["vehicle_id"].map(factors).astype(float)
     for col in ("green", "yellow", "red", "unscored"):
         frame[col] = frame[col].astype("int64")
-    for col in ("fuel_l", "eco_l", "saved_l", "distance_m"):
+    for col in ("fuel_l", "eco_l", "saved_l", "distance_km"):
         frame[col] = frame[col].astype(float)
     frame["co2_kg"] = frame["factor"] * frame["fuel_l"]
     frame["saved_co2_kg"] = frame["factor"] * frame["saved_l"]
-    when = pd.to_datetime(frame["when"], utc=True)
-    frame["day"] = when.dt.floor("D")
-    frame["week"] = iso_weeks(when)
     return frame
 
 
@@ -318,46 +373,95 @@ def iso_weeks(when: pd.Series) -> pd.Series:
     return iso["year"].astype(str) + "-W" + iso["week"].astype(str).str.zfill(2)
 
 
-_SUMMED = ("green", "yellow", "red", "unscored", "fuel_l", "eco_l", "saved_l", "distance_m")
+def co2_factor_sql(profiles: Iterable[str]):
+    """CO₂ factor [kg/l] of a trip's vehicle as SQL over ``vehicles`` (joined): ``CASE vehicles.profile WHEN
+    'diesel_mpv' THEN 2.64 ...`` over ``profiles`` (the fleet's) of known fuel (:func:`co2_factor`); NULL for a
+    vehicle of unknown fuel."""
+    known = {p: f for p in sorted(set(profiles)) if (f := co2_factor(p)) is not None}
+    if not known:
+        return null()
+    return case({p: literal(f) for p, f in known.items()}, value=Vehicle.profile)
 
 
-def _rollup(frame: pd.DataFrame, key: str) -> dict[Any, Totals]:
-    """``Totals`` per value of column ``key`` (rows whose key is null are left out); vectorised sums, one
-    ``Totals`` per group. CO₂ sums only the trips of vehicles of known fuel (None when there is none)."""
-    if frame.empty:
-        return {}
-    grouped = frame[frame[key].notna()].groupby(key, sort=False)
-    sums = grouped[list(_SUMMED)].sum()
-    sums["trips"] = grouped.size()
-    sums["co2_kg"] = grouped["co2_kg"].sum(min_count=1)
-    sums["saved_co2_kg"] = grouped["saved_co2_kg"].sum(min_count=1)
-    columns = ("trips", *_SUMMED, "co2_kg", "saved_co2_kg")
-    out: dict[Any, Totals] = {}
-    for k, *values in zip(sums.index, *(sums[c].tolist() for c in columns), strict=True):
-        v = dict(zip(columns, values, strict=True))
-        out[k] = Totals(
-            trips=int(v["trips"]),
-            green=int(v["green"]),
-            yellow=int(v["yellow"]),
-            red=int(v["red"]),
-            unscored=int(v["unscored"]),
-            fuel_l=float(v["fuel_l"]),
-            eco_l=float(v["eco_l"]),
-            saved_l=float(v["saved_l"]),
-            distance_km=float(v["distance_m"]) / 1000.0,
-            co2_kg=_optional_float(v["co2_kg"]),
-            saved_co2_kg=_optional_float(v["saved_co2_kg"]),
+GROUP_KEYS = ("driver", "vehicle", "day")
+"""What :func:`grouped_totals` groups by: the trip's driver, vehicle, or UTC day of its start."""
+
+_KEY_PARSERS: dict[str, Callable[[str], Any]] = {"driver": int, "vehicle": int, "day": date.fromisoformat}
+
+
+def grouped_totals(
+    session: Session, principal: Principal, where: TripFilter, *by: str, factor=None
+) -> dict[str, dict[Any, Totals]]:
+    """{``by`` key: {driver id | vehicle id | UTC day: :class:`Totals`}} of the visible trips matching
+    ``where`` (``by``: keys of :data:`GROUP_KEYS`; trips without a driver are left out of ``"driver"``).
+
+    One statement: the matching trips' stored totals, read once into a materialized CTE (one scan of the wide
+    trip rows; SQLite ≥ 3.35, PostgreSQL ≥ 12), then one ``GROUP BY`` per key over it, ``UNION ALL``. CO₂ sums
+    factor · litres over the trips of vehicles of known fuel (None when the group has none); ``factor`` is
+    :func:`co2_factor_sql` of the fleet's profiles (made here when not given)."""
+    if not by or any(b not in GROUP_KEYS for b in by):
+        raise ValueError(f"by must name keys of {GROUP_KEYS}, got {by!r}")
+    if factor is None:
+        factor = co2_factor_sql(p for _, p, _ in vehicle_names(session, principal.fleet_id).values())
+    fuel, saved = (func.coalesce(c, 0.0) for c in (Trip.scored_fuel_l, Trip.saved_l))
+    rows = (
+        select(
+            Trip.driver_id.label("driver"),
+            Trip.vehicle_id.label("vehicle"),
+            utc_day(TRIP_WHEN).label("day"),
+            *_COUNTS,
+            *_LITRES,
+            (factor * fuel).label("co2_kg"),
+            (factor * saved).label("saved_co2_kg"),
+        )
+        .select_from(Trip)
+        # every trip has its vehicle (FK NOT NULL); LEFT keeps trips the outer loop of SQLite's plan
+        .outerjoin(Vehicle, Vehicle.id == Trip.vehicle_id)
+    )
+    scope = filtered_trips(rows, principal, where).cte("scope").prefix_with("MATERIALIZED")
+    parts = []
+    for name in by:
+        key = scope.c[name]
+        part = select(
+            literal_column(f"'{name}'"),
+            cast(key, String),
+            func.count(),
+            *(func.coalesce(func.sum(scope.c[c.key]), 0) for c in _COUNTS),
+            *(func.coalesce(func.sum(scope.c[c.key]), 0.0) for c in _LITRES),
+            func.sum(scope.c.co2_kg),
+            func.sum(scope.c.saved_co2_kg),
+        ).group_by(key)
+        parts.append(part.where(key.is_not(None)) if name == "driver" else part)
+    out: dict[str, dict[Any, Totals]] = {name: {} for name in by}
+    for (
+        name,
+        k,
+        n,
+        green,
+        yellow,
+        red,
+        unscored,
+        fuel_l,
+        eco_l,
+        saved_l,
+        km,
+        co2,
+        saved_co2,
+    ) in session.execute(parts[0] if len(parts) == 1 else union_all(*parts)):
+        out[name][_KEY_PARSERS[name](k)] = Totals(
+            trips=int(n),
+            green=int(green),
+            yellow=int(yellow),
+            red=int(red),
+            unscored=int(unscored),
+            fuel_l=float(fuel_l),
+            eco_l=float(eco_l),
+            saved_l=float(saved_l),
+            distance_km=float(km),
+            co2_kg=None if co2 is None else float(co2),
+            saved_co2_kg=None if saved_co2 is None else float(saved_co2),
         )
     return out
-
-
-def _optional_float(value: Any) -> float | None:
-    return None if value is None or pd.isna(value) else float(value)
-
-
-def _grand_total(frame: pd.DataFrame) -> Totals:
-    totals = _rollup(frame.assign(_all=0), "_all")
-    return totals.get(0) or Totals(0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, None, None)
 
 
 def optional_int(value: Any) -> int | None:
@@ -409,7 +513,7 @@ def _row_totals(row: Mapping[str, Any]) -> Totals:
         fuel_l=float(row["fuel_l"]),
         eco_l=float(row["eco_l"]),
         saved_l=float(row["saved_l"]),
-        distance_km=float(row["distance_m"]) / 1000.0,
+        distance_km=float(row["distance_km"]),
         co2_kg=float(row["co2_kg"]) if known else None,
         saved_co2_kg=float(row["saved_co2_kg"]) if known else None,
     )
@@ -456,26 +560,33 @@ def _rank_key(item: tuple[int, Totals]) -> tuple:
     return (share is None, -(share or 0.0), saving is None, saving or 0.0, driver_id)
 
 
-def rank_drivers(session: Session, frame: pd.DataFrame) -> tuple[DriverRank, ...]:
-    """Drivers of the trips in ``frame`` ranked by green share (highest first), then by savings potential per
-    100 km (lowest first), then id; drivers without a scored minute come last."""
-    per_driver = _rollup(frame, "driver_id")
+def rank_drivers(session: Session, per_driver: Mapping[int, Totals]) -> tuple[DriverRank, ...]:
+    """Drivers ranked by green share (highest first), then by savings potential per 100 km (lowest first),
+    then id; drivers without a scored minute come last."""
     names = driver_names(session, [int(d) for d in per_driver])
     ranked = sorted(((int(d), t) for d, t in per_driver.items()), key=_rank_key)
     return tuple(DriverRank(i + 1, d, names.get(d, ""), t) for i, (d, t) in enumerate(ranked))
 
 
+def driver_ranking(session: Session, principal: Principal, where: TripFilter) -> tuple[DriverRank, ...]:
+    """The drivers of the visible trips matching ``where``, ranked (:func:`rank_drivers`)."""
+    return rank_drivers(session, grouped_totals(session, principal, where, "driver")["driver"])
+
+
 def fleet_overview(session: Session, principal: Principal, where: TripFilter) -> Overview:
-    """Drivers ranked by green share, leaf mix per day, vehicles with their totals (module docstring)."""
-    frame = trip_totals(session, principal, where)
+    """Drivers ranked by green share, leaf mix per day, vehicles with their totals (module docstring): one
+    statement grouping the trips' stored totals per driver, vehicle and day; the grand total is the sum of the
+    days."""
     vehicles = vehicle_names(session, principal.fleet_id)
-    per_vehicle = _rollup(frame, "vehicle_id")
+    factor = co2_factor_sql(profile for _, profile, _ in vehicles.values())
+    groups = grouped_totals(session, principal, where, "driver", "vehicle", "day", factor=factor)
     vehicle_rows = tuple(
-        VehicleTotals(int(v), vehicles[int(v)][0], vehicles[int(v)][1], fuel_type(vehicles[int(v)][1]), t)
-        for v, t in sorted(per_vehicle.items())
+        VehicleTotals(v, vehicles[v][0], vehicles[v][1], fuel_type(vehicles[v][1]), t)
+        for v, t in sorted(groups["vehicle"].items())
     )
-    days = tuple(DayLeaves(d.date(), t) for d, t in sorted(_rollup(frame, "day").items()))
-    return Overview(_grand_total(frame), rank_drivers(session, frame), days, vehicle_rows)
+    days = tuple(DayLeaves(d, t) for d, t in sorted(groups["day"].items()))
+    totals = Totals.combine(d.totals for d in days)
+    return Overview(totals, rank_drivers(session, groups["driver"]), days, vehicle_rows)
 
 
 # --- a driver's profile ---------------------------------------------------------------------------------
@@ -762,15 +873,15 @@ def driver_profile(
         accepted["week"] = iso_weeks(when)
     acc_trips = _acc_periods(accepted, "trip_id") if not accepted.empty else ()
     acc_weeks = _acc_periods(accepted, "week") if not accepted.empty else ()
-    frame = trip_totals(session, principal, where)
-    weeks_rollup = _rollup(frame, "week")
-    week_start = {}
-    if not frame.empty:
-        week_start = {
-            w: datetime.fromisocalendar(int(w[:4]), int(w[6:]), 1).date() for w in frame["week"].unique()
-        }
-    weeks = tuple((w, week_start[w], t) for w, t in sorted(weeks_rollup.items()))
-    trips = tuple(trip_rows(frame.head(limit)))
+    by_week: dict[tuple[int, int], list[Totals]] = {}
+    for day, t in grouped_totals(session, principal, where, "day")["day"].items():
+        by_week.setdefault(day.isocalendar()[:2], []).append(t)
+    weeks = tuple(
+        (f"{year}-W{week:02d}", date.fromisocalendar(year, week, 1), Totals.combine(parts))
+        for (year, week), parts in sorted(by_week.items())
+    )
+    totals = Totals.combine(t for _, _, t in weeks)
+    trips = tuple(trip_rows(trip_totals(session, principal, where, limit=limit)))
     return DriverProfile(
         driver=driver,
         effects=effects,
@@ -779,9 +890,9 @@ def driver_profile(
         acc_weeks=acc_weeks,
         refused_windows=refused,
         weeks=weeks,
-        totals=_grand_total(frame),
+        totals=totals,
         trips=trips,
-        trips_total=len(frame),
+        trips_total=totals.trips,
     )
 
 

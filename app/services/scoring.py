@@ -15,16 +15,20 @@ the job runner commits):
 - ``driver_effects``: the random effects used for this trip (BLUP with a fitted model, zeros with the
   built-in one) upserted;
 - ``eco_library_entries``: the trip's candidates (minutes with ratio < 1.0) replaced;
+- ``<data_dir>/traces/<trip_id>.eco.parquet``: the eco-driver's simulated trajectory for the dashboard's
+  plots (:mod:`app.services.trajectories`), replaced;
 - ``trips``: status ``scored``, ``error`` cleared, scoring warnings in ``problems`` (prefixed
-  ``"scoring: "`` and replaced on every run).
+  ``"scoring: "`` and replaced on every run); the totals of the new minute rows (leaf counts, observed, eco and
+  saved litres, scored distance: :func:`app.services.trip_totals.write_trip_totals`) and the data-quality grade
+  and report of the trace with these minute results (:func:`app.services.quality.write_trip_quality`).
 
 ``minute_scores.explanation`` (JSON, no NaN) holds ``reasons`` [{message, litres [l]}], ``t_end_s`` [s],
 ``predicted_observed_l`` [l], ``distance_m`` and ``eco_distance_m`` [m], ``mean_speed_kmh`` [km/h],
 ``min_eco_gap_m`` [m] (None without a leader: free-flow eco cruise), ``eco_entry`` (the eco ACC parameters
 used, ``EcoEntry.to_dict()``), ``candidate`` (bool) and ``fuel_model`` {id, version, method}.
 
-Trip totals (observed/eco litres, leaf counts) have no column; :func:`app.services.trips.trip_summary` derives them from
-the minute rows. A trace that cannot be scored raises :class:`ScoringError` with the reason in plain words;
+The fleet-wide reports sum those trip totals; a trip's own summary sums its minute rows with the same helper.
+A trace that cannot be scored raises :class:`ScoringError` with the reason in plain words;
 the runner then marks both the job and the trip ``failed`` with that message (after the class name).
 """
 
@@ -51,6 +55,9 @@ from app.models import AccCalibration, DriverEffects, Job, MinuteScore, Trip, Ve
 from app.serialize import json_safe
 from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
+from app.services.quality import write_trip_quality
+from app.services.trajectories import write_eco_trajectory
+from app.services.trip_totals import write_trip_totals
 from app.services.trips import Storage, upload_options
 
 PROBLEM_PREFIX = "scoring: "
@@ -94,6 +101,20 @@ def _plain_engine_error(exc: ValueError, trace_df: pd.DataFrame) -> str:
     return f"The trace could not be scored: {text}"
 
 
+def trip_fuel_dataset(trace_df: pd.DataFrame, profile, driver: str) -> signals.FuelDataset:
+    """The trip's 1 Hz fuel-model dataset (thesis §3.3) with its vehicle's cylinders and fuel density.
+
+    The one way a stored trip becomes fuel-model rows: the driver's statistics (:func:`trip_fuel_stats`) and
+    fleet fits (:mod:`app.services.fuel_model_fits`) both use it. Raises ValueError (a missing signal) in words.
+    """
+    return signals.build_fuel_dataset(
+        trace_df,
+        cylinders=int(profile.cylinders),
+        fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+        driver=driver,
+    )
+
+
 def trip_fuel_stats(trace_df: pd.DataFrame, profile, formula: str, driver: str) -> tuple[Any, str | None]:
     """This trip's sufficient statistics of the fuel-model dataset (thesis §3.3) over ``formula``'s columns.
 
@@ -101,12 +122,7 @@ def trip_fuel_stats(trace_df: pd.DataFrame, profile, formula: str, driver: str) 
     (no fuel signal, no pedal, all rows filtered out).
     """
     try:
-        dataset = signals.build_fuel_dataset(
-            trace_df,
-            cylinders=int(profile.cylinders),
-            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
-            driver=driver,
-        )
+        dataset = trip_fuel_dataset(trace_df, profile, driver)
     except ValueError as exc:
         return None, f"driver statistics not updated: {exc}"
     if dataset.n_out == 0:
@@ -269,8 +285,13 @@ def score_stored_trip(
     session.execute(delete(MinuteScore).where(MinuteScore.trip_id == trip.id))
     session.execute(delete(AccCalibration).where(AccCalibration.trip_id == trip.id))
     session.flush()
-    session.add_all(_minute_rows(trip.id, result, active.row))
+    minute_rows = _minute_rows(trip.id, result, active.row)
+    session.add_all(minute_rows)
     session.add_all(_calibration_rows(trip.id, result))
+    write_trip_totals(trip, minute_rows)
+    quality_warning = write_trip_quality(trip, trace_df, car, result.minutes)
+    if quality_warning is not None:
+        warnings.append(quality_warning)
     eco_library_service.replace_trip_candidates(
         session,
         fleet_id=trip.fleet_id,
@@ -286,6 +307,7 @@ def score_stored_trip(
     trip.status = "scored"
     trip.error = None
     session.flush()
+    write_eco_trajectory(storage, trip.id, result.eco)  # the dashboard's eco overlay, beside the trace
     return result
 
 

@@ -29,9 +29,10 @@ from app.errors import AppError, Conflict, NotFound
 from app.ingest import FUELS, IngestError, Trace, read_trace
 from app.jobs.registry import SCORE_TRIP
 from app.jobs.runner import Dispatch, enqueue
-from app.models import Driver, MinuteScore, Trip, Vehicle
+from app.models import Driver, MinuteScore, PemsValidation, Trip, Vehicle
 from app.services.auth import Principal
 from app.services.column_mappings import fleet_column_map
+from app.services.trip_totals import minute_totals
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,11 @@ class Storage:
 
     def trace_path(self, trip_id: int) -> Path:
         return self.trace_dir / f"{trip_id}.parquet"
+
+    def eco_path(self, trip_id: int) -> Path:
+        """The eco-driver's simulated trajectory the scoring job stores beside the trace
+        (:mod:`app.services.trajectories`); removed with the trip."""
+        return self.trace_dir / f"{trip_id}.eco.parquet"
 
 
 @dataclass(frozen=True)
@@ -179,8 +185,12 @@ def accept_upload(
     return UploadResult(trip, created=True)
 
 
-def _blob_referenced(session: Session, sha256: str) -> bool:
-    return bool(session.scalar(select(func.count()).select_from(Trip).where(Trip.blob_sha256 == sha256)))
+def blob_referenced(session: Session, sha256: str) -> bool:
+    """Whether a trip (its raw upload) or a PEMS validation (its export) has the blob ``sha256``."""
+    return any(
+        session.scalar(select(func.count()).select_from(column.class_).where(column == sha256))
+        for column in (Trip.blob_sha256, PemsValidation.pems_sha256)
+    )
 
 
 def _visible(query, principal: Principal):
@@ -234,21 +244,27 @@ def list_trips(
 
 
 def delete_trip(session: Session, storage: Storage, principal: Principal, trip_id: int) -> None:
-    """Remove the trip and its results; its blob goes too unless another trip has the same bytes."""
+    """Remove the trip and its results; its blob, and the PEMS exports of its validations, go too unless another
+    trip or validation has the same bytes."""
     from app.services.fuel_models import remove_trip_stats
 
     trip = get_trip(session, principal, trip_id)
-    sha256, trace_path = trip.blob_sha256, storage.trace_path(trip.id)
+    sha256, trace_path, eco_path = trip.blob_sha256, storage.trace_path(trip.id), storage.eco_path(trip.id)
+    blobs = {
+        sha256,
+        *session.scalars(select(PemsValidation.pems_sha256).where(PemsValidation.trip_id == trip.id)),
+    }
     # the cascade would drop the trip's statistics rows but not their shares in the drivers' totals
     remove_trip_stats(session, trip.id)
     session.execute(delete(Trip).where(Trip.id == trip.id))
     session.expunge(trip)
-    others = _blob_referenced(session, sha256)
+    unused = [sha for sha in sorted(blobs - {None}) if not blob_referenced(session, sha)]
 
     def remove_files() -> None:
         trace_path.unlink(missing_ok=True)
-        if not others:
-            storage.blobs.delete(sha256)
+        eco_path.unlink(missing_ok=True)
+        for sha in unused:
+            storage.blobs.delete(sha)
 
     after_commit(session, remove_files)
 
@@ -287,13 +303,14 @@ def _blob_sha256(path: Path, root: Path) -> str | None:
 
 
 def _trace_trip_id(path: Path) -> int | None:
-    """The trip id of a trace file ``<trip_id>.parquet``, None for any other name."""
-    stem = path.name.removesuffix(".parquet")
+    """The trip id of a trace file ``<trip_id>.parquet`` or of its eco trajectory ``<trip_id>.eco.parquet``,
+    None for any other name."""
+    stem = path.name.removesuffix(".parquet").removesuffix(".eco")
     return int(stem) if path.suffix == ".parquet" and stem.isdigit() and stem.isascii() else None
 
 
 def _referenced(session: Session, column, values: list) -> set:
-    """The subset of ``values`` present in ``column`` of the trips table (queried in batches)."""
+    """The subset of ``values`` present in ``column`` (of trips or pems_validations; queried in batches)."""
     found: set = set()
     for start in range(0, len(values), _ORPHAN_BATCH):
         batch = values[start : start + _ORPHAN_BATCH]
@@ -304,13 +321,14 @@ def _referenced(session: Session, column, values: list) -> set:
 def find_orphan_files(
     session: Session, storage: Storage, older_than_s: float, now: float | None = None
 ) -> OrphanFiles:
-    """Stored files no trip references whose mtime is more than ``older_than_s`` before ``now``.
+    """Stored files no trip or PEMS validation references whose mtime is more than ``older_than_s`` before ``now``.
 
-    A blob is an orphan when no trip of any fleet has its SHA-256 (blobs are content-addressed and
-    shared across fleets); a trace ``<trip_id>.parquet`` when no trip has that id; a ``.tmp-*`` file
-    in either store is what a crash inside a durable write leaves. Files younger than the grace
-    period are never listed, so uploads in flight (blob written, trip not yet committed) are safe.
-    Files named otherwise are not the stores' and are left alone.
+    A blob is an orphan when no trip of any fleet has its SHA-256 and no PEMS validation its export's
+    (blobs are content-addressed and shared across fleets); a trace ``<trip_id>.parquet`` (and the eco
+    trajectory ``<trip_id>.eco.parquet``) when no trip has that id; a ``.tmp-*`` file in either store is
+    what a crash inside a durable write leaves. Files younger than the grace period are never listed, so
+    uploads in flight (blob written, trip not yet committed) are safe. Files named otherwise are not the
+    stores' and are left alone.
 
     Parameters
     ----------
@@ -329,7 +347,7 @@ def find_orphan_files(
         return stat.st_size if stat.st_mtime < cutoff_s else None
 
     blobs: dict[str, tuple[Path, int]] = {}
-    traces: dict[int, tuple[Path, int]] = {}
+    traces: dict[int, list[tuple[Path, int]]] = {}
     found: list[OrphanFile] = []
     root = storage.blobs.root
     for path in storage.blobs.files():
@@ -340,16 +358,17 @@ def find_orphan_files(
         for path in storage.trace_dir.iterdir():
             trip_id = _trace_trip_id(path)
             if trip_id is not None and path.is_file() and (size := old_size(path)) is not None:
-                traces[trip_id] = (path, size)
+                traces.setdefault(trip_id, []).append((path, size))
     temps = [*root.glob("*/.tmp-*"), *storage.trace_dir.glob(".tmp-*")]
     for path in temps:
         if path.is_file() and (size := old_size(path)) is not None:
             found.append(OrphanFile(path, size, "temp"))
 
     kept = _referenced(session, Trip.blob_sha256, sorted(blobs))
+    kept |= _referenced(session, PemsValidation.pems_sha256, sorted(set(blobs) - kept))
     found += [OrphanFile(*blobs[sha], "blob") for sha in blobs if sha not in kept]
     kept = _referenced(session, Trip.id, sorted(traces))
-    found += [OrphanFile(*traces[i], "trace") for i in traces if i not in kept]
+    found += [OrphanFile(*f, "trace") for i in traces if i not in kept for f in traces[i]]
     return OrphanFiles(tuple(sorted(found, key=lambda f: str(f.path))))
 
 
@@ -390,12 +409,7 @@ class TripSummary:
 
 def trip_summary(session: Session, trip_id: int) -> TripSummary:
     """Totals of trip ``trip_id`` from its ``minute_scores`` (the same sums as ``TripScore.totals``)."""
-    rows = session.scalars(select(MinuteScore).where(MinuteScore.trip_id == trip_id)).all()
-    counts = {leaf: 0 for leaf in ("green", "yellow", "red", "unscored")}
-    observed = eco = 0.0
-    for r in rows:
-        counts[r.leaf] += 1
-        if r.leaf != "unscored":
-            observed += r.observed_l or 0.0
-            eco += r.eco_l or 0.0
-    return TripSummary(observed_l=observed, eco_l=eco, **counts)
+    t = minute_totals(session.scalars(select(MinuteScore).where(MinuteScore.trip_id == trip_id)))
+    return TripSummary(
+        observed_l=t.fuel_l, eco_l=t.eco_l, green=t.green, yellow=t.yellow, red=t.red, unscored=t.unscored
+    )

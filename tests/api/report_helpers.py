@@ -11,6 +11,7 @@ from app.blobstore import BlobStore
 from app.db import unit_of_work
 from app.models import MinuteScore, Trip
 from app.services.scoring import score_stored_trip
+from app.services.trip_totals import write_trip_totals
 from app.services.trips import Storage
 
 
@@ -64,7 +65,8 @@ _counter = [0]
 def add_trip(
     session_factory, tenant, *, vehicle_id: int, driver_id: int | None, started_at: datetime, minutes
 ) -> int:
-    """A scored trip row with the given minute rows (no trace behind it); committed; returns its id."""
+    """A scored trip row with the given minute rows and their totals (no trace behind it); committed; returns
+    its id."""
     _counter[0] += 1
     with unit_of_work(session_factory) as session:
         trip = Trip(
@@ -81,9 +83,10 @@ def add_trip(
         )
         session.add(trip)
         session.flush()
+        rows = []
         for i, m in enumerate(minutes):
             ratio = m.observed_l / m.eco_l if m.observed_l is not None and m.eco_l else None
-            session.add(
+            rows.append(
                 MinuteScore(
                     trip_id=trip.id,
                     minute_index=i,
@@ -101,4 +104,6 @@ def add_trip(
                     },
                 )
             )
+        session.add_all(rows)
+        write_trip_totals(trip, rows)  # what the scoring job stores with the minutes
         return trip.id

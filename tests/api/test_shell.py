@@ -96,7 +96,8 @@ def test_a_driver_sees_only_their_own_pages(shell_client, tenant, session_factor
     own = shell_client.get(f"/test-page/{tenant.driver_id}", headers=HTML)
     assert _nav(own.text) == [(f"/drivers/{tenant.driver_id}", "My driving"), ("/trips", "My trips")]
     other = shell_client.get(f"/test-page/{tenant.other_driver_id}", headers=HTML)
-    assert other.status_code == 404 and other.json()["code"] == "not-found"  # the API's tenancy answer
+    # the API's tenancy answer, as a page for a browser (app/frontend/page_errors.py)
+    assert other.status_code == 404 and 'data-code="not-found"' in other.text
 
 
 def _principal(role: str, driver_id: int | None = None) -> Principal:

@@ -2,19 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter, Response, status
 
-from fastapi import APIRouter, Depends, Response, status
-
-from app.api.deps import CurrentPrincipal, SessionDep, require_roles
+from app.api.deps import CurrentPrincipal, ManagerPrincipal, SessionDep
 from app.schemas.column_mapping import ColumnMappingList, ColumnMappingPut, ColumnMappingRead
 from app.schemas.common import PROBLEM_RESPONSES
 from app.services import column_mappings
-from app.services.auth import Principal
 
 router = APIRouter(prefix="/api/v1/column-mappings", tags=["column mappings"])
-
-ManagerPrincipal = Annotated[Principal, Depends(require_roles("admin", "manager"))]
 
 
 @router.get("", response_model=ColumnMappingList, responses=PROBLEM_RESPONSES, summary="List column mappings")

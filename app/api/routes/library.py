@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query
+from fastapi import APIRouter, Query
 
-from app.api.deps import CurrentPrincipal, SessionDep, require_roles
+from app.api.deps import CurrentPrincipal, ManagerPrincipal, SessionDep
 from app.models import EcoLibraryEntry
 from app.schemas.common import PROBLEM_RESPONSES, Problem
 from app.schemas.eco_library import EcoLibraryEntryRead, EcoLibraryList
@@ -15,7 +15,6 @@ from app.services.auth import Principal
 
 router = APIRouter(prefix="/api/v1/eco-library", tags=["eco library"])
 
-ManagerPrincipal = Annotated[Principal, Depends(require_roles("admin", "manager"))]
 
 WRITE_RESPONSES = {
     **PROBLEM_RESPONSES,

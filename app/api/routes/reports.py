@@ -1,4 +1,5 @@
-"""Reports the dashboard is built on: a trip's summary, a driver's profile, the fleet overview."""
+"""Reports the dashboard is built on: a trip's summary, a driver's profile, the fleet overview, a vehicle's data
+quality."""
 
 from __future__ import annotations
 
@@ -6,12 +7,12 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from app.api.deps import CurrentPrincipal, DriverDep, SessionDep, TripDep
-from app.api.filters import DateRangeDep, TripFilterDep
+from app.api.deps import CurrentPrincipal, DriverDep, SessionDep, TripDep, VehicleDep
+from app.api.filters import DateRangeDep, PeriodDep, TripFilterDep
 from app.schemas import reports as schemas
 from app.schemas.common import PROBLEM_RESPONSES
 from app.schemas.tenancy import DriverRead
-from app.services import reports
+from app.services import quality, reports
 
 router = APIRouter(prefix="/api/v1", tags=["reports"])
 
@@ -154,4 +155,28 @@ def driver_profile(
             for t in profile.trips
         ],
         trips_total=profile.trips_total,
+    )
+
+
+@router.get(
+    "/vehicles/{vehicle_id}/quality",
+    response_model=schemas.VehicleQuality,
+    responses=PROBLEM_RESPONSES,
+    summary="A vehicle's data quality",
+)
+def vehicle_quality(
+    vehicle: VehicleDep, session: SessionDep, principal: CurrentPrincipal, where: PeriodDep
+) -> schemas.VehicleQuality:
+    """How many of the vehicle's trips starting in [from, to) got each data-quality grade A–D (made when a trip
+    is scored), how many have none yet, and the most common findings (check and signal) with the number of trips
+    they lowered. A driver user counts only their own trips of the vehicle."""
+    summary = quality.vehicle_quality(session, principal, vehicle, where)
+    return schemas.VehicleQuality(
+        vehicle_id=vehicle.id,
+        name=vehicle.name,
+        filters=schemas.PeriodFilters(date_from=where.date_from, date_to=where.date_to),
+        trips=summary.trips,
+        grades=summary.grades,
+        ungraded=summary.ungraded,
+        findings=[schemas.QualityFindingCount(**f.__dict__) for f in summary.findings],
     )

@@ -145,6 +145,10 @@ class MinuteScore:
         Where the minute's observed fuel comes from: the trip's fuel source (``obd_rate``, ``injection``,
         ``maf``, ``speed_density``) when the minute has a fuel sample at ``min_valid_fraction`` of its
         samples, else ``none``.
+    provisional : bool
+        Scored with a vehicle calibration that is not yet ``calibrated`` (too few minutes, or the trip's own).
+    calibration_version : str or None
+        Version of the vehicle calibration used (``calibration.VehicleCalibration.version``), None without one.
     """
 
     index: int
@@ -166,13 +170,21 @@ class MinuteScore:
     mean_speed_kmh: float = math.nan
     min_eco_gap_m: float = math.nan
     fuel_source: str = "none"
+    provisional: bool = False
+    calibration_version: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly summary (NaN → None)."""
+        """JSON-friendly summary (NaN → None); ``provisional`` and ``calibration_version`` only when scored
+        with a vehicle calibration."""
 
         def num(x: float) -> float | None:
             return None if x is None or not math.isfinite(x) else float(x)
 
+        extra = (
+            {}
+            if self.calibration_version is None
+            else {"provisional": self.provisional, "calibration_version": self.calibration_version}
+        )
         return {
             "index": self.index,
             "t_start_s": self.t_start_s,
@@ -192,6 +204,7 @@ class MinuteScore:
             "mean_speed_kmh": num(self.mean_speed_kmh),
             "min_eco_gap_m": num(self.min_eco_gap_m),
             "fuel_source": self.fuel_source,
+            **extra,
         }
 
 

@@ -56,7 +56,8 @@ def predict_fuel_rate_lps(
     cylinders: int,
     fuel_density_g_per_l: float,
 ) -> np.ndarray:
-    """Fuel rate [l/s] the model predicts for a driving trace (FM clipped at 0, then eq. 34).
+    """Fuel rate [l/s] the model predicts for a driving trace (FM clipped at 0, then eq. 34; a model with
+    ``response = "fc_lps"`` predicts the rate itself, clipped at 0).
 
     Parameters
     ----------
@@ -72,9 +73,13 @@ def predict_fuel_rate_lps(
         Fuel density [g/l].
     """
     response = getattr(fuel_model, "response", "FM")
-    if response != "FM":
-        raise ValueError(f"fuel_model.response must be 'FM' [mg/injection], got {response!r}")
+    if response not in ("FM", "fc_lps"):
+        raise ValueError(
+            f"fuel_model.response must be 'FM' [mg/injection] or 'fc_lps' [l/s], got {response!r}"
+        )
     frame = signals.design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm)
+    if response == "fc_lps":  # a model of the fuel rate itself (a vehicle calibration): clipped at 0
+        return np.maximum(np.asarray(fuel_model.predict(frame, random_effects), dtype=float), 0.0)
     fm = np.asarray(fuel_model.predict(frame, random_effects), dtype=float)
     fm = np.maximum(fm, 0.0)
     return np.asarray(

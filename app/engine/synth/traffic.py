@@ -204,10 +204,11 @@ def make_trip(
         Length [s].
     beta : array_like, optional
         (4,) follower ACC β [m, s, s, -] at Δt = ``dt_s`` (default ``DEFAULT_ECO_BETA``).
-    profile : str
-        Vehicle profile name (``vehicle.load_profile``).
+    profile : str or vehicle.VehicleProfile
+        Vehicle profile name (``vehicle.load_profile``) or a profile.
     fuel_model : FuelModel, optional
-        Fuel model for FM (default ``fuel_models.thesis_default_model()``).
+        Fuel model for FM (default ``fuel_models.thesis_default_model()``), or of the fuel rate itself
+        (``response = "fc_lps"``, e.g. ``calibration.CalibratedFuelModel``: FM by the inverse of eq. 34).
     rng : numpy.random.Generator, optional
         Random source (default ``np.random.default_rng(0)``).
     limits : car_following.AccLimits
@@ -229,7 +230,7 @@ def make_trip(
         ``fuel_mg_per_injection``, ``fuel_rate_lps``, ``leader_gap_m``, ``leader_rel_speed_mps``.
     """
     rng = np.random.default_rng(0) if rng is None else rng
-    prof = vehicle.load_profile(profile)
+    prof = profile if isinstance(profile, vehicle.VehicleProfile) else vehicle.load_profile(profile)
     model = fuel_models.thesis_default_model() if fuel_model is None else fuel_model
     b = np.asarray(DEFAULT_ECO_BETA if beta is None else beta, dtype=float)
     time_gap_s, standstill_gap_m = car_following.implied_equilibrium(b)
@@ -258,7 +259,6 @@ def make_trip(
     b_fuel = None if random_effects is None or not terms else np.asarray(random_effects, dtype=float)
     cyl, rho = int(prof.cylinders), float(prof.fuel_density_g_per_l)
     frame = signals.design_frame(run.speed_mps, run.acc_mps2, run.throttle_pct, run.rpm)
-    fm = np.maximum(np.asarray(model.predict(frame, b_fuel), dtype=float), 0.0)
     q_true = predict_fuel_rate_lps(
         model,
         run.speed_mps,
@@ -269,6 +269,10 @@ def make_trip(
         cylinders=cyl,
         fuel_density_g_per_l=rho,
     )
+    if getattr(model, "response", "FM") == "fc_lps":  # a fuel-rate model: FM by the inverse of eq. 34
+        fm = np.asarray(signals.fm_from_fuel_rate_lps(q_true, run.rpm, cyl, rho), dtype=float)
+    else:
+        fm = np.maximum(np.asarray(model.predict(frame, b_fuel), dtype=float), 0.0)
     gap = x_l - run.x_m
     if noise:
         speed_kmh = np.maximum(np.round(run.speed_mps * 3.6 + rng.normal(0, 0.3, n)), 0.0)
@@ -298,7 +302,7 @@ def make_trip(
     )
     truth = TripTruth(
         road=road,
-        profile=profile,
+        profile=prof.name,
         beta=b,
         time_gap_s=time_gap_s,
         standstill_gap_m=standstill_gap_m,

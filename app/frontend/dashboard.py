@@ -1,0 +1,202 @@
+"""What the dashboard's pages share: rendering with plotly's assets, the filter form, number formatting.
+
+- :func:`render_page` is :func:`app.frontend.shell.render` plus what ``templates/charts.html`` needs to draw
+  figures (plotly's stylesheets, see app/frontend/plotly_assets.py) and the formatting helpers below.
+- :class:`FilterForm` is the GET form of the fleet, trips and driver pages: ``from`` and ``to`` as calendar dates
+  (UTC; ``to`` included, so the reports' exclusive end is the day after), ``vehicle_id`` and ``driver_id``. A
+  value that does not parse is ignored and named in ``errors``, never a failed page. ``api_query`` gives the
+  same filter as the API's query string (``from``/``to`` with a UTC offset), for export links and scripts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from datetime import UTC, date, datetime, time, timedelta
+from typing import Any
+from urllib.parse import urlencode
+
+from fastapi import Request
+from fastapi.responses import HTMLResponse
+from sqlalchemy.orm import Session
+
+from app.engine.eco_driver import leaf_for
+from app.frontend.plotly_assets import plotly_styles
+from app.frontend.shell import render
+from app.services import tenancy
+from app.services.auth import Principal
+from app.services.reports import TripFilter
+from app.services.sessions import BrowserLogin
+
+FUEL_SOURCE_WORDS = {
+    "obd_rate": "the car's fuel-rate signal (OBD PID 0x5E)",
+    "injection": "fuel metered per injection",
+    "maf": "the mass air flow of a petrol engine",
+    "speed_density": "an estimate from manifold pressure, RPM and displacement (speed density)",
+    "none": "no fuel signal",
+}
+
+
+def num(value: Any, digits: int = 2, unit: str = "") -> str:
+    """``value`` with ``digits`` decimals (and `` unit``), or an en dash for None/NaN."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    text = f"{float(value):,.{digits}f}"
+    return f"{text} {unit}" if unit else text
+
+
+def pct(share: float | None, digits: int = 0) -> str:
+    """A share [0–1] as a percentage, or an en dash."""
+    return "–" if share is None else f"{100.0 * share:.{digits}f} %"
+
+
+def when(value: datetime | date | None, with_time: bool = True) -> str:
+    """A UTC date-time as ``2026-12-03 07:14`` (a date as ``2026-12-03``), or an en dash."""
+    if value is None:
+        return "–"
+    if isinstance(value, datetime):
+        value = value.astimezone(UTC) if value.tzinfo else value
+        return value.strftime("%Y-%m-%d %H:%M") if with_time else value.strftime("%Y-%m-%d")
+    return value.isoformat()
+
+
+def clock(seconds: float | None) -> str:
+    """Trip time as ``mm:ss`` (``h:mm:ss`` past an hour)."""
+    if seconds is None or not math.isfinite(seconds):
+        return "–"
+    whole = round(seconds)
+    hours, rest = divmod(whole, 3600)
+    minutes, secs = divmod(rest, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes:02d}:{secs:02d}"
+
+
+def period_leaf(totals: Any) -> str:
+    """The leaf of a trip, a day or any period (a reports ``Totals``): that of its fuel ratio Σ observed / Σ eco
+    litres, read with the minutes' thresholds (``app.engine.eco_driver.leaf_for``); unscored without a scored
+    minute."""
+    return "unscored" if totals.ratio is None else leaf_for(totals.ratio)
+
+
+HELPERS = {
+    "num": num,
+    "pct": pct,
+    "when": when,
+    "clock": clock,
+    "period_leaf": period_leaf,
+    "fuel_source_words": FUEL_SOURCE_WORDS,
+}
+
+
+def render_page(
+    request: Request, template: str, login: BrowserLogin, *, status_code: int = 200, **context: Any
+) -> HTMLResponse:
+    """Render a dashboard page in the shell, with plotly's stylesheets and the formatting helpers."""
+    return render(
+        request,
+        template,
+        login,
+        status_code=status_code,
+        plotly_styles=plotly_styles(),
+        **HELPERS,
+        **context,
+    )
+
+
+def _utc_midnight(day: date) -> datetime:
+    return datetime.combine(day, time(0, 0), tzinfo=UTC)
+
+
+@dataclass(frozen=True)
+class FilterForm:
+    """The filter form's values (module docstring)."""
+
+    date_from: date | None = None
+    date_to: date | None = None
+    vehicle_id: int | None = None
+    driver_id: int | None = None
+    errors: tuple[str, ...] = field(default=())
+
+    @classmethod
+    def from_request(cls, request: Request, *, driver: bool = True) -> FilterForm:
+        """Read ``from``, ``to``, ``vehicle_id`` (and ``driver_id`` unless ``driver`` is False)."""
+        params = request.query_params
+        errors: list[str] = []
+
+        def as_date(name: str) -> date | None:
+            raw = (params.get(name) or "").strip()
+            if not raw:
+                return None
+            try:
+                return date.fromisoformat(raw[:10])
+            except ValueError:
+                errors.append(f"'{raw}' is not a date (YYYY-MM-DD): the {name} filter was ignored.")
+                return None
+
+        def as_id(name: str) -> int | None:
+            raw = (params.get(name) or "").strip()
+            if not raw:
+                return None
+            if raw.isdigit():
+                return int(raw)
+            errors.append(f"'{raw}' is not an id: the {name} filter was ignored.")
+            return None
+
+        form = cls(
+            as_date("from"), as_date("to"), as_id("vehicle_id"), as_id("driver_id") if driver else None
+        )
+        if form.date_from and form.date_to and form.date_to < form.date_from:
+            errors.append("The end date is before the start date: no trip can match.")
+        return replace(form, errors=tuple(errors))
+
+    def trip_filter(self) -> TripFilter:
+        """The reports' filter: [from 00:00 UTC, the day after ``to`` 00:00 UTC)."""
+        return TripFilter(
+            _utc_midnight(self.date_from) if self.date_from else None,
+            _utc_midnight(self.date_to + timedelta(days=1)) if self.date_to else None,
+            self.vehicle_id,
+            self.driver_id,
+        )
+
+    def api_query(self, **extra: Any) -> str:
+        """The same filter as an API query string (``from``/``to`` ISO 8601 with ``Z``), ``extra`` appended."""
+        where = self.trip_filter()
+        params: dict[str, Any] = {}
+        if where.date_from:
+            params["from"] = where.date_from.strftime("%Y-%m-%dT%H:%M:%SZ")
+        if where.date_to:
+            params["to"] = where.date_to.strftime("%Y-%m-%dT%H:%M:%SZ")
+        for name in ("vehicle_id", "driver_id"):
+            if getattr(self, name) is not None:
+                params[name] = getattr(self, name)
+        params.update({k: v for k, v in extra.items() if v is not None})
+        return urlencode(params)
+
+    def page_query(self, **extra: Any) -> str:
+        """The form's own query string (for paging links), ``extra`` overriding."""
+        params: dict[str, Any] = {
+            "from": self.date_from.isoformat() if self.date_from else None,
+            "to": self.date_to.isoformat() if self.date_to else None,
+            "vehicle_id": self.vehicle_id,
+            "driver_id": self.driver_id,
+        }
+        params.update(extra)
+        return urlencode({k: v for k, v in params.items() if v is not None})
+
+    @property
+    def active(self) -> bool:
+        return any(v is not None for v in (self.date_from, self.date_to, self.vehicle_id, self.driver_id))
+
+
+@dataclass(frozen=True)
+class Choices:
+    """The vehicles and drivers a filter form offers: {id: name}."""
+
+    vehicles: dict[int, str]
+    drivers: dict[int, str]
+
+
+def choices(session: Session, principal: Principal) -> Choices:
+    """The vehicles and drivers the principal may see (the API's lists)."""
+    vehicles, _ = tenancy.list_vehicles(session, principal, limit=500, offset=0)
+    drivers, _ = tenancy.list_drivers(session, principal, limit=500, offset=0)
+    return Choices({v.id: v.name for v in vehicles}, {d.id: d.name for d in drivers})

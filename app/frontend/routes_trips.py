@@ -1,0 +1,137 @@
+"""``GET /trips`` (the trip list) and ``GET /trips/{id}`` (one trip, minute by minute).
+
+The list is ``GET /api/v1/trips`` with the filter form and paging, each trip with its summary's leaves and
+figures (``GET /api/v1/trips/{id}/summary``). A trip's page shows the trip (``GET /api/v1/trips/{id}``: status,
+format, fuel source, recording segments, the reader's and the scoring's problems, data quality), its summary,
+a strip of its minutes' leaves (``GET /api/v1/trips/{id}/minutes``) where a click (or ``#minute-N`` in the
+address) selects a minute and shows its numbers and its reasons in words with their litres, linked plots on one
+time axis of speed, the car ahead's speed, gap, pedal, RPM and fuel rate with the eco-driver's simulated ones
+overlaid, and the GPS track when the trace has one, coloured by leaf (``GET /api/v1/trips/{id}/trajectory``).
+Unscored minutes are in the strip with their reason, and a minute the scoring marks provisional says so.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from fastapi import APIRouter, Request
+from fastapi.responses import Response
+
+from app.api.deps import SessionDep, StorageDep
+from app.errors import NotFound
+from app.frontend import figures
+from app.frontend.dashboard import FilterForm, choices, render_page
+from app.frontend.shell import PageLogin
+from app.models import Driver, Vehicle
+from app.services import reports, trajectories, trips
+
+router = APIRouter(include_in_schema=False)
+
+PAGE_SIZE = 25
+
+
+@router.get("/trips")
+def trips_page(request: Request, login: PageLogin, session: SessionDep) -> Response:
+    principal = login.principal
+    form = FilterForm.from_request(request)
+    where = form.trip_filter()
+    raw_page = request.query_params.get("page", "1")
+    page = int(raw_page) if raw_page.isdigit() and int(raw_page) >= 1 else 1
+    rows, total = trips.list_trips(
+        session,
+        principal,
+        vehicle_id=where.vehicle_id,
+        driver_id=where.driver_id,
+        date_from=where.date_from,
+        date_to=where.date_to,
+        limit=PAGE_SIZE,
+        offset=(page - 1) * PAGE_SIZE,
+    )
+    options = choices(session, principal)
+    return render_page(
+        request,
+        "trips.html",
+        login,
+        title="Trips" if not principal.has_role("driver") else "My trips",
+        form=form,
+        choices=options,
+        trips=[(trip, reports.trip_report(session, trip).totals) for trip in rows],
+        total=total,
+        page=page,
+        pages=max(1, math.ceil(total / PAGE_SIZE)),
+    )
+
+
+def minute_view(minute) -> dict:
+    """What the page and its script need of a minute row (the API's MinuteRead fields)."""
+    explanation = minute.explanation or {}
+    t_end = explanation.get("t_end_s")
+    observed, eco = minute.observed_l, minute.eco_l
+    return {
+        "index": minute.minute_index,
+        "t_start_s": minute.t_start_s,
+        "t_end_s": t_end if t_end is not None else minute.t_start_s + 60.0,
+        "leaf": minute.leaf,
+        "ratio": minute.ratio,
+        "model_ratio": minute.model_ratio,
+        "observed_l": observed,
+        "eco_l": eco,
+        "saved_l": None if observed is None or eco is None else max(observed - eco, 0.0),
+        "reason": minute.reason,
+        "fuel_source": minute.fuel_source,
+        "reasons": explanation.get("reasons") or [],
+        "distance_m": explanation.get("distance_m"),
+        "eco_distance_m": explanation.get("eco_distance_m"),
+        "mean_speed_kmh": explanation.get("mean_speed_kmh"),
+        "min_eco_gap_m": explanation.get("min_eco_gap_m"),
+        "eco_entry": explanation.get("eco_entry"),
+        "provisional": bool(explanation.get("provisional")),
+    }
+
+
+@router.get("/trips/{trip_id}")
+def trip_page(
+    trip_id: int, request: Request, login: PageLogin, session: SessionDep, storage: StorageDep
+) -> Response:
+    principal = login.principal
+    trip = trips.get_trip(session, principal, trip_id)  # NotFound for a trip the caller may not see
+    report = reports.trip_report(session, trip)
+    minutes = trips.list_minutes(session, trip)
+    views = [minute_view(m) for m in minutes]
+    trajectory, trajectory_note = None, None
+    try:
+        trajectory = trajectories.load_trip_trajectory(session, storage, trip)
+    except NotFound as exc:
+        trajectory_note = exc.detail
+    signals = track = None
+    if trajectory is not None:
+        signals = figures.trip_signals(
+            "trip-signals",
+            trajectory,
+            label="Speed, speed of the car ahead, gap, pedal, engine speed and fuel rate over the trip, the "
+            "driver's beside the eco-driver's.",
+        )
+        track = figures.gps_track(
+            "gps-track", trajectory, minutes, label="The trip's GPS track, coloured by each minute's leaf."
+        )
+    vehicle = session.get(Vehicle, trip.vehicle_id)
+    driver = session.get(Driver, trip.driver_id) if trip.driver_id is not None else None
+    strip = [{k: v[k] for k in ("index", "t_start_s", "t_end_s", "leaf")} for v in views]
+    return render_page(
+        request,
+        "trip.html",
+        login,
+        title=f"Trip {trip.id}",
+        trip=trip,
+        report=report,
+        minutes=views,
+        minutes_json=json.dumps(strip).replace("<", "\\u003c"),
+        trajectory=trajectory,
+        trajectory_note=trajectory_note,
+        signals=signals,
+        track=track,
+        vehicle=vehicle,
+        driver=driver,
+        options=choices(session, principal),
+    )

@@ -1,0 +1,50 @@
+"""``GET /vehicles``: the fleet's vehicles.
+
+Each vehicle as ``GET /api/v1/vehicles`` lists it (name, vehicle-dynamics profile, the class whose eco library
+it shares), its fuel type and CO₂ factor and its totals over the filter form's dates (``GET
+/api/v1/fleet/overview``'s ``vehicles``), and the data quality of its trips (``GET
+/api/v1/vehicles/{id}/quality``: trips per grade A–D and the most common findings).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from fastapi import APIRouter, Request
+from fastapi.responses import Response
+
+from app.api.deps import SessionDep
+from app.frontend.dashboard import FilterForm, choices, render_page
+from app.frontend.shell import PageLogin
+from app.services import quality, reports, tenancy
+
+router = APIRouter(include_in_schema=False)
+
+
+@router.get("/vehicles")
+def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Response:
+    principal = login.principal
+    form = replace(FilterForm.from_request(request, driver=False), vehicle_id=None)
+    where = form.trip_filter()
+    vehicles, _ = tenancy.list_vehicles(session, principal, limit=500, offset=0)
+    overview = reports.fleet_overview(session, principal, where)
+    totals = {v.vehicle_id: v for v in overview.vehicles}
+    rows = [
+        (
+            vehicle,
+            reports.fuel_type(vehicle.profile),
+            reports.co2_factor(vehicle.profile),
+            totals.get(vehicle.id),
+            quality.vehicle_quality(session, principal, vehicle, where, top=3),
+        )
+        for vehicle in vehicles
+    ]
+    return render_page(
+        request,
+        "vehicles.html",
+        login,
+        title="Vehicles",
+        form=form,
+        choices=choices(session, principal),
+        rows=rows,
+    )

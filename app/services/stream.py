@@ -1,0 +1,597 @@
+"""The server side of the stream protocol (docs/api.md "Streaming"): a batch parsed, stored durably and once, and
+the live trip it belongs to kept up to date.
+
+:func:`parse_batch` reads one NDJSON body: an optional header line (``feeder``, ``session``, and the additions
+``end`` and ``driver_id``), then samples ``{"seq", "t", <canonical column>: number, ...}``. Any bad line refuses
+the whole batch (422 with ``location: "line N"``, nothing stored); columns that are not canonical are ignored.
+
+:func:`store_batch`, in the caller's transaction (the request's: it commits before the answer is sent, so an
+acknowledged sample is a committed one):
+
+1. locks the vehicle's row (PostgreSQL ``SELECT … FOR NO KEY UPDATE``; SQLite's write lock) and reads the live
+   trip of (vehicle, feeder, session), so the batches of one vehicle — from any number of API processes — are
+   stored one after the other, and each takes the lock before it inserts anything (the sweeper and the
+   live-minutes job lock only the trip's row: no two lock orders can cross);
+2. inserts the batch's samples with ``INSERT … ON CONFLICT DO NOTHING RETURNING seq`` on the primary key
+   (vehicle, feeder, seq): a number stored before is looked up, acknowledged again and not stored if its ``t``
+   and columns are the same, else the batch is refused with 409 ``seq-conflict`` and rolled back (the Traccar
+   bridge, whose numbers are time stamps, keeps the first instead);
+3. without a live trip, opens one when a new sample shows the engine running or the car moving (rpm, speed or
+   GPS speed > 0) and gives it the batch's new samples; samples while no trip is open and the engine is off
+   stay without a trip.
+   Opening a trip closes the live trips of older sessions of the same feeder;
+4. updates the trip: ``samples_received``, ``last_sample_at`` (server clock: the idle timeout),
+   ``last_sample_unix_s`` and ``engine_off_since_unix_s`` (sample clock);
+5. closes the trip when the header says ``"end": true`` or the engine has been off (rpm 0, no speed) for
+   ``stream_engine_off_s`` of sample time; else, when a minute of the trip (every 60 s from its first sample)
+   has just closed, queues a ``score_live_minutes`` job (:mod:`app.services.live`).
+
+A closed trip is no longer live and a ``finish_live_trip`` job turns its samples into a trace and scores it as a
+whole (:mod:`app.services.live`); the sweeper closes trips idle for ``stream_idle_timeout_s``. The state is in the
+database only, so it holds with several API processes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import uuid
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from functools import lru_cache
+from typing import Any, Literal
+
+from sqlalchemy import exists, select, text, update
+from sqlalchemy.orm import Session
+
+from app.config import Settings
+from app.errors import Conflict, UnprocessableContent
+from app.jobs.runner import Dispatch, enqueue
+from app.models import Driver, Job, StreamSample, Trip, Vehicle, utcnow
+from app.services.live_events import Publish, add_event
+
+SCORE_LIVE_MINUTES = "score_live_minutes"
+FINISH_LIVE_TRIP = "finish_live_trip"
+
+DEFAULT_FEEDER = "default"
+MAX_FEEDER_CHARS = 64
+#: a minute counts as closed once a sample this much past its end arrived (samples of several sources
+#: interleave, so their time stamps are not strictly increasing line to line) [s]
+MINUTE_GRACE_S = 0.2
+MINUTE_S = 60.0
+
+
+@lru_cache(maxsize=1)
+def canonical_columns() -> frozenset[str]:
+    """The canonical column names of docs/nomenclature.md (the ingest's column table)."""
+    from app.ingest.units import column_table
+
+    return frozenset(column_table())
+
+
+@dataclass(frozen=True)
+class StreamHeader:
+    """The batch's header line: which feeder and recording, and the server's additions."""
+
+    feeder: str = DEFAULT_FEEDER
+    session: int = 0
+    end: bool = False  # close the live trip of this session once this batch is stored
+    driver_id: int | None = None  # the trip's driver (a driver of the vehicle's fleet)
+    info: dict[str, Any] = field(default_factory=dict)  # source, software, vin...
+
+
+@dataclass(frozen=True)
+class StreamSampleIn:
+    """One sample: its sequence number, time stamp [Unix s] and canonical columns (SI units), and its line."""
+
+    seq: int
+    t: float
+    values: dict[str, float]
+    line: int
+
+
+@dataclass(frozen=True)
+class Batch:
+    header: StreamHeader
+    samples: list[StreamSampleIn]
+
+
+def _bad(code: str, detail: str, line: int) -> UnprocessableContent:
+    return UnprocessableContent(detail, code=code, location=f"line {line}")
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a finite number")
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def parse_header(obj: dict[str, Any], line: int = 1) -> StreamHeader:
+    """The header line ``obj`` checked (422 ``bad-header``); unknown fields kept as information."""
+    feeder = obj.get("feeder", DEFAULT_FEEDER)
+    if not isinstance(feeder, str) or not (0 < len(feeder) <= MAX_FEEDER_CHARS) or not feeder.isprintable():
+        raise _bad(
+            "bad-header", f"feeder must be a text of 1 to {MAX_FEEDER_CHARS} printable characters", line
+        )
+    session = obj.get("session", 0)
+    if not _is_int(session) or session < 0:
+        raise _bad("bad-header", "session must be an integer >= 0", line)
+    end = obj.get("end", False)
+    if not isinstance(end, bool):
+        raise _bad("bad-header", "end must be true or false", line)
+    driver_id = obj.get("driver_id")
+    if driver_id is not None and not _is_int(driver_id):
+        raise _bad("bad-header", "driver_id must be an integer id", line)
+    info = {k: v for k, v in obj.items() if k not in ("feeder", "session", "end", "driver_id")}
+    return StreamHeader(feeder=feeder, session=int(session), end=end, driver_id=driver_id, info=info)
+
+
+def parse_sample(obj: dict[str, Any], line: int) -> StreamSampleIn:
+    """A sample line checked (422 ``bad-sample``): ``seq`` ≥ 1, a finite ``t`` ≥ 0, at least one column, every
+    canonical column a finite number; other columns are ignored."""
+    seq, t = obj.get("seq"), obj.get("t")
+    if not _is_int(seq) or seq < 1:
+        raise _bad("bad-sample", "seq must be an integer >= 1", line)
+    if not _is_number(t) or t < 0:
+        raise _bad("bad-sample", "t must be a finite number >= 0 (Unix time [s])", line)
+    if len(obj) < 3:
+        raise _bad("bad-sample", "a sample needs at least one column besides seq and t", line)
+    known = canonical_columns()
+    values: dict[str, float] = {}
+    for key, value in obj.items():
+        if key in ("seq", "t") or key not in known:
+            continue
+        if not _is_number(value):
+            raise _bad("bad-sample", f"{key} must be a finite number", line)
+        values[key] = float(value)
+    return StreamSampleIn(seq=int(seq), t=float(t), values=values, line=line)
+
+
+def parse_batch(body: bytes) -> Batch:
+    """Parse one NDJSON stream body (module docstring); 422 problems name the line."""
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UnprocessableContent(f"The body is not UTF-8: {exc.reason}.", code="bad-encoding") from exc
+    header: StreamHeader | None = None
+    samples: list[StreamSampleIn] = []
+    for number, raw in enumerate(text.split("\n"), start=1):
+        raw = raw.strip()
+        if not raw:
+            continue
+        try:
+            obj = json.loads(raw, parse_constant=_refuse_constant)
+        except ValueError as exc:
+            raise _bad("bad-line", f"the line is not JSON: {exc}", number) from exc
+        if not isinstance(obj, dict):
+            raise _bad("bad-line", "the line is not a JSON object", number)
+        if "seq" not in obj:
+            if header is not None or samples:
+                raise _bad("bad-sample", "a sample needs seq (only the first line may be a header)", number)
+            header = parse_header(obj, number)
+            continue
+        sample = parse_sample(obj, number)
+        if samples and sample.seq <= samples[-1].seq:
+            raise _bad("seq-not-ascending", "sequence numbers must ascend within a batch", number)
+        samples.append(sample)
+    return Batch(header or StreamHeader(), samples)
+
+
+def ranges(seqs: Iterable[int]) -> list[list[int]]:
+    """Inclusive [first, last] ranges of the integers ``seqs``."""
+    out: list[list[int]] = []
+    for s in sorted(set(seqs)):
+        if out and s == out[-1][1] + 1:
+            out[-1][1] = s
+        else:
+            out.append([s, s])
+    return out
+
+
+@dataclass(frozen=True)
+class StreamPolicy:
+    """The live-trip rules' figures (settings ``stream_*`` and ``live_max_minute_age_s``)."""
+
+    engine_off_s: float = 180.0
+    max_minute_age_s: float = 600.0
+    minute_s: float = MINUTE_S
+    grace_s: float = MINUTE_GRACE_S
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> StreamPolicy:
+        return cls(engine_off_s=settings.stream_engine_off_s, max_minute_age_s=settings.live_max_minute_age_s)
+
+
+@dataclass(frozen=True)
+class StoreResult:
+    """What a batch did: the acknowledged ranges, samples stored now, samples stored before, samples whose
+    number was taken by other content and that were not stored (the Traccar bridge only), and the live trip."""
+
+    acked: list[list[int]]
+    stored: int
+    already: int
+    ignored: int
+    trip_id: int | None
+    opened: bool = False  # this batch opened the live trip
+
+
+def lock_vehicle(session: Session, vehicle_id: int) -> None:
+    """Serialise the stream writes of one vehicle (module docstring, step 1)."""
+    if session.get_bind().dialect.name == "sqlite":
+        session.execute(update(Vehicle).where(Vehicle.id == vehicle_id).values(id=Vehicle.id))
+    else:
+        session.execute(select(Vehicle.id).where(Vehicle.id == vehicle_id).with_for_update(key_share=True))
+
+
+def _running(values: dict[str, float]) -> bool:
+    """The engine turns or the car moves (the OBD or the GPS speed)."""
+    return any(values.get(c, 0.0) > 0.0 for c in ("rpm", "speed_mps", "gps_speed_mps"))
+
+
+def _placeholder_sha256(vehicle_id: int, header: StreamHeader) -> str:
+    """A unique stand-in for the blob a live trip gets when it closes (no blob has it)."""
+    return hashlib.sha256(
+        f"live {vehicle_id} {header.feeder} {header.session} {uuid.uuid4()}".encode()
+    ).hexdigest()
+
+
+def stream_filename(feeder: str, session: int) -> str:
+    return f"stream-{feeder}-{session}.ndjson"[:255]
+
+
+def _driver_id(session: Session, fleet_id: int, header: StreamHeader) -> int | None:
+    if header.driver_id is None:
+        return None
+    driver = session.get(Driver, header.driver_id)
+    if driver is None or driver.fleet_id != fleet_id:
+        raise UnprocessableContent(
+            f"driver_id {header.driver_id} is not a driver of this vehicle's fleet.",
+            code="bad-header",
+            location="line 1",
+        )
+    return driver.id
+
+
+def close_live_trip(
+    session: Session,
+    trip: Trip,
+    reason: str,
+    *,
+    dispatch: Dispatch | None = None,
+    publish: Publish | None = None,
+) -> bool:
+    """End a live trip (the caller holds its vehicle's or its own row lock): no longer live, ``finish_live_trip`` queued,
+    a ``trip`` event ``closed``. False when it was not live."""
+    if not trip.live:
+        return False
+    trip.live = False
+    session.flush()
+    enqueue(session, FINISH_LIVE_TRIP, trip.id, dispatch)
+    add_event(
+        session,
+        trip,
+        "trip",
+        {
+            "state": "closed",
+            "reason": reason,
+            "status": trip.status,
+            "samples_received": trip.samples_received,
+        },
+        publish,
+    )
+    return True
+
+
+def _open_trip(
+    session: Session,
+    vehicle_id: int,
+    fleet_id: int,
+    header: StreamHeader,
+    t0: float,
+    driver_id: int | None,
+    dispatch: Dispatch | None,
+    publish: Publish | None,
+) -> Trip:
+    older = session.scalars(
+        select(Trip).where(
+            Trip.vehicle_id == vehicle_id,
+            Trip.feeder_id == header.feeder,
+            Trip.feeder_session < header.session,
+            Trip.live.is_(True),
+        )
+    ).all()
+    for trip in older:
+        close_live_trip(
+            session, trip, "a new session of the feeder started", dispatch=dispatch, publish=publish
+        )
+    trip = Trip(
+        fleet_id=fleet_id,
+        vehicle_id=vehicle_id,
+        driver_id=driver_id,
+        status="processing",
+        source_format="stream",
+        filename=stream_filename(header.feeder, header.session),
+        blob_sha256=_placeholder_sha256(vehicle_id, header),
+        size_bytes=0,
+        started_at=datetime.fromtimestamp(t0, UTC),
+        duration_s=0.0,
+        segments=[],
+        signals={},
+        problems=[],
+        live=True,
+        feeder_id=header.feeder,
+        feeder_session=header.session,
+        samples_received=0,
+        last_sample_unix_s=t0,
+    )
+    session.add(trip)
+    session.flush()
+    add_event(
+        session, trip, "trip", {"state": "opened", "status": trip.status, "samples_received": 0}, publish
+    )
+    return trip
+
+
+def _closed_minutes(trip: Trip, t_unix_s: float | None, policy: StreamPolicy) -> int:
+    """How many minutes of ``trip`` have closed once a sample at ``t_unix_s`` arrived."""
+    if t_unix_s is None or trip.started_at is None:
+        return 0
+    return max(0, math.floor((t_unix_s - policy.grace_s - trip.started_at.timestamp()) / policy.minute_s))
+
+
+def _queue_live_minutes(session: Session, trip: Trip, dispatch: Dispatch | None) -> None:
+    queued = session.scalar(
+        select(exists().where(Job.trip_id == trip.id, Job.kind == SCORE_LIVE_MINUTES, Job.status == "queued"))
+    )
+    if not queued:
+        enqueue(session, SCORE_LIVE_MINUTES, trip.id, dispatch)
+
+
+def _stored(
+    session: Session, vehicle_id: int, feeder: str, seqs: Sequence[int]
+) -> dict[int, tuple[float, dict]]:
+    rows = session.execute(
+        select(StreamSample.seq, StreamSample.unix_s, StreamSample.data).where(
+            StreamSample.vehicle_id == vehicle_id,
+            StreamSample.feeder_id == feeder,
+            StreamSample.seq >= seqs[0],
+            StreamSample.seq <= seqs[-1],
+        )
+    ).all()
+    wanted = set(seqs)
+    return {seq: (t, data) for seq, t, data in rows if seq in wanted}
+
+
+def _lock_and_find_trip(session: Session, vehicle_id: int, header: StreamHeader) -> Trip | None:
+    """Lock the vehicle's row, then read its live trip of (feeder, session). Two statements: under PostgreSQL's
+    read committed a statement that waited for a row lock still reads the other tables as they were when it
+    started, so a trip that the batch holding the lock opened would not be seen by a lock-and-join."""
+    lock_vehicle(session, vehicle_id)
+    query = select(Trip).where(
+        Trip.vehicle_id == vehicle_id,
+        Trip.feeder_id == header.feeder,
+        Trip.feeder_session == header.session,
+        Trip.live.is_(True),
+    )
+    return session.scalars(query.limit(1)).first()
+
+
+def lock_trip(session: Session, trip_id: int) -> None:
+    """Serialise changes of one live trip (the batches, the sweeper, the live-minutes job)."""
+    if session.get_bind().dialect.name == "sqlite":
+        session.execute(update(Trip).where(Trip.id == trip_id).values(id=Trip.id))
+    else:
+        session.execute(select(Trip.id).where(Trip.id == trip_id).with_for_update(key_share=True))
+
+
+#: rows per INSERT statement (bind parameters stay far below SQLite's limit)
+_INSERT_ROWS = 1000
+
+#: PostgreSQL: the batch as arrays, one statement whatever its length (one prepared plan, little to compile)
+_PG_INSERT = text(
+    "INSERT INTO stream_samples (vehicle_id, feeder_id, seq, session, unix_s, data, trip_id) "
+    "SELECT :vehicle_id, :feeder_id, s.seq, :session, s.unix_s, CAST(s.data AS JSON), :trip_id "
+    "FROM unnest(CAST(:seqs AS BIGINT[]), CAST(:unix_s AS DOUBLE PRECISION[]), CAST(:data AS TEXT[])) "
+    "AS s(seq, unix_s, data) "
+    "ON CONFLICT (vehicle_id, feeder_id, seq) DO NOTHING RETURNING seq"
+)
+
+
+def _insert_new(session: Session, rows: list[dict]) -> set[int]:
+    """INSERT … ON CONFLICT DO NOTHING RETURNING seq: the sequence numbers this call stored."""
+    if session.get_bind().dialect.name == "postgresql":
+        first = rows[0]
+        params = {
+            "vehicle_id": first["vehicle_id"],
+            "feeder_id": first["feeder_id"],
+            "session": first["session"],
+            "trip_id": first["trip_id"],
+            "seqs": [r["seq"] for r in rows],
+            "unix_s": [r["unix_s"] for r in rows],
+            "data": [json.dumps(r["data"], separators=(",", ":")) for r in rows],
+        }
+        return set(session.scalars(_PG_INSERT, params))
+    from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+
+    inserted: set[int] = set()
+    for i in range(0, len(rows), _INSERT_ROWS):
+        statement = (
+            sqlite_insert(StreamSample)
+            .values(rows[i : i + _INSERT_ROWS])
+            .on_conflict_do_nothing(index_elements=["vehicle_id", "feeder_id", "seq"])
+            .returning(StreamSample.seq)
+        )
+        inserted.update(session.scalars(statement))
+    return inserted
+
+
+def store_batch(
+    session: Session,
+    vehicle_id: int,
+    fleet_id: int,
+    batch: Batch,
+    *,
+    policy: StreamPolicy | None = None,
+    dispatch: Dispatch | None = None,
+    publish: Publish | None = None,
+    conflicts: Literal["refuse", "keep-first"] = "refuse",
+    now: datetime | None = None,
+) -> StoreResult:
+    """Store ``batch`` of vehicle ``vehicle_id`` (of fleet ``fleet_id``) and keep its live trip (module
+    docstring); flush only. Round trips in the common case (a live trip, new samples): the vehicle locked, the
+    trip read, one INSERT … RETURNING, the trip's UPDATE.
+
+    Raises
+    ------
+    Conflict
+        409 ``seq-conflict``: a sequence number already stored with other content (``conflicts="refuse"``).
+    UnprocessableContent
+        422 ``bad-header``: the header's driver is not of this fleet.
+    """
+    policy = policy or StreamPolicy()
+    now = now or utcnow()
+    header = batch.header
+    trip = _lock_and_find_trip(session, vehicle_id, header)
+    driver_id = _driver_id(session, fleet_id, header)
+    rows = [
+        {
+            "vehicle_id": vehicle_id,
+            "feeder_id": header.feeder,
+            "seq": s.seq,
+            "session": header.session,
+            "unix_s": s.t,
+            "data": s.values,
+            "trip_id": trip.id if trip is not None else None,
+        }
+        for s in batch.samples
+    ]
+    inserted = _insert_new(session, rows) if rows else set()
+    ignored = 0
+    seen = [s for s in batch.samples if s.seq not in inserted]
+    if seen:  # numbers stored before: a resend (the same content) or a conflict
+        stored = _stored(session, vehicle_id, header.feeder, [s.seq for s in seen])
+        for s in seen:
+            if stored.get(s.seq) != (s.t, s.values):
+                if conflicts == "refuse":
+                    raise Conflict(
+                        f"Sequence number {s.seq} of feeder {header.feeder!r} was already stored with other "
+                        "content.",
+                        code="seq-conflict",
+                        location=f"line {s.line}",
+                    )
+                ignored += 1
+    new = [s for s in batch.samples if s.seq in inserted]
+    opened = False
+    if trip is None and any(_running(s.values) for s in new):
+        trip = _open_trip(
+            session, vehicle_id, fleet_id, header, min(s.t for s in new), driver_id, dispatch, publish
+        )
+        opened = True
+        session.execute(
+            update(StreamSample)
+            .where(
+                StreamSample.vehicle_id == vehicle_id,
+                StreamSample.feeder_id == header.feeder,
+                StreamSample.seq.in_([s.seq for s in new]),
+            )
+            .values(trip_id=trip.id)
+        )
+    if trip is not None:
+        _update_trip(session, trip, new, header, driver_id, policy, now, dispatch, publish)
+    session.flush()
+    return StoreResult(
+        acked=ranges(s.seq for s in batch.samples),
+        stored=len(new),
+        already=len(seen) - ignored,
+        ignored=ignored,
+        trip_id=trip.id if trip is not None else None,
+        opened=opened,
+    )
+
+
+def _update_trip(
+    session: Session,
+    trip: Trip,
+    new: list[StreamSampleIn],
+    header: StreamHeader,
+    driver_id: int | None,
+    policy: StreamPolicy,
+    now: datetime,
+    dispatch: Dispatch | None,
+    publish: Publish | None,
+) -> None:
+    before = trip.last_sample_unix_s
+    if new:
+        trip.samples_received = (trip.samples_received or 0) + len(new)
+        trip.last_sample_at = now
+        latest = max(s.t for s in new)
+        trip.last_sample_unix_s = latest if before is None else max(before, latest)
+        trip.duration_s = max(0.0, trip.last_sample_unix_s - trip.started_at.timestamp())
+        off = trip.engine_off_since_unix_s
+        for s in sorted(new, key=lambda s: (s.t, s.seq)):
+            if _running(s.values):
+                off = None
+            elif s.values.get("rpm") == 0.0 and off is None:
+                off = s.t
+        trip.engine_off_since_unix_s = off
+    if driver_id is not None and trip.driver_id != driver_id:
+        trip.driver_id = driver_id
+    off = trip.engine_off_since_unix_s
+    if header.end:
+        close_live_trip(session, trip, "the feeder ended the session", dispatch=dispatch, publish=publish)
+    elif off is not None and trip.last_sample_unix_s - off >= policy.engine_off_s:
+        close_live_trip(session, trip, "engine off", dispatch=dispatch, publish=publish)
+    else:
+        closed = _closed_minutes(trip, trip.last_sample_unix_s, policy)
+        last_end = trip.started_at.timestamp() + closed * policy.minute_s
+        if (
+            closed > _closed_minutes(trip, before, policy)
+            and now.timestamp() - last_end <= policy.max_minute_age_s
+        ):
+            _queue_live_minutes(session, trip, dispatch)
+
+
+def trip_sample_rows(
+    session: Session, trip_id: int, t_from: float | None = None, t_to: float | None = None
+) -> list[tuple[float, int, dict]]:
+    """``(unix_s, seq, data)`` of a trip's samples in time order, optionally within [t_from, t_to) [Unix s]."""
+    query = select(StreamSample.unix_s, StreamSample.seq, StreamSample.data).where(
+        StreamSample.trip_id == trip_id
+    )
+    if t_from is not None:
+        query = query.where(StreamSample.unix_s >= t_from)
+    if t_to is not None:
+        query = query.where(StreamSample.unix_s < t_to)
+    return [tuple(r) for r in session.execute(query.order_by(StreamSample.unix_s, StreamSample.seq))]
+
+
+def samples_ndjson(rows: Iterable[tuple[float, int, dict]]) -> bytes:
+    """Samples ``(unix_s, seq, data)`` in time order as canonical NDJSON, one line per instant: ``{"unix_s": t,
+    <column>: value, ...}`` (samples of the same instant merged, the first value of a column kept; samples without
+    a canonical column left out). The NDJSON reader (``app.ingest``) reads it into the trip's canonical trace."""
+    lines: list[str] = []
+    current_t: float | None = None
+    current: dict[str, float] = {}
+
+    def flush() -> None:
+        if current:
+            lines.append(json.dumps({"unix_s": current_t, **current}, separators=(",", ":")))
+
+    for t, _seq, data in rows:
+        if not data:
+            continue
+        if t != current_t:
+            flush()
+            current_t, current = t, {}
+        for key, value in data.items():
+            current.setdefault(key, value)
+    flush()
+    return ("\n".join(lines) + "\n").encode() if lines else b""

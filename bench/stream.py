@@ -1,0 +1,381 @@
+"""Streaming benchmark: N simulated vehicles stream 10 Hz samples in 1 s batches into one ecoleaf server.
+
+The server is uvicorn on 127.0.0.1 (``--server-workers`` processes; with more than one, jobs run in a separate
+``ecoleaf worker``) on PostgreSQL: ``--database-url``, else a throwaway server made here with the machine's
+``initdb``/``pg_ctl`` under /tmp (durable: fsync and synchronous_commit on, as in production) and stopped after.
+Each vehicle has its own vehicle token and one keep-alive connection; every ``--batch-s`` it POSTs the
+``--rate-hz`` × ``--batch-s`` samples measured since its last batch (speed, RPM, pedal, fuel rate: one OBD-II
+multi-PID answer each; gzip NDJSON with the feeder's header line, exactly the protocol), waits for the
+acknowledgement, and sends the same batch again after 0.5 s if the answer is not a 200 (as the feeder would).
+Vehicles start spread over the first batch interval. The load generator is a plain asyncio HTTP/1.1 client
+(no httpx), so that it takes as little of the shared CPU as it can.
+
+Figures (one line each): samples/s acknowledged, the acknowledgement latency (send → whole answer) p50 / p99 /
+max, requests and retries, then — counted in the database after the run — samples lost (acknowledged but not
+stored) and doubled (stored twice: impossible by the primary key, counted anyway), and the machine's load
+(load average, the CPU seconds of the server processes and of the load generator).
+
+``--no-live-minutes`` sets ``ECOLEAF_LIVE_MAX_MINUTE_AGE_S=0``: the samples are stored and live trips kept, but
+minutes are not scored live (the storage path alone). Otherwise every vehicle's minute is scored as it closes
+(one job per vehicle and minute), on the same two cores.
+
+Run: ``.venv/bin/python bench/stream.py [--vehicles 1000] [--duration-s 90] [--server-workers 1]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import gzip
+import json
+import os
+import random
+import resource
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ThrowawayPostgres:
+    """A PostgreSQL server in a temporary folder (``runuser -u postgres`` when run as root)."""
+
+    def __init__(self) -> None:
+        bins = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
+        if not bins:
+            raise SystemExit("no PostgreSQL binaries under /usr/lib/postgresql: pass --database-url")
+        self.bin = bins[-1]
+        self.dir = Path(tempfile.mkdtemp(prefix="ecoleaf-bench-pg-"))
+        self.port = _free_port()
+        self.run_as = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+
+    def _run(self, *args: str) -> None:
+        subprocess.run([*self.run_as, *args], check=True, stdout=subprocess.DEVNULL)
+
+    def start(self) -> str:
+        if self.run_as:
+            shutil.chown(self.dir, "postgres")
+        self._run(
+            str(self.bin / "initdb"),
+            "-D",
+            str(self.dir / "data"),
+            "-U",
+            "postgres",
+            "--auth=trust",
+            "-E",
+            "UTF8",
+        )
+        options = f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c max_connections=200"
+        self._run(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w", "-o",
+                  options, "start")  # fmt: skip
+        self._run(
+            str(self.bin / "createdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "bench"
+        )
+        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/bench"
+
+    def stop(self) -> None:
+        subprocess.run(
+            [
+                *self.run_as,
+                str(self.bin / "pg_ctl"),
+                "-D",
+                str(self.dir / "data"),
+                "-m",
+                "fast",
+                "-w",
+                "stop",
+            ],
+            check=False,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def make_fleet(url: str, n: int) -> list[tuple[int, str]]:
+    """A fleet with ``n`` vehicles and a token each: [(vehicle_id, token)]."""
+    from app.db import make_engine, make_session_factory, migrate, unit_of_work
+    from app.services import tenancy
+
+    migrate(url)
+    engine = make_engine(url)
+    try:
+        with unit_of_work(make_session_factory(engine)) as session:
+            fleet = tenancy.create_fleet(session, f"bench {time.time():.0f}")
+            out = []
+            for i in range(n):
+                vehicle = tenancy.create_vehicle(session, fleet, f"bench van {i}", profile="diesel_mpv")
+                out.append((vehicle.id, tenancy.create_token(session, vehicle=vehicle).plaintext))
+            return out
+    finally:
+        engine.dispose()
+
+
+def count_stored(url: str) -> dict[int, tuple[int, int, int]]:
+    """{vehicle_id: (rows, distinct seqs, max seq)} of the stream samples."""
+    from sqlalchemy import func, select
+
+    from app.db import make_engine
+    from app.models import StreamSample
+
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            query = select(
+                StreamSample.vehicle_id,
+                func.count(),
+                func.count(func.distinct(StreamSample.seq)),
+                func.max(StreamSample.seq),
+            ).group_by(StreamSample.vehicle_id)
+            return {v: (rows, distinct, top) for v, rows, distinct, top in conn.execute(query)}
+    finally:
+        engine.dispose()
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process and its waited-for children [s] (from /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    total = 0.0
+    pids = [pid]
+    while pids:
+        p = pids.pop()
+        try:
+            total += cpu_seconds(p)
+            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        pids += [int(c) for c in children]
+    return total
+
+
+class Vehicle:
+    def __init__(self, index: int, vehicle_id: int, token: str, rate_hz: float, batch_s: float) -> None:
+        self.index = index
+        self.vehicle_id = vehicle_id
+        self.auth = f"Bearer {token}"
+        self.per_batch = round(rate_hz * batch_s)
+        self.dt = 1.0 / rate_hz
+        self.seq = 0
+        self.acked_to = 0
+        self.header = json.dumps({"feeder": f"bench-{index}", "session": 1, "source": "bench/stream.py"})
+        self.rng = random.Random(index)
+
+    def batch(self, t_end: float) -> tuple[bytes, int]:
+        lines = [self.header]
+        t = t_end - self.per_batch * self.dt
+        for _ in range(self.per_batch):
+            self.seq += 1
+            t += self.dt
+            speed = 12.0 + 3.0 * self.rng.random()
+            lines.append(
+                json.dumps(
+                    {
+                        "seq": self.seq,
+                        "t": round(t, 3),
+                        "speed_mps": round(speed, 3),
+                        "rpm": round(1400 + 40 * speed),
+                        "gas_pedal_pct": round(18 + 4 * self.rng.random(), 1),
+                        "fuel_rate_lps": round(0.0008 + 0.0002 * self.rng.random(), 6),
+                    },
+                    separators=(",", ":"),
+                )
+            )
+        return gzip.compress(("\n".join(lines) + "\n").encode(), 5), self.seq
+
+
+async def _exchange(reader, writer, request: bytes) -> tuple[int, bytes]:
+    writer.write(request)
+    await writer.drain()
+    head = await reader.readuntil(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    length = 0
+    for line in head.split(b"\r\n")[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            length = int(value)
+    return status, await reader.readexactly(length)
+
+
+async def drive(
+    vehicle: Vehicle, host: str, port: int, start: float, stop: float, batch_s: float, stats
+) -> None:
+    next_send = start + batch_s * vehicle.index / stats["n"]
+    reader = writer = None
+    while next_send < stop and time.time() < stop:  # a vehicle behind its schedule stops at the deadline too
+        delay = next_send - time.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        body, last = vehicle.batch(next_send)
+        request = (
+            f"POST /api/v1/stream HTTP/1.1\r\nHost: {host}:{port}\r\nAuthorization: {vehicle.auth}\r\n"
+            f"Content-Type: application/x-ndjson\r\nContent-Encoding: gzip\r\nContent-Length: {len(body)}\r\n\r\n"
+        ).encode() + body
+        while time.time() < stop + 30.0:  # the last batch may still be retried for a while
+            sent = time.perf_counter()
+            try:
+                if writer is None:
+                    reader, writer = await asyncio.open_connection(host, port)
+                status, answer = await _exchange(reader, writer, request)
+            except (OSError, asyncio.IncompleteReadError, ValueError):
+                status, answer = 0, b""
+                if writer is not None:
+                    writer.close()
+                reader = writer = None
+            stats["latency"].append(time.perf_counter() - sent)
+            stats["requests"] += 1
+            if status == 200 and json.loads(answer)["acked"][-1][1] >= last:
+                vehicle.acked_to = last
+                stats["acked"] += vehicle.per_batch
+                stats["behind"] = max(stats["behind"], time.time() - next_send)
+                break
+            stats["retries"] += 1
+            stats["statuses"][status] = stats["statuses"].get(status, 0) + 1
+            await asyncio.sleep(0.5)
+        next_send += batch_s
+    if writer is not None:
+        writer.close()
+
+
+async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: float) -> dict:
+    stats = {
+        "latency": [],
+        "requests": 0,
+        "retries": 0,
+        "acked": 0,
+        "statuses": {},
+        "n": len(vehicles),
+        "behind": 0.0,
+    }
+    start = time.time() + 1.0
+    stop = start + duration_s
+    await asyncio.gather(*(drive(v, "127.0.0.1", port, start, stop, batch_s, stats) for v in vehicles))
+    stats["elapsed_s"] = time.time() - start
+    return stats
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--vehicles", type=int, default=1000)
+    ap.add_argument("--duration-s", type=float, default=90.0)
+    ap.add_argument("--rate-hz", type=float, default=10.0)
+    ap.add_argument("--batch-s", type=float, default=1.0)
+    ap.add_argument("--server-workers", type=int, default=1, help="uvicorn processes")
+    ap.add_argument("--database-url", default=None)
+    ap.add_argument("--no-live-minutes", action="store_true", help="store only: no minute scored live")
+    args = ap.parse_args()
+    signal.signal(signal.SIGTERM, _interrupt)  # clean up (servers, throwaway PostgreSQL) on SIGTERM too
+
+    pg = None if args.database_url else ThrowawayPostgres()
+    url = args.database_url or pg.start()
+    data_dir = Path(tempfile.mkdtemp(prefix="ecoleaf-bench-data-"))
+    procs: list[subprocess.Popen] = []
+    try:
+        fleet = make_fleet(url, args.vehicles)
+        port = _free_port()
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "ECOLEAF_DATABASE_URL": url,
+            "ECOLEAF_DATA_DIR": str(data_dir),
+            "ECOLEAF_WORKERS": "1" if args.server_workers == 1 else "0",
+            "ECOLEAF_STREAM_IDLE_TIMEOUT_S": "600",
+        }
+        if args.no_live_minutes:
+            env["ECOLEAF_LIVE_MAX_MINUTE_AGE_S"] = "0"
+        cmd = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1", "--port",
+               str(port), "--log-level", "warning", "--workers", str(args.server_workers), "--backlog", "4096",
+               "--timeout-graceful-shutdown", "2"]  # fmt: skip
+        server = subprocess.Popen(cmd, cwd=ROOT, env=env)
+        procs.append(server)
+        if args.server_workers > 1:
+            worker = [
+                sys.executable,
+                "-c",
+                "import sys; from app.cli import main; sys.exit(main())",
+                "worker",
+            ]
+            procs.append(subprocess.Popen(worker, cwd=ROOT, env=env, stdout=subprocess.DEVNULL))
+        deadline = time.time() + 120
+        while True:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1):
+                    break
+            except OSError:
+                if time.time() > deadline or server.poll() is not None:
+                    raise SystemExit("the server did not start") from None
+                time.sleep(0.3)
+        time.sleep(2.0)
+        vehicles = [Vehicle(i, vid, tok, args.rate_hz, args.batch_s) for i, (vid, tok) in enumerate(fleet)]
+        load_before = os.getloadavg()
+        cpu_server0 = sum(tree_cpu_seconds(p.pid) for p in procs)
+        cpu_self0 = resource.getrusage(resource.RUSAGE_SELF)
+        stats = asyncio.run(load(vehicles, port, args.duration_s, args.batch_s))
+        cpu_self1 = resource.getrusage(resource.RUSAGE_SELF)
+        cpu_server = sum(tree_cpu_seconds(p.pid) for p in procs) - cpu_server0
+        load_after = os.getloadavg()
+        stored = count_stored(url)
+    finally:
+        for proc in reversed(procs):
+            proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        if pg is not None:
+            pg.stop()
+        shutil.rmtree(data_dir, ignore_errors=True)
+
+    lost = doubled = gaps = 0
+    for v in vehicles:
+        rows, distinct, top = stored.get(v.vehicle_id, (0, 0, 0))
+        doubled += rows - distinct
+        if distinct != top:  # not the unbroken 1..top: a number is missing somewhere
+            gaps += 1
+        lost += max(0, v.acked_to - min(distinct, top))
+    elapsed = stats["elapsed_s"]
+    lat = stats["latency"]
+    client_cpu = (cpu_self1.ru_utime + cpu_self1.ru_stime) - (cpu_self0.ru_utime + cpu_self0.ru_stime)
+    live = "off (--no-live-minutes)" if args.no_live_minutes else "on (one job per vehicle and minute)"
+    print(f"vehicles: {args.vehicles} at {args.rate_hz:g} Hz in {args.batch_s:g} s batches for {args.duration_s:g} s; "
+          f"server: {args.server_workers} uvicorn process(es), PostgreSQL, live minutes {live}")  # fmt: skip
+    print(f"samples acknowledged: {stats['acked']:,} = {stats['acked'] / elapsed:,.0f} samples/s "
+          f"(offered {args.vehicles * args.rate_hz:,.0f}/s; the slowest vehicle ended "
+          f"{stats['behind']:.1f} s behind its schedule)")  # fmt: skip
+    print(f"acknowledgement latency: p50 {pct(lat, 0.5) * 1000:.0f} ms, p99 {pct(lat, 0.99) * 1000:.0f} ms, "
+          f"max {max(lat) * 1000:.0f} ms over {stats['requests']:,} requests ({stats['retries']} retried: "
+          f"{stats['statuses'] or 'none'})")  # fmt: skip
+    print(f"lost (acknowledged, not stored): {lost}; doubled (stored twice): {doubled}; vehicles with a gap in "
+          f"their numbers: {gaps}; stored rows {sum(r for r, _, _ in stored.values()):,}")  # fmt: skip
+    print(f"machine: {os.cpu_count()} cores, load average {load_before[0]:.1f} before, {load_after[0]:.1f} after; "
+          f"CPU seconds: server {cpu_server:.0f}, load generator {client_cpu:.0f} over {elapsed:.0f} s")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""ecoleaf calibrate-vehicle and ecoleaf score --vehicle-calibration / --self-calibrate."""
+
+import json
+
+from app.cli import main
+from tests.samples import SAMPLES
+
+LONG = str(SAMPLES / "carscanner-volvo-v40/2019-03-06 07-14-35.csv")
+SHORT = str(SAMPLES / "carscanner-volvo-v40/2019-03-22 07-20-09.csv")
+
+
+def test_calibrate_vehicle_json_and_score_with_it(tmp_path, capsys):
+    out = tmp_path / "volvo.json"
+    assert main(["calibrate-vehicle", LONG, SHORT, "--fuel", "diesel", "--out", str(out), "--json"]) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["status"] == "provisional" and body["fuel_type"] == "diesel"
+    assert body["signals"] == ["pedal", "rpm", "speed"]
+    fm = body["fuel_model"]
+    assert fm["formula"].startswith("q ~") and fm["fixed_effects"] and fm["aic_vs_m42"] is not None
+    assert {c["name"] for c in fm["candidates"]} >= {"m42", "power", "power_linear"}
+    assert body["dynamics"]["fuel_type"]["source"] == "given"
+    assert all({"value", "source"} <= set(v) for v in body["dynamics"].values())
+    assert body["dynamics"]["gear_ratios"]["source"] == "fitted"
+    rep = body["replay_error"]
+    assert {"trip_pct", "minute_median_abs_pct"} <= set(rep) and len(rep["per_trip_pct"]) == 2
+    assert body["n_minutes"] > 25
+
+    assert main(["score", SHORT, "--vehicle-calibration", str(out), "--json"]) == 0
+    scored = json.loads(capsys.readouterr().out)
+    assert all({"model_ratio", "provisional", "calibration_version"} <= set(m) for m in scored["minutes"])
+    assert all(m["provisional"] for m in scored["minutes"])
+    assert "replay_error_pct" in scored["totals"]
+
+
+def test_score_self_calibrate_is_opt_in(capsys):
+    assert main(["score", SHORT, "--json"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert "replay_error_pct" not in plain["totals"]
+    assert main(["score", SHORT, "--self-calibrate", "--json"]) == 0
+    own = json.loads(capsys.readouterr().out)
+    assert all(m["provisional"] for m in own["minutes"])
+    assert own["totals"]["provisional"] is True
+
+
+def test_bad_calibration_file_is_refused(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["score", SHORT, "--vehicle-calibration", str(bad)]) == 2
+    assert "vehicle calibration lacks" in capsys.readouterr().err

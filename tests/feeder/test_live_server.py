@@ -1,0 +1,204 @@
+"""The feeder against the real server (uvicorn in its own process on 127.0.0.1, the test's migrated database):
+a simulated ECU on a virtual bus streamed live, its first minute's leaf at an SSE client within 2 s of the
+minute's end, and the whole-trip score replacing the live minutes; a real capture replayed into a server that is
+SIGKILLed and restarted (at once, and after 10 s unreachable) ends with every decoded sample stored exactly once."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+from sqlalchemy import select
+
+from app.feeder.sim_ecu import SIM_DBC
+from app.models import StreamSample
+from tests.feeder.conftest import CAPTURE, decode_log
+from tests.live_server import SseReader, free_port
+from tests.samples import ROOT
+
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
+
+MAIN = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
+
+
+class ServerProcess:
+    """``uvicorn app.main:create_app`` in a child process with the test's database and data folder."""
+
+    def __init__(self, database_url: str, data_dir, port: int, **settings) -> None:
+        self.port = port
+        self.env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "ECOLEAF_DATABASE_URL": database_url,
+            "ECOLEAF_DATA_DIR": str(data_dir),
+            "ECOLEAF_RATE_LIMIT_PER_MINUTE": "0",
+            "ECOLEAF_LIVE_POLL_S": "0.1",
+            **{f"ECOLEAF_{k.upper()}": str(v) for k, v in settings.items()},
+        }
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> ServerProcess:
+        cmd = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1",
+               "--port", str(self.port), "--log-level", "warning", "--timeout-graceful-shutdown", "1"]  # fmt: skip
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
+        deadline = time.monotonic() + 90
+        while True:
+            assert self.proc.poll() is None, self.proc.stderr.read().decode()[-3000:]
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, "the server did not answer within 90 s"
+            time.sleep(0.2)
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+            self.proc.stderr.close()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+            self.proc.stderr.close()
+
+
+@pytest.fixture
+def server_factory(database_url, tmp_path):
+    made: list[ServerProcess] = []
+
+    def make(**settings) -> ServerProcess:
+        server = ServerProcess(database_url, tmp_path / "var", free_port(), **settings)
+        made.append(server)
+        return server
+
+    yield make
+    for server in made:
+        server.stop()
+
+
+def _feed(args: list[str], state_dir) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [
+        *MAIN,
+        "feed",
+        *args,
+        "--state-dir",
+        str(state_dir),
+        "--max-backoff-s",
+        "1",
+        "--progress-s",
+        "0.5",
+        "--json",
+    ]
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _stop(proc: subprocess.Popen) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()
+
+
+def test_a_live_minutes_leaf_reaches_an_sse_client_within_2_s_and_the_whole_trip_replaces_it(
+    server_factory, tenant, tmp_path
+):
+    server = server_factory(stream_idle_timeout_s=4, live_sweep_s=1).start()
+    sse = SseReader(f"{server.url}/api/v1/vehicles/{tenant.vehicle_id}/live", tenant.auth("manager"))
+    feeder = _feed(
+        ["--server", server.url, "--token", tenant.tokens["vehicle"], "--interface", "virtual", "--channel",
+         f"live-{tmp_path.name}", "--sim", "urban", "--sim-duration-s", "150", "--sim-speed", "1x", "--dbc",
+         str(SIM_DBC), "--pids-per-request", "6", "--rate-hz", "10", "--batch-s", "0.3"],
+        tmp_path / "feeder",
+    )  # fmt: skip
+    try:
+        first_minute = sse.wait(lambda e: any(k == "minute" for _, _, k, _ in e), 150)
+        _, err = _stop(feeder)
+        assert first_minute, f"no live minute within 150 s; feeder: {err[-2000:]}"
+        scored = sse.wait(lambda e: any(d.get("state") == "scored" for _, _, _, d in e), 60)
+    finally:
+        _stop(feeder)
+        sse.close()
+    arrival, _, _, minute = next(e for e in sse.events if e[2] == "minute")
+    assert minute["minute_index"] == 0 and minute["leaf"] in ("green", "yellow", "red")
+    delay = arrival - minute["t_end_unix_s"]
+    print(f"the first live leaf reached the SSE client {delay:.2f} s after its minute ended")
+    assert delay < 2.0, f"the leaf arrived {delay:.2f} s after the minute's end"
+    assert scored, [(k, d.get("state")) for _, _, k, d in sse.events]
+    trip_id = minute["trip_id"]
+    trip = httpx.get(f"{server.url}/api/v1/trips/{trip_id}", headers=tenant.auth("manager")).json()
+    minutes = httpx.get(f"{server.url}/api/v1/trips/{trip_id}/minutes", headers=tenant.auth("manager")).json()
+    assert (trip["live"], trip["status"]) == (False, "scored")
+    assert trip["samples_received"] > 600 and trip["source_format"] == "stream"
+    assert minutes["items"] and not any(m["explanation"].get("live") for m in minutes["items"])
+    assert [k for _, _, k, _ in sse.events].count("minute") >= 1
+
+
+@pytest.fixture(scope="module")
+def expected():
+    return decode_log(CAPTURE).samples
+
+
+def _stored(session_factory, vehicle_id: int) -> list[tuple[int, float, dict]]:
+    with session_factory() as session:
+        rows = session.execute(
+            select(StreamSample.seq, StreamSample.unix_s, StreamSample.data)
+            .where(StreamSample.vehicle_id == vehicle_id)
+            .order_by(StreamSample.seq)
+        ).all()
+    return [tuple(r) for r in rows]
+
+
+@pytest.mark.parametrize("unreachable_s", [0.0, 10.0])
+def test_a_replayed_capture_survives_a_sigkilled_server_and_is_stored_exactly_once(
+    server_factory, tenant, session_factory, tmp_path, expected, unreachable_s
+):
+    server = server_factory().start()
+    feeder = _feed(
+        ["--server", server.url, "--token", tenant.tokens["vehicle"], "--log", str(CAPTURE), "--speed", "50x",
+         "--batch-s", "0.5"],
+        tmp_path / "feeder",
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 90
+        while len(_stored(session_factory, tenant.vehicle_id)) < 2000:
+            assert time.monotonic() < deadline and feeder.poll() is None, "the first batches did not arrive"
+            time.sleep(0.1)
+        server.kill()  # mid-stream: whatever was committed is acknowledged or will be again
+        at_kill = len(_stored(session_factory, tenant.vehicle_id))
+        time.sleep(unreachable_s)
+        server.start()
+        out, err = feeder.communicate(timeout=180)
+    finally:
+        _stop(feeder)
+    assert feeder.returncode == 0, err[-2000:]
+    assert 2000 <= at_kill < len(expected)
+    events = [json.loads(line) for line in out.splitlines()]
+    assert events[-1]["event"] == "done" and events[-1]["queued"] == 0 and events[-1]["quarantined"] == 0
+    rows = _stored(session_factory, tenant.vehicle_id)
+    assert [seq for seq, _, _ in rows] == list(range(1, len(expected) + 1))  # each sample once, none lost
+    assert [(t, data) for _, t, data in rows] == [(e.t, e.values) for e in expected]
+    problems = [e["message"] for e in events if e["event"] == "problem"]
+    assert any("retrying with backoff" in p for p in problems)
