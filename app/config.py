@@ -100,6 +100,24 @@ class Settings(BaseSettings):
     live_event_retention_s: float = Field(
         86400.0, gt=0, description="Live events older than this are deleted by the sweeper [s]."
     )
+    calibration_min_new_minutes: float = Field(
+        0.0,
+        ge=0,
+        description="A vehicle is recalibrated (a calibrate_vehicle job) once a trip of it is scored and its trips "
+        "uploaded since its active calibration hold this many minutes [min]; 0 (the default until issue 10's "
+        "replay and mismatch targets are met): only on request (POST /api/v1/vehicles/{id}/calibration).",
+    )
+    calibration_max_hours: float = Field(
+        100.0,
+        gt=0,
+        description="A vehicle calibration uses its newest scored trips up to this many hours of driving [h].",
+    )
+    calibration_self_calibrate: bool = Field(
+        False,
+        description="Score a trip of a vehicle without an active calibration with a calibration fitted on the "
+        "trip itself (minutes provisional); false (the default, as `ecoleaf score` without --self-calibrate): the "
+        "vehicle's profile and the fleet's fuel model.",
+    )
 
     @model_validator(mode="after")
     def _refuse_default_secret_in_production(self) -> Settings:

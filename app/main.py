@@ -24,12 +24,14 @@ from app.api.routes import (
     traccar,
     trajectories,
     trips,
+    vehicle_calibrations,
 )
 from app.api.security_headers import SecurityHeadersMiddleware
 from app.config import Settings, get_settings
 from app.db import make_engine, make_session_factory
 from app.frontend import pages
 from app.jobs import load_handlers, make_executor
+from app.observability import RequestContextMiddleware, install_log_redaction, instrument_jobs
 from app.services.live import LiveSweeper
 from app.services.live_hub import LiveHub
 
@@ -46,6 +48,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.rate_limiter = make_rate_limiter(resolved)
         app.state.login_rate_limiter = make_rate_limiter(resolved, resolved.login_attempts_per_minute)
         load_handlers()
+        instrument_jobs()  # the job run time histogram of /metrics
         app.state.executor = make_executor(resolved, app.state.session_factory)
         app.state.executor.start()
         app.state.live_hub = LiveHub(app.state.session_factory, resolved)
@@ -71,9 +74,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(RequestContextMiddleware)  # outermost: X-Request-ID, access log, upload counters
+    install_log_redaction()
     for module in (health, fleets, trips, pems, column_mappings, reports, trajectories, library, exports):
         app.include_router(module.router)
     app.include_router(fuel_models.router)
+    app.include_router(vehicle_calibrations.router)  # a vehicle's calibration versions and jobs
     for module in (stream, live, traccar):  # streaming, live leaves (SSE), the Traccar bridge
         app.include_router(module.router)
     docs.install(app)

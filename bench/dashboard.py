@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import random
+import re
 import sqlite3
 import sys
 import tempfile
@@ -44,16 +45,21 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sqlalchemy import func, select
 from sqlalchemy.engine import make_url
 
 from app.config import Settings
 from app.db import SQLITE_MMAP_BYTES, make_engine, make_session_factory, migrate, unit_of_work
-from app.models import Trip
+from app.engine.synth.traffic import make_trip, write_canonical_csv
+from app.models import MinuteScore, Trip, Vehicle
 from app.services import reports, tenancy
 from app.services.auth import Principal
+from app.services.security import hash_password
 from app.services.trip_totals import minute_totals
 
 START = datetime(2026, 11, 1, tzinfo=UTC)
@@ -61,7 +67,7 @@ STAMP = "%Y-%m-%d %H:%M:%S.%f"
 OVERVIEW_TARGET_S, SUMMARY_TARGET_S = 0.300, 0.200
 PROFILES = {"diesel_mpv": 2.64, "petrol_compact": 2.31}
 LAYOUT = (
-    "chrono"  # rows in upload order (fleet_rows); part of the kept database's name, so a change rebuilds it
+    "chrono2"  # rows in upload order (fleet_rows); part of the kept database's name, so a change rebuilds it
 )
 SAMPLE = ROOT / "data" / "samples" / "carscanner-volvo-v40" / "2019-03-06 07-14-35.csv"
 
@@ -151,7 +157,7 @@ TRIP_COLUMNS = (
     "id, fleet_id, vehicle_id, driver_id, status, source_format, filename, blob_sha256, size_bytes, started_at, "
     "duration_s, distance_km, fuel_l, signals, problems, segments, fuel_source, created_at, updated_at, "
     "minutes_green, minutes_yellow, minutes_red, minutes_unscored, scored_fuel_l, scored_eco_l, saved_l, "
-    "scored_distance_km, quality_grade, quality"
+    "scored_distance_km, max_excess_l, quality_grade, quality"
 )
 MINUTE_COLUMNS = (
     "trip_id, minute_index, t_start_s, observed_l, eco_l, model_ratio, ratio, leaf, reason, explanation, "
@@ -249,6 +255,7 @@ def fleet_rows(drivers: int, days: int, minutes: int) -> Iterator[tuple[list[tup
                     t.eco_l,
                     t.saved_l,
                     t.distance_km,
+                    t.max_excess_l,
                     "A",
                     quality,
                 )
@@ -280,7 +287,7 @@ def build_sqlite(path: Path, drivers: int, days: int, minutes: int) -> None:
         vehicles,
     )
     con.executemany("INSERT INTO drivers (id, fleet_id, name, created_at) VALUES (?, 1, ?, ?)", people)
-    marks = ", ".join("?" * 29)
+    marks = ", ".join("?" * 30)
     for trips, rows in fleet_rows(drivers, days, minutes):
         con.executemany(f"INSERT INTO trips ({TRIP_COLUMNS}) VALUES ({marks})", trips)
         con.executemany(
@@ -399,6 +406,16 @@ def overview_sql(dialect: str) -> str:
     )
 
 
+def narrow_select_sql(dialect: str) -> str:
+    """The statement the service runs: the matching trips' keys and stored totals, no grouping (it groups the
+    rows itself; SQLite's GROUP BY sorts)."""
+    return (
+        f"SELECT t.driver_id, t.vehicle_id, {_DAY[dialect]}, t.minutes_green, t.minutes_yellow, t.minutes_red, "
+        "t.minutes_unscored, t.scored_fuel_l, t.scored_eco_l, t.saved_l, t.scored_distance_km "
+        f"FROM trips t WHERE {_where(dialect)}"
+    )
+
+
 def three_statements_sql(dialect: str) -> list[str]:
     """The same figures as three ``GROUP BY`` statements, each reading the trips again (for reference)."""
     sums = (
@@ -477,6 +494,18 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
         f"({three_s / peer_s:.2f}x)",
         flush=True,
     )
+    narrow = narrow_select_sql(dialect)
+
+    def narrow_peer() -> None:
+        cur.execute(narrow, both)
+        cur.fetchall()
+
+    narrow_s = best_of(args.repeat, narrow_peer)
+    print(
+        f"(a2) plain SQL, the service's own statement (the trips' totals, ungrouped): {narrow_s * 1000:.1f} ms "
+        f"({cpu('narrow_peer')})",
+        flush=True,
+    )
 
     engine = make_engine(url)
     factory = make_session_factory(engine)
@@ -497,18 +526,22 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
     assert overview.totals.green == sum(int(r[3]) for r in peer_days)  # the peer's figures
     assert abs(overview.totals.fuel_l - sum(float(r[7]) for r in peer_days)) < 1e-9 * overview.totals.fuel_l
     print(
-        f"(b) services.reports.fleet_overview: {service_s * 1000:.1f} ms ({service_s / peer_s:.2f}x the peer; "
+        f"(b) services.reports.fleet_overview: {service_s * 1000:.1f} ms ({service_s / peer_s:.2f}x the peer, "
+        f"{service_s / narrow_s:.2f}x its own statement; "
         f"{cpu('service')}); "
         f"{len(overview.drivers)} drivers, {len(overview.days)} days, {len(overview.vehicles)} vehicles",
         flush=True,
     )
 
+    password = "bench dashboard password"
     with unit_of_work(factory) as session:
         fleet = tenancy.get_fleet(session, principal)
-        user = tenancy.create_user(
-            session, fleet, f"bench-{time.time_ns()}@bench.test", "manager", password=None
-        )
+        email = f"bench-{time.time_ns()}@bench.test"
+        user = tenancy.create_user(session, fleet, email, "manager", password=None)
+        user.password_hash = hash_password(password)
         token = tenancy.create_token(session, user=user).plaintext
+        car = session.get(Vehicle, 1)
+        vehicle_token = tenancy.create_token(session, vehicle=car).plaintext
     with factory() as session:
         trip_id = session.scalar(
             reports.trip_totals_query(principal, where).with_only_columns(Trip.id).limit(1)
@@ -522,7 +555,12 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
 
     var = tempfile.TemporaryDirectory(prefix="ecoleaf-bench-dashboard-var-")
     settings = Settings(
-        _env_file=None, data_dir=Path(var.name), database_url=url, workers=0, rate_limit_per_minute=0
+        _env_file=None,
+        data_dir=Path(var.name),
+        database_url=url,
+        jobs_inline=True,
+        rate_limit_per_minute=0,
+        login_attempts_per_minute=0,
     )
     params = {"from": date_from.isoformat(), "to": date_to.isoformat()}
     headers = {"Authorization": f"Bearer {token}"}
@@ -544,11 +582,68 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
 
         summary_api()
         summary_api_s = best_of(args.repeat, summary_api)
-    ok_overview = api_s < OVERVIEW_TARGET_S
+
+        # the pages, signed in through the login form as a browser is
+        form = client.get("/login", headers={"Accept": "text/html"})
+        csrf = re.search(r'name="csrf_token" value="([^"]+)"', form.text).group(1)
+        signed = client.post(
+            "/login",
+            data={"email": email, "password": password, "csrf_token": csrf},
+            headers={"Accept": "text/html"},
+            follow_redirects=False,
+        )
+        assert signed.status_code == 303, signed.text
+
+        def fleet_page() -> None:
+            r = client.get("/fleet", params=params, headers={"Accept": "text/html"})
+            assert r.status_code == 200 and "Drivers by green share" in r.text, r.text[:500]
+            out["fleet_bytes"] = len(r.content)
+
+        fleet_page()
+        fleet_page_s = best_of(args.repeat, fleet_page)
+
+        # a one-hour trip scored by the service (its trace and the eco-driver's trajectory stored, as the
+        # trip page reads them); its upload time is today, outside the fleet's 30 days
+        hour, _ = make_trip("highway", 3600.0, rng=np.random.default_rng(5))
+        with tempfile.TemporaryDirectory() as tmp:
+            data = write_canonical_csv(hour, Path(tmp) / "hour.csv").read_bytes()
+        up = client.post(
+            "/api/v1/trips",
+            files={"file": ("hour.csv", data, "text/csv")},
+            data={"driver_id": "1"},
+            headers={"Authorization": f"Bearer {vehicle_token}"},
+        )
+        assert up.status_code == 202, up.text
+        hour_id = up.json()["id"]
+        scored = client.get(f"/api/v1/trips/{hour_id}", headers=headers).json()
+        assert scored["status"] == "scored", scored
+
+        def trip_page() -> None:
+            r = client.get(f"/trips/{hour_id}", headers={"Accept": "text/html"})
+            assert r.status_code == 200 and "Minute by minute" in r.text, r.text[:500]
+            out["trip_bytes"] = len(r.content)
+
+        trip_page()
+        trip_page_s = best_of(args.repeat, trip_page)
+        with factory() as session:
+            hour_minutes = session.scalar(
+                select(func.count()).select_from(MinuteScore).where(MinuteScore.trip_id == hour_id)
+            )
+    ok_overview = api_s < OVERVIEW_TARGET_S and fleet_page_s < OVERVIEW_TARGET_S
     print(
-        f"(c) GET /api/v1/fleet/overview: {api_s * 1000:.1f} ms ({api_s / peer_s:.2f}x the peer; {cpu('api')}), "
+        f"(c) GET /api/v1/fleet/overview: {api_s * 1000:.1f} ms ({api_s / peer_s:.2f}x the peer, "
+        f"{api_s / narrow_s:.2f}x the service's statement; {cpu('api')}), "
         f"{out['bytes'] / 1024:.0f} KiB JSON; target < {OVERVIEW_TARGET_S * 1000:.0f} ms: "
         f"{'met' if ok_overview else f'MISSED by {(api_s - OVERVIEW_TARGET_S) * 1000:.0f} ms'}",
+        flush=True,
+    )
+
+    ok_fleet_page = fleet_page_s < OVERVIEW_TARGET_S
+    print(
+        f"(c2) GET /fleet (the page, server-side): {fleet_page_s * 1000:.1f} ms ({fleet_page_s / peer_s:.2f}x the "
+        f"peer, {fleet_page_s / narrow_s:.2f}x the service's statement; {cpu('fleet_page')}), "
+        f"{out['fleet_bytes'] / 1024:.0f} KiB HTML; target < {OVERVIEW_TARGET_S * 1000:.0f} ms: "
+        f"{'met' if ok_fleet_page else f'MISSED by {(fleet_page_s - OVERVIEW_TARGET_S) * 1000:.0f} ms'}",
         flush=True,
     )
 
@@ -591,10 +686,28 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
         f"{'met' if ok_summary else f'MISSED by {(summary_api_s - SUMMARY_TARGET_S) * 1000:.0f} ms'}",
         flush=True,
     )
+
+    def trip_page_peer() -> None:
+        cur.execute(summary_stmt, (hour_id,))
+        out["hour_rows"] = cur.fetchall()
+
+    trip_page_peer()
+    trip_page_peer_s = best_of(args.repeat, trip_page_peer)
+    assert len(out["hour_rows"]) == hour_minutes >= 59
+    ok_trip_page = trip_page_s < SUMMARY_TARGET_S
+    print(
+        f"(f) GET /trips/{{id}} (the page) of a one-hour trip scored by the service ({hour_minutes} minutes, "
+        f"the trace and the eco-driver's trajectory plotted): {trip_page_s * 1000:.1f} ms "
+        f"({cpu('trip_page')}), {out['trip_bytes'] / 1024:.0f} KiB HTML; its minute rows alone (peer) "
+        f"{trip_page_peer_s * 1000:.2f} ms ({trip_page_s / trip_page_peer_s:.0f}x); target < "
+        f"{SUMMARY_TARGET_S * 1000:.0f} ms: "
+        f"{'met' if ok_trip_page else f'MISSED by {(trip_page_s - SUMMARY_TARGET_S) * 1000:.0f} ms'}",
+        flush=True,
+    )
     cur.close()
     con.close()
     print(f"   {load()}", flush=True)
-    return ok_overview and ok_summary
+    return ok_overview and ok_summary and ok_trip_page
 
 
 def main() -> int:

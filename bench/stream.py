@@ -19,7 +19,16 @@ stored) and doubled (stored twice: impossible by the primary key, counted anyway
 minutes are not scored live (the storage path alone). Otherwise every vehicle's minute is scored as it closes
 (one job per vehicle and minute), on the same two cores.
 
-Run: ``.venv/bin/python bench/stream.py [--vehicles 1000] [--duration-s 90] [--server-workers 1]``
+The peer, in the same run and under the same load (``--peer``, on by default): :func:`peer_app`, a bare ASGI
+application under the same uvicorn that inflates the batch, parses its lines, INSERTs the same rows with
+``ON CONFLICT DO NOTHING`` into a copy of ``stream_samples`` through psycopg (async, a pool of 8 connections),
+commits and acknowledges — durable storage and exactly-once with nothing else (no token look-up, no live trip,
+no validation of columns). The ratios ecoleaf / peer are printed.
+
+PostgreSQL: ``--database-url``, else ``ECOLEAF_BENCH_POSTGRES_URL``, else the throwaway server on port
+``--pg-port`` (54413).
+
+Run: ``.venv/bin/python bench/stream.py [--vehicles 1000] [--duration-s 60] [--server-workers 1] [--no-peer]``
 """
 
 from __future__ import annotations
@@ -53,13 +62,13 @@ def _free_port() -> int:
 class ThrowawayPostgres:
     """A PostgreSQL server in a temporary folder (``runuser -u postgres`` when run as root)."""
 
-    def __init__(self) -> None:
+    def __init__(self, port: int | None = None) -> None:
         bins = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
         if not bins:
             raise SystemExit("no PostgreSQL binaries under /usr/lib/postgresql: pass --database-url")
         self.bin = bins[-1]
         self.dir = Path(tempfile.mkdtemp(prefix="ecoleaf-bench-pg-"))
-        self.port = _free_port()
+        self.port = port or _free_port()
         self.run_as = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
 
     def _run(self, *args: str) -> None:
@@ -134,12 +143,16 @@ def count_stored(url: str) -> dict[int, tuple[int, int, int]]:
     engine = make_engine(url)
     try:
         with engine.connect() as conn:
-            query = select(
-                StreamSample.vehicle_id,
-                func.count(),
-                func.count(func.distinct(StreamSample.seq)),
-                func.max(StreamSample.seq),
-            ).group_by(StreamSample.vehicle_id)
+            query = (
+                select(
+                    StreamSample.vehicle_id,
+                    func.count(),
+                    func.count(func.distinct(StreamSample.seq)),
+                    func.max(StreamSample.seq),
+                )
+                .where(StreamSample.feeder_id != WARM_UP_FEEDER)
+                .group_by(StreamSample.vehicle_id)
+            )
             return {v: (rows, distinct, top) for v, rows, distinct, top in conn.execute(query)}
     finally:
         engine.dispose()
@@ -270,6 +283,111 @@ async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: f
     return stats
 
 
+PEER_TABLE = "bench_peer_samples"
+#: the feeder of the warm-up batches (left out of the counts)
+WARM_UP_FEEDER = "bench-warm-up"
+PEER_INSERT = (
+    f"INSERT INTO {PEER_TABLE} (vehicle_id, feeder_id, seq, session, unix_s, data) "
+    "VALUES (%s, %s, %s, %s, %s, %s) ON CONFLICT DO NOTHING"
+)
+
+
+def _peer_dsn() -> str:
+    return os.environ["BENCH_PEER_DSN"]
+
+
+class _PeerPool:
+    """A fixed pool of async psycopg connections (psycopg_pool is not a dependency)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.queue: asyncio.Queue | None = None
+
+    async def get(self):
+        if self.queue is None:
+            import psycopg
+
+            self.queue = asyncio.Queue()
+            for _ in range(self.size):
+                self.queue.put_nowait(await psycopg.AsyncConnection.connect(_peer_dsn()))
+        return await self.queue.get()
+
+
+_peer_pool = _PeerPool(8)
+_peer_tokens: dict[str, int] = {}
+
+
+async def peer_app(scope, receive, send) -> None:
+    """The peer: POST with a gzip NDJSON batch -> the rows INSERTed and committed -> ``{"acked": [[a, b]]}``."""
+    if scope["type"] == "lifespan":
+        while True:
+            message = await receive()
+            if message["type"] == "lifespan.startup":
+                _peer_tokens.update(json.loads(Path(os.environ["BENCH_PEER_TOKENS"]).read_text()))
+                await send({"type": "lifespan.startup.complete"})
+            elif message["type"] == "lifespan.shutdown":
+                await send({"type": "lifespan.shutdown.complete"})
+                return
+    headers = dict(scope["headers"])
+    vehicle_id = _peer_tokens[headers[b"authorization"].decode().removeprefix("Bearer ")]
+    body = bytearray()
+    while True:
+        message = await receive()
+        body += message.get("body", b"")
+        if not message.get("more_body"):
+            break
+    lines = gzip.decompress(bytes(body)).decode().splitlines()
+    header = json.loads(lines[0])
+    rows, seqs = [], []
+    for line in lines[1:]:
+        obj = json.loads(line)
+        seq, t = obj.pop("seq"), obj.pop("t")
+        seqs.append(seq)
+        rows.append((vehicle_id, header["feeder"], seq, header["session"], t, json.dumps(obj)))
+    conn = await _peer_pool.get()
+    try:
+        async with conn.cursor() as cur:
+            await cur.executemany(PEER_INSERT, rows)
+        await conn.commit()
+    finally:
+        _peer_pool.queue.put_nowait(conn)
+    answer = json.dumps({"acked": [[min(seqs), max(seqs)]]}).encode()
+    await send({"type": "http.response.start", "status": 200,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(answer)).encode())]})  # fmt: skip
+    await send({"type": "http.response.body", "body": answer})
+
+
+def make_peer_table(url: str) -> None:
+    from sqlalchemy import text
+
+    from app.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text(f"DROP TABLE IF EXISTS {PEER_TABLE}"))
+            conn.execute(text(f"CREATE TABLE {PEER_TABLE} (LIKE stream_samples INCLUDING ALL)"))
+    finally:
+        engine.dispose()
+
+
+def count_peer(url: str) -> dict[int, tuple[int, int, int]]:
+    from sqlalchemy import text
+
+    from app.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            query = text(
+                f"SELECT vehicle_id, count(*), count(DISTINCT seq), max(seq) FROM {PEER_TABLE} "
+                f"WHERE feeder_id != '{WARM_UP_FEEDER}' GROUP BY vehicle_id"
+            )
+            return {v: (rows, distinct, top) for v, rows, distinct, top in conn.execute(query)}
+    finally:
+        engine.dispose()
+
+
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
@@ -279,24 +397,151 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
+def _wait_listening(port: int, server: subprocess.Popen) -> None:
+    deadline = time.time() + 120
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1):
+                return
+        except OSError:
+            if time.time() > deadline or server.poll() is not None:
+                raise SystemExit("the server did not start") from None
+            time.sleep(0.3)
+
+
+def warm_up(port: int, vehicle: tuple[int, str], procs, quiet_cpu: float = 0.15, limit_s: float = 90.0):
+    """One batch of feeder ``bench-warm-up``, then wait until the servers use less than ``quiet_cpu`` of a core
+    for 2 s in a row (a process's one-time work: imports, compiling the live scorer's kernels): (seconds, CPU
+    seconds) it took, so that the figures are of the steady state."""
+    vid, token = vehicle
+    v = Vehicle(0, vid, token, 10.0, 1.0)
+    v.header = json.dumps({"feeder": WARM_UP_FEEDER, "session": 1, "source": "bench/stream.py"})
+    body, _ = v.batch(time.time())
+    request = (
+        f"POST /api/v1/stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {v.auth}\r\n"
+        f"Content-Type: application/x-ndjson\r\nContent-Encoding: gzip\r\nContent-Length: {len(body)}\r\n\r\n"
+    ).encode() + body
+
+    async def post() -> int:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            return (await _exchange(reader, writer, request))[0]
+        finally:
+            writer.close()
+
+    t0, cpu0 = time.time(), sum(tree_cpu_seconds(p.pid) for p in procs)
+    status = asyncio.run(post())
+    if status != 200:
+        raise SystemExit(f"the warm-up batch got HTTP {status}")
+    quiet, last = 0, cpu0
+    while quiet < 4 and time.time() - t0 < limit_s:
+        time.sleep(0.5)
+        cpu = sum(tree_cpu_seconds(p.pid) for p in procs)
+        quiet = quiet + 1 if cpu - last < quiet_cpu * 0.5 else 0
+        last = cpu
+    return time.time() - t0, last - cpu0
+
+
+def run_phase(name: str, cmds: list[list[str]], env: dict, fleet, args, port: int, counter) -> dict:
+    """Start ``cmds`` (the first is the HTTP server on ``port``), drive the fleet into it, stop them, count."""
+    procs: list[subprocess.Popen] = []
+    try:
+        for i, cmd in enumerate(cmds):
+            procs.append(
+                subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=None if i == 0 else subprocess.DEVNULL)
+            )
+        _wait_listening(port, procs[0])
+        stats_warm = warm_up(port, fleet[0], procs)
+        vehicles = [Vehicle(i, vid, tok, args.rate_hz, args.batch_s) for i, (vid, tok) in enumerate(fleet)]
+        load_before = os.getloadavg()
+        cpu_server0 = sum(tree_cpu_seconds(p.pid) for p in procs)
+        cpu_self0 = resource.getrusage(resource.RUSAGE_SELF)
+        stats = asyncio.run(load(vehicles, port, args.duration_s, args.batch_s))
+        cpu_self1 = resource.getrusage(resource.RUSAGE_SELF)
+        stats["cpu_server"] = sum(tree_cpu_seconds(p.pid) for p in procs) - cpu_server0
+        stats["load"] = (load_before[0], os.getloadavg()[0])
+    finally:
+        for proc in reversed(procs):
+            proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    stored = counter()
+    stats["warm_up"] = stats_warm
+    stats["cpu_client"] = (cpu_self1.ru_utime + cpu_self1.ru_stime) - (
+        cpu_self0.ru_utime + cpu_self0.ru_stime
+    )
+    lost = doubled = gaps = unacked = 0
+    for v in vehicles:
+        rows, distinct, top = stored.get(v.vehicle_id, (0, 0, 0))
+        doubled += rows - distinct
+        if distinct != top:  # not the unbroken 1..top: a number is missing somewhere
+            gaps += 1
+        lost += max(0, v.acked_to - min(distinct, top))
+        unacked += v.seq - v.acked_to
+    stats.update(name=name, lost=lost, doubled=doubled, gaps=gaps, unacked=unacked,
+                 rows=sum(r for r, _, _ in stored.values()))  # fmt: skip
+    lat = stats["latency"]
+    stats["p50"], stats["p99"], stats["max"] = pct(lat, 0.5), pct(lat, 0.99), max(lat)
+    stats["sps"] = stats["acked"] / stats["elapsed_s"]
+    return stats
+
+
+def report(stats: dict, args) -> None:
+    print(f"[{stats['name']}] samples acknowledged: {stats['acked']:,} = {stats['sps']:,.0f} samples/s "
+          f"(offered {args.vehicles * args.rate_hz:,.0f}/s; the slowest vehicle ended "
+          f"{stats['behind']:.1f} s behind its schedule)")  # fmt: skip
+    print(f"[{stats['name']}] acknowledgement latency: p50 {stats['p50'] * 1000:.0f} ms, p99 "
+          f"{stats['p99'] * 1000:.0f} ms, max {stats['max'] * 1000:.0f} ms over {stats['requests']:,} requests "
+          f"({stats['retries']} retried: {stats['statuses'] or 'none'})")  # fmt: skip
+    print(f"[{stats['name']}] lost (acknowledged, not stored): {stats['lost']}; doubled (stored twice): "
+          f"{stats['doubled']}; vehicles with a gap in their numbers: {stats['gaps']}; never acknowledged by the "
+          f"end: {stats['unacked']}; stored rows {stats['rows']:,}")  # fmt: skip
+    print(f"[{stats['name']}] warm-up before the load (one batch, then until the server is quiet): "
+          f"{stats['warm_up'][0]:.0f} s, {stats['warm_up'][1]:.0f} CPU seconds")  # fmt: skip
+    print(f"[{stats['name']}] load average {stats['load'][0]:.1f} before, {stats['load'][1]:.1f} after; CPU "
+          f"seconds: server {stats['cpu_server']:.0f}, load generator {stats['cpu_client']:.0f} over "
+          f"{stats['elapsed_s']:.0f} s")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicles", type=int, default=1000)
-    ap.add_argument("--duration-s", type=float, default=90.0)
+    ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--batch-s", type=float, default=1.0)
     ap.add_argument("--server-workers", type=int, default=1, help="uvicorn processes")
-    ap.add_argument("--database-url", default=None)
+    ap.add_argument("--database-url", default=os.environ.get("ECOLEAF_BENCH_POSTGRES_URL"))
+    ap.add_argument("--pg-port", type=int, default=54413, help="port of the throwaway PostgreSQL")
     ap.add_argument("--no-live-minutes", action="store_true", help="store only: no minute scored live")
+    ap.add_argument("--no-peer", dest="peer", action="store_false", help="ecoleaf only, no bare-INSERT peer")
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, _interrupt)  # clean up (servers, throwaway PostgreSQL) on SIGTERM too
 
-    pg = None if args.database_url else ThrowawayPostgres()
-    url = args.database_url or pg.start()
+    pg = None if args.database_url else ThrowawayPostgres(args.pg_port)
+    try:
+        url = args.database_url or pg.start()
+    except BaseException:
+        if pg is not None:
+            pg.stop()  # removes its folder (a port in use, say)
+        raise
     data_dir = Path(tempfile.mkdtemp(prefix="ecoleaf-bench-data-"))
-    procs: list[subprocess.Popen] = []
     try:
         fleet = make_fleet(url, args.vehicles)
+        uvicorn = [sys.executable, "-m", "uvicorn", "--host", "127.0.0.1", "--log-level", "warning", "--workers",
+                   str(args.server_workers), "--backlog", "4096", "--timeout-graceful-shutdown", "2"]  # fmt: skip
+        phases = []
+        if args.peer:
+            make_peer_table(url)
+            tokens = data_dir / "peer-tokens.json"
+            tokens.write_text(json.dumps({tok: vid for vid, tok in fleet}))
+            port = _free_port()
+            env = {**os.environ, "BENCH_PEER_DSN": url.replace("postgresql+psycopg://", "postgresql://"),
+                   "BENCH_PEER_TOKENS": str(tokens)}  # fmt: skip
+            cmd = [*uvicorn, "--app-dir", str(ROOT / "bench"), "--port", str(port), "stream:peer_app"]
+            phases.append(run_phase("peer", [cmd], env, fleet, args, port, lambda: count_peer(url)))
         port = _free_port()
         env = {
             **os.environ,
@@ -308,73 +553,28 @@ def main() -> None:
         }
         if args.no_live_minutes:
             env["ECOLEAF_LIVE_MAX_MINUTE_AGE_S"] = "0"
-        cmd = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1", "--port",
-               str(port), "--log-level", "warning", "--workers", str(args.server_workers), "--backlog", "4096",
-               "--timeout-graceful-shutdown", "2"]  # fmt: skip
-        server = subprocess.Popen(cmd, cwd=ROOT, env=env)
-        procs.append(server)
+        cmds = [[*uvicorn, "--port", str(port), "--factory", "app.main:create_app"]]
         if args.server_workers > 1:
-            worker = [
-                sys.executable,
-                "-c",
-                "import sys; from app.cli import main; sys.exit(main())",
-                "worker",
-            ]
-            procs.append(subprocess.Popen(worker, cwd=ROOT, env=env, stdout=subprocess.DEVNULL))
-        deadline = time.time() + 120
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.1", port), timeout=1):
-                    break
-            except OSError:
-                if time.time() > deadline or server.poll() is not None:
-                    raise SystemExit("the server did not start") from None
-                time.sleep(0.3)
-        time.sleep(2.0)
-        vehicles = [Vehicle(i, vid, tok, args.rate_hz, args.batch_s) for i, (vid, tok) in enumerate(fleet)]
-        load_before = os.getloadavg()
-        cpu_server0 = sum(tree_cpu_seconds(p.pid) for p in procs)
-        cpu_self0 = resource.getrusage(resource.RUSAGE_SELF)
-        stats = asyncio.run(load(vehicles, port, args.duration_s, args.batch_s))
-        cpu_self1 = resource.getrusage(resource.RUSAGE_SELF)
-        cpu_server = sum(tree_cpu_seconds(p.pid) for p in procs) - cpu_server0
-        load_after = os.getloadavg()
-        stored = count_stored(url)
+            cmds.append(
+                [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "worker"]
+            )
+        phases.append(run_phase("ecoleaf", cmds, env, fleet, args, port, lambda: count_stored(url)))
     finally:
-        for proc in reversed(procs):
-            proc.send_signal(signal.SIGTERM)
-        for proc in procs:
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
         if pg is not None:
             pg.stop()
         shutil.rmtree(data_dir, ignore_errors=True)
 
-    lost = doubled = gaps = 0
-    for v in vehicles:
-        rows, distinct, top = stored.get(v.vehicle_id, (0, 0, 0))
-        doubled += rows - distinct
-        if distinct != top:  # not the unbroken 1..top: a number is missing somewhere
-            gaps += 1
-        lost += max(0, v.acked_to - min(distinct, top))
-    elapsed = stats["elapsed_s"]
-    lat = stats["latency"]
-    client_cpu = (cpu_self1.ru_utime + cpu_self1.ru_stime) - (cpu_self0.ru_utime + cpu_self0.ru_stime)
     live = "off (--no-live-minutes)" if args.no_live_minutes else "on (one job per vehicle and minute)"
-    print(f"vehicles: {args.vehicles} at {args.rate_hz:g} Hz in {args.batch_s:g} s batches for {args.duration_s:g} s; "
-          f"server: {args.server_workers} uvicorn process(es), PostgreSQL, live minutes {live}")  # fmt: skip
-    print(f"samples acknowledged: {stats['acked']:,} = {stats['acked'] / elapsed:,.0f} samples/s "
-          f"(offered {args.vehicles * args.rate_hz:,.0f}/s; the slowest vehicle ended "
-          f"{stats['behind']:.1f} s behind its schedule)")  # fmt: skip
-    print(f"acknowledgement latency: p50 {pct(lat, 0.5) * 1000:.0f} ms, p99 {pct(lat, 0.99) * 1000:.0f} ms, "
-          f"max {max(lat) * 1000:.0f} ms over {stats['requests']:,} requests ({stats['retries']} retried: "
-          f"{stats['statuses'] or 'none'})")  # fmt: skip
-    print(f"lost (acknowledged, not stored): {lost}; doubled (stored twice): {doubled}; vehicles with a gap in "
-          f"their numbers: {gaps}; stored rows {sum(r for r, _, _ in stored.values()):,}")  # fmt: skip
-    print(f"machine: {os.cpu_count()} cores, load average {load_before[0]:.1f} before, {load_after[0]:.1f} after; "
-          f"CPU seconds: server {cpu_server:.0f}, load generator {client_cpu:.0f} over {elapsed:.0f} s")  # fmt: skip
+    print(f"vehicles: {args.vehicles} at {args.rate_hz:g} Hz in {args.batch_s:g} s batches for {args.duration_s:g} s "
+          f"per phase; ecoleaf: {args.server_workers} uvicorn process(es), PostgreSQL (fsync on), live minutes "
+          f"{live}; machine: {os.cpu_count()} cores")  # fmt: skip
+    for stats in phases:
+        report(stats, args)
+    if len(phases) == 2:
+        peer, ours = phases
+        print(f"ratios ecoleaf / peer: samples/s {ours['sps'] / peer['sps']:.2f}, p50 {ours['p50'] / peer['p50']:.1f}, "
+              f"p99 {ours['p99'] / peer['p99']:.1f}, server CPU seconds "
+              f"{ours['cpu_server'] / max(peer['cpu_server'], 1e-9):.1f}")  # fmt: skip
 
 
 if __name__ == "__main__":

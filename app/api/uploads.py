@@ -3,7 +3,9 @@
 Accepts ``multipart/form-data`` (file in field ``file``, other fields as form fields) or a raw body
 (``?filename=`` and the other fields as query parameters). ``Content-Encoding: gzip``, ``.gz`` files
 and single-file ``.zip`` archives are inflated through a bounded reader: past ``max_inflated_bytes``
-the upload is refused with 413 before the whole output is produced.
+the upload is refused with 413 before the whole output is produced, and so is one that inflates more than
+``MAX_INFLATE_RATIO`` times its packed size once past ``RATIO_FLOOR_BYTES`` (a decompression bomb: 200 KB of
+gzip that would be 200 MB of CSV stops after 20 MB, in a fraction of a second).
 
 The request body itself is bounded while it streams in, with or without ``Content-Length``: a raw
 body stops at ``max_upload_bytes``, a multipart body (parsed from the ASGI messages through a
@@ -29,6 +31,10 @@ from app.errors import PayloadTooLarge, UnprocessableContent
 CHUNK = 1024 * 1024
 MULTIPART_OVERHEAD = 64 * 1024
 GZIP_MAGIC = b"\x1f\x8b"
+#: A compressed upload may inflate to at most this many times its packed size (real trip logs: 3-20x)...
+MAX_INFLATE_RATIO = 100
+#: ...once it is past this size; smaller outputs are bounded by ``max_inflated_bytes`` alone [bytes].
+RATIO_FLOOR_BYTES = 16 * 1024 * 1024
 ZIP_MAGIC = b"PK\x03\x04"
 
 
@@ -47,8 +53,23 @@ def _too_large(limit: int, what: str) -> PayloadTooLarge:
     return PayloadTooLarge(f"The {what} exceeds the limit of {limit} bytes.", limit_bytes=limit)
 
 
-def inflate_gzip(data: bytes, limit: int) -> bytes:
-    """Decompress gzip ``data`` (all members), refusing output larger than ``limit`` bytes."""
+def _bomb(limit: int, packed: int, filename: str | None) -> PayloadTooLarge:
+    return PayloadTooLarge(
+        f"The upload inflates more than {MAX_INFLATE_RATIO} times its compressed size of {packed} bytes "
+        f"(past {limit} bytes): a compression ratio no trip log has; refused as a decompression bomb.",
+        limit_bytes=limit,
+        filename=filename,
+    )
+
+
+def _ratio_limit(limit: int, packed: int) -> int:
+    return min(limit, max(RATIO_FLOOR_BYTES, MAX_INFLATE_RATIO * packed))
+
+
+def inflate_gzip(data: bytes, limit: int, filename: str | None = None) -> bytes:
+    """Decompress gzip ``data`` (all members), refusing output larger than ``limit`` bytes or than the
+    ratio limit (``MAX_INFLATE_RATIO`` times the packed size, past ``RATIO_FLOOR_BYTES``)."""
+    bound = _ratio_limit(limit, len(data))
     out = bytearray()
     pending = data
     while pending:
@@ -57,8 +78,12 @@ def inflate_gzip(data: bytes, limit: int) -> bytes:
             while pending:
                 chunk = inflater.decompress(pending, CHUNK)
                 out += chunk
-                if len(out) > limit:
-                    raise _too_large(limit, "decompressed upload")
+                if len(out) > bound:
+                    raise (
+                        _bomb(bound, len(data), filename)
+                        if bound < limit
+                        else _too_large(limit, "decompressed upload")
+                    )
                 pending = inflater.unconsumed_tail
                 if inflater.eof:
                     break
@@ -70,8 +95,10 @@ def inflate_gzip(data: bytes, limit: int) -> bytes:
     return bytes(out)
 
 
-def inflate_zip(data: bytes, limit: int) -> tuple[bytes, str]:
-    """The one file inside a zip archive, read with a bounded reader; returns (bytes, member name)."""
+def inflate_zip(data: bytes, limit: int, filename: str | None = None) -> tuple[bytes, str]:
+    """The one file inside a zip archive, read with a bounded reader (the same limits as
+    :func:`inflate_gzip`); returns (bytes, member name)."""
+    bound = _ratio_limit(limit, len(data))
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
         members = [m for m in archive.infolist() if not m.is_dir()]
@@ -84,8 +111,12 @@ def inflate_zip(data: bytes, limit: int) -> tuple[bytes, str]:
         with archive.open(members[0]) as fh:
             while chunk := fh.read(CHUNK):
                 out += chunk
-                if len(out) > limit:
-                    raise _too_large(limit, "decompressed upload")
+                if len(out) > bound:
+                    raise (
+                        _bomb(bound, len(data), filename)
+                        if bound < limit
+                        else _too_large(limit, "decompressed upload")
+                    )
         return bytes(out), members[0].filename.rsplit("/", 1)[-1]
     except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
         raise UnprocessableContent(f"The zip archive is corrupt: {exc}.", code="bad-compression") from exc
@@ -98,20 +129,20 @@ def decode(data: bytes, filename: str, content_encoding: str | None, limit: int)
             f"Content-Encoding {content_encoding!r} is not supported (use gzip).", code="bad-compression"
         )
     if content_encoding and content_encoding.strip().lower() in ("gzip", "x-gzip"):
-        data = inflate_gzip(data, limit)
+        data = inflate_gzip(data, limit, filename)
     lower = filename.lower()
     if lower.endswith(".gz"):
         if data[:2] != GZIP_MAGIC:
             raise UnprocessableContent(
                 f"{filename} is named .gz but is not gzip data.", code="bad-compression"
             )
-        data, filename = inflate_gzip(data, limit), filename[:-3]
+        data, filename = inflate_gzip(data, limit, filename), filename[:-3]
     elif lower.endswith(".zip"):
         if data[:4] != ZIP_MAGIC:
             raise UnprocessableContent(
                 f"{filename} is named .zip but is not a zip archive.", code="bad-compression"
             )
-        data, filename = inflate_zip(data, limit)
+        data, filename = inflate_zip(data, limit, filename)
     if len(data) > limit:
         raise _too_large(limit, "decompressed upload")
     return data, filename
@@ -180,7 +211,11 @@ async def read_upload(request: Request, settings: SettingsDep) -> UploadBody:
         data = await _read_limited(request.stream(), limit)
         fields = dict(request.query_params)
         filename = fields.pop("filename", "")
-    filename = filename.replace("\\", "/").rsplit("/", 1)[-1].strip()
+    # the name as a label, never a path: its last component, without control characters; "." and ".." are none
+    filename = filename.replace("\\", "/").rsplit("/", 1)[-1]
+    filename = "".join(ch for ch in filename if ch.isprintable()).strip()
+    if not filename.strip("."):
+        filename = ""
     if not filename:
         raise UnprocessableContent(
             "The upload needs a file name (multipart filename or ?filename=) to tell its format.",

@@ -21,9 +21,11 @@ from app.frontend import (
     plotly_assets,
     routes_drivers,
     routes_fleet,
+    routes_fuel_models,
     routes_library,
     routes_trips,
     routes_uploads,
+    routes_validation,
     routes_vehicles,
 )
 from app.frontend.shell import (
@@ -47,9 +49,11 @@ ROUTERS = (
     routes_fleet.router,
     routes_drivers.router,
     routes_trips.router,
+    routes_fuel_models.router,
     routes_library.router,
     routes_uploads.router,
     routes_vehicles.router,
+    routes_validation.router,
     live.router,
 )
 

@@ -23,6 +23,9 @@ router = APIRouter(include_in_schema=False)
 
 #: the worst minutes listed of one trip (GET /api/v1/fleet/worst-minutes?per_trip=2)
 WORST_PER_TRIP = 2
+#: the ranking shows this many drivers at each end (the best and those to coach) unless ``?ranking=all``; the
+#: exports have every driver. A 1,000-driver table was 900 KiB of HTML and 0.13 s of rendering.
+RANKING_ENDS = 50
 
 
 def leaf_mix_figure(element_id: str, days, *, label: str) -> figures.Figure | None:
@@ -50,6 +53,11 @@ def fleet_page(request: Request, login: PageLogin, session: SessionDep) -> Respo
         overview.days,
         label="Minutes per leaf (green, yellow, red, unscored) for each day, stacked.",
     )
+    drivers = overview.drivers
+    hidden = 0
+    if request.query_params.get("ranking") != "all" and len(drivers) > 2 * RANKING_ENDS:
+        hidden = len(drivers) - 2 * RANKING_ENDS
+        drivers = drivers[:RANKING_ENDS] + drivers[-RANKING_ENDS:]
     return render_page(
         request,
         "fleet.html",
@@ -58,6 +66,9 @@ def fleet_page(request: Request, login: PageLogin, session: SessionDep) -> Respo
         form=form,
         choices=choices(session, principal),
         overview=overview,
+        ranking=drivers,
+        ranking_hidden=hidden,
+        ranking_all_url=str(request.url.include_query_params(ranking="all")),
         worst=worst,
         leaf_mix=mix,
         export_query=form.api_query(),

@@ -8,6 +8,10 @@ address) selects a minute and shows its numbers and its reasons in words with th
 time axis of speed, the car ahead's speed, gap, pedal, RPM and fuel rate with the eco-driver's simulated ones
 overlaid, and the GPS track when the trace has one, coloured by leaf (``GET /api/v1/trips/{id}/trajectory``).
 Unscored minutes are in the strip with their reason, and a minute the scoring marks provisional says so.
+Its data quality (``quality``) is the grade with its meaning and reasons in words, the checks that could not run,
+the unscored minutes' data problems, and per-signal figures (collapsed). Admins, managers and viewers see the
+trip's PEMS validations (links to ``/pems/{id}``, app/frontend/routes_validation.py); admins and managers upload a
+PEMS export from the page (static/pems-upload.js posts it to ``POST /api/v1/trips/{id}/pems``).
 """
 
 from __future__ import annotations
@@ -22,9 +26,10 @@ from app.api.deps import SessionDep, StorageDep
 from app.errors import NotFound
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
+from app.frontend.quality_view import trip_quality
 from app.frontend.shell import PageLogin
 from app.models import Driver, Vehicle
-from app.services import reports, trajectories, trips
+from app.services import pems, reports, trajectories, trips
 
 router = APIRouter(include_in_schema=False)
 
@@ -118,6 +123,7 @@ def trip_page(
     vehicle = session.get(Vehicle, trip.vehicle_id)
     driver = session.get(Driver, trip.driver_id) if trip.driver_id is not None else None
     strip = [{k: v[k] for k in ("index", "t_start_s", "t_end_s", "leaf")} for v in views]
+    staff = principal.has_role("admin", "manager", "viewer")  # who may read PEMS validations (their pages)
     return render_page(
         request,
         "trip.html",
@@ -134,4 +140,10 @@ def trip_page(
         vehicle=vehicle,
         driver=driver,
         options=choices(session, principal),
+        quality=trip_quality(trip.quality_grade, trip.quality),
+        validations=pems.list_validations(session, trip) if staff else [],
+        show_pems=staff,
+        can_upload_pems=principal.has_role("admin", "manager"),
+        pems_fuels=pems.FUEL_CHOICES,
+        pems_default_fuel=pems.default_fuel(vehicle) if vehicle else None,
     )

@@ -3,7 +3,9 @@
 Each vehicle as ``GET /api/v1/vehicles`` lists it (name, vehicle-dynamics profile, the class whose eco library
 it shares), its fuel type and CO₂ factor and its totals over the filter form's dates (``GET
 /api/v1/fleet/overview``'s ``vehicles``), and the data quality of its trips (``GET
-/api/v1/vehicles/{id}/quality``: trips per grade A–D and the most common findings).
+/api/v1/vehicles/{id}/quality``: trips per grade A–D with their share of the vehicle's trips, and the most common
+findings). Admins, managers and viewers also see each vehicle's PEMS verdict (``GET /api/v1/vehicles/{id}/pems``)
+with a link to its validation page ``/vehicles/{id}/validation`` (app/frontend/routes_validation.py).
 """
 
 from __future__ import annotations
@@ -14,9 +16,11 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
 from app.api.deps import SessionDep
+from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
+from app.frontend.quality_view import GRADE_WORDS, grade_shares
 from app.frontend.shell import PageLogin
-from app.services import quality, reports, tenancy
+from app.services import pems, quality, reports, tenancy
 
 router = APIRouter(include_in_schema=False)
 
@@ -39,6 +43,7 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         )
         for vehicle in vehicles
     ]
+    staff = principal.has_role("admin", "manager", "viewer")
     return render_page(
         request,
         "vehicles.html",
@@ -47,4 +52,8 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         form=form,
         choices=choices(session, principal),
         rows=rows,
+        shares={row[0].id: grade_shares(row[4]) for row in rows},
+        grade_words=GRADE_WORDS,
+        slot_words=figures.slot_words,
+        pems_by_vehicle={v.id: pems.vehicle_pems(session, principal, v) for v in vehicles} if staff else {},
     )

@@ -20,6 +20,8 @@ from app.config import Settings
 JobHandler = Callable[[Session, int, Settings], None]
 
 SCORE_TRIP = "score_trip"
+#: a vehicle's calibration from its trips (app/services/vehicle_calibration.py; by job id)
+CALIBRATE_VEHICLE = "calibrate_vehicle"
 
 JOB_HANDLERS: dict[str, JobHandler] = {}
 #: kinds whose handler is called with the job's id instead of its trip id
@@ -45,7 +47,12 @@ def load_handlers() -> None:
     """Import the service modules that register handlers (a missing optional module is skipped)."""
     import importlib
 
-    for module in ("app.services.scoring", "app.services.fuel_model_fits", "app.services.live"):
+    for module in (
+        "app.services.scoring",
+        "app.services.fuel_model_fits",
+        "app.services.live",
+        "app.services.vehicle_calibration",
+    ):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as exc:

@@ -8,8 +8,15 @@ from app.models.pems import PemsValidation
 from app.models.stream import LIVE_EVENT_KINDS, LiveEvent, StreamSample
 from app.models.tenancy import ROLES, ApiToken, ColumnMapping, Driver, Fleet, User, UserSession, Vehicle
 from app.models.trip import LEAVES, TRIP_STATUSES, MinuteScore, Trip
+from app.models.vehicle_calibration import (
+    CALIBRATION_STATUSES,
+    VehicleCalibrationJob,
+    VehicleCalibrationVersion,
+    VehicleTripCalibrationStats,
+)
 
 __all__ = [
+    "CALIBRATION_STATUSES",
     "JOB_STATUSES",
     "LEAVES",
     "LIVE_EVENT_KINDS",
@@ -36,5 +43,8 @@ __all__ = [
     "UserSession",
     "UtcDateTime",
     "Vehicle",
+    "VehicleCalibrationJob",
+    "VehicleCalibrationVersion",
+    "VehicleTripCalibrationStats",
     "utcnow",
 ]

@@ -67,6 +67,9 @@ class Trip(TimestampMixin, Base):
     scored_eco_l: Mapped[float | None] = mapped_column(Float)  # Σ eco-driver litres of the scored minutes
     saved_l: Mapped[float | None] = mapped_column(Float)  # Σ max(observed - eco, 0) over the scored minutes
     scored_distance_km: Mapped[float | None] = mapped_column(Float)  # distance of the scored minutes
+    # the most litres one scored minute used above the eco-driver (None: no such minute); the worst-minutes list
+    # reads the trips with the largest first (app/services/minute_reports.py)
+    max_excess_l: Mapped[float | None] = mapped_column(Float)
     #: data-quality grade A-D and its reasons and per-signal figures (app.engine.quality)
     quality_grade: Mapped[str | None] = mapped_column(String(1))
     quality: Mapped[dict[str, Any] | None] = mapped_column(JSON)
@@ -102,3 +105,7 @@ class MinuteScore(CreatedMixin, Base):
     reason: Mapped[str | None] = mapped_column(Text)
     explanation: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     fuel_source: Mapped[str | None] = mapped_column(String(20))
+    #: the vehicle calibration version it was scored with (vehicle_calibrations.version); None: none stored
+    calibration_version: Mapped[int | None]
+    #: scored with a calibration from too little data (the trip's own, or a provisional vehicle version)
+    provisional: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))

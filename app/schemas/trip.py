@@ -200,6 +200,14 @@ class MinuteRead(BaseModel):
         description="Where observed_l comes from: the trip's fuel_source when the minute has fuel samples, "
         "else none; null for minutes scored before it was recorded."
     )
+    provisional: bool = Field(
+        False,
+        description="Scored with a calibration from too little data: the trip's own (the vehicle has no "
+        "calibration yet) or a provisional version of the vehicle's.",
+    )
+    calibration_version: int | None = Field(
+        None, description="The vehicle calibration version the minute was scored with (null: none stored)."
+    )
     explanation: dict = Field(
         description="Plain-words reasons with the litres each cost (`reasons`: [{message, litres}]), the eco "
         "parameters used (`eco_entry`), distances [m], mean speed [km/h], smallest simulated gap [m]."

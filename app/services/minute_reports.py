@@ -8,6 +8,12 @@ including the start of the newest matching trip (a trip starting at or after ``n
 dates are the trips', as in every report), so that the week shown is the last week with driving in the
 range, not an empty calendar week. A minute where the driver beat the eco-driver saves nothing and is never
 listed; ``per_trip`` keeps at most that many minutes of one trip (its worst).
+
+Only the minutes of a few trips are ranked: the ``limit`` worst minutes come from at most ``limit`` trips, and a
+trip whose worst minute (``trips.max_excess_l``, stored with the trip's totals) is below that of ``limit`` other
+trips cannot hold one of them (those trips' worst minutes come first, at most ``per_trip`` ≥ 1 each). So the
+trips of the window whose ``max_excess_l`` is at least the ``limit``-th largest are the candidates (ties
+included), and their minutes are ranked — the same answer as ranking every minute of the window.
 """
 
 from __future__ import annotations
@@ -88,6 +94,18 @@ def worst_minutes(
     start = newest - timedelta(days=days)
     if where.date_from is not None and where.date_from > start:
         start = where.date_from
+    threshold = session.scalar(
+        filtered_trips(select(Trip.max_excess_l), principal, where)
+        .where(Trip.max_excess_l > 0, TRIP_WHEN >= start)
+        .order_by(Trip.max_excess_l.desc())
+        .offset(limit - 1)
+        .limit(1)
+    )  # the limit-th largest worst minute of a trip (None: fewer trips than limit have one)
+    candidates = filtered_trips(select(Trip.id), principal, where).where(
+        Trip.max_excess_l >= (threshold if threshold is not None else 0.0),
+        Trip.max_excess_l > 0,
+        TRIP_WHEN >= start,
+    )
     excess = MinuteScore.observed_l - MinuteScore.eco_l
     order = (excess.desc(), MinuteScore.ratio.desc(), MinuteScore.trip_id, MinuteScore.minute_index)
     query = (
@@ -95,7 +113,7 @@ def worst_minutes(
         .join(Trip, Trip.id == MinuteScore.trip_id)
         .join(Vehicle, Vehicle.id == Trip.vehicle_id)
         .outerjoin(Driver, Driver.id == Trip.driver_id)
-        .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, TRIP_WHEN >= start)
+        .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, MinuteScore.trip_id.in_(candidates))
     )
     query = filtered_trips(query, principal, where)
     if per_trip is not None:
@@ -103,7 +121,7 @@ def worst_minutes(
         ranked = filtered_trips(
             select(MinuteScore.id, place)
             .join(Trip, Trip.id == MinuteScore.trip_id)
-            .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, TRIP_WHEN >= start),
+            .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, MinuteScore.trip_id.in_(candidates)),
             principal,
             where,
         ).subquery()

@@ -14,8 +14,8 @@ minutes that have both the driver's and the eco-driver's litres):
 
 A trip's summary sums its minute rows (:func:`app.services.trip_totals.minute_totals`); the scoring job stores the
 same sums on the trip row when it writes the minutes, and every report over many trips sums those stored trip
-totals in SQL (:func:`grouped_totals`: a ``GROUP BY`` over ``trips`` per driver, vehicle or UTC day; no minute
-row is read). The fleet overview is one statement (the matching trips read once, grouped three ways), the grand
+totals (:func:`grouped_totals`: one narrow ``SELECT`` over ``trips``, grouped per driver, vehicle or UTC day; no
+minute row is read). The fleet overview reads the matching trips once and groups them three ways, the grand
 total the sum of its days; a driver's ISO weeks are the sums of their days. A day or ISO week is that of the
 trip's start (UTC; the upload time when the start is unknown, as in the trip list's date filter). Tenancy is the
 trip list's (:func:`app.services.trips.visible_trips`): a driver user's figures cover only their own trips, a
@@ -37,15 +37,10 @@ from sqlalchemy import (
     Date,
     String,
     and_,
-    case,
-    cast,
     func,
-    literal,
-    literal_column,
-    null,
     or_,
     select,
-    union_all,
+    type_coerce,
 )
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session
@@ -373,94 +368,87 @@ def iso_weeks(when: pd.Series) -> pd.Series:
     return iso["year"].astype(str) + "-W" + iso["week"].astype(str).str.zfill(2)
 
 
-def co2_factor_sql(profiles: Iterable[str]):
-    """CO₂ factor [kg/l] of a trip's vehicle as SQL over ``vehicles`` (joined): ``CASE vehicles.profile WHEN
-    'diesel_mpv' THEN 2.64 ...`` over ``profiles`` (the fleet's) of known fuel (:func:`co2_factor`); NULL for a
-    vehicle of unknown fuel."""
-    known = {p: f for p in sorted(set(profiles)) if (f := co2_factor(p)) is not None}
-    if not known:
-        return null()
-    return case({p: literal(f) for p, f in known.items()}, value=Vehicle.profile)
-
-
 GROUP_KEYS = ("driver", "vehicle", "day")
 """What :func:`grouped_totals` groups by: the trip's driver, vehicle, or UTC day of its start."""
 
-_KEY_PARSERS: dict[str, Callable[[str], Any]] = {"driver": int, "vehicle": int, "day": date.fromisoformat}
+_SUMMED = ("green", "yellow", "red", "unscored", "fuel_l", "eco_l", "saved_l", "distance_km")
+
+
+def _day(key: Any) -> date:
+    return key if isinstance(key, date) else date.fromisoformat(key)
+
+
+_KEY_PARSERS: dict[str, Callable[[Any], Any]] = {"driver": int, "vehicle": int, "day": _day}
 
 
 def grouped_totals(
-    session: Session, principal: Principal, where: TripFilter, *by: str, factor=None
+    session: Session,
+    principal: Principal,
+    where: TripFilter,
+    *by: str,
+    factors: Mapping[int, float | None] | None = None,
 ) -> dict[str, dict[Any, Totals]]:
     """{``by`` key: {driver id | vehicle id | UTC day: :class:`Totals`}} of the visible trips matching
     ``where`` (``by``: keys of :data:`GROUP_KEYS`; trips without a driver are left out of ``"driver"``).
 
-    One statement: the matching trips' stored totals, read once into a materialized CTE (one scan of the wide
-    trip rows; SQLite ≥ 3.35, PostgreSQL ≥ 12), then one ``GROUP BY`` per key over it, ``UNION ALL``. CO₂ sums
-    factor · litres over the trips of vehicles of known fuel (None when the group has none); ``factor`` is
-    :func:`co2_factor_sql` of the fleet's profiles (made here when not given)."""
+    One ``SELECT`` of the matching trips' stored totals (narrow: keys, counts, litres; no JSON column is read),
+    grouped here once per key. SQL ``GROUP BY`` was the slower way on SQLite, which aggregates by sorting
+    (BENCHMARKS.md, dashboard): the rows are few (one per trip) and their sums cheap. CO₂ sums factor · litres
+    over the trips of vehicles of known fuel (None when the group has none); ``factors`` is {vehicle id: CO₂
+    [kg/l] or None} (:func:`vehicle_names`; read here when not given)."""
     if not by or any(b not in GROUP_KEYS for b in by):
         raise ValueError(f"by must name keys of {GROUP_KEYS}, got {by!r}")
-    if factor is None:
-        factor = co2_factor_sql(p for _, p, _ in vehicle_names(session, principal.fleet_id).values())
-    fuel, saved = (func.coalesce(c, 0.0) for c in (Trip.scored_fuel_l, Trip.saved_l))
-    rows = (
-        select(
-            Trip.driver_id.label("driver"),
-            Trip.vehicle_id.label("vehicle"),
-            utc_day(TRIP_WHEN).label("day"),
-            *_COUNTS,
-            *_LITRES,
-            (factor * fuel).label("co2_kg"),
-            (factor * saved).label("saved_co2_kg"),
-        )
-        .select_from(Trip)
-        # every trip has its vehicle (FK NOT NULL); LEFT keeps trips the outer loop of SQLite's plan
-        .outerjoin(Vehicle, Vehicle.id == Trip.vehicle_id)
-    )
-    scope = filtered_trips(rows, principal, where).cte("scope").prefix_with("MATERIALIZED")
-    parts = []
-    for name in by:
-        key = scope.c[name]
-        part = select(
-            literal_column(f"'{name}'"),
-            cast(key, String),
-            func.count(),
-            *(func.coalesce(func.sum(scope.c[c.key]), 0) for c in _COUNTS),
-            *(func.coalesce(func.sum(scope.c[c.key]), 0.0) for c in _LITRES),
-            func.sum(scope.c.co2_kg),
-            func.sum(scope.c.saved_co2_kg),
-        ).group_by(key)
-        parts.append(part.where(key.is_not(None)) if name == "driver" else part)
+    if factors is None:
+        factors = {vid: f for vid, (_, _, f) in vehicle_names(session, principal.fleet_id).items()}
+    query = select(
+        Trip.driver_id,
+        Trip.vehicle_id,
+        type_coerce(utc_day(TRIP_WHEN), String),  # SQLite: the text, no per-row date parsing
+        *_COUNTS,
+        *_LITRES,
+    ).select_from(Trip)
+    # Core rows through the session's connection: no ORM row loading for 30,000 trips
+    rows = session.connection().execute(filtered_trips(query, principal, where)).all()
     out: dict[str, dict[Any, Totals]] = {name: {} for name in by}
-    for (
-        name,
-        k,
-        n,
-        green,
-        yellow,
-        red,
-        unscored,
-        fuel_l,
-        eco_l,
-        saved_l,
-        km,
-        co2,
-        saved_co2,
-    ) in session.execute(parts[0] if len(parts) == 1 else union_all(*parts)):
-        out[name][_KEY_PARSERS[name](k)] = Totals(
-            trips=int(n),
-            green=int(green),
-            yellow=int(yellow),
-            red=int(red),
-            unscored=int(unscored),
-            fuel_l=float(fuel_l),
-            eco_l=float(eco_l),
-            saved_l=float(saved_l),
-            distance_km=float(km),
-            co2_kg=None if co2 is None else float(co2),
-            saved_co2_kg=None if saved_co2 is None else float(saved_co2),
-        )
+    if not rows:
+        return out
+    columns = list(zip(*rows, strict=True))
+    vehicles, which = np.unique(np.asarray(columns[1], dtype=np.int64), return_inverse=True)
+    known = np.array([factors.get(int(v)) for v in vehicles], dtype=np.float64)[which]  # None → NaN
+    frame = pd.DataFrame(
+        {
+            "driver": np.asarray(columns[0], dtype=np.float64),  # NaN: no driver
+            "vehicle": vehicles[which],
+            "day": np.asarray(columns[2], dtype=object),
+            **{
+                name: np.asarray(col, dtype=np.float64)
+                for name, col in zip(_SUMMED, columns[3:], strict=True)
+            },
+        }
+    )  # None → NaN in the float columns: a trip not scored yet adds 0
+    frame["co2_kg"] = known * np.nan_to_num(frame["fuel_l"].to_numpy())
+    frame["saved_co2_kg"] = known * np.nan_to_num(frame["saved_l"].to_numpy())
+    for name in by:
+        groups = frame.groupby(name, sort=False, dropna=True)
+        sums = groups[list(_SUMMED)].sum()
+        co2 = groups[["co2_kg", "saved_co2_kg"]].sum(min_count=1)
+        n = groups.size()
+        for key, s, c, count in zip(
+            sums.index, sums.itertuples(index=False), co2.itertuples(index=False), n.to_numpy(), strict=True
+        ):
+            out[name][_KEY_PARSERS[name](key)] = Totals(
+                trips=int(count),
+                green=int(s.green),
+                yellow=int(s.yellow),
+                red=int(s.red),
+                unscored=int(s.unscored),
+                fuel_l=float(s.fuel_l),
+                eco_l=float(s.eco_l),
+                saved_l=float(s.saved_l),
+                distance_km=float(s.distance_km),
+                co2_kg=None if pd.isna(c.co2_kg) else float(c.co2_kg),
+                saved_co2_kg=None if pd.isna(c.saved_co2_kg) else float(c.saved_co2_kg),
+            )
     return out
 
 
@@ -575,11 +563,11 @@ def driver_ranking(session: Session, principal: Principal, where: TripFilter) ->
 
 def fleet_overview(session: Session, principal: Principal, where: TripFilter) -> Overview:
     """Drivers ranked by green share, leaf mix per day, vehicles with their totals (module docstring): one
-    statement grouping the trips' stored totals per driver, vehicle and day; the grand total is the sum of the
+    read of the trips' stored totals grouped per driver, vehicle and day; the grand total is the sum of the
     days."""
     vehicles = vehicle_names(session, principal.fleet_id)
-    factor = co2_factor_sql(profile for _, profile, _ in vehicles.values())
-    groups = grouped_totals(session, principal, where, "driver", "vehicle", "day", factor=factor)
+    factors = {vid: f for vid, (_, _, f) in vehicles.items()}
+    groups = grouped_totals(session, principal, where, "driver", "vehicle", "day", factors=factors)
     vehicle_rows = tuple(
         VehicleTotals(v, vehicles[v][0], vehicles[v][1], fuel_type(vehicles[v][1]), t)
         for v, t in sorted(groups["vehicle"].items())

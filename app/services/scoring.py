@@ -25,7 +25,18 @@ the job runner commits):
 ``minute_scores.explanation`` (JSON, no NaN) holds ``reasons`` [{message, litres [l]}], ``t_end_s`` [s],
 ``predicted_observed_l`` [l], ``distance_m`` and ``eco_distance_m`` [m], ``mean_speed_kmh`` [km/h],
 ``min_eco_gap_m`` [m] (None without a leader: free-flow eco cruise), ``eco_entry`` (the eco ACC parameters
-used, ``EcoEntry.to_dict()``), ``candidate`` (bool) and ``fuel_model`` {id, version, method}.
+used, ``EcoEntry.to_dict()``), ``candidate`` (bool), ``fuel_model`` {id, version, method} (the fleet's model) and,
+when the minute was scored with a vehicle calibration, ``calibration`` {source ``vehicle`` | ``trip``, version,
+engine_version, provisional, fuel_model, replay_error_pct}.
+
+**Vehicle calibrations** (:mod:`app.services.vehicle_calibration`): a vehicle with an active calibration is
+scored with it — the eco car is the calibrated vehicle and both sides of the ratio use its fuel model (the
+engine's ``pipeline.score_trip(calibration=...)``, the path of ``ecoleaf score --vehicle-calibration``); without
+one (and ``calibration_self_calibrate``), with the trip's own calibration (``--self-calibrate``), its minutes
+``provisional``. The minute rows store ``calibration_version`` (the vehicle's version; None for the trip's own
+or none) and ``provisional``. The driver's fleet-model statistics and random effects are kept as before. Called
+by the job (with its settings), a scored trip may queue a ``calibrate_vehicle`` job of its vehicle
+(:func:`app.services.vehicle_calibration.enqueue_if_due`).
 
 The fleet-wide reports sum those trip totals; a trip's own summary sums its minute rows with the same helper.
 A trace that cannot be scored raises :class:`ScoringError` with the reason in plain words;
@@ -55,6 +66,7 @@ from app.models import AccCalibration, DriverEffects, Job, MinuteScore, Trip, Ve
 from app.serialize import json_safe
 from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
+from app.services import vehicle_calibration as vehicle_calibration_service
 from app.services.quality import write_trip_quality
 from app.services.trajectories import write_eco_trajectory
 from app.services.trip_totals import write_trip_totals
@@ -142,8 +154,13 @@ def _f(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _minute_rows(trip_id: int, result: TripScore, model_row) -> list[MinuteScore]:
+def _minute_rows(trip_id: int, result: TripScore, model_row, calibration=None) -> list[MinuteScore]:
+    """The minute rows of ``result``; ``calibration`` (a ``vehicle_calibration.ScoringCalibration``) when the
+    trip was scored with one."""
     rows = []
+    note = None
+    if calibration is not None:
+        note = {**calibration.explanation(), "replay_error_pct": _f(result.totals.get("replay_error_pct"))}
     for m in result.minutes:
         d = m.to_dict()
         explanation = {
@@ -158,6 +175,8 @@ def _minute_rows(trip_id: int, result: TripScore, model_row) -> list[MinuteScore
             "candidate": d["candidate"] is not None,
             "fuel_model": {"id": model_row.id, "version": model_row.version, "method": model_row.method},
         }
+        if note is not None:
+            explanation["calibration"] = note
         rows.append(
             MinuteScore(
                 trip_id=trip_id,
@@ -171,6 +190,8 @@ def _minute_rows(trip_id: int, result: TripScore, model_row) -> list[MinuteScore
                 reason=m.reason,
                 explanation=json_safe(explanation),
                 fuel_source=m.fuel_source,
+                calibration_version=None if calibration is None else calibration.version,
+                provisional=bool(getattr(m, "provisional", False)),
             )
         )
     return rows
@@ -220,9 +241,19 @@ def _upsert_effects(session: Session, driver_id: int, fuel_model_id: int, effect
 
 
 def score_stored_trip(
-    session: Session, storage: Storage, trip_id: int, config: ScoreConfig | None = None
+    session: Session,
+    storage: Storage,
+    trip_id: int,
+    config: ScoreConfig | None = None,
+    *,
+    settings: Settings | None = None,
+    self_calibrate: bool | None = None,
 ) -> TripScore:
     """Score trip ``trip_id`` from its stored trace and persist the results in ``session`` (module docstring).
+
+    ``self_calibrate``: score a vehicle without an active calibration with the trip's own (default
+    ``settings.calibration_self_calibrate``; without settings: off). With ``settings`` (the job), a
+    calibration of the vehicle is queued when enough new data arrived.
 
     Raises
     ------
@@ -253,6 +284,12 @@ def score_stored_trip(
     library = eco_library_service.load_eco_library(
         session, trip.fleet_id, car.vehicle_class, exclude_trip_id=trip.id
     )
+    segments = [(seg["t_start_s"], seg["t_end_s"]) for seg in trip.segments or ()] or None
+    if self_calibrate is None:
+        self_calibrate = settings is not None and settings.calibration_self_calibrate
+    vcal, vcal_warning = vehicle_calibration_service.scoring_calibration(
+        session, trip, trace_df, driver=label, segments=segments, self_calibrate=self_calibrate
+    )
     try:
         result = pipeline.score_trip(
             trace_df,
@@ -262,13 +299,20 @@ def score_stored_trip(
             library,
             driver=label,
             fuel_source=trip.fuel_source,
-            segments=[(seg["t_start_s"], seg["t_end_s"]) for seg in trip.segments or ()] or None,
+            segments=segments,
+            calibration=None if vcal is None else vcal.calibration,
             config=config or ScoreConfig(),
         )
     except ValueError as exc:
         raise ScoringError(_plain_engine_error(exc, trace_df)) from exc
 
     warnings = list(result.warnings)
+    if vcal_warning is not None:
+        warnings.append(vcal_warning)
+    fleet_effects = result.random_effects
+    if vcal is not None and trip.driver_id is not None:
+        # the calibration's driver intercept scored the trip; the driver's fleet-model effects stay the fleet's
+        fleet_effects, _, _ = pipeline.driver_random_effects(active.model, trace_df, profile, label, prior)
     if trip.driver_id is not None:
         trip_stats, warning = trip_fuel_stats(trace_df, profile, active.formula, label)
         if warning is not None and not any(w.startswith("driver statistics not updated") for w in warnings):
@@ -277,15 +321,13 @@ def score_stored_trip(
         total = fuel_model_service.driver_stats_excluding(
             session, trip.driver_id, active.row.id, active.formula
         )
-        effects = fuel_model_service.random_effects_record(
-            active.model, result.random_effects, total, trip.id
-        )
+        effects = fuel_model_service.random_effects_record(active.model, fleet_effects, total, trip.id)
         _upsert_effects(session, trip.driver_id, active.row.id, effects)
 
     session.execute(delete(MinuteScore).where(MinuteScore.trip_id == trip.id))
     session.execute(delete(AccCalibration).where(AccCalibration.trip_id == trip.id))
     session.flush()
-    minute_rows = _minute_rows(trip.id, result, active.row)
+    minute_rows = _minute_rows(trip.id, result, active.row, vcal)
     session.add_all(minute_rows)
     session.add_all(_calibration_rows(trip.id, result))
     write_trip_totals(trip, minute_rows)
@@ -301,12 +343,14 @@ def score_stored_trip(
     )
 
     kept = [p for p in (trip.problems or []) if not str(p).startswith(PROBLEM_PREFIX)]
-    if active.builtin:
+    if active.builtin and vcal is None:
         warnings.append("no fitted fuel model for this fleet: scored with the thesis default model (42)")
     trip.problems = kept + [PROBLEM_PREFIX + w for w in dict.fromkeys(warnings)]
     trip.status = "scored"
     trip.error = None
     session.flush()
+    if settings is not None:
+        vehicle_calibration_service.enqueue_if_due(session, trip, settings)
     write_eco_trajectory(storage, trip.id, result.eco)  # the dashboard's eco overlay, beside the trace
     return result
 
@@ -315,7 +359,7 @@ def score_stored_trip(
 def score_trip_job(session: Session, trip_id: int, settings: Settings) -> None:
     """Job handler of ``score_trip``: score the stored trip with the storage of ``settings``."""
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
-    score_stored_trip(session, storage, trip_id)
+    score_stored_trip(session, storage, trip_id, settings=settings)
 
 
 def enqueue_rescoring(

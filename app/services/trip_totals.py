@@ -7,7 +7,10 @@ totals, the backfill of trips scored before migration 0005, and tests that build
 - ``minutes_green|yellow|red|unscored``: the minutes per leaf;
 - over the **scored** minutes (green, yellow, red): ``scored_fuel_l`` = Σ ``observed_l``, ``scored_eco_l`` =
   Σ ``eco_l`` [l], ``saved_l`` = Σ max(observed_l − eco_l, 0) [l] and ``scored_distance_km`` = Σ
-  ``explanation.distance_m`` / 1000 [km] (a missing litre counts 0, a missing or non-finite distance 0 m).
+  ``explanation.distance_m`` / 1000 [km] (a missing litre counts 0, a missing or non-finite distance 0 m);
+- ``max_excess_l`` = max(observed_l − eco_l) over the scored minutes where it is > 0 [l], None when the driver
+  used no more than the eco-driver in any minute: the fleet's worst minutes are looked for in the trips with the
+  largest (migration 0008 computed it for the trips scored before it).
 
 Trips scored before migration 0005 have NULL litres (and zero counts) until ``ecoleaf backfill-trip-totals``
 (:func:`backfill_trip_totals`) computes them from their stored minute rows; a trip without minute rows keeps
@@ -56,6 +59,7 @@ class MinuteTotals:
     eco_l: float
     saved_l: float
     distance_km: float
+    max_excess_l: float | None = None
 
     @property
     def scored(self) -> int:
@@ -75,6 +79,7 @@ def minute_totals(minutes: Iterable[MinuteLike]) -> MinuteTotals:
     """The totals of a trip's minute rows (module docstring)."""
     counts = dict.fromkeys(LEAF_COLUMNS, 0)
     fuel = eco = saved = distance_m = 0.0
+    worst: float | None = None
     for m in minutes:
         counts[m.leaf] += 1
         if m.leaf not in SCORED_LEAVES:
@@ -82,9 +87,15 @@ def minute_totals(minutes: Iterable[MinuteLike]) -> MinuteTotals:
         observed, eco_l = float(m.observed_l or 0.0), float(m.eco_l or 0.0)
         fuel += observed
         eco += eco_l
-        saved += max(observed - eco_l, 0.0)
+        excess = observed - eco_l
+        saved += max(excess, 0.0)
+        both = m.observed_l is not None and m.eco_l is not None  # as the worst-minutes query reads them
+        if both and excess > 0.0 and (worst is None or excess > worst):
+            worst = excess
         distance_m += minute_distance_m(m.explanation)
-    return MinuteTotals(**counts, fuel_l=fuel, eco_l=eco, saved_l=saved, distance_km=distance_m / 1000.0)
+    return MinuteTotals(
+        **counts, fuel_l=fuel, eco_l=eco, saved_l=saved, distance_km=distance_m / 1000.0, max_excess_l=worst
+    )
 
 
 def write_trip_totals(trip: Trip, minutes: Iterable[MinuteLike]) -> MinuteTotals:
@@ -98,6 +109,7 @@ def write_trip_totals(trip: Trip, minutes: Iterable[MinuteLike]) -> MinuteTotals
     trip.scored_eco_l = totals.eco_l
     trip.saved_l = totals.saved_l
     trip.scored_distance_km = totals.distance_km
+    trip.max_excess_l = totals.max_excess_l
     return totals
 
 

@@ -177,3 +177,53 @@ def test_worst_minutes_of_an_empty_range(client, tenant, other_tenant, session_f
         client.get("/api/v1/fleet/worst-minutes?from=2026-03-01", headers=tenant.auth("admin")).status_code
         == 422
     )
+
+
+@pytest.mark.parametrize(("limit", "per_trip"), [(10, None), (10, 1), (5, 2), (3, None)])
+def test_worst_minutes_equal_ranking_every_minute_of_the_window(
+    client, session_factory, tenant, limit, per_trip
+):
+    """Only the trips with the largest stored worst minute are read (module docstring of
+    app/services/minute_reports.py): the answer must be that of ranking every minute, ties included."""
+    rng = np.random.default_rng(11)
+    every = []  # (excess, ratio, trip id, minute index) of every listed candidate minute in the window
+    leaves = np.array(["green", "yellow", "red", "unscored"])
+    for k in range(24):
+        started = DAY + timedelta(days=float(rng.uniform(-9, 0)))  # some trips fall outside the 7 days
+        minutes = []
+        for _ in range(int(rng.integers(1, 8))):
+            leaf = str(rng.choice(leaves, p=[0.3, 0.35, 0.25, 0.1]))
+            if leaf == "unscored":
+                minutes.append(M("unscored"))
+                continue
+            eco = float(rng.choice([0.10, 0.20, 0.25]))  # few distinct values: ties in excess and ratio
+            minutes.append(M(leaf, round(eco + float(rng.choice([-0.05, 0.0, 0.05, 0.10, 0.15])), 2), eco))
+        trip = add_trip(
+            session_factory,
+            tenant,
+            vehicle_id=tenant.vehicle_id if k % 2 else tenant.other_vehicle_id,
+            driver_id=tenant.driver_id,
+            started_at=started,
+            minutes=minutes,
+        )
+        every.append((started, trip, minutes))
+    newest = max(s for s, _, _ in every)
+    window = newest - timedelta(days=7)
+    ranked = sorted(
+        (
+            (-(m.observed_l - m.eco_l), -(m.observed_l / m.eco_l), trip, i)
+            for started, trip, minutes in every
+            if started >= window
+            for i, m in enumerate(minutes)
+            if m.leaf != "unscored" and m.observed_l - m.eco_l > 1e-12
+        )
+    )
+    expected, per = [], {}
+    for _, _, trip, i in ranked:
+        if per_trip is not None and per.get(trip, 0) >= per_trip:
+            continue
+        per[trip] = per.get(trip, 0) + 1
+        expected.append((trip, i))
+    query = f"?limit={limit}" + (f"&per_trip={per_trip}" if per_trip else "")
+    body = client.get(f"/api/v1/fleet/worst-minutes{query}", headers=tenant.auth("manager")).json()
+    assert [(m["trip_id"], m["minute_index"]) for m in body["items"]] == expected[:limit]

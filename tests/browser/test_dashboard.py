@@ -71,16 +71,9 @@ ROADS = ("highway", "rural", "urban")
 
 
 @pytest.fixture
-def settings(database_url: str, tmp_path: Path) -> Settings:
+def settings(settings: Settings) -> Settings:
     """As tests/conftest.py's, with one job thread: the live server scores what the browser uploads."""
-    return Settings(
-        _env_file=None,
-        data_dir=tmp_path / "var",
-        database_url=database_url,
-        workers=1,
-        jobs_inline=False,
-        rate_limit_per_minute=0,
-    )
+    return settings.model_copy(update={"workers": 1})
 
 
 @dataclass(frozen=True)
@@ -402,9 +395,12 @@ def test_every_page_shows_the_apis_numbers(fleet, live_server, tmp_path):
     ]
     assert [t.get("name") for t in signals["data"][:3]] == ["driver", "eco-driver", "car ahead"]
     speed = [np.nan if v is None else v * 3.6 for v in trajectory["observed"]["speed_mps"]]
-    assert signals["data"][0]["y"] == pytest.approx(speed, rel=1e-9, nan_ok=True)
+    # km/h with 2 decimals (app/frontend/figures.py, _TRIP_DECIMALS) on the trajectory's clock (x0 + i·dx)
+    assert signals["data"][0]["y"] == pytest.approx(speed, abs=0.005 + 1e-9, nan_ok=True)
     eco_speed = [np.nan if v is None else v * 3.6 for v in trajectory["eco"]["speed_mps"]]
-    assert signals["data"][1]["y"] == pytest.approx(eco_speed, rel=1e-9, nan_ok=True)
+    assert signals["data"][1]["y"] == pytest.approx(eco_speed, abs=0.005 + 1e-9, nan_ok=True)
+    clock = signals["data"][0]["x0"] + signals["data"][0]["dx"] * np.arange(len(speed))
+    assert clock == pytest.approx(np.asarray(trajectory["t_s"]) / 60.0, abs=1e-9)
     layout = signals["layout"]
     titled = [layout[k]["title"]["text"] for k in sorted(layout) if re.fullmatch(r"yaxis\d*", k)]
     assert titled[:2] == ["Speed [km/h]", "Gap ahead [m]"]

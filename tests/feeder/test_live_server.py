@@ -122,6 +122,15 @@ def _stop(proc: subprocess.Popen) -> tuple[str, str]:
         return proc.communicate()
 
 
+#: the feeder-side faults (its own SIGKILL, the network cut) and the real-time live test do not depend on the
+#: server's database: they run on the production one only (the server's SIGKILL runs on both), which keeps the CI
+#: run inside its 30 minutes
+ON_POSTGRESQL = pytest.mark.parametrize(
+    "migrated_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)
+
+
+@ON_POSTGRESQL  # real time: the trip is driven at 1x for 150 s
 def test_a_live_minutes_leaf_reaches_an_sse_client_within_2_s_and_the_whole_trip_replaces_it(
     server_factory, tenant, tmp_path
 ):
@@ -161,6 +170,21 @@ def expected():
     return decode_log(CAPTURE).samples
 
 
+def _wait_stored(session_factory, vehicle_id: int, n: int, feeder: subprocess.Popen, timeout_s: float) -> int:
+    """Wait until ``n`` samples of the vehicle are stored (the feeder still running); their count. On failure the
+    assertion says how many were stored after how long and what the feeder said."""
+    t0 = time.monotonic()
+    while (stored := len(_stored(session_factory, vehicle_id))) < n:
+        if feeder.poll() is not None or time.monotonic() - t0 > timeout_s:
+            out, err = _stop(feeder)
+            raise AssertionError(
+                f"{stored} of {n} samples stored after {time.monotonic() - t0:.0f} s (feeder exit "
+                f"{feeder.returncode}): {out[-1500:]} {err[-1500:]}"
+            )
+        time.sleep(0.1)
+    return stored
+
+
 def _stored(session_factory, vehicle_id: int) -> list[tuple[int, float, dict]]:
     with session_factory() as session:
         rows = session.execute(
@@ -182,10 +206,7 @@ def test_a_replayed_capture_survives_a_sigkilled_server_and_is_stored_exactly_on
         tmp_path / "feeder",
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 90
-        while len(_stored(session_factory, tenant.vehicle_id)) < 2000:
-            assert time.monotonic() < deadline and feeder.poll() is None, "the first batches did not arrive"
-            time.sleep(0.1)
+        _wait_stored(session_factory, tenant.vehicle_id, 2000, feeder, 120)
         server.kill()  # mid-stream: whatever was committed is acknowledged or will be again
         at_kill = len(_stored(session_factory, tenant.vehicle_id))
         time.sleep(unreachable_s)
@@ -202,3 +223,87 @@ def test_a_replayed_capture_survives_a_sigkilled_server_and_is_stored_exactly_on
     assert [(t, data) for _, t, data in rows] == [(e.t, e.values) for e in expected]
     problems = [e["message"] for e in events if e["event"] == "problem"]
     assert any("retrying with backoff" in p for p in problems)
+
+
+def _assert_stored_exactly_once(session_factory, vehicle_id: int, expected) -> None:
+    rows = _stored(session_factory, vehicle_id)
+    assert len(rows) == len(expected), (len(rows), len(expected))
+    assert [seq for seq, _, _ in rows] == list(range(1, len(expected) + 1))  # each sample once, none lost
+    assert [(t, data) for _, t, data in rows] == [(e.t, e.values) for e in expected]
+
+
+@ON_POSTGRESQL
+def test_a_replayed_capture_survives_a_sigkilled_feeder_and_is_stored_exactly_once(
+    server_factory, tenant, session_factory, tmp_path, expected
+):
+    server = server_factory().start()
+    args = ["--server", server.url, "--token", tenant.tokens["vehicle"], "--log", str(CAPTURE), "--speed", "50x",
+            "--batch-s", "0.5"]  # fmt: skip
+    first = _feed(args, tmp_path / "feeder")
+    try:
+        _wait_stored(session_factory, tenant.vehicle_id, 2000, first, 120)
+        first.send_signal(
+            signal.SIGKILL
+        )  # mid-replay: decoded, spooled, sent and unsent samples all in flight
+        first_out, _ = first.communicate(timeout=30)
+        at_kill = len(_stored(session_factory, tenant.vehicle_id))
+        second = _feed(args, tmp_path / "feeder")  # the same state folder: the same spool
+        out, err = second.communicate(timeout=180)
+    finally:
+        _stop(first)
+        if "second" in locals():
+            _stop(second)
+    assert first.returncode == -signal.SIGKILL
+    assert not any(json.loads(line)["event"] == "done" for line in first_out.splitlines())
+    assert second.returncode == 0, err[-2000:]
+    assert 2000 <= at_kill < len(expected)
+    events = [json.loads(line) for line in out.splitlines()]
+    assert events[-1]["event"] == "done" and events[-1]["queued"] == 0 and events[-1]["quarantined"] == 0
+    # the second run resumed the log where the spool's last commit left it, not from its first frame
+    assert any(e["event"] == "problem" and "resuming" in e["message"] for e in events)
+    assert 0 < events[-1]["decoded"] < len(expected)
+    _assert_stored_exactly_once(session_factory, tenant.vehicle_id, expected)
+
+
+@ON_POSTGRESQL
+def test_a_replayed_capture_survives_a_10_s_network_cut_and_is_stored_exactly_once(
+    server_factory, tenant, session_factory, tmp_path, expected
+):
+    from tests.feeder.tcp_proxy import TcpProxy
+
+    server = server_factory().start()
+    with TcpProxy(server.port) as proxy:
+        feeder = _feed(
+            ["--server", proxy.url, "--token", tenant.tokens["vehicle"], "--log", str(CAPTURE), "--speed",
+             "100x", "--batch-s", "0.5"],
+            tmp_path / "feeder",
+        )  # fmt: skip
+        try:
+            _wait_stored(session_factory, tenant.vehicle_id, 1000, feeder, 120)
+            # the next answer (of a batch the server has committed) is lost, then the address refuses for 10 s
+            swallowed = proxy.cut()
+            at_cut = len(_stored(session_factory, tenant.vehicle_id))
+            time.sleep(10.0)
+            during_cut = len(_stored(session_factory, tenant.vehicle_id))
+            cut_over = time.time()
+            proxy.restore()
+            out, err = feeder.communicate(timeout=180)
+        finally:
+            _stop(feeder)
+    assert swallowed and proxy.swallowed.startswith(b"HTTP/1.1 200"), proxy.swallowed
+    assert feeder.returncode == 0, err[-2000:]
+    assert 1000 <= at_cut == during_cut < len(expected)  # nothing reached the server while cut
+    events = [json.loads(line) for line in out.splitlines()]
+    assert events[-1]["event"] == "done" and events[-1]["queued"] == 0 and events[-1]["quarantined"] == 0
+    assert events[-1]["decoded"] == len(expected)
+    problems = [e for e in events if e["event"] == "problem"]
+    assert any("retrying with backoff" in e["message"] and e["t"] < cut_over for e in problems)
+    # while the server was unreachable the replay ended and the spool held everything not acknowledged
+    assert any(
+        e["event"] == "progress"
+        and e["server"] != "ok"
+        and e["decoded"] == len(expected)
+        and e["queued"] >= len(expected) - at_cut
+        for e in events
+    ), [(e.get("decoded"), e.get("queued"), e.get("server")) for e in events if e["event"] == "progress"]
+    _assert_stored_exactly_once(session_factory, tenant.vehicle_id, expected)

@@ -9,7 +9,8 @@ from fastapi import APIRouter, Query
 from app.api.deps import CurrentPrincipal, DriverDep, SessionDep, VehicleDep
 from app.schemas.common import PROBLEM_RESPONSES
 from app.schemas.tenancy import DriverList, DriverRead, FleetRead, MeRead, VehicleList, VehicleRead
-from app.services import tenancy
+from app.schemas.vehicle_calibration import VehicleCalibrationRead, VehicleDetail
+from app.services import tenancy, vehicle_calibration
 
 router = APIRouter(prefix="/api/v1", tags=["fleet"])
 
@@ -47,11 +48,18 @@ def list_vehicles(
 
 
 @router.get(
-    "/vehicles/{vehicle_id}", response_model=VehicleRead, responses=PROBLEM_RESPONSES, summary="Get a vehicle"
+    "/vehicles/{vehicle_id}",
+    response_model=VehicleDetail,
+    responses=PROBLEM_RESPONSES,
+    summary="Get a vehicle",
 )
-def get_vehicle(vehicle: VehicleDep) -> VehicleRead:
-    """One vehicle of the fleet."""
-    return VehicleRead.model_validate(vehicle)
+def get_vehicle(vehicle: VehicleDep, session: SessionDep) -> VehicleDetail:
+    """One vehicle of the fleet, with its active calibration (GET /api/v1/vehicles/{id}/calibrations: all)."""
+    active = vehicle_calibration.active_version(session, vehicle.id)
+    return VehicleDetail(
+        **VehicleRead.model_validate(vehicle).model_dump(),
+        calibration=None if active is None else VehicleCalibrationRead(**vehicle_calibration.summary(active)),
+    )
 
 
 @router.get("/drivers", response_model=DriverList, responses=PROBLEM_RESPONSES, summary="List drivers")

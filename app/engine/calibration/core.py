@@ -538,7 +538,7 @@ def _fuel_type(fuel_type: str | None, fuel_sources: Sequence[str | None]) -> tup
     return None, "profile default"
 
 
-def _raw_top_ratio(traces: Sequence[pd.DataFrame]) -> float:
+def raw_top_ratio(traces: Sequence[pd.DataFrame]) -> float:
     """Median N/v [rpm per m/s] of the lowest ratio cluster seen in the raw traces (profile choice only)."""
     counts = np.zeros(dyn.GEAR_EDGES.size - 1)
     for df in traces:
@@ -591,7 +591,7 @@ def calibrate_vehicle(
     if base_profile is not None:
         base = vehicle.load_profile(base_profile)
     else:
-        base = dyn.nearest_profile(ftype, _raw_top_ratio(traces), math.nan if mass_kg is None else mass_kg)
+        base = dyn.nearest_profile(ftype, raw_top_ratio(traces), math.nan if mass_kg is None else mass_kg)
     if ftype is None:
         ftype = base.fuel
     power = PowerParams.from_profile(base)

@@ -1,0 +1,162 @@
+"""The vehicle calibration API: POST /api/v1/vehicles/{id}/calibration (202 + job, rescore in one call),
+GET /api/v1/vehicles/{id} (the active version's summary) and /calibrations (versions and jobs); tenancy and
+roles; problem+json errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from app.blobstore import BlobStore
+from app.db import unit_of_work
+from app.engine.synth import traffic
+from app.jobs.registry import SCORE_TRIP
+from app.jobs.runner import run_job
+from app.models import Driver, Job, MinuteScore, Vehicle, VehicleCalibrationVersion
+from app.services.scoring import score_stored_trip
+from app.services.trips import Storage, accept_upload
+
+PROBLEM = "application/problem+json"
+
+
+@pytest.fixture(scope="module")
+def trips_csv(tmp_path_factory) -> list[bytes]:
+    out = tmp_path_factory.mktemp("api-cal")
+    data = []
+    for road, seed in (("rural", 41), ("urban", 42)):
+        df, _ = traffic.make_trip(road, 240.0, rng=np.random.default_rng(seed))
+        data.append(traffic.write_canonical_csv(df, out / f"{road}.csv").read_bytes())
+    return data
+
+
+@pytest.fixture
+def settings(settings):
+    """The automatic parts are opt-in (app/config.py): a calibration queued after 30 new minutes, and a vehicle
+    without one scored with the trip's own."""
+    return settings.model_copy(
+        update={"calibration_min_new_minutes": 30.0, "calibration_self_calibrate": True}
+    )
+
+
+@pytest.fixture
+def scored_trips(session_factory, settings, tenant, trips_csv) -> list[int]:
+    """Two scored trips of the tenant's van (no calibration job queued: 8 minutes < 30)."""
+    storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    ids = []
+    for i, data in enumerate(trips_csv):
+        with unit_of_work(session_factory) as session:
+            car = session.get(Vehicle, tenant.vehicle_id)
+            who = session.get(Driver, tenant.driver_id)
+            ids.append(
+                accept_upload(
+                    session, storage, vehicle=car, data=data, filename=f"t{i}.csv", driver=who
+                ).trip.id
+            )
+        with unit_of_work(session_factory) as session:
+            score_stored_trip(session, storage, ids[-1], settings=settings)
+    return ids
+
+
+def _problem(resp, status: int, code: str) -> dict:
+    assert resp.status_code == status, resp.text
+    assert resp.headers["content-type"].startswith(PROBLEM)
+    body = resp.json()
+    assert body["status"] == status and body["code"] == code and body["detail"]
+    return body
+
+
+def test_calibrate_read_and_rescore_in_one_call(
+    client, session_factory, settings, tenant, scored_trips
+) -> None:
+    vid = tenant.vehicle_id
+    body = client.get(f"/api/v1/vehicles/{vid}", headers=tenant.auth("viewer")).json()
+    assert body["calibration"] is None and body["profile"] == "diesel_mpv"
+
+    resp = client.post(f"/api/v1/vehicles/{vid}/calibration?rescore=true", headers=tenant.auth("manager"))
+    assert resp.status_code == 202, resp.text
+    accepted = resp.json()
+    assert accepted == {"vehicle_id": vid, "job_id": accepted["job_id"], "status": "queued", "rescore": True}
+    assert resp.headers["location"] == f"/api/v1/vehicles/{vid}/calibrations"
+    listed = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()
+    assert listed["total"] == 0 and listed["jobs"][0]["status"] == "queued"
+    assert run_job(session_factory, accepted["job_id"], settings) == "done"
+
+    with session_factory() as session:
+        row = session.scalars(select(VehicleCalibrationVersion)).one()
+        doc = row.document
+    summary = client.get(f"/api/v1/vehicles/{vid}", headers=tenant.auth("viewer")).json()["calibration"]
+    # the API's numbers are the stored version's
+    assert summary["version"] == 1 and summary["active"] is True
+    assert summary["status"] == row.status == "provisional"  # 8 minutes < 60
+    assert summary["fuel_type"] == "diesel"
+    assert summary["signals"] == sorted(doc["stats"]["signals"]) and "speed" in summary["signals"]
+    assert summary["fuel_model"]["name"] == doc["fuel_model"]["name"]
+    assert summary["fuel_model"]["formula"] and summary["fuel_model"]["fixed_effects"]
+    assert summary["fuel_model"]["aic_vs_m42"] == pytest.approx(doc["candidates"]["delta_aic_vs_reference"])
+    assert summary["n_minutes"] == pytest.approx(doc["n_minutes"]) and 6.0 < summary["n_minutes"] <= 8.0
+    assert summary["replay_error"]["trip_pct"] == pytest.approx(row.replay_error["trip_pct"])
+    assert summary["dynamics"]["fuel_type"]["value"] == "diesel"
+    assert all("source" in p for p in summary["dynamics"].values())
+    assert sorted(summary["trip_ids"]) == sorted(scored_trips)
+
+    listed = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()
+    assert listed["total"] == 1 and listed["items"][0] == summary
+    assert listed["jobs"][0]["status"] == "done" and listed["jobs"][0]["calibration_id"] == row.id
+
+    # rescore=true: the job queued the vehicle's trips; once run, their minutes carry version 1
+    with session_factory() as session:
+        rescore = session.scalars(select(Job).where(Job.kind == SCORE_TRIP, Job.status == "queued")).all()
+        assert {j.trip_id for j in rescore} == set(scored_trips)
+        rescore_ids = [j.id for j in rescore]
+    for j in rescore_ids:
+        assert run_job(session_factory, j, settings) == "done"
+    minutes = client.get(f"/api/v1/trips/{scored_trips[0]}/minutes", headers=tenant.auth("viewer")).json()
+    assert minutes["items"] and all(
+        m["calibration_version"] == 1 and m["provisional"] is True for m in minutes["items"]
+    )
+    assert all("model_ratio" in m for m in minutes["items"])
+    with session_factory() as session:
+        stored = session.scalars(select(MinuteScore).where(MinuteScore.trip_id == scored_trips[0])).all()
+        assert {m.calibration_version for m in stored} == {1}
+
+
+def test_tenancy_roles_and_errors(client, tenant, other_tenant, scored_trips) -> None:
+    vid = tenant.vehicle_id
+    # fleet B neither reads nor recalibrates fleet A's vehicle: 404, as for an id that does not exist
+    for method, path in (
+        ("get", f"/api/v1/vehicles/{vid}/calibrations"),
+        ("post", f"/api/v1/vehicles/{vid}/calibration"),
+        ("get", f"/api/v1/vehicles/{vid}"),
+    ):
+        _problem(getattr(client, method)(path, headers=other_tenant.auth("admin")), 404, "not-found")
+    _problem(
+        client.post("/api/v1/vehicles/999999/calibration", headers=tenant.auth("admin")), 404, "not-found"
+    )
+    # viewers, drivers and vehicle tokens read but do not recalibrate
+    for who in ("viewer", "driver", "vehicle"):
+        _problem(
+            client.post(f"/api/v1/vehicles/{vid}/calibration", headers=tenant.auth(who)), 403, "forbidden"
+        )
+    # a vehicle token sees its own vehicle's versions, not another vehicle's
+    assert (
+        client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("vehicle")).status_code == 200
+    )
+    other = tenant.other_vehicle_id
+    _problem(
+        client.get(f"/api/v1/vehicles/{other}/calibrations", headers=tenant.auth("vehicle")), 404, "not-found"
+    )
+    # a vehicle without a scored trip: 409 no-trips, no job stored
+    body = _problem(
+        client.post(f"/api/v1/vehicles/{other}/calibration", headers=tenant.auth("admin")), 409, "no-trips"
+    )
+    assert body["vehicle_id"] == other
+    assert (
+        client.get(f"/api/v1/vehicles/{other}/calibrations", headers=tenant.auth("admin")).json()["jobs"]
+        == []
+    )
+    _problem(
+        client.post(f"/api/v1/vehicles/{vid}/calibration?rescore=maybe", headers=tenant.auth("admin")),
+        422,
+        "validation-error",
+    )
