@@ -613,7 +613,7 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
             data={"driver_id": "1"},
             headers={"Authorization": f"Bearer {vehicle_token}"},
         )
-        assert up.status_code == 202, up.text
+        assert up.status_code in (200, 202), up.text  # 200: the same bytes as a previous run: its trip
         hour_id = up.json()["id"]
         scored = client.get(f"/api/v1/trips/{hour_id}", headers=headers).json()
         assert scored["status"] == "scored", scored
