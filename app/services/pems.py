@@ -39,12 +39,19 @@ from app.engine.pems import (
 )
 from app.engine.pems import PemsValidation as EngineValidation
 from app.engine.vehicle import load_profile
-from app.errors import AppError, Conflict, NotFound, UnprocessableContent
+from app.errors import Conflict, NotFound, UnprocessableContent
 from app.ingest import IngestError
 from app.models import PemsValidation, Trip, Vehicle
 from app.serialize import json_safe
 from app.services.auth import Principal
-from app.services.trips import Storage, blob_referenced, get_trip, upload_options, visible_trips
+from app.services.trips import (
+    Storage,
+    blob_referenced,
+    get_trip,
+    reader_refusal,
+    upload_options,
+    visible_trips,
+)
 
 #: Fuels of the carbon balance (eq. 35) a validation may name.
 FUEL_CHOICES: tuple[str, ...] = tuple(sorted(FUELS))
@@ -172,13 +179,7 @@ def _read(data: bytes, filename: str, source_format: str | None, max_bytes: int 
     try:
         return read_pems(data, filename, source_format, options=options)
     except IngestError as exc:
-        raise AppError(
-            exc.detail,
-            status=exc.status,
-            code=exc.code,
-            location=exc.location,
-            filename=exc.filename or filename,
-        ) from exc
+        raise reader_refusal(exc, filename) from exc
 
 
 def _centre_s(trip_started: datetime | None, pems_started: datetime | None) -> float:

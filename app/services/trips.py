@@ -110,13 +110,15 @@ def _parse(
     try:
         return read_trace(data, filename, source_format, options=options)
     except IngestError as exc:
-        raise AppError(
-            exc.detail,
-            status=exc.status,
-            code=exc.code,
-            location=exc.location,
-            filename=exc.filename or filename,
-        ) from exc
+        raise reader_refusal(exc, filename) from exc
+
+
+def reader_refusal(exc: IngestError, filename: str) -> AppError:
+    """A reader's :class:`IngestError` as the service's problem (status, code, where; the upload's name when the
+    reader gave none): how every upload path (trips, PEMS exports) answers a file it cannot read."""
+    return AppError(
+        exc.detail, status=exc.status, code=exc.code, location=exc.location, filename=exc.filename or filename
+    )
 
 
 def accept_upload(
