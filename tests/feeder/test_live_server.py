@@ -19,66 +19,12 @@ from sqlalchemy import select
 from app.feeder.sim_ecu import SIM_DBC
 from app.models import StreamSample
 from tests.feeder.conftest import CAPTURE, decode_log
-from tests.live_server import SseReader, free_port
+from tests.live_server import ServerProcess, SseReader, free_port
 from tests.samples import ROOT
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 MAIN = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
-
-
-class ServerProcess:
-    """``uvicorn app.main:create_app`` in a child process with the test's database and data folder."""
-
-    def __init__(self, database_url: str, data_dir, port: int, **settings) -> None:
-        self.port = port
-        self.env = {
-            **os.environ,
-            "PYTHONPATH": str(ROOT),
-            "ECOLEAF_DATABASE_URL": database_url,
-            "ECOLEAF_DATA_DIR": str(data_dir),
-            "ECOLEAF_RATE_LIMIT_PER_MINUTE": "0",
-            "ECOLEAF_LIVE_POLL_S": "0.1",
-            **{f"ECOLEAF_{k.upper()}": str(v) for k, v in settings.items()},
-        }
-        self.proc: subprocess.Popen | None = None
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self) -> ServerProcess:
-        cmd = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1",
-               "--port", str(self.port), "--log-level", "warning", "--timeout-graceful-shutdown", "1"]  # fmt: skip
-        self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-        )
-        deadline = time.monotonic() + 90
-        while True:
-            assert self.proc.poll() is None, self.proc.stderr.read().decode()[-3000:]
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            assert time.monotonic() < deadline, "the server did not answer within 90 s"
-            time.sleep(0.2)
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(10)
-            self.proc.stderr.close()
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-            self.proc.stderr.close()
 
 
 @pytest.fixture
