@@ -137,22 +137,25 @@ def leaf_bars(
     bar a day) or category labels such as ISO weeks (shown as ``tick_text`` when given). With ``share``, the
     green share [0–1] of each period as a line on a right-hand axis [%]. The leaves' legend is the page's
     badges (symbol, word, colour) under the figure; each bar's hover names its leaf."""
-    fig = go.Figure()
     hover_x = "%{x|%a %d %b %Y}" if dates else "%{x}"
-    for leaf in LEAVES:
-        fig.add_bar(
-            x=list(labels),
-            y=list(counts[leaf]),
-            name=leaf_name(leaf),
-            marker={"color": LEAF_COLOURS[leaf], "line": {"width": 0}},
-            hovertemplate=f"{hover_x}: %{{y}} {leaf} minutes<extra>{LEAF_SYMBOLS[leaf]}</extra>",
-        )
+    x = list(labels)
+    data: list[dict[str, Any]] = [
+        {
+            "type": "bar",
+            "x": x,
+            "y": [int(c) for c in counts[leaf]],
+            "name": leaf_name(leaf),
+            "marker": {"color": LEAF_COLOURS[leaf], "line": {"width": 0}},
+            "hovertemplate": f"{hover_x}: %{{y}} {leaf} minutes<extra>{LEAF_SYMBOLS[leaf]}</extra>",
+        }
+        for leaf in LEAVES
+    ]
     if dates:
         x_axis = _axis(x_title, type="date", tickformat="%d %b", nticks=7)
     else:
         x_axis = _axis(x_title, type="category", nticks=12)
         if tick_text is not None:
-            x_axis.update(tickmode="array", tickvals=list(labels), ticktext=list(tick_text))
+            x_axis.update(tickmode="array", tickvals=x, ticktext=list(tick_text))
     layout = _layout(
         height_px,
         barmode="stack",
@@ -163,15 +166,18 @@ def leaf_bars(
         yaxis=_axis("Minutes [min]", rangemode="tozero", nticks=6),
     )
     if share is not None:
-        fig.add_scatter(
-            x=list(labels),
-            y=[None if s is None else 100.0 * s for s in share],
-            name="green share",
-            yaxis="y2",
-            mode="lines+markers",
-            line={"color": INK, "width": 2},
-            marker={"symbol": "diamond", "size": 8, "color": INK},
-            hovertemplate=f"{hover_x}: %{{y:.0f}} % of the scored minutes green<extra></extra>",
+        data.append(
+            {
+                "type": "scatter",
+                "x": x,
+                "y": [None if s is None else 100.0 * s for s in share],
+                "name": "green share",
+                "yaxis": "y2",
+                "mode": "lines+markers",
+                "line": {"color": INK, "width": 2},
+                "marker": {"symbol": "diamond", "size": 8, "color": INK},
+                "hovertemplate": f"{hover_x}: %{{y:.0f}} % of the scored minutes green<extra></extra>",
+            }
         )
         layout["yaxis2"] = _axis(
             "Green share [%] (line)",
@@ -182,8 +188,7 @@ def leaf_bars(
             showgrid=False,
         )
         layout["margin"] = {**layout["margin"], "r": 60}
-    fig.update_layout(layout)
-    return _finish(element_id, fig, label)
+    return _finish_spec(element_id, data, layout, label)
 
 
 # --- a driver's ACC gaps --------------------------------------------------------------------------------

@@ -35,12 +35,10 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import (
     Date,
-    String,
     and_,
     func,
     or_,
     select,
-    type_coerce,
 )
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session
@@ -374,11 +372,17 @@ GROUP_KEYS = ("driver", "vehicle", "day")
 _SUMMED = ("green", "yellow", "red", "unscored", "fuel_l", "eco_l", "saved_l", "distance_km")
 
 
-def _day(key: Any) -> date:
-    return key if isinstance(key, date) else date.fromisoformat(key)
+_ROW_DTYPE = np.dtype(
+    [("driver", "f8"), ("vehicle", "i8"), ("day", "M8[D]")] + [(name, "f8") for name in _SUMMED]
+)
+"""One trip of :func:`grouped_totals`' statement: NULL (no driver, not scored yet) is NaN in the float fields."""
 
-
-_KEY_PARSERS: dict[str, Callable[[Any], Any]] = {"driver": int, "vehicle": int, "day": _day}
+_EPOCH = date(1970, 1, 1)
+_KEY_PARSERS: dict[str, Callable[[Any], Any]] = {
+    "driver": int,
+    "vehicle": int,
+    "day": lambda days: date.fromordinal(_EPOCH.toordinal() + int(days)),
+}
 
 
 def grouped_totals(
@@ -393,61 +397,53 @@ def grouped_totals(
 
     One ``SELECT`` of the matching trips' stored totals (narrow: keys, counts, litres; no JSON column is read),
     grouped here once per key. SQL ``GROUP BY`` was the slower way on SQLite, which aggregates by sorting
-    (BENCHMARKS.md, dashboard): the rows are few (one per trip) and their sums cheap. CO₂ sums factor · litres
-    over the trips of vehicles of known fuel (None when the group has none); ``factors`` is {vehicle id: CO₂
-    [kg/l] or None} (:func:`vehicle_names`; read here when not given)."""
+    (BENCHMARKS.md, dashboard): the rows are few (one per trip) and their sums cheap. The rows go from the
+    driver's cursor straight into a numpy record array (:data:`_ROW_DTYPE`): no SQLAlchemy row, no Python
+    list of them (for 30,000 trips that was half the fleet page's time). CO₂ sums factor · litres over the
+    trips of vehicles of known fuel (None when the group has none); ``factors`` is {vehicle id: CO₂ [kg/l] or
+    None} (:func:`vehicle_names`; read here when not given)."""
     if not by or any(b not in GROUP_KEYS for b in by):
         raise ValueError(f"by must name keys of {GROUP_KEYS}, got {by!r}")
     if factors is None:
         factors = {vid: f for vid, (_, _, f) in vehicle_names(session, principal.fleet_id).items()}
-    query = select(
-        Trip.driver_id,
-        Trip.vehicle_id,
-        type_coerce(utc_day(TRIP_WHEN), String),  # SQLite: the text, no per-row date parsing
-        *_COUNTS,
-        *_LITRES,
-    ).select_from(Trip)
-    # Core rows through the session's connection: no ORM row loading for 30,000 trips
-    rows = session.connection().execute(filtered_trips(query, principal, where)).all()
+    query = select(Trip.driver_id, Trip.vehicle_id, utc_day(TRIP_WHEN), *_COUNTS, *_LITRES).select_from(Trip)
+    result = session.connection().execute(filtered_trips(query, principal, where))
+    try:  # the DB-API cursor's tuples (int, float, None; the day as ISO text or a date): no type processing
+        rows = np.fromiter(result.cursor, dtype=_ROW_DTYPE)
+    finally:
+        result.close()
     out: dict[str, dict[Any, Totals]] = {name: {} for name in by}
-    if not rows:
+    if not len(rows):
         return out
-    columns = list(zip(*rows, strict=True))
-    vehicles, which = np.unique(np.asarray(columns[1], dtype=np.int64), return_inverse=True)
-    known = np.array([factors.get(int(v)) for v in vehicles], dtype=np.float64)[which]  # None → NaN
-    frame = pd.DataFrame(
-        {
-            "driver": np.asarray(columns[0], dtype=np.float64),  # NaN: no driver
-            "vehicle": vehicles[which],
-            "day": np.asarray(columns[2], dtype=object),
-            **{
-                name: np.asarray(col, dtype=np.float64)
-                for name, col in zip(_SUMMED, columns[3:], strict=True)
-            },
-        }
-    )  # None → NaN in the float columns: a trip not scored yet adds 0
-    frame["co2_kg"] = known * np.nan_to_num(frame["fuel_l"].to_numpy())
-    frame["saved_co2_kg"] = known * np.nan_to_num(frame["saved_l"].to_numpy())
+    vehicles, which = np.unique(rows["vehicle"], return_inverse=True)
+    factor = np.array([factors.get(int(v)) for v in vehicles], dtype=np.float64)[which]  # None → NaN
+    weights = {name: np.nan_to_num(rows[name]) for name in _SUMMED}  # a trip not scored yet adds 0
+    weights["co2_kg"] = np.nan_to_num(factor * weights["fuel_l"])
+    weights["saved_co2_kg"] = np.nan_to_num(factor * weights["saved_l"])
+    weights["known"] = np.isfinite(factor).astype(np.float64)  # trips of vehicles of known fuel
+    keys_of = {"driver": rows["driver"], "vehicle": rows["vehicle"], "day": rows["day"].astype(np.int64)}
     for name in by:
-        groups = frame.groupby(name, sort=False, dropna=True)
-        sums = groups[list(_SUMMED)].sum()
-        co2 = groups[["co2_kg", "saved_co2_kg"]].sum(min_count=1)
-        n = groups.size()
-        for key, s, c, count in zip(
-            sums.index, sums.itertuples(index=False), co2.itertuples(index=False), n.to_numpy(), strict=True
-        ):
-            out[name][_KEY_PARSERS[name](key)] = Totals(
-                trips=int(count),
-                green=int(s.green),
-                yellow=int(s.yellow),
-                red=int(s.red),
-                unscored=int(s.unscored),
-                fuel_l=float(s.fuel_l),
-                eco_l=float(s.eco_l),
-                saved_l=float(s.saved_l),
-                distance_km=float(s.distance_km),
-                co2_kg=None if pd.isna(c.co2_kg) else float(c.co2_kg),
-                saved_co2_kg=None if pd.isna(c.saved_co2_kg) else float(c.saved_co2_kg),
+        column = keys_of[name]
+        kept = ~np.isnan(column) if name == "driver" else np.ones(len(column), dtype=bool)
+        keys, group = np.unique(column[kept], return_inverse=True)
+        counts = np.bincount(group, minlength=len(keys))
+        sums = {k: np.bincount(group, weights=w[kept], minlength=len(keys)) for k, w in weights.items()}
+        co2_sums = {k: sums[k] for k in ("co2_kg", "saved_co2_kg")}
+        known = sums["known"]
+        parse = _KEY_PARSERS[name]
+        for i, key in enumerate(keys.tolist()):
+            out[name][parse(key)] = Totals(
+                trips=int(counts[i]),
+                green=round(sums["green"][i]),
+                yellow=round(sums["yellow"][i]),
+                red=round(sums["red"][i]),
+                unscored=round(sums["unscored"][i]),
+                fuel_l=float(sums["fuel_l"][i]),
+                eco_l=float(sums["eco_l"][i]),
+                saved_l=float(sums["saved_l"][i]),
+                distance_km=float(sums["distance_km"][i]),
+                co2_kg=float(co2_sums["co2_kg"][i]) if known[i] else None,
+                saved_co2_kg=float(co2_sums["saved_co2_kg"][i]) if known[i] else None,
             )
     return out
 
