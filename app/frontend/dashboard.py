@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session
 from app.engine.eco_driver import leaf_for
 from app.frontend.plotly_assets import plotly_styles
 from app.frontend.shell import render
+from app.models import Driver, Vehicle
 from app.services import tenancy
 from app.services.auth import Principal
 from app.services.reports import TripFilter
@@ -187,6 +188,10 @@ class FilterForm:
         return any(v is not None for v in (self.date_from, self.date_to, self.vehicle_id, self.driver_id))
 
 
+CHOICES_MAX = 500
+"""The filter forms offer at most this many vehicles and drivers (the first by id)."""
+
+
 @dataclass(frozen=True)
 class Choices:
     """The vehicles and drivers a filter form offers: {id: name}."""
@@ -197,6 +202,10 @@ class Choices:
 
 def choices(session: Session, principal: Principal) -> Choices:
     """The vehicles and drivers the principal may see (the API's lists)."""
-    vehicles, _ = tenancy.list_vehicles(session, principal, limit=500, offset=0)
-    drivers, _ = tenancy.list_drivers(session, principal, limit=500, offset=0)
-    return Choices({v.id: v.name for v in vehicles}, {d.id: d.name for d in drivers})
+    vehicles = session.execute(
+        tenancy.visible_vehicles(principal, Vehicle.id, Vehicle.name).order_by(Vehicle.id).limit(CHOICES_MAX)
+    )
+    drivers = session.execute(
+        tenancy.visible_drivers(principal, Driver.id, Driver.name).order_by(Driver.id).limit(CHOICES_MAX)
+    )
+    return Choices(dict(vehicles.all()), dict(drivers.all()))

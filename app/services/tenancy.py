@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from app.errors import BadRequest, Conflict, NotFound
@@ -150,12 +150,20 @@ def get_fleet(session: Session, principal: Principal) -> Fleet:
     return fleet
 
 
+def visible_vehicles(principal: Principal, *columns) -> Select:
+    """``SELECT`` of ``columns`` (default: the whole row) over the vehicles ``principal`` may see."""
+    query = (
+        select(*(columns or (Vehicle,))).select_from(Vehicle).where(Vehicle.fleet_id == principal.fleet_id)
+    )
+    if principal.is_vehicle:
+        query = query.where(Vehicle.id == principal.vehicle_id)
+    return query
+
+
 def list_vehicles(
     session: Session, principal: Principal, *, limit: int, offset: int
 ) -> tuple[Sequence[Vehicle], int]:
-    query = select(Vehicle).where(Vehicle.fleet_id == principal.fleet_id)
-    if principal.is_vehicle:
-        query = query.where(Vehicle.id == principal.vehicle_id)
+    query = visible_vehicles(principal)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     return session.scalars(query.order_by(Vehicle.id).limit(limit).offset(offset)).all(), total
 
@@ -169,12 +177,18 @@ def get_vehicle(session: Session, principal: Principal, vehicle_id: int) -> Vehi
     return vehicle
 
 
+def visible_drivers(principal: Principal, *columns) -> Select:
+    """``SELECT`` of ``columns`` (default: the whole row) over the drivers ``principal`` may see."""
+    query = select(*(columns or (Driver,))).select_from(Driver).where(Driver.fleet_id == principal.fleet_id)
+    if principal.has_role("driver"):
+        query = query.where(Driver.id == principal.driver_id)
+    return query
+
+
 def list_drivers(
     session: Session, principal: Principal, *, limit: int, offset: int
 ) -> tuple[Sequence[Driver], int]:
-    query = select(Driver).where(Driver.fleet_id == principal.fleet_id)
-    if principal.has_role("driver"):
-        query = query.where(Driver.id == principal.driver_id)
+    query = visible_drivers(principal)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     return session.scalars(query.order_by(Driver.id).limit(limit).offset(offset)).all(), total
 
