@@ -96,8 +96,10 @@ class ScoringCalibration:
 
 
 def basis_key(base_profile: str, power: cal.PowerParams) -> str:
-    """The basis of a trip's statistics: a hash of the base profile and the regressors' constants."""
-    text = json.dumps({"profile": base_profile, "power": power.to_dict()}, sort_keys=True)
+    """The basis of a trip's statistics: a hash of the base profile, the regressors' constants and the
+    statistics' columns (rows stored under other columns are recomputed, not added)."""
+    doc = {"profile": base_profile, "power": power.to_dict(), "columns": list(cal.STAT_COLUMNS)}
+    text = json.dumps(doc, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 

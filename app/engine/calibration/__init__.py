@@ -6,8 +6,9 @@ JSON-safe ``VehicleCalibration``:
 
 - the fuel model on the signals this vehicle logs (``features``: candidate formulas on the fuel-rate scale,
   model 42 and its reductions, the VT-CPFM-1 power family with convex terms; ``fuel``: fitted from the
-  statistics, chosen by BIC with LRTs of nested pairs, reported against model 42; drivers as random
-  intercepts when there are several);
+  statistics, the power formulas with the car's mass factor φ (profile likelihood, kept when BIC prefers it)
+  and their intercept held at the measured idle fuel, chosen by BIC with LRTs of nested pairs, reported
+  against model 42; drivers as random intercepts when there are several);
 - the longitudinal parameters the logs identify (``dynamics``: overall ratio per gear, idle speed and fuel,
   road load from coasting, fuel type), each with its source, and the calibrated ``VehicleProfile`` built
   from the nearest shipped profile;
@@ -31,11 +32,12 @@ from app.engine.calibration.core import (
     with_pedal,
 )
 from app.engine.calibration.features import CANDIDATES, Candidate, PowerParams
-from app.engine.calibration.fuel import CalibratedFuelModel, choose, fit_candidates
+from app.engine.calibration.fuel import STAT_COLUMNS, CalibratedFuelModel, choose, fit_candidates
 
 __all__ = [
     "CALIBRATED_MINUTES",
     "CANDIDATES",
+    "STAT_COLUMNS",
     "CalibratedFuelModel",
     "Candidate",
     "PowerParams",

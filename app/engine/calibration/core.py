@@ -29,11 +29,13 @@ from app.engine import lmm, vehicle
 from app.engine.calibration import dynamics as dyn
 from app.engine.calibration.features import PEDAL_SIGNAL, PowerParams, features_10hz
 from app.engine.calibration.fuel import (
+    MASS_FACTOR_RANGE,
     STAT_COLUMNS,
     CalibratedFuelModel,
     choose,
     driver_model,
     fit_candidates,
+    mass_factor_at_bound,
 )
 
 __all__ = [
@@ -49,6 +51,9 @@ __all__ = [
 
 CALIBRATED_MINUTES = 60.0
 """Usable fuel minutes (1 s rows with speed, acceleration, fuel and every logged signal) for ``calibrated``."""
+ENGINE_RUNNING_MIN_RPM = 300.0
+"""Below this engine speed [1/min] a logged engine is off (end of a trip, stop-start): the simulated car's
+engine never stops, so these samples are neither fitted nor compared (the replay predicts 0 there)."""
 _PETROL_SOURCES = frozenset({"maf", "speed_density"})
 _SIGNAL_MIN_SHARE = 0.5
 
@@ -209,7 +214,7 @@ def trip_statistics(
     )
     need = valid & np.isfinite(q_mlps)
     if "rpm" in signals:
-        need &= np.isfinite(rpm)
+        need &= np.isfinite(rpm) & (rpm >= ENGINE_RUNNING_MIN_RPM)
     if PEDAL_SIGNAL in signals:
         need &= np.isfinite(pedal)
     u = np.column_stack(
@@ -243,7 +248,7 @@ def trip_statistics(
             steady = (np.abs(fwd - lr) < 0.02) & (np.abs(lr - back) < 0.02)
         ok = valid & (v > 3.0) & (rpm > 1.05 * idle_ref) & (np.abs(a) < 1.5) & steady & np.isfinite(lr)
         gear = np.histogram(lr[ok], dyn.GEAR_EDGES)[0].astype(float)
-    stopped = valid & (v < 0.2) & np.isfinite(rpm) & (rpm > 300.0)
+    stopped = valid & (v < 0.2) & np.isfinite(rpm) & (rpm >= ENGINE_RUNNING_MIN_RPM)
     idle_rpm = np.histogram(rpm[stopped], dyn.IDLE_RPM_EDGES)[0].astype(float)
     at_idle = stopped & (rpm < 1.3 * idle_ref) & np.isfinite(q_mlps)
     idle_fuel = np.histogram(q_mlps[at_idle], dyn.IDLE_FUEL_EDGES)[0].astype(float)
@@ -269,6 +274,12 @@ def _param(value, source: str, unit: str, note: str | None = None) -> dict:
     return out
 
 
+def _idle_fuel_mlps(stats: VehicleStats) -> float | None:
+    """Idle fuel rate [ml/s]: median of the standstill histogram, None with fewer than 50 samples."""
+    idle = dyn.hist_median(stats.idle_fuel_counts, dyn.IDLE_FUEL_EDGES)
+    return idle if math.isfinite(idle) and stats.idle_fuel_counts.sum() >= 50 else None
+
+
 def _dynamics(stats: VehicleStats, base, power: PowerParams, mass_kg: float | None):
     """The fitted longitudinal parameters (each with its source) and the calibrated profile's JSON mapping."""
     data = base.to_dict()
@@ -285,8 +296,8 @@ def _dynamics(stats: VehicleStats, base, power: PowerParams, mass_kg: float | No
         out["idle_rpm"] = _param(idle, "fitted", "rpm", "mode of rpm at standstill")
     else:
         out["idle_rpm"] = _param(base.idle_rpm, "profile default", "rpm", "too few standstill samples")
-    idle_fuel = dyn.hist_median(stats.idle_fuel_counts, dyn.IDLE_FUEL_EDGES)
-    if math.isfinite(idle_fuel) and stats.idle_fuel_counts.sum() >= 50:
+    idle_fuel = _idle_fuel_mlps(stats)
+    if idle_fuel is not None:
         out["idle_fuel_mlps"] = _param(idle_fuel, "fitted", "ml/s", "median fuel at standstill, idle rpm")
     else:
         out["idle_fuel_mlps"] = _param(None, "not identified", "ml/s", "too few standstill samples")
@@ -489,16 +500,31 @@ def calibrate(
     """Recompute the calibration from the accumulated statistics (module docstring)."""
     base = vehicle.load_profile(base_profile)
     power = PowerParams.from_profile(base) if power is None else power
-    report = fit_candidates(stats.fuel, stats.signals)
+    report = fit_candidates(stats.fuel, stats.signals, _idle_fuel_mlps(stats))
     chosen = choose(report)
     model, effects, warnings = driver_model(chosen, stats.fuel, power)
     dynamics, data, w = _dynamics(stats, base, power, mass_kg)
     warnings += w
+    if chosen.mass_factor_fitted is not None and mass_factor_at_bound(chosen.mass_factor_fitted):
+        warnings.append(
+            f"the fuel model's mass factor reached the bound {chosen.mass_factor_fitted:.2f} of "
+            f"{MASS_FACTOR_RANGE}: not used (φ = 1, the reference mass)"
+        )
+    if chosen.mass_factor != 1.0:
+        dynamics["fuel_mass_kg"] = _param(
+            power.mass_kg * chosen.mass_factor,
+            "fitted",
+            "kg",
+            f"mass of the fuel model's power (φ = {chosen.mass_factor:.3f} × the reference, profile likelihood, "
+            "kept by BIC): relative to the profile's C_dA, the simulated car's mass unchanged",
+        )
     fits = report["fits"]
     ref = fits.get("m42") or fits.get("m42_no_pedal")
     candidates = {
         "chosen": chosen.candidate.name,
         "rule": "lowest BIC among eligible candidates (fuel.choose)",
+        "mass_factor": chosen.mass_factor,
+        "intercept_held_mlps": chosen.intercept_held_mlps,
         "fits": [f.to_dict() for f in fits.values()],
         "fleet_m42": report["fleet_m42"],
         "reference": None if ref is None else ref.candidate.name,
@@ -615,6 +641,7 @@ def replay_error(
 ) -> dict:
     """The calibrated car driven along the observed speed, its predicted fuel against the observed.
 
+    Where the logged engine is off (rpm below ``ENGINE_RUNNING_MIN_RPM``) the prediction is 0.
     Returns ``trip_pct`` = 100·(Σ predicted − Σ observed)/Σ observed over the samples with fuel,
     ``minute_median_abs_pct`` (median |error| of the minutes with ≥ 80 % fuel samples and at least
     ``min_minute_l`` observed litres), ``minutes_pct``, ``observed_l``, ``predicted_l``, ``n_minutes``.
@@ -643,6 +670,7 @@ def replay_error(
             cylinders=int(profile.cylinders),
             fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
         )
+    pred[np.asarray(kin.rpm, dtype=float) < ENGINE_RUNNING_MIN_RPM] = 0.0  # engine off (NaN rpm: unknown)
     obs = np.asarray(kin.fuel_rate_lps, dtype=float)
     ok = np.isfinite(obs) & np.isfinite(pred)
     dt = float(np.median(np.diff(kin.t_s))) if len(kin.t_s) > 1 else 0.1

@@ -12,17 +12,31 @@ kN_v2      k·N·v²/100                                              (model 42'
 kN_acc     k·N·a                                                   (model 42's ``acc``)
 kN_pedal   k·N·pedal                                               (model 42's ``GasPedal``)
 kN_acc2    k·N·max(a, 0)²                                          (convex acceleration term)
-P          P⁺ = max(0, (m_eq a + ½ρC_dA v² + m g C_r + m g sin θ) v)/η / 1000   kW (thesis eqs. 6–8)
-P2         (P⁺)²                                                   kW²
+Pm         M·(m_eq a + m g C_r cos θ + m g sin θ)·v/η / 1000       kW (the mass-proportional power)
+Pd         M·½ρC_dA v³/η / 1000                                    kW (the aerodynamic power)
+Pm2, PmPd, Pd2   Pm², Pm·Pd, Pd²                                   kW²
 D          1 where the power is negative and v > 5 m/s (overrun)   –
 N          N / 1000                                                1000/min
 =========  ======================================================  ====================================
 
-so model 42, ``FM = β0 + β1 v2 + β2 acc + β3 GasPedal`` [mg/injection], is on the fuel-rate scale
-``q = β0 kN + β1 kN_v2 + β2 kN_acc + β3 kN_pedal`` with the same β (eq. 34), and every candidate shares one
-response: their likelihoods compare (LRT when nested, AIC/BIC otherwise). The power regressors use the
-reference road load of the calibration (``PowerParams``, fixed when a vehicle's calibration starts) so
-that the statistics of its trips stay additive.
+with M = 1 where the reference tractive power is positive. Model 42, ``FM = β0 + β1 v2 + β2 acc +
+β3 GasPedal`` [mg/injection], is on the fuel-rate scale ``q = β0 kN + β1 kN_v2 + β2 kN_acc + β3 kN_pedal``
+with the same β (eq. 34), and every candidate shares one response: their likelihoods compare (LRT when
+nested, AIC/BIC otherwise). The power regressors use the reference road load of the calibration
+(``PowerParams``, fixed when a vehicle's calibration starts) so that the statistics of its trips stay
+additive.
+
+The power of the thesis's VT-CPFM-1 (eqs. 6–8), P⁺ = max(0, (m_eq a + ½ρC_dA v² + m g C_r cos θ +
+m g sin θ) v)/η, is not a statistic itself but, for a car whose mass-proportional forces are a factor φ of
+the reference's (``mass_factor``: φ·m_eq, φ·m, the same C_dA),
+
+    P = φ·Pm + Pd,    P2 = P² = φ²·Pm2 + 2φ·PmPd + Pd2
+
+(on the reference's positive-power samples), so a formula in P and P2 is fitted from the statistics for any
+φ, and φ itself by maximum likelihood (``fuel``): fuel identifies the car's mass relative to its drag, the
+shape of its power demand (research note §2.4), while the scale F/(η·LHV) goes into the slopes. With the
+reference mass, a car of another mass gets P⁺ in the wrong mix of inertia and drag, which no slope corrects:
+a 0.7× and a 1.3× car replayed at +11 % and −8 %, P⁺² over-estimated ×2 to make up for it.
 
 Candidates (``CANDIDATES``; a candidate is offered when the vehicle logs the signals it needs):
 
@@ -35,7 +49,7 @@ Candidates (``CANDIDATES``; a candidate is offered when the vehicle logs the sig
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -43,6 +57,7 @@ __all__ = [
     "CANDIDATES",
     "FEATURES",
     "PEDAL_SIGNAL",
+    "POWER_TERMS",
     "SIMULATED_SIGNALS",
     "Candidate",
     "PowerParams",
@@ -50,7 +65,22 @@ __all__ = [
 ]
 
 G_MPS2 = 9.81
-FEATURES: tuple[str, ...] = ("kN", "kN_v2", "kN_acc", "kN_pedal", "kN_acc2", "P", "P2", "D", "N")
+FEATURES: tuple[str, ...] = (
+    "kN",
+    "kN_v2",
+    "kN_acc",
+    "kN_pedal",
+    "kN_acc2",
+    "Pm",
+    "Pd",
+    "Pm2",
+    "PmPd",
+    "Pd2",
+    "D",
+    "N",
+)
+# the power terms of the candidate formulas, made of the statistics for a mass factor φ (module docstring)
+POWER_TERMS = ("P", "P2")
 RESPONSE = "q_mlps"
 PEDAL_SIGNAL = "pedal"
 # Signals the vehicle model reproduces when it drives: speed and acceleration. Its throttle is the
@@ -175,17 +205,22 @@ class PowerParams:
     def from_dict(cls, d) -> PowerParams:
         return cls(**{k: (int(d[k]) if k == "cylinders" else float(d[k])) for k in cls.__dataclass_fields__})
 
-    def wheel_power_w(self, speed_mps, acc_mps2, grade_rad=None) -> np.ndarray:
-        """Tractive power at the wheels (m_eq a + ½ρC_dA v² + m g C_r + m g sin θ)·v [W] (negative: braking)."""
+    def wheel_power_parts_w(self, speed_mps, acc_mps2, grade_rad=None) -> tuple[np.ndarray, np.ndarray]:
+        """Tractive power at the wheels [W] in two parts (their sum negative: braking): mass-proportional
+        (m_eq a + m g C_r cos θ + m g sin θ)·v and aerodynamic ½ρC_dA v³."""
         v = np.asarray(speed_mps, dtype=float)
         a = np.asarray(acc_mps2, dtype=float)
         th = 0.0 if grade_rad is None else np.asarray(grade_rad, dtype=float)
-        force = (
-            self.m_eq_kg * a
-            + 0.5 * self.rho_air_kgpm3 * self.cd_a_m2 * v**2
-            + self.mass_kg * G_MPS2 * (self.cr * np.cos(th) + np.sin(th))
-        )
-        return force * v
+        mass = (self.m_eq_kg * a + self.mass_kg * G_MPS2 * (self.cr * np.cos(th) + np.sin(th))) * v
+        return mass, 0.5 * self.rho_air_kgpm3 * self.cd_a_m2 * v**3
+
+    def with_mass_factor(self, mass_factor: float) -> PowerParams:
+        """The constants of a car whose mass-proportional forces are ``mass_factor`` [-] times these (φ·m_eq,
+        φ·m, the same C_dA)."""
+        f = float(mass_factor)
+        if not (math.isfinite(f) and f > 0.0):
+            raise ValueError(f"mass_factor must be finite and > 0, got {mass_factor!r}")
+        return replace(self, mass_kg=self.mass_kg * f, m_eq_kg=self.m_eq_kg * f)
 
     @property
     def k_mlps_per_mg_rpm(self) -> float:
@@ -194,13 +229,17 @@ class PowerParams:
 
 
 def features_10hz(params: PowerParams, speed_mps, acc_mps2, pedal_pct=None, rpm=None, grade_rad=None):
-    """Every regressor of ``FEATURES`` per sample as a dict of arrays (NaN where a signal is missing)."""
+    """Every regressor of ``FEATURES`` and the power terms ``P``, ``P2`` (at the params' own mass) per
+    sample as a dict of arrays (NaN where a signal is missing)."""
     v = np.asarray(speed_mps, dtype=float)
     a = np.nan_to_num(np.asarray(acc_mps2, dtype=float))
     n = v.shape[0]
     nan = np.full(n, np.nan)
-    pw = params.wheel_power_w(v, a, grade_rad)
-    p_kw = np.maximum(pw, 0.0) / params.efficiency / 1000.0
+    pw_mass, pw_drag = params.wheel_power_parts_w(v, a, grade_rad)
+    pw = pw_mass + pw_drag
+    scale = (pw > 0.0) / params.efficiency / 1000.0
+    pm_kw, pd_kw = pw_mass * scale, pw_drag * scale
+    p_kw = pm_kw + pd_kw
     rpm_arr = nan if rpm is None else np.asarray(rpm, dtype=float)
     kn = params.k_mlps_per_mg_rpm * rpm_arr
     ped = nan if pedal_pct is None else np.asarray(pedal_pct, dtype=float)
@@ -210,6 +249,11 @@ def features_10hz(params: PowerParams, speed_mps, acc_mps2, pedal_pct=None, rpm=
         "kN_acc": kn * a,
         "kN_pedal": kn * ped,
         "kN_acc2": kn * np.maximum(a, 0.0) ** 2,
+        "Pm": pm_kw,
+        "Pd": pd_kw,
+        "Pm2": pm_kw**2,
+        "PmPd": pm_kw * pd_kw,
+        "Pd2": pd_kw**2,
         "P": p_kw,
         "P2": p_kw**2,
         "D": ((pw < 0.0) & (v > _OVERRUN_MIN_MPS)).astype(float),

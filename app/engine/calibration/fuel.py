@@ -6,15 +6,27 @@ vehicle's trips. A candidate with regressors X is fitted from the sub-blocks of 
     β̂ = (XᵀX)⁻¹Xᵀq,   RSS = qᵀq − 2β̂ᵀXᵀq + β̂ᵀXᵀXβ̂,   ℓ = −n/2 (log(2π RSS/n) + 1)
     AIC = −2ℓ + 2(p + 1),   BIC = −2ℓ + (p + 1) log n
 
-(ML; one more parameter for σ). The fleet's model 42 with its published coefficients (thesis Table 5) is
-scored on the same statistics (RSS at fixed β, 1 parameter) and every candidate is reported against it and
-against model 42 refitted on the vehicle. Nested pairs get a likelihood-ratio test (χ², ``features.NESTED``).
+(ML; one more parameter for σ). A formula in the power terms P, P2 is a linear map T_φ of the statistics'
+columns (``features``: P = φ·Pm + Pd, P2 = φ²·Pm2 + 2φ·PmPd + Pd2), so XᵀX = T_φᵀ(UᵀU)T_φ. Its mass factor
+φ maximises the profile likelihood ℓ(φ) = max_β ℓ(β, φ) over ``MASS_FACTOR_RANGE`` (a log-spaced grid, then
+a bounded Brent search between the best point's neighbours) and counts as one more parameter; φ is kept when
+the BIC with it is the lower and it is not at a bound of the range (else φ = 1, the reference mass), and the LRT of φ against φ = 1 (χ², 1 df) is
+reported with each fit. When the vehicle's idle fuel rate is measured (``dynamics``: ≥ 50 standstill
+samples), the power formulas' intercept α0 is held at it (research note §3.1; not counted as a parameter):
+on a drive of one regime (the Volvo's 26 min at 75–100 km/h, 2 % standstill) a free α0 trades against the
+∝ v and ∝ v³ power and extrapolates to 1.0 l/h at idle against the 0.66 l/h measured.
+
+The fleet's model 42 with its published coefficients (thesis Table 5) is scored on the same statistics (RSS
+at fixed β, 1 parameter) and every candidate is reported against it and against model 42 refitted on the
+vehicle. Nested pairs get a likelihood-ratio test (χ², ``features.NESTED``).
 
 Choice rule (``choose``): among the candidates the vehicle's signals allow and the simulated car can feed
 (``features.SIMULATED_SIGNALS``: speed only, no pedal or rpm), whose power/acceleration slopes are positive and whose convex
 coefficient (P⁺² or acc⁺²) is not negative (a negative one would make harsh driving cheaper than gentle),
 the lowest BIC. With several drivers the chosen formula is refitted as an LMM with a random intercept per
-driver (``lmm.fit_from_stats``, ML): the fixed effects are the vehicle's, the drivers' offsets random.
+driver (``lmm.fit_from_stats``, ML, at the chosen φ; around the held α0 when there is one): the fixed effects
+are the vehicle's, the drivers' offsets random. The ``CalibratedFuelModel`` carries φ in its constants
+(``PowerParams.with_mass_factor``), so its P⁺ is the car's own.
 """
 
 from __future__ import annotations
@@ -25,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from scipy import optimize
 from scipy import stats as sps
 
 from app.engine import lmm
@@ -33,6 +46,7 @@ from app.engine.calibration.features import (
     CANDIDATES,
     FEATURES,
     NESTED,
+    POWER_TERMS,
     RESPONSE,
     SIMULATED_SIGNALS,
     Candidate,
@@ -43,12 +57,26 @@ from app.engine.calibration.features import (
 )
 from app.engine.lmm.stats import stat_columns
 
-__all__ = ["STAT_COLUMNS", "CalibratedFuelModel", "CandidateFit", "choose", "fit_candidates"]
+__all__ = [
+    "MASS_FACTOR_RANGE",
+    "STAT_COLUMNS",
+    "CalibratedFuelModel",
+    "CandidateFit",
+    "choose",
+    "column_map",
+    "fit_candidates",
+    "mass_factor_at_bound",
+    "transformed",
+]
 
 STAT_COLUMNS: tuple[str, ...] = ("(Intercept)", *FEATURES, RESPONSE)
 FLEET_M42 = (("kN", 6.80), ("kN_v2", 0.77), ("kN_acc", 12.95), ("kN_pedal", 0.23))
 _CONVEX = ("P2", "kN_acc2")
 _SLOPES = ("P", "kN_acc")
+_I = "(Intercept)"
+MASS_FACTOR_RANGE = (0.4, 2.5)
+"""Bounds of the fitted mass factor φ [-] against the reference profile (research note §2.1 masses)."""
+_GRID_POINTS = 25
 
 
 @dataclass(frozen=True)
@@ -123,7 +151,13 @@ class CalibratedFuelModel:
 
 @dataclass(frozen=True)
 class CandidateFit:
-    """One candidate fitted by ML on the vehicle's pooled statistics."""
+    """One candidate fitted by ML on the vehicle's pooled statistics.
+
+    mass_factor [-]: φ of the power terms (1: the reference's; the fitted one when BIC prefers it and it is
+    inside ``MASS_FACTOR_RANGE``); mass_factor_fitted: the profile-likelihood maximum (None without power
+    terms); mass_factor_p_value: its LRT against φ = 1 (None without power terms);
+    intercept_held_mlps [ml/s]: α0 held at the measured idle fuel (None: α0 fitted or absent).
+    """
 
     candidate: Candidate
     beta: tuple[float, ...]
@@ -135,6 +169,10 @@ class CandidateFit:
     n: int
     eligible: bool
     why_not: str | None
+    mass_factor: float = 1.0
+    mass_factor_fitted: float | None = None
+    mass_factor_p_value: float | None = None
+    intercept_held_mlps: float | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -150,6 +188,10 @@ class CandidateFit:
             "n": self.n,
             "eligible": self.eligible,
             "why_not": self.why_not,
+            "mass_factor": self.mass_factor,
+            "mass_factor_fitted": self.mass_factor_fitted,
+            "mass_factor_p_value": self.mass_factor_p_value,
+            "intercept_held_mlps": self.intercept_held_mlps,
         }
 
 
@@ -159,10 +201,65 @@ def pooled(stats: Mapping[str, lmm.GroupStats]) -> tuple[np.ndarray, int]:
     return cp, int(sum(s.n for s in stats.values()))
 
 
-def _rss(cp: np.ndarray, idx: np.ndarray, beta: np.ndarray) -> float:
-    xtx = cp[np.ix_(idx, idx)]
-    xty = cp[idx, -1]
-    return float(cp[-1, -1] - 2.0 * beta @ xty + beta @ xtx @ beta)
+def column_map(names: tuple[str, ...], mass_factor: float) -> np.ndarray:
+    """T (len(STAT_COLUMNS), len(names)): the columns ``names`` (regressors, ``"(Intercept)"``, the response)
+    as combinations of the statistics' columns at the mass factor φ (module docstring)."""
+    f = float(mass_factor)
+    weights = {"P": (("Pm", f), ("Pd", 1.0)), "P2": (("Pm2", f * f), ("PmPd", 2.0 * f), ("Pd2", 1.0))}
+    t = np.zeros((len(STAT_COLUMNS), len(names)))
+    for j, name in enumerate(names):
+        for col, w in weights.get(name, ((name, 1.0),)):
+            t[STAT_COLUMNS.index(col), j] = w
+    return t
+
+
+def transformed(cp: np.ndarray, names: tuple[str, ...], mass_factor: float = 1.0) -> np.ndarray:
+    """Cross-products of the columns ``names`` at the mass factor φ: TᵀCT (``column_map``)."""
+    t = column_map(names, mass_factor)
+    return t.T @ cp @ t
+
+
+def _ls(
+    cp: np.ndarray, terms: tuple[str, ...], mass_factor: float, intercept: float | None = None
+) -> tuple[np.ndarray, float]:
+    """(β̂, RSS) of the terms at φ from the pooled cross-products; with ``intercept`` [ml/s] the
+    ``"(Intercept)"`` coefficient is held at that value (the others fitted to q − intercept)."""
+    fixed = intercept is not None and _I in terms
+    free = tuple(t for t in terms if not (fixed and t == _I))
+    t = column_map((*free, RESPONSE), mass_factor)
+    if fixed:
+        t[STAT_COLUMNS.index(_I), -1] = -float(intercept)
+    c = t.T @ cp @ t
+    xtx, xty = c[:-1, :-1], c[:-1, -1]
+    scale = np.sqrt(np.maximum(np.diag(xtx), 1e-300))
+    beta = np.linalg.lstsq(xtx / np.outer(scale, scale), xty / scale, rcond=None)[0] / scale
+    rss = float(c[-1, -1] - 2.0 * beta @ xty + beta @ xtx @ beta)
+    if fixed:
+        beta = np.insert(beta, terms.index(_I), float(intercept))
+    return beta, max(rss, 1e-12)
+
+
+def mass_factor_at_bound(mass_factor: float) -> bool:
+    """Whether φ lies within 1 % of a bound of ``MASS_FACTOR_RANGE``: the likelihood's maximum is outside the
+    plausible range, φ stands for something else than the mass (the CAN capture's 7.5 min folds: 0.40 and
+    2.50, replayed at −17 % and −37 % against −1 % and −34 % at φ = 1), so it is not used."""
+    lo, hi = MASS_FACTOR_RANGE
+    return not lo * 1.01 < mass_factor < hi / 1.01
+
+
+def _mass_factor(cp: np.ndarray, terms: tuple[str, ...], intercept: float | None) -> float:
+    """φ̂ maximising the profile likelihood (minimising RSS) over ``MASS_FACTOR_RANGE``: the best point of a
+    log-spaced grid, refined by a bounded Brent search between its neighbours."""
+    grid = np.linspace(*np.log(MASS_FACTOR_RANGE), _GRID_POINTS)
+    rss = np.array([_ls(cp, terms, math.exp(x), intercept)[1] for x in grid])
+    k = int(np.argmin(rss))
+    res = optimize.minimize_scalar(
+        lambda x: _ls(cp, terms, math.exp(x), intercept)[1],
+        bounds=(grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]),
+        method="bounded",
+        options={"xatol": 1e-4},
+    )
+    return math.exp(float(res.x) if res.fun <= rss[k] else float(grid[k]))
 
 
 def _criteria(rss: float, n: int, df: int) -> tuple[float, float, float]:
@@ -170,14 +267,23 @@ def _criteria(rss: float, n: int, df: int) -> tuple[float, float, float]:
     return ll, -2.0 * ll + 2.0 * df, -2.0 * ll + df * math.log(max(n, 1))
 
 
-def _fit_one(cand: Candidate, cp: np.ndarray, n: int, signals: frozenset[str]) -> CandidateFit:
-    idx = np.array([STAT_COLUMNS.index(t) for t in cand.terms])
-    xtx = cp[np.ix_(idx, idx)]
-    scale = np.sqrt(np.maximum(np.diag(xtx), 1e-300))
-    beta = np.linalg.lstsq(xtx / np.outer(scale, scale), cp[idx, -1] / scale, rcond=None)[0] / scale
-    rss = max(_rss(cp, idx, beta), 1e-12)
-    df = len(idx) + 1
+def _fit_one(
+    cand: Candidate, cp: np.ndarray, n: int, signals: frozenset[str], idle_fuel_mlps: float | None
+) -> CandidateFit:
+    powered = any(t in POWER_TERMS for t in cand.terms)
+    intercept = idle_fuel_mlps if powered else None
+    held = int(intercept is not None and _I in cand.terms)
+    beta, rss = _ls(cp, cand.terms, 1.0, intercept)
+    df = len(cand.terms) + 1 - held
     ll, aic, bic = _criteria(rss, n, df)
+    phi, f, p_phi = 1.0, None, None
+    if powered:
+        f = _mass_factor(cp, cand.terms, intercept)
+        beta_f, rss_f = _ls(cp, cand.terms, f, intercept)
+        ll_f, aic_f, bic_f = _criteria(rss_f, n, df + 1)
+        p_phi = float(sps.chi2.sf(max(2.0 * (ll_f - ll), 0.0), 1))
+        if bic_f < bic and not mass_factor_at_bound(f):
+            phi, beta, rss, df, ll, aic, bic = f, beta_f, rss_f, df + 1, ll_f, aic_f, bic_f
     coef = dict(zip(cand.terms, beta, strict=True))
     why = None
     if not cand.signals <= signals:
@@ -189,25 +295,46 @@ def _fit_one(cand: Candidate, cp: np.ndarray, n: int, signals: frozenset[str]) -
     elif any(coef.get(t, 0.0) < 0.0 for t in _CONVEX):
         why = "negative convex term (harsh driving would save fuel)"
     return CandidateFit(
-        cand, tuple(float(b) for b in beta), math.sqrt(rss / n), ll, df, aic, bic, n, why is None, why
+        cand,
+        tuple(float(b) for b in beta),
+        math.sqrt(rss / n),
+        ll,
+        df,
+        aic,
+        bic,
+        n,
+        why is None,
+        why,
+        phi,
+        f,
+        p_phi,
+        None if intercept is None or not held else float(intercept),
     )
 
 
-def fit_candidates(stats: Mapping[str, lmm.GroupStats], signals: frozenset[str]) -> dict:
+def fit_candidates(
+    stats: Mapping[str, lmm.GroupStats], signals: frozenset[str], idle_fuel_mlps: float | None = None
+) -> dict:
     """Every candidate the signals allow, fitted; the fleet's model 42 scored; LRTs of the nested pairs.
 
+    ``idle_fuel_mlps`` [ml/s]: the vehicle's measured idle fuel rate (``dynamics``), which holds the power
+    formulas' intercept α0 (research note §3.1: α0 from standstill, the slopes from the moving samples);
+    None: α0 fitted.
+
     Returns a dict: ``fits`` {name: CandidateFit}, ``fleet_m42`` (loglik, aic, bic at the thesis β) or None,
-    ``lrt`` [{small, big, l_ratio, df, p_value}].
+    ``lrt`` [{small, big, l_ratio, df, p_value}] (p_value None when the pair is not nested as fitted: the
+    smaller kept a fitted φ the bigger did not).
     """
     cp, n = pooled(stats)
     if n < 10:
         raise ValueError(f"stats must hold at least 10 rows of fuel data, got {n}")
-    fits = {c.name: _fit_one(c, cp, n, signals) for c in CANDIDATES if c.signals <= signals}
+    fits = {c.name: _fit_one(c, cp, n, signals, idle_fuel_mlps) for c in CANDIDATES if c.signals <= signals}
     fleet = None
     if {"rpm", "pedal"} <= signals:
-        idx = np.array([STAT_COLUMNS.index(t) for t, _ in FLEET_M42])
+        c = transformed(cp, (*(t for t, _ in FLEET_M42), RESPONSE))
         beta = np.array([b for _, b in FLEET_M42])
-        ll, aic, bic = _criteria(max(_rss(cp, idx, beta), 1e-12), n, 1)
+        rss = float(c[-1, -1] - 2.0 * beta @ c[:-1, -1] + beta @ c[:-1, :-1] @ beta)
+        ll, aic, bic = _criteria(max(rss, 1e-12), n, 1)
         fleet = {
             "formula": "FM ~ 1 + v2 + acc + GasPedal (thesis Table 5)",
             "loglik": ll,
@@ -220,9 +347,9 @@ def fit_candidates(stats: Mapping[str, lmm.GroupStats], signals: frozenset[str])
             a, b = fits[small], fits[big]
             lr = max(2.0 * (b.loglik - a.loglik), 0.0)
             d = b.df - a.df
-            tests.append(
-                {"small": small, "big": big, "l_ratio": lr, "df": d, "p_value": float(sps.chi2.sf(lr, d))}
-            )
+            # nested as fitted only when the bigger one has more parameters (one may have kept φ = 1)
+            p = float(sps.chi2.sf(lr, d)) if d > 0 else None
+            tests.append({"small": small, "big": big, "l_ratio": lr, "df": d, "p_value": p})
     return {"fits": fits, "fleet_m42": fleet, "lrt": tests}
 
 
@@ -238,27 +365,33 @@ def choose(report: dict) -> CandidateFit:
 def driver_model(
     chosen: CandidateFit, stats: Mapping[str, lmm.GroupStats], power: PowerParams
 ) -> tuple[CalibratedFuelModel, dict[str, float], list[str]]:
-    """The chosen formula as a ``CalibratedFuelModel``; with ≥ 2 drivers refitted as an LMM with a random
-    intercept per driver (ML), with the drivers' BLUPs [ml/s]."""
+    """The chosen formula as a ``CalibratedFuelModel`` on the reference constants at its mass factor; with
+    ≥ 2 drivers refitted as an LMM with a random intercept per driver (ML, at the same φ), with the drivers'
+    BLUPs [ml/s]."""
     cand = chosen.candidate
+    power = power.with_mass_factor(chosen.mass_factor)
     warnings: list[str] = []
     if len(stats) < 2:
         model = CalibratedFuelModel(cand.name, cand.terms, chosen.beta, power, chosen.sigma)
         return model, {d: 0.0 for d in stats}, warnings
-    fixed = " + ".join("1" if t == "(Intercept)" else t for t in cand.terms)
-    if "(Intercept)" not in cand.terms:
+    held = chosen.intercept_held_mlps
+    free = tuple(t for t in cand.terms if not (held is not None and t == _I))
+    fixed = " + ".join("1" if t == _I else t for t in free)
+    if _I not in free:
         fixed = "0 + " + fixed
     formula = lmm.parse_formula(f"{RESPONSE} ~ {fixed} + (1 | driver)")
     cols = stat_columns(formula)
-    idx = np.array([STAT_COLUMNS.index(c) for c in cols])
-    sub = {d: lmm.GroupStats(cols, s.crossprod[np.ix_(idx, idx)], s.n, s.sum_log_w) for d, s in stats.items()}
+    t = column_map(cols, chosen.mass_factor)
+    if held is not None:  # the response less the held α0: the drivers' offsets are around it
+        t[STAT_COLUMNS.index(_I), -1] = -held
+    sub = {d: lmm.GroupStats(cols, t.T @ s.crossprod @ t, s.n, s.sum_log_w) for d, s in stats.items()}
     try:
         fit = lmm.fit_from_stats(sub, formula, "ML", intervals=False)
     except (ValueError, np.linalg.LinAlgError) as exc:
         warnings.append(f"driver LMM not fitted ({exc}); pooled fixed effects, no driver offsets")
         model = CalibratedFuelModel(cand.name, cand.terms, chosen.beta, power, chosen.sigma)
         return model, {d: 0.0 for d in stats}, warnings
-    beta = tuple(float(fit.fixed_effects[t]) for t in cand.terms)
+    beta = tuple(float(held) if t not in free else float(fit.fixed_effects[t]) for t in cand.terms)
     sd = float(fit.random_sd.get("(Intercept)", 0.0))
     model = CalibratedFuelModel(cand.name, cand.terms, beta, power, float(fit.sigma), sd)
     effects = {d: float(lmm.blup(fit, sub[d])[0]) for d in sub}
