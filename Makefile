@@ -10,18 +10,47 @@ PG_BIN ?= $(lastword $(sort $(wildcard /usr/lib/postgresql/*/bin)))
 PG_PORT ?= 54339
 PG_DIR ?= /tmp/ecoleaf-make-pg-$(PG_PORT)
 PG_RUN := $(if $(filter 0,$(shell id -u)),runuser -u postgres --,)
+# The exact versions `make install` installs (pip constraints) and `make audit` checks; `make lock` rewrites it.
+LOCK := requirements.lock
+LOCK_VENV ?= /tmp/ecoleaf-lock-venv
+EXTRAS := .[test,postgres,celery]
 
-.PHONY: install migrate demo serve worker test bench pg-start pg-stop
+.PHONY: install lock audit migrate demo serve worker test bench pg-start pg-stop
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
-$(VENV)/.installed: pyproject.toml | $(BIN)/python
+$(VENV)/.installed: pyproject.toml $(LOCK) | $(BIN)/python
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test,postgres,celery]'
+	$(BIN)/python -m pip install -q -c $(LOCK) -e '$(EXTRAS)'
 	touch $@
 
 install: $(VENV)/.installed
+
+# Resolves pyproject's dependencies afresh in a throwaway venv and pins what it installed (not the project).
+lock:
+	@set -e; rm -rf $(LOCK_VENV); $(PYTHON) -m venv $(LOCK_VENV); \
+	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip; \
+	$(LOCK_VENV)/bin/python -m pip install -q -e '$(EXTRAS)'; \
+	{ echo "# The exact versions of ecoleaf's dependencies with the extras test, postgres and celery."; \
+	  echo "# Written by \`make lock\`; \`make install\` installs them (pip -c), \`make audit\` checks them."; \
+	  $(LOCK_VENV)/bin/python -m pip freeze --exclude-editable; } > $(LOCK); \
+	rm -rf $(LOCK_VENV); echo "$(LOCK): $$(grep -vc '^#' $(LOCK)) packages pinned"
+
+# pip-audit over the lock with PyPI's vulnerability service. A known vulnerability fails. A package the service
+# cannot answer for is listed and counted, loudly, but does not fail: where the registry mirror lacks PyPI's
+# per-version JSON (this development machine's does), the audit cannot run, and the run says so (docs/reliability.md).
+audit: install
+	@set -e; out=$$(mktemp); status=0; \
+	$(BIN)/pip-audit --no-deps --disable-pip --progress-spinner off --timeout 20 -r $(LOCK) >$$out 2>&1 || status=$$?; \
+	grep -v '^WARNING' $$out || true; \
+	pinned=$$(grep -vc '^#' $(LOCK)); skipped=$$(grep -c 'could not be audited' $$out || true); rm -f $$out; \
+	if [ $$status != 0 ]; then \
+	  echo "pip-audit: FAILED (exit $$status): known vulnerabilities in $(LOCK)? Upgrade them (make lock)."; exit 1; fi; \
+	if [ $$skipped = 0 ]; then echo "pip-audit: all $$pinned packages of $(LOCK) audited, no known vulnerability"; \
+	elif [ $$skipped = $$pinned ]; then \
+	  echo "pip-audit: NOT AUDITED - the vulnerability service answered for none of the $$pinned packages"; \
+	else echo "pip-audit: $$((pinned - skipped)) of $$pinned packages audited, no known vulnerability; $$skipped NOT AUDITED (listed above)"; fi
 
 migrate: install
 	$(BIN)/ecoleaf migrate

@@ -52,6 +52,26 @@ class Settings(BaseSettings):
     )
     redis_url: str = Field("redis://127.0.0.1:6379/0", description="Celery broker and result backend.")
     job_max_attempts: int = Field(3, ge=1, description="A job failing this many times stays failed.")
+    job_lease_s: float = Field(
+        60.0,
+        gt=0,
+        description="A running job whose worker has not renewed its lease for this long is re-queued [s] (the "
+        "worker died); a live worker renews it every third of it.",
+    )
+    gc_blobs_interval_s: float = Field(
+        86400.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="How often the job runner sweeps orphan blobs, traces and temporary files [s] (0: never; "
+        "`ecoleaf gc-blobs` still works).",
+    )
+    gc_blobs_grace_s: float = Field(
+        3600.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="The scheduled sweep removes only files last modified longer ago than this [s], so an "
+        "upload in flight is never swept.",
+    )
     cookie_secure: bool | None = Field(
         None, description="Send cookies with Secure (HTTPS only); default: on unless env is development."
     )

@@ -24,6 +24,11 @@ table for the fleet reports (a few KiB of JSON per row, one row a page) runs abo
 the fleet overview's grouping took half its time writing them."""
 
 
+CONNECT_TIMEOUT_S = 10
+"""A PostgreSQL connection attempt gives up after this long [s] (unless the URL sets ``connect_timeout``): a server
+that does not answer makes a request fail (503) in bounded time, not hang."""
+
+
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")
@@ -53,7 +58,9 @@ def make_engine(url: str) -> Engine:
         event.listen(engine, "connect", _sqlite_pragmas)
         event.listen(engine, "savepoint", _sqlite_savepoint)
         return engine
-    return create_engine(url, pool_pre_ping=True)
+    # pre-ping: a connection the server dropped (a restart, an outage) is replaced at checkout, not handed out
+    connect_args = {} if "connect_timeout" in parsed.query else {"connect_timeout": CONNECT_TIMEOUT_S}
+    return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

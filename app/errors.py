@@ -92,3 +92,19 @@ class UnprocessableContent(AppError):
 
 class TooManyRequests(AppError):
     status, code = 429, "rate-limited"
+
+
+class ServiceUnavailable(AppError):
+    status, code = 503, "service-unavailable"
+
+
+class CorruptFile(AppError):
+    """A stored file (raw blob or canonical trace) whose bytes no longer match the SHA-256 recorded for them."""
+
+    status, code = 500, "corrupt-file"
+
+
+class InsufficientStorage(AppError):
+    """The filesystem under the data folder is full: nothing of the request was kept, retry once space is freed."""
+
+    status, code = 507, "insufficient-storage"

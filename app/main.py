@@ -7,6 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from app.api import openapi
 from app.api.errors import install_error_handlers
 from app.api.ratelimit import make_rate_limiter
 from app.api.routes import (
@@ -73,6 +74,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     install_error_handlers(app)
+    openapi.install(app)  # errors documented as problem+json
     app.add_middleware(SecurityHeadersMiddleware)
     app.add_middleware(RequestContextMiddleware)  # outermost: X-Request-ID, access log, upload counters
     install_log_redaction()

@@ -2,13 +2,16 @@
 
 The server is uvicorn on 127.0.0.1 (``--server-workers`` processes; with more than one, jobs run in a separate
 ``ecoleaf worker``) on PostgreSQL: ``--database-url``, else a throwaway server made here with the machine's
-``initdb``/``pg_ctl`` under /tmp (durable: fsync and synchronous_commit on, as in production) and stopped after.
+``initdb``/``pg_ctl`` under /tmp (durable: fsync and synchronous_commit on, as in production; ``--synchronous-commit
+off`` as the CI cluster: a commit returns before its WAL is flushed) and stopped after.
 Each vehicle has its own vehicle token and one keep-alive connection; every ``--batch-s`` it POSTs the
 ``--rate-hz`` × ``--batch-s`` samples measured since its last batch (speed, RPM, pedal, fuel rate: one OBD-II
 multi-PID answer each; gzip NDJSON with the feeder's header line, exactly the protocol), waits for the
 acknowledgement, and sends the same batch again after 0.5 s if the answer is not a 200 (as the feeder would).
-Vehicles start spread over the first batch interval. The load generator is a plain asyncio HTTP/1.1 client
-(no httpx), so that it takes as little of the shared CPU as it can.
+Vehicles start spread over the first batch interval. ``--transport ws``: each vehicle opens one WebSocket
+(``/api/v1/stream/ws``, docs/api.md) and sends each batch as a binary message, waiting for its answer. The load
+generator is a plain asyncio HTTP/1.1 and WebSocket client (no httpx, no websockets package: a few lines of
+framing), so that it takes as little of the shared CPU as it can.
 
 Figures (one line each): samples/s acknowledged, the acknowledgement latency (send → whole answer) p50 / p99 /
 max, requests and retries, then — counted in the database after the run — samples lost (acknowledged but not
@@ -22,19 +25,21 @@ minutes are not scored live (the storage path alone). Otherwise every vehicle's 
 The peer, in the same run and under the same load (``--peer``, on by default): :func:`peer_app`, a bare ASGI
 application under the same uvicorn that inflates the batch, parses its lines, INSERTs the same rows with
 ``ON CONFLICT DO NOTHING`` into a copy of ``stream_samples`` through psycopg (async, a pool of 8 connections),
-commits and acknowledges — durable storage and exactly-once with nothing else (no token look-up, no live trip,
+commits and acknowledges (per POST, or per WebSocket message with ``--transport ws``) — durable storage and exactly-once with nothing else (no token look-up, no live trip,
 no validation of columns). The ratios ecoleaf / peer are printed.
 
 PostgreSQL: ``--database-url``, else ``ECOLEAF_BENCH_POSTGRES_URL``, else the throwaway server on port
 ``--pg-port`` (54413).
 
-Run: ``.venv/bin/python bench/stream.py [--vehicles 1000] [--duration-s 60] [--server-workers 1] [--no-peer]``
+Run: ``.venv/bin/python bench/stream.py [--vehicles 1000] [--duration-s 60] [--server-workers 1] [--transport ws]
+[--synchronous-commit off] [--no-peer]``
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import base64
 import gzip
 import json
 import os
@@ -62,13 +67,14 @@ def _free_port() -> int:
 class ThrowawayPostgres:
     """A PostgreSQL server in a temporary folder (``runuser -u postgres`` when run as root)."""
 
-    def __init__(self, port: int | None = None) -> None:
+    def __init__(self, port: int | None = None, synchronous_commit: str = "on") -> None:
         bins = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
         if not bins:
             raise SystemExit("no PostgreSQL binaries under /usr/lib/postgresql: pass --database-url")
         self.bin = bins[-1]
         self.dir = Path(tempfile.mkdtemp(prefix="ecoleaf-bench-pg-"))
         self.port = port or _free_port()
+        self.synchronous_commit = synchronous_commit
         self.run_as = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
 
     def _run(self, *args: str) -> None:
@@ -87,7 +93,10 @@ class ThrowawayPostgres:
             "-E",
             "UTF8",
         )
-        options = f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c max_connections=200"
+        options = (
+            f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c max_connections=200 "
+            f"-c synchronous_commit={self.synchronous_commit}"
+        )
         self._run(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w", "-o",
                   options, "start")  # fmt: skip
         self._run(
@@ -226,8 +235,59 @@ async def _exchange(reader, writer, request: bytes) -> tuple[int, bytes]:
     return status, await reader.readexactly(length)
 
 
+WS_PATH = "/api/v1/stream/ws"
+
+
+def ws_frame(payload: bytes, opcode: int = 2) -> bytes:
+    """One client WebSocket frame (FIN, masked with a random key as RFC 6455 asks)."""
+    n = len(payload)
+    if n < 126:
+        head = bytes((0x80 | opcode, 0x80 | n))
+    elif n < 65536:
+        head = bytes((0x80 | opcode, 0x80 | 126)) + n.to_bytes(2, "big")
+    else:
+        head = bytes((0x80 | opcode, 0x80 | 127)) + n.to_bytes(8, "big")
+    mask = os.urandom(4)
+    key = int.from_bytes((mask * (n // 4 + 1))[:n], "big")
+    return head + mask + (int.from_bytes(payload, "big") ^ key).to_bytes(n, "big")
+
+
+async def ws_connect(host: str, port: int, auth: str):
+    """(reader, writer) of a WebSocket to ``WS_PATH`` after its handshake; ConnectionError when refused."""
+    reader, writer = await asyncio.open_connection(host, port)
+    key = base64.b64encode(os.urandom(16)).decode()
+    writer.write(
+        f"GET {WS_PATH} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\nAuthorization: {auth}\r\n\r\n".encode()
+    )
+    head = await reader.readuntil(b"\r\n\r\n")
+    if int(head.split(b" ", 2)[1]) != 101:
+        writer.close()
+        raise ConnectionError(head.split(b"\r\n", 1)[0].decode())
+    return reader, writer
+
+
+async def ws_exchange(reader, writer, body: bytes) -> tuple[int, bytes]:
+    """Send one batch as a binary message, read the answer (answering pings): (200 or the problem's status, it)."""
+    writer.write(ws_frame(body))
+    await writer.drain()
+    while True:
+        b0, b1 = await reader.readexactly(2)
+        n = b1 & 0x7F
+        if n >= 126:
+            n = int.from_bytes(await reader.readexactly(2 if n == 126 else 8), "big")
+        payload = await reader.readexactly(n)  # a server's frames are not masked
+        opcode = b0 & 0x0F
+        if opcode == 9:  # ping
+            writer.write(ws_frame(payload, 10))
+        elif opcode == 8:
+            raise ConnectionError("the server closed the WebSocket")
+        elif opcode in (1, 2):
+            return (200 if payload.startswith(b'{"acked"') else json.loads(payload)["status"]), payload
+
+
 async def drive(
-    vehicle: Vehicle, host: str, port: int, start: float, stop: float, batch_s: float, stats
+    vehicle: Vehicle, host: str, port: int, start: float, stop: float, batch_s: float, stats, transport: str
 ) -> None:
     next_send = start + batch_s * vehicle.index / stats["n"]
     reader = writer = None
@@ -243,9 +303,14 @@ async def drive(
         while time.time() < stop + 30.0:  # the last batch may still be retried for a while
             sent = time.perf_counter()
             try:
-                if writer is None:
-                    reader, writer = await asyncio.open_connection(host, port)
-                status, answer = await _exchange(reader, writer, request)
+                if transport == "ws":
+                    if writer is None:
+                        reader, writer = await ws_connect(host, port, vehicle.auth)
+                    status, answer = await ws_exchange(reader, writer, body)
+                else:
+                    if writer is None:
+                        reader, writer = await asyncio.open_connection(host, port)
+                    status, answer = await _exchange(reader, writer, request)
             except (OSError, asyncio.IncompleteReadError, ValueError):
                 status, answer = 0, b""
                 if writer is not None:
@@ -266,7 +331,7 @@ async def drive(
         writer.close()
 
 
-async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: float) -> dict:
+async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: float, transport: str) -> dict:
     stats = {
         "latency": [],
         "requests": 0,
@@ -278,7 +343,9 @@ async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: f
     }
     start = time.time() + 1.0
     stop = start + duration_s
-    await asyncio.gather(*(drive(v, "127.0.0.1", port, start, stop, batch_s, stats) for v in vehicles))
+    await asyncio.gather(
+        *(drive(v, "127.0.0.1", port, start, stop, batch_s, stats, transport) for v in vehicles)
+    )
     stats["elapsed_s"] = time.time() - start
     return stats
 
@@ -317,26 +384,9 @@ _peer_pool = _PeerPool(8)
 _peer_tokens: dict[str, int] = {}
 
 
-async def peer_app(scope, receive, send) -> None:
-    """The peer: POST with a gzip NDJSON batch -> the rows INSERTed and committed -> ``{"acked": [[a, b]]}``."""
-    if scope["type"] == "lifespan":
-        while True:
-            message = await receive()
-            if message["type"] == "lifespan.startup":
-                _peer_tokens.update(json.loads(Path(os.environ["BENCH_PEER_TOKENS"]).read_text()))
-                await send({"type": "lifespan.startup.complete"})
-            elif message["type"] == "lifespan.shutdown":
-                await send({"type": "lifespan.shutdown.complete"})
-                return
-    headers = dict(scope["headers"])
-    vehicle_id = _peer_tokens[headers[b"authorization"].decode().removeprefix("Bearer ")]
-    body = bytearray()
-    while True:
-        message = await receive()
-        body += message.get("body", b"")
-        if not message.get("more_body"):
-            break
-    lines = gzip.decompress(bytes(body)).decode().splitlines()
+async def _peer_store(vehicle_id: int, body: bytes) -> bytes:
+    """The peer's work on one batch: the rows INSERTed and committed -> ``{"acked": [[a, b]]}``."""
+    lines = gzip.decompress(body).decode().splitlines()
     header = json.loads(lines[0])
     rows, seqs = [], []
     for line in lines[1:]:
@@ -351,7 +401,38 @@ async def peer_app(scope, receive, send) -> None:
         await conn.commit()
     finally:
         _peer_pool.queue.put_nowait(conn)
-    answer = json.dumps({"acked": [[min(seqs), max(seqs)]]}).encode()
+    return json.dumps({"acked": [[min(seqs), max(seqs)]]}).encode()
+
+
+async def peer_app(scope, receive, send) -> None:
+    """The peer: a POST with a gzip NDJSON batch, or each binary message of a WebSocket, stored by
+    :func:`_peer_store` and answered with its acknowledgement."""
+    if scope["type"] == "lifespan":
+        while True:
+            message = await receive()
+            if message["type"] == "lifespan.startup":
+                _peer_tokens.update(json.loads(Path(os.environ["BENCH_PEER_TOKENS"]).read_text()))
+                await send({"type": "lifespan.startup.complete"})
+            elif message["type"] == "lifespan.shutdown":
+                await send({"type": "lifespan.shutdown.complete"})
+                return
+    headers = dict(scope["headers"])
+    vehicle_id = _peer_tokens[headers[b"authorization"].decode().removeprefix("Bearer ")]
+    if scope["type"] == "websocket":
+        await receive()  # websocket.connect
+        await send({"type": "websocket.accept"})
+        while (message := await receive())["type"] == "websocket.receive":
+            await send(
+                {"type": "websocket.send", "text": (await _peer_store(vehicle_id, message["bytes"])).decode()}
+            )
+        return
+    body = bytearray()
+    while True:
+        message = await receive()
+        body += message.get("body", b"")
+        if not message.get("more_body"):
+            break
+    answer = await _peer_store(vehicle_id, bytes(body))
     await send({"type": "http.response.start", "status": 200,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(answer)).encode())]})  # fmt: skip
     await send({"type": "http.response.body", "body": answer})
@@ -454,11 +535,12 @@ def run_phase(name: str, cmds: list[list[str]], env: dict, fleet, args, port: in
         stats_warm = warm_up(port, fleet[0], procs)
         vehicles = [Vehicle(i, vid, tok, args.rate_hz, args.batch_s) for i, (vid, tok) in enumerate(fleet)]
         load_before = os.getloadavg()
-        cpu_server0 = sum(tree_cpu_seconds(p.pid) for p in procs)
+        cpu_procs0 = [tree_cpu_seconds(p.pid) for p in procs]
         cpu_self0 = resource.getrusage(resource.RUSAGE_SELF)
-        stats = asyncio.run(load(vehicles, port, args.duration_s, args.batch_s))
+        stats = asyncio.run(load(vehicles, port, args.duration_s, args.batch_s, args.transport))
         cpu_self1 = resource.getrusage(resource.RUSAGE_SELF)
-        stats["cpu_server"] = sum(tree_cpu_seconds(p.pid) for p in procs) - cpu_server0
+        stats["cpu_procs"] = [tree_cpu_seconds(p.pid) - c0 for p, c0 in zip(procs, cpu_procs0, strict=True)]
+        stats["cpu_server"] = sum(stats["cpu_procs"])
         stats["load"] = (load_before[0], os.getloadavg()[0])
     finally:
         for proc in reversed(procs):
@@ -489,6 +571,15 @@ def run_phase(name: str, cmds: list[list[str]], env: dict, fleet, args, port: in
     return stats
 
 
+def _split(cpu_procs: list[float]) -> str:
+    """``(HTTP processes a s, job worker b s)`` when the jobs run in a worker process of their own."""
+    return (
+        f" (HTTP processes {cpu_procs[0]:.0f} s, job worker {cpu_procs[1]:.0f} s)"
+        if len(cpu_procs) > 1
+        else ""
+    )
+
+
 def report(stats: dict, args) -> None:
     print(f"[{stats['name']}] samples acknowledged: {stats['acked']:,} = {stats['sps']:,.0f} samples/s "
           f"(offered {args.vehicles * args.rate_hz:,.0f}/s; the slowest vehicle ended "
@@ -502,7 +593,8 @@ def report(stats: dict, args) -> None:
     print(f"[{stats['name']}] warm-up before the load (one batch, then until the server is quiet): "
           f"{stats['warm_up'][0]:.0f} s, {stats['warm_up'][1]:.0f} CPU seconds")  # fmt: skip
     print(f"[{stats['name']}] load average {stats['load'][0]:.1f} before, {stats['load'][1]:.1f} after; CPU "
-          f"seconds: server {stats['cpu_server']:.0f}, load generator {stats['cpu_client']:.0f} over "
+          f"seconds: server {stats['cpu_server']:.0f}{_split(stats['cpu_procs'])}, load generator "
+          f"{stats['cpu_client']:.0f} over "
           f"{stats['elapsed_s']:.0f} s")  # fmt: skip
 
 
@@ -513,14 +605,18 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--batch-s", type=float, default=1.0)
     ap.add_argument("--server-workers", type=int, default=1, help="uvicorn processes")
+    ap.add_argument("--transport", choices=("http", "ws"), default="http",
+                    help="a POST per batch, or one WebSocket per vehicle with a message per batch")  # fmt: skip
     ap.add_argument("--database-url", default=os.environ.get("ECOLEAF_BENCH_POSTGRES_URL"))
     ap.add_argument("--pg-port", type=int, default=54413, help="port of the throwaway PostgreSQL")
+    ap.add_argument("--synchronous-commit", choices=("on", "off"), default="on",
+                    help="the throwaway PostgreSQL's synchronous_commit (off: the CI cluster's setting)")  # fmt: skip
     ap.add_argument("--no-live-minutes", action="store_true", help="store only: no minute scored live")
     ap.add_argument("--no-peer", dest="peer", action="store_false", help="ecoleaf only, no bare-INSERT peer")
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, _interrupt)  # clean up (servers, throwaway PostgreSQL) on SIGTERM too
 
-    pg = None if args.database_url else ThrowawayPostgres(args.pg_port)
+    pg = None if args.database_url else ThrowawayPostgres(args.pg_port, args.synchronous_commit)
     try:
         url = args.database_url or pg.start()
     except BaseException:
@@ -565,8 +661,8 @@ def main() -> None:
         shutil.rmtree(data_dir, ignore_errors=True)
 
     live = "off (--no-live-minutes)" if args.no_live_minutes else "on (one job per vehicle and minute)"
-    print(f"vehicles: {args.vehicles} at {args.rate_hz:g} Hz in {args.batch_s:g} s batches for {args.duration_s:g} s "
-          f"per phase; ecoleaf: {args.server_workers} uvicorn process(es), PostgreSQL (fsync on), live minutes "
+    print(f"vehicles: {args.vehicles} at {args.rate_hz:g} Hz in {args.batch_s:g} s batches ({args.transport}) for {args.duration_s:g} s "
+          f"per phase; ecoleaf: {args.server_workers} uvicorn process(es), PostgreSQL (synchronous_commit {args.synchronous_commit if pg else 'as configured'}), live minutes "
           f"{live}; machine: {os.cpu_count()} cores")  # fmt: skip
     for stats in phases:
         report(stats, args)

@@ -30,6 +30,10 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=".*httpx2.*")
     from fastapi.testclient import TestClient
 
+#: every log record of the run in one file, grepped for secrets at the end (tests/log_capture.py); pytester
+#: runs that check in a session of its own (tests/reliability/test_run_logs.py)
+pytest_plugins = ["pytester", "tests.log_capture"]
+
 POSTGRES_ENV = "ECOLEAF_TEST_POSTGRES_URL"
 
 

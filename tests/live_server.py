@@ -159,10 +159,12 @@ class SseReader:
 
 
 class ServerProcess:
-    """``uvicorn app.main:create_app`` in a child process with the test's database and data folder."""
+    """``uvicorn app.main:create_app`` in a child process with the test's database and data folder;
+    ``processes`` > 1 is ``uvicorn --workers N`` (N API processes behind one port)."""
 
-    def __init__(self, database_url: str, data_dir, port: int, **settings) -> None:
+    def __init__(self, database_url: str, data_dir, port: int, *, processes: int = 1, **settings) -> None:
         self.port = port
+        self.processes = processes
         self.env = {
             **os.environ,
             "PYTHONPATH": str(ROOT),
@@ -180,7 +182,8 @@ class ServerProcess:
 
     def start(self) -> ServerProcess:
         cmd = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1",
-               "--port", str(self.port), "--log-level", "warning", "--timeout-graceful-shutdown", "1"]  # fmt: skip
+               "--port", str(self.port), "--log-level", "warning", "--timeout-graceful-shutdown", "1",
+               "--workers", str(self.processes)]  # fmt: skip
         self.proc = subprocess.Popen(
             cmd, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
         )

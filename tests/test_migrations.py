@@ -431,3 +431,90 @@ def test_0008_gives_trips_scored_before_it_their_worst_minute(backend, tmp_path,
         assert got[5] == pytest.approx(0.30) and got[6] is None
     finally:
         engine.dispose()
+
+
+def test_0010_flags_the_stored_windows_whose_law_is_not_to_be_trusted(backend, tmp_path, request) -> None:
+    """0010 adds ``acc_calibrations.flag`` and fills it from the stored β of fitted windows (the β-only rules:
+    not physical, unstable, oscillating, implausible); refused and trusted windows keep NULL; downgrade drops
+    the column and keeps the rows."""
+    from app.engine.car_following import beta_from_gains, beta_from_physical
+
+    url = empty_database_url(backend, tmp_path, request)
+    command.upgrade(alembic_config(url), "0009")
+    now = datetime(2026, 12, 1, tzinfo=UTC)
+    windows = {  # id: (beta, refused)
+        1: (beta_from_physical(1.5, 3.0).tolist(), None),  # a comfortable human: trusted
+        2: (beta_from_gains([0.05, 0.6, -0.6 + 0.1 * 0.02, 0.1]).tolist(), None),  # T = −0.02 s
+        3: (beta_from_gains([-0.3, -0.2, 0.05, 0.1]).tolist(), None),  # k_v + k_s·T < 0: unstable
+        4: (beta_from_physical(1.0, 3.0, 1.0, 0.05).tolist(), None),  # ζ = 1.05/2 = 0.53: trusted
+        5: (beta_from_physical(1.0, 3.0, 4.0, 0.0).tolist(), None),  # ζ = 4/(2·2) = 1: trusted
+        6: (beta_from_physical(0.1, 3.0, 0.5, 0.05).tolist(), None),  # ζ = 0.1/(2·√0.5) = 0.07: oscillating
+        7: (None, "too little excitation"),
+    }
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            t = {
+                n: Table(n, MetaData(), autoload_with=conn)
+                for n in ("fleets", "vehicles", "trips", "acc_calibrations")
+            }
+            conn.execute(t["fleets"].insert().values(id=1, name="F", created_at=now))
+            conn.execute(
+                t["vehicles"]
+                .insert()
+                .values(
+                    id=1,
+                    fleet_id=1,
+                    name="V",
+                    profile="diesel_mpv",
+                    vehicle_class="diesel_mpv",
+                    created_at=now,
+                )
+            )
+            conn.execute(
+                t["trips"]
+                .insert()
+                .values(
+                    id=5,
+                    fleet_id=1,
+                    vehicle_id=1,
+                    status="scored",
+                    source_format="csv",
+                    filename="t.csv",
+                    size_bytes=1,
+                    duration_s=60.0,
+                    signals={},
+                    problems=[],
+                    blob_sha256="0" * 64,
+                    created_at=now,
+                    updated_at=now,
+                )
+            )
+            for i, (beta, refused) in windows.items():
+                conn.execute(
+                    t["acc_calibrations"]
+                    .insert()
+                    .values(
+                        id=i,
+                        trip_id=5,
+                        minute_index=i,
+                        window_start_s=60.0 * i,
+                        window_s=60.0,
+                        beta=beta,
+                        refused=refused,
+                        created_at=now,
+                    )
+                )
+        command.upgrade(alembic_config(url), "0010")
+        with engine.connect() as conn:
+            got = dict(conn.exec_driver_sql("SELECT id, flag FROM acc_calibrations ORDER BY id").all())
+        assert got[1] is None and got[4] is None and got[5] is None and got[7] is None
+        assert got[2] == "not physical: implied time gap -0.02 s ≤ 0"
+        assert got[3].startswith("unstable law: a pole of the step-0.1 s law at |z| = ")
+        assert got[6] == "oscillating law: damping ratio 0.07 < 0.3"
+        command.downgrade(alembic_config(url), "0009")
+        assert "flag" not in {c["name"] for c in inspect(engine).get_columns("acc_calibrations")}
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("SELECT count(*) FROM acc_calibrations").scalar() == 7
+    finally:
+        engine.dispose()

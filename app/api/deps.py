@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from sqlalchemy.orm import Session
 
 from app.blobstore import BlobStore
@@ -204,6 +204,13 @@ def get_storage(settings: SettingsDep) -> Storage:
 StorageDep = Annotated[Storage, Depends(get_storage)]
 
 
+#: The largest row id (PostgreSQL ``integer``). An id outside 1..MAX_ROW_ID in a path or a query names no object and is refused
+#: (422 validation-error) before it reaches the database, which would fail on it (issue 14, schemathesis).
+MAX_ROW_ID = 2**31 - 1
+#: A path parameter naming a row by its id.
+RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID)]
+
+
 def get_executor(request: Request) -> Executor:
     return request.app.state.executor
 
@@ -211,16 +218,16 @@ def get_executor(request: Request) -> Executor:
 ExecutorDep = Annotated[Executor, Depends(get_executor)]
 
 
-def load_trip(trip_id: int, session: SessionDep, principal: CurrentPrincipal) -> Trip:
+def load_trip(trip_id: RowId, session: SessionDep, principal: CurrentPrincipal) -> Trip:
     """Path loader: the trip the caller may see, else 404 (also for another fleet's id)."""
     return trips.get_trip(session, principal, trip_id)
 
 
-def load_vehicle(vehicle_id: int, session: SessionDep, principal: CurrentPrincipal) -> Vehicle:
+def load_vehicle(vehicle_id: RowId, session: SessionDep, principal: CurrentPrincipal) -> Vehicle:
     return tenancy.get_vehicle(session, principal, vehicle_id)
 
 
-def load_driver(driver_id: int, session: SessionDep, principal: CurrentPrincipal) -> Driver:
+def load_driver(driver_id: RowId, session: SessionDep, principal: CurrentPrincipal) -> Driver:
     return tenancy.get_driver(session, principal, driver_id)
 
 

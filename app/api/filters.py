@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import Depends, Query
 
+from app.api.deps import MAX_ROW_ID
 from app.errors import UnprocessableContent
 from app.services.reports import TripFilter
 
@@ -31,8 +32,12 @@ def _aware(name: str, value: datetime | None) -> datetime | None:
 def trip_filter(
     date_from: DateFrom = None,
     date_to: DateTo = None,
-    vehicle_id: Annotated[int | None, Query(description="Only trips of this vehicle.")] = None,
-    driver_id: Annotated[int | None, Query(description="Only trips of this driver.")] = None,
+    vehicle_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this vehicle.")
+    ] = None,
+    driver_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this driver.")
+    ] = None,
 ) -> TripFilter:
     """The trips a report covers (``from`` inclusive, ``to`` exclusive, on the trip's start)."""
     return TripFilter(_aware("from", date_from), _aware("to", date_to), vehicle_id, driver_id)
@@ -41,7 +46,9 @@ def trip_filter(
 def date_range(
     date_from: DateFrom = None,
     date_to: DateTo = None,
-    vehicle_id: Annotated[int | None, Query(description="Only trips of this vehicle.")] = None,
+    vehicle_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this vehicle.")
+    ] = None,
 ) -> TripFilter:
     """A date range (and optional vehicle) for reports on one driver."""
     return TripFilter(_aware("from", date_from), _aware("to", date_to), vehicle_id, None)

@@ -2,7 +2,8 @@
 
 Learning mode of the human-like ACC (app.engine.car_following) over a trace any ingest reader understands: one
 calibration per window (default one minute), with the implied time gap and stand-still gap, the replay's gap
-RMSE, and the reason when a window is refused.
+RMSE, and the reason when a window is refused (not fitted) or flagged (fitted, not trusted: not physical,
+unstable, oscillating, not identified, implausible); the summary's medians are over the accepted windows.
 """
 
 from __future__ import annotations
@@ -26,14 +27,16 @@ def _median(values: list[float]) -> float | None:
 
 
 def summarise(cals: list[AccCalibration]) -> dict:
-    """The ``summary`` block: medians over the fitted (not refused) windows."""
+    """The ``summary`` block: medians over the accepted windows (neither refused nor flagged)."""
     fitted = [c for c in cals if c.refused is None]
+    accepted = [c for c in fitted if c.flag is None]
     return {
-        "median_time_gap_s": _median([c.time_gap_s for c in fitted]),
-        "median_standstill_gap_m": _median([c.standstill_gap_m for c in fitted]),
-        "median_rmse_m": _median([c.rmse_gap_m for c in fitted]),
+        "median_time_gap_s": _median([c.time_gap_s for c in accepted]),
+        "median_standstill_gap_m": _median([c.standstill_gap_m for c in accepted]),
+        "median_rmse_m": _median([c.rmse_gap_m for c in accepted]),
         "n_windows": len(cals),
         "n_refused": len(cals) - len(fitted),
+        "n_flagged": len(fitted) - len(accepted),
     }
 
 
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
                     "standstill_gap_m": row["standstill_gap_m"],
                     "rmse_m": row["rmse_m"],
                     "refused": row["refused"],
+                    "flag": row["flag"],
                     "rmse_speed_mps": row["rmse_speed_mps"],
                     "n": row["n"],
                     "converged": row["converged"],
@@ -86,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         if c.refused is not None:
             print(f"{c.t_start_s:9.1f}  {'-':>10}  {'-':>12}  {'-':>7}  {c.n:5d}  refused: {c.refused}")
         else:
-            note = "; ".join(c.warnings)
+            note = "; ".join(([f"flagged: {c.flag}"] if c.flag else []) + list(c.warnings))
             print(
                 f"{c.t_start_s:9.1f}  {c.time_gap_s:10.2f}  {c.standstill_gap_m:12.2f}  {c.rmse_gap_m:7.2f}  "
                 f"{c.n:5d}  {note}"
@@ -99,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         f"median time gap {fmt(summary['median_time_gap_s'], 's')}, median stand-still gap "
         f"{fmt(summary['median_standstill_gap_m'], 'm')}, "
         f"median gap RMSE {fmt(summary['median_rmse_m'], 'm')}; "
-        f"{summary['n_windows']} windows, {summary['n_refused']} refused"
+        f"{summary['n_windows']} windows, {summary['n_refused']} refused, {summary['n_flagged']} flagged"
     )
     return 0
 

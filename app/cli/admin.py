@@ -5,7 +5,8 @@
 [--profile P]`` · ``ecoleaf driver create --fleet NAME --name NAME`` · ``ecoleaf user create --fleet NAME
 --email E --role R [--driver-id ID] --password-stdin`` · ``ecoleaf token create (--vehicle ID | --user
 EMAIL)`` · ``ecoleaf token revoke (--vehicle ID | --user EMAIL)`` · ``ecoleaf session revoke --user
-EMAIL`` · ``ecoleaf gc-blobs [--older-than-s S] [--delete]``. Each takes ``--json`` and then prints one JSON object on stdout (a problem+json object and
+EMAIL`` · ``ecoleaf gc-blobs [--older-than-s S] [--delete]`` · ``ecoleaf verify-blobs`` (exit 1 when a stored file is
+missing or corrupt). Each takes ``--json`` and then prints one JSON object on stdout (a problem+json object and
 exit code 1 on failure).
 """
 
@@ -97,9 +98,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     if settings.job_backend == "celery":
         from app.jobs.celery_app import celery_app
 
-        celery_app.worker_main(
-            ["worker", "--loglevel=INFO", f"--concurrency={args.threads or settings.workers or 1}"]
-        )
+        argv = ["worker", "--loglevel=INFO", f"--concurrency={args.threads or settings.workers or 1}"]
+        if celery_app.conf.beat_schedule:  # the scheduled orphan-blob sweep (app/jobs/sweep.py)
+            argv += ["--beat", f"--schedule={settings.data_dir / 'celerybeat-schedule'}"]
+        celery_app.worker_main(argv)
         return 0
     from app.jobs import LocalExecutor, load_handlers
 
@@ -218,6 +220,39 @@ def cmd_gc_blobs(args: argparse.Namespace, session) -> int:
         f"{len(orphans.files)} orphan file(s), {orphans.size_bytes} bytes, older than {args.older_than_s:g} s {verb}"
     )
     return _emit(args, payload, "\n".join(lines))
+
+
+@_with_session
+def cmd_verify_blobs(args: argparse.Namespace, session) -> int:
+    from app.blobstore import BlobStore
+    from app.services import trips
+
+    settings = get_settings()
+    storage = trips.Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    found = trips.verify_stored_files(session, storage)
+    bad = [
+        {
+            "path": str(f.path),
+            "kind": f.kind,
+            "problem": f.problem,
+            "trip_ids": list(f.trip_ids),
+            "expected_sha256": f.expected_sha256,
+            "actual_sha256": f.actual_sha256,
+        }
+        for f in found.bad
+    ]
+    payload = {"bad": bad, "checked": found.checked, "unchecked_trip_ids": list(found.unchecked_trip_ids)}
+    lines = [
+        f"  {f.problem:7} {f.kind:5} {f.path} (trips {', '.join(map(str, f.trip_ids))})"
+        + (f" sha256 {f.actual_sha256}, expected {f.expected_sha256}" if f.problem == "corrupt" else "")
+        for f in found.bad
+    ]
+    lines.append(
+        f"{found.checked} file(s) hashed, {len(found.bad)} missing or corrupt, "
+        f"{len(found.unchecked_trip_ids)} trace(s) without a recorded checksum"
+    )
+    _emit(args, payload, "\n".join(lines))
+    return 1 if found.bad else 0
 
 
 def _grace_s(text: str) -> float:
@@ -350,6 +385,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--delete", action="store_true", help="remove the orphans instead of only listing them")
     _json_flag(p)
     p.set_defaults(func=cmd_gc_blobs)
+
+    p = subparsers.add_parser(
+        "verify-blobs",
+        help="hash every stored blob and trace and list those missing or corrupt (exit 1 if any)",
+    )
+    _json_flag(p)
+    p.set_defaults(func=cmd_verify_blobs)
 
 
 def _wait_until_scored(

@@ -279,7 +279,8 @@ class EcoLibrary:
         return best if best is not None else self.defaults[band]
 
     def with_candidates(self, candidates: Iterable[EcoEntry]) -> EcoLibrary:
-        """A new library with ``candidates`` merged in (only plausible entries with ratio < 1.0 are kept).
+        """A new library with ``candidates`` merged in (only plausible entries with ratio < 1.0 whose law is
+        trusted, ``car_following.law_flag`` None: physical, stable, not oscillating, are kept).
 
         Candidates and existing entries of the same (source, band) are merged into one entry whose β and
         ratio are the minute-weighted means and whose support is the sum of minutes.
@@ -291,6 +292,8 @@ class EcoLibrary:
             if not (PLAUSIBLE_TIME_GAP_S[0] <= c.time_gap_s <= PLAUSIBLE_TIME_GAP_S[1]):
                 continue
             if not (PLAUSIBLE_STANDSTILL_GAP_M[0] <= c.standstill_gap_m <= PLAUSIBLE_STANDSTILL_GAP_M[1]):
+                continue
+            if car_following.law_flag(car_following.law_stability(c.beta, ECO_DT_S)) is not None:
                 continue
             n_c = max(c.n_minutes, 1)
             key = (c.source, c.band)

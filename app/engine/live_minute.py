@@ -118,6 +118,7 @@ def score_live_minute(
     driver: str = "driver",
     random_effects=None,
     fuel_source: str | None = None,
+    calibration=None,
     config: ScoreConfig = DEFAULT_CONFIG,
 ) -> LiveMinute:
     """Score the minute starting at ``minute_start_s`` from the samples up to its end (module docstring).
@@ -142,6 +143,10 @@ def score_live_minute(
         Use these random effects instead of estimating them.
     fuel_source : str, optional
         Where the fuel comes from (the ingest's ``TraceMeta.fuel_source``); default read off the columns.
+    calibration : calibration.VehicleCalibration, optional
+        The vehicle's own calibration, as in ``pipeline.score_trip``: the car is its calibrated profile and both
+        sides of the ratio use its fuel model with this driver's intercept (``vehicle_profile``, ``fuel_model``
+        and ``driver_stats`` are then ignored); the minute carries ``provisional`` and ``calibration_version``.
     config : ScoreConfig
 
     Raises
@@ -151,11 +156,18 @@ def score_live_minute(
     """
     if not math.isfinite(minute_start_s):
         raise ValueError(f"minute_start_s must be finite, got {minute_start_s!r}")
-    if vehicle_profile is None or isinstance(vehicle_profile, str):
-        profile = vehicle.load_profile(vehicle_profile or vehicle.DEFAULT_PROFILE)
+    if calibration is not None:
+        profile, model = calibration.profile(), calibration.fuel_model
+        if random_effects is None:
+            random_effects = calibration.driver_effect(driver)
+        if "gas_pedal_pct" not in trace_df.columns and "throttle_pct" in trace_df.columns:
+            trace_df = trace_df.assign(gas_pedal_pct=trace_df["throttle_pct"])
     else:
-        profile = vehicle_profile
-    model = fuel_models.thesis_default_model() if fuel_model is None else fuel_model
+        if vehicle_profile is None or isinstance(vehicle_profile, str):
+            profile = vehicle.load_profile(vehicle_profile or vehicle.DEFAULT_PROFILE)
+        else:
+            profile = vehicle_profile
+        model = fuel_models.thesis_default_model() if fuel_model is None else fuel_model
     kin, warnings = preprocess(trace_df, profile, config, causal=True)
     t = np.asarray(kin.t_s, dtype=float)
     half = 0.5 * config.dt_s  # a grid point belongs to the minute its nearest half-step lies in
@@ -185,6 +197,10 @@ def score_live_minute(
     slots = minute_kin.minute_slices(round(config.minute_s / config.dt_s))
     longest = max(range(len(slots)), key=lambda i: slots[i].stop - slots[i].start)
     minute = replace(result.minutes[longest], index=0)
+    if calibration is not None:
+        minute = replace(
+            minute, provisional=bool(calibration.provisional), calibration_version=str(calibration.version)
+        )
     time_gap, standstill, n = _acc_estimate(minute_kin, config.dt_s)
     return LiveMinute(
         minute=minute,

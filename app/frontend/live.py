@@ -12,7 +12,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from app.api.deps import SessionDep
+from app.api.deps import RowId, SessionDep
 from app.frontend.shell import PageLogin, render
 from app.services import live_events, tenancy
 from app.services.live_events import Scope
@@ -21,7 +21,7 @@ router = APIRouter(include_in_schema=False)
 
 
 @router.get("/live/{vehicle_id}")
-def live_page(vehicle_id: int, request: Request, login: PageLogin, session: SessionDep) -> Response:
+def live_page(vehicle_id: RowId, request: Request, login: PageLogin, session: SessionDep) -> Response:
     vehicle = tenancy.get_vehicle(session, login.principal, vehicle_id)
     state = live_events.current_state(session, Scope.of(login.principal, vehicle.id))
     minute = next((m for m in reversed(state) if m["kind"] == "minute"), None)

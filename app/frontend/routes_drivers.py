@@ -17,7 +17,7 @@ from datetime import date, timedelta
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from app.api.deps import SessionDep
+from app.api.deps import RowId, SessionDep
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, period_leaf, render_page
 from app.frontend.shell import PageLogin
@@ -55,7 +55,7 @@ def calendar_weeks(days) -> list[list[CalendarDay]]:
 
 
 @router.get("/drivers/{driver_id}")
-def driver_page(driver_id: int, request: Request, login: PageLogin, session: SessionDep) -> Response:
+def driver_page(driver_id: RowId, request: Request, login: PageLogin, session: SessionDep) -> Response:
     principal = login.principal
     driver = tenancy.get_driver(session, principal, driver_id)  # NotFound for another driver, as in the API
     form = replace(FilterForm.from_request(request, driver=False), driver_id=None)

@@ -31,7 +31,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app.api.deps import ExecutorDep, SessionDep
+from app.api.deps import ExecutorDep, RowId, SessionDep
 from app.engine import fuel_models as engine_fuel_models
 from app.engine import lmm
 from app.engine.lmm.formula import INTERCEPT
@@ -271,7 +271,7 @@ def fuel_models_page(request: Request, login: PageLogin, session: SessionDep) ->
 
 
 @router.get("/fuel-models/{version_id}")
-def fuel_model_page(version_id: int, request: Request, login: PageLogin, session: SessionDep) -> Response:
+def fuel_model_page(version_id: RowId, request: Request, login: PageLogin, session: SessionDep) -> Response:
     _require_staff(login)
     view = fuel_model_fits.get_version(session, login.principal, version_id)  # NotFound for another fleet's
     raw = request.query_params.get("activated", "")
@@ -382,7 +382,7 @@ async def fit_version(
 
 @router.post("/fuel-models/{version_id}/activate")
 def activate(
-    version_id: int,
+    version_id: RowId,
     login: PageLogin,
     session: SessionDep,
     executor: ExecutorDep,

@@ -15,7 +15,7 @@ from typing import Annotated
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app.api.deps import SessionDep
+from app.api.deps import RowId, SessionDep
 from app.errors import Forbidden
 from app.frontend.dashboard import render_page
 from app.frontend.shell import PageLogin, safe_next
@@ -81,10 +81,10 @@ ReturnTo = Annotated[str | None, Form()]
 
 
 @router.post("/eco-library/{entry_id}/retire")
-def retire(entry_id: int, login: PageLogin, session: SessionDep, return_to: ReturnTo = None) -> Response:
+def retire(entry_id: RowId, login: PageLogin, session: SessionDep, return_to: ReturnTo = None) -> Response:
     return _set_retired(session, login, entry_id, True, return_to)
 
 
 @router.post("/eco-library/{entry_id}/restore")
-def restore(entry_id: int, login: PageLogin, session: SessionDep, return_to: ReturnTo = None) -> Response:
+def restore(entry_id: RowId, login: PageLogin, session: SessionDep, return_to: ReturnTo = None) -> Response:
     return _set_retired(session, login, entry_id, False, return_to)

@@ -22,8 +22,8 @@ import math
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from app.api.deps import SessionDep, StorageDep
-from app.errors import NotFound
+from app.api.deps import RowId, SessionDep, StorageDep
+from app.errors import CorruptFile, NotFound
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.quality_view import trip_quality
@@ -97,7 +97,7 @@ def minute_view(minute) -> dict:
 
 @router.get("/trips/{trip_id}")
 def trip_page(
-    trip_id: int, request: Request, login: PageLogin, session: SessionDep, storage: StorageDep
+    trip_id: RowId, request: Request, login: PageLogin, session: SessionDep, storage: StorageDep
 ) -> Response:
     principal = login.principal
     trip = trips.get_trip(session, principal, trip_id)  # NotFound for a trip the caller may not see
@@ -107,7 +107,7 @@ def trip_page(
     trajectory, trajectory_note = None, None
     try:
         trajectory = trajectories.load_trip_trajectory(session, storage, trip)
-    except NotFound as exc:
+    except (NotFound, CorruptFile) as exc:  # no trace, or a corrupt one: the page says so instead of plots
         trajectory_note = exc.detail
     signals = track = None
     if trajectory is not None:

@@ -25,7 +25,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from app.api.deps import SessionDep
+from app.api.deps import RowId, SessionDep
 from app.errors import Forbidden
 from app.frontend import figures
 from app.frontend.dashboard import render_page
@@ -152,7 +152,9 @@ def validation_figures(v: dict[str, Any]) -> dict[str, figures.Figure | None]:
 
 
 @router.get("/pems/{validation_id}")
-def validation_page(validation_id: int, request: Request, login: PageLogin, session: SessionDep) -> Response:
+def validation_page(
+    validation_id: RowId, request: Request, login: PageLogin, session: SessionDep
+) -> Response:
     principal = login.principal
     _staff(principal)
     row, trip = pems.get_validation(session, principal, validation_id)  # NotFound outside the fleet
@@ -178,7 +180,7 @@ def validation_page(validation_id: int, request: Request, login: PageLogin, sess
 
 @router.get("/vehicles/{vehicle_id}/validation")
 def vehicle_validation_page(
-    vehicle_id: int, request: Request, login: PageLogin, session: SessionDep
+    vehicle_id: RowId, request: Request, login: PageLogin, session: SessionDep
 ) -> Response:
     principal = login.principal
     _staff(principal)

@@ -9,12 +9,14 @@ from __future__ import annotations
 from functools import lru_cache
 
 from celery import Celery
+from celery.signals import worker_init
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import get_settings
+from app.config import Settings, get_settings
 from app.db import make_engine, make_session_factory
 from app.jobs.registry import load_handlers
 from app.jobs.runner import run_job
+from app.jobs.sweep import check_every_s, enqueue_sweep_if_due
 
 
 def make_celery(broker_url: str) -> Celery:
@@ -32,7 +34,15 @@ def make_celery(broker_url: str) -> Celery:
     return app
 
 
+def beat_schedule(settings: Settings) -> dict:
+    """Celery beat's schedule: ask whether the orphan-blob sweep is due every ``check_every_s`` (none when it is
+    off). Each ``ecoleaf worker`` runs its own beat; the sweep's lock queues one job however many ask."""
+    every_s = check_every_s(settings)
+    return {"gc-blobs": {"task": "ecoleaf.schedule_gc_blobs", "schedule": every_s}} if every_s > 0 else {}
+
+
 celery_app = make_celery(get_settings().redis_url)
+celery_app.conf.beat_schedule = beat_schedule(get_settings())
 
 
 @lru_cache(maxsize=1)
@@ -41,7 +51,20 @@ def _factory() -> sessionmaker[Session]:
     return make_session_factory(make_engine(get_settings().sqlalchemy_url))
 
 
+@worker_init.connect
+def _load_handlers_at_start(**_kwargs) -> None:
+    """Import the job handlers, and with them the engine, when a worker starts (before its pool forks), so its
+    first job does not wait for those imports."""
+    load_handlers()
+
+
 @celery_app.task(name="ecoleaf.run_job")
 def run_job_task(job_id: int) -> str:
     """Run job ``job_id`` in this worker process; returns its final status."""
     return run_job(_factory(), job_id, get_settings())
+
+
+@celery_app.task(name="ecoleaf.schedule_gc_blobs")
+def schedule_gc_blobs_task() -> int | None:
+    """Queue the orphan-blob sweep if it is due (app/jobs/sweep.py) and send it to a worker; returns its job id."""
+    return enqueue_sweep_if_due(_factory(), get_settings(), run_job_task.delay)

@@ -3,7 +3,9 @@
 - :class:`InlineExecutor` runs a job synchronously when it is dispatched (tests, scripts);
 - :class:`LocalExecutor` is the embedded default: N daemon threads take dispatched job ids from an
   in-memory queue and, when idle, poll the database for queued jobs (so work queued by another process
-  or before a restart is picked up);
+  or before a restart is picked up) after re-queueing the running jobs whose lease expired (their worker
+  died, :func:`app.jobs.runner.requeue_expired`) and queueing the orphan-blob sweep when it is due
+  (:mod:`app.jobs.sweep`);
 - :class:`CeleryExecutor` sends the job id to the Celery task of :mod:`app.jobs.celery_app`.
 
 All of them call :func:`app.jobs.runner.run_job`, the one implementation of running a job, with the
@@ -16,12 +18,14 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from typing import Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import Settings
-from app.jobs.runner import queued_job_ids, reconcile, run_job
+from app.config import Settings, get_settings
+from app.jobs.runner import queued_job_ids, reconcile, requeue_expired, run_job
+from app.jobs.sweep import check_every_s, enqueue_sweep_if_due
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +59,7 @@ class InlineExecutor:
         self.settings = settings
 
     def start(self) -> None:
-        for job_id in reconcile(self.factory):
+        for job_id in reconcile(self.factory, (self.settings or get_settings()).job_lease_s):
             run_job(self.factory, job_id, self.settings)
 
     def submit(self, job_id: int) -> None:
@@ -82,13 +86,17 @@ class LocalExecutor:
         self.settings = settings
         self.workers = workers
         self.poll_s = poll_s
+        self.lease_s = (settings or get_settings()).job_lease_s
+        self.sweep_check_s = check_every_s(settings or get_settings())
+        self._next_sweep_check = 0.0  # monotonic [s]
         self._queue: queue.Queue[int] = queue.Queue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
 
     def start(self) -> None:
-        for job_id in reconcile(self.factory):
+        for job_id in reconcile(self.factory, self.lease_s):
             self._queue.put(job_id)
+        self._next_sweep_check = time.monotonic() + self.sweep_check_s  # not while starting up
         for i in range(self.workers):
             thread = threading.Thread(target=self._loop, name=f"ecoleaf-job-{i}", daemon=True)
             thread.start()
@@ -102,13 +110,25 @@ class LocalExecutor:
             try:
                 job_id = self._queue.get(timeout=self.poll_s)
             except queue.Empty:
-                for queued in queued_job_ids(self.factory, limit=self.workers):
-                    self._queue.put(queued)
+                try:
+                    requeue_expired(self.factory, self.lease_s)
+                    for queued in queued_job_ids(self.factory, limit=self.workers):
+                        self._queue.put(queued)
+                    self._schedule_sweep()
+                except Exception:  # the database away: poll again, the thread must outlive an outage
+                    log.exception("worker could not poll for queued jobs")
                 continue
             try:
                 run_job(self.factory, job_id, self.settings)
             except Exception:
                 log.exception("worker could not run job %s", job_id)
+
+    def _schedule_sweep(self) -> None:
+        """Queue the orphan-blob sweep when it is due (app/jobs/sweep.py), asking at most every sweep_check_s."""
+        if self.sweep_check_s <= 0 or time.monotonic() < self._next_sweep_check:
+            return
+        self._next_sweep_check = time.monotonic() + self.sweep_check_s
+        enqueue_sweep_if_due(self.factory, self.settings or get_settings(), self.submit)
 
     def shutdown(self) -> None:
         self._stop.set()
@@ -118,22 +138,73 @@ class LocalExecutor:
 
 
 class CeleryExecutor:
-    """Send job ids to Celery workers (``ecoleaf worker`` with ECOLEAF_JOB_BACKEND=celery)."""
+    """Send job ids to Celery workers (``ecoleaf worker`` with ECOLEAF_JOB_BACKEND=celery).
 
-    def __init__(self, factory: sessionmaker[Session]) -> None:
+    A publish that fails (the Redis broker away) never fails the request that queued the job: the job is
+    already committed as ``queued``, its id is held in memory and a thread (started by :meth:`start`) tries to
+    publish the held ids every ``retry_s`` until Redis takes them (an attempt against a stopped Redis is one
+    refused connection, a few milliseconds). A restart of the process publishes every queued job again
+    (``reconcile``), so an id held here when the process dies is not lost either. Publishing twice is harmless:
+    ``run_job`` claims a job only once.
+    """
+
+    def __init__(self, factory: sessionmaker[Session], *, retry_s: float = 1.0) -> None:
         self.factory = factory
+        self.retry_s = retry_s
+        self._pending: set[int] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def start(self) -> None:
         for job_id in reconcile(self.factory):
             self.submit(job_id)
+        self._thread = threading.Thread(
+            target=self._republish_loop, name="ecoleaf-celery-publish", daemon=True
+        )
+        self._thread.start()
 
     def submit(self, job_id: int) -> None:
+        """Publish ``job_id`` at once (one attempt, no retries: a refused connection fails in milliseconds);
+        on failure hold it for the re-publishing thread. Never raises: it runs after the job's commit."""
+        error = self._publish(job_id)
+        if error is not None:
+            log.warning("job %s not published (%s): held until Redis takes it", job_id, error)
+            with self._lock:
+                self._pending.add(job_id)
+
+    def pending(self) -> list[int]:
+        """Job ids whose publish failed and waits for a retry, in id order."""
+        with self._lock:
+            return sorted(self._pending)
+
+    def _publish(self, job_id: int) -> str | None:
+        """One attempt to hand ``job_id`` to the broker; None, or why it failed."""
         from app.jobs.celery_app import run_job_task
 
-        run_job_task.delay(job_id)
+        try:
+            run_job_task.apply_async((job_id,), retry=True, retry_policy={"max_retries": 0})
+        except Exception as exc:  # noqa: BLE001 - whatever the broker's client raises, the job stays held
+            return f"{type(exc).__name__}: {exc}"
+        return None
+
+    def _republish_loop(self) -> None:
+        while not self._stop.wait(self.retry_s):
+            published = 0
+            for job_id in self.pending():
+                if self._publish(job_id) is not None:
+                    break
+                published += 1
+                with self._lock:
+                    self._pending.discard(job_id)
+            if published:
+                log.warning("Redis takes jobs again: %d held job(s) published", published)
 
     def shutdown(self) -> None:
-        return None
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
 
 
 def make_executor(settings: Settings, factory: sessionmaker[Session]) -> Executor:

@@ -22,6 +22,8 @@ JobHandler = Callable[[Session, int, Settings], None]
 SCORE_TRIP = "score_trip"
 #: a vehicle's calibration from its trips (app/services/vehicle_calibration.py; by job id)
 CALIBRATE_VEHICLE = "calibrate_vehicle"
+#: the orphan-blob sweep on a schedule (app/jobs/sweep.py, app/services/blob_sweep.py; by job id)
+GC_BLOBS = "gc_blobs"
 
 JOB_HANDLERS: dict[str, JobHandler] = {}
 #: kinds whose handler is called with the job's id instead of its trip id
@@ -52,6 +54,7 @@ def load_handlers() -> None:
         "app.services.fuel_model_fits",
         "app.services.live",
         "app.services.vehicle_calibration",
+        "app.services.blob_sweep",
     ):
         try:
             importlib.import_module(module)

@@ -2,15 +2,26 @@
 
 State lives in the ``jobs`` table: queued → running → done | failed. Claiming is a conditional UPDATE
 (``status='queued'``), so two workers never run the same job. A job is idempotent by contract (the
-handler replaces the trip's results), so re-running an interrupted job is safe.
+handler replaces the trip's results in its one transaction), so re-running an interrupted job is safe.
+
+A running job holds a lease: while its handler runs, the worker renews the job's ``updated_at`` every third of
+``job_lease_s``. A running job whose lease has not been renewed for ``job_lease_s`` belonged to a worker that died
+(SIGKILL, OOM, a lost host): :func:`requeue_expired` puts it back in the queue, at every worker's start-up and on
+every idle poll of the local executor, while the jobs of live workers are left alone. A worker that outlived its
+lease (stalled past it, its job taken again) cannot finish: its final UPDATE is fenced on the attempt it claimed,
+so its work is rolled back (``lease-lost``) and only the new attempt's results are written.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
+from datetime import timedelta
+from typing import Self
 
 from sqlalchemy import select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings, get_settings
@@ -54,12 +65,50 @@ def _claim(factory: sessionmaker[Session], job_id: int) -> Job | None:
         return job
 
 
-def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | None = None) -> str:
-    """Run job ``job_id`` if it is queued and its kind has a handler; returns the job's status after.
+class LeaseLost(Exception):
+    """The job was taken again while this worker ran it (its lease had expired): this attempt's work is void."""
 
-    The handler gets ``settings`` (storage folders and the like); None means this process's
+
+class _Lease:
+    """Renews the lease of attempt ``attempt`` of job ``job_id`` every ``lease_s / 3`` [s] in a thread."""
+
+    def __init__(self, factory: sessionmaker[Session], job_id: int, attempt: int, lease_s: float) -> None:
+        self.factory, self.job_id, self.attempt, self.lease_s = factory, job_id, attempt, lease_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._renew, name=f"ecoleaf-lease-{job_id}", daemon=True)
+
+    def _renew(self) -> None:
+        while not self._stop.wait(self.lease_s / 3):
+            try:
+                with unit_of_work(self.factory) as session:
+                    session.execute(
+                        _attempt(update(Job), self.job_id, self.attempt).values(updated_at=utcnow())
+                    )
+            except SQLAlchemyError as exc:  # the database away: the next renewal tries again
+                log.warning("job %s: renewing its lease failed: %s", self.job_id, type(exc).__name__)
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _attempt(query, job_id: int, attempt: int):
+    """``query`` (an UPDATE of jobs) cut to job ``job_id`` while attempt ``attempt`` still holds it."""
+    return query.where(Job.id == job_id, Job.status == "running", Job.attempts == attempt)
+
+
+def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | None = None) -> str:
+    """Run job ``job_id`` if it is queued and its kind has a handler; returns the job's status after
+    (``lease-lost`` when the job was taken again meanwhile: nothing of this run is kept).
+
+    The handler gets ``settings`` (storage folders, the lease and the like); None means this process's
     :func:`app.config.get_settings`.
     """
+    settings = settings if settings is not None else get_settings()
     with factory() as session:
         job = session.get(Job, job_id)
         if job is None:
@@ -76,22 +125,30 @@ def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | No
     job = _claim(factory, job_id)
     if job is None:
         return "claimed-elsewhere"
+    attempt = job.attempts
     try:
-        with unit_of_work(factory) as session:
+        with _Lease(factory, job_id, attempt, settings.job_lease_s), unit_of_work(factory) as session:
             subject = job_id if job.kind in JOB_ID_KINDS else job.trip_id
-            handler(session, subject, settings if settings is not None else get_settings())
-            session.execute(
-                update(Job).where(Job.id == job_id).values(status="done", finished_at=utcnow(), error=None)
+            handler(session, subject, settings)
+            finished = _attempt(update(Job), job_id, attempt).values(
+                status="done", finished_at=utcnow(), error=None
             )
+            if session.execute(finished).rowcount != 1:
+                raise LeaseLost
+    except LeaseLost:
+        log.warning(
+            "job %s lost its lease while running (taken again): attempt %d rolled back", job_id, attempt
+        )
+        return "lease-lost"
     except Exception as exc:
         message = f"{type(exc).__name__}: {exc}"[:2000]
         log.exception("job %s (%s) failed", job_id, job.kind)
         with unit_of_work(factory) as session:
-            session.execute(
-                update(Job)
-                .where(Job.id == job_id)
-                .values(status="failed", finished_at=utcnow(), error=message)
+            failed = _attempt(update(Job), job_id, attempt).values(
+                status="failed", finished_at=utcnow(), error=message
             )
+            if session.execute(failed).rowcount != 1:
+                return "lease-lost"
             if job.trip_id is not None:
                 session.execute(
                     update(Trip).where(Trip.id == job.trip_id).values(status="failed", error=message)
@@ -100,14 +157,26 @@ def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | No
     return "done"
 
 
-def reconcile(factory: sessionmaker[Session]) -> list[int]:
-    """At start-up: interrupted (running) jobs go back to queued; returns all queued job ids, oldest first."""
+def requeue_expired(factory: sessionmaker[Session], lease_s: float) -> int:
+    """Running jobs whose lease was last renewed more than ``lease_s`` [s] ago (their worker died) go back to
+    queued; ``lease_s=0`` takes every running job (one process alone at its start-up). Returns how many."""
     with unit_of_work(factory) as session:
-        interrupted = session.execute(
-            update(Job).where(Job.status == "running").values(status="queued", updated_at=utcnow())
+        now = utcnow()
+        expired = session.execute(
+            update(Job)
+            .where(Job.status == "running", Job.updated_at <= now - timedelta(seconds=lease_s))
+            .values(status="queued", updated_at=now)
         ).rowcount
-        if interrupted:
-            log.warning("re-queued %d interrupted job(s)", interrupted)
+    if expired:
+        log.warning("re-queued %d interrupted job(s) (lease of %g s expired)", expired, lease_s)
+    return expired
+
+
+def reconcile(factory: sessionmaker[Session], lease_s: float = 0.0) -> list[int]:
+    """At start-up: interrupted jobs (running, lease older than ``lease_s`` [s], see :func:`requeue_expired`) go
+    back to queued; returns all queued job ids, oldest first."""
+    requeue_expired(factory, lease_s)
+    with factory() as session:
         return list(session.scalars(select(Job.id).where(Job.status == "queued").order_by(Job.id)))
 
 

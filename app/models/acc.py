@@ -24,6 +24,9 @@ class AccCalibration(CreatedMixin, Base):
     standstill_gap_m: Mapped[float | None] = mapped_column(Float)
     rmse_m: Mapped[float | None] = mapped_column(Float)
     refused: Mapped[str | None] = mapped_column(Text)
+    #: fitted but not trusted (not physical, unstable, oscillating, not identified, implausible), the reason in
+    #: words; kept for the researcher, left out of the driver's summary and the eco library. None = trusted
+    flag: Mapped[str | None] = mapped_column(Text)
 
 
 class EcoLibraryEntry(CreatedMixin, Base):

@@ -45,6 +45,9 @@ class Trip(TimestampMixin, Base):
     source_format: Mapped[str] = mapped_column(String(40))
     filename: Mapped[str] = mapped_column(String(255))
     blob_sha256: Mapped[str] = mapped_column(String(64), index=True)
+    #: SHA-256 of the stored canonical trace ``traces/<id>.parquet``, written with it and checked when it is read;
+    #: None: not written yet (a live trip) or written before migration 0009 (then not checked)
+    trace_sha256: Mapped[str | None] = mapped_column(String(64))
     size_bytes: Mapped[int] = mapped_column(BigInteger)
     idempotency_key: Mapped[str | None] = mapped_column(String(255))
     started_at: Mapped[datetime | None] = mapped_column(UtcDateTime())

@@ -152,10 +152,32 @@ class DriverEffectsRead(BaseModel):
 
 
 class GapStatsRead(BaseModel):
-    windows: int = Field(description="Accepted calibration windows (refused windows are excluded).")
-    median: float | None = Field(description="Median [unit of the parameter].")
+    windows: int = Field(
+        description="Accepted calibration windows (refused and flagged windows are excluded)."
+    )
+    median: float | None = Field(description="Median over the accepted windows [unit of the parameter].")
     q25: float | None = Field(description="First quartile [unit of the parameter].")
     q75: float | None = Field(description="Third quartile [unit of the parameter].")
+    ci_low: float | None = Field(
+        description="Lower end of the 95 % distribution-free confidence interval of the median: an order "
+        "statistic x₍ⱼ₎ with j from the Binomial(n, ½) tails [unit of the parameter]; null below 6 windows.",
+    )
+    ci_high: float | None = Field(
+        description="Upper end of that interval, x₍ₙ₊₁₋ⱼ₎ [unit of the parameter]; null below 6 windows.",
+    )
+    ci_coverage: float | None = Field(
+        description="Exact coverage probability of that interval (≥ 0.95) [-]; null without it."
+    )
+
+
+class AccFlagReason(BaseModel):
+    reason: str = Field(
+        description="Kind of flag: not physical (T ≤ 0 or s0 < 0), unstable law, oscillating law (damping ratio "
+        "ζ < 0.3), not identified (the time-gap prior outweighs the data, or no convergence), implausible "
+        "(T outside [0.3, 4] s or s0 above 20 m)."
+    )
+    windows: int = Field(description="Flagged windows of that kind.")
+    example: str = Field(description="The latest such window's reason in words, with its figures.")
 
 
 class AccTrip(BaseModel):
@@ -174,7 +196,27 @@ class AccWeek(BaseModel):
 class AccProfile(BaseModel):
     trips: list[AccTrip] = Field(description="Per trip with accepted windows, oldest first.")
     weeks: list[AccWeek] = Field(description="Per ISO week, in order.")
-    refused_windows: int = Field(description="Windows whose calibration was refused (too little excitation).")
+    refused_windows: int = Field(
+        description="Windows whose calibration was refused, not fitted (too little excitation or car-following)."
+    )
+    accepted_windows: int = Field(
+        description="Fitted and trusted windows: the ones the statistics here are computed over."
+    )
+    flagged_windows: int = Field(
+        description="Fitted but not trusted windows (see flag_reasons): stored with their values, left out of "
+        "these statistics and of the eco library.",
+    )
+    flag_reasons: list[AccFlagReason] = Field(
+        description="Flagged windows by kind of reason, most frequent first."
+    )
+    time_gap_s: GapStatsRead = Field(
+        description="Time gap T over all accepted windows in the range: median with its 95 % confidence "
+        "interval, and quartiles [s].",
+    )
+    standstill_gap_m: GapStatsRead = Field(
+        description="Stand-still gap s0 over all accepted windows in the range [m]; at almost constant speed a "
+        "window fixes s0 + T·v only and s0 leans on its prior (3 ± 2 m).",
+    )
 
 
 class WeekLeaves(Totals):

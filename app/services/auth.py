@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 from typing import Literal
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from app.models import ApiToken, User, utcnow
@@ -59,13 +59,23 @@ def authenticate_token(session: Session, token: str) -> Principal | None:
     """The principal owning ``token``, or None when it is unknown or revoked."""
     if not token.startswith(TOKEN_PREFIX):
         return None
-    row = session.scalars(select(ApiToken).where(ApiToken.token_hash == hash_token(token))).one_or_none()
+    # Core statements, no ORM object: every request and every stream batch runs them
+    tokens = ApiToken.__table__
+    row = session.execute(
+        select(
+            tokens.c.id,
+            tokens.c.fleet_id,
+            tokens.c.user_id,
+            tokens.c.vehicle_id,
+            tokens.c.revoked_at,
+            tokens.c.last_used_at,
+        ).where(tokens.c.token_hash == hash_token(token))
+    ).one_or_none()
     if row is None or row.revoked_at is not None:
         return None
     now = utcnow()
     if row.last_used_at is None or now - row.last_used_at > LAST_USED_RESOLUTION:
-        row.last_used_at = now
-        session.flush()
+        session.execute(update(tokens).where(tokens.c.id == row.id).values(last_used_at=now))
     if row.vehicle_id is not None:
         return Principal(kind="vehicle", fleet_id=row.fleet_id, token_id=row.id, vehicle_id=row.vehicle_id)
     user = session.get(User, row.user_id)

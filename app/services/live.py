@@ -8,7 +8,9 @@ Job handlers (``fn(session, trip_id, settings)``, registered with :mod:`app.jobs
   latest) is scored by :func:`app.engine.live_minute.score_live_minute` on its samples and the
   :data:`WARMUP_S` before it, read through ``app.ingest`` exactly like an upload (the vehicle's profile and
   column mappings), with the vehicle's profile, the fleet's active fuel model, the driver's stored statistics
-  and the fleet's eco library. Its ``minute_scores`` row (``explanation.live`` true, the recursive ACC estimate
+  and the fleet's eco library — or, when the vehicle has an active calibration
+  (:mod:`app.services.vehicle_calibration`, read once per run), with that calibration as the whole-trip scoring
+  uses it (the row's ``calibration_version`` and ``provisional`` as there). Its ``minute_scores`` row (``explanation.live`` true, the recursive ACC estimate
   in ``explanation.acc``), the trip's totals and a ``minute`` event are written under the trip's row lock, and
   only while the trip is still live; a minute whose samples cannot be scored gets an unscored row saying why.
 - ``finish_live_trip`` (a trip that stopped being live): its samples become the raw blob (canonical NDJSON,
@@ -38,7 +40,7 @@ from typing import Any
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.blobstore import BlobStore, write_durably
+from app.blobstore import BlobStore
 from app.config import Settings
 from app.db import after_rollback, unit_of_work
 from app.engine import vehicle as engine_vehicle
@@ -49,8 +51,9 @@ from app.jobs.runner import Dispatch
 from app.models import MinuteScore, Trip, Vehicle, utcnow
 from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
+from app.services import vehicle_calibration as vehicle_calibration_service
 from app.services.live_events import Publish, add_event, prune_events, publisher_for
-from app.services.scoring import _minute_rows, score_stored_trip
+from app.services.scoring import _minute_rows, driver_label, score_stored_trip
 from app.services.stream import (
     FINISH_LIVE_TRIP,
     SCORE_LIVE_MINUTES,
@@ -93,7 +96,8 @@ def _unscored_row(trip: Trip, index: int, minute_s: float, reason: str) -> Minut
 
 
 class _MinuteContext:
-    """What every minute of one run shares: the car, the fuel model, the driver's statistics, the library."""
+    """What every minute of one run shares: the car, the fuel model, the driver's statistics, the library, and
+    the vehicle's active calibration (None without one: a minute never calibrates the car itself)."""
 
     def __init__(self, session: Session, trip: Trip) -> None:
         self.car = session.get(Vehicle, trip.vehicle_id)
@@ -108,9 +112,12 @@ class _MinuteContext:
             session, trip.fleet_id, self.car.vehicle_class, exclude_trip_id=trip.id
         )
         self.options = upload_options(session, self.car)
-        self.label = (
-            f"driver:{trip.driver_id}" if trip.driver_id is not None else f"vehicle:{trip.vehicle_id}"
+        self.label = driver_label(trip)
+        self.calibration, warning = vehicle_calibration_service.scoring_calibration(
+            session, trip, None, driver=self.label, segments=None, self_calibrate=False
         )
+        if warning is not None:
+            log.warning("live minutes of trip %s: %s", trip.id, warning)
 
 
 def _score_minute(session: Session, trip: Trip, index: int, ctx: _MinuteContext, policy: StreamPolicy):
@@ -134,6 +141,7 @@ def _score_minute(session: Session, trip: Trip, index: int, ctx: _MinuteContext,
             driver_stats=ctx.prior,
             driver=ctx.label,
             fuel_source=trace.meta.fuel_source,
+            calibration=None if ctx.calibration is None else ctx.calibration.calibration,
         )
     except IngestError as exc:
         row = _unscored_row(trip, index, policy.minute_s, f"live: {exc.detail}")
@@ -149,7 +157,8 @@ def _score_minute(session: Session, trip: Trip, index: int, ctx: _MinuteContext,
             t_start_s=first + live.minute.t_start_s - t0,
             t_end_s=first + live.minute.t_end_s - t0,
         )
-        [row] = _minute_rows(trip.id, SimpleNamespace(minutes=(minute,)), ctx.active.row)
+        scored = SimpleNamespace(minutes=(minute,), totals={})
+        [row] = _minute_rows(trip.id, scored, ctx.active.row, ctx.calibration)
         acc = {
             "time_gap_s": _f(live.time_gap_s),
             "standstill_gap_m": _f(live.standstill_gap_m),
@@ -184,7 +193,7 @@ def score_live_minutes_job(session: Session, trip_id: int, settings: Settings) -
         return
     policy = StreamPolicy.from_settings(settings)
     t0 = trip.started_at.timestamp()
-    closed = _closed_minutes(trip, trip.last_sample_unix_s, policy)
+    closed = _closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
     have = set(session.scalars(select(MinuteScore.minute_index).where(MinuteScore.trip_id == trip.id)))
     now = time.time()
     todo = [
@@ -253,16 +262,17 @@ def finish_live_trip_job(session: Session, trip_id: int, settings: Settings) -> 
     if twin is not None:
         _fail(session, trip, "rejected", f"The same samples were already stored as trip {twin}.", publish)
         return
-    _, new_blob = storage.blobs.put(data)
     trace_path = storage.trace_path(trip.id)
-    write_durably(trace_path, lambda fh: trace.data.to_parquet(fh))
+    new_blob = False
 
     def undo_files() -> None:
         trace_path.unlink(missing_ok=True)
         if new_blob:
             storage.blobs.delete(sha256)
 
-    after_rollback(session, undo_files)
+    after_rollback(session, undo_files)  # before the first write: a full disk at the trace takes the blob too
+    _, new_blob = storage.blobs.put(data)
+    trip.trace_sha256 = storage.write_trace(trip.id, trace.data)
     meta = trace.meta
     trip.blob_sha256 = sha256
     trip.size_bytes = len(data)

@@ -44,8 +44,8 @@ from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session
 from sqlalchemy.sql.functions import FunctionElement
 
+from app.engine import car_following, lmm
 from app.engine import fuel_models as engine_fuel_models
-from app.engine import lmm
 from app.engine.lmm.formula import INTERCEPT
 from app.engine.vehicle import load_profile
 from app.models import (
@@ -617,12 +617,27 @@ class DriverEffectsReport:
 
 @dataclass(frozen=True)
 class GapStats:
-    """Median and quartiles of one ACC parameter over accepted calibration windows."""
+    """Median, its 95 % distribution-free confidence interval (order statistics, ``car_following.summary``;
+    None below 6 windows, ``ci_coverage`` its exact coverage) and quartiles of one ACC parameter over the
+    accepted calibration windows (neither refused nor flagged)."""
 
     windows: int
     median: float | None
     q25: float | None
     q75: float | None
+    ci_low: float | None = None
+    ci_high: float | None = None
+    ci_coverage: float | None = None
+
+
+@dataclass(frozen=True)
+class AccFlagReason:
+    """Flagged windows of one kind (the flag's words before the colon, e.g. "not physical"), with the latest
+    window's full reason as an example."""
+
+    reason: str
+    windows: int
+    example: str
 
 
 @dataclass(frozen=True)
@@ -641,6 +656,10 @@ class DriverProfile:
     acc_trips: tuple[AccPeriod, ...]
     acc_weeks: tuple[AccPeriod, ...]
     refused_windows: int
+    acc_time_gap_s: GapStats
+    acc_standstill_gap_m: GapStats
+    flagged_windows: int
+    flag_reasons: tuple[AccFlagReason, ...]
     weeks: tuple[tuple[str, Any, Totals], ...]
     totals: Totals
     trips: tuple[TripRow, ...]
@@ -796,11 +815,24 @@ def driver_effects_report(session: Session, driver: Driver) -> tuple[DriverEffec
 
 
 def _gap_stats(values: pd.Series) -> GapStats:
-    values = values.dropna()
-    if values.empty:
-        return GapStats(0, None, None, None)
-    q25, median, q75 = (float(x) for x in np.quantile(values.to_numpy(dtype=float), [0.25, 0.5, 0.75]))
-    return GapStats(int(values.size), median, q25, q75)
+    spread = car_following.parameter_spread(values.dropna().to_numpy(dtype=float), level=0.95)
+    return GapStats(
+        spread.n, spread.median, spread.q25, spread.q75, spread.ci_low, spread.ci_high, spread.coverage
+    )
+
+
+def _flag_reasons(flagged: pd.DataFrame) -> tuple[AccFlagReason, ...]:
+    """Flagged windows grouped by the kind of reason (the words before the colon), most frequent first."""
+    if flagged.empty:
+        return ()
+    frame = flagged.sort_values("when", kind="stable").assign(
+        kind=flagged["flag"].str.split(":", n=1).str[0].str.strip()
+    )
+    out = [
+        AccFlagReason(reason=str(kind), windows=len(group), example=str(group["flag"].iloc[-1]))
+        for kind, group in frame.groupby("kind", sort=True)
+    ]
+    return tuple(sorted(out, key=lambda r: -r.windows))
 
 
 def _acc_frame(session: Session, principal: Principal, driver_id: int, where: TripFilter) -> pd.DataFrame:
@@ -811,6 +843,7 @@ def _acc_frame(session: Session, principal: Principal, driver_id: int, where: Tr
             AccCalibration.time_gap_s,
             AccCalibration.standstill_gap_m,
             AccCalibration.refused,
+            AccCalibration.flag,
         )
         .join(Trip, Trip.id == AccCalibration.trip_id)
         .where(Trip.driver_id == driver_id)
@@ -824,7 +857,8 @@ def _acc_frame(session: Session, principal: Principal, driver_id: int, where: Tr
         query = query.where(TRIP_WHEN < where.date_to)
     rows = session.execute(query).all()
     return pd.DataFrame(
-        [tuple(r) for r in rows], columns=["trip_id", "when", "time_gap_s", "standstill_gap_m", "refused"]
+        [tuple(r) for r in rows],
+        columns=["trip_id", "when", "time_gap_s", "standstill_gap_m", "refused", "flag"],
     )
 
 
@@ -851,7 +885,9 @@ def driver_profile(
     effects, note = driver_effects_report(session, driver)
     acc = _acc_frame(session, principal, driver.id, where)
     refused = int(acc["refused"].notna().sum()) if not acc.empty else 0
-    accepted = acc[acc["refused"].isna() & acc["time_gap_s"].notna()].copy()
+    # flagged windows (fitted, not trusted) are kept in the table for the researcher, not in the summary
+    flagged = acc[acc["refused"].isna() & acc["flag"].notna()]
+    accepted = acc[acc["refused"].isna() & acc["flag"].isna() & acc["time_gap_s"].notna()].copy()
     if not accepted.empty:
         when = pd.to_datetime(accepted["when"], utc=True)
         accepted["week"] = iso_weeks(when)
@@ -873,6 +909,10 @@ def driver_profile(
         acc_trips=acc_trips,
         acc_weeks=acc_weeks,
         refused_windows=refused,
+        acc_time_gap_s=_gap_stats(accepted["time_gap_s"]),
+        acc_standstill_gap_m=_gap_stats(accepted["standstill_gap_m"]),
+        flagged_windows=len(flagged),
+        flag_reasons=_flag_reasons(flagged),
         weeks=weeks,
         totals=totals,
         trips=trips,

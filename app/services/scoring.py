@@ -10,6 +10,8 @@ the job runner commits):
 
 - ``minute_scores`` and ``acc_calibrations`` of the trip: deleted, then inserted (re-scoring replaces); each
   minute's ``fuel_source`` is the trip's (``trips.fuel_source``, set at upload) where it has fuel, else none;
+  an ACC window is stored with ``refused`` (not fitted) or, fitted, with ``flag`` (not trusted, the reason in
+  words: ``car_following.AccCalibration.flag``), which keeps it out of the driver's summary;
 - ``driver_stats``: this trip's share of the driver's sufficient statistics upserted (its ``driver_trip_stats``
   row) and the total updated by the difference;
 - ``driver_effects``: the random effects used for this trip (BLUP with a fitted model, zeros with the
@@ -86,10 +88,15 @@ def driver_label(trip: Trip) -> str:
 
 def read_stored_trace(storage: Storage, trip: Trip, options: dict[str, object] | None = None) -> pd.DataFrame:
     """The trip's canonical trace: the stored Parquet, else the raw upload parsed again (with ``options``,
-    the upload's: :func:`app.services.trips.upload_options`)."""
+    the upload's: :func:`app.services.trips.upload_options`).
+
+    Both are checked against their SHA-256 (the trace's ``trips.trace_sha256``, the blob's address): a file whose
+    bytes changed raises :class:`app.errors.CorruptFile` naming it and both checksums, so nothing is scored from
+    it (a job then fails with that message on the job and the trip).
+    """
     path = storage.trace_path(trip.id)
     if path.exists():
-        return pd.read_parquet(path)
+        return storage.read_trace(trip)
     if not storage.blobs.exists(trip.blob_sha256):
         raise ScoringError(
             f"The trace of trip {trip.id} is no longer stored (neither {path.name} nor the raw "
@@ -217,6 +224,7 @@ def _calibration_rows(trip_id: int, result: TripScore) -> list[AccCalibration]:
                 standstill_gap_m=_f(cal.standstill_gap_m),
                 rmse_m=_f(cal.rmse_gap_m),
                 refused=cal.refused,
+                flag=None if cal.refused else cal.flag,
             )
         )
     return rows

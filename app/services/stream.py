@@ -8,10 +8,11 @@ the whole batch (422 with ``location: "line N"``, nothing stored); columns that 
 :func:`store_batch`, in the caller's transaction (the request's: it commits before the answer is sent, so an
 acknowledged sample is a committed one):
 
-1. locks the vehicle's row (PostgreSQL ``SELECT … FOR NO KEY UPDATE``; SQLite's write lock) and reads the live
-   trip of (vehicle, feeder, session), so the batches of one vehicle — from any number of API processes — are
-   stored one after the other, and each takes the lock before it inserts anything (the sweeper and the
-   live-minutes job lock only the trip's row: no two lock orders can cross);
+1. locks the live trip of (vehicle, feeder, session) (PostgreSQL ``SELECT … FOR NO KEY UPDATE``), or without
+   one the vehicle's row and then reads the trip (SQLite: the vehicle's row, the database's write lock), so the
+   batches of one recording — from any number of API processes — are stored one after the other, and each takes
+   the lock before it inserts anything (the sweeper and the live-minutes job lock only the trip's row; opening a
+   trip locks the vehicle, then the trips it closes: no two lock orders can cross);
 2. inserts the batch's samples with ``INSERT … ON CONFLICT DO NOTHING RETURNING seq`` on the primary key
    (vehicle, feeder, seq): a number stored before is looked up, acknowledged again and not stored if its ``t``
    and columns are the same, else the batch is refused with 409 ``seq-conflict`` and rolled back (the Traccar
@@ -223,12 +224,17 @@ class StoreResult:
     opened: bool = False  # this batch opened the live trip
 
 
+_VEHICLES = Vehicle.__table__
+
+
 def lock_vehicle(session: Session, vehicle_id: int) -> None:
     """Serialise the stream writes of one vehicle (module docstring, step 1)."""
     if session.get_bind().dialect.name == "sqlite":
-        session.execute(update(Vehicle).where(Vehicle.id == vehicle_id).values(id=Vehicle.id))
+        session.execute(update(_VEHICLES).where(_VEHICLES.c.id == vehicle_id).values(id=_VEHICLES.c.id))
     else:
-        session.execute(select(Vehicle.id).where(Vehicle.id == vehicle_id).with_for_update(key_share=True))
+        session.execute(
+            select(_VEHICLES.c.id).where(_VEHICLES.c.id == vehicle_id).with_for_update(key_share=True)
+        )
 
 
 def _running(values: dict[str, float]) -> bool:
@@ -340,19 +346,20 @@ def _open_trip(
     return trip
 
 
-def _closed_minutes(trip: Trip, t_unix_s: float | None, policy: StreamPolicy) -> int:
-    """How many minutes of ``trip`` have closed once a sample at ``t_unix_s`` arrived."""
-    if t_unix_s is None or trip.started_at is None:
+def _closed_minutes(started_at: datetime | None, t_unix_s: float | None, policy: StreamPolicy) -> int:
+    """How many minutes of a trip that started at ``started_at`` have closed once a sample at ``t_unix_s`` [Unix
+    s] arrived."""
+    if t_unix_s is None or started_at is None:
         return 0
-    return max(0, math.floor((t_unix_s - policy.grace_s - trip.started_at.timestamp()) / policy.minute_s))
+    return max(0, math.floor((t_unix_s - policy.grace_s - started_at.timestamp()) / policy.minute_s))
 
 
-def _queue_live_minutes(session: Session, trip: Trip, dispatch: Dispatch | None) -> None:
+def _queue_live_minutes(session: Session, trip_id: int, dispatch: Dispatch | None) -> None:
     queued = session.scalar(
-        select(exists().where(Job.trip_id == trip.id, Job.kind == SCORE_LIVE_MINUTES, Job.status == "queued"))
+        select(exists().where(Job.trip_id == trip_id, Job.kind == SCORE_LIVE_MINUTES, Job.status == "queued"))
     )
     if not queued:
-        enqueue(session, SCORE_LIVE_MINUTES, trip.id, dispatch)
+        enqueue(session, SCORE_LIVE_MINUTES, trip_id, dispatch)
 
 
 def _stored(
@@ -370,18 +377,63 @@ def _stored(
     return {seq: (t, data) for seq, t, data in rows if seq in wanted}
 
 
-def _lock_and_find_trip(session: Session, vehicle_id: int, header: StreamHeader) -> Trip | None:
-    """Lock the vehicle's row, then read its live trip of (feeder, session). Two statements: under PostgreSQL's
-    read committed a statement that waited for a row lock still reads the other tables as they were when it
-    started, so a trip that the batch holding the lock opened would not be seen by a lock-and-join."""
-    lock_vehicle(session, vehicle_id)
-    query = select(Trip).where(
-        Trip.vehicle_id == vehicle_id,
-        Trip.feeder_id == header.feeder,
-        Trip.feeder_session == header.session,
-        Trip.live.is_(True),
+@dataclass
+class _LiveState:
+    """The live-trip columns a batch reads and writes (a Core row, not the ORM ``Trip``: the common batch loads
+    and flushes no object)."""
+
+    id: int
+    started_at: datetime
+    last_sample_unix_s: float | None
+    engine_off_since_unix_s: float | None
+    driver_id: int | None
+
+    @classmethod
+    def of(cls, row) -> _LiveState:
+        return cls(*row)
+
+
+#: the trips table (Core statements: no ORM compilation on the hot path)
+_TRIPS = Trip.__table__
+_LIVE_COLUMNS = tuple(
+    _TRIPS.c[name]
+    for name in (
+        "id",
+        "started_at",
+        "last_sample_unix_s",
+        "engine_off_since_unix_s",
+        "driver_id",
     )
-    return session.scalars(query.limit(1)).first()
+)
+
+
+def _lock_and_find_trip(session: Session, vehicle_id: int, header: StreamHeader) -> _LiveState | None:
+    """The live trip of (feeder, session), locked, or None with the vehicle's row locked (to open one).
+
+    PostgreSQL: the common batch locks the live trip's row alone (``FOR NO KEY UPDATE``, one round trip; a trip
+    closed meanwhile no longer matches once the lock is granted). Without one, the vehicle's row is locked, then
+    the trip read (and locked) again: under read committed a statement that waited for a row lock still reads
+    the other tables as they were when it started, so a trip that the batch holding the lock opened would not be
+    seen by a lock-and-join. Lock order: vehicle before trip, or the trip alone (the sweeper and the live-minutes
+    job too), so no two orders cross. SQLite: the vehicle's row (the database's write lock) then the read."""
+    query = (
+        select(*_LIVE_COLUMNS)
+        .where(
+            _TRIPS.c.vehicle_id == vehicle_id,
+            _TRIPS.c.feeder_id == header.feeder,
+            _TRIPS.c.feeder_session == header.session,
+            _TRIPS.c.live.is_(True),
+        )
+        .limit(1)
+    )
+    if session.get_bind().dialect.name != "sqlite":
+        query = query.with_for_update(key_share=True)
+        row = session.execute(query).first()
+        if row is not None:
+            return _LiveState.of(row)
+    lock_vehicle(session, vehicle_id)
+    row = session.execute(query).first()
+    return None if row is None else _LiveState.of(row)
 
 
 def lock_trip(session: Session, trip_id: int) -> None:
@@ -446,8 +498,9 @@ def store_batch(
     now: datetime | None = None,
 ) -> StoreResult:
     """Store ``batch`` of vehicle ``vehicle_id`` (of fleet ``fleet_id``) and keep its live trip (module
-    docstring); flush only. Round trips in the common case (a live trip, new samples): the vehicle locked, the
-    trip read, one INSERT … RETURNING, the trip's UPDATE.
+    docstring); flush only. Round trips in the common case (a live trip, new samples; PostgreSQL): the trip's
+    columns read and its row locked, one INSERT … RETURNING, the trip's UPDATE (``samples_received`` added to in
+    the statement) — Core statements, no ORM object (the ORM ``Trip`` is loaded only to open or close a trip).
 
     Raises
     ------
@@ -491,9 +544,10 @@ def store_batch(
     new = [s for s in batch.samples if s.seq in inserted]
     opened = False
     if trip is None and any(_running(s.values) for s in new):
-        trip = _open_trip(
+        opened_trip = _open_trip(
             session, vehicle_id, fleet_id, header, min(s.t for s in new), driver_id, dispatch, publish
         )
+        trip = _LiveState.of(getattr(opened_trip, c.key) for c in _LIVE_COLUMNS)
         opened = True
         session.execute(
             update(StreamSample)
@@ -506,7 +560,6 @@ def store_batch(
         )
     if trip is not None:
         _update_trip(session, trip, new, header, driver_id, policy, now, dispatch, publish)
-    session.flush()
     return StoreResult(
         acked=ranges(s.seq for s in batch.samples),
         stored=len(new),
@@ -519,7 +572,7 @@ def store_batch(
 
 def _update_trip(
     session: Session,
-    trip: Trip,
+    trip: _LiveState,
     new: list[StreamSampleIn],
     header: StreamHeader,
     driver_id: int | None,
@@ -528,13 +581,13 @@ def _update_trip(
     dispatch: Dispatch | None,
     publish: Publish | None,
 ) -> None:
+    """Module docstring, steps 4 and 5: one UPDATE of the trip's columns, then (rarely) closing it or queueing
+    its live minutes, through the ORM ``Trip``."""
     before = trip.last_sample_unix_s
+    values: dict[str, Any] = {}
     if new:
-        trip.samples_received = (trip.samples_received or 0) + len(new)
-        trip.last_sample_at = now
         latest = max(s.t for s in new)
         trip.last_sample_unix_s = latest if before is None else max(before, latest)
-        trip.duration_s = max(0.0, trip.last_sample_unix_s - trip.started_at.timestamp())
         off = trip.engine_off_since_unix_s
         for s in sorted(new, key=lambda s: (s.t, s.seq)):
             if _running(s.values):
@@ -542,21 +595,33 @@ def _update_trip(
             elif s.values.get("rpm") == 0.0 and off is None:
                 off = s.t
         trip.engine_off_since_unix_s = off
+        values = {
+            "samples_received": _TRIPS.c.samples_received + len(new),
+            "last_sample_at": now,
+            "last_sample_unix_s": trip.last_sample_unix_s,
+            "duration_s": max(0.0, trip.last_sample_unix_s - trip.started_at.timestamp()),
+            "engine_off_since_unix_s": off,
+        }
     if driver_id is not None and trip.driver_id != driver_id:
-        trip.driver_id = driver_id
+        values["driver_id"] = trip.driver_id = driver_id
+    if values:
+        session.execute(update(_TRIPS).where(_TRIPS.c.id == trip.id).values(**values))
     off = trip.engine_off_since_unix_s
     if header.end:
-        close_live_trip(session, trip, "the feeder ended the session", dispatch=dispatch, publish=publish)
+        reason = "the feeder ended the session"
     elif off is not None and trip.last_sample_unix_s - off >= policy.engine_off_s:
-        close_live_trip(session, trip, "engine off", dispatch=dispatch, publish=publish)
+        reason = "engine off"
     else:
-        closed = _closed_minutes(trip, trip.last_sample_unix_s, policy)
+        closed = _closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
         last_end = trip.started_at.timestamp() + closed * policy.minute_s
         if (
-            closed > _closed_minutes(trip, before, policy)
+            closed > _closed_minutes(trip.started_at, before, policy)
             and now.timestamp() - last_end <= policy.max_minute_age_s
         ):
-            _queue_live_minutes(session, trip, dispatch)
+            _queue_live_minutes(session, trip.id, dispatch)
+        return
+    row = session.get(Trip, trip.id, populate_existing=True)  # the UPDATE above is not in a loaded object
+    close_live_trip(session, row, reason, dispatch=dispatch, publish=publish)
 
 
 def trip_sample_rows(

@@ -57,7 +57,8 @@ def write_eco_trajectory(storage: Storage, trip_id: int, eco: EcoTrajectory) -> 
         {name: np.asarray(getattr(eco, name), dtype=np.float32) for name in ECO_COLUMNS},
         index=pd.Index(np.asarray(eco.t_s, dtype=float), name="t_s"),
     )
-    write_durably(storage.eco_path(trip_id), lambda fh: frame.to_parquet(fh))
+    what = f"trip {trip_id}'s eco-driver trajectory"
+    write_durably(storage.eco_path(trip_id), lambda fh: frame.to_parquet(fh), what=what, store="trace store")
 
 
 def read_eco_trajectory(storage: Storage, trip_id: int) -> pd.DataFrame | None:

@@ -10,6 +10,7 @@ is queued in the same transaction as the trip.
 from __future__ import annotations
 
 import hashlib
+import io
 import math
 import time
 from collections.abc import Sequence
@@ -18,11 +19,12 @@ from datetime import datetime
 from pathlib import Path
 from typing import Literal
 
+import pandas as pd
 from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.blobstore import BlobStore, write_durably
+from app.blobstore import BlobStore, read_verified, sha256_of_file, write_durably
 from app.db import after_commit, after_rollback
 from app.engine.vehicle import load_profile
 from app.errors import AppError, Conflict, NotFound
@@ -44,6 +46,22 @@ class Storage:
 
     def trace_path(self, trip_id: int) -> Path:
         return self.trace_dir / f"{trip_id}.parquet"
+
+    def write_trace(self, trip_id: int, frame: pd.DataFrame) -> str:
+        """Store ``frame`` as trip ``trip_id``'s canonical trace (Parquet, durably); returns the file's SHA-256,
+        which the caller records in ``trips.trace_sha256``. A full disk raises ``InsufficientStorage``."""
+        data = frame.to_parquet()
+        what = f"trip {trip_id}'s canonical trace ({len(data)} bytes)"
+        write_durably(self.trace_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
+        return hashlib.sha256(data).hexdigest()
+
+    def read_trace(self, trip: Trip) -> pd.DataFrame:
+        """The trip's stored trace, checked against ``trip.trace_sha256`` when one is recorded (``CorruptFile``
+        when the bytes differ)."""
+        path = self.trace_path(trip.id)
+        name = f"{self.trace_dir.name}/{path.name}"
+        data = read_verified(path, trip.trace_sha256, what=f"trace of trip {trip.id}", name=name)
+        return pd.read_parquet(io.BytesIO(data))
 
     def eco_path(self, trip_id: int) -> Path:
         """The eco-driver's simulated trajectory the scoring job stores beside the trace
@@ -173,16 +191,18 @@ def accept_upload(
             raise
         return UploadResult(existing, created=False)
 
-    _, new_blob = storage.blobs.put(data)
     trace_path = storage.trace_path(trip.id)
-    write_durably(trace_path, lambda fh: trace.data.to_parquet(fh))
+    new_blob = False
 
     def undo_files() -> None:
         trace_path.unlink(missing_ok=True)
         if new_blob:
             storage.blobs.delete(sha256)
 
+    # registered before the first write: a full disk at the trace still takes the new blob away with the row
     after_rollback(session, undo_files)
+    _, new_blob = storage.blobs.put(data)
+    trip.trace_sha256 = storage.write_trace(trip.id, trace.data)
     enqueue(session, SCORE_TRIP, trip.id, dispatch)
     return UploadResult(trip, created=True)
 
@@ -383,6 +403,71 @@ def delete_orphan_files(storage: Storage, orphans: OrphanFiles) -> None:
             storage.blobs.delete(sha256)
         else:
             orphan.path.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class BadFile:
+    """A stored file that a trip or PEMS validation needs and that is gone or no longer has its recorded bytes."""
+
+    path: Path
+    kind: Literal["blob", "trace"]
+    problem: Literal["missing", "corrupt"]
+    trip_ids: tuple[int, ...]
+    expected_sha256: str | None  # None: a trace stored before checksums were recorded (missing only)
+    actual_sha256: str | None  # None when missing
+
+
+@dataclass(frozen=True)
+class FileCheck:
+    """What :func:`verify_stored_files` found: the bad files, how many files were hashed, and the trips whose
+    trace has no recorded checksum (stored before migration 0009: present, but not checkable)."""
+
+    bad: tuple[BadFile, ...]
+    checked: int
+    unchecked_trip_ids: tuple[int, ...]
+
+
+def verify_stored_files(session: Session, storage: Storage) -> FileCheck:
+    """Hash every blob and trace the database references and compare it with the SHA-256 recorded for it.
+
+    Blobs (raw uploads of trips, PEMS exports) are checked against their address, each once however many trips
+    share it; a trace ``<trip_id>.parquet`` against ``trips.trace_sha256``. Trips with nothing stored (a live
+    trip, a stream that never became a trace: ``size_bytes`` 0) are skipped. Reads every byte: an admin
+    command's work (``ecoleaf verify-blobs``), not a health check's.
+    """
+    blob_trips: dict[str, list[int]] = {}
+    traces: list[tuple[int, str | None]] = []
+    for trip_id, blob, trace in session.execute(
+        select(Trip.id, Trip.blob_sha256, Trip.trace_sha256).where(Trip.size_bytes > 0).order_by(Trip.id)
+    ):
+        blob_trips.setdefault(blob, []).append(trip_id)
+        traces.append((trip_id, trace))
+    for blob, trip_id in session.execute(select(PemsValidation.pems_sha256, PemsValidation.trip_id)):
+        if blob is not None:
+            blob_trips.setdefault(blob, []).append(trip_id)
+
+    bad: list[BadFile] = []
+    unchecked: list[int] = []
+    checked = 0
+
+    def check(path: Path, kind, expected: str | None, trip_ids: tuple[int, ...]) -> None:
+        nonlocal checked
+        if not path.is_file():
+            bad.append(BadFile(path, kind, "missing", trip_ids, expected, None))
+            return
+        if expected is None:
+            unchecked.extend(trip_ids)
+            return
+        checked += 1
+        actual = sha256_of_file(path)
+        if actual != expected:
+            bad.append(BadFile(path, kind, "corrupt", trip_ids, expected, actual))
+
+    for blob, trip_ids in sorted(blob_trips.items()):
+        check(storage.blobs.path(blob), "blob", blob, tuple(sorted(set(trip_ids))))
+    for trip_id, trace in traces:
+        check(storage.trace_path(trip_id), "trace", trace, (trip_id,))
+    return FileCheck(tuple(bad), checked, tuple(unchecked))
 
 
 def list_minutes(session: Session, trip: Trip) -> Sequence[MinuteScore]:

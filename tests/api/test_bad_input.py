@@ -145,10 +145,50 @@ def test_corrupt_gzip(client, tenant, settings, session_factory) -> None:
             "validation-error",
         ),
         ({"files": {"file": ("a.csv", canonical_csv())}, "data": {"driver_id": "abc"}}, "validation-error"),
+        # schemathesis: an id beyond PostgreSQL's integer was a 500 (integer out of range)
+        (
+            {"files": {"file": ("a.csv", canonical_csv())}, "data": {"driver_id": str(2**31)}},
+            "validation-error",
+        ),
+        (
+            {"files": {"file": ("a.csv", canonical_csv())}, "data": {"vehicle_id": str(-(2**70))}},
+            "validation-error",
+        ),
     ],
-    ids=["no-file-field", "empty", "raw-without-filename", "naive-started-at", "bad-driver-id"],
+    ids=[
+        "no-file-field",
+        "empty",
+        "raw-without-filename",
+        "naive-started-at",
+        "bad-driver-id",
+        "driver-id-out-of-range",
+        "vehicle-id-out-of-range",
+    ],
 )
 def test_malformed_requests(client, tenant, settings, session_factory, kwargs, code) -> None:
     r = client.post("/api/v1/trips", headers=tenant.auth("vehicle"), **kwargs)
     _assert_problem(r, 422, code)
     assert counts(session_factory, settings.data_dir) == NOTHING
+
+
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("GET", f"/api/v1/trips/{2**31}"),
+        ("GET", f"/api/v1/vehicles/{-(2**63) - 1}/pems"),
+        ("GET", "/api/v1/drivers/0"),
+        ("DELETE", f"/api/v1/column-mappings/{2**80}"),
+        ("POST", f"/api/v1/eco-library/{2**31}/retire"),
+        ("GET", f"/api/v1/trips?vehicle_id={2**40}"),
+        ("GET", f"/api/v1/fleet/overview?driver_id={2**31}"),
+        ("GET", f"/api/v1/eco-library?offset={2**98}"),
+        ("GET", f"/api/v1/vehicles?offset={2**63}"),
+    ],
+)
+def test_ids_and_offsets_outside_the_database_integers(client, tenant, method, path) -> None:
+    """Found by schemathesis: an id or offset PostgreSQL cannot hold (integer out of range; SQLite: beyond 64
+    bits) was a 500. It is refused before the database, as a malformed request, and the limit is in the schema."""
+    r = client.request(method, path, headers=tenant.auth("manager"))
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    assert r.json()["code"] == "validation-error"

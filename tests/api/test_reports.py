@@ -421,8 +421,21 @@ def test_driver_profile_without_effects_says_why(client, tenant) -> None:
     assert (
         body["trips"] == []
         and body["weeks"] == []
-        and body["acc"] == {"trips": [], "weeks": [], "refused_windows": 0}
+        and body["acc"]["trips"] == []
+        and body["acc"]["weeks"] == []
+        and (body["acc"]["refused_windows"], body["acc"]["flagged_windows"], body["acc"]["accepted_windows"])
+        == (0, 0, 0)
+        and body["acc"]["flag_reasons"] == []
     )
+    assert body["acc"]["time_gap_s"] == {
+        "windows": 0,
+        "median": None,
+        "q25": None,
+        "q75": None,
+        "ci_low": None,
+        "ci_high": None,
+        "ci_coverage": None,
+    }
 
 
 def test_driver_profile_weeks_acc_and_trips(client, session_factory, tenant) -> None:
@@ -461,9 +474,16 @@ def test_driver_profile_weeks_acc_and_trips(client, session_factory, tenant) -> 
         minutes=[M("green", 0.1, 0.1)],
     )
     windows = {
-        t1: [(1.2, 2.0), (1.4, 3.0), (1.6, 4.0), None],  # None: a refused window
+        # None: a refused window; a third item: the window's flag (fitted, not trusted: kept out of the stats)
+        t1: [
+            (1.2, 2.0),
+            (1.4, 3.0),
+            (1.6, 4.0),
+            None,
+            (-0.02, 30.0, "not physical: implied time gap -0.02 s ≤ 0"),
+        ],
         t2: [(2.0, 5.0)],
-        t3: [(1.0, 1.0), (3.0, 2.0), None],
+        t3: [(1.0, 1.0), (3.0, 2.0), None, (0.9, 2.0, "oscillating law: damping ratio 0.12 < 0.3")],
         other: [(9.0, 9.0)],
     }
     with unit_of_work(session_factory) as session:
@@ -479,6 +499,7 @@ def test_driver_profile_weeks_acc_and_trips(client, session_factory, tenant) -> 
                         time_gap_s=None if item is None else item[0],
                         standstill_gap_m=None if item is None else item[1],
                         refused="too little excitation" if item is None else None,
+                        flag=item[2] if item is not None and len(item) == 3 else None,
                     )
                 )
     r = client.get(f"/api/v1/drivers/{a}/profile", headers=tenant.auth("driver"))
@@ -497,10 +518,28 @@ def test_driver_profile_weeks_acc_and_trips(client, session_factory, tenant) -> 
     assert list(per_trip) == [t1, t2, t3]
     assert per_trip[t1]["time_gap_s"] == {
         "windows": 3,
-        "median": 1.4,
+        "median": 1.4,  # the flagged T = −0.02 s window does not move it
         "q25": pytest.approx(1.3),
         "q75": pytest.approx(1.5),
+        "ci_low": None,  # 3 windows: no 95 % order-statistics interval
+        "ci_high": None,
+        "ci_coverage": None,
     }
+    # over all accepted windows: T = 1.0, 1.2, 1.4, 1.6, 2.0, 3.0 → median 1.5, 95 % CI [x₍₁₎, x₍₆₎]
+    assert (acc["accepted_windows"], acc["flagged_windows"]) == (6, 2)
+    assert acc["time_gap_s"]["median"] == pytest.approx(1.5)
+    assert (acc["time_gap_s"]["ci_low"], acc["time_gap_s"]["ci_high"]) == (1.0, 3.0)
+    assert acc["time_gap_s"]["ci_coverage"] == pytest.approx(1 - 2 / 64)
+    assert acc["standstill_gap_m"]["median"] == pytest.approx(
+        2.5
+    )  # of 1, 2, 2, 3, 4, 5: not the flagged 30 m
+    assert {r["reason"]: r["windows"] for r in acc["flag_reasons"]} == {
+        "not physical": 1,
+        "oscillating law": 1,
+    }
+    assert next(r for r in acc["flag_reasons"] if r["reason"] == "not physical")["example"].endswith(
+        "-0.02 s ≤ 0"
+    )
     assert per_trip[t1]["standstill_gap_m"]["median"] == 3.0
     assert per_trip[t3]["time_gap_s"]["median"] == 2.0
     per_week = {w["week"]: w for w in acc["weeks"]}

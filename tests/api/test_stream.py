@@ -165,7 +165,7 @@ def test_unknown_columns_are_ignored_and_a_sample_with_only_unknown_ones_is_stil
     ]
 
 
-def test_authentication_comes_before_the_body_and_only_vehicle_tokens_stream(client, tenant, session_factory):
+def test_only_vehicle_tokens_stream_and_a_missing_or_unknown_token_is_401(client, tenant, session_factory):
     data = body(samples(1, 3, 1772781275.0))
     assert client.post("/api/v1/stream", content=data, headers=NDJSON).status_code == 401
     bad = {"Authorization": "Bearer ecl_nope", **NDJSON}
@@ -249,3 +249,85 @@ def test_a_new_session_of_the_feeder_closes_the_older_sessions_trip(client, tena
     with session_factory() as session:
         trips = session.scalars(select(Trip).order_by(Trip.id)).all()
     assert [(t.feeder_session, t.live, t.samples_received) for t in trips] == [(3, False, 5), (4, True, 5)]
+
+
+def test_a_websocket_acknowledges_each_message_in_order_stores_once_and_stays_open_after_a_refusal(
+    client, tenant, session_factory
+):
+    t0 = time.time() - 30
+    first = body(samples(1, 10, t0), HEADER)
+    with client.websocket_connect("/api/v1/stream/ws", headers=tenant.auth("vehicle")) as ws:
+        ws.send_bytes(gzip.compress(first))  # a binary message is gzip NDJSON
+        assert json.loads(ws.receive_text()) == {"acked": [[1, 10]]}
+        ws.send_text(first.decode())  # a text message is NDJSON; a resend is acknowledged again
+        assert json.loads(ws.receive_text()) == {"acked": [[1, 10]]}
+        ws.send_text(body(samples(10, 2, t0, speed_mps=3.0), HEADER).decode())
+        conflict = json.loads(ws.receive_text())
+        assert (conflict["status"], conflict["code"], conflict["location"]) == (409, "seq-conflict", "line 2")
+        ws.send_text('{"feeder": "f"}\n{"seq": 1, "t": "soon", "rpm": 1}\n')
+        bad = json.loads(ws.receive_text())
+        assert (bad["status"], bad["code"], bad["location"]) == (422, "bad-sample", "line 2")
+        ws.send_bytes(gzip.compress(body(samples(11, 5, t0), HEADER)))
+        assert json.loads(ws.receive_text()) == {"acked": [[11, 15]]}
+    rows = stored(session_factory)
+    assert [s for _, s, _, _ in rows] == list(range(1, 16))  # each once, nothing of the refused batches
+    assert {d["speed_mps"] for _, _, _, d in rows} == {12.5}
+
+
+def test_a_websocket_needs_a_vehicle_token_and_a_revoked_one_is_refused_at_its_next_message(
+    client, tenant, session_factory
+):
+    from starlette.testclient import WebSocketDenialResponse
+    from starlette.websockets import WebSocketDisconnect
+
+    from app.db import unit_of_work
+    from app.models import Vehicle
+    from app.services import tenancy
+
+    for headers, status in (
+        ({}, 401),
+        ({"Authorization": "Bearer ecl_nope"}, 401),
+        (tenant.auth("admin"), 403),
+    ):
+        with (
+            pytest.raises(WebSocketDenialResponse) as refused,
+            client.websocket_connect("/api/v1/stream/ws", headers=headers),
+        ):
+            pass
+        assert refused.value.status_code == status and refused.value.json()["status"] == status
+    t0 = time.time() - 30
+    with client.websocket_connect("/api/v1/stream/ws", headers=tenant.auth("vehicle")) as ws:
+        ws.send_text(body(samples(1, 5, t0), HEADER).decode())
+        assert json.loads(ws.receive_text()) == {"acked": [[1, 5]]}
+        with unit_of_work(session_factory) as session:
+            assert tenancy.revoke_tokens(session, vehicle=session.get(Vehicle, tenant.vehicle_id)) == 1
+        ws.send_text(body(samples(6, 5, t0), HEADER).decode())
+        assert json.loads(ws.receive_text())["status"] == 401
+        with pytest.raises(WebSocketDisconnect) as closed:
+            ws.receive_text()
+        assert closed.value.code == 1008
+    assert [s for _, s, _, _ in stored(session_factory)] == [1, 2, 3, 4, 5]
+
+
+def test_a_websocket_message_over_the_tokens_rate_limit_is_a_429_with_its_wait_and_the_socket_stays_open(
+    tenant, settings, session_factory
+):
+    from app.main import create_app
+    from tests.conftest import TestClient
+
+    limited = settings.model_copy(update={"rate_limit_per_minute": 3})  # the handshake and two messages
+    t0 = time.time() - 30
+    with (
+        TestClient(create_app(limited)) as c,
+        c.websocket_connect("/api/v1/stream/ws", headers=tenant.auth("vehicle")) as ws,
+    ):
+        for first in (1, 6):
+            ws.send_text(body(samples(first, 5, t0), HEADER).decode())
+            assert json.loads(ws.receive_text()) == {"acked": [[first, first + 4]]}
+        ws.send_text(body(samples(11, 5, t0), HEADER).decode())
+        problem = json.loads(ws.receive_text())
+        assert (problem["status"], problem["code"]) == (429, "rate-limited")
+        assert 1 <= problem["retry_after_s"] <= 60
+        ws.send_text(body(samples(11, 5, t0), HEADER).decode())  # still open: answered again, still 429
+        assert json.loads(ws.receive_text())["status"] == 429
+    assert [s for _, s, _, _ in stored(session_factory)] == list(range(1, 11))

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 import pytest
-from fastapi.routing import iter_route_contexts
+from fastapi.routing import APIWebSocketRoute, iter_route_contexts
 from sqlalchemy import select
 from starlette.routing import Mount
 
@@ -72,7 +72,7 @@ class Spec:
 
     kind: str  # "api" | "page" | "public" | "static"
     roles: dict[str, str] = field(default_factory=dict)
-    streaming: bool = False  # an SSE stream: only refusals are requested here (tests/api/test_live_sse.py)
+    streaming: bool = False  # SSE or a WebSocket: refusals only here (test_live_sse.py, test_stream.py)
     tenant_scoped: bool = True  # carries an object id or lists/aggregates a fleet's data
 
 
@@ -146,6 +146,8 @@ ROUTES: dict[tuple[str, str], Spec] = {
     ("POST", "/api/v1/vehicles/{vehicle_id}/calibration"): api("denied", "denied", "denied", "ok", "ok"),
     ("GET", "/api/v1/vehicles/{vehicle_id}/calibrations"): api(*OK5),
     ("POST", "/api/v1/stream"): api("ok", "denied", "denied", "denied", "denied"),  # an empty batch
+    # its refusals and revocation: tests/api/test_stream.py (a vehicle's own messages only, as the POST)
+    ("WEBSOCKET", "/api/v1/stream/ws"): api(*(("skip",) * 5), streaming=True),
     ("GET", "/api/v1/vehicles/{vehicle_id}/live"): api(*(("skip",) * 5), streaming=True),
     ("GET", "/api/v1/fleet/live"): api(*(("skip",) * 5), streaming=True),
     ("POST", "/api/v1/traccar"): api("invalid", "denied", "denied", "denied", "denied"),
@@ -183,12 +185,15 @@ def outcome(response) -> str:
 
 
 def route_table(app) -> list[tuple[str, str]]:
-    """(method, path) of every route the app serves; a mount is ("MOUNT", path)."""
+    """(method, path) of every route the app serves; a mount is ("MOUNT", path), a WebSocket ("WEBSOCKET", path)."""
     found: list[tuple[str, str]] = []
     for context in iter_route_contexts(app.routes):
         route = context.original_route
         if isinstance(route, Mount):
             found.append(("MOUNT", route.path))
+            continue
+        if isinstance(route, APIWebSocketRoute):
+            found.append(("WEBSOCKET", context.path))
             continue
         for method in sorted((context.methods or set()) - {"HEAD"}):
             found.append((method, context.path))

@@ -25,9 +25,11 @@ def test_calibrate_acc_json_on_openacc(capsys):
     assert windows[-1]["refused"].startswith("too few contiguous") and windows[-1]["beta"] is None
     fitted = [w for w in windows if w["refused"] is None]
     assert all(len(w["beta"]) == 4 for w in fitted)
-    # the summary is the median of the windows it lists
-    assert summary["median_time_gap_s"] == pytest.approx(np.median([w["time_gap_s"] for w in fitted]))
-    assert summary["median_rmse_m"] == pytest.approx(np.median([w["rmse_m"] for w in fitted]))
+    # the summary is the median of the accepted (not flagged) windows it lists
+    accepted = [w for w in fitted if w["flag"] is None]
+    assert summary["n_flagged"] == len(fitted) - len(accepted) and accepted
+    assert summary["median_time_gap_s"] == pytest.approx(np.median([w["time_gap_s"] for w in accepted]))
+    assert summary["median_rmse_m"] == pytest.approx(np.median([w["rmse_m"] for w in accepted]))
     assert 1.0 <= summary["median_time_gap_s"] <= 2.5 and summary["median_rmse_m"] < 3.0
     for w in fitted:  # β and the reported equilibrium agree
         t_gap, s0 = cf.implied_equilibrium(w["beta"])

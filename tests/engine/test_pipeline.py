@@ -119,6 +119,7 @@ def test_candidates_only_for_minutes_below_one():
             and m.calibration is not None
             and m.calibration.refused is None
             and m.calibration.converged
+            and m.calibration.flag is None  # a flagged (untrusted) window makes no candidate
         )
     assert res.candidates
     for c in res.candidates:
@@ -302,9 +303,10 @@ def test_cut_in_splits_the_leader_and_the_minute_calibration():
     # minute 1 (samples 600-1199): the longest contiguous stretch is leader A's, samples 600-1049
     cal, cal_base = res.calibrations[1], base.calibrations[1]
     assert cal.refused is None and cal.converged and cal_base.n == 600
-    assert cal.n == 450 and cal.warnings == (
-        "used the longest contiguous car-following stretch: 450 of 600 samples",
+    assert cal.n == 450 and cal.warnings[0] == (
+        "used the longest contiguous car-following stretch: 450 of 600 samples"
     )
+    assert all(w.startswith("stand-still gap decided by its prior") for w in cal.warnings[1:])
     assert_allclose(cal.time_gap_s, truth.time_gap_s, rtol=0.05)  # A's side: the follower's true time gap
     # the eco car follows B from the sample after the cut-in (B is ahead of it): its gap drops by B's jump,
     # then opens to its own equilibrium s0 + T·v behind B; after the cut-out it follows A again

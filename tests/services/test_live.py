@@ -14,8 +14,10 @@ import pytest
 from sqlalchemy import func, select
 
 from app.db import make_engine, make_session_factory, unit_of_work
+from app.engine import calibration as cal
 from app.main import create_app
-from app.models import Job, LiveEvent, MinuteScore, StreamSample, Trip, utcnow
+from app.models import Job, LiveEvent, MinuteScore, StreamSample, Trip, VehicleCalibrationVersion, utcnow
+from app.serialize import json_safe
 from app.services import stream
 from app.services.live import close_idle_trips, score_live_minutes_job
 from tests.conftest import TestClient
@@ -195,3 +197,62 @@ def test_two_api_processes_storing_one_vehicles_batches_at_once_make_one_trip_an
         seqs = session.scalars(select(StreamSample.seq).order_by(StreamSample.seq)).all()
     assert len(trips) == 1 and trips[0].live
     assert seqs == list(range(1, 401)) and trips[0].samples_received == 400
+
+
+def test_a_calibrated_vehicles_live_minutes_use_its_calibration_as_the_whole_trip_scoring_does(
+    live_settings, tenant, other_tenant, session_factory, synthetic
+):
+    """Two vans of the same profile stream the same samples; one has an active calibration (version 1, made from
+    those samples by the engine). Its live minutes carry version 1 and are scored with it: each one's eco fuel is
+    within 5 % of the calibrated whole-trip score of the same minute, and nearer it than the uncalibrated live
+    minute is (the live minutes of the plain van are further from it: another car and fuel model)."""
+    label = f"vehicle:{tenant.vehicle_id}"
+    c = cal.calibrate_vehicle([synthetic], drivers=[label], fuel_sources=["obd_rate"])
+    with unit_of_work(session_factory) as session:
+        session.add(
+            VehicleCalibrationVersion(
+                vehicle_id=tenant.vehicle_id,
+                version=1,
+                status=c.status,
+                fuel_type=c.fuel_type,
+                active=True,
+                engine_version=c.version,
+                basis="test",
+                document=json_safe(c.to_dict()),
+                n_minutes=float(c.n_minutes),
+            )
+        )
+    t0 = time.time() - 200.0
+    lines = sample_lines(synthetic, t0)
+    live, whole = {}, {}
+    with TestClient(create_app(live_settings)) as client:
+        for who in (tenant, other_tenant):
+            headers = {**who.auth("vehicle"), "Content-Type": "application/x-ndjson"}
+            stream_in_batches(client, headers, lines, {"feeder": "cab", "session": 1}, per_batch=50)
+            with session_factory() as session:
+                trip_id = session.scalar(select(Trip.id).where(Trip.vehicle_id == who.vehicle_id))
+            live[who.vehicle_id] = _minutes(session_factory, trip_id)
+        later = utcnow() + timedelta(seconds=live_settings.stream_idle_timeout_s + 1)
+        close_idle_trips(session_factory, live_settings, client.app.state.executor.submit, now=later)
+        for vehicle_id, minutes in live.items():
+            whole[vehicle_id] = _minutes(session_factory, minutes[0].trip_id)
+    calibrated, plain = live[tenant.vehicle_id], live[other_tenant.vehicle_id]
+    assert [m.minute_index for m in calibrated] == [m.minute_index for m in plain] == [0, 1, 2]
+    assert all(m.explanation["live"] and m.explanation["calibration"]["version"] == 1 for m in calibrated)
+    assert {(m.calibration_version, m.provisional) for m in calibrated} == {(1, c.provisional)}
+    assert {(m.calibration_version, m.provisional) for m in plain} == {(None, False)}
+    assert [m.calibration_version for m in whole[tenant.vehicle_id]][:3] == [1, 1, 1]
+    for k in range(3):  # both live minutes on the filter; the calibrated one lands on its whole-trip figure
+        target = whole[tenant.vehicle_id][k].eco_l
+        assert calibrated[k].eco_l == pytest.approx(target, rel=0.05)
+        assert abs(calibrated[k].eco_l / plain[k].eco_l - 1.0) > 0.01
+        assert abs(calibrated[k].eco_l - target) < abs(plain[k].eco_l - target)
+
+
+def _minutes(session_factory, trip_id: int) -> list[MinuteScore]:
+    with session_factory() as session:
+        return list(
+            session.scalars(
+                select(MinuteScore).where(MinuteScore.trip_id == trip_id).order_by(MinuteScore.minute_index)
+            )
+        )

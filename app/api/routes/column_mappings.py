@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from app.api.deps import CurrentPrincipal, ManagerPrincipal, SessionDep
+from app.api.deps import CurrentPrincipal, ManagerPrincipal, RowId, SessionDep
 from app.schemas.column_mapping import ColumnMappingList, ColumnMappingPut, ColumnMappingRead
 from app.schemas.common import PROBLEM_RESPONSES
 from app.services import column_mappings
@@ -47,7 +47,7 @@ def put_mapping(
     responses=PROBLEM_RESPONSES,
     summary="Delete a column mapping",
 )
-def delete_mapping(mapping_id: int, session: SessionDep, principal: ManagerPrincipal) -> Response:
+def delete_mapping(mapping_id: RowId, session: SessionDep, principal: ManagerPrincipal) -> Response:
     """Later uploads read that header by the normal rules again (already stored trips are unchanged)."""
     column_mappings.delete_mapping(session, principal, mapping_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

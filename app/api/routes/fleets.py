@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from app.api.deps import CurrentPrincipal, DriverDep, SessionDep, VehicleDep
+from app.api.deps import MAX_ROW_ID, CurrentPrincipal, DriverDep, SessionDep, VehicleDep
 from app.schemas.common import PROBLEM_RESPONSES
 from app.schemas.tenancy import DriverList, DriverRead, FleetRead, MeRead, VehicleList, VehicleRead
 from app.schemas.vehicle_calibration import VehicleCalibrationRead, VehicleDetail
@@ -15,7 +15,7 @@ from app.services import tenancy, vehicle_calibration
 router = APIRouter(prefix="/api/v1", tags=["fleet"])
 
 Limit = Annotated[int, Query(ge=1, le=500, description="Page size.")]
-Offset = Annotated[int, Query(ge=0, description="Items to skip.")]
+Offset = Annotated[int, Query(ge=0, le=MAX_ROW_ID, description="Items to skip.")]
 
 
 @router.get("/me", response_model=MeRead, responses=PROBLEM_RESPONSES, summary="Who am I")

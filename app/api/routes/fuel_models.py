@@ -10,7 +10,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response, status
 
-from app.api.deps import ExecutorDep, ManagerPrincipal, SessionDep, require_roles
+from app.api.deps import ExecutorDep, ManagerPrincipal, RowId, SessionDep, require_roles
 from app.schemas.common import PROBLEM_RESPONSES, Problem
 from app.schemas.fuel_model import (
     FitRequestRead,
@@ -118,7 +118,7 @@ def list_versions(session: SessionDep, principal: ReaderPrincipal) -> FuelModelL
 @router.get(
     "/{version_id}", response_model=FuelModelDetail, responses=READ_RESPONSES, summary="A fuel model's report"
 )
-def get_version(version_id: int, session: SessionDep, principal: ReaderPrincipal) -> FuelModelDetail:
+def get_version(version_id: RowId, session: SessionDep, principal: ReaderPrincipal) -> FuelModelDetail:
     """The version, its request and, once fitted, the full report: the thesis's Tables 3–13 and the plots' data."""
     view = fuel_model_fits.get_version(session, principal, version_id)
     request, report = view.request, view.report
@@ -139,7 +139,7 @@ def get_version(version_id: int, session: SessionDep, principal: ReaderPrincipal
     summary="Make a fuel model the active one",
 )
 def activate_version(
-    version_id: int,
+    version_id: RowId,
     session: SessionDep,
     principal: ManagerPrincipal,
     executor: ExecutorDep,

@@ -2,8 +2,11 @@
 
 - ``GET /healthz``: the process answers and its database does (``SELECT 1``).
 - ``GET /readyz``: ready for traffic: the database answers, its schema is at the migrations' head, and the blob
-  and trace folders are writable (a file is created, fsynced and removed in each). 503 problem+json
-  ``not-ready`` with each check's result otherwise, so a load balancer keeps traffic away.
+  and trace folders are writable (a file is created, fsynced and removed in each) with room for one largest
+  upload (``max_upload_bytes``) on their filesystem. 503 problem+json ``not-ready`` with each check's result
+  otherwise, so a load balancer keeps traffic away. When the settings use Redis (Celery jobs, live events, the
+  rate limit) it is pinged too (0.5 s timeout); Redis away is ``"status": "degraded"`` with 200, not 503:
+  uploads are still accepted and their jobs wait in the database until Redis is back.
 - ``GET /metrics``: Prometheus text exposition (app/observability.py). Like the health checks it needs no token:
   serve it on an internal network only (docs/operations.md).
 """
@@ -11,6 +14,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import uuid
 from functools import cache
 
@@ -32,9 +36,12 @@ class Health(BaseModel):
 
 
 class Ready(BaseModel):
-    status: str = Field(description='"ready" when every check passes.')
+    status: str = Field(
+        description='"ready" when every check passes; "degraded" when only Redis is unreachable.'
+    )
     checks: dict[str, str] = Field(
-        description='Each check ("database", "migrations", "blobs", "traces"): "ok" or why not.'
+        description='Each check ("database", "migrations", "blobs", "traces", and "redis" when the settings '
+        'use it): "ok" or why not.'
     )
 
 
@@ -51,6 +58,38 @@ def _migration_heads() -> frozenset[str]:
     from app.db import alembic_config
 
     return frozenset(ScriptDirectory.from_config(alembic_config("sqlite://")).get_heads())
+
+
+def _store(folder, min_free_bytes: int) -> str:
+    """Check of a store: "ok" when ``folder`` is writable with ``min_free_bytes`` free on its filesystem."""
+    writable = _writable(folder)
+    if writable != "ok":
+        return writable
+    free = shutil.disk_usage(folder).free
+    if free < min_free_bytes:
+        return f"low on space: {free} bytes free, less than one largest upload ({min_free_bytes} bytes)"
+    return "ok"
+
+
+def _uses_redis(settings) -> bool:
+    return (
+        (settings.job_backend == "celery" and not settings.jobs_inline)
+        or settings.live_backend == "redis"
+        or settings.rate_limit_backend == "redis"
+    )
+
+
+def _redis(url: str) -> str:
+    """Check of Redis: "ok" when the server at ``url`` answers a PING within 0.5 s, else why not."""
+    import redis
+
+    from app.services.live_events import _redis_client
+
+    try:
+        _redis_client(url).ping()
+        return "ok"
+    except (redis.RedisError, OSError) as exc:
+        return f"unreachable: {type(exc).__name__}"
 
 
 def _writable(folder) -> str:
@@ -91,11 +130,14 @@ def readyz(request: Request, settings: SettingsDep) -> Response:
     except SQLAlchemyError as exc:  # the database does not answer
         checks["database"] = f"unreachable: {type(exc).__name__}"
         checks["migrations"] = "unknown"
-    checks["blobs"] = _writable(settings.blob_dir)
-    checks["traces"] = _writable(settings.trace_dir)
-    if all(v == "ok" for v in checks.values()):
-        return JSONResponse(Ready(status="ready", checks=checks).model_dump())
-    failing = ", ".join(f"{k}: {v}" for k, v in checks.items() if v != "ok")
+    checks["blobs"] = _store(settings.blob_dir, settings.max_upload_bytes)
+    checks["traces"] = _store(settings.trace_dir, settings.max_upload_bytes)
+    if _uses_redis(settings):
+        checks["redis"] = _redis(settings.redis_url)
+    failing = ", ".join(f"{k}: {v}" for k, v in checks.items() if v != "ok" and k != "redis")
+    if not failing:
+        status = "ready" if checks.get("redis", "ok") == "ok" else "degraded"
+        return JSONResponse(Ready(status=status, checks=checks).model_dump())
     problem = AppError(f"Not ready: {failing}.", status=503, code="not-ready", checks=checks)
     return JSONResponse(problem.to_problem("/readyz"), status_code=503, media_type="application/problem+json")
 

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from app.api.deps import CurrentPrincipal, ManagerPrincipal, SessionDep
+from app.api.deps import MAX_ROW_ID, CurrentPrincipal, ManagerPrincipal, RowId, SessionDep
 from app.models import EcoLibraryEntry
 from app.schemas.common import PROBLEM_RESPONSES, Problem
 from app.schemas.eco_library import EcoLibraryEntryRead, EcoLibraryList
@@ -64,7 +64,7 @@ def list_entries(
         Query(description="true: only retired entries; false: only entries in use; omitted: all."),
     ] = None,
     limit: Annotated[int, Query(ge=1, le=500, description="Page size.")] = 100,
-    offset: Annotated[int, Query(ge=0, description="Items to skip.")] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID, description="Items to skip.")] = 0,
 ) -> EcoLibraryList:
     """The minutes that beat the eco-driver and whose calibrated ACC parameters the eco-driver may use, with
     their provenance (driver, trip, minute, when) and whether they are retired. A driver user or a vehicle token
@@ -87,7 +87,7 @@ def list_entries(
     responses=WRITE_RESPONSES,
     summary="Retire an entry",
 )
-def retire_entry(entry_id: int, session: SessionDep, principal: ManagerPrincipal) -> EcoLibraryEntryRead:
+def retire_entry(entry_id: RowId, session: SessionDep, principal: ManagerPrincipal) -> EcoLibraryEntryRead:
     """Keep the entry and its provenance but never choose it again when scoring (trips scored from now on pick
     another entry or the built-in default; already scored trips change only when re-scored). Admins and managers
     only; retiring a retired entry changes nothing."""
@@ -101,7 +101,7 @@ def retire_entry(entry_id: int, session: SessionDep, principal: ManagerPrincipal
     responses=WRITE_RESPONSES,
     summary="Restore an entry",
 )
-def restore_entry(entry_id: int, session: SessionDep, principal: ManagerPrincipal) -> EcoLibraryEntryRead:
+def restore_entry(entry_id: RowId, session: SessionDep, principal: ManagerPrincipal) -> EcoLibraryEntryRead:
     """Put a retired entry back in use. Admins and managers only."""
     entry = eco_library.set_retired(session, principal, entry_id, False)
     return _provenance(session, principal, entry)

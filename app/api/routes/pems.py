@@ -8,6 +8,7 @@ from app.api.deps import (
     AdminPrincipal,
     CurrentPrincipal,
     ManagerPrincipal,
+    RowId,
     SessionDep,
     SettingsDep,
     StorageDep,
@@ -202,7 +203,7 @@ def list_trip_pems(trip: TripDep, session: SessionDep) -> PemsValidationList:
     responses=PROBLEM_RESPONSES,
     summary="One PEMS validation",
 )
-def get_pems(validation_id: int, session: SessionDep, principal: CurrentPrincipal) -> PemsValidationRead:
+def get_pems(validation_id: RowId, session: SessionDep, principal: CurrentPrincipal) -> PemsValidationRead:
     """One validation of a trip the caller may see."""
     row, trip = pems.get_validation(session, principal, validation_id)
     return _read(row, trip)
@@ -218,7 +219,7 @@ def get_pems(validation_id: int, session: SessionDep, principal: CurrentPrincipa
     summary="Delete a PEMS validation (admin)",
 )
 def delete_pems(
-    validation_id: int, session: SessionDep, principal: AdminPrincipal, storage: StorageDep
+    validation_id: RowId, session: SessionDep, principal: AdminPrincipal, storage: StorageDep
 ) -> Response:
     """Remove the validation; its PEMS export's blob goes too unless another validation or a trip has it."""
     pems.delete_validation(session, storage, principal, validation_id)

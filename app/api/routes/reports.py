@@ -18,7 +18,15 @@ router = APIRouter(prefix="/api/v1", tags=["reports"])
 
 
 def _gap(stats: reports.GapStats) -> schemas.GapStatsRead:
-    return schemas.GapStatsRead(windows=stats.windows, median=stats.median, q25=stats.q25, q75=stats.q75)
+    return schemas.GapStatsRead(
+        windows=stats.windows,
+        median=stats.median,
+        q25=stats.q25,
+        q75=stats.q75,
+        ci_low=stats.ci_low,
+        ci_high=stats.ci_high,
+        ci_coverage=stats.ci_coverage,
+    )
 
 
 @router.get(
@@ -141,6 +149,11 @@ def driver_profile(
                 for p in profile.acc_weeks
             ],
             refused_windows=profile.refused_windows,
+            accepted_windows=profile.acc_time_gap_s.windows,
+            flagged_windows=profile.flagged_windows,
+            flag_reasons=[schemas.AccFlagReason(**r.__dict__) for r in profile.flag_reasons],
+            time_gap_s=_gap(profile.acc_time_gap_s),
+            standstill_gap_m=_gap(profile.acc_standstill_gap_m),
         ),
         weeks=[schemas.WeekLeaves(week=w, week_start=start, **t.as_dict()) for w, start, t in profile.weeks],
         totals=schemas.Totals(**profile.totals.as_dict()),

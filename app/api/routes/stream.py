@@ -1,14 +1,27 @@
-"""``POST /api/v1/stream``: a feeder's batch of numbered samples, stored durably and once (docs/api.md "Streaming")."""
+"""``POST /api/v1/stream`` and the WebSocket ``/api/v1/stream/ws``: a feeder's batches of numbered samples, stored
+durably and once (docs/api.md "Streaming")."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+import json
+
+from fastapi import APIRouter, Request, WebSocket
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import get_principal
+from app.api.deps import get_principal, principal_from_token
+from app.api.errors import DATABASE_RETRY_AFTER_S, database_unavailable, problem_response
 from app.api.uploads import inflate_gzip
 from app.db import unit_of_work
-from app.errors import Forbidden, PayloadTooLarge, UnprocessableContent
+from app.errors import (
+    AppError,
+    Forbidden,
+    PayloadTooLarge,
+    ServiceUnavailable,
+    Unauthorized,
+    UnprocessableContent,
+)
+from app.observability import STREAM_SAMPLES
 from app.schemas.common import PROBLEM_RESPONSES, Problem
 from app.schemas.stream import StreamAck
 from app.services import stream
@@ -45,15 +58,19 @@ STREAM_RESPONSES = {
 }
 
 
-def authenticate_vehicle(request: Request, authenticate=get_principal) -> Principal:
-    """The caller, in a transaction of its own (committed: a token's last use, a session's expiry): a vehicle
-    token, else 401 / 403. ``authenticate(request, session, form_csrf_token)`` is get_principal or the Traccar
-    bridge's."""
-    with unit_of_work(request.app.state.session_factory) as session:
-        principal = authenticate(request, session, None)
+def vehicle_principal(request: Request, session: Session, authenticate=get_principal) -> Principal:
+    """The caller in ``session``'s transaction: a vehicle token, else 401 / 403. ``authenticate(request, session,
+    form_csrf_token)`` is get_principal or the Traccar bridge's."""
+    principal = authenticate(request, session, None)
     if not principal.is_vehicle:
         raise Forbidden("Only a vehicle token may stream samples: they are that vehicle's.")
     return principal
+
+
+def authenticate_vehicle(request: Request, authenticate=get_principal) -> Principal:
+    """:func:`vehicle_principal` in a transaction of its own (committed: a token's last use)."""
+    with unit_of_work(request.app.state.session_factory) as session:
+        return vehicle_principal(request, session, authenticate)
 
 
 async def read_stream_body(request: Request, limit: int) -> bytes:
@@ -77,23 +94,43 @@ async def read_stream_body(request: Request, limit: int) -> bytes:
     return bytes(data)
 
 
-def store(request: Request, principal: Principal, batch: stream.Batch, **options) -> stream.StoreResult:
-    """Store ``batch`` of the principal's vehicle in a transaction of its own, committed before this returns."""
+def _store_in(
+    session: Session, request: Request, principal: Principal, batch: stream.Batch, **options
+) -> stream.StoreResult:
     settings = request.app.state.settings
-    with unit_of_work(request.app.state.session_factory) as session:
-        result = stream.store_batch(
-            session,
-            principal.vehicle_id,
-            principal.fleet_id,
-            batch,
-            policy=stream.StreamPolicy.from_settings(settings),
-            dispatch=request.app.state.executor.submit,
-            publish=publisher_for(settings),
-            **options,
-        )
+    return stream.store_batch(
+        session,
+        principal.vehicle_id,
+        principal.fleet_id,
+        batch,
+        policy=stream.StreamPolicy.from_settings(settings),
+        dispatch=request.app.state.executor.submit,
+        publish=publisher_for(settings),
+        **options,
+    )
+
+
+def _stored(result: stream.StoreResult) -> stream.StoreResult:
+    """After the commit: a process's first live trip warms the live scorer up."""
     if result.opened:
         warm_up_in_background()
     return result
+
+
+def store(request: Request, principal: Principal, batch: stream.Batch, **options) -> stream.StoreResult:
+    """Store ``batch`` of the principal's vehicle in a transaction of its own, committed before this returns."""
+    with unit_of_work(request.app.state.session_factory) as session:
+        result = _store_in(session, request, principal, batch, **options)
+    return _stored(result)
+
+
+def authenticate_and_store(request: Request, body: bytes, authenticate=get_principal) -> stream.StoreResult:
+    """The whole request in one transaction, committed before this returns: the caller authenticated
+    (:func:`vehicle_principal`), ``body`` parsed (:func:`app.services.stream.parse_batch`) and stored."""
+    with unit_of_work(request.app.state.session_factory) as session:
+        principal = vehicle_principal(request, session, authenticate)
+        result = _store_in(session, request, principal, stream.parse_batch(body))
+    return _stored(result)
 
 
 @router.post(
@@ -107,12 +144,82 @@ async def post_stream(request: Request) -> StreamAck:
     """Store the batch's new samples durably (committed before this answer) and acknowledge every sequence
     number of the batch that is stored; a resend is acknowledged again without being stored twice.
 
-    Each step that needs the database runs in a worker thread with a connection of its own, returned before the
-    next step (authentication, then — after the body is read — parsing and storing), so a thousand feeders
-    waiting for threads never hold the connections those threads need.
+    The body is read first (bounded: 413), then one worker thread authenticates the caller, parses and stores
+    the batch in one transaction with one connection, returned before the answer — so a thousand feeders whose
+    bodies are on their way hold no connection, and a request costs one thread hand-off and one commit.
     """
-    principal = await run_in_threadpool(authenticate_vehicle, request)  # before any of the body is read
     body = await read_stream_body(request, request.app.state.settings.stream_max_batch_bytes)
-    batch = await run_in_threadpool(stream.parse_batch, body)
-    result = await run_in_threadpool(store, request, principal, batch)
+    result = await run_in_threadpool(authenticate_and_store, request, body)
     return StreamAck(acked=[(a, b) for a, b in result.acked])
+
+
+WS_PATH = "/api/v1/stream/ws"
+
+
+def _bearer_only(request, session: Session, _csrf) -> Principal:
+    """A WebSocket's credential: the bearer token of its handshake (no cookie: vehicles only)."""
+    return principal_from_token(request, session, None)
+
+
+def _ws_body(message: dict, limit: int) -> bytes:
+    """A WebSocket message's batch: a binary message is gzip NDJSON, a text one NDJSON; ``limit`` [bytes] as
+    for a POST (413)."""
+    data = message.get("bytes")
+    raw = data if data is not None else (message.get("text") or "").encode()
+    if len(raw) > limit:
+        raise PayloadTooLarge(f"The batch exceeds the limit of {limit} bytes.", limit_bytes=limit)
+    return inflate_gzip(raw, limit) if data is not None else raw
+
+
+def _ws_problem(exc: Exception) -> dict:
+    """The problem body a message gets instead of an acknowledgement, with ``retry_after_s`` [s] where a POST's
+    answer would carry ``Retry-After`` (an unexpected error is raised again)."""
+    if database_unavailable(exc):
+        exc = ServiceUnavailable(
+            "The database is unavailable; send this batch again later as it was.",
+            code="database-unavailable",
+            headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)},
+        )
+    if not isinstance(exc, AppError):
+        raise exc
+    problem = exc.to_problem(WS_PATH)
+    if "Retry-After" in exc.headers:
+        problem["retry_after_s"] = int(exc.headers["Retry-After"])
+    return problem
+
+
+@router.websocket("/stream/ws", name="stream_websocket")
+async def stream_websocket(websocket: WebSocket) -> None:
+    """The stream over one WebSocket (docs/api.md "Streaming over a WebSocket"): each message is a batch, the
+    body of a ``POST /api/v1/stream`` (binary: gzip), answered in order by one text message, its
+    acknowledgement ``{"acked": [[first, last], ...]}`` or a problem (``status``, ``code``, ``detail``...).
+
+    The handshake needs a vehicle token (``Authorization: Bearer``), else it is refused with the problem's
+    status (401 / 403 / 429). Every message is stored as a POST is — the token checked again, the batch parsed
+    and stored in one transaction committed before its answer — so a revoked token is refused at its next
+    message (401, then the socket is closed with 1008), and a refused batch (409, 413, 422) or an unavailable
+    database (503) leaves the socket open for the next one. No per-request routing, middleware or response
+    object: the cost of a batch is little more than storing it.
+    """
+    try:
+        await run_in_threadpool(authenticate_vehicle, websocket, _bearer_only)
+    except AppError as exc:
+        await websocket.send_denial_response(problem_response(exc.to_problem(WS_PATH), exc.headers))
+        return
+    await websocket.accept()
+    limit = websocket.app.state.settings.stream_max_batch_bytes
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        try:
+            body = _ws_body(message, limit)
+            result = await run_in_threadpool(authenticate_and_store, websocket, body, _bearer_only)
+            answer = {"acked": result.acked}
+            STREAM_SAMPLES.inc(sum(last - first + 1 for first, last in result.acked))
+        except Exception as exc:  # noqa: BLE001 - a refusal is the answer; _ws_problem raises anything else
+            answer = _ws_problem(exc)
+        await websocket.send_text(json.dumps(answer, separators=(",", ":")))
+        if answer.get("status") == Unauthorized.status:
+            await websocket.close(code=1008)  # policy violation: the token is no longer valid
+            return

@@ -8,9 +8,11 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Response, status
 
 from app.api.deps import (
+    MAX_ROW_ID,
     AdminPrincipal,
     CurrentPrincipal,
     ExecutorDep,
+    RowId,
     SessionDep,
     SettingsDep,
     StorageDep,
@@ -41,7 +43,12 @@ UPLOAD_BODY = {
                     "required": ["file"],
                     "properties": {
                         "file": {"type": "string", "format": "binary", "description": "The log file."},
-                        "driver_id": {"type": "integer", "description": "Driver of the trip (same fleet)."},
+                        "driver_id": {
+                            "type": "integer",
+                            "minimum": 1,
+                            "maximum": MAX_ROW_ID,
+                            "description": "Driver of the trip (same fleet).",
+                        },
                         "started_at": {
                             "type": "string",
                             "format": "date-time",
@@ -49,6 +56,8 @@ UPLOAD_BODY = {
                         },
                         "vehicle_id": {
                             "type": "integer",
+                            "minimum": 1,
+                            "maximum": MAX_ROW_ID,
                             "description": "Vehicle, for admin/manager tokens (implied by a vehicle token).",
                         },
                         "format": {"type": "string", "description": "Reader to use instead of detecting it."},
@@ -74,6 +83,10 @@ UPLOAD_RESPONSES = {
         "model": Problem,
         "description": "Unparseable or physically impossible content; names file, line/frame, rule.",
     },
+    507: {
+        "model": Problem,
+        "description": "No space left for the upload's bytes or trace (`store`); nothing kept, retry later.",
+    },
 }
 
 
@@ -82,11 +95,12 @@ def _int_field(fields: dict[str, str], name: str) -> int | None:
     if raw is None or raw == "":
         return None
     try:
-        return int(raw)
+        value = int(raw)
     except ValueError:
-        raise UnprocessableContent(
-            f"{name} must be an integer id.", code="validation-error", field=name
-        ) from None
+        value = 0
+    if not 1 <= value <= MAX_ROW_ID:
+        raise UnprocessableContent(f"{name} must be an integer id.", code="validation-error", field=name)
+    return value
 
 
 def _started_at(fields: dict[str, str]) -> datetime | None:
@@ -172,8 +186,12 @@ def upload_trip(
 def list_trips(
     session: SessionDep,
     principal: CurrentPrincipal,
-    vehicle_id: Annotated[int | None, Query(description="Only trips of this vehicle.")] = None,
-    driver_id: Annotated[int | None, Query(description="Only trips of this driver.")] = None,
+    vehicle_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this vehicle.")
+    ] = None,
+    driver_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this driver.")
+    ] = None,
     date_from: Annotated[
         datetime | None, Query(alias="from", description="Trips starting at or after this time (ISO 8601).")
     ] = None,
@@ -181,7 +199,7 @@ def list_trips(
         datetime | None, Query(alias="to", description="Trips starting before this time.")
     ] = None,
     limit: Annotated[int, Query(ge=1, le=500, description="Page size.")] = 50,
-    offset: Annotated[int, Query(ge=0, description="Items to skip.")] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID, description="Items to skip.")] = 0,
 ) -> TripList:
     """Trips visible to the caller, newest first: the fleet's for users, a driver's own, a vehicle's own."""
     for name, value in (("from", date_from), ("to", date_to)):
@@ -236,7 +254,7 @@ def list_minutes(trip: TripDep, session: SessionDep) -> MinuteList:
     summary="Delete a trip (admin)",
 )
 def delete_trip(
-    trip_id: int, session: SessionDep, principal: AdminPrincipal, storage: StorageDep
+    trip_id: RowId, session: SessionDep, principal: AdminPrincipal, storage: StorageDep
 ) -> Response:
     """Remove the trip and its results; the raw blob is kept only if another trip has the same bytes."""
     trips.delete_trip(session, storage, principal, trip_id)

@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response, status
 from sqlalchemy import select
 
-from app.api.deps import CurrentPrincipal, ExecutorDep, ManagerPrincipal, SessionDep
+from app.api.deps import CurrentPrincipal, ExecutorDep, ManagerPrincipal, RowId, SessionDep
 from app.models import Job, VehicleCalibrationJob
 from app.schemas.common import PROBLEM_RESPONSES, Problem
 from app.schemas.vehicle_calibration import (
@@ -37,7 +37,7 @@ router = APIRouter(prefix="/api/v1/vehicles", tags=["fleet"])
     summary="Recompute a vehicle's calibration",
 )
 def request_calibration(
-    vehicle_id: int,
+    vehicle_id: RowId,
     session: SessionDep,
     principal: ManagerPrincipal,
     executor: ExecutorDep,
@@ -63,7 +63,7 @@ def request_calibration(
     summary="A vehicle's calibration versions",
 )
 def list_calibrations(
-    vehicle_id: int, session: SessionDep, principal: CurrentPrincipal
+    vehicle_id: RowId, session: SessionDep, principal: CurrentPrincipal
 ) -> VehicleCalibrationList:
     """Every version, newest first, and the vehicle's newest calibration jobs with their status."""
     rows = vehicle_calibration.list_versions(session, principal, vehicle_id)

@@ -23,6 +23,12 @@ Modules (each one's docstring has the equations it implements):
 * ``learning`` — learning mode: the closed-loop trajectory fit per window (:func:`calibrate_window`,
   :class:`AccCalibration`) and over a trace (:func:`calibrate_trace`); :data:`DEFAULT_HUMAN_BETA`.
 * ``live`` — the recursive live estimator :class:`RecursiveAccEstimator`.
+* ``summary`` — a driver's spread of T or s0 across windows: median with a distribution-free confidence
+  interval and quartiles (:func:`parameter_spread`).
+
+Trust (``law`` and ``learning``): each fitted window's law gets its poles, damping ratio ζ and string
+stability (:func:`law_stability`, :class:`LawStability`) and a ``flag`` when it is not to be trusted (not
+physical, unstable, oscillating, not identified, implausible; :func:`law_flag` for the rules on β alone).
 """
 
 from app.engine.car_following.follower import FollowerRun, leader_position_from_gap, simulate_follower
@@ -43,13 +49,17 @@ from app.engine.car_following.law import (
     STAGE_SAFE_SPEED,
     STAGE_SAMPLER,
     STAGE_TTC,
+    ZETA_OSCILLATING,
     AccLimits,
+    LawStability,
     acc_command,
     beta_from_gains,
     beta_from_physical,
     cruise_command,
     gains_from_beta,
     implied_equilibrium,
+    law_flag,
+    law_stability,
 )
 from app.engine.car_following.learning import (
     DEFAULT_HUMAN_BETA,
@@ -58,6 +68,7 @@ from app.engine.car_following.learning import (
     calibrate_window,
 )
 from app.engine.car_following.live import RecursiveAccEstimator
+from app.engine.car_following.summary import ParameterSpread, parameter_spread
 
 __all__ = [
     "DEFAULT_HUMAN_BETA",
@@ -77,9 +88,12 @@ __all__ = [
     "STAGE_SAFE_SPEED",
     "STAGE_SAMPLER",
     "STAGE_TTC",
+    "ZETA_OSCILLATING",
     "AccCalibration",
     "AccLimits",
     "FollowerRun",
+    "LawStability",
+    "ParameterSpread",
     "RecursiveAccEstimator",
     "acc_command",
     "beta_from_gains",
@@ -89,6 +103,9 @@ __all__ = [
     "cruise_command",
     "gains_from_beta",
     "implied_equilibrium",
+    "law_flag",
+    "law_stability",
     "leader_position_from_gap",
+    "parameter_spread",
     "simulate_follower",
 ]

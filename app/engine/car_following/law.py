@@ -37,10 +37,47 @@ guarantee. A measured leader whose noisy speed shows decelerations beyond b_L is
 tests replay the OpenACC leaders directly.
 
 Free flow (no leader): :func:`cruise_command` = ``(v_set − v_F)/τ_cruise`` through the same profiler.
+
+Stability of the fitted law (:func:`law_stability`, :func:`law_flag`). Without the profiler and tutor the
+sampler is the linear law ``a = k_s·(s − s0 − T·v_F) + k_v·(v_L − v_F)`` with ``k_s = γ3``, ``k_v = γ1`` and
+``k_v + k_s·T = −γ2``. Around the equilibrium ``s_e = s0 + T·v_L`` of a leader at constant speed, with
+``δs = s − s_e`` and ``δv = v_F − v_L``: ``δṡ = −δv``, ``δv̇ = a = k_s·δs − c·δv`` with ``c = k_v + k_s·T``
+[1/s], hence ``δv̈ + c·δv̇ + k_s·δv = 0``:
+
+* continuous-time poles: the roots of ``λ² + c·λ + k_s``, in the left half plane ⟺ ``k_s > 0`` and ``c > 0``;
+  natural frequency ``ω_n = √k_s`` [rad/s] and damping ratio ``ζ = c/(2√k_s)`` [-].
+* the law as the sampler runs it (one constant acceleration per step Δt, exact point-mass step)::
+
+      (δs, δv)' = A·(δs, δv),   A = [[1 − k_s·Δt²/2, −Δt + c·Δt²/2], [k_s·Δt, 1 − c·Δt]]
+      tr A = 2 − c·Δt − k_s·Δt²/2,   det A = 1 − c·Δt + k_s·Δt²/2
+
+  both eigenvalues inside the unit circle ⟺ (Jury) ``|det A| < 1``, ``1 + det A − tr A = k_s·Δt² > 0`` and
+  ``1 + det A + tr A = 4 − 2c·Δt > 0``; ``det A < 1`` ⟺ ``c > k_s·Δt/2`` and ``det A > −1`` follows from the
+  other two, so stable ⟺ ``k_s > 0`` and ``k_s·Δt/2 < c < 2/Δt``. This is what ``stable``
+  means; it implies the continuous criterion (c > k_s·Δt/2 > 0) and tends to it as Δt → 0.
+* oscillation: from a gap error with zero relative speed, ``δs(t)`` of the underdamped law swings through the
+  equilibrium and overshoots it by ``exp(−π·ζ/√(1 − ζ²))`` of the initial error (the classic second-order
+  overshoot: ``δs`` obeys the same ``δs̈ + c·δṡ + k_s·δs = 0`` with ``δṡ(0) = 0``). A law with
+  ``ζ < ZETA_OSCILLATING = 0.3`` overshoots by more than 37 % and its oscillation decays by less than a factor
+  7 per period, i.e. a follower who visibly pumps through two or more swings per disturbance. No human (nor
+  commercial ACC) follows like that on purpose; a window fit that lands there has traded the gap gain against
+  the speed gain on a window that does not tell them apart. The threshold is lenient on purpose (a critically
+  damped ζ = 1 and a well damped ζ = 0.7 are both kept): only clearly oscillating fits are flagged. ζ is the
+  continuous law's; the 10 Hz law overshoots slightly more (about +1–2 points at ω_n ≈ 0.2–0.45 rad/s).
+* string stability: the leader-to-follower speed transfer function is
+  ``G(s) = (k_v·s + k_s)/(s² + c·s + k_s)``. ``|G(jω)|² ≤ 1`` ⟺ ``k_s² + k_v²ω² ≤ (k_s − ω²)² + c²ω²`` ⟺
+  ``ω²·(ω² + c² − k_v² − 2k_s) ≥ 0`` for all ω ⟺ ``c² − k_v² − 2k_s = k_s·(k_s·T² + 2k_v·T − 2) ≥ 0``, so with
+  k_s > 0: **string stable ⟺ k_s·T² + 2·k_v·T − 2 ≥ 0** (``string_margin``). It is reported, not a reason
+  to distrust a window: string instability is a property of the driver (OpenACC found most commercial ACCs
+  string unstable, and so are many humans), not a failure of the fit, and excluding it would bias the
+  driver's summary towards long gaps.
+* physical: an equilibrium needs ``T > 0`` (a follower that would sit closer the faster it goes is no
+  car-follower) and ``s0 ≥ 0`` (a negative gap at a standstill is a collision).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -216,6 +253,116 @@ def implied_equilibrium(beta) -> tuple[float, float]:
     if beta[3] == 0.0:
         return float("nan"), float("nan")
     return float(-(beta[1] + beta[2]) / beta[3]), float(-beta[0] / beta[3])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# stability of the linear law (module docstring)
+
+ZETA_OSCILLATING = 0.3
+"""Damping ratio below which a law is "oscillating" (> 37 % overshoot, see the module docstring) [-]."""
+
+
+@dataclass(frozen=True)
+class LawStability:
+    """Stability of the linear law behind β at its step Δt (module docstring, "Stability of the fitted law").
+
+    gap_gain_per_s2 : k_s = γ3 [1/s²]; speed_gain_per_s : k_v = γ1 [1/s]; damping_per_s : c = k_v + k_s·T
+    = −γ2 [1/s]; time_gap_s : T [s]; standstill_gap_m : s0 [m]; poles_per_s : the continuous-time poles, roots
+    of λ² + c·λ + k_s [1/s]; poles_discrete : the eigenvalues of the one-step matrix A at dt_s [-];
+    stable : both discrete poles inside the unit circle; damping_ratio : ζ = c/(2√k_s) [-] (NaN when
+    k_s ≤ 0); oscillating : ζ < ``ZETA_OSCILLATING``; string_margin : k_s·T² + 2·k_v·T − 2 [-];
+    string_stable : string_margin ≥ 0 (and stable).
+    """
+
+    gap_gain_per_s2: float
+    speed_gain_per_s: float
+    damping_per_s: float
+    time_gap_s: float
+    standstill_gap_m: float
+    poles_per_s: tuple[complex, complex]
+    poles_discrete: tuple[complex, complex]
+    stable: bool
+    damping_ratio: float
+    oscillating: bool
+    string_margin: float
+    string_stable: bool
+    dt_s: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready view (poles as [re, im] pairs, NaN → None)."""
+
+        def num(x: float) -> float | None:
+            return float(x) if np.isfinite(x) else None
+
+        return {
+            "gap_gain_per_s2": num(self.gap_gain_per_s2),
+            "speed_gain_per_s": num(self.speed_gain_per_s),
+            "damping_per_s": num(self.damping_per_s),
+            "poles_per_s": [[num(p.real), num(p.imag)] for p in self.poles_per_s],
+            "poles_discrete": [[num(p.real), num(p.imag)] for p in self.poles_discrete],
+            "stable": self.stable,
+            "damping_ratio": num(self.damping_ratio),
+            "oscillating": self.oscillating,
+            "string_margin": num(self.string_margin),
+            "string_stable": self.string_stable,
+        }
+
+
+def law_stability(beta, dt_s: float = 0.1) -> LawStability:
+    """Poles, damping ratio and string stability of the linear law of β at step dt_s (module docstring).
+
+    Parameters
+    ----------
+    beta : (β0 [m], β1 [s], β2 [s], β3 [-]) identified at step dt_s.
+    dt_s : model step [s].
+    """
+    dt_s = _check_dt(dt_s)
+    gains = _gains_of(_as_vector4("beta", beta), dt_s)
+    k_s, k_v, c = float(gains[3]), float(gains[1]), float(-gains[2])
+    time_gap, standstill = implied_equilibrium(beta)
+    poles = np.roots([1.0, c, k_s]).astype(complex)
+    a_mat = np.array([[1.0 - 0.5 * k_s * dt_s**2, -dt_s + 0.5 * c * dt_s**2], [k_s * dt_s, 1.0 - c * dt_s]])
+    poles_z = np.linalg.eigvals(a_mat).astype(complex)
+    stable = bool(np.max(np.abs(poles_z)) < 1.0)
+    zeta = c / (2.0 * math.sqrt(k_s)) if k_s > 0.0 else float("nan")
+    margin = k_s * time_gap**2 + 2.0 * k_v * time_gap - 2.0 if k_s != 0.0 else float("nan")
+    return LawStability(
+        gap_gain_per_s2=k_s,
+        speed_gain_per_s=k_v,
+        damping_per_s=c,
+        time_gap_s=time_gap,
+        standstill_gap_m=standstill,
+        poles_per_s=(complex(poles[0]), complex(poles[1])),
+        poles_discrete=(complex(poles_z[0]), complex(poles_z[1])),
+        stable=stable,
+        damping_ratio=zeta,
+        oscillating=bool(stable and zeta < ZETA_OSCILLATING),
+        string_margin=margin,
+        string_stable=bool(stable and margin >= 0.0),
+        dt_s=dt_s,
+    )
+
+
+def law_flag(stability: LawStability) -> str | None:
+    """Why the law is not to be trusted as a driver's car-following, in words, or None.
+
+    In order: not physical (T ≤ 0 or s0 < 0), unstable (a discrete pole on or outside the unit circle),
+    oscillating (ζ < ``ZETA_OSCILLATING``). String instability is not a flag (module docstring).
+    """
+    st = stability
+    if not (st.time_gap_s > 0.0):
+        return f"not physical: implied time gap {st.time_gap_s:.2f} s ≤ 0"
+    if not (st.standstill_gap_m >= 0.0):
+        return f"not physical: implied stand-still gap {st.standstill_gap_m:.2f} m < 0"
+    if not st.stable:
+        radius = max(abs(p) for p in st.poles_discrete)
+        return (
+            f"unstable law: a pole of the step-{st.dt_s:g} s law at |z| = {radius:.3f} ≥ 1 "
+            f"(k_s = {st.gap_gain_per_s2:.3f} 1/s², k_v + k_s·T = {st.damping_per_s:.3f} 1/s)"
+        )
+    if st.oscillating:
+        return f"oscillating law: damping ratio {st.damping_ratio:.2f} < {ZETA_OSCILLATING:g}"
+    return None
 
 
 # ------------------------------------------------------------------------------------------------------------

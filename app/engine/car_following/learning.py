@@ -20,6 +20,26 @@ well-conditioned acceleration form — regress the observed acceleration on (1, 
 start value and the recursive live estimator :class:`RecursiveAccEstimator`.
 
 The gains γ are those of the sampler, ``a* = γ0 + γ1·v_L + γ2·v_F + γ3·s`` (``law``).
+
+Trust. A fitted window carries ``flag`` (None = trusted; refused = not fitted at all): the first of
+
+1. ``not identified: the optimiser did not converge``;
+2. the law's own verdict (``law.law_flag``): ``not physical`` (T ≤ 0 or s0 < 0), ``unstable law`` (a pole of the
+   step-Δt law on or outside the unit circle), ``oscillating law`` (damping ratio ζ < 0.3);
+3. ``not identified`` when the time-gap prior decides T: with J the weighted Jacobian of all residual rows at
+   the solution (priors included), the linearised posterior covariance of the optimiser vector is (JᵀJ)⁻¹ and
+   ``var(T) = ∇Tᵀ(JᵀJ)⁻¹∇T``; in a linear Gaussian fit the estimate is the precision-weighted mean of data and
+   prior, and the prior's weight is ``w_T = var(T)/σ_T²``. ``w_T > MAX_PRIOR_WEIGHT = 0.5`` means the prior
+   weighs more than the data (typically k_s → 0: a driver who does not react to the gap in that minute);
+4. ``implausible`` when T lies outside [0.3, 4] s or s0 above 20 m (no human nor commercial ACC follows at
+   0.1 s; ranges as the eco library's).
+
+The posterior standard deviations of T and s0 and their correlation are kept (``time_gap_sd_s``,
+``standstill_sd_m``, ``gap_correlation``). They use the nominal residual scales σ_s, σ_v as if the residuals
+were independent; trajectory residuals are autocorrelated, so they understate the uncertainty (a lower bound).
+At almost constant speed T and s0 are correlated close to −1 (the window fixes s0 + T·v̄, the weak s0 prior
+splits it, and T is then known to about σ_s0/v̄); this is the rule on motorway platoons, so it is not a flag:
+T stays informative, and a warning says when the stand-still gap was decided by its prior (weight > 0.5).
 """
 
 from __future__ import annotations
@@ -36,12 +56,15 @@ from app.engine.car_following.law import (
     STAGE_NAMES,
     STAGE_SAMPLER,
     AccLimits,
+    LawStability,
     _as_vector4,
     _check_dt,
     beta_from_gains,
     beta_from_physical,
     gains_from_beta,
     implied_equilibrium,
+    law_flag,
+    law_stability,
 )
 from app.engine.car_following.objective import _objective, _Packing
 
@@ -54,6 +77,9 @@ def _human_beta(dt_s: float) -> np.ndarray:
 
 DEFAULT_HUMAN_BETA = _human_beta(0.1)
 """Start value: a comfortable human driver at 10 Hz (T = 1.5 s, s0 = 3 m, k_s = 0.1 1/s², k_v = 0.6 1/s)."""
+
+MAX_PRIOR_WEIGHT = 0.5
+"""A prior whose weight var_post/σ_prior² in the estimate exceeds this decides it more than the data [-]."""
 
 # the plausible ranges used for warnings
 _PLAUSIBLE_TIME_GAP_S = (0.3, 4.0)
@@ -88,6 +114,11 @@ class AccCalibration:
     warnings: tuple[str, ...] = ()
     dt_s: float = 0.1
     limited_share: float = float("nan")
+    flag: str | None = None
+    stability: LawStability | None = None
+    time_gap_sd_s: float = float("nan")
+    standstill_sd_m: float = float("nan")
+    gap_correlation: float = float("nan")
 
     def to_dict(self) -> dict:
         """JSON-ready view (NaN → None)."""
@@ -109,6 +140,11 @@ class AccCalibration:
             "message": self.message,
             "nit": int(self.nit),
             "warnings": list(self.warnings),
+            "flag": self.flag,
+            "stability": None if self.stability is None else self.stability.to_dict(),
+            "time_gap_sd_s": num(self.time_gap_sd_s),
+            "standstill_sd_m": num(self.standstill_sd_m),
+            "gap_correlation": num(self.gap_correlation),
         }
 
 
@@ -130,6 +166,63 @@ def _refused(t0: float, t1: float, n: int, reason: str, dt_s: float) -> AccCalib
         nit=0,
         dt_s=dt_s,
     )
+
+
+class _Identification(NamedTuple):
+    """Linearised posterior of (T, s0) at the solution (module docstring, "Trust")."""
+
+    time_gap_sd_s: float
+    standstill_sd_m: float
+    correlation: float
+    time_gap_prior_weight: float
+    standstill_prior_weight: float
+
+
+def _identification(
+    jac: np.ndarray, gains: np.ndarray, packing: _Packing, priors: np.ndarray
+) -> _Identification:
+    """Posterior covariance (JᵀJ)⁻¹ of the optimiser vector (J = all residual rows, priors included), carried to
+    (T, s0) by their gradients, and each prior's weight var_post/σ_prior² (NaN without that prior)."""
+    g0, g1, g2, g3 = (float(g) for g in gains)
+    time_gap, standstill = -(g1 + g2) / g3, -g0 / g3
+    d_time = np.array([0.0, -1.0 / g3, -1.0 / g3, -time_gap / g3])  # ∂T/∂γ
+    d_stand = np.array([-1.0 / g3, 0.0, 0.0, -standstill / g3])  # ∂s0/∂γ
+    dgamma_dx = packing.scale.copy()
+    if packing.log3:
+        dgamma_dx[-1] = g3
+    grads = np.vstack([d_time[packing.index], d_stand[packing.index]]) * dgamma_dx
+    cov = np.linalg.pinv(jac.T @ jac) if jac.shape[1] else np.zeros((0, 0))
+    c2 = grads @ cov @ grads.T
+    sd_t, sd_s = math.sqrt(max(c2[0, 0], 0.0)), math.sqrt(max(c2[1, 1], 0.0))
+    corr = float(c2[0, 1] / (sd_t * sd_s)) if sd_t > 0.0 and sd_s > 0.0 else float("nan")
+    w_s = c2[1, 1] / priors[2] ** 2 if priors[0] else float("nan")
+    w_t = c2[0, 0] / priors[5] ** 2 if priors[3] else float("nan")
+    return _Identification(sd_t, sd_s, corr, float(w_t), float(w_s))
+
+
+def _trust_flag(converged: bool, mesg: str, stability: LawStability, ident: _Identification) -> str | None:
+    """Why a fitted window is not to be trusted, in words, or None (module docstring, "Trust")."""
+    if not converged:
+        return f"not identified: the optimiser did not converge ({mesg})"
+    law = law_flag(stability)
+    if law is not None:
+        return law
+    if ident.time_gap_prior_weight > MAX_PRIOR_WEIGHT:
+        return (
+            f"not identified: the time-gap prior weighs {ident.time_gap_prior_weight:.2f} > "
+            f"{MAX_PRIOR_WEIGHT:g} of the estimate (the driver hardly reacts to the gap: "
+            f"k_s = {stability.gap_gain_per_s2:.4f} 1/s²)"
+        )
+    t_lo, t_hi = _PLAUSIBLE_TIME_GAP_S
+    if not (t_lo <= stability.time_gap_s <= t_hi):
+        return f"implausible: implied time gap {stability.time_gap_s:.2f} s outside [{t_lo:g}, {t_hi:g}] s"
+    s_lo, s_hi = _PLAUSIBLE_STANDSTILL_M
+    if not (stability.standstill_gap_m <= s_hi):
+        return (
+            f"implausible: implied stand-still gap {stability.standstill_gap_m:.2f} m outside "
+            f"[{s_lo:g}, {s_hi:g}] m"
+        )
+    return None
 
 
 def _longest_run(ok: np.ndarray) -> tuple[int, int]:
@@ -519,8 +612,9 @@ def _calibrate_clean(
     )
     converged = ier in (1, 2, 3, 4)
     mesg = " ".join(str(mesg).split())  # MINPACK's message on one line
-    fun(x_opt)
+    jac(x_opt)
     gains = packing.unpack(x_opt)
+    identification = _identification(jac_buf, gains, packing, priors)
     beta = beta_from_gains(gains, dt_s)
     time_gap, standstill = implied_equilibrium(beta)
     rmse_gap = float(np.sqrt(np.mean((x_l - x_sim - gap) ** 2)))
@@ -544,6 +638,13 @@ def _calibrate_clean(
         )
     if n < n_all:
         notes.append(f"used the longest contiguous car-following stretch: {n} of {n_all} samples")
+    if identification.standstill_prior_weight > MAX_PRIOR_WEIGHT:
+        notes.append(
+            f"stand-still gap decided by its prior (weight {identification.standstill_prior_weight:.2f}): "
+            "the window fixes s0 + T·v, the prior splits it"
+        )
+    stability = law_stability(beta, dt_s)
+    flag = _trust_flag(converged, mesg, stability, identification)
     return AccCalibration(
         t_start_s=t0,
         t_end_s=t1,
@@ -561,6 +662,11 @@ def _calibrate_clean(
         warnings=tuple(notes),
         dt_s=dt_s,
         limited_share=limited,
+        flag=flag,
+        stability=stability,
+        time_gap_sd_s=identification.time_gap_sd_s,
+        standstill_sd_m=identification.standstill_sd_m,
+        gap_correlation=identification.correlation,
     )
 
 

@@ -639,6 +639,7 @@ def score_minutes(
             and calib is not None
             and getattr(calib, "refused", None) is None
             and getattr(calib, "converged", False)
+            and getattr(calib, "flag", None) is None  # a flagged (untrusted) window makes no candidate
             and calib.time_gap_s > 0
         ):
             candidate = EcoEntry(

@@ -1,0 +1,112 @@
+"""The grep of the whole run's log for secrets (tests/log_capture.py) catches what it should, and sees every logger.
+
+The run that collects these tests is itself checked at its end; these tests prove that the check is not empty:
+a planted token, session secret and password are found, the records of every logger reach the file, the app's
+own imports of the issuing functions are the recording ones, and a session that logs a token fails.
+"""
+
+from __future__ import annotations
+
+import logging
+import logging.config
+import textwrap
+
+from app.frontend import login
+from app.observability import install_log_redaction
+from app.services import security, sessions, tenancy
+from tests import log_capture
+from tests.log_capture import Secrets, find_leaks
+from tests.samples import ROOT
+
+
+def test_planted_secrets_are_found_and_not_repeated(tmp_path) -> None:
+    token, cookie, password = security.new_token(), security.new_session_secret(), "a planted passphrase"
+    unissued = "A" * 43  # session-secret shaped, but never issued: no finding
+    known = Secrets(session_secrets={cookie}, passwords={password})
+    log = tmp_path / "run.log"
+    log.write_text(
+        "\n".join(
+            [
+                "INFO ecoleaf.access a clean line",
+                f"INFO app.x Authorization: Bearer {token}",
+                f'WARNING app.y {{"cookie": "{cookie}"}}',
+                f"ERROR app.z login failed for {password}!",
+                f"INFO app.w {unissued} and {token[:12]}",
+            ]
+        )
+    )
+    leaks = find_leaks(log, known)
+    assert [(leak.line, leak.kind) for leak in leaks] == [
+        (2, "API token"),
+        (3, "session secret"),
+        (4, "password"),
+    ]
+    assert all(secret not in leak.describe() for leak in leaks for secret in (token, cookie, password))
+    assert find_leaks(log, Secrets()) == leaks[:1]  # a token is found issued or not
+
+
+def test_the_apps_issuing_functions_record() -> None:
+    """What the app issues and checks is known to the grep: session secrets, passwords (right, wrong, hashed)."""
+    for module in (login, sessions):
+        assert module.new_session_secret is security.new_session_secret
+    assert (
+        tenancy.hash_password is security.hash_password
+        and sessions.verify_password is security.verify_password
+    )
+    cookie = login.new_session_secret()
+    sessions.verify_password("a wrong passphrase", tenancy.hash_password("a right passphrase"))
+    assert cookie in log_capture.SECRETS.session_secrets
+    assert {"a wrong passphrase", "a right passphrase"} <= log_capture.SECRETS.passwords
+    log_capture.SECRETS.add_password("short")  # shorter than any password the app accepts: not searched
+    assert "short" not in log_capture.SECRETS.passwords
+
+
+def test_every_logger_reaches_the_run_log(caplog) -> None:
+    """DEBUG of any logger, a logger that does not propagate, uvicorn's access line redacted; not the test client.
+    The file survives ``logging.config.dictConfig``, which closes every handler (uvicorn configures logging so)."""
+    sink = log_capture.run_log()
+    assert sink is not None
+    install_log_redaction()  # as create_app does
+    logging.config.dictConfig({"version": 1, "disable_existing_loggers": False})  # as uvicorn's start does
+    caplog.set_level(logging.INFO, logger="uvicorn.access")  # an in-process server may have set WARNING
+    quiet = logging.getLogger("tests.reliability.quiet")
+    quiet.propagate = False
+    token = security.new_token()
+    logging.getLogger("app.somewhere").debug("debug record %d", 41)
+    quiet.warning("a record of a logger that does not propagate")
+    access = ("1.2.3.4", "GET", f"/api/v1/traccar/osmand?token={token}", "1.1", 200)
+    logging.getLogger("uvicorn.access").info('%s - "%s %s HTTP/%s" %d', *access)  # uvicorn's own format
+    logging.getLogger("httpx").info("HTTP Request: GET http://testserver/x?token=%s", "not-in-the-log")
+    sink.flush()
+    text = sink.path.read_text()
+    assert "DEBUG app.somewhere [None] debug record 41" in text
+    assert "a record of a logger that does not propagate" in text
+    assert "/api/v1/traccar/osmand?token=[redacted]" in text and token not in text
+    assert "not-in-the-log" not in text
+
+
+def test_a_session_that_logs_a_token_fails(pytester, monkeypatch) -> None:
+    """A whole pytest session (in a child process) whose test logs a token passes its test and fails the run."""
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
+    pytester.makeconftest('pytest_plugins = ["tests.log_capture"]')
+    pytester.makepyfile(
+        textwrap.dedent(
+            """
+            import logging
+            from app.services import security
+
+            def test_leaks():
+                logging.getLogger("app.leaky").info("issued %s", security.new_token())
+            """
+        )
+    )
+    pytester.makeini("[pytest]\naddopts = -p no:cacheprovider\n")
+    result = pytester.runpytest_subprocess("--run-log", str(pytester.path / "run.log"))
+    assert result.ret == 1
+    result.stdout.fnmatch_lines(
+        ["*1 LEAK(S)*", "*line *: API token in *app.leaky [[]None[]] issued ecl_…*", "*1 passed*"]
+    )
+    assert log_capture.TOKEN.search((pytester.path / "run.log").read_text())
+    assert not any(
+        log_capture.TOKEN.search(line) for line in result.outlines
+    )  # the report does not repeat it
