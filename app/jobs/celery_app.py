@@ -12,11 +12,11 @@ from celery import Celery
 from celery.signals import worker_init
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import Settings, get_settings
+from app.config import get_settings
 from app.db import make_engine, make_session_factory
 from app.jobs.registry import load_handlers
 from app.jobs.runner import run_job
-from app.jobs.sweep import check_every_s, enqueue_sweep_if_due
+from app.jobs.sweep import beat_schedule, enqueue_sweep_if_due
 
 
 def make_celery(broker_url: str) -> Celery:
@@ -32,13 +32,6 @@ def make_celery(broker_url: str) -> Celery:
         broker_connection_retry_on_startup=True,
     )
     return app
-
-
-def beat_schedule(settings: Settings) -> dict:
-    """Celery beat's schedule: ask whether the orphan-blob sweep is due every ``check_every_s`` (none when it is
-    off). Each ``ecoleaf worker`` runs its own beat; the sweep's lock queues one job however many ask."""
-    every_s = check_every_s(settings)
-    return {"gc-blobs": {"task": "ecoleaf.schedule_gc_blobs", "schedule": every_s}} if every_s > 0 else {}
 
 
 celery_app = make_celery(get_settings().redis_url)

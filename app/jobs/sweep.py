@@ -33,6 +33,14 @@ def check_every_s(settings: Settings) -> float:
     return min(settings.gc_blobs_interval_s, CHECK_S)
 
 
+def beat_schedule(settings: Settings) -> dict:
+    """Celery beat's schedule (app/jobs/celery_app.py): ask whether the orphan-blob sweep is due every
+    :func:`check_every_s` (none when it is off). Each ``ecoleaf worker`` runs its own beat; the sweep's lock
+    queues one job however many ask. Here, not beside the Celery app, so that reading it imports no Celery."""
+    every_s = check_every_s(settings)
+    return {"gc-blobs": {"task": "ecoleaf.schedule_gc_blobs", "schedule": every_s}} if every_s > 0 else {}
+
+
 def _lock(session: Session) -> None:
     if session.get_bind().dialect.name == "postgresql":
         session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": ADVISORY_LOCK_KEY})

@@ -12,9 +12,8 @@ from sqlalchemy import select
 from app.blobstore import BlobStore
 from app.db import unit_of_work
 from app.jobs import JOB_HANDLERS, LocalExecutor
-from app.jobs.celery_app import beat_schedule
 from app.jobs.registry import GC_BLOBS, JOB_ID_KINDS
-from app.jobs.sweep import CHECK_S, check_every_s, enqueue_sweep_if_due
+from app.jobs.sweep import CHECK_S, beat_schedule, check_every_s, enqueue_sweep_if_due
 from app.models import Job
 from app.services.blob_sweep import sweep_orphan_files
 from tests.conftest import add_bare_trip
