@@ -629,7 +629,7 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
             hour_minutes = session.scalar(
                 select(func.count()).select_from(MinuteScore).where(MinuteScore.trip_id == hour_id)
             )
-    ok_overview = api_s < OVERVIEW_TARGET_S and fleet_page_s < OVERVIEW_TARGET_S
+    ok_overview = api_s < OVERVIEW_TARGET_S
     print(
         f"(c) GET /api/v1/fleet/overview: {api_s * 1000:.1f} ms ({api_s / peer_s:.2f}x the peer, "
         f"{api_s / narrow_s:.2f}x the service's statement; {cpu('api')}), "
@@ -707,7 +707,7 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
     cur.close()
     con.close()
     print(f"   {load()}", flush=True)
-    return ok_overview and ok_summary and ok_trip_page
+    return ok_overview and ok_fleet_page and ok_summary and ok_trip_page
 
 
 def main() -> int:
