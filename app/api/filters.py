@@ -29,15 +29,16 @@ def _aware(name: str, value: datetime | None) -> datetime | None:
     return value
 
 
+#: the trips of one vehicle / driver (the reports' and the trip list's query parameters)
+VehicleIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this vehicle.")]
+DriverIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this driver.")]
+
+
 def trip_filter(
     date_from: DateFrom = None,
     date_to: DateTo = None,
-    vehicle_id: Annotated[
-        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this vehicle.")
-    ] = None,
-    driver_id: Annotated[
-        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this driver.")
-    ] = None,
+    vehicle_id: VehicleIdQuery = None,
+    driver_id: DriverIdQuery = None,
 ) -> TripFilter:
     """The trips a report covers (``from`` inclusive, ``to`` exclusive, on the trip's start)."""
     return TripFilter(_aware("from", date_from), _aware("to", date_to), vehicle_id, driver_id)

@@ -18,6 +18,7 @@ from app.api.deps import (
     StorageDep,
     TripDep,
 )
+from app.api.filters import DriverIdQuery, VehicleIdQuery
 from app.api.uploads import UploadDep
 from app.errors import Forbidden, UnprocessableContent
 from app.schemas.common import PROBLEM_RESPONSES, Problem
@@ -186,12 +187,8 @@ def upload_trip(
 def list_trips(
     session: SessionDep,
     principal: CurrentPrincipal,
-    vehicle_id: Annotated[
-        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this vehicle.")
-    ] = None,
-    driver_id: Annotated[
-        int | None, Query(ge=1, le=MAX_ROW_ID, description="Only trips of this driver.")
-    ] = None,
+    vehicle_id: VehicleIdQuery = None,
+    driver_id: DriverIdQuery = None,
     date_from: Annotated[
         datetime | None, Query(alias="from", description="Trips starting at or after this time (ISO 8601).")
     ] = None,
