@@ -149,6 +149,9 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
             cluster.stop()
             down = time.monotonic()
             time.sleep(OUTAGE_S)
+            restarting = (
+                time.monotonic()
+            )  # the server may answer before pg_ctl start returns: the outage ends here
             cluster.start()
             back = time.monotonic()
             kinds = ("read", "readyz", "upload", "stream")
@@ -170,7 +173,7 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
 
     answers = load.answers
     statuses = Counter((a.kind, a.status) for a in answers)
-    outage = [a for a in answers if down <= a.sent and a.done <= back]
+    outage = [a for a in answers if down <= a.sent and a.done <= restarting]
     unavailable = [a for a in answers if a.status == 503]
     print(f"answers by (kind, status): {dict(sorted(statuses.items()))}")
     assert {a.status for a in answers} <= {200, 202, 503}, [

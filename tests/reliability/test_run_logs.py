@@ -69,6 +69,7 @@ def test_every_logger_reaches_the_run_log(caplog) -> None:
     install_log_redaction()  # as create_app does
     logging.config.dictConfig({"version": 1, "disable_existing_loggers": False})  # as uvicorn's start does
     caplog.set_level(logging.INFO, logger="uvicorn.access")  # an in-process server may have set WARNING
+    caplog.set_level(logging.DEBUG, logger="app.somewhere")  # and an earlier test the "app" logger's level
     quiet = logging.getLogger("tests.reliability.quiet")
     quiet.propagate = False
     token = security.new_token()
