@@ -35,6 +35,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import (
     Date,
+    String,
     and_,
     func,
     or_,
@@ -264,6 +265,25 @@ def _utc_day_postgresql(element, compiler, **kw) -> str:
     return f"CAST(({compiler.process(element.clauses, **kw)}) AT TIME ZONE 'UTC' AS DATE)"
 
 
+class utc_day_text(FunctionElement):
+    """The UTC calendar day of a stored timestamp as ISO text (``2026-11-01``): numpy reads text into
+    ``datetime64[D]`` ten times faster than a Python date object per row (PostgreSQL's DATE)."""
+
+    type = String()
+    name = "utc_day_text"
+    inherit_cache = True
+
+
+@compiles(utc_day_text)
+def _utc_day_text_sqlite(element, compiler, **kw) -> str:
+    return f"substr({compiler.process(element.clauses, **kw)}, 1, 10)"  # UtcDateTime's UTC text, as utc_day
+
+
+@compiles(utc_day_text, "postgresql")
+def _utc_day_text_postgresql(element, compiler, **kw) -> str:
+    return f"to_char(({compiler.process(element.clauses, **kw)}) AT TIME ZONE 'UTC', 'YYYY-MM-DD')"
+
+
 #: a trip's stored totals (app.services.trip_totals); NULL litres (not scored yet) count 0
 _COUNTS = (Trip.minutes_green, Trip.minutes_yellow, Trip.minutes_red, Trip.minutes_unscored)
 _LITRES = (Trip.scored_fuel_l, Trip.scored_eco_l, Trip.saved_l, Trip.scored_distance_km)
@@ -406,9 +426,11 @@ def grouped_totals(
         raise ValueError(f"by must name keys of {GROUP_KEYS}, got {by!r}")
     if factors is None:
         factors = {vid: f for vid, (_, _, f) in vehicle_names(session, principal.fleet_id).items()}
-    query = select(Trip.driver_id, Trip.vehicle_id, utc_day(TRIP_WHEN), *_COUNTS, *_LITRES).select_from(Trip)
+    query = select(Trip.driver_id, Trip.vehicle_id, utc_day_text(TRIP_WHEN), *_COUNTS, *_LITRES).select_from(
+        Trip
+    )
     result = session.connection().execute(filtered_trips(query, principal, where))
-    try:  # the DB-API cursor's tuples (int, float, None; the day as ISO text or a date): no type processing
+    try:  # the DB-API cursor's tuples (int, float, None): no type processing
         rows = np.fromiter(result.cursor, dtype=_ROW_DTYPE)
     finally:
         result.close()
