@@ -57,6 +57,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from tests.load_client import tree_cpu_seconds
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -165,26 +167,6 @@ def count_stored(url: str) -> dict[int, tuple[int, int, int]]:
             return {v: (rows, distinct, top) for v, rows, distinct, top in conn.execute(query)}
     finally:
         engine.dispose()
-
-
-def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process and its waited-for children [s] (from /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")
-
-
-def tree_cpu_seconds(pid: int) -> float:
-    total = 0.0
-    pids = [pid]
-    while pids:
-        p = pids.pop()
-        try:
-            total += cpu_seconds(p)
-            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        pids += [int(c) for c in children]
-    return total
 
 
 class Vehicle:
