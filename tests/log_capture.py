@@ -173,6 +173,7 @@ def pytest_configure(config: pytest.Config) -> None:
     _sink = RunLog(path)
     logging.getLogger().setLevel(logging.DEBUG)
     logging.getLogger("sqlalchemy.engine").setLevel(logging.WARNING)
+    logging.getLogger("numba").setLevel(logging.WARNING)  # its DEBUG dumps every compiled function's bytecode
     logging.Logger.callHandlers = _call_handlers_and_log
 
 

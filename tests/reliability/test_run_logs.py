@@ -71,6 +71,7 @@ def test_every_logger_reaches_the_run_log(caplog) -> None:
     caplog.set_level(logging.INFO, logger="uvicorn.access")  # an in-process server may have set WARNING
     caplog.set_level(logging.DEBUG, logger="app.somewhere")  # and an earlier test the "app" logger's level
     quiet = logging.getLogger("tests.reliability.quiet")
+    caplog.set_level(logging.DEBUG, logger=quiet.name)  # a run that set the root above WARNING drops it otherwise
     quiet.propagate = False
     token = security.new_token()
     logging.getLogger("app.somewhere").debug("debug record %d", 41)
