@@ -101,6 +101,12 @@ def main(argv=None) -> int:
         f"5 drivers, chosen {c.fuel_model.name} {c.fuel_model.formula}, β {np.round(c.fuel_model.beta, 5).tolist()}"
         f" (truth {list(truth.beta)}), mass factor {c.candidates['mass_factor']:.3f} (truth 1.2); status {c.status}"
     )
+    dm = c.dynamics
+    print(
+        f"    the simulated car: mass {dm['mass_kg']['value']:.0f} kg ({dm['mass_kg']['source']}; truth "
+        f"{car.mass_kg:.0f} kg at the profile's C_dA), C_dA {dm['cd_a_m2']['value']:.3f} m² "
+        f"({dm['cd_a_m2']['source']}), C_r {dm['cr']['value']:.4f} ({dm['cr']['source']})"
+    )
     u_all = np.concatenate(rows)
     groups = np.concatenate(groups)
     # the chosen formula's design at its mass factor, less the held intercept: the same columns the

@@ -4,6 +4,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 from numpy.testing import assert_allclose
 
@@ -84,8 +85,12 @@ def test_gear_ratios_and_idle_recovered_on_a_known_profile():
     # idle fuel of the generating model (42): FM 6.80 mg at idle, eq. 34
     idle_mlps = 6.80 * prof.idle_rpm * prof.cylinders / (120.0 * prof.fuel_density_g_per_l)
     assert_allclose(c.dynamics["idle_fuel_mlps"]["value"], idle_mlps, rtol=0.05)
-    for name in ("mass_kg", "cr", "cd_a_m2"):
+    for name in ("mass_kg", "cr", "cd_a_m2", "mass_to_drag"):
         assert c.dynamics[name]["source"] == "profile default"
+    # model 42's fuel is not a function of power: φ 1.41 without the engine-speed term, 2.5 (the bound) with
+    # it, so it is the fuel map's shape and the simulated car keeps the profile's mass (1450 kg, not 2046)
+    assert "disagree" in c.dynamics["mass_to_drag"]["note"]
+    assert c.profile().mass_kg == prof.mass_kg and c.profile().cd == prof.cd
 
 
 @pytest.mark.parametrize("convex", [True, False])
@@ -135,6 +140,11 @@ def test_statistics_are_additive_and_the_calibration_round_trips_as_json(calibra
     assert back.to_dict() == c2.to_dict()
     assert back.profile() == c2.profile()
     assert c.status == "provisional" and c.n_minutes < cal.CALIBRATED_MINUTES
+    # the simulated car is the fuel model's car: the mass relative to the profile's C_dA, fitted (φ the same
+    # with and without the engine-speed term); measured 1881 kg for 1885 (diesel), 848 kg for 833 (petrol)
+    assert c.dynamics["mass_to_drag"]["source"] == "fitted (fuel/power regression)"
+    assert_allclose(c.profile().mass_kg, car.mass_kg, rtol=0.03)
+    assert_allclose(c.fuel_model.power.mass_kg, c.profile().mass_kg, rtol=1e-12)
 
 
 # ---------------------------------------------------------------- scoring with the calibration
@@ -212,6 +222,115 @@ def test_without_a_calibration_scoring_is_unchanged():
     assert all(not m.provisional and m.calibration_version is None for m in res.minutes)
 
 
+# ----------------------------------------------------------- mass and road load of the simulated car
+
+
+def _heavy_draggy():
+    """The diesel_mpv with 1.2× its mass and 1.3× its C_d, and a power fuel map on its own road load."""
+    base = vehicle.load_profile("diesel_mpv")
+    car = vehicle.VehicleProfile.from_dict(
+        {**base.to_dict(), "name": "heavy_draggy", "mass_kg": 1.2 * base.mass_kg, "cd": 1.3 * base.cd}
+    )
+    truth = cal.CalibratedFuelModel(
+        "power",
+        ("(Intercept)", "D", "P", "P2"),
+        (0.40, -0.25, 0.10, 0.0020),
+        cal.PowerParams.from_profile(car),
+        random_terms=(),
+    )
+    return car, truth
+
+
+HEAVY, HEAVY_TRUTH = _heavy_draggy()
+
+
+def _coast_down(car, v0_mps, seconds, rng):
+    """A coast-down in neutral (engine at idle, idle fuel) as an OBD log: 1 km/h speed, noisy IMU and rpm."""
+    run = vehicle.simulate_pedals(car, np.zeros(round(seconds * 10)), 0.0, v0_mps, neutral=True)
+    n = run.speed_mps.size
+    return pd.DataFrame(
+        {
+            "speed_mps": np.round(run.speed_mps * 3.6) / 3.6,
+            "acc_mps2": run.acc_mps2 + rng.normal(0.0, 0.05, n),
+            "rpm": run.rpm + rng.normal(0.0, 5.0, n),
+            "gas_pedal_pct": np.zeros(n),
+            "fuel_rate_lps": 0.40e-3 + rng.normal(0.0, 1e-5, n),
+        },
+        index=pd.Index(run.t_s, name="t_s"),
+    )
+
+
+@pytest.fixture(scope="module")
+def heavy_car():
+    """1.2× the diesel_mpv's mass and 1.3× its C_dA, a power fuel map; four trips and two coast-downs."""
+    rng = np.random.default_rng(7)
+    trips = [
+        traffic.make_trip(
+            road, 600.0, profile=HEAVY, fuel_model=HEAVY_TRUTH, rng=np.random.default_rng(seed)
+        )[0]
+        for road, seed in (("urban", 41), ("rural", 42), ("highway", 43), ("congested", 44))
+    ]
+    trips += [_coast_down(HEAVY, 33.0, 100.0, rng), _coast_down(HEAVY, 30.0, 90.0, rng)]
+    return cal.calibrate_vehicle(trips, fuel_type="diesel")
+
+
+def test_mass_and_road_load_recovered_from_coasting_and_fuel(heavy_car):
+    c = heavy_car
+    ref = vehicle.load_profile("diesel_mpv")
+    ratio = c.dynamics["mass_to_drag"]
+    # the logs identify the mass relative to the drag (1.2/1.3 = 0.923 of the profile's) and C_r, not the
+    # scale: coasting (preferred) measured 0.919 (95 % 0.898–0.941), the fuel's φ 0.922 with and without rpm
+    assert ratio["source"] == "fitted (coast-down)" and "agree" in ratio["note"]
+    assert ratio["ci_95"][0] < 1.2 / 1.3 < ratio["ci_95"][1]
+    assert_allclose(ratio["value"], 1.2 / 1.3, rtol=0.02)
+    phi = next(f for f in c.candidates["fits"] if f["name"] == "power")["mass_factor"]
+    assert_allclose(phi, 1.2 / 1.3, rtol=0.02)
+    assert_allclose(c.dynamics["cr"]["value"], HEAVY.cr, rtol=0.05)  # measured 0.01075 for 0.011
+    assert c.dynamics["cr"]["source"] == "fitted"
+    # at the profile's C_dA (the scale) the car is 0.92× as heavy; its profile and its fuel model carry it
+    car = c.profile()
+    assert c.dynamics["cd_a_m2"]["source"] == "profile default" and car.cd == ref.cd
+    assert_allclose(car.mass_kg, ratio["value"] * ref.mass_kg, rtol=1e-12)
+    assert car.cr == c.dynamics["cr"]["value"]
+    # with the mass given the drag follows: C_dA measured 1.188 m² for 1.183, and the fuel model's slopes on
+    # the car's own power are the truth's (α1 0.0997 for 0.100, α2 0.00198 for 0.00200)
+    given = cal.calibrate(c.stats, c.base_profile, fuel_type="diesel", power=c.power, mass_kg=HEAVY.mass_kg)
+    assert given.dynamics["mass_kg"]["source"] == "given"
+    cda = given.dynamics["cd_a_m2"]
+    assert cda["source"] == "fitted (coast-down)"
+    assert_allclose(cda["value"], HEAVY.cd * HEAVY.frontal_area_m2, rtol=0.03)
+    assert_allclose(given.profile().cd * given.profile().frontal_area_m2, cda["value"], rtol=1e-12)
+    fe = given.fuel_model.fixed_effects
+    assert_allclose(fe["P"], 0.10, rtol=0.03)
+    assert_allclose(fe["P2"], 0.0020, rtol=0.05)
+    # the rescaled fuel model predicts the same fuel (only the power's scale moved)
+    df, _ = traffic.make_trip("rural", 60.0, profile=HEAVY, rng=np.random.default_rng(1), noise=False)
+    v, a = df["speed_mps"].to_numpy(), df["acc_mps2"].to_numpy()
+    assert_allclose(given.fuel_model.rate_mlps(v, a), c.fuel_model.rate_mlps(v, a), rtol=1e-9)
+
+
+def test_eco_driver_on_the_calibrated_heavy_car_mimics_the_observed_fuel(heavy_car):
+    c = heavy_car
+    beta = el.eco_beta_for(1.4, 2.5, k_gap_per_s2=0.15, k_speed_per_s=0.4)
+    df, _ = traffic.make_trip(
+        "rural", 300.0, beta=beta, profile=HEAVY, fuel_model=HEAVY_TRUTH, rng=np.random.default_rng(51)
+    )
+    r = cal.replay_error(c, df)
+    assert abs(r["trip_pct"]) < 2.0, r  # measured +0.58 %, per-minute median 0.50 %
+    first = score_trip(df, calibration=c)
+    fits = [k for k in first.calibrations if k is not None and k.refused is None and k.converged]
+    own = np.median([k.beta for k in fits], axis=0)
+    t_gap, s0 = car_following.implied_equilibrium(own)
+    entry = el.EcoEntry(
+        beta=tuple(own), band=0, time_gap_s=float(t_gap), standstill_gap_m=max(float(s0), 0.0)
+    )
+    res = score_trip(df, calibration=c, eco_library=_single(entry))
+    # the eco-driver with the driver's own ACC parameters on the calibrated car: measured 0.996
+    # (the same to 1e-5 with the profile's or the true mass and drag in the simulated car: with a speed-only
+    # formula the fuel follows the fuel model's own power, the car's dynamics only bound what it can do)
+    assert_allclose(res.totals["observed_l"] / res.totals["eco_l"], 1.0, atol=0.02)
+
+
 # ------------------------------------------------------------------------- real logs: replay
 
 
@@ -252,8 +371,13 @@ def test_volvo_replay_on_held_out_time_blocks(volvo):
     assert cv["minute_median_abs_pct"] < 10.0, cv["minute_median_abs_pct"]
 
 
-def test_can_capture_replay_of_the_speed_density_estimate():
-    a, b = (read_trace(p, options={"fuel_type": "petrol", "displacement_l": 1.4}) for p in CAN)
+@pytest.fixture(scope="module")
+def can():
+    return tuple(read_trace(p, options={"fuel_type": "petrol", "displacement_l": 1.4}) for p in CAN)
+
+
+def test_can_capture_replay_of_the_speed_density_estimate(can):
+    a, b = can
     c = cal.calibrate_vehicle([a.data], fuel_sources=[a.meta.fuel_source])
     assert c.fuel_type == "petrol" and c.base_profile == "petrol_compact"
     assert "pedal" in c.stats.signals  # the throttle stands in for the pedal
@@ -278,3 +402,40 @@ def test_a_mass_factor_at_its_bound_is_not_used():
     assert fit["mass_factor"] == 1.0 and c.fuel_model.power == c.power
     assert any("bound" in w for w in c.warnings), c.warnings
     assert abs(cal.replay_error(c, b[inside])["trip_pct"]) < 5.0
+
+
+def _share_below_one(res):
+    """(share of the scored minutes with observed/eco < 1, trip observed/eco)."""
+    r = [m.observed_l / m.eco_l for m in res.minutes if m.leaf != "unscored" and m.eco_l > 0]
+    return float(np.mean(np.asarray(r) < 1.0)), res.totals["observed_l"] / res.totals["eco_l"]
+
+
+def test_real_logs_eco_driver_burning_more_than_the_driver_is_the_exception_after_calibration(volvo, can):
+    """The issue's symptom (the eco car burning more than the real one on cars unlike the profiles, all green
+    with no warning), on the real logs: each car calibrated from its two drives, each drive scored with the
+    calibration and with the nearest profile and the fleet's model 42."""
+    out = {}
+    for name, logs in (("volvo", volvo), ("can", can)):
+        c = cal.calibrate_vehicle([x.data for x in logs], fuel_sources=[x.meta.fuel_source for x in logs])
+        # the simulated car: the profile's mass and drag on the Volvo (φ 1.55 against 2.17 with rpm: the fuel
+        # map's shape); on the CAN capture φ 0.576 is not identified (95 % 0.48–0.71)
+        assert c.profile().mass_kg == vehicle.load_profile(c.base_profile).mass_kg
+        for x in logs if name == "can" else logs[:1]:  # the Volvo's second drive has 2 scored minutes
+            kw = {"fuel_source": x.meta.fuel_source}
+            out.setdefault(name, []).append(
+                (
+                    _share_below_one(score_trip(x.data, calibration=c, **kw)),
+                    _share_below_one(score_trip(x.data, c.base_profile, None, **kw)),
+                )
+            )
+    ((v_cal, v_prof),) = out["volvo"]
+    # Volvo V40 (diesel, 25 minutes): measured with the calibration 32 % of minutes < 1, trip 1.072; with
+    # diesel_mpv and model 42 36 %, trip 1.054 (this car is near the profile's: both are honest)
+    assert v_cal[0] <= 0.4 and 1.0 < v_cal[1] < 1.15, v_cal
+    assert v_prof[0] <= 0.45 and 1.0 < v_prof[1] < 1.15, v_prof
+    # CAN capture (petrol, speed-density fuel, 10 + 10 minutes): with petrol_compact and model 42 every minute
+    # < 1 (the symptom; trips 0.686, 0.644); with the calibration 30 % and 60 % (9 of 20), trips 1.065, 0.973
+    for cal_, prof in out["can"]:
+        assert prof[0] >= 0.9 and prof[1] < 0.75, prof
+        assert cal_[0] <= 0.7 and abs(cal_[1] - 1.0) < 0.1, cal_
+    assert np.mean([c_[0] for c_, _ in out["can"]]) <= 0.5

@@ -10,8 +10,10 @@ JSON-safe ``VehicleCalibration``:
   and their intercept held at the measured idle fuel, chosen by BIC with LRTs of nested pairs, reported
   against model 42; drivers as random intercepts when there are several);
 - the longitudinal parameters the logs identify (``dynamics``: overall ratio per gear, idle speed and fuel,
-  road load from coasting, fuel type), each with its source, and the calibrated ``VehicleProfile`` built
-  from the nearest shipped profile;
+  C_r and the mass relative to the drag from coasting or from the fuel model's φ when it is the car's, fuel
+  type), each with its source, 95 % interval and sanity bounds, and the calibrated ``VehicleProfile`` built
+  from the nearest shipped profile: the simulated car the eco-driver drives, whose mass and road load the
+  fuel model's power uses too (the scale of the forces: a given mass, else the profile's C_dA);
 - ``status``: ``calibrated`` from ``CALIBRATED_MINUTES`` usable minutes, else ``provisional``.
 
 Modules: ``features`` (regressors, candidates), ``fuel`` (fits, choice, ``CalibratedFuelModel``),

@@ -4,8 +4,10 @@
 driver, the gear, idle and coasting histograms/cross-products); ``a + b`` adds two trips. ``calibrate``
 recomputes a ``VehicleCalibration`` from the totals: the fuel model (``calibration.fuel``), the longitudinal
 parameters (``calibration.dynamics``) and the calibrated ``VehicleProfile`` (the nearest profile with the
-fitted parameters). ``VehicleCalibration.add_trip`` is the same for one more trip. Status ``calibrated``
-once the statistics hold ``CALIBRATED_MINUTES`` minutes of usable fuel data, else ``provisional``.
+fitted parameters: gears, idle, mass and road load, ``dynamics.road_load``; the fuel model is re-expressed
+on that car's forces, ``fuel.rescaled``, so the eco-driver's car and the fuel model's power are one car).
+``VehicleCalibration.add_trip`` is the same for one more trip. Status ``calibrated`` once the statistics
+hold ``CALIBRATED_MINUTES`` minutes of usable fuel data, else ``provisional``.
 
 ``replay_error`` is the honesty check: the calibrated car driven along an observed speed
 (``eco_driver.replay_observed``) and its fuel predicted by the calibrated model, against the observed fuel,
@@ -36,6 +38,7 @@ from app.engine.calibration.fuel import (
     driver_model,
     fit_candidates,
     mass_factor_at_bound,
+    rescaled,
 )
 
 __all__ = [
@@ -280,8 +283,9 @@ def _idle_fuel_mlps(stats: VehicleStats) -> float | None:
     return idle if math.isfinite(idle) and stats.idle_fuel_counts.sum() >= 50 else None
 
 
-def _dynamics(stats: VehicleStats, base, power: PowerParams, mass_kg: float | None):
-    """The fitted longitudinal parameters (each with its source) and the calibrated profile's JSON mapping."""
+def _dynamics(stats: VehicleStats, base, power: PowerParams, mass_kg: float | None, chosen, fits):
+    """The fitted longitudinal parameters (each with its source), the calibrated profile's JSON mapping, the
+    warnings and the factor of the fuel model's forces (``dynamics.road_load``)."""
     data = base.to_dict()
     out: dict[str, dict] = {}
     warnings: list[str] = []
@@ -335,35 +339,15 @@ def _dynamics(stats: VehicleStats, base, power: PowerParams, mass_kg: float | No
             f"{centres.size} N/v cluster(s) found (needs 2; no RPM or too few steady samples)",
         )
         out["gear_ratios"] = _param(list(base.gear_ratios), "profile default", "-")
-    fit = dyn.coast_fit(stats.coast_cross, stats.coast_n)
-    cr = cda = None
-    if fit is not None:
-        c0, c2 = fit
-        cr, cda = c0 / 9.81, 2.0 * c2 * power.m_eq_kg / power.rho_air_kgpm3
-        if not (0.003 < cr < 0.03 and 0.3 < cda < 1.5):
-            warnings.append(
-                f"coasting fit implausible (C_r {cr:.4f}, C_dA {cda:.2f} m²): profile road load kept"
-            )
-            cr = cda = None
-    why = f"{stats.coast_n} coasting samples (needs {dyn.COAST_MIN_SAMPLES} at idle rpm above 8 m/s)"
-    if cr is not None:
-        data["cr"] = cr
-        data["cd"] = cda / float(base.frontal_area_m2)
-        out["cr"] = _param(cr, "fitted", "-", "coast-down stretches")
-        out["cd_a_m2"] = _param(cda, "fitted", "m²", "coast-down stretches")
-    else:
-        out["cr"] = _param(base.cr, "profile default", "-", why)
-        out["cd_a_m2"] = _param(base.cd * base.frontal_area_m2, "profile default", "m²", why)
-    if mass_kg is not None:
-        data["mass_kg"] = float(mass_kg)
-        out["mass_kg"] = _param(float(mass_kg), "given", "kg")
-    else:
-        out["mass_kg"] = _param(
-            base.mass_kg, "profile default", "kg", "fuel identifies only F/(η·LHV); give --mass-kg to set it"
-        )
+    road = dyn.road_load(base, power, dyn.coast_fit(stats.coast_cross, stats.coast_n), chosen, fits, mass_kg)
+    warnings += road.warnings
+    data["mass_kg"] = road.mass_kg
+    data["cd"] = road.cd_a_m2 / float(base.frontal_area_m2)
+    data["cr"] = road.cr
+    out.update(road.params)
     data["name"] = f"{base.name}-calibrated"
     data["description"] = f"calibrated from the vehicle's logs, starting from {base.name}"
-    return out, data, warnings
+    return out, data, warnings, road.fuel_scale
 
 
 @dataclass(frozen=True)
@@ -503,20 +487,24 @@ def calibrate(
     report = fit_candidates(stats.fuel, stats.signals, _idle_fuel_mlps(stats))
     chosen = choose(report)
     model, effects, warnings = driver_model(chosen, stats.fuel, power)
-    dynamics, data, w = _dynamics(stats, base, power, mass_kg)
+    dynamics, data, w, scale = _dynamics(stats, base, power, mass_kg, chosen, report["fits"])
     warnings += w
+    if scale != 1.0:  # the fuel model on the calibrated car's forces (the same predictions)
+        model = rescaled(model, scale)
     if chosen.mass_factor_fitted is not None and mass_factor_at_bound(chosen.mass_factor_fitted):
         warnings.append(
             f"the fuel model's mass factor reached the bound {chosen.mass_factor_fitted:.2f} of "
             f"{MASS_FACTOR_RANGE}: not used (φ = 1, the reference mass)"
         )
     if chosen.mass_factor != 1.0:
+        same = math.isclose(model.power.mass_kg, float(data["mass_kg"]), rel_tol=1e-9)
         dynamics["fuel_mass_kg"] = _param(
-            power.mass_kg * chosen.mass_factor,
+            model.power.mass_kg,
             "fitted",
             "kg",
             f"mass of the fuel model's power (φ = {chosen.mass_factor:.3f} × the reference, profile likelihood, "
-            "kept by BIC): relative to the profile's C_dA, the simulated car's mass unchanged",
+            f"kept by BIC, at C_dA {model.power.cd_a_m2:.3f} m²): "
+            + ("the simulated car's" if same else "not the simulated car's (dynamics.mass_to_drag)"),
         )
     fits = report["fits"]
     ref = fits.get("m42") or fits.get("m42_no_pedal")

@@ -87,7 +87,10 @@ PEDAL_SIGNAL = "pedal"
 # controller's, not the driver's pedal (research note §3.4, last point: a pedal regressor fed with the
 # simulated throttle double-counts), and its engine speed follows the profile's automatic shift schedule, not
 # the driver's shifting (CAN capture: an rpm term replayed the calibration trip itself at +46 %). Formulas with
-# pedal or rpm are fitted and compared, but only speed formulas drive the eco car.
+# pedal or rpm are fitted and compared, but only speed formulas drive the eco car. Flat shift lines at the
+# driver's own in-gear rpm quantiles (90 % up, 10 % down) brought that replay to −0.6 % (the simulated rpm from
+# +42..47 % to within 0.5 % median on the real logs) but, flat in throttle, lost harsh accelerations (a synthetic
+# harsh trip replayed at −20 %): the lines' load dependence needs the pedal-to-throttle map (issue 10).
 SIMULATED_SIGNALS = frozenset({"speed"})
 _OVERRUN_MIN_MPS = 5.0
 

@@ -7,14 +7,18 @@ vehicle's trips. A candidate with regressors X is fitted from the sub-blocks of 
     AIC = −2ℓ + 2(p + 1),   BIC = −2ℓ + (p + 1) log n
 
 (ML; one more parameter for σ). A formula in the power terms P, P2 is a linear map T_φ of the statistics'
-columns (``features``: P = φ·Pm + Pd, P2 = φ²·Pm2 + 2φ·PmPd + Pd2), so XᵀX = T_φᵀ(UᵀU)T_φ. Its mass factor
-φ maximises the profile likelihood ℓ(φ) = max_β ℓ(β, φ) over ``MASS_FACTOR_RANGE`` (a log-spaced grid, then
-a bounded Brent search between the best point's neighbours) and counts as one more parameter; φ is kept when
-the BIC with it is the lower and it is not at a bound of the range (else φ = 1, the reference mass), and the LRT of φ against φ = 1 (χ², 1 df) is
-reported with each fit. When the vehicle's idle fuel rate is measured (``dynamics``: ≥ 50 standstill
-samples), the power formulas' intercept α0 is held at it (research note §3.1; not counted as a parameter):
-on a drive of one regime (the Volvo's 26 min at 75–100 km/h, 2 % standstill) a free α0 trades against the
-∝ v and ∝ v³ power and extrapolates to 1.0 l/h at idle against the 0.66 l/h measured.
+columns (``features``: P = φ·Pm + Pd, P2 = φ²·Pm2 + 2φ·PmPd + Pd2), so XᵀX = T_φᵀ(UᵀU)T_φ. Its mass factor φ
+maximises the profile likelihood ℓ(φ) = max_β ℓ(β, φ) over ``MASS_FACTOR_RANGE`` (a log-spaced grid, then a
+bounded Brent search between the best point's neighbours) and counts as one more parameter; φ is kept when the
+BIC with it is the lower and it is not at a bound of the range (else φ = 1, the reference mass), and the LRT
+of φ against φ = 1 (χ², 1 df) is reported with each fit, with φ's 95 % profile-likelihood interval
+(``mass_factor_interval``; for independent rows: the 1 s rows are autocorrelated, so it is optimistic).
+``rescaled`` re-expresses a model on a car whose forces are all a factor of its own (same predictions), which
+``dynamics.road_load`` uses to put the fuel model on the simulated car's mass and drag. When the vehicle's
+idle fuel rate is measured (``dynamics``: ≥ 50 standstill samples), the power formulas' intercept α0 is held
+at it (research note §3.1; not counted as a parameter): on a drive of one regime (the Volvo's 26 min at 75–100
+km/h, 2 % standstill) a free α0 trades against the ∝ v and ∝ v³ power and extrapolates to 1.0 l/h at idle
+against the 0.66 l/h measured.
 
 The fleet's model 42 with its published coefficients (thesis Table 5) is scored on the same statistics (RSS
 at fixed β, 1 parameter) and every candidate is reported against it and against model 42 refitted on the
@@ -33,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -66,6 +70,8 @@ __all__ = [
     "column_map",
     "fit_candidates",
     "mass_factor_at_bound",
+    "mass_factor_interval",
+    "rescaled",
     "transformed",
 ]
 
@@ -77,6 +83,7 @@ _I = "(Intercept)"
 MASS_FACTOR_RANGE = (0.4, 2.5)
 """Bounds of the fitted mass factor φ [-] against the reference profile (research note §2.1 masses)."""
 _GRID_POINTS = 25
+_CHI2_95_1DF = float(sps.chi2.ppf(0.95, 1))
 
 
 @dataclass(frozen=True)
@@ -173,6 +180,7 @@ class CandidateFit:
     mass_factor_fitted: float | None = None
     mass_factor_p_value: float | None = None
     intercept_held_mlps: float | None = None
+    mass_factor_ci: tuple[float, float] | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -192,6 +200,7 @@ class CandidateFit:
             "mass_factor_fitted": self.mass_factor_fitted,
             "mass_factor_p_value": self.mass_factor_p_value,
             "intercept_held_mlps": self.intercept_held_mlps,
+            "mass_factor_ci": None if self.mass_factor_ci is None else list(self.mass_factor_ci),
         }
 
 
@@ -262,6 +271,42 @@ def _mass_factor(cp: np.ndarray, terms: tuple[str, ...], intercept: float | None
     return math.exp(float(res.x) if res.fun <= rss[k] else float(grid[k]))
 
 
+def mass_factor_interval(
+    cp: np.ndarray, terms: tuple[str, ...], intercept: float | None, mass_factor: float, n: int
+) -> tuple[float, float]:
+    """95 % profile-likelihood interval of φ: {φ : 2(ℓ(φ̂) − ℓ(φ)) ≤ χ²₁(0.95)}, i.e. RSS(φ) ≤ RSS(φ̂)·
+    exp(3.84/n), within ``MASS_FACTOR_RANGE`` (a bound of the range when the interval reaches it)."""
+    x_hat = math.log(mass_factor)
+    limit = _ls(cp, terms, mass_factor, intercept)[1] * math.exp(_CHI2_95_1DF / max(n, 1))
+
+    def excess(x: float) -> float:
+        return _ls(cp, terms, math.exp(x), intercept)[1] - limit
+
+    lo, hi = (
+        float(b) if excess(b) <= 0.0 else optimize.brentq(excess, x_hat, b, xtol=1e-3)
+        for b in np.log(MASS_FACTOR_RANGE)
+    )
+    return math.exp(lo), math.exp(hi)
+
+
+def rescaled(model: CalibratedFuelModel, scale: float) -> CalibratedFuelModel:
+    """The same predictions on the constants of a car whose every road-load force is ``scale`` [-] times the
+    model's (mass, m_eq and C_dA): P⁺ scales by it, so the P slope is divided by it and the P⁺² slope by its
+    square; the other terms do not move."""
+    k = float(scale)
+    if not (math.isfinite(k) and k > 0.0):
+        raise ValueError(f"scale must be finite and > 0, got {scale!r}")
+    power = replace(
+        model.power,
+        mass_kg=model.power.mass_kg * k,
+        m_eq_kg=model.power.m_eq_kg * k,
+        cd_a_m2=model.power.cd_a_m2 * k,
+    )
+    div = {"P": k, "P2": k * k}
+    beta = tuple(b / div.get(t, 1.0) for t, b in zip(model.terms, model.beta, strict=True))
+    return replace(model, beta=beta, power=power)
+
+
 def _criteria(rss: float, n: int, df: int) -> tuple[float, float, float]:
     ll = loglik_ml(rss, n)
     return ll, -2.0 * ll + 2.0 * df, -2.0 * ll + df * math.log(max(n, 1))
@@ -276,9 +321,10 @@ def _fit_one(
     beta, rss = _ls(cp, cand.terms, 1.0, intercept)
     df = len(cand.terms) + 1 - held
     ll, aic, bic = _criteria(rss, n, df)
-    phi, f, p_phi = 1.0, None, None
+    phi, f, p_phi, ci = 1.0, None, None, None
     if powered:
         f = _mass_factor(cp, cand.terms, intercept)
+        ci = mass_factor_interval(cp, cand.terms, intercept, f, n)
         beta_f, rss_f = _ls(cp, cand.terms, f, intercept)
         ll_f, aic_f, bic_f = _criteria(rss_f, n, df + 1)
         p_phi = float(sps.chi2.sf(max(2.0 * (ll_f - ll), 0.0), 1))
@@ -309,6 +355,7 @@ def _fit_one(
         f,
         p_phi,
         None if intercept is None or not held else float(intercept),
+        ci,
     )
 
 
