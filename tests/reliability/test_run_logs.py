@@ -71,7 +71,8 @@ def test_every_logger_reaches_the_run_log(caplog) -> None:
     caplog.set_level(logging.INFO, logger="uvicorn.access")  # an in-process server may have set WARNING
     caplog.set_level(logging.DEBUG, logger="app.somewhere")  # and an earlier test the "app" logger's level
     quiet = logging.getLogger("tests.reliability.quiet")
-    caplog.set_level(logging.DEBUG, logger=quiet.name)  # a run that set the root above WARNING drops it otherwise
+    # an in-process Celery worker sets the root above WARNING: without its own level the record is dropped
+    caplog.set_level(logging.DEBUG, logger=quiet.name)
     quiet.propagate = False
     token = security.new_token()
     logging.getLogger("app.somewhere").debug("debug record %d", 41)
