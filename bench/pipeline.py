@@ -6,8 +6,10 @@ The trips (``--trips``, default 100) are seeded synthetic one-hour drives of the
 ``ecoleaf worker`` with two job threads, on PostgreSQL (``--database-url``, else a throwaway durable server made
 with the machine's ``initdb``, as bench/stream.py's, whose CPU is then counted too).
 
-- **peer**: ``app.engine.pipeline.score_trip`` on each parsed trip in this process (the engine alone): CPU
-  seconds per driving hour (``time.process_time`` around the call).
+- **peer**: ``app.engine.pipeline.score_trip`` on each parsed trip in this process (the engine alone), with the
+  eco library the job would give it (the candidates of the trips scored before, merged in memory): CPU seconds
+  per driving hour (``time.process_time`` around the call); the same with the built-in library only is printed
+  beside it.
 - **phase 1, scoring**: every trip POSTed (one client, back to back) and scored; trips per minute from the first
   upload to the last trip scored, and the CPU seconds of the API processes, the worker and PostgreSQL per driving
   hour, as a ratio to the peer's (target: storage and jobs add < 20 %, a ratio < 1.20).
@@ -67,18 +69,26 @@ def trip_files(n: int, cache: Path, *, first_seed: int = 9000, duration_s: float
     return paths
 
 
-def engine_cpu_seconds(paths: list[Path]) -> tuple[float, float]:
-    """The peer: CPU and wall seconds of ``pipeline.score_trip`` over the parsed trips (warmed up first)."""
+def engine_cpu_seconds(paths: list[Path], *, growing_library: bool = True) -> tuple[float, float]:
+    """The peer: CPU and wall seconds of ``pipeline.score_trip`` over the parsed trips (warmed up first).
+
+    With ``growing_library`` the engine gets what the scoring job gives it: the eco library with the candidates
+    of the trips scored before (the job loads them from the database; here they are merged in memory, outside
+    the timed call), so the peer's engine work is the job's. Without, every trip gets the built-in library."""
     from app.engine import pipeline
+    from app.engine.eco_library import EcoLibrary
     from app.ingest import read_trace
 
     pipeline.score_trip(read_trace(paths[0].read_bytes(), paths[0].name).data, "diesel_mpv")
+    library = EcoLibrary(fleet="bench", vehicle_class="")
     cpu = wall = 0.0
     for path in paths:
         parsed = read_trace(path.read_bytes(), path.name)
         c0, w0 = time.process_time(), time.perf_counter()
-        pipeline.score_trip(parsed.data, "diesel_mpv")
+        result = pipeline.score_trip(parsed.data, "diesel_mpv", eco_library=library, driver="driver:1")
         cpu, wall = cpu + time.process_time() - c0, wall + time.perf_counter() - w0
+        if growing_library:
+            library = library.with_candidates(m.candidate for m in result.minutes if m.candidate is not None)
     return cpu, wall
 
 
@@ -145,10 +155,12 @@ def main() -> int:
         flush=True,
     )
     scored, reads = paths[: args.trips], paths[args.trips :]
-    engine_cpu, engine_wall = engine_cpu_seconds(scored)
     hours = len(scored) * HOUR_S / 3600.0
-    print(f"peer: pipeline.score_trip in-process, {len(scored)} trips: {engine_cpu:.1f} CPU s ({engine_wall:.1f} s "
-          f"wall) = {engine_cpu / hours:.3f} CPU s per driving hour", flush=True)  # fmt: skip
+    plain_cpu, _ = engine_cpu_seconds(scored, growing_library=False)
+    engine_cpu, engine_wall = engine_cpu_seconds(scored)
+    print(f"peer: pipeline.score_trip in-process, {len(scored)} trips, the library growing as in the job: "
+          f"{engine_cpu:.1f} CPU s ({engine_wall:.1f} s wall) = {engine_cpu / hours:.3f} CPU s per driving hour "
+          f"(the built-in library only: {plain_cpu / hours:.3f})", flush=True)  # fmt: skip
 
     pg = None if args.database_url else ThrowawayPostgres(args.pg_port)
     url = args.database_url or pg.start()

@@ -43,6 +43,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,14 @@ SPEED_BAND_EDGES_KMH: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0, math.inf)
 
 ECO_DT_S = 0.1
 """Control step the eco β are expressed for [s] (10 Hz, the thesis's sensor rate)."""
+
+
+@lru_cache(maxsize=65536)
+def _law_trusted(beta: tuple[float, ...]) -> bool:
+    """Whether the law of ``beta`` (at ``ECO_DT_S``) is trusted (``car_following.law_flag`` None). Memoised: a
+    scoring worker merges the same stored candidates into the library of every trip it scores."""
+    return car_following.law_flag(car_following.law_stability(beta, ECO_DT_S)) is None
+
 
 ECO_LIMITS = car_following.AccLimits(a_min_mps2=-3.0, a_max_mps2=1.5, jerk_max_mps3=2.5)
 """Profiler limits of the eco-driver: gentler acceleration and jerk than a human (tutor limits unchanged)."""
@@ -293,7 +302,7 @@ class EcoLibrary:
                 continue
             if not (PLAUSIBLE_STANDSTILL_GAP_M[0] <= c.standstill_gap_m <= PLAUSIBLE_STANDSTILL_GAP_M[1]):
                 continue
-            if car_following.law_flag(car_following.law_stability(c.beta, ECO_DT_S)) is not None:
+            if not _law_trusted(tuple(map(float, c.beta))):
                 continue
             n_c = max(c.n_minutes, 1)
             key = (c.source, c.band)

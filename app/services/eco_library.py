@@ -20,7 +20,7 @@ import math
 from collections.abc import Iterable
 from typing import Any
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session
 
 from app.engine.eco_library import EcoEntry, EcoLibrary, band_limits_kmh
@@ -37,8 +37,9 @@ def band_label(band: int) -> str:
     return f"{lo:g}+" if math.isinf(hi) else f"{lo:g}-{hi:g}"
 
 
-def entry_of_row(row: EcoLibraryEntry) -> EcoEntry:
-    """The engine entry (one supporting minute) of a stored candidate row."""
+def entry_of_row(row) -> EcoEntry:
+    """The engine entry (one supporting minute) of a stored candidate row (an ``EcoLibraryEntry`` or a row of
+    its ``beta``, ``params`` and ``ratio``)."""
     p = row.params or {}
     return EcoEntry(
         beta=tuple(float(b) for b in row.beta),
@@ -56,7 +57,7 @@ def load_eco_library(
 ) -> EcoLibrary:
     """The eco library of ``fleet_id`` and ``vehicle_class`` (built-in defaults plus learned entries that are
     not retired)."""
-    query = select(EcoLibraryEntry).where(
+    query = select(EcoLibraryEntry.beta, EcoLibraryEntry.params, EcoLibraryEntry.ratio).where(
         EcoLibraryEntry.fleet_id == fleet_id,
         EcoLibraryEntry.vehicle_class == vehicle_class,
         EcoLibraryEntry.retired_at.is_(None),  # a retired entry keeps its provenance but is never chosen
@@ -65,7 +66,7 @@ def load_eco_library(
         query = query.where(
             (EcoLibraryEntry.source_trip_id.is_(None)) | (EcoLibraryEntry.source_trip_id != exclude_trip_id)
         )
-    rows = session.scalars(query.order_by(EcoLibraryEntry.id)).all()
+    rows = session.execute(query.order_by(EcoLibraryEntry.id))  # columns, not ORM objects: the library grows
     base = EcoLibrary(fleet=str(fleet_id), vehicle_class=vehicle_class)
     return base.with_candidates(entry_of_row(r) for r in rows)
 
@@ -77,8 +78,9 @@ def replace_trip_candidates(
     vehicle_class: str,
     trip_id: int,
     candidates: Iterable[tuple[int, EcoEntry]],
-) -> list[EcoLibraryEntry]:
-    """Replace trip ``trip_id``'s candidates by ``candidates`` = (minute index, EcoEntry) pairs; flush.
+) -> int:
+    """Replace trip ``trip_id``'s candidates by ``candidates`` = (minute index, EcoEntry) pairs; returns how many
+    rows were stored (one executemany, no RETURNING: psycopg parses a multi-row INSERT's text on every call).
 
     A minute whose entry was retired stays retired when the trip is scored again (same ``retired_at``)."""
     retired = dict(
@@ -89,27 +91,24 @@ def replace_trip_candidates(
         ).all()
     )
     session.execute(delete(EcoLibraryEntry).where(EcoLibraryEntry.source_trip_id == trip_id))
-    rows: list[EcoLibraryEntry] = []
-    for minute, entry in candidates:
-        if not math.isfinite(entry.ratio):
-            continue
-        params: dict[str, Any] = json_safe(entry.to_dict())
-        rows.append(
-            EcoLibraryEntry(
-                fleet_id=fleet_id,
-                vehicle_class=vehicle_class,
-                speed_band=band_label(entry.band),
-                beta=[float(b) for b in entry.beta],
-                source_trip_id=trip_id,
-                source_minute=int(minute),
-                ratio=float(entry.ratio),
-                params=params,
-                retired_at=retired.get(int(minute)),
-            )
-        )
-    session.add_all(rows)
-    session.flush()
-    return rows
+    rows: list[dict[str, Any]] = [
+        {
+            "fleet_id": fleet_id,
+            "vehicle_class": vehicle_class,
+            "speed_band": band_label(entry.band),
+            "beta": [float(b) for b in entry.beta],
+            "source_trip_id": trip_id,
+            "source_minute": int(minute),
+            "ratio": float(entry.ratio),
+            "params": json_safe(entry.to_dict()),
+            "retired_at": retired.get(int(minute)),
+        }
+        for minute, entry in candidates
+        if math.isfinite(entry.ratio)
+    ]
+    if rows:
+        session.execute(insert(EcoLibraryEntry.__table__), rows)
+    return len(rows)
 
 
 # --- the library as the API shows it ---------------------------------------------------------------------

@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import delete, select
+from sqlalchemy import delete, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -230,6 +230,16 @@ def _calibration_rows(trip_id: int, result: TripScore) -> list[AccCalibration]:
     return rows
 
 
+def _insert_all(session: Session, rows: list) -> None:
+    """Insert new ORM objects of one class as one Core executemany: nothing reads their ids, and the ORM's
+    multi-row INSERT ... RETURNING costs twice the CPU (psycopg parses its long text on every call)."""
+    if not rows:
+        return
+    table = type(rows[0]).__table__
+    names = {column.key for column in table.columns}
+    session.execute(insert(table), [{k: v for k, v in vars(row).items() if k in names} for row in rows])
+
+
 def _upsert_effects(session: Session, driver_id: int, fuel_model_id: int, effects: dict[str, Any]) -> None:
     query = select(DriverEffects).where(
         DriverEffects.driver_id == driver_id, DriverEffects.fuel_model_id == fuel_model_id
@@ -336,8 +346,8 @@ def score_stored_trip(
     session.execute(delete(AccCalibration).where(AccCalibration.trip_id == trip.id))
     session.flush()
     minute_rows = _minute_rows(trip.id, result, active.row, vcal)
-    session.add_all(minute_rows)
-    session.add_all(_calibration_rows(trip.id, result))
+    _insert_all(session, minute_rows)
+    _insert_all(session, _calibration_rows(trip.id, result))
     write_trip_totals(trip, minute_rows)
     quality_warning = write_trip_quality(trip, trace_df, car, result.minutes)
     if quality_warning is not None:

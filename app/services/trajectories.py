@@ -30,7 +30,7 @@ from app.engine.eco_driver import EcoTrajectory
 from app.engine.vehicle import load_profile
 from app.errors import NotFound
 from app.models import Trip, Vehicle
-from app.services.trips import Storage, upload_options
+from app.services.trips import Storage, parquet_bytes, upload_options
 
 ECO_COLUMNS = ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear", "gap_m", "fuel_rate_lps")
 """The eco-driver's stored signals (units in their names; ``gear`` the gear number)."""
@@ -58,7 +58,8 @@ def write_eco_trajectory(storage: Storage, trip_id: int, eco: EcoTrajectory) -> 
         index=pd.Index(np.asarray(eco.t_s, dtype=float), name="t_s"),
     )
     what = f"trip {trip_id}'s eco-driver trajectory"
-    write_durably(storage.eco_path(trip_id), lambda fh: frame.to_parquet(fh), what=what, store="trace store")
+    data = parquet_bytes(frame)
+    write_durably(storage.eco_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
 
 
 def read_eco_trajectory(storage: Storage, trip_id: int) -> pd.DataFrame | None:

@@ -37,6 +37,18 @@ from app.services.column_mappings import fleet_column_map
 from app.services.trip_totals import minute_totals
 
 
+def parquet_bytes(frame: pd.DataFrame) -> bytes:
+    """``frame`` as a Parquet file: snappy pages without dictionary encoding.
+
+    The stored traces and eco trajectories are float signals with few repeated values, so pyarrow's default
+    dictionary pages only cost time: without them a one-hour 10 Hz trace is written 2.4x faster and is 7 %
+    smaller (bench/pipeline.py, BENCHMARKS.md). Any Parquet reader reads the files as before.
+    """
+    buffer = io.BytesIO()
+    frame.to_parquet(buffer, compression="snappy", use_dictionary=False)
+    return buffer.getvalue()
+
+
 @dataclass(frozen=True)
 class Storage:
     """Where raw uploads and canonical traces live."""
@@ -50,7 +62,7 @@ class Storage:
     def write_trace(self, trip_id: int, frame: pd.DataFrame) -> str:
         """Store ``frame`` as trip ``trip_id``'s canonical trace (Parquet, durably); returns the file's SHA-256,
         which the caller records in ``trips.trace_sha256``. A full disk raises ``InsufficientStorage``."""
-        data = frame.to_parquet()
+        data = parquet_bytes(frame)
         what = f"trip {trip_id}'s canonical trace ({len(data)} bytes)"
         write_durably(self.trace_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
         return hashlib.sha256(data).hexdigest()

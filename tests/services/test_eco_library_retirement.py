@@ -42,13 +42,15 @@ def test_retired_minutes_stay_retired_across_rescoring(session_factory, tenant) 
         )
         session.add(trip)
         session.flush()
-        rows = svc.replace_trip_candidates(
+        stored = svc.replace_trip_candidates(
             session,
             fleet_id=tenant.fleet_id,
             vehicle_class="diesel_mpv",
             trip_id=trip.id,
             candidates=candidates,
         )
+        assert stored == len(candidates)
+        rows = session.scalars(select(EcoLibraryEntry).order_by(EcoLibraryEntry.source_minute)).all()
         trip_id = trip.id
         assert svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv").entries[0].n_minutes == 4
         svc.set_retired(session, admin, rows[1].id, True)
