@@ -51,7 +51,12 @@ class Settings(BaseSettings):
         False, description="Run each job synchronously when it is enqueued (tests, single-shot scripts)."
     )
     redis_url: str = Field("redis://127.0.0.1:6379/0", description="Celery broker and result backend.")
-    job_max_attempts: int = Field(3, ge=1, description="A job failing this many times stays failed.")
+    job_max_attempts: int = Field(
+        3,
+        ge=1,
+        description="A job whose worker died this many times while running it (killed, out of memory) is failed "
+        "instead of re-queued; a job whose handler raises fails at once (its error is not transient).",
+    )
     job_lease_s: float = Field(
         60.0,
         gt=0,

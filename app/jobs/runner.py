@@ -7,7 +7,8 @@ handler replaces the trip's results in its one transaction), so re-running an in
 A running job holds a lease: while its handler runs, the worker renews the job's ``updated_at`` every third of
 ``job_lease_s``. A running job whose lease has not been renewed for ``job_lease_s`` belonged to a worker that died
 (SIGKILL, OOM, a lost host): :func:`requeue_expired` puts it back in the queue, at every worker's start-up and on
-every idle poll of the local executor, while the jobs of live workers are left alone. A worker that outlived its
+every idle poll of the local executor, while the jobs of live workers are left alone; after ``job_max_attempts``
+such interruptions the job (and its trip) is failed instead. A worker that outlived its
 lease (stalled past it, its job taken again) cannot finish: its final UPDATE is fenced on the attempt it claimed,
 so its work is rolled back (``lease-lost``) and only the new attempt's results are written.
 """
@@ -157,19 +158,39 @@ def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | No
     return "done"
 
 
-def requeue_expired(factory: sessionmaker[Session], lease_s: float) -> int:
+def requeue_expired(factory: sessionmaker[Session], lease_s: float, max_attempts: int | None = None) -> int:
     """Running jobs whose lease was last renewed more than ``lease_s`` [s] ago (their worker died) go back to
-    queued; ``lease_s=0`` takes every running job (one process alone at its start-up). Returns how many."""
+    queued; ``lease_s=0`` takes every running job (one process alone at its start-up). Returns how many.
+
+    A job that has already been started ``max_attempts`` times (default ``job_max_attempts``) is failed instead,
+    with its trip: a job whose every attempt takes its worker down (out of memory, a crash in native code)
+    would otherwise be re-queued, and kill a worker, forever.
+    """
+    limit = max_attempts if max_attempts is not None else get_settings().job_max_attempts
     with unit_of_work(factory) as session:
         now = utcnow()
-        expired = session.execute(
-            update(Job)
-            .where(Job.status == "running", Job.updated_at <= now - timedelta(seconds=lease_s))
-            .values(status="queued", updated_at=now)
+        expired = (Job.status == "running", Job.updated_at <= now - timedelta(seconds=lease_s))
+        poisoned = session.execute(
+            select(Job.id, Job.trip_id, Job.attempts).where(*expired, Job.attempts >= limit)
+        ).all()
+        for job_id, trip_id, attempts in poisoned:
+            message = (
+                f"WorkerLost: the worker running this job stopped (killed, out of memory or crashed) on each of "
+                f"its {attempts} attempts (job_max_attempts {limit}); not retried"
+            )
+            failed = update(Job).where(Job.id == job_id, *expired, Job.attempts == attempts)
+            if session.execute(failed.values(status="failed", finished_at=now, error=message)).rowcount:
+                if trip_id is not None:
+                    session.execute(
+                        update(Trip).where(Trip.id == trip_id).values(status="failed", error=message)
+                    )
+                log.error("job %s failed: %s", job_id, message)
+        requeued = session.execute(
+            update(Job).where(*expired, Job.attempts < limit).values(status="queued", updated_at=now)
         ).rowcount
-    if expired:
-        log.warning("re-queued %d interrupted job(s) (lease of %g s expired)", expired, lease_s)
-    return expired
+    if requeued:
+        log.warning("re-queued %d interrupted job(s) (lease of %g s expired)", requeued, lease_s)
+    return requeued
 
 
 def reconcile(factory: sessionmaker[Session], lease_s: float = 0.0) -> list[int]:

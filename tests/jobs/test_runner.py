@@ -9,6 +9,7 @@ from sqlalchemy import select
 
 from app.db import unit_of_work
 from app.jobs import JOB_HANDLERS, InlineExecutor, LocalExecutor, enqueue, reconcile, run_job
+from app.jobs.runner import requeue_expired
 from app.models import Job, Trip
 from tests.conftest import add_bare_trip
 
@@ -91,6 +92,29 @@ def test_interrupted_job_reruns_on_restart(session_factory, trip_id, handlers) -
     handlers["score_trip"] = _mark_scored
     InlineExecutor(session_factory).start()  # start-up reconciliation runs it
     assert _state(session_factory, job_id) == ("done", 2, None, "scored")
+
+
+def test_a_job_whose_worker_dies_every_time_fails_after_max_attempts(
+    session_factory, trip_id, handlers
+) -> None:
+    job_id = _queue(session_factory, "score_trip", trip_id)
+    handlers["score_trip"] = _mark_scored
+    for attempt in (1, 2):  # its worker died twice: re-queued each time
+        with unit_of_work(session_factory) as session:
+            job = session.get(Job, job_id)
+            job.status, job.attempts = "running", attempt
+        assert requeue_expired(session_factory, 0.0, max_attempts=3) == 1
+        assert _state(session_factory, job_id)[:2] == ("queued", attempt)
+    with unit_of_work(session_factory) as session:  # and a third time: no fourth attempt
+        job = session.get(Job, job_id)
+        job.status, job.attempts = "running", 3
+    assert requeue_expired(session_factory, 0.0, max_attempts=3) == 0
+    status, attempts, error, trip_status = _state(session_factory, job_id)
+    assert (status, attempts, trip_status) == ("failed", 3, "failed")
+    assert error.startswith("WorkerLost:") and "3 attempts" in error
+    assert run_job(session_factory, job_id) == "failed"  # never picked up again
+    with session_factory() as session:
+        assert session.get(Trip, trip_id).error == error
 
 
 def test_dispatch_after_commit_only(session_factory, trip_id, handlers) -> None:
