@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import TYPE_CHECKING
 
-from sqlalchemy import select
+from sqlalchemy import delete, or_, select
 from sqlalchemy.orm import Session
 
 from app.models import User, UserSession, utcnow
@@ -182,3 +182,11 @@ def revoke_user_sessions(session: Session, user: User) -> int:
         row.revoked_at = now
     session.flush()
     return len(rows)
+
+
+def prune_sessions(session: Session, older_than: timedelta, *, now: datetime | None = None) -> int:
+    """Delete the sessions that expired or were revoked more than ``older_than`` ago (they can never
+    authenticate again; the recent ones stay a while for an operator to look at); returns how many."""
+    cutoff = (now or utcnow()) - older_than
+    ended = or_(UserSession.expires_at < cutoff, UserSession.revoked_at < cutoff)
+    return session.execute(delete(UserSession).where(ended)).rowcount

@@ -191,3 +191,21 @@ def test_policy_from_settings(settings):
     assert SessionPolicy.from_settings(tuned) == SessionPolicy(
         idle=timedelta(hours=2), max_age=timedelta(hours=10), max_failures=7, lockout=timedelta(seconds=90)
     )
+
+
+def test_ended_sessions_are_pruned_after_the_keep_period(session_factory, tenant, manager):
+    with unit_of_work(session_factory) as session:
+        live = sessions.sign_in(session, EMAIL, PASSWORD, POLICY, now=T0).login.session_id
+        expired = sessions.sign_in(
+            session, EMAIL, PASSWORD, POLICY, now=T0 - timedelta(days=9)
+        ).login.session_id
+        revoked = sessions.sign_in(session, EMAIL, PASSWORD, POLICY, now=T0).login.session_id
+        session.get(UserSession, revoked).revoked_at = T0 - timedelta(days=8)
+        recent = sessions.sign_in(
+            session, EMAIL, PASSWORD, POLICY, now=T0 - timedelta(days=3)
+        ).login.session_id
+    with unit_of_work(session_factory) as session:
+        assert sessions.prune_sessions(session, timedelta(days=7), now=T0) == 2
+    with session_factory() as session:
+        left = set(session.scalars(select(UserSession.id)))
+    assert {live, recent} <= left and not ({expired, revoked} & left)  # expired 3 days ago: kept a while
