@@ -11,8 +11,9 @@ with the machine's ``initdb``, as bench/stream.py's, whose CPU is then counted t
   per driving hour (``time.process_time`` around the call); the same with the built-in library only is printed
   beside it.
 - **phase 1, scoring**: every trip POSTed (one client, back to back) and scored; trips per minute from the first
-  upload to the last trip scored, and the CPU seconds of the API processes, the worker and PostgreSQL per driving
-  hour, as a ratio to the peer's (target: storage and jobs add < 20 %, a ratio < 1.20).
+  upload to the last trip scored, and the CPU seconds of the API processes (up to the last upload: after it they
+  only answer this script's status polls, printed apart), the worker and PostgreSQL per driving hour, as a ratio
+  to the peer's (target: storage and jobs add < 20 %, a ratio < 1.20).
 - **phase 2, reads while scoring**: ``--read-trips`` more trips uploaded while two signed-in readers GET the
   overview (API), the trips list (API) and a trip's page in turn (0.1 s apart) until they are scored: p50/p99
   per kind and over all GETs (target p99 < 100 ms).
@@ -187,9 +188,13 @@ def main() -> int:
                 api_pids = stack.api_pids()
                 load0, cpu0, began = os.getloadavg()[0], cpu(), time.perf_counter()
                 ids = upload_all(client, tenant.tokens["vehicle"], tenant.driver_id, scored, recorder)
-                uploaded = time.perf_counter() - began
+                uploaded, cpu_uploaded = time.perf_counter() - began, cpu()
                 statuses = wait_scored(client, manager, ids, 3600)
                 parts = [b - a for a, b in zip(cpu0, cpu(), strict=True)]
+                # the API processes' CPU after the last upload is this script's status polls (wait_scored asks
+                # for the trips list every 0.5 s), not the service's work: counted up to the last upload only
+                polls = parts[0] - (cpu_uploaded[0] - cpu0[0])
+                parts[0] -= polls
                 elapsed, server_cpu, load1 = time.perf_counter() - began, sum(parts), os.getloadavg()[0]
                 failed = sorted(t for t, s in statuses.items() if s != "scored")
 
@@ -222,7 +227,8 @@ def main() -> int:
     )
     print(f"phase 1: {len(scored)} one-hour trips uploaded in {uploaded:.0f} s, all scored after {elapsed:.0f} s = "
           f"{60 * len(scored) / elapsed:.1f} trips per minute ({len(failed)} not scored: {failed or 'none'})")  # fmt: skip
-    print(f"phase 1: CPU s per driving hour: API processes {parts[0] / hours:.3f}, worker {parts[1] / hours:.3f}, "
+    print(f"phase 1: CPU s per driving hour: API processes {parts[0] / hours:.3f} (up to the last upload; the "
+          f"status polls after it, {polls:.1f} CPU s, not counted), worker {parts[1] / hours:.3f}, "
           f"PostgreSQL {parts[2] / hours:.3f}")  # fmt: skip
     print(f"phase 1: {server_cpu:.1f} CPU s ({pg_note}) = {server_cpu / hours:.3f} CPU s per driving hour; ratio to "
           f"the engine alone {ratio:.2f} (target < 1.20: {'met' if ratio < 1.2 else 'MISSED'})")  # fmt: skip
