@@ -15,12 +15,17 @@ does not inflate — with PostgreSQL it leaves out the server's share): ``GET /a
     materialized CTE, grouped per driver, per vehicle and per UTC day, CO₂ by each vehicle's fuel) through the
     bare DB-API driver (on SQLite with the app's connection settings: memory map, temporary b-trees in memory);
     for reference, the same figures as three ``GROUP BY`` statements;
-(b) ``services.reports.fleet_overview`` (SQLAlchemy, the same statement, the ranking);
+(a2) the service's statement on SQLite through the bare driver: the trips' keys and totals, ungrouped; on
+    PostgreSQL also (a3) the service's statement there (``reports.grouped_totals_statement``: ``GROUPING SETS``
+    in the server), through the bare driver;
+(b) ``services.reports.fleet_overview`` (SQLAlchemy, its statement, the ranking);
 (c) ``GET /api/v1/fleet/overview`` through the app (TestClient: authentication, the service, the JSON);
+(c2) ``GET /fleet``, the fleet page signed in (the overview, the week's worst minutes, the filter form, HTML);
 (d) for reference, once: the per-trip sums over ``minute_scores`` (leaf counts, litres, saved, the JSON
     distance), what the overview ran before the totals were stored;
 (e) a one-hour trip's summary: the peer ``SELECT`` of its 60 minute rows, ``services.reports.trip_report``,
-    and ``GET /api/v1/trips/{id}/summary``.
+    and ``GET /api/v1/trips/{id}/summary``;
+(f) ``GET /trips/{id}``, the trip page of a one-hour trip scored by the service.
 
 Run: ``.venv/bin/python bench/dashboard.py [--drivers 1000] [--days 30] [--minutes-per-day 60] [--repeat 5]
 [--postgres URL] [--db PATH]``. PostgreSQL runs when ``--postgres`` or ``ECOLEAF_TEST_POSTGRES_URL`` names a
@@ -501,8 +506,9 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
         cur.fetchall()
 
     narrow_s = best_of(args.repeat, narrow_peer)
+    own = "the service's own statement" if dialect == "sqlite" else "the service's statement on SQLite"
     print(
-        f"(a2) plain SQL, the service's own statement (the trips' totals, ungrouped): {narrow_s * 1000:.1f} ms "
+        f"(a2) plain SQL, {own} (the trips' totals, ungrouped): {narrow_s * 1000:.1f} ms "
         f"({cpu('narrow_peer')})",
         flush=True,
     )
@@ -512,6 +518,26 @@ def run_backend(name: str, url: str, dbapi_connect: Callable[[], object], args, 
     principal = Principal(kind="user", fleet_id=1, token_id=None, role="manager")
     where = reports.TripFilter(date_from, date_to)
     result = {}
+    if dialect == "postgresql":  # the service groups in the server: its statement through the bare driver
+        with factory() as session:
+            factors = {vid: f for vid, (_, _, f) in reports.vehicle_names(session, 1).items()}
+        compiled = reports.grouped_totals_statement(principal, where, reports.GROUP_KEYS, factors).compile(
+            dialect=engine.dialect
+        )
+        grouped_sql, grouped_params = str(compiled), compiled.params
+
+        def grouped_peer() -> None:
+            cur.execute(grouped_sql, grouped_params)
+            out_rows["grouped"] = cur.fetchall()
+
+        out_rows: dict = {}
+        grouped_peer()
+        narrow_s = best_of(args.repeat, grouped_peer)
+        print(
+            f"(a3) the service's own statement (GROUPING SETS, {len(out_rows['grouped'])} rows), bare driver: "
+            f"{narrow_s * 1000:.1f} ms ({narrow_s / peer_s:.2f}x the peer; {cpu('grouped_peer')})",
+            flush=True,
+        )
 
     def service() -> None:
         with factory() as session:

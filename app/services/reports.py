@@ -35,12 +35,17 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import (
     Date,
+    Float,
+    Integer,
+    Select,
     String,
     and_,
+    bindparam,
     func,
     or_,
     select,
 )
+from sqlalchemy.dialects.postgresql import ARRAY
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session
 from sqlalchemy.sql.functions import FunctionElement
@@ -284,6 +289,21 @@ def _utc_day_text_postgresql(element, compiler, **kw) -> str:
     return f"to_char(({compiler.process(element.clauses, **kw)}) AT TIME ZONE 'UTC', 'YYYY-MM-DD')"
 
 
+class utc_epoch_day(FunctionElement):
+    """The UTC calendar day of a stored timestamp as days since 1970-01-01, an integer (PostgreSQL only: the
+    day key :func:`grouped_totals_statement` groups by)."""
+
+    type = Integer()
+    name = "utc_epoch_day"
+    inherit_cache = True
+
+
+@compiles(utc_epoch_day, "postgresql")
+def _utc_epoch_day_postgresql(element, compiler, **kw) -> str:
+    clauses = compiler.process(element.clauses, **kw)
+    return f"(CAST(({clauses}) AT TIME ZONE 'UTC' AS DATE) - DATE '1970-01-01')"
+
+
 #: a trip's stored totals (app.services.trip_totals); NULL litres (not scored yet) count 0
 _COUNTS = (Trip.minutes_green, Trip.minutes_yellow, Trip.minutes_red, Trip.minutes_unscored)
 _LITRES = (Trip.scored_fuel_l, Trip.scored_eco_l, Trip.saved_l, Trip.scored_distance_km)
@@ -413,23 +433,32 @@ def grouped_totals(
     factors: Mapping[int, float | None] | None = None,
 ) -> dict[str, dict[Any, Totals]]:
     """{``by`` key: {driver id | vehicle id | UTC day: :class:`Totals`}} of the visible trips matching
-    ``where`` (``by``: keys of :data:`GROUP_KEYS`; trips without a driver are left out of ``"driver"``).
+    ``where`` (``by``: keys of :data:`GROUP_KEYS`; trips without a driver are left out of ``"driver"``), each
+    key's groups in ascending order.
 
-    One ``SELECT`` of the matching trips' stored totals (narrow: keys, counts, litres; no JSON column is read),
-    grouped here once per key. SQL ``GROUP BY`` was the slower way on SQLite, which aggregates by sorting
-    (BENCHMARKS.md, dashboard): the rows are few (one per trip) and their sums cheap. The rows go from the
-    driver's cursor straight into a numpy record array (:data:`_ROW_DTYPE`): no SQLAlchemy row, no Python
-    list of them (for 30,000 trips that was half the fleet page's time). CO₂ sums factor · litres over the
-    trips of vehicles of known fuel (None when the group has none); ``factors`` is {vehicle id: CO₂ [kg/l] or
-    None} (:func:`vehicle_names`; read here when not given)."""
+    One statement over the matching trips' stored totals (narrow: keys, counts, litres; no JSON column is read,
+    and the trips index covers them, migration 0011). CO₂ sums factor · litres over the trips of vehicles of
+    known fuel (None when the group has none); ``factors`` is {vehicle id: CO₂ [kg/l] or None}
+    (:func:`vehicle_names`; read here when not given).
+
+    - PostgreSQL groups in the server (:func:`grouped_totals_statement`: ``GROUPING SETS``, one scan, one row per
+      group back): reading 30,000 trips into the client cost more than the grouping (BENCHMARKS.md, dashboard).
+    - SQLite, which aggregates by sorting, returns the trips' rows ungrouped, straight from the DB-API cursor
+      into a numpy record array (:data:`_ROW_DTYPE`: no SQLAlchemy row, no Python list of them), grouped here
+      once per key with ``np.unique`` and ``np.bincount``.
+
+    Both give the same figures (the sums to the last bits: the order the trips are added in may differ)."""
     if not by or any(b not in GROUP_KEYS for b in by):
         raise ValueError(f"by must name keys of {GROUP_KEYS}, got {by!r}")
     if factors is None:
         factors = {vid: f for vid, (_, _, f) in vehicle_names(session, principal.fleet_id).items()}
+    connection = session.connection()
+    if connection.dialect.name == "postgresql":
+        return _grouped_in_sql(connection, grouped_totals_statement(principal, where, by, factors), by)
     query = select(Trip.driver_id, Trip.vehicle_id, utc_day_text(TRIP_WHEN), *_COUNTS, *_LITRES).select_from(
         Trip
     )
-    result = session.connection().execute(filtered_trips(query, principal, where))
+    result = connection.execute(filtered_trips(query, principal, where))
     try:  # the DB-API cursor's tuples (int, float, None): no type processing
         rows = np.fromiter(result.cursor, dtype=_ROW_DTYPE)
     finally:
@@ -448,25 +477,110 @@ def grouped_totals(
         column = keys_of[name]
         kept = ~np.isnan(column) if name == "driver" else np.ones(len(column), dtype=bool)
         keys, group = np.unique(column[kept], return_inverse=True)
-        counts = np.bincount(group, minlength=len(keys))
-        sums = {k: np.bincount(group, weights=w[kept], minlength=len(keys)) for k, w in weights.items()}
-        co2_sums = {k: sums[k] for k in ("co2_kg", "saved_co2_kg")}
-        known = sums["known"]
+        counts = np.bincount(group, minlength=len(keys)).tolist()
+        sums = {
+            k: np.bincount(group, weights=w[kept], minlength=len(keys)).tolist() for k, w in weights.items()
+        }
         parse = _KEY_PARSERS[name]
         for i, key in enumerate(keys.tolist()):
-            out[name][parse(key)] = Totals(
-                trips=int(counts[i]),
-                green=round(sums["green"][i]),
-                yellow=round(sums["yellow"][i]),
-                red=round(sums["red"][i]),
-                unscored=round(sums["unscored"][i]),
-                fuel_l=float(sums["fuel_l"][i]),
-                eco_l=float(sums["eco_l"][i]),
-                saved_l=float(sums["saved_l"][i]),
-                distance_km=float(sums["distance_km"][i]),
-                co2_kg=float(co2_sums["co2_kg"][i]) if known[i] else None,
-                saved_co2_kg=float(co2_sums["saved_co2_kg"][i]) if known[i] else None,
+            known = sums["known"][i] > 0
+            out[name][parse(key)] = _group_totals(
+                counts[i],
+                [sums[k][i] for k in _SUMMED],
+                sums["co2_kg"][i] if known else None,
+                sums["saved_co2_kg"][i] if known else None,
             )
+    return out
+
+
+def _group_totals(trips: int, summed: Sequence[Any], co2_kg: Any, saved_co2_kg: Any) -> Totals:
+    """A group's :class:`Totals` from its trip count, the sums of :data:`_SUMMED` in that order and its CO₂
+    sums (None: no trip of a vehicle of known fuel)."""
+    green, yellow, red, unscored, fuel_l, eco_l, saved_l, distance_km = summed
+    return Totals(
+        trips=trips,
+        green=round(green),
+        yellow=round(yellow),
+        red=round(red),
+        unscored=round(unscored),
+        fuel_l=float(fuel_l),
+        eco_l=float(eco_l),
+        saved_l=float(saved_l),
+        distance_km=float(distance_km),
+        co2_kg=None if co2_kg is None else float(co2_kg),
+        saved_co2_kg=None if saved_co2_kg is None else float(saved_co2_kg),
+    )
+
+
+def grouped_totals_statement(
+    principal: Principal, where: TripFilter, by: Sequence[str], factors: Mapping[int, float | None]
+) -> Select:
+    """PostgreSQL's statement of :func:`grouped_totals`: the matching trips' keys and stored totals (NULL litres
+    as 0), each joined to its vehicle's CO₂ factor (``unnest`` of two array parameters: NULL for a vehicle of
+    unknown fuel) and grouped by ``GROUPING SETS`` of the ``by`` keys. One row per group: ``GROUPING()`` of the
+    keys (which set the row is of), the keys, the trip count, the sums of :data:`_SUMMED`, the CO₂ sums and the
+    count of trips of known fuel."""
+    scope = filtered_trips(
+        select(
+            Trip.driver_id.label("driver"),
+            Trip.vehicle_id.label("vehicle"),
+            utc_epoch_day(TRIP_WHEN).label("day"),
+            *(c.label(name) for c, name in zip(_COUNTS, _SUMMED[:4], strict=True)),
+            *(func.coalesce(c, 0.0).label(name) for c, name in zip(_LITRES, _SUMMED[4:], strict=True)),
+        ).select_from(Trip),
+        principal,
+        where,
+    ).subquery("scope")
+    known = {int(v): float(f) for v, f in factors.items() if f is not None}
+    co2 = (
+        func.unnest(
+            bindparam("co2_vehicle_ids", list(known), type_=ARRAY(Integer)),
+            bindparam("co2_factors", list(known.values()), type_=ARRAY(Float)),
+        )
+        .table_valued("vehicle_id", "factor")
+        .render_derived(name="co2")
+    )
+    keys = [scope.c[name] for name in by]
+    factor = co2.c.factor
+    return (
+        select(
+            func.grouping(*keys),
+            *keys,
+            func.count(),
+            *(func.sum(scope.c[name]) for name in _SUMMED),
+            func.sum(factor * scope.c.fuel_l),
+            func.sum(factor * scope.c.saved_l),
+            func.count(factor),
+        )
+        .select_from(scope.outerjoin(co2, co2.c.vehicle_id == scope.c.vehicle))
+        .group_by(func.grouping_sets(*keys))
+    )
+
+
+def _grouped_in_sql(connection, statement: Select, by: Sequence[str]) -> dict[str, dict[Any, Totals]]:
+    """:func:`grouped_totals` from the rows of :func:`grouped_totals_statement` (a few per driver, vehicle and
+    day), through the DB-API cursor."""
+    n = len(by)
+    # GROUPING() has a bit per key, the first the highest; a set of one key has that key's bit 0
+    which = {(2**n - 1) ^ (1 << (n - 1 - i)): i for i in range(n)}
+    out: dict[str, dict[Any, Totals]] = {name: {} for name in by}
+    result = connection.execute(statement)
+    try:
+        rows = result.cursor.fetchall()
+    finally:
+        result.close()
+    groups: list[list[tuple]] = [[] for _ in by]
+    for row in rows:
+        i = which[row[0]]
+        key = row[1 + i]
+        if key is not None:  # the driver set's trips without a driver
+            groups[i].append((key, row[1 + n :]))
+    for i, name in enumerate(by):
+        parse = _KEY_PARSERS[name]
+        for key, (trips, *summed, co2_kg, saved_co2_kg, known) in sorted(groups[i], key=lambda g: g[0]):
+            if not known:
+                co2_kg = saved_co2_kg = None
+            out[name][parse(key)] = _group_totals(trips, summed, co2_kg, saved_co2_kg)
     return out
 
 
@@ -566,17 +680,30 @@ def _rank_key(item: tuple[int, Totals]) -> tuple:
     return (share is None, -(share or 0.0), saving is None, saving or 0.0, driver_id)
 
 
-def rank_drivers(session: Session, per_driver: Mapping[int, Totals]) -> tuple[DriverRank, ...]:
+_NAMES_BY_ID_MAX = 50
+"""Up to this many drivers, :func:`rank_drivers` reads their names by id."""
+
+
+def rank_drivers(
+    session: Session, per_driver: Mapping[int, Totals], *, fleet_id: int | None = None
+) -> tuple[DriverRank, ...]:
     """Drivers ranked by green share (highest first), then by savings potential per 100 km (lowest first),
-    then id; drivers without a scored minute come last."""
-    names = driver_names(session, [int(d) for d in per_driver])
+    then id; drivers without a scored minute come last. Given ``fleet_id``, many drivers' names are read as the
+    fleet's drivers (one ``WHERE fleet_id`` instead of an ``IN`` of a thousand ids), any other id by its id."""
+    ids = [int(d) for d in per_driver]
+    if fleet_id is not None and len(ids) > _NAMES_BY_ID_MAX:
+        names = dict(session.execute(select(Driver.id, Driver.name).where(Driver.fleet_id == fleet_id)).all())
+        names.update(driver_names(session, [d for d in ids if d not in names]))
+    else:
+        names = driver_names(session, ids)
     ranked = sorted(((int(d), t) for d, t in per_driver.items()), key=_rank_key)
     return tuple(DriverRank(i + 1, d, names.get(d, ""), t) for i, (d, t) in enumerate(ranked))
 
 
 def driver_ranking(session: Session, principal: Principal, where: TripFilter) -> tuple[DriverRank, ...]:
     """The drivers of the visible trips matching ``where``, ranked (:func:`rank_drivers`)."""
-    return rank_drivers(session, grouped_totals(session, principal, where, "driver")["driver"])
+    per_driver = grouped_totals(session, principal, where, "driver")["driver"]
+    return rank_drivers(session, per_driver, fleet_id=principal.fleet_id)
 
 
 def fleet_overview(session: Session, principal: Principal, where: TripFilter) -> Overview:
@@ -592,7 +719,8 @@ def fleet_overview(session: Session, principal: Principal, where: TripFilter) ->
     )
     days = tuple(DayLeaves(d, t) for d, t in sorted(groups["day"].items()))
     totals = Totals.combine(d.totals for d in days)
-    return Overview(totals, rank_drivers(session, groups["driver"]), days, vehicle_rows)
+    drivers = rank_drivers(session, groups["driver"], fleet_id=principal.fleet_id)
+    return Overview(totals, drivers, days, vehicle_rows)
 
 
 # --- a driver's profile ---------------------------------------------------------------------------------

@@ -39,6 +39,8 @@ def test_a_large_fleet_shows_both_ends_of_the_ranking_and_links_to_all(client, s
     api = client.get("/api/v1/fleet/overview", headers=tenant.auth("manager")).json()
     ranked = [d["driver_id"] for d in api["drivers"] if d["driver_id"] in set(ids)]
     assert ranked == ids[::-1]  # the most green first
+    names = {d["driver_id"]: d["name"] for d in api["drivers"]}  # read as the fleet's drivers (more than 50)
+    assert [names[d] for d in ids] == [f"Driver {i:03d}" for i in range(n)]
 
     page = client.get("/fleet", headers=HTML)
     assert page.status_code == 200
