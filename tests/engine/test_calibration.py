@@ -27,6 +27,21 @@ def _single(entry):
     return el.EcoLibrary(defaults=tuple(dataclasses.replace(entry, band=i) for i in range(4)))
 
 
+def _mimic_ratio(df, c) -> float:
+    """Observed/eco fuel of ``df`` scored on calibration ``c`` with an eco-driver that has the driver's own ACC
+    parameters (the median of the trip's fitted windows): 1 when the eco car is the driver's car."""
+    first = score_trip(df, calibration=c)
+    fits = [k for k in first.calibrations if k is not None and k.refused is None and k.converged]
+    assert len(fits) >= 3
+    own = np.median([k.beta for k in fits], axis=0)
+    t_gap, s0 = car_following.implied_equilibrium(own)
+    entry = el.EcoEntry(
+        beta=tuple(own), band=0, time_gap_s=float(t_gap), standstill_gap_m=max(float(s0), 0.0)
+    )
+    res = score_trip(df, calibration=c, eco_library=_single(entry))
+    return res.totals["observed_l"] / res.totals["eco_l"]
+
+
 def _car(base_name, mass_factor, ratio_factor, final_drive, alphas):
     """A car unlike both profiles: other mass, gear ratios, final drive and a convex power fuel map."""
     base = vehicle.load_profile(base_name)
@@ -202,17 +217,8 @@ def test_eco_driver_with_the_drivers_own_acc_parameters_scores_one(calibrated_ca
     df, _ = traffic.make_trip(
         "rural", 300.0, beta=beta, profile=car, fuel_model=truth, rng=np.random.default_rng(31)
     )
-    first = score_trip(df, calibration=c)
-    fits = [k for k in first.calibrations if k is not None and k.refused is None and k.converged]
-    assert len(fits) >= 3
-    own = np.median([k.beta for k in fits], axis=0)
-    t_gap, s0 = car_following.implied_equilibrium(own)
-    entry = el.EcoEntry(
-        beta=tuple(own), band=0, time_gap_s=float(t_gap), standstill_gap_m=max(float(s0), 0.0)
-    )
-    res = score_trip(df, calibration=c, eco_library=_single(entry))
     # target 1.00 ± 0.05: measured 0.998 (diesel) and 0.996 (petrol); 1.051 and 0.941 before the fitted mass
-    assert_allclose(res.totals["observed_l"] / res.totals["eco_l"], 1.0, atol=0.02)
+    assert_allclose(_mimic_ratio(df, c), 1.0, atol=0.02)
 
 
 def test_without_a_calibration_scoring_is_unchanged():
@@ -317,18 +323,10 @@ def test_eco_driver_on_the_calibrated_heavy_car_mimics_the_observed_fuel(heavy_c
     )
     r = cal.replay_error(c, df)
     assert abs(r["trip_pct"]) < 2.0, r  # measured +0.58 %, per-minute median 0.50 %
-    first = score_trip(df, calibration=c)
-    fits = [k for k in first.calibrations if k is not None and k.refused is None and k.converged]
-    own = np.median([k.beta for k in fits], axis=0)
-    t_gap, s0 = car_following.implied_equilibrium(own)
-    entry = el.EcoEntry(
-        beta=tuple(own), band=0, time_gap_s=float(t_gap), standstill_gap_m=max(float(s0), 0.0)
-    )
-    res = score_trip(df, calibration=c, eco_library=_single(entry))
     # the eco-driver with the driver's own ACC parameters on the calibrated car: measured 0.996
     # (the same to 1e-5 with the profile's or the true mass and drag in the simulated car: with a speed-only
     # formula the fuel follows the fuel model's own power, the car's dynamics only bound what it can do)
-    assert_allclose(res.totals["observed_l"] / res.totals["eco_l"], 1.0, atol=0.02)
+    assert_allclose(_mimic_ratio(df, c), 1.0, atol=0.02)
 
 
 # ------------------------------------------------------------------------- real logs: replay
