@@ -106,6 +106,10 @@ class ThrowawayPostgres:
         )
         return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/bench"
 
+    def pid(self) -> int:
+        """The postmaster's process id (its CPU counter takes in every backend that ended)."""
+        return int((self.dir / "data" / "postmaster.pid").read_text().split()[0])
+
     def stop(self) -> None:
         subprocess.run(
             [
@@ -283,7 +287,7 @@ async def drive(
             f"Content-Type: application/x-ndjson\r\nContent-Encoding: gzip\r\nContent-Length: {len(body)}\r\n\r\n"
         ).encode() + body
         while time.time() < stop + 30.0:  # the last batch may still be retried for a while
-            sent = time.perf_counter()
+            sent, sent_at = time.perf_counter(), time.time()
             try:
                 if transport == "ws":
                     if writer is None:
@@ -299,6 +303,8 @@ async def drive(
                     writer.close()
                 reader = writer = None
             stats["latency"].append(time.perf_counter() - sent)
+            if sent_at - start >= STEADY_AFTER_S:
+                stats["latency_steady"].append(stats["latency"][-1])
             stats["requests"] += 1
             if status == 200 and json.loads(answer)["acked"][-1][1] >= last:
                 vehicle.acked_to = last
@@ -316,6 +322,7 @@ async def drive(
 async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: float, transport: str) -> dict:
     stats = {
         "latency": [],
+        "latency_steady": [],
         "requests": 0,
         "retries": 0,
         "acked": 0,
@@ -332,6 +339,9 @@ async def load(vehicles: list[Vehicle], port: int, duration_s: float, batch_s: f
     return stats
 
 
+#: the latency of the batches sent this long after the start is shown alone too: the steady state, past the
+#: second when every vehicle connects and opens its trip at once [s]
+STEADY_AFTER_S = 10.0
 PEER_TABLE = "bench_peer_samples"
 #: the feeder of the warm-up batches (left out of the counts)
 WARM_UP_FEEDER = "bench-warm-up"
@@ -505,7 +515,9 @@ def warm_up(port: int, vehicle: tuple[int, str], procs, quiet_cpu: float = 0.15,
     return time.time() - t0, last - cpu0
 
 
-def run_phase(name: str, cmds: list[list[str]], env: dict, fleet, args, port: int, counter) -> dict:
+def run_phase(
+    name: str, cmds: list[list[str]], env: dict, fleet, args, port: int, counter, pg_pid: int | None = None
+) -> dict:
     """Start ``cmds`` (the first is the HTTP server on ``port``), drive the fleet into it, stop them, count."""
     procs: list[subprocess.Popen] = []
     try:
@@ -518,9 +530,11 @@ def run_phase(name: str, cmds: list[list[str]], env: dict, fleet, args, port: in
         vehicles = [Vehicle(i, vid, tok, args.rate_hz, args.batch_s) for i, (vid, tok) in enumerate(fleet)]
         load_before = os.getloadavg()
         cpu_procs0 = [tree_cpu_seconds(p.pid) for p in procs]
+        cpu_pg0 = tree_cpu_seconds(pg_pid) if pg_pid else None
         cpu_self0 = resource.getrusage(resource.RUSAGE_SELF)
         stats = asyncio.run(load(vehicles, port, args.duration_s, args.batch_s, args.transport))
         cpu_self1 = resource.getrusage(resource.RUSAGE_SELF)
+        stats["cpu_pg"] = tree_cpu_seconds(pg_pid) - cpu_pg0 if pg_pid else None
         stats["cpu_procs"] = [tree_cpu_seconds(p.pid) - c0 for p, c0 in zip(procs, cpu_procs0, strict=True)]
         stats["cpu_server"] = sum(stats["cpu_procs"])
         stats["load"] = (load_before[0], os.getloadavg()[0])
@@ -549,6 +563,8 @@ def run_phase(name: str, cmds: list[list[str]], env: dict, fleet, args, port: in
                  rows=sum(r for r, _, _ in stored.values()))  # fmt: skip
     lat = stats["latency"]
     stats["p50"], stats["p99"], stats["max"] = pct(lat, 0.5), pct(lat, 0.99), max(lat)
+    steady = stats["latency_steady"] or [float("nan")]
+    stats["p50_steady"], stats["p99_steady"] = pct(steady, 0.5), pct(steady, 0.99)
     stats["sps"] = stats["acked"] / stats["elapsed_s"]
     return stats
 
@@ -568,14 +584,22 @@ def report(stats: dict, args) -> None:
           f"{stats['behind']:.1f} s behind its schedule)")  # fmt: skip
     print(f"[{stats['name']}] acknowledgement latency: p50 {stats['p50'] * 1000:.0f} ms, p99 "
           f"{stats['p99'] * 1000:.0f} ms, max {stats['max'] * 1000:.0f} ms over {stats['requests']:,} requests "
-          f"({stats['retries']} retried: {stats['statuses'] or 'none'})")  # fmt: skip
+          f"({stats['retries']} retried: {stats['statuses'] or 'none'}); sent after the first {STEADY_AFTER_S:g} s: "
+          f"p50 {stats['p50_steady'] * 1000:.0f} ms, p99 {stats['p99_steady'] * 1000:.0f} ms")  # fmt: skip
     print(f"[{stats['name']}] lost (acknowledged, not stored): {stats['lost']}; doubled (stored twice): "
           f"{stats['doubled']}; vehicles with a gap in their numbers: {stats['gaps']}; never acknowledged by the "
           f"end: {stats['unacked']}; stored rows {stats['rows']:,}")  # fmt: skip
     print(f"[{stats['name']}] warm-up before the load (one batch, then until the server is quiet): "
           f"{stats['warm_up'][0]:.0f} s, {stats['warm_up'][1]:.0f} CPU seconds")  # fmt: skip
+    batches = max(1, stats["requests"])
+    pg = (
+        ""
+        if stats["cpu_pg"] is None
+        else (f", PostgreSQL {stats['cpu_pg']:.0f} ({stats['cpu_pg'] / batches * 1000:.2f} ms per batch)")
+    )
     print(f"[{stats['name']}] load average {stats['load'][0]:.1f} before, {stats['load'][1]:.1f} after; CPU "
-          f"seconds: server {stats['cpu_server']:.0f}{_split(stats['cpu_procs'])}, load generator "
+          f"seconds: server {stats['cpu_server']:.0f}{_split(stats['cpu_procs'])} "
+          f"({stats['cpu_server'] / batches * 1000:.2f} ms per batch){pg}, load generator "
           f"{stats['cpu_client']:.0f} over "
           f"{stats['elapsed_s']:.0f} s")  # fmt: skip
 
@@ -619,7 +643,9 @@ def main() -> None:
             env = {**os.environ, "BENCH_PEER_DSN": url.replace("postgresql+psycopg://", "postgresql://"),
                    "BENCH_PEER_TOKENS": str(tokens)}  # fmt: skip
             cmd = [*uvicorn, "--app-dir", str(ROOT / "bench"), "--port", str(port), "stream:peer_app"]
-            phases.append(run_phase("peer", [cmd], env, fleet, args, port, lambda: count_peer(url)))
+            phases.append(
+                run_phase("peer", [cmd], env, fleet, args, port, lambda: count_peer(url), pg and pg.pid())
+            )
         port = _free_port()
         env = {
             **os.environ,
@@ -636,7 +662,9 @@ def main() -> None:
             cmds.append(
                 [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "worker"]
             )
-        phases.append(run_phase("ecoleaf", cmds, env, fleet, args, port, lambda: count_stored(url)))
+        phases.append(
+            run_phase("ecoleaf", cmds, env, fleet, args, port, lambda: count_stored(url), pg and pg.pid())
+        )
     finally:
         if pg is not None:
             pg.stop()
@@ -651,7 +679,9 @@ def main() -> None:
     if len(phases) == 2:
         peer, ours = phases
         print(f"ratios ecoleaf / peer: samples/s {ours['sps'] / peer['sps']:.2f}, p50 {ours['p50'] / peer['p50']:.1f}, "
-              f"p99 {ours['p99'] / peer['p99']:.1f}, server CPU seconds "
+              f"p99 {ours['p99'] / peer['p99']:.1f} (after {STEADY_AFTER_S:g} s: p50 "
+              f"{ours['p50_steady'] / peer['p50_steady']:.1f}, p99 {ours['p99_steady'] / peer['p99_steady']:.1f}), "
+              f"server CPU seconds "
               f"{ours['cpu_server'] / max(peer['cpu_server'], 1e-9):.1f}")  # fmt: skip
 
 

@@ -121,6 +121,7 @@ def run_feed(args: argparse.Namespace) -> int:
         batch_s=args.batch_s,
         max_batch=args.max_batch,
         compress=not args.no_gzip,
+        stream_transport=args.transport,
         http_timeout_s=args.http_timeout_s,
         max_backoff_s=args.max_backoff_s,
         progress_s=args.progress_s,
@@ -269,6 +270,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--max-batch", type=int, default=2000, help="largest batch [samples] (default 2000)")
     p.add_argument("--no-gzip", action="store_true", help="send the body uncompressed")
+    p.add_argument(
+        "--transport",
+        choices=("auto", "ws", "http"),
+        default=os.environ.get("ECOLEAF_FEED_TRANSPORT", "http"),
+        help="ws: one WebSocket to /api/v1/stream/ws; auto: the WebSocket, POSTs while the server has none; "
+        "http: a POST per batch (default: $ECOLEAF_FEED_TRANSPORT, else http)",
+    )
     p.add_argument("--http-timeout-s", type=float, default=15.0, help="HTTP request timeout [s]")
     p.add_argument("--max-backoff-s", type=float, default=60.0, help="longest wait between retries [s]")
     p.add_argument(

@@ -2,8 +2,9 @@
 
 Three threads: the source (a replayed log or a live bus, :mod:`app.feeder.sources`) commits samples to the
 spool; the sender takes the oldest queued samples of one session, at most ``max_batch``, when a full batch
-is waiting or ``batch_s`` has passed since the last POST, and deletes what the server acknowledged; the
-caller's thread reports progress. Sending, by verdict (:mod:`app.feeder.client`):
+is waiting or ``batch_s`` has passed since the last batch, sends them (a POST, or a message of the WebSocket
+with ``stream_transport`` ``ws`` / ``auto``: the same body, the same answers, the same verdicts) and deletes
+what the server acknowledged; the caller's thread reports progress. Sending, by verdict (:mod:`app.feeder.client`):
 
 - acknowledged: those sequence numbers are deleted; what the server did not acknowledge stays queued and is
   sent again (oldest first). A 2xx that acknowledges none of the batch counts as a failure;
@@ -28,6 +29,7 @@ since the last line) and ``server`` (``ok`` or the last failure and when the nex
 from __future__ import annotations
 
 import json
+import os
 import random
 import sys
 import threading
@@ -65,6 +67,9 @@ class FeedOptions:
     progress_s: float | None = None  # default: 0.5 s on a terminal, 10 s otherwise
     drain_timeout_s: float | None = None  # a finished log: give up waiting for acknowledgements after this
     restart_log: bool = False
+    #: ``http`` (a POST per batch), ``ws`` (one WebSocket, a message per batch) or ``auto`` (the WebSocket, POSTs
+    #: to a server without it): :class:`app.feeder.client.StreamClient`; ``ECOLEAF_FEED_TRANSPORT`` sets the default
+    stream_transport: str = field(default_factory=lambda: os.environ.get("ECOLEAF_FEED_TRANSPORT", "http"))
     dbc: str | None = None
     dbc_map: dict[str, str] = field(default_factory=dict)
 
@@ -252,6 +257,7 @@ class Feeder:
             compress=opts.compress,
             timeout_s=opts.http_timeout_s,
             transport=self.transport,
+            ws=opts.stream_transport,
         )
         suspects: list[tuple[int, int]] = []  # seq ranges of refused batches, being split
         max_batch = opts.max_batch

@@ -38,7 +38,7 @@ import hashlib
 import json
 import math
 import uuid
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import lru_cache
@@ -51,6 +51,7 @@ from app.config import Settings
 from app.errors import Conflict, UnprocessableContent
 from app.jobs.runner import Dispatch, enqueue
 from app.models import Driver, Job, StreamSample, Trip, Vehicle, utcnow
+from app.services.auth import LAST_USED_RESOLUTION
 from app.services.live_events import Publish, add_event
 
 SCORE_LIVE_MINUTES = "score_live_minutes"
@@ -105,6 +106,12 @@ def _bad(code: str, detail: str, line: int) -> UnprocessableContent:
 
 def _refuse_constant(name: str) -> float:
     raise ValueError(f"{name} is not a finite number")
+
+
+#: one decoder and one encoder (``json.loads`` and ``json.dumps`` with options build theirs on every call: 3× the
+#: cost of decoding a sample line)
+_DECODE = json.JSONDecoder(parse_constant=_refuse_constant).decode
+_ENCODE = json.JSONEncoder(separators=(",", ":")).encode
 
 
 def _is_int(x: object) -> bool:
@@ -169,7 +176,7 @@ def parse_batch(body: bytes) -> Batch:
         if not raw:
             continue
         try:
-            obj = json.loads(raw, parse_constant=_refuse_constant)
+            obj = _DECODE(raw)
         except ValueError as exc:
             raise _bad("bad-line", f"the line is not JSON: {exc}", number) from exc
         if not isinstance(obj, dict):
@@ -306,15 +313,15 @@ def _open_trip(
     dispatch: Dispatch | None,
     publish: Publish | None,
 ) -> Trip:
-    older = session.scalars(
-        select(Trip).where(
-            Trip.vehicle_id == vehicle_id,
-            Trip.feeder_id == header.feeder,
-            Trip.feeder_session < header.session,
-            Trip.live.is_(True),
+    older = session.scalars(  # ids (a Core statement): nearly always none, and no ORM load for none
+        select(_TRIPS.c.id).where(
+            _TRIPS.c.vehicle_id == vehicle_id,
+            _TRIPS.c.feeder_id == header.feeder,
+            _TRIPS.c.feeder_session < header.session,
+            _TRIPS.c.live.is_(True),
         )
     ).all()
-    for trip in older:
+    for trip in (session.get(Trip, trip_id) for trip_id in older):
         close_live_trip(
             session, trip, "a new session of the feeder started", dispatch=dispatch, publish=publish
         )
@@ -468,7 +475,7 @@ def _insert_new(session: Session, rows: list[dict]) -> set[int]:
             "trip_id": first["trip_id"],
             "seqs": [r["seq"] for r in rows],
             "unix_s": [r["unix_s"] for r in rows],
-            "data": [json.dumps(r["data"], separators=(",", ":")) for r in rows],
+            "data": [_ENCODE(r["data"]) for r in rows],
         }
         return set(session.scalars(_PG_INSERT, params))
     from sqlalchemy.dialects.sqlite import insert as sqlite_insert
@@ -483,6 +490,29 @@ def _insert_new(session: Session, rows: list[dict]) -> set[int]:
         )
         inserted.update(session.scalars(statement))
     return inserted
+
+
+#: PostgreSQL: the new samples given to the trip their batch opened (an array, not an IN list of parameters)
+_PG_GIVE_TRIP = text(
+    "UPDATE stream_samples SET trip_id = :trip_id WHERE vehicle_id = :vehicle_id AND feeder_id = :feeder_id "
+    "AND seq = ANY(CAST(:seqs AS BIGINT[]))"
+)
+
+
+def _give_trip(session: Session, vehicle_id: int, feeder: str, seqs: list[int], trip_id: int) -> None:
+    if session.get_bind().dialect.name == "postgresql":
+        params = {"trip_id": trip_id, "vehicle_id": vehicle_id, "feeder_id": feeder, "seqs": seqs}
+        session.execute(_PG_GIVE_TRIP, params)
+        return
+    session.execute(
+        update(StreamSample)
+        .where(
+            StreamSample.vehicle_id == vehicle_id,
+            StreamSample.feeder_id == feeder,
+            StreamSample.seq.in_(seqs),
+        )
+        .values(trip_id=trip_id)
+    )
 
 
 def store_batch(
@@ -549,15 +579,7 @@ def store_batch(
         )
         trip = _LiveState.of(getattr(opened_trip, c.key) for c in _LIVE_COLUMNS)
         opened = True
-        session.execute(
-            update(StreamSample)
-            .where(
-                StreamSample.vehicle_id == vehicle_id,
-                StreamSample.feeder_id == header.feeder,
-                StreamSample.seq.in_([s.seq for s in new]),
-            )
-            .values(trip_id=trip.id)
-        )
+        _give_trip(session, vehicle_id, header.feeder, [s.seq for s in new], trip.id)
     if trip is not None:
         _update_trip(session, trip, new, header, driver_id, policy, now, dispatch, publish)
     return StoreResult(
@@ -568,6 +590,48 @@ def store_batch(
         trip_id=trip.id if trip is not None else None,
         opened=opened,
     )
+
+
+def _advance(trip: _LiveState, new: list[StreamSampleIn], now: datetime) -> dict[str, Any]:
+    """Module docstring, step 4: ``trip`` moved on by its ``new`` samples (``last_sample_unix_s``,
+    ``engine_off_since_unix_s``) and the values its row's UPDATE sets (``samples_received`` as the count to add)."""
+    before = trip.last_sample_unix_s
+    latest = max(s.t for s in new)
+    trip.last_sample_unix_s = latest if before is None else max(before, latest)
+    off = trip.engine_off_since_unix_s
+    for s in sorted(new, key=lambda s: (s.t, s.seq)):
+        if _running(s.values):
+            off = None
+        elif s.values.get("rpm") == 0.0 and off is None:
+            off = s.t
+    trip.engine_off_since_unix_s = off
+    return {
+        "samples_received": len(new),
+        "last_sample_at": now,
+        "last_sample_unix_s": trip.last_sample_unix_s,
+        "duration_s": max(0.0, trip.last_sample_unix_s - trip.started_at.timestamp()),
+        "engine_off_since_unix_s": off,
+    }
+
+
+def _next_step(
+    trip: _LiveState, before: float | None, header: StreamHeader, policy: StreamPolicy, now: datetime
+) -> tuple[str, str | None]:
+    """Module docstring, step 5, for ``trip`` after a batch (its last sample time was ``before``): ``("close",
+    reason)``, ``("minutes", None)`` (a minute closed: score it live) or ``("none", None)``."""
+    off = trip.engine_off_since_unix_s
+    if header.end:
+        return "close", "the feeder ended the session"
+    if off is not None and trip.last_sample_unix_s - off >= policy.engine_off_s:
+        return "close", "engine off"
+    closed = _closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
+    last_end = trip.started_at.timestamp() + closed * policy.minute_s
+    if (
+        closed > _closed_minutes(trip.started_at, before, policy)
+        and now.timestamp() - last_end <= policy.max_minute_age_s
+    ):
+        return "minutes", None
+    return "none", None
 
 
 def _update_trip(
@@ -586,42 +650,208 @@ def _update_trip(
     before = trip.last_sample_unix_s
     values: dict[str, Any] = {}
     if new:
-        latest = max(s.t for s in new)
-        trip.last_sample_unix_s = latest if before is None else max(before, latest)
-        off = trip.engine_off_since_unix_s
-        for s in sorted(new, key=lambda s: (s.t, s.seq)):
-            if _running(s.values):
-                off = None
-            elif s.values.get("rpm") == 0.0 and off is None:
-                off = s.t
-        trip.engine_off_since_unix_s = off
-        values = {
-            "samples_received": _TRIPS.c.samples_received + len(new),
-            "last_sample_at": now,
-            "last_sample_unix_s": trip.last_sample_unix_s,
-            "duration_s": max(0.0, trip.last_sample_unix_s - trip.started_at.timestamp()),
-            "engine_off_since_unix_s": off,
-        }
+        values = _advance(trip, new, now)
+        values["samples_received"] = _TRIPS.c.samples_received + values["samples_received"]
     if driver_id is not None and trip.driver_id != driver_id:
         values["driver_id"] = trip.driver_id = driver_id
     if values:
         session.execute(update(_TRIPS).where(_TRIPS.c.id == trip.id).values(**values))
-    off = trip.engine_off_since_unix_s
-    if header.end:
-        reason = "the feeder ended the session"
-    elif off is not None and trip.last_sample_unix_s - off >= policy.engine_off_s:
-        reason = "engine off"
-    else:
-        closed = _closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
-        last_end = trip.started_at.timestamp() + closed * policy.minute_s
-        if (
-            closed > _closed_minutes(trip.started_at, before, policy)
-            and now.timestamp() - last_end <= policy.max_minute_age_s
-        ):
-            _queue_live_minutes(session, trip.id, dispatch)
+    step, reason = _next_step(trip, before, header, policy, now)
+    if step == "minutes":
+        _queue_live_minutes(session, trip.id, dispatch)
+    if step != "close":
         return
     row = session.get(Trip, trip.id, populate_existing=True)  # the UPDATE above is not in a loaded object
     close_live_trip(session, row, reason, dispatch=dispatch, publish=publish)
+
+
+# ------------------------------------------------------------------------------------------ group store (PostgreSQL)
+# The parameters go in binary (``%b``): an array of texts in the text format costs the client ≈ 20 µs an element
+# to quote, in binary ≈ 1 µs.
+
+#: the items' vehicle tokens and live trips: the trips locked in id order, a trip locked by someone else skipped
+#: (its batch takes the per-batch path and waits there), so the group never waits for a row lock
+_GROUP_LOCK = (
+    "SELECT k.i, a.id, a.vehicle_id, a.fleet_id, a.last_used_at, "
+    "t.id, t.started_at, t.last_sample_unix_s, t.engine_off_since_unix_s, t.driver_id "
+    "FROM unnest(%b::text[], %b::text[], %b::bigint[]) WITH ORDINALITY AS k(h, f, s, i) "
+    "JOIN api_tokens a ON a.token_hash = k.h "
+    "JOIN trips t ON t.vehicle_id = a.vehicle_id AND t.feeder_id = k.f AND t.feeder_session = k.s AND t.live "
+    "WHERE a.revoked_at IS NULL AND a.vehicle_id IS NOT NULL "
+    "ORDER BY t.id FOR NO KEY UPDATE OF t SKIP LOCKED"
+)
+_GROUP_INSERT = (
+    "INSERT INTO stream_samples (vehicle_id, feeder_id, seq, session, unix_s, data, trip_id) "
+    "SELECT s.v, s.f, s.seq, s.session, s.unix_s, CAST(s.data AS JSON), s.trip "
+    "FROM unnest(%b::int[], %b::text[], %b::bigint[], %b::bigint[], %b::float8[], %b::text[], %b::int[]) "
+    "AS s(v, f, seq, session, unix_s, data, trip) "
+    "ON CONFLICT (vehicle_id, feeder_id, seq) DO NOTHING RETURNING vehicle_id, feeder_id"
+)
+_GROUP_UPDATE = (
+    "UPDATE trips AS t SET samples_received = t.samples_received + u.n, last_sample_at = %s, "
+    "last_sample_unix_s = u.last, duration_s = u.duration, engine_off_since_unix_s = u.off, updated_at = %s "
+    "FROM unnest(%b::int[], %b::int[], %b::float8[], %b::float8[], %b::float8[]) AS u(id, n, last, duration, off) "
+    "WHERE t.id = u.id"
+)
+#: a token's last use, at most once a minute (as app.services.auth), skipped when another transaction has its row
+_GROUP_TOKENS = (
+    "UPDATE api_tokens SET last_used_at = %s WHERE id IN "
+    "(SELECT id FROM api_tokens WHERE id = ANY(%b::int[]) FOR NO KEY UPDATE SKIP LOCKED)"
+)
+
+#: a ``score_live_minutes`` job for each trip that has none queued (as :func:`_queue_live_minutes`, under the
+#: trip's lock)
+_GROUP_JOBS = (
+    "INSERT INTO jobs (kind, trip_id, status, attempts, created_at, updated_at) "
+    "SELECT %s, u.id, 'queued', 0, %s, %s FROM unnest(%b::int[]) AS u(id) "
+    "WHERE NOT EXISTS (SELECT 1 FROM jobs j WHERE j.trip_id = u.id AND j.kind = %s AND j.status = 'queued') "
+    "RETURNING id"
+)
+
+#: an item of :func:`store_group` that the per-batch path (:func:`store_batch`) has to take
+FALLBACK = None
+
+
+@dataclass
+class GroupItem:
+    """One batch for :func:`store_group`: the hash of its vehicle token and the batch."""
+
+    token_hash: str
+    batch: Batch
+
+
+def _common(batch: Batch) -> bool:
+    """A batch :func:`store_group` may take: samples, no end of the session, no driver named."""
+    return bool(batch.samples) and not batch.header.end and batch.header.driver_id is None
+
+
+def store_group(
+    conn,
+    items: Sequence[GroupItem],
+    *,
+    policy: StreamPolicy | None = None,
+    admit: Callable[[int, int], Exception | None] | None = None,
+    dispatch: Dispatch | None = None,
+    now: datetime | None = None,
+) -> list[StoreResult | Exception | None]:
+    """The common batches of several vehicles stored in one transaction of the psycopg connection ``conn``,
+    committed before this returns (PostgreSQL; group commit).
+
+    Per item: its :class:`StoreResult` (committed), an exception to answer (``admit(index, token_id)``'s: the
+    rate limit) or :data:`FALLBACK` — the batch is left to :func:`store_batch` (in a transaction of its own):
+    whatever is not the common case of a live trip taking new samples (no token or a revoked one, no live trip
+    yet, the end of a session, a driver, a number stored before, an engine off for long, the trip's row locked
+    by another transaction). Nothing of a FALLBACK item is stored here, and a stored
+    item did exactly what :func:`store_batch` would have: the same rows, the same trip columns, one commit.
+    Round trips: the tokens and trips (locked), one INSERT of all the samples, one UPDATE of all the trips,
+    (once a minute per token) its last use, (once a minute per trip) the ``score_live_minutes`` jobs, handed to
+    ``dispatch(job_id)`` once committed, the commit. A database error is raised (nothing committed, or the
+    commit's fate unknown: a batch sent again is acknowledged again, not stored twice).
+    """
+    policy = policy or StreamPolicy()
+    now = now or utcnow()
+    out: list[StoreResult | Exception | None] = [FALLBACK] * len(items)
+    todo = [i for i, item in enumerate(items) if _common(item.batch)]
+    admitted: set[int] = set()
+    for _attempt in range(3):  # each try that has to be repeated leaves at least one item out
+        if not todo:
+            break
+        todo = _store_group_once(conn, items, todo, policy, admit, admitted, dispatch, now, out)
+    return out
+
+
+def _store_group_once(conn, items, todo, policy, admit, admitted, dispatch, now, out) -> list[int]:
+    """One try of :func:`store_group` over the indices ``todo``: committed (returns []), or rolled back because
+    some batch's numbers were stored before (those items left as FALLBACK; returns the others, to try again)."""
+    with conn.cursor() as cur:
+        cur.execute(
+            _GROUP_LOCK,
+            (
+                [items[i].token_hash for i in todo],
+                [items[i].batch.header.feeder for i in todo],
+                [items[i].batch.header.session for i in todo],
+            ),
+        )
+        taken: dict[int, tuple] = {}
+        keys: set[tuple[int, str]] = set()
+        for k, token_id, vehicle_id, _fleet_id, last_used, *live in cur.fetchall():
+            i = todo[k - 1]
+            key = (vehicle_id, items[i].batch.header.feeder)
+            if key in keys or i in taken:  # two batches of one feeder: the other takes the per-batch path
+                continue
+            keys.add(key)
+            taken[i] = (key, token_id, last_used, _LiveState(*live))
+        rows: tuple[list, ...] = ([], [], [], [], [], [], [])
+        trips: tuple[list, ...] = ([], [], [], [], [])
+        tokens: list[int] = []
+        minutes: list[int] = []
+        kept: list[int] = []
+        for i, (key, token_id, last_used, trip) in taken.items():
+            batch = items[i].batch
+            before = trip.last_sample_unix_s
+            values = _advance(trip, batch.samples, now)
+            step = _next_step(trip, before, batch.header, policy, now)[0]
+            if step == "close":
+                continue  # the per-batch path closes the trip
+            if admit is not None and i not in admitted:
+                admitted.add(i)
+                refused = admit(i, token_id)
+                if refused is not None:
+                    out[i] = refused
+                    continue
+            kept.append(i)
+            if step == "minutes":
+                minutes.append(trip.id)
+            header = batch.header
+            for s in batch.samples:
+                rows[0].append(key[0])
+                rows[1].append(header.feeder)
+                rows[2].append(s.seq)
+                rows[3].append(header.session)
+                rows[4].append(s.t)
+                rows[5].append(_ENCODE(s.values))
+                rows[6].append(trip.id)
+            for column, value in zip(
+                trips,
+                (
+                    trip.id,
+                    values["samples_received"],
+                    values["last_sample_unix_s"],
+                    values["duration_s"],
+                    values["engine_off_since_unix_s"],
+                ),
+                strict=True,
+            ):
+                column.append(value)
+            if last_used is None or now - last_used > LAST_USED_RESOLUTION:
+                tokens.append(token_id)
+        if not kept:
+            conn.rollback()
+            return []
+        cur.execute(_GROUP_INSERT, rows)
+        stored: dict[tuple[int, str], int] = {}
+        for key in cur.fetchall():
+            stored[key] = stored.get(key, 0) + 1
+        seen_before = [i for i in kept if stored.get(taken[i][0], 0) != len(items[i].batch.samples)]
+        if seen_before:  # a resend: its numbers need the per-batch path's comparison
+            conn.rollback()
+            return [i for i in kept if i not in seen_before]
+        cur.execute(_GROUP_UPDATE, (now, now, *trips))
+        if tokens:
+            cur.execute(_GROUP_TOKENS, (now, tokens))
+        jobs = []
+        if minutes:
+            cur.execute(_GROUP_JOBS, (SCORE_LIVE_MINUTES, now, now, minutes, SCORE_LIVE_MINUTES))
+            jobs = [job_id for (job_id,) in cur.fetchall()]
+    conn.commit()
+    if dispatch is not None:
+        for job_id in jobs:
+            dispatch(job_id)
+    for i in kept:
+        seqs = [s.seq for s in items[i].batch.samples]  # ascending (parse_batch): one range when unbroken
+        acked = [[seqs[0], seqs[-1]]] if seqs[-1] - seqs[0] == len(seqs) - 1 else ranges(seqs)
+        out[i] = StoreResult(acked=acked, stored=len(seqs), already=0, ignored=0, trip_id=taken[i][3].id)
+    return []
 
 
 def trip_sample_rows(

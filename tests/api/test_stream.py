@@ -331,3 +331,36 @@ def test_a_websocket_message_over_the_tokens_rate_limit_is_a_429_with_its_wait_a
         ws.send_text(body(samples(11, 5, t0), HEADER).decode())  # still open: answered again, still 429
         assert json.loads(ws.receive_text())["status"] == 429
     assert [s for _, s, _, _ in stored(session_factory)] == list(range(1, 11))
+
+
+@pytest.mark.parametrize(
+    "migrated_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)
+def test_on_postgresql_the_common_batches_of_posts_and_websockets_go_through_the_group_commit(
+    client, tenant, session_factory
+):
+    t0 = time.time() - 30
+    other = {**HEADER, "feeder": "second-feeder"}
+    assert post(client, tenant, body(samples(1, 10, t0), HEADER)).json() == {"acked": [[1, 10]]}  # opens
+    writer = client.app.state.stream_writer
+    assert writer.stored == 0  # opening the trip is the per-batch path's
+    assert post(client, tenant, body(samples(11, 10, t0), HEADER), gzip_it=True).json() == {
+        "acked": [[11, 20]]
+    }
+    with client.websocket_connect("/api/v1/stream/ws", headers=tenant.auth("vehicle")) as ws:
+        ws.send_bytes(gzip.compress(body(samples(21, 10, t0), HEADER)))
+        assert json.loads(ws.receive_text()) == {"acked": [[21, 30]]}
+        ws.send_text(body(samples(1, 5, t0), other).decode())  # another feeder's first batch: a trip opened
+        assert json.loads(ws.receive_text()) == {"acked": [[1, 5]]}
+        ws.send_text(body(samples(25, 10, t0), HEADER).decode())  # a resend in part: the per-batch path
+        assert json.loads(ws.receive_text()) == {"acked": [[25, 34]]}
+        ws.send_text(body(samples(35, 10, t0), HEADER).decode())
+        assert json.loads(ws.receive_text()) == {"acked": [[35, 44]]}
+    assert writer.stored == 3
+    rows = stored(session_factory)
+    assert [(f, s) for f, s, _, _ in rows] == [(HEADER["feeder"], k) for k in range(1, 45)] + [
+        ("second-feeder", k) for k in range(1, 6)
+    ]
+    with session_factory() as session:
+        trips = {t.feeder_id: t for t in session.scalars(select(Trip))}
+    assert trips[HEADER["feeder"]].samples_received == 44 and trips["second-feeder"].samples_received == 5

@@ -41,8 +41,8 @@ def server_factory(database_url, tmp_path):
         server.stop()
 
 
-def _feed(args: list[str], state_dir) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+def _feed(args: list[str], state_dir, **env_vars: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **env_vars}
     cmd = [
         *MAIN,
         "feed",
@@ -252,4 +252,41 @@ def test_a_replayed_capture_survives_a_10_s_network_cut_and_is_stored_exactly_on
         and e["queued"] >= len(expected) - at_cut
         for e in events
     ), [(e.get("decoded"), e.get("queued"), e.get("server")) for e in events if e["event"] == "progress"]
+    _assert_stored_exactly_once(session_factory, tenant.vehicle_id, expected)
+
+
+@ON_POSTGRESQL
+def test_over_a_websocket_a_replayed_capture_survives_a_network_cut_and_is_stored_exactly_once(
+    server_factory, tenant, session_factory, tmp_path, expected
+):
+    """The feeder on the WebSocket (``ECOLEAF_FEED_TRANSPORT=ws``; the server's group commit on PostgreSQL): an
+    answer the server sent for a committed batch is swallowed and the address refuses for 2 s; the batch sent
+    again is acknowledged again, not stored twice, and nothing acknowledged is lost."""
+    from tests.feeder.tcp_proxy import TcpProxy
+
+    server = server_factory().start()
+    with TcpProxy(server.port) as proxy:
+        feeder = _feed(
+            ["--server", proxy.url, "--token", tenant.tokens["vehicle"], "--log", str(CAPTURE), "--speed",
+             "100x", "--batch-s", "0.5"],
+            tmp_path / "feeder",
+            ECOLEAF_FEED_TRANSPORT="ws",
+        )  # fmt: skip
+        try:
+            _wait_stored(session_factory, tenant.vehicle_id, 1000, feeder, 120)
+            swallowed = proxy.cut()
+            at_cut = len(_stored(session_factory, tenant.vehicle_id))
+            time.sleep(2.0)
+            proxy.restore()
+            out, err = feeder.communicate(timeout=180)
+        finally:
+            _stop(feeder)
+    # a WebSocket text frame from the server (FIN + text opcode, unmasked): the acknowledgement, not a POST's answer
+    assert swallowed and proxy.swallowed[:1] == b"\x81" and b'{"acked"' in proxy.swallowed, proxy.swallowed
+    assert feeder.returncode == 0, err[-2000:]
+    assert 1000 <= at_cut < len(expected)
+    events = [json.loads(line) for line in out.splitlines()]
+    assert events[-1]["event"] == "done" and events[-1]["queued"] == 0 and events[-1]["quarantined"] == 0
+    assert events[-1]["decoded"] == len(expected)
+    assert any(e["event"] == "problem" and "retrying with backoff" in e["message"] for e in events)
     _assert_stored_exactly_once(session_factory, tenant.vehicle_id, expected)

@@ -3,21 +3,28 @@ durably and once (docs/api.md "Streaming")."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import logging
+import queue
+import threading
+from collections import defaultdict
 
-from fastapi import APIRouter, Request, WebSocket
+from fastapi import APIRouter, FastAPI, Request, WebSocket
+from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import get_principal, principal_from_token
+from app.api.deps import _bearer_token, get_principal, principal_from_token
 from app.api.errors import DATABASE_RETRY_AFTER_S, database_unavailable, problem_response
 from app.api.uploads import inflate_gzip
-from app.db import unit_of_work
+from app.db import CONNECT_TIMEOUT_S, unit_of_work
 from app.errors import (
     AppError,
     Forbidden,
     PayloadTooLarge,
     ServiceUnavailable,
+    TooManyRequests,
     Unauthorized,
     UnprocessableContent,
 )
@@ -28,6 +35,10 @@ from app.services import stream
 from app.services.auth import Principal
 from app.services.live import warm_up_in_background
 from app.services.live_events import publisher_for
+from app.services.security import TOKEN_PREFIX, hash_token
+
+log = logging.getLogger(__name__)
+_ENCODE = json.JSONEncoder(separators=(",", ":")).encode
 
 router = APIRouter(prefix="/api/v1", tags=["streaming"])
 
@@ -133,6 +144,184 @@ def authenticate_and_store(request: Request, body: bytes, authenticate=get_princ
     return _stored(result)
 
 
+class StreamWriter:
+    """Group commit (PostgreSQL): the batches that reach one API process while a transaction is running are stored
+    together in the next one, by one thread on one psycopg connection of its own
+    (:func:`app.services.stream.store_group`: a handful of statements and one commit for the whole group, no
+    SQLAlchemy, no thread hand-off per batch). Each batch is answered once that transaction committed, so an
+    acknowledged sample is still a committed one; a batch that is not the common case (no live trip yet, the
+    end of a session, a resend, a minute to score, a bad body or token...) or any database error is left to the
+    per-batch path (:func:`authenticate_and_store`), which answers exactly as before.
+
+    The thread and its connection start with the first batch and end after :data:`IDLE_S` without one.
+    """
+
+    #: most batches in one transaction, and most bytes of their bodies
+    MAX_GROUP = 200
+    MAX_GROUP_BYTES = 4 << 20
+    IDLE_S = 2.0
+
+    def __init__(self, conninfo: str, policy: stream.StreamPolicy, rate_limiter, dispatch) -> None:
+        self.conninfo = conninfo
+        self.policy = policy
+        self.rate_limiter = rate_limiter
+        self.dispatch = dispatch
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self.stored = 0  # batches committed by the group commit (tests, diagnostics)
+
+    async def store(self, token: str, body: bytes) -> stream.StoreResult | Exception | None:
+        """The batch ``body`` of the bearer ``token``: its result once committed, the problem to answer (429),
+        or None: take the per-batch path."""
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        with self._lock:
+            self._queue.put((token, body, loop, future))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="ecoleaf-stream-writer", daemon=True)
+                self._thread.start()
+        return await future
+
+    def _run(self) -> None:
+        conn = None
+        try:
+            while True:
+                try:
+                    work = [self._queue.get(timeout=self.IDLE_S)]
+                except queue.Empty:
+                    with self._lock:
+                        if self._queue.empty():
+                            self._thread = None
+                            return
+                    continue
+                size = len(work[0][1])
+                while len(work) < self.MAX_GROUP and size < self.MAX_GROUP_BYTES:
+                    try:
+                        work.append(self._queue.get_nowait())
+                    except queue.Empty:
+                        break
+                    size += len(work[-1][1])
+                try:
+                    outcomes, conn = self._store(work, conn)
+                except Exception:  # a bug here must not strand the batches: the per-batch path takes them
+                    log.exception("the stream's group commit failed")
+                    outcomes = [stream.FALLBACK] * len(work)
+                settle: dict[asyncio.AbstractEventLoop, list] = defaultdict(list)
+                for (_token, _body, loop, future), outcome in zip(work, outcomes, strict=True):
+                    settle[loop].append((future, outcome))
+                for loop, answers in settle.items():
+                    try:
+                        loop.call_soon_threadsafe(_settle, answers)
+                    except RuntimeError:  # that event loop has closed: nobody waits for these answers
+                        pass
+        finally:
+            with self._lock:
+                if self._thread is threading.current_thread():
+                    self._thread = None  # the next batch starts another
+            if conn is not None:
+                conn.close()
+
+    def _store(self, work: list, conn):
+        """(The outcome of each batch of ``work``, the connection to use next)."""
+        outcomes: list = [stream.FALLBACK] * len(work)
+        items: list[stream.GroupItem] = []
+        index: list[int] = []
+        for n, (token, body, _loop, _future) in enumerate(work):
+            if not token.startswith(TOKEN_PREFIX):
+                continue
+            try:
+                batch = stream.parse_batch(body)
+            except Exception:  # noqa: BLE001 - the per-batch path authenticates first, then refuses the body
+                batch = None
+            if batch is not None:
+                items.append(stream.GroupItem(hash_token(token), batch))
+                index.append(n)
+        if not items:
+            return outcomes, conn
+
+        def admit(_k: int, token_id: int) -> Exception | None:
+            wait_s = self.rate_limiter.check(("token", token_id))
+            if wait_s is None:
+                return None
+            return TooManyRequests(
+                "Too many requests for this token; slow down.", headers={"Retry-After": str(int(wait_s))}
+            )
+
+        try:
+            if conn is None or conn.closed:
+                import psycopg
+
+                conn = psycopg.connect(self.conninfo)
+            results = stream.store_group(conn, items, policy=self.policy, admit=admit, dispatch=self.dispatch)
+        except Exception as exc:  # noqa: BLE001 - the per-batch path stores (or refuses) these batches as ever
+            log.warning(
+                "group commit failed (%s: %s); the batches take the per-batch path", type(exc).__name__, exc
+            )
+            if conn is not None:
+                conn.close()
+            return outcomes, None
+        for n, result in zip(index, results, strict=True):
+            outcomes[n] = result
+            self.stored += isinstance(result, stream.StoreResult)
+        return outcomes, conn
+
+
+def _settle(answers: list) -> None:
+    for future, outcome in answers:
+        if not future.done():  # not cancelled (the client left)
+            future.set_result(outcome)
+
+
+_writers_lock = threading.Lock()
+
+
+def psycopg_conninfo(url) -> str:
+    """A psycopg connection string of the SQLAlchemy PostgreSQL URL ``url`` (its query kept: the schema's
+    ``options``), with the engine's connect timeout unless it sets one."""
+    url = make_url(url).set(drivername="postgresql")
+    if "connect_timeout" not in url.query:
+        url = url.update_query_dict({"connect_timeout": str(CONNECT_TIMEOUT_S)})
+    return url.render_as_string(hide_password=False)
+
+
+def stream_writer(app: FastAPI) -> StreamWriter | None:
+    """The app's :class:`StreamWriter` (PostgreSQL; None on SQLite or with ``app.state.stream_group_commit``
+    False)."""
+    writer = getattr(app.state, "stream_writer", None)
+    if writer is not None or not getattr(app.state, "stream_group_commit", True):
+        return writer
+    with _writers_lock:
+        writer = getattr(app.state, "stream_writer", None)
+        if writer is None:
+            engine = app.state.session_factory.kw["bind"]
+            if engine.dialect.name != "postgresql":
+                app.state.stream_group_commit = False
+                return None
+            writer = StreamWriter(
+                psycopg_conninfo(engine.url),
+                stream.StreamPolicy.from_settings(app.state.settings),
+                app.state.rate_limiter,
+                app.state.executor.submit,
+            )
+            app.state.stream_writer = writer
+    return writer
+
+
+async def store_body(request: Request, body: bytes, authenticate=get_principal) -> stream.StoreResult:
+    """A batch's ``body`` stored and committed: by the group commit when it can (:class:`StreamWriter`), else by
+    :func:`authenticate_and_store` in a worker thread (``authenticate`` as there)."""
+    writer = stream_writer(request.app)
+    token = _bearer_token(request)
+    if writer is not None and token is not None:
+        outcome = await writer.store(token, body)
+        if isinstance(outcome, Exception):
+            raise outcome
+        if outcome is not None:
+            return outcome
+    return await run_in_threadpool(authenticate_and_store, request, body, authenticate)
+
+
 @router.post(
     "/stream",
     response_model=StreamAck,
@@ -144,12 +333,14 @@ async def post_stream(request: Request) -> StreamAck:
     """Store the batch's new samples durably (committed before this answer) and acknowledge every sequence
     number of the batch that is stored; a resend is acknowledged again without being stored twice.
 
-    The body is read first (bounded: 413), then one worker thread authenticates the caller, parses and stores
-    the batch in one transaction with one connection, returned before the answer — so a thousand feeders whose
-    bodies are on their way hold no connection, and a request costs one thread hand-off and one commit.
+    The body is read first (bounded: 413), then stored by :func:`store_body`: on PostgreSQL with the other
+    batches arriving meanwhile in one transaction (:class:`StreamWriter`), else — and for whatever is not the
+    common case — by one worker thread that authenticates the caller, parses and stores the batch in one
+    transaction with one connection; either commits before the answer, and a thousand feeders whose bodies are
+    on their way hold no connection.
     """
     body = await read_stream_body(request, request.app.state.settings.stream_max_batch_bytes)
-    result = await run_in_threadpool(authenticate_and_store, request, body)
+    result = await store_body(request, body)
     return StreamAck(acked=[(a, b) for a, b in result.acked])
 
 
@@ -199,7 +390,8 @@ async def stream_websocket(websocket: WebSocket) -> None:
     and stored in one transaction committed before its answer — so a revoked token is refused at its next
     message (401, then the socket is closed with 1008), and a refused batch (409, 413, 422) or an unavailable
     database (503) leaves the socket open for the next one. No per-request routing, middleware or response
-    object: the cost of a batch is little more than storing it.
+    object, and on PostgreSQL the group commit (:func:`store_body`): the cost of a batch is little more than
+    parsing it.
     """
     try:
         await run_in_threadpool(authenticate_vehicle, websocket, _bearer_only)
@@ -214,12 +406,12 @@ async def stream_websocket(websocket: WebSocket) -> None:
             return
         try:
             body = _ws_body(message, limit)
-            result = await run_in_threadpool(authenticate_and_store, websocket, body, _bearer_only)
+            result = await store_body(websocket, body, _bearer_only)
             answer = {"acked": result.acked}
             STREAM_SAMPLES.inc(sum(last - first + 1 for first, last in result.acked))
         except Exception as exc:  # noqa: BLE001 - a refusal is the answer; _ws_problem raises anything else
             answer = _ws_problem(exc)
-        await websocket.send_text(json.dumps(answer, separators=(",", ":")))
+        await websocket.send_text(_ENCODE(answer))
         if answer.get("status") == Unauthorized.status:
             await websocket.close(code=1008)  # policy violation: the token is no longer valid
             return
