@@ -123,21 +123,33 @@ def backend(request: pytest.FixtureRequest) -> str:
 
 
 @pytest.fixture(scope="session", params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
-def migrated_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> str:
+def migrated_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """One database per backend per session, built by running the migrations to head."""
     url = empty_database_url(request.param, tmp_path_factory.mktemp("db"), request)
     migrate(url)
-    return url
+    yield url
+    engine = _truncate_engines.pop(url, None)
+    if engine is not None:
+        engine.dispose()
+
+
+#: PostgreSQL engines of :func:`_truncate`, one per session database: a new connection after every test would
+#: cost more than the DELETEs (SQLite's are opened afresh: a file connection is nearly free)
+_truncate_engines: dict = {}
 
 
 def _truncate(url: str) -> None:
-    engine = make_engine(url)
+    if url.startswith("sqlite"):
+        engine = make_engine(url)
+    elif (engine := _truncate_engines.get(url)) is None:
+        engine = _truncate_engines[url] = make_engine(url)  # pre-pinged: a restarted server is no problem
     try:
         with engine.begin() as conn:  # DELETE, not TRUNCATE: far cheaper on PostgreSQL for tiny tables
             for table in reversed(Base.metadata.sorted_tables):
                 conn.execute(table.delete())
     finally:
-        engine.dispose()
+        if url.startswith("sqlite"):
+            engine.dispose()
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ csrf = session_csrf(client)                                   # for unsafe cooki
 
 from __future__ import annotations
 
+import functools
 import re
 
 from app.db import unit_of_work
@@ -20,9 +21,16 @@ _FORM_TOKEN = re.compile(r'action="/login">\s*<input type="hidden" name="csrf_to
 _META_TOKEN = re.compile(r'<meta name="csrf-token" content="([^"]+)">')
 
 
+@functools.lru_cache(maxsize=16)
+def _password_hash(password: str) -> str:
+    """One argon2id hash per password for the whole run: a hash costs about half a second of CPU by design, and
+    every sign-in still verifies the stored hash for real (a salt shared by test users changes nothing)."""
+    return hash_password(password)
+
+
 def give_password(session_factory, email: str, password: str = PASSWORD) -> None:
     with unit_of_work(session_factory) as session:
-        tenancy.user_by_email(session, email).password_hash = hash_password(password)
+        tenancy.user_by_email(session, email).password_hash = _password_hash(password)
 
 
 def login_form_token(client) -> str:

@@ -11,6 +11,7 @@ also at 390×844).
 from __future__ import annotations
 
 import base64
+import functools
 import io
 import json
 import os
@@ -90,6 +91,15 @@ def _csv(trace) -> bytes:
     return buffer.getvalue().encode()
 
 
+@functools.cache
+def _synthetic_csv(road: str, seed: int, level: float, profile: str) -> bytes:
+    """A roster driver's synthetic trip as CSV bytes, made once for the run: the traces are seeded, so every
+    test's fleet uploads the very bytes it would have made itself (the 4 tests x 2 databases share them)."""
+    from app.services.demo import _synthetic_trace
+
+    return _csv(_synthetic_trace(road, seed, level, profile=profile, duration_s=TRIP_S))
+
+
 @pytest.fixture
 def fleet(tenant, session_factory, settings) -> Fleet:
     """The demo-like fleet (module docstring), every trip scored; request it before ``live_server``."""
@@ -100,7 +110,6 @@ def fleet(tenant, session_factory, settings) -> Fleet:
     from app.models import Driver, Vehicle
     from app.models import Fleet as FleetRow
     from app.services import tenancy, trips
-    from app.services.demo import _synthetic_trace
 
     storage = trips.Storage(BlobStore(settings.blob_dir), settings.trace_dir)
     midnight = datetime.combine(datetime.now(UTC).date(), time(0, 0), tzinfo=UTC)
@@ -115,15 +124,12 @@ def fleet(tenant, session_factory, settings) -> Fleet:
             driver.name = name
             for j in range(TRIPS_PER_DRIVER):
                 road = ROADS[(k + j) % len(ROADS)]
-                trace = _synthetic_trace(
-                    road, 500 + 10 * k + j, level, profile=vehicles[vi].profile, duration_s=TRIP_S
-                )
                 days_before = 7 * (TRIPS_PER_DRIVER - 1 - j) + (k + 3 * j) % 7
                 result = trips.accept_upload(
                     session,
                     storage,
                     vehicle=vehicles[vi],
-                    data=_csv(trace),
+                    data=_synthetic_csv(road, 500 + 10 * k + j, level, vehicles[vi].profile),
                     filename=f"{name.split()[0].lower()}-{j + 1}-{road}.csv",
                     driver=driver,
                     started_at=midnight - timedelta(days=days_before, hours=-7 - k % 11),
@@ -490,6 +496,8 @@ def test_an_upload_from_the_page_is_read_and_scored(fleet, live_server, tmp_path
             page.dispatch_event("#dropzone", "drop", {"dataTransfer": drop})
             scored = page.locator('.upload-result[data-filename="dropped-rural.csv"][data-status="scored"]')
             scored.wait_for(timeout=120_000)
+            # uploads.js marks the result scored, then fetches the summary and appends the leaves to the verdict
+            scored.locator(".upload-verdict", has_text="Leaves:").wait_for(timeout=30_000)
             verdict = scored.locator(".upload-verdict").inner_text()
             steps = scored.locator(".upload-steps li.is-done").all_inner_texts()
             trip_href = scored.locator(".upload-verdict a").get_attribute("href")

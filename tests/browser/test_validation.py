@@ -11,6 +11,7 @@ docs/img/validation.png (the vehicle's validation page at 1280×800).
 
 from __future__ import annotations
 
+import functools
 import io
 from datetime import UTC, datetime, timedelta
 
@@ -43,6 +44,13 @@ def _csv(trace: pd.DataFrame) -> bytes:
     return buffer.getvalue().encode()
 
 
+@functools.cache
+def _urban_csv(seed: int) -> bytes:
+    """A seeded urban trip's CSV bytes, made once for the run (the 2 tests x 2 databases upload the same)."""
+    trace, _ = make_trip("urban", TRIP_S, rng=np.random.default_rng(seed))
+    return _csv(trace)
+
+
 def _pems_csv(record: pd.DataFrame) -> bytes:
     lines = ["Time;GPS speed;CO2;CO", "s;km/h;g/s;mg/s"]
     lines += [
@@ -70,12 +78,11 @@ def van(tenant, session_factory, settings) -> dict:
         driver = session.get(Driver, tenant.driver_id)
         ids = []
         for k, seed in enumerate(SEEDS + (21,)):
-            trace, _ = make_trip("urban", TRIP_S, rng=np.random.default_rng(seed))
             result = trips.accept_upload(
                 session,
                 storage,
                 vehicle=vehicle,
-                data=_csv(trace),
+                data=_urban_csv(seed),
                 filename=f"urban-{k + 1}.csv",
                 driver=driver,
                 started_at=start + timedelta(days=k, hours=k % 3),
