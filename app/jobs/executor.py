@@ -59,7 +59,8 @@ class InlineExecutor:
         self.settings = settings
 
     def start(self) -> None:
-        for job_id in reconcile(self.factory, (self.settings or get_settings()).job_lease_s):
+        settings = self.settings or get_settings()
+        for job_id in reconcile(self.factory, settings.job_lease_s, settings.job_max_attempts):
             run_job(self.factory, job_id, self.settings)
 
     def submit(self, job_id: int) -> None:
@@ -87,6 +88,7 @@ class LocalExecutor:
         self.workers = workers
         self.poll_s = poll_s
         self.lease_s = (settings or get_settings()).job_lease_s
+        self.max_attempts = (settings or get_settings()).job_max_attempts
         self.sweep_check_s = check_every_s(settings or get_settings())
         self._next_sweep_check = 0.0  # monotonic [s]
         self._queue: queue.Queue[int] = queue.Queue()
@@ -94,7 +96,7 @@ class LocalExecutor:
         self._threads: list[threading.Thread] = []
 
     def start(self) -> None:
-        for job_id in reconcile(self.factory, self.lease_s):
+        for job_id in reconcile(self.factory, self.lease_s, self.max_attempts):
             self._queue.put(job_id)
         self._next_sweep_check = time.monotonic() + self.sweep_check_s  # not while starting up
         for i in range(self.workers):
@@ -111,7 +113,7 @@ class LocalExecutor:
                 job_id = self._queue.get(timeout=self.poll_s)
             except queue.Empty:
                 try:
-                    requeue_expired(self.factory, self.lease_s)
+                    requeue_expired(self.factory, self.lease_s, self.max_attempts)
                     for queued in queued_job_ids(self.factory, limit=self.workers):
                         self._queue.put(queued)
                     self._schedule_sweep()

@@ -193,10 +193,12 @@ def requeue_expired(factory: sessionmaker[Session], lease_s: float, max_attempts
     return requeued
 
 
-def reconcile(factory: sessionmaker[Session], lease_s: float = 0.0) -> list[int]:
+def reconcile(
+    factory: sessionmaker[Session], lease_s: float = 0.0, max_attempts: int | None = None
+) -> list[int]:
     """At start-up: interrupted jobs (running, lease older than ``lease_s`` [s], see :func:`requeue_expired`) go
     back to queued; returns all queued job ids, oldest first."""
-    requeue_expired(factory, lease_s)
+    requeue_expired(factory, lease_s, max_attempts)
     with factory() as session:
         return list(session.scalars(select(Job.id).where(Job.status == "queued").order_by(Job.id)))
 
