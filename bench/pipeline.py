@@ -2,9 +2,11 @@
 
 The trips (``--trips``, default 100) are seeded synthetic one-hour drives of the diesel MPV from the demo's generator
 (urban, rural and highway in turn, driving styles from eco to harsh, GPS tracks), cached as CSV under
-``--cache-dir``. The server is tests/load_client.py's production layout: two uvicorn API processes and an
-``ecoleaf worker`` with two job threads, on PostgreSQL (``--database-url``, else a throwaway durable server made
-with the machine's ``initdb``, as bench/stream.py's, whose CPU is then counted too).
+``--cache-dir``. The server is tests/load_client.py's production layout: two uvicorn API processes and two
+``ecoleaf worker`` processes of one job thread each (``--job-processes``, ``--job-threads``: one CPU-bound job per
+process, as Celery's prefork pool runs them; two job threads in one process cost 20-25 % more CPU per job, the
+GIL's hand-offs), on PostgreSQL (``--database-url``, else a throwaway durable server made with the machine's
+``initdb``, as bench/stream.py's, whose CPU is then counted too).
 
 - **peer**: ``app.engine.pipeline.score_trip`` on each parsed trip in this process (the engine alone), with the
   eco library the job would give it (the candidates of the trips scored before, merged in memory): CPU seconds
@@ -12,7 +14,7 @@ with the machine's ``initdb``, as bench/stream.py's, whose CPU is then counted t
   beside it.
 - **phase 1, scoring**: every trip POSTed (one client, back to back) and scored; trips per minute from the first
   upload to the last trip scored, and the CPU seconds of the API processes (up to the last upload: after it they
-  only answer this script's status polls, printed apart), the worker and PostgreSQL per driving hour, as a ratio
+  only answer this script's status polls, printed apart), the workers and PostgreSQL per driving hour, as a ratio
   to the peer's (target: storage and jobs add < 20 %, a ratio < 1.20).
 - **phase 2, reads while scoring**: ``--read-trips`` more trips uploaded while two signed-in readers GET the
   overview (API), the trips list (API) and a trip's page in turn (0.1 s apart) until they are scored: p50/p99
@@ -139,6 +141,8 @@ def main() -> int:
     ap.add_argument(
         "--read-trips", type=int, default=20, help="one-hour trips scored in phase 2, under reads (>= 1)"
     )
+    ap.add_argument("--job-processes", type=int, default=2, help="`ecoleaf worker` processes")
+    ap.add_argument("--job-threads", type=int, default=1, help="job threads per worker process")
     ap.add_argument("--database-url", default=os.environ.get("ECOLEAF_BENCH_POSTGRES_URL"))
     ap.add_argument("--pg-port", type=int, default=54414, help="port of the throwaway PostgreSQL")
     ap.add_argument("--cache-dir", type=Path, default=Path(tempfile.gettempdir()) / "ecoleaf-bench-pipeline")
@@ -173,16 +177,20 @@ def main() -> int:
         give_password(make_session_factory(engine), "manager@bench-fleet.test")
         engine.dispose()
         pg_pid = int((pg.dir / "data" / "postmaster.pid").read_text().split()[0]) if pg else None
-        with production_stack(url, data_dir, processes=2, job_threads=2) as stack:
+        layout = {"processes": 2, "job_processes": args.job_processes, "job_threads": args.job_threads}
+        with production_stack(url, data_dir, **layout) as stack:
             recorder = Recorder()
             manager = tenant.auth("manager")
             with httpx.Client(base_url=stack.url, timeout=300) as client:
                 warm_ids = upload_all(client, tenant.tokens["vehicle"], tenant.driver_id, warm, Recorder())
                 wait_scored(client, manager, warm_ids, 600)
 
-                def cpu() -> list[float]:  # API processes, worker, PostgreSQL
-                    return [tree_cpu_seconds(pid) for pid in stack.pids] + [
-                        tree_cpu_seconds(pg_pid) if pg_pid else 0.0
+                def cpu() -> list[float]:  # API processes, workers, PostgreSQL
+                    workers = sum(tree_cpu_seconds(pid) for pid in stack.pids[1:])
+                    return [
+                        tree_cpu_seconds(stack.pids[0]),
+                        workers,
+                        tree_cpu_seconds(pg_pid) if pg_pid else 0.0,
                     ]
 
                 api_pids = stack.api_pids()
@@ -219,16 +227,17 @@ def main() -> int:
 
     ratio = (server_cpu / hours) / (engine_cpu / hours)
     pg_note = (
-        "API processes + worker + PostgreSQL" if pg else "API processes + worker (PostgreSQL not counted)"
+        "API processes + workers + PostgreSQL" if pg else "API processes + workers (PostgreSQL not counted)"
     )
     print(
+        f"layout: 2 API processes, {args.job_processes} worker process(es) x {args.job_threads} job thread(s); "
         f"machine: {os.cpu_count()} cores; load average {load0:.1f} at the start of phase 1, {load1:.1f} at its end; "
         f"API processes replaced by uvicorn's supervisor (a missed health check) in phases 1-2: {replaced}"
     )
     print(f"phase 1: {len(scored)} one-hour trips uploaded in {uploaded:.0f} s, all scored after {elapsed:.0f} s = "
           f"{60 * len(scored) / elapsed:.1f} trips per minute ({len(failed)} not scored: {failed or 'none'})")  # fmt: skip
     print(f"phase 1: CPU s per driving hour: API processes {parts[0] / hours:.3f} (up to the last upload; the "
-          f"status polls after it, {polls:.1f} CPU s, not counted), worker {parts[1] / hours:.3f}, "
+          f"status polls after it, {polls:.1f} CPU s, not counted), workers {parts[1] / hours:.3f}, "
           f"PostgreSQL {parts[2] / hours:.3f}")  # fmt: skip
     print(f"phase 1: {server_cpu:.1f} CPU s ({pg_note}) = {server_cpu / hours:.3f} CPU s per driving hour; ratio to "
           f"the engine alone {ratio:.2f} (target < 1.20: {'met' if ratio < 1.2 else 'MISSED'})")  # fmt: skip

@@ -36,7 +36,7 @@ MAIN = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(ma
 @dataclass(frozen=True)
 class Stack:
     url: str
-    pids: tuple[int, ...]  # the uvicorn supervisor (its API processes are its children) and the job worker
+    pids: tuple[int, ...]  # the uvicorn supervisor (its API processes are its children), then the job workers
 
     def cpu_seconds(self) -> float:
         return sum(tree_cpu_seconds(pid) for pid in self.pids)
@@ -48,23 +48,31 @@ class Stack:
 
 @contextmanager
 def production_stack(
-    database_url: str, data_dir: Path, *, processes: int = 2, job_threads: int = 2, **settings
+    database_url: str,
+    data_dir: Path,
+    *,
+    processes: int = 2,
+    job_processes: int = 1,
+    job_threads: int = 2,
+    **settings,
 ) -> Iterator[Stack]:
-    """``processes`` uvicorn API processes on one port and an ``ecoleaf worker --threads job_threads`` on the
-    same database and data folder; ``settings`` as ServerProcess's. The worker's log is ``data_dir``/../worker.log."""
+    """``processes`` uvicorn API processes on one port and ``job_processes`` × ``ecoleaf worker --threads
+    job_threads`` on the same database and data folder; ``settings`` as ServerProcess's. The workers' log is
+    ``data_dir``/../worker.log."""
     server = ServerProcess(database_url, data_dir, free_port(), processes=processes, workers=0, **settings)
     log = open(Path(data_dir).parent / "worker.log", "wb")  # noqa: SIM115 - closed below, after the worker
-    worker = None
+    workers: list[subprocess.Popen] = []
     try:
         server.start()  # first: the processes' imports (seconds of CPU each) do not compete for the cores
-        worker = subprocess.Popen(
-            [*MAIN, "worker", "--threads", str(job_threads)], cwd=ROOT, env=server.env, stdout=log, stderr=log
-        )
-        yield Stack(server.url, (server.proc.pid, worker.pid))
+        for _ in range(job_processes):
+            command = [*MAIN, "worker", "--threads", str(job_threads)]
+            workers.append(subprocess.Popen(command, cwd=ROOT, env=server.env, stdout=log, stderr=log))
+        yield Stack(server.url, (server.proc.pid, *(w.pid for w in workers)))
     finally:
         server.stop()
-        if worker is not None:
+        for worker in workers:
             worker.send_signal(signal.SIGTERM)
+        for worker in workers:
             try:
                 worker.wait(60)
             except subprocess.TimeoutExpired:

@@ -1,5 +1,5 @@
-"""A bounded load on the production layout: two uvicorn API processes behind one port and an ``ecoleaf worker``
-(tests/load_client.py), on PostgreSQL, for ``LOAD_S`` seconds of mixed traffic — trip uploads with
+"""A bounded load on the production layout: two uvicorn API processes behind one port and two ``ecoleaf worker``
+processes (tests/load_client.py), on PostgreSQL, for ``LOAD_S`` seconds of mixed traffic — trip uploads with
 Idempotency-Keys (a quarter of them sent twice), stream batches of a few vehicles with sequence numbers, and
 the dashboard's reads (overview and trips list through the API, the trip and fleet pages signed in). It prints
 throughput and p50/p95/p99 per kind, then proves that nothing acknowledged was lost: every 2xx upload is one
@@ -191,7 +191,7 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
     drivers = [tenant.driver_id, tenant.other_driver_id]
     data_dir = tmp_path / "var"
 
-    with production_stack(database_url, data_dir, processes=2, job_threads=2) as stack:
+    with production_stack(database_url, data_dir, processes=2, job_processes=2, job_threads=1) as stack:
         making.join()
         uploads = Uploads(made)
         load_before, cpu_before = os.getloadavg(), stack.cpu_seconds()
@@ -221,7 +221,7 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
         cpu = stack.cpu_seconds() - cpu_before
     load_after = os.getloadavg()
 
-    print(f"\nload: {LOAD_S:g} s on 2 API processes + ecoleaf worker (2 threads), PostgreSQL; load average "
+    print(f"\nload: {LOAD_S:g} s on 2 API processes + 2 ecoleaf worker processes, PostgreSQL; load average "
           f"{load_before[0]:.1f} before, {load_after[0]:.1f} after; server CPU {cpu:.0f} s")  # fmt: skip
     for figures in recorder.figures(elapsed):
         print(figures.line())
