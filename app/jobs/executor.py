@@ -3,9 +3,11 @@
 - :class:`InlineExecutor` runs a job synchronously when it is dispatched (tests, scripts);
 - :class:`LocalExecutor` is the embedded default: N daemon threads take dispatched job ids from an
   in-memory queue and, when idle, poll the database for queued jobs (so work queued by another process
-  or before a restart is picked up) after re-queueing the running jobs whose lease expired (their worker
-  died, :func:`app.jobs.runner.requeue_expired`) and queueing the orphan-blob sweep when it is due
-  (:mod:`app.jobs.sweep`);
+  or before a restart is picked up) every ``poll_s`` and at once after each job they ran (a separate
+  ``ecoleaf worker`` gets no dispatched ids: it would otherwise wait ``poll_s`` between queued jobs), after
+  re-queueing the running jobs whose lease expired (their worker died,
+  :func:`app.jobs.runner.requeue_expired`; at most every ``poll_s``) and queueing the orphan-blob sweep when it
+  is due (:mod:`app.jobs.sweep`);
 - :class:`CeleryExecutor` sends the job id to the Celery task of :mod:`app.jobs.celery_app`.
 
 All of them call :func:`app.jobs.runner.run_job`, the one implementation of running a job, with the
@@ -16,6 +18,7 @@ worker uses its own process settings).
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -108,12 +111,17 @@ class LocalExecutor:
         self._queue.put(job_id)
 
     def _loop(self) -> None:
+        asked_at = -math.inf  # monotonic time of this thread's last look for expired leases [s]
+        just_ran = False  # a job just ended: ask the database for the next one at once, not after poll_s
         while not self._stop.is_set():
             try:
-                job_id = self._queue.get(timeout=self.poll_s)
+                job_id = self._queue.get(timeout=0 if just_ran else self.poll_s)
             except queue.Empty:
+                just_ran = False
                 try:
-                    requeue_expired(self.factory, self.lease_s, self.max_attempts)
+                    if time.monotonic() - asked_at >= self.poll_s:
+                        asked_at = time.monotonic()
+                        requeue_expired(self.factory, self.lease_s, self.max_attempts)
                     for queued in queued_job_ids(self.factory, limit=self.workers):
                         self._queue.put(queued)
                     self._schedule_sweep()
@@ -124,6 +132,7 @@ class LocalExecutor:
                 run_job(self.factory, job_id, self.settings)
             except Exception:
                 log.exception("worker could not run job %s", job_id)
+            just_ran = True
 
     def _schedule_sweep(self) -> None:
         """Queue the orphan-blob sweep when it is due (app/jobs/sweep.py), asking at most every sweep_check_s."""

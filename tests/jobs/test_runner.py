@@ -148,6 +148,37 @@ def test_local_pool_runs_dispatched_and_polled_jobs(session_factory, trip_id, ha
     assert [_state(session_factory, j)[:2] for j in (queued_before, polled)] == [("done", 1), ("done", 1)]
 
 
+def test_worker_takes_the_next_queued_job_at_once_not_after_its_poll_interval(
+    session_factory, trip_id, handlers
+) -> None:
+    """A separate ``ecoleaf worker`` gets no dispatched ids: jobs queued by the API processes are found by its
+    polls only. After each job it asks for the next at once; waiting ``poll_s`` (here 60 s) between queued jobs
+    made a 2 s poll the throughput limit of a busy worker."""
+    more: list[int] = []
+
+    def first_then_queue_more(session, subject: int, settings) -> None:
+        if not more:  # while the first job runs, "another process" queues three more (not dispatched here)
+            more.extend(_queue(session_factory, "score_trip", trip_id) for _ in range(3))
+        _mark_scored(session, subject, settings)
+
+    handlers["score_trip"] = first_then_queue_more
+    first = _queue(session_factory, "score_trip", trip_id)  # taken by the start-up reconciliation
+    executor = LocalExecutor(session_factory, workers=1, poll_s=60.0)
+    began = time.monotonic()
+    executor.start()
+    try:
+        deadline = began + 20
+        while time.monotonic() < deadline:
+            if more and all(_state(session_factory, j)[0] == "done" for j in (first, *more)):
+                break
+            time.sleep(0.05)
+        elapsed = time.monotonic() - began
+    finally:
+        executor.shutdown()
+    assert [_state(session_factory, j)[:2] for j in (first, *more)] == [("done", 1)] * 4
+    assert elapsed < 20  # one 60 s poll interval between any two of them would exceed it
+
+
 def test_upload_runs_registered_handler_inline(settings, tenant, handlers) -> None:
     """End to end: an upload with an inline executor runs the registered score_trip handler."""
     from fastapi.testclient import TestClient
