@@ -47,6 +47,13 @@ class Settings(BaseSettings):
     )
     workers: int = Field(1, ge=0, description="In-process job threads of the local executor (0: none).")
     job_backend: Literal["local", "celery"] = Field("local", description="Where jobs run: threads or Celery.")
+    worker_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="How much `ecoleaf worker` lowers its CPU priority (os.nice) when it starts: scoring is "
+        "background work, the API's requests on the same host go first (0: unchanged).",
+    )
     jobs_inline: bool = Field(
         False, description="Run each job synchronously when it is enqueued (tests, single-shot scripts)."
     )

@@ -20,7 +20,8 @@ GIL's hand-offs), on PostgreSQL (``--database-url``, else a throwaway durable se
   overview (API), the trips list (API) and a trip's page in turn (0.1 s apart) until they are scored: p50/p99
   per kind and over all GETs (target p99 < 100 ms).
 
-Two warm-up trips (five minutes, one per API process by chance) are scored before anything is measured.
+Warm-up trips (five minutes; two per job thread, so that every API process and every worker has scored one,
+numba's compiled kernels loaded) are scored before anything is measured.
 
 Run: ``.venv/bin/python bench/pipeline.py [--trips 100] [--read-trips 20] [--database-url URL]``
 """
@@ -154,7 +155,9 @@ def main() -> int:
 
     t0 = time.perf_counter()
     paths = trip_files(args.trips + args.read_trips, args.cache_dir)
-    warm = trip_files(2, args.cache_dir, first_seed=8000, duration_s=300.0)
+    warm = trip_files(
+        2 * args.job_processes * args.job_threads, args.cache_dir, first_seed=8000, duration_s=300.0
+    )
     print(
         f"{len(paths)} one-hour trips ready in {time.perf_counter() - t0:.0f} s ({args.cache_dir})",
         flush=True,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -95,6 +96,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_worker(args: argparse.Namespace) -> int:
     settings = get_settings()
+    nice = settings.worker_nice if args.nice is None else args.nice
+    if nice > 0:  # before Celery forks its pool: the children inherit it
+        os.nice(nice)
     if settings.job_backend == "celery":
         from app.jobs.celery_app import celery_app
 
@@ -301,6 +305,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("worker", help="run the job worker (local threads or a Celery worker)")
     p.add_argument("--threads", type=int, default=None, help="worker threads / Celery concurrency")
+    p.add_argument(
+        "--nice",
+        type=int,
+        choices=range(20),
+        metavar="0-19",
+        default=None,
+        help="lower the worker's CPU priority by this much (default ECOLEAF_WORKER_NICE, 10; 0: unchanged)",
+    )
     p.set_defaults(func=cmd_worker)
 
     p = subparsers.add_parser("demo", help="demo fleet with real trips uploaded through the API, then serve")
