@@ -195,11 +195,12 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
         making.join()
         # the workers run below the API's priority (ECOLEAF_WORKER_NICE, default 10): requests go first
         own, deadline = os.getpriority(os.PRIO_PROCESS, 0), time.monotonic() + 60
+        expected = [own] + [min(own + 10, 19)] * 2
         niceness = [os.getpriority(os.PRIO_PROCESS, pid) for pid in stack.pids]
-        while niceness[1:] != [min(own + 10, 19)] * 2 and time.monotonic() < deadline:  # set after the imports
+        while niceness != expected and time.monotonic() < deadline:  # a worker sets it after its imports
             time.sleep(0.2)
             niceness = [os.getpriority(os.PRIO_PROCESS, pid) for pid in stack.pids]
-        assert niceness == [own] + [min(own + 10, 19)] * 2
+        assert niceness == expected
         uploads = Uploads(made)
         load_before, cpu_before = os.getloadavg(), stack.cpu_seconds()
         began = time.monotonic()
