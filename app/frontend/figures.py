@@ -19,14 +19,15 @@ Conventions every figure follows (tests/frontend/test_figures.py checks them):
 
 from __future__ import annotations
 
+import base64
 import itertools
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import orjson
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
@@ -93,25 +94,37 @@ def _axis(title: str, **extra: Any) -> dict[str, Any]:
 
 
 def _finish(element_id: str, fig: go.Figure, label: str) -> Figure:
-    payload = json.loads(fig.to_json())  # plotly's encoder: numpy arrays, dates, NaN as null
+    payload = orjson.loads(fig.to_json())  # plotly's encoder: numpy arrays, dates, NaN as null
     return _finish_spec(element_id, payload["data"], payload["layout"], label)
 
 
 def _finish_spec(element_id: str, data: list[dict], layout: dict[str, Any], label: str) -> Figure:
-    """A figure from plotly.js's own JSON (``data``, ``layout``: plain lists and numbers, no NaN): what
-    :func:`_finish` makes of a ``go.Figure``, without plotly.py's validation (large figures are built this
-    way: the trip's signals took 0.2 s of CPU through graph objects)."""
+    """A figure from plotly.js's own JSON (``data``, ``layout``: plain lists, numbers and numpy arrays; NaN and
+    infinities are null): what :func:`_finish` makes of a ``go.Figure``, without plotly.py's validation (large
+    figures are built this way: the trip's signals took 0.2 s of CPU through graph objects)."""
     payload = {"data": data, "layout": layout, "config": CONFIG}
-    text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
+    text = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS)
     # safe inside <script type="application/json">: no "</script>" or "<!--" can be formed
-    text = text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
-    return Figure(element_id, text, int(layout["height"]), label)
+    text = text.replace(b"<", b"\\u003c").replace(b">", b"\\u003e").replace(b"&", b"\\u0026")
+    return Figure(element_id, text.decode(), int(layout["height"]), label)
 
 
-def _values(values: np.ndarray, decimals: int) -> list[float | None]:
-    """``values`` rounded to ``decimals`` as a JSON list; NaN and infinities are null (a gap in the line)."""
-    rounded = np.round(np.asarray(values, dtype=float), decimals).tolist()
-    return [v if math.isfinite(v) else None for v in rounded]
+def _values(values: np.ndarray, decimals: int) -> np.ndarray:
+    """``values`` rounded to ``decimals``, for :func:`_finish_spec`: a JSON list where NaN and infinities are
+    null (a gap in the line)."""
+    return np.round(np.asarray(values, dtype=float), decimals)
+
+
+def _typed(values: np.ndarray) -> dict[str, str] | list:
+    """``values`` as float64 in plotly.js's typed-array spec (base64 of the bytes; a 2-d array with its shape):
+    what plotly.py sends for a numpy array."""
+    array = np.ascontiguousarray(values, dtype="<f8")
+    if array.size == 0:
+        return []
+    spec = {"dtype": "f8", "bdata": base64.b64encode(array).decode("ascii")}
+    if array.ndim > 1:
+        spec["shape"] = str(array.shape)[1:-1]
+    return spec
 
 
 def _nan(values: Sequence[float | None]) -> np.ndarray:
@@ -263,6 +276,10 @@ _TRIP_ROWS = (
         3600.0,
     ),
 )
+TRIP_ECO_COLUMNS = tuple(
+    dict.fromkeys(name for _, series, _ in _TRIP_ROWS for src, name, _ in series if src == "eco")
+)
+"""The eco-driver's signals :func:`trip_signals` plots (what the trip page reads of the eco trajectory)."""
 _STYLE = {"driver": (INK, "solid", 1.6), "eco-driver": (ECO, "solid", 1.6), "car ahead": (LEADER, "dot", 1.4)}
 ROW_HEIGHT_PX = 150
 #: decimals the trip's signals are sent with, by unit (finer than a pixel of their rows, a third of the bytes)
@@ -358,57 +375,83 @@ def gps_track(element_id: str, trajectory: Any, minutes: Sequence[Any], *, label
     if not (_has(lat) and _has(lon)):
         return None
     t = np.asarray(trajectory.t_s, dtype=float)
-    leaf = np.full(t.shape, "unscored", dtype=object)
+    unscored = LEAVES.index("unscored")
+    leaf = np.full(t.shape, unscored, dtype=np.int8)  # index in LEAVES of each bin's minute's leaf
     minute_no = np.full(t.shape, -1, dtype=int)
-    for m in minutes:
-        end = (m.explanation or {}).get("t_end_s") or (m.t_start_s + 60.0)
-        inside = (t >= m.t_start_s) & (t < end)
-        leaf[inside] = m.leaf if m.leaf in LEAF_COLOURS else "unscored"
+    spans = [
+        (float(m.t_start_s), float((m.explanation or {}).get("t_end_s") or (m.t_start_s + 60.0)), m)
+        for m in minutes
+    ]
+    # the bins' clock runs forward: a minute's bins [start, end) are one slice (searchsorted), later minutes
+    # overwriting earlier ones as the masks did
+    ordered = bool(np.all(t[1:] >= t[:-1])) and all(not (math.isnan(a) or math.isnan(b)) for a, b, _ in spans)
+    if ordered:
+        los = np.searchsorted(t, [a for a, _, _ in spans], side="left").tolist()
+        his = np.searchsorted(t, [b for _, b, _ in spans], side="left").tolist()
+    for i, (start, end, m) in enumerate(spans):
+        inside = slice(los[i], his[i]) if ordered else (t >= start) & (t < end)
+        leaf[inside] = LEAVES.index(m.leaf) if m.leaf in LEAF_COLOURS else unscored
         minute_no[inside] = m.minute_index
     ok = np.isfinite(lat) & np.isfinite(lon)
-    fig = go.Figure()
-    fig.add_scatter(
-        x=lon[ok],
-        y=lat[ok],
-        mode="lines",
-        line={"color": "#c3cad2", "width": 2},
-        hoverinfo="skip",
-        showlegend=False,
-    )
+    # a plain spec (plotly.py's validation of a go.Figure cost a quarter of the trip page); positions as
+    # plotly.py sends numpy arrays: float64 typed arrays
+    data: list[dict[str, Any]] = [
+        {
+            "type": "scatter",
+            "x": _typed(lon[ok]),
+            "y": _typed(lat[ok]),
+            "mode": "lines",
+            "line": {"color": "#c3cad2", "width": 2},
+            "hoverinfo": "skip",
+            "showlegend": False,
+        }
+    ]
     every = max(1, round(MARKER_EVERY_S / float(trajectory.step_s)))
     thinned = np.arange(t.size) % every == 0
-    for name in LEAVES:
-        pick = ok & (leaf == name) & thinned
+    for code, name in enumerate(LEAVES):
+        pick = ok & (leaf == code) & thinned
         if not pick.any():
             continue
-        fig.add_scatter(
-            x=lon[pick],
-            y=lat[pick],
-            mode="markers",
-            name=leaf_name(name),
-            marker={
-                "symbol": LEAF_MARKERS[name],
-                "size": 8,
-                "color": LEAF_COLOURS[name],
-                # a white rim on the filled symbols; the open circle (unscored) is its line
-                "line": {"width": 2} if name == "unscored" else {"width": 1, "color": "#ffffff"},
-            },
-            customdata=np.stack([minute_no[pick], t[pick] / 60.0], axis=1),
-            hovertemplate=f"minute %{{customdata[0]}} ({name}), %{{customdata[1]:.1f}} min<extra></extra>",
+        data.append(
+            {
+                "type": "scatter",
+                "x": _typed(lon[pick]),
+                "y": _typed(lat[pick]),
+                "mode": "markers",
+                "name": leaf_name(name),
+                "marker": {
+                    "symbol": LEAF_MARKERS[name],
+                    "size": 8,
+                    "color": LEAF_COLOURS[name],
+                    # a white rim on the filled symbols; the open circle (unscored) is its line
+                    "line": {"width": 2} if name == "unscored" else {"width": 1, "color": "#ffffff"},
+                },
+                "customdata": _typed(np.stack([minute_no[pick], t[pick] / 60.0], axis=1)),
+                "hovertemplate": f"minute %{{customdata[0]}} ({name}), %{{customdata[1]:.1f}} min<extra></extra>",
+            }
         )
     first, last = np.flatnonzero(ok)[[0, -1]]
     for index, text, symbol in ((first, "start", "star"), (last, "end", "x")):
-        fig.add_scatter(
-            x=[lon[index]],
-            y=[lat[index]],
-            mode="markers",
-            name=text,
-            marker={"symbol": symbol, "size": 13, "color": INK, "line": {"width": 1, "color": "#ffffff"}},
-            hovertemplate=f"{text}<extra></extra>",
+        data.append(
+            {
+                "type": "scatter",
+                "x": [float(lon[index])],
+                "y": [float(lat[index])],
+                "mode": "markers",
+                "name": text,
+                "marker": {
+                    "symbol": symbol,
+                    "size": 13,
+                    "color": INK,
+                    "line": {"width": 1, "color": "#ffffff"},
+                },
+                "hovertemplate": f"{text}<extra></extra>",
+            }
         )
     mean_lat = float(np.nanmean(lat[ok]))
-    fig.update_layout(
-        _layout(420, margin={"l": 72, "r": 16, "t": 36, "b": 56}),
+    layout = _layout(
+        420,
+        margin={"l": 72, "r": 16, "t": 36, "b": 56},
         xaxis=_axis("Longitude [°E]", nticks=6, tickformat=".3f"),
         yaxis=_axis(
             "Latitude [°N]",
@@ -418,7 +461,8 @@ def gps_track(element_id: str, trajectory: Any, minutes: Sequence[Any], *, label
             scaleratio=1.0 / max(math.cos(math.radians(mean_lat)), 0.05),
         ),
     )
-    return _finish(element_id, fig, label)
+    layout.pop("template")  # plotly.py's "none": plotly.js draws no template when there is none
+    return _finish_spec(element_id, data, layout, label)
 
 
 # --- a fuel model's diagnostics (thesis Figs. 18–21) ---------------------------------------------------

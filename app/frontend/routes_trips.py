@@ -68,31 +68,48 @@ def trips_page(request: Request, login: PageLogin, session: SessionDep) -> Respo
     )
 
 
+class _Row(dict):
+    """A dict whose keys are also its attributes (its ``__dict__`` is itself), for the template's ``m.key``:
+    Jinja tries the attribute before ``[key]``, and the AttributeError of a plain dict, once per cell of the
+    minutes, was a third of the trip page's rendering. A missing key is an AttributeError still (undefined); a key
+    named like a dict method would hide it (none of the minutes' keys is)."""
+
+    def __init__(self, values: dict) -> None:
+        super().__init__(values)
+        self.__dict__ = self
+
+
+def _row(value):
+    return _Row(value) if isinstance(value, dict) else value
+
+
 def minute_view(minute) -> dict:
     """What the page and its script need of a minute row (the API's MinuteRead fields)."""
     explanation = minute.explanation or {}
     t_end = explanation.get("t_end_s")
     observed, eco = minute.observed_l, minute.eco_l
-    return {
-        "index": minute.minute_index,
-        "t_start_s": minute.t_start_s,
-        "t_end_s": t_end if t_end is not None else minute.t_start_s + 60.0,
-        "leaf": minute.leaf,
-        "ratio": minute.ratio,
-        "model_ratio": minute.model_ratio,
-        "observed_l": observed,
-        "eco_l": eco,
-        "saved_l": None if observed is None or eco is None else max(observed - eco, 0.0),
-        "reason": minute.reason,
-        "fuel_source": minute.fuel_source,
-        "reasons": explanation.get("reasons") or [],
-        "distance_m": explanation.get("distance_m"),
-        "eco_distance_m": explanation.get("eco_distance_m"),
-        "mean_speed_kmh": explanation.get("mean_speed_kmh"),
-        "min_eco_gap_m": explanation.get("min_eco_gap_m"),
-        "eco_entry": explanation.get("eco_entry"),
-        "provisional": bool(explanation.get("provisional")),
-    }
+    return _Row(
+        {
+            "index": minute.minute_index,
+            "t_start_s": minute.t_start_s,
+            "t_end_s": t_end if t_end is not None else minute.t_start_s + 60.0,
+            "leaf": minute.leaf,
+            "ratio": minute.ratio,
+            "model_ratio": minute.model_ratio,
+            "observed_l": observed,
+            "eco_l": eco,
+            "saved_l": None if observed is None or eco is None else max(observed - eco, 0.0),
+            "reason": minute.reason,
+            "fuel_source": minute.fuel_source,
+            "reasons": [_row(r) for r in explanation.get("reasons") or ()],
+            "distance_m": explanation.get("distance_m"),
+            "eco_distance_m": explanation.get("eco_distance_m"),
+            "mean_speed_kmh": explanation.get("mean_speed_kmh"),
+            "min_eco_gap_m": explanation.get("min_eco_gap_m"),
+            "eco_entry": _row(explanation.get("eco_entry")),
+            "provisional": bool(explanation.get("provisional")),
+        }
+    )
 
 
 @router.get("/trips/{trip_id}")
@@ -101,12 +118,17 @@ def trip_page(
 ) -> Response:
     principal = login.principal
     trip = trips.get_trip(session, principal, trip_id)  # NotFound for a trip the caller may not see
+    # held for the whole request: the session's identity map keeps only referenced rows, and the report and the
+    # trajectory look the vehicle up again (a query each when nothing holds it)
+    vehicle = session.get(Vehicle, trip.vehicle_id)
     report = reports.trip_report(session, trip)
     minutes = trips.list_minutes(session, trip)
     views = [minute_view(m) for m in minutes]
     trajectory, trajectory_note = None, None
     try:
-        trajectory = trajectories.load_trip_trajectory(session, storage, trip)
+        trajectory = trajectories.load_trip_trajectory(
+            session, storage, trip, eco_columns=figures.TRIP_ECO_COLUMNS
+        )
     except (NotFound, CorruptFile) as exc:  # no trace, or a corrupt one: the page says so instead of plots
         trajectory_note = exc.detail
     signals = track = None
@@ -120,10 +142,10 @@ def trip_page(
         track = figures.gps_track(
             "gps-track", trajectory, minutes, label="The trip's GPS track, coloured by each minute's leaf."
         )
-    vehicle = session.get(Vehicle, trip.vehicle_id)
     driver = session.get(Driver, trip.driver_id) if trip.driver_id is not None else None
     strip = [{k: v[k] for k in ("index", "t_start_s", "t_end_s", "leaf")} for v in views]
     staff = principal.has_role("admin", "manager", "viewer")  # who may read PEMS validations (their pages)
+    can_upload = principal.has_role("admin", "manager")  # the form, with the profile's fuel preselected
     return render_page(
         request,
         "trip.html",
@@ -139,11 +161,10 @@ def trip_page(
         track=track,
         vehicle=vehicle,
         driver=driver,
-        options=choices(session, principal),
         quality=trip_quality(trip.quality_grade, trip.quality),
         validations=pems.list_validations(session, trip) if staff else [],
         show_pems=staff,
-        can_upload_pems=principal.has_role("admin", "manager"),
+        can_upload_pems=can_upload,
         pems_fuels=pems.FUEL_CHOICES,
-        pems_default_fuel=pems.default_fuel(vehicle) if vehicle else None,
+        pems_default_fuel=pems.default_fuel(vehicle) if vehicle and can_upload else None,
     )

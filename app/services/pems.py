@@ -20,6 +20,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -110,8 +111,13 @@ class VehiclePems:
 
 def default_fuel(vehicle: Vehicle) -> str | None:
     """The carbon-balance fuel of the vehicle's profile (``diesel``, ``petrol``), None for an unknown one."""
+    return _profile_fuel(vehicle.profile)
+
+
+@lru_cache(maxsize=64)
+def _profile_fuel(profile: str) -> str | None:  # loading the profile's file costs a millisecond a trip page
     try:
-        fuel = load_profile(vehicle.profile).fuel
+        fuel = load_profile(profile).fuel
     except (ValueError, KeyError, FileNotFoundError):
         return None
     return fuel if fuel in FUELS else None

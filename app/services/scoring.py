@@ -86,9 +86,15 @@ def driver_label(trip: Trip) -> str:
     return f"driver:{trip.driver_id}" if trip.driver_id is not None else f"vehicle:{trip.vehicle_id}"
 
 
-def read_stored_trace(storage: Storage, trip: Trip, options: dict[str, object] | None = None) -> pd.DataFrame:
+def read_stored_trace(
+    storage: Storage,
+    trip: Trip,
+    options: dict[str, object] | None = None,
+    columns: tuple[str, ...] | list[str] | None = None,
+) -> pd.DataFrame:
     """The trip's canonical trace: the stored Parquet, else the raw upload parsed again (with ``options``,
-    the upload's: :func:`app.services.trips.upload_options`).
+    the upload's: :func:`app.services.trips.upload_options`). With ``columns``, only those of them the stored
+    Parquet has are decoded (:meth:`~app.services.trips.Storage.read_trace`); a raw upload is parsed whole.
 
     Both are checked against their SHA-256 (the trace's ``trips.trace_sha256``, the blob's address): a file whose
     bytes changed raises :class:`app.errors.CorruptFile` naming it and both checksums, so nothing is scored from
@@ -96,7 +102,7 @@ def read_stored_trace(storage: Storage, trip: Trip, options: dict[str, object] |
     """
     path = storage.trace_path(trip.id)
     if path.exists():
-        return storage.read_trace(trip)
+        return storage.read_trace(trip, columns)
     if not storage.blobs.exists(trip.blob_sha256):
         raise ScoringError(
             f"The trace of trip {trip.id} is no longer stored (neither {path.name} nor the raw "

@@ -12,16 +12,22 @@ long trip stays a few thousand points. Observed columns (SI units, as in the tra
 ``leader_speed_mps`` (own speed + the radar's relative speed), ``gap_m``, ``gas_pedal_pct``, ``throttle_pct``,
 ``rpm``, ``fuel_rate_lps`` (from fuel metering per injection by eq. 34 when the trace has no fuel rate),
 ``lat_deg`` and ``lon_deg``; columns the trace lacks are left out. Eco columns: those of
-:data:`ECO_COLUMNS`; ``eco`` is None for a trip scored before the trajectory was stored (re-score it).
+:data:`ECO_COLUMNS` (or the ones asked for: the trip page reads only those it plots); ``eco`` is None for a trip
+scored before the trajectory was stored (re-score it). Only the trace's columns these need are decoded
+(:data:`TRACE_COLUMNS`), and the bins are sums and counts of the samples (``numpy.bincount``), the values
+pandas' groupby mean gives.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 from sqlalchemy.orm import Session
 
 from app.blobstore import write_durably
@@ -47,6 +53,20 @@ OBSERVED_COLUMNS = (
     "lon_deg",
 )
 
+TRACE_COLUMNS = (
+    "speed_mps",
+    "leader_rel_speed_mps",
+    "leader_gap_m",
+    "gas_pedal_pct",
+    "throttle_pct",
+    "rpm",
+    "fuel_rate_lps",
+    "fuel_mg_per_injection",
+    "lat_deg",
+    "lon_deg",
+)
+"""The canonical trace's columns :func:`observed_signals` reads (the only ones decoded of a stored trace)."""
+
 MAX_POINTS = 3600
 """The automatic bin width keeps a trajectory at most this many bins long."""
 
@@ -68,6 +88,25 @@ def read_eco_trajectory(storage: Storage, trip_id: int) -> pd.DataFrame | None:
     if not path.exists():
         return None
     return pd.read_parquet(path)
+
+
+def _eco_signals(
+    storage: Storage, trip_id: int, columns: Sequence[str]
+) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+    """The clock ``t_s`` [s] and ``columns`` of the stored eco trajectory as float arrays (NaN where not
+    simulated), None when there is none: :func:`read_eco_trajectory` without pandas, which took twice the
+    time of decoding (pyarrow's datasets, the frame)."""
+    path = storage.eco_path(trip_id)
+    if not path.exists():
+        return None
+    with pq.ParquetFile(path) as parquet:
+        table = parquet.read(columns=list(columns), use_pandas_metadata=True)
+    if (table.schema.pandas_metadata or {}).get("index_columns") != ["t_s"]:  # not as written here: by pandas
+        frame = table.to_pandas()
+        return frame.index.to_numpy(dtype=float), {c: frame[c].to_numpy(dtype=float) for c in columns}
+    # a float column's nulls (NaN as pandas stores it) are NaN again
+    values = {name: table.column(name).to_numpy().astype(float) for name in ("t_s", *columns)}
+    return values.pop("t_s"), values
 
 
 @dataclass(frozen=True)
@@ -105,7 +144,11 @@ def auto_step_s(duration_s: float) -> float:
 def _column(frame: pd.DataFrame, name: str) -> np.ndarray | None:
     if name not in frame.columns:
         return None
-    values = pd.to_numeric(frame[name], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+    column = frame[name]
+    if isinstance(column.dtype, np.dtype) and column.dtype.kind in "fiub":  # numbers already: no parsing
+        values = column.to_numpy(dtype=float)
+    else:
+        values = pd.to_numeric(column, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
     return values if np.isfinite(values).any() else None
 
 
@@ -136,18 +179,40 @@ def observed_signals(trace: pd.DataFrame, profile_name: str) -> dict[str, np.nda
 
 
 def _binned(t_s: np.ndarray, columns: dict[str, np.ndarray], step_s: float, n_bins: int) -> dict:
-    """Mean of each column per bin k = floor(t / step) (0 ≤ k < n_bins); NaN for an empty bin."""
+    """Mean of each column per bin k = floor(t / step) (0 ≤ k < n_bins), skipping NaN samples; NaN for a bin
+    without any other (pandas' groupby mean, as sums and counts per bin)."""
     if not columns:
         return {}
-    frame = pd.DataFrame(columns)
-    frame["_bin"] = np.floor(np.asarray(t_s, dtype=float) / step_s)
-    frame = frame[(frame["_bin"] >= 0) & (frame["_bin"] < n_bins)]
-    means = frame.groupby("_bin").mean().reindex(np.arange(n_bins, dtype=float))
-    return {name: means[name].to_numpy(dtype=float) for name in columns}
+    k = np.floor(np.asarray(t_s, dtype=float) / step_s)
+    inside = (k >= 0) & (k < n_bins)  # a NaN time is in no bin
+    every_inside = bool(inside.all())
+    bins = (k if every_inside else k[inside]).astype(np.intp)
+    every = np.bincount(bins, minlength=n_bins)  # samples per bin, for columns without NaN
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for name, values in columns.items():
+            v = np.asarray(values, dtype=float)
+            if not every_inside:
+                v = v[inside]
+            missing = np.isnan(v)
+            if missing.any():
+                keep = ~missing
+                sums = np.bincount(bins[keep], weights=v[keep], minlength=n_bins)
+                counts = np.bincount(bins[keep], minlength=n_bins)
+            else:
+                sums = np.bincount(bins, weights=v, minlength=n_bins)
+                counts = every
+            out[name] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    return out
 
 
 def trip_trajectory(
-    storage: Storage, trip: Trip, vehicle: Vehicle, trace: pd.DataFrame, step_s: float | None = None
+    storage: Storage,
+    trip: Trip,
+    vehicle: Vehicle,
+    trace: pd.DataFrame,
+    step_s: float | None = None,
+    eco_columns: Sequence[str] = ECO_COLUMNS,
 ) -> Trajectory:
     """The observed signals of ``trace`` (the trip's canonical trace) and its stored eco trajectory, binned.
 
@@ -155,6 +220,8 @@ def trip_trajectory(
     ----------
     step_s : float, optional
         Bin width [s] (> 0); default :func:`auto_step_s` of the trip's duration.
+    eco_columns : sequence of str, optional
+        The eco signals wanted (of :data:`ECO_COLUMNS`; default all): only these are read and binned.
     """
     t_obs = trace.index.to_numpy(dtype=float)
     duration_s = float(t_obs[-1]) if t_obs.size else 0.0
@@ -163,11 +230,10 @@ def trip_trajectory(
         raise ValueError(f"step_s must be a positive number of seconds, got {step_s!r}")
     n_bins = math.floor(duration_s / step_s) + 1
     observed = _binned(t_obs, observed_signals(trace, vehicle.profile), step_s, n_bins)
-    stored = read_eco_trajectory(storage, trip.id)
+    stored = _eco_signals(storage, trip.id, eco_columns)
     eco = note = None
     if stored is not None:
-        t_eco = stored.index.to_numpy(dtype=float)
-        eco = _binned(t_eco, {c: stored[c].to_numpy(dtype=float) for c in ECO_COLUMNS}, step_s, n_bins)
+        eco = _binned(*stored, step_s, n_bins)
     elif trip.status == "scored":
         note = "this trip was scored before the eco-driver's trajectory was stored; re-score it to see it"
     else:
@@ -177,10 +243,15 @@ def trip_trajectory(
 
 
 def load_trip_trajectory(
-    session: Session, storage: Storage, trip: Trip, step_s: float | None = None
+    session: Session,
+    storage: Storage,
+    trip: Trip,
+    step_s: float | None = None,
+    eco_columns: Sequence[str] = ECO_COLUMNS,
 ) -> Trajectory:
     """:func:`trip_trajectory` of a stored trip (load it with ``trips.get_trip`` for the caller): its canonical
-    trace as the scoring job reads it (the Parquet file, else the raw upload parsed again).
+    trace as the scoring job reads it (the Parquet file, only the columns of :data:`TRACE_COLUMNS`, else the
+    raw upload parsed again).
 
     Raises
     ------
@@ -190,8 +261,13 @@ def load_trip_trajectory(
     from app.services.scoring import ScoringError, read_stored_trace  # scoring writes the eco trajectory
 
     vehicle = session.get(Vehicle, trip.vehicle_id)
-    try:
-        trace = read_stored_trace(storage, trip, upload_options(session, vehicle))
-    except ScoringError as exc:
-        raise NotFound(str(exc), code="trace-not-stored") from exc
-    return trip_trajectory(storage, trip, vehicle, trace, step_s)
+    trace = None
+    if storage.trace_path(trip.id).exists():  # the Parquet: the upload's reading options are not needed
+        with contextlib.suppress(FileNotFoundError):  # removed since: the raw upload, as below
+            trace = storage.read_trace(trip, TRACE_COLUMNS)
+    if trace is None:
+        try:
+            trace = read_stored_trace(storage, trip, upload_options(session, vehicle), columns=TRACE_COLUMNS)
+        except ScoringError as exc:
+            raise NotFound(str(exc), code="trace-not-stored") from exc
+    return trip_trajectory(storage, trip, vehicle, trace, step_s, eco_columns)

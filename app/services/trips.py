@@ -67,13 +67,19 @@ class Storage:
         write_durably(self.trace_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
         return hashlib.sha256(data).hexdigest()
 
-    def read_trace(self, trip: Trip) -> pd.DataFrame:
+    def read_trace(self, trip: Trip, columns: Sequence[str] | None = None) -> pd.DataFrame:
         """The trip's stored trace, checked against ``trip.trace_sha256`` when one is recorded (``CorruptFile``
-        when the bytes differ)."""
+        when the bytes differ). With ``columns``, only those of them the trace has are decoded (and its index);
+        the whole file is read and checked all the same."""
         path = self.trace_path(trip.id)
         name = f"{self.trace_dir.name}/{path.name}"
         data = read_verified(path, trip.trace_sha256, what=f"trace of trip {trip.id}", name=name)
-        return pd.read_parquet(io.BytesIO(data))
+        if columns is not None:
+            import pyarrow.parquet as pq
+
+            present = set(pq.read_schema(io.BytesIO(data)).names)
+            columns = [c for c in columns if c in present]
+        return pd.read_parquet(io.BytesIO(data), columns=columns)
 
     def eco_path(self, trip_id: int) -> Path:
         """The eco-driver's simulated trajectory the scoring job stores beside the trace

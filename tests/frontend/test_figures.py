@@ -3,6 +3,7 @@ unit on every axis, and JSON that cannot end the <script> block it is embedded i
 
 from __future__ import annotations
 
+import base64
 import json
 import re
 from datetime import UTC, date, datetime
@@ -10,6 +11,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import plotly.graph_objects as go
 import pytest
 
 from app.frontend import figures
@@ -153,3 +155,125 @@ def test_figure_json_cannot_end_its_script_block():
     )
     assert "<" not in fig.json and ">" not in fig.json and "&" not in fig.json
     assert _spec(fig)["data"][0]["x"] == ["</script><script>alert(1)</script>"]
+
+
+def _decoded(value):
+    """A figure's JSON with plotly.js's typed arrays as lists and without plotly.py's empty template."""
+    if isinstance(value, dict):
+        if "bdata" in value:
+            array = np.frombuffer(base64.b64decode(value["bdata"]), dtype=value["dtype"])
+            if "shape" in value:
+                array = array.reshape([int(n) for n in value["shape"].split(",")])
+            return array.tolist()
+        return {k: _decoded(v) for k, v in value.items() if k != "template"}
+    if isinstance(value, list):
+        return [_decoded(v) for v in value]
+    return value
+
+
+def _gps_track_through_graph_objects(trajectory, minutes) -> dict:
+    """The GPS track as figures.gps_track built it with plotly's graph objects (before its plain spec)."""
+    lat, lon = trajectory.observed["lat_deg"], trajectory.observed["lon_deg"]
+    t = np.asarray(trajectory.t_s, dtype=float)
+    leaf = np.full(t.shape, "unscored", dtype=object)
+    minute_no = np.full(t.shape, -1, dtype=int)
+    for m in minutes:
+        end = (m.explanation or {}).get("t_end_s") or (m.t_start_s + 60.0)
+        inside = (t >= m.t_start_s) & (t < end)
+        leaf[inside] = m.leaf if m.leaf in figures.LEAF_COLOURS else "unscored"
+        minute_no[inside] = m.minute_index
+    ok = np.isfinite(lat) & np.isfinite(lon)
+    fig = go.Figure()
+    fig.add_scatter(
+        x=lon[ok],
+        y=lat[ok],
+        mode="lines",
+        line={"color": "#c3cad2", "width": 2},
+        hoverinfo="skip",
+        showlegend=False,
+    )
+    every = max(1, round(figures.MARKER_EVERY_S / float(trajectory.step_s)))
+    thinned = np.arange(t.size) % every == 0
+    for name in figures.LEAVES:
+        pick = ok & (leaf == name) & thinned
+        if not pick.any():
+            continue
+        fig.add_scatter(
+            x=lon[pick],
+            y=lat[pick],
+            mode="markers",
+            name=figures.leaf_name(name),
+            marker={
+                "symbol": figures.LEAF_MARKERS[name],
+                "size": 8,
+                "color": figures.LEAF_COLOURS[name],
+                "line": {"width": 2} if name == "unscored" else {"width": 1, "color": "#ffffff"},
+            },
+            customdata=np.stack([minute_no[pick], t[pick] / 60.0], axis=1),
+            hovertemplate=f"minute %{{customdata[0]}} ({name}), %{{customdata[1]:.1f}} min<extra></extra>",
+        )
+    first, last = np.flatnonzero(ok)[[0, -1]]
+    for index, text, symbol in ((first, "start", "star"), (last, "end", "x")):
+        fig.add_scatter(
+            x=[lon[index]],
+            y=[lat[index]],
+            mode="markers",
+            name=text,
+            marker={
+                "symbol": symbol,
+                "size": 13,
+                "color": figures.INK,
+                "line": {"width": 1, "color": "#ffffff"},
+            },
+            hovertemplate=f"{text}<extra></extra>",
+        )
+    mean_lat = float(np.nanmean(lat[ok]))
+    fig.update_layout(
+        figures._layout(420, margin={"l": 72, "r": 16, "t": 36, "b": 56}),
+        xaxis=figures._axis("Longitude [°E]", nticks=6, tickformat=".3f"),
+        yaxis=figures._axis(
+            "Latitude [°N]",
+            nticks=6,
+            tickformat=".3f",
+            scaleanchor="x",
+            scaleratio=1.0 / max(np.cos(np.radians(mean_lat)), 0.05),
+        ),
+    )
+    return json.loads(fig.to_json())
+
+
+def test_gps_track_is_the_graph_objects_figure_as_a_plain_spec():
+    trajectory = _trajectory(600)
+    lat = trajectory.observed["lat_deg"]
+    lat[[0, 1, 2, 333]] = np.nan  # no position: not on the track, the start is the first position
+    minutes = [
+        SimpleNamespace(minute_index=0, t_start_s=0.0, leaf="green", explanation={"t_end_s": 60.0}),
+        SimpleNamespace(minute_index=1, t_start_s=60.0, leaf="red", explanation=None),  # ends 60 s later
+        SimpleNamespace(minute_index=2, t_start_s=150.0, leaf="yellow", explanation={"t_end_s": 240.0}),
+        SimpleNamespace(
+            minute_index=3, t_start_s=200.0, leaf="green", explanation={"t_end_s": 260.5}
+        ),  # overlaps
+        SimpleNamespace(minute_index=4, t_start_s=300.0, leaf="unscored", explanation={"t_end_s": 360.0}),
+        SimpleNamespace(minute_index=5, t_start_s=400.0, leaf="weird", explanation={"t_end_s": 460.0}),
+    ]
+    fig = figures.gps_track("e", trajectory, minutes, label="x")
+    spec = _spec(fig)
+    before = _gps_track_through_graph_objects(trajectory, minutes)
+    assert _decoded(spec["data"]) == _decoded(before["data"])  # same traces, colours, markers, hover, data
+    assert _decoded(spec["layout"]) == _decoded(before["layout"])
+    assert "template" not in spec["layout"] and fig.height_px == 420
+    go.Figure(data=spec["data"], layout=spec["layout"])  # every property one plotly knows
+    names = [t.get("name") for t in spec["data"]]
+    assert names == [None, "● green", "▲ yellow", "■ red", "○ unscored", "start", "end"]
+
+
+def test_trip_signals_send_rounded_values_and_gaps_as_null():
+    trajectory = _trajectory()
+    trajectory.observed["speed_mps"][[3, 4]] = [np.nan, np.inf]
+    spec = _spec(figures.trip_signals("d", trajectory, label="x"))
+    driver_speed = spec["data"][0]
+    assert driver_speed["name"] == "driver" and driver_speed["y"][3:5] == [None, None]
+    expected = np.round(3.6 * trajectory.observed["speed_mps"][5:], 2)  # km/h with two decimals
+    assert driver_speed["y"][5:] == expected.tolist()
+    rpm = next(t for t in spec["data"] if t["yaxis"] == "y4" and t["name"] == "driver")
+    assert rpm["y"][:3] == [2000.0, 2001.0, 2002.0]

@@ -15,6 +15,7 @@ from app.blobstore import BlobStore
 from app.db import unit_of_work
 from app.engine.pipeline import score_trip
 from app.engine.synth.traffic import make_trip, write_canonical_csv
+from app.errors import CorruptFile
 from app.models import Driver, Trip, Vehicle
 from app.services import trajectories, trips
 from app.services.auth import Principal
@@ -86,3 +87,90 @@ def test_the_eco_trajectory_goes_with_its_trip_and_only_then(session_factory, st
     with unit_of_work(session_factory) as session:
         trips.delete_trip(session, storage, admin, trip_id)
     assert not eco.exists() and not storage.trace_path(trip_id).exists()
+
+
+def _groupby_mean(t_s: np.ndarray, columns: dict, step_s: float, n_bins: int) -> dict:
+    """The bins as pandas computes them: the mean of each bin's samples (NaN skipped), NaN for an empty bin."""
+    frame = pd.DataFrame(columns).assign(_bin=np.floor(t_s / step_s))
+    frame = frame[(frame["_bin"] >= 0) & (frame["_bin"] < n_bins)]
+    means = frame.groupby("_bin").mean().reindex(np.arange(n_bins, dtype=float))
+    return {name: means[name].to_numpy(dtype=float) for name in columns}
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_binning_is_the_groupby_mean_of_pandas(seed):
+    rng = np.random.default_rng(seed)
+    n, step_s, n_bins = 5000, 2.0, 400
+    t_s = rng.uniform(
+        -20.0, 2.0 * n_bins + 20.0, n
+    )  # unordered, some before the first and after the last bin
+    t_s[rng.random(n) < 0.01] = np.nan  # a sample without a time is in no bin
+    t_s[(t_s > 100.0) & (t_s < 160.0)] = 90.0  # bins 50 to 79 empty: a pause
+    columns = {
+        "complete": rng.normal(30.0, 10.0, n),
+        "gappy": np.where(rng.random(n) < 0.3, np.nan, rng.normal(size=n)),
+        "mostly_missing": np.where(rng.random(n) < 0.97, np.nan, rng.normal(size=n)),
+        "never": np.full(n, np.nan),
+        "ints": rng.integers(0, 5000, n).astype(float),
+        "infinite": np.where(rng.random(n) < 0.002, np.inf, rng.normal(size=n)),
+    }
+    got = trajectories._binned(t_s, columns, step_s, n_bins)
+    expected = _groupby_mean(t_s, columns, step_s, n_bins)
+    assert list(got) == list(columns)
+    for name in columns:
+        assert got[name].shape == (n_bins,)
+        np.testing.assert_allclose(
+            got[name], expected[name], rtol=1e-12, atol=0, equal_nan=True, err_msg=name
+        )
+    assert np.isnan(got["complete"][50:80]).all() and np.isnan(got["never"]).all()
+    assert trajectories._binned(t_s, {}, step_s, n_bins) == {}
+
+
+def test_the_plots_decode_only_their_columns_of_a_checked_trace(session_factory, storage, tenant, trip_csv):
+    trip_id = _scored(session_factory, storage, tenant, trip_csv)
+    with session_factory() as session:
+        trip = session.get(Trip, trip_id)
+        whole = storage.read_trace(trip)
+        some = storage.read_trace(
+            trip, ["speed_mps", "no_such_signal", "rpm"]
+        )  # one the trace lacks: left out
+        assert list(some.columns) == ["speed_mps", "rpm"]
+        pd.testing.assert_frame_equal(some, whole[["speed_mps", "rpm"]])
+        assert storage.read_trace(trip, []).index.equals(whole.index)
+
+        full = trajectories.load_trip_trajectory(session, storage, trip)
+        plotted = trajectories.load_trip_trajectory(session, storage, trip, eco_columns=("speed_mps", "rpm"))
+        assert list(full.eco) == list(trajectories.ECO_COLUMNS) and list(plotted.eco) == ["speed_mps", "rpm"]
+        for name in plotted.eco:
+            np.testing.assert_array_equal(plotted.eco[name], full.eco[name])
+        eco = trajectories.read_eco_trajectory(storage, trip_id)  # through pandas, as the API's tests read it
+        expected = _groupby_mean(
+            eco.index.to_numpy(dtype=float),
+            {c: eco[c].to_numpy(dtype=float) for c in trajectories.ECO_COLUMNS},
+            full.step_s,
+            full.t_s.size,
+        )
+        for name in trajectories.ECO_COLUMNS:
+            np.testing.assert_allclose(
+                full.eco[name], expected[name], rtol=1e-12, equal_nan=True, err_msg=name
+            )
+        observed = trajectories.observed_signals(whole, "diesel_mpv")
+        expected = _groupby_mean(whole.index.to_numpy(dtype=float), observed, full.step_s, full.t_s.size)
+        assert list(full.observed) == list(expected)
+        for name in expected:
+            np.testing.assert_allclose(full.observed[name], expected[name], rtol=1e-12, equal_nan=True)
+
+        path = storage.trace_path(trip_id)  # the whole file is still checked against its SHA-256
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
+        with pytest.raises(CorruptFile):
+            storage.read_trace(trip, ["speed_mps"])
+        with pytest.raises(CorruptFile):
+            trajectories.load_trip_trajectory(session, storage, trip)
+
+        path.unlink()  # no trace any more: the raw upload is read again, with the vehicle's options
+        again = trajectories.load_trip_trajectory(session, storage, trip)
+        assert list(again.observed) == list(full.observed)
+        for name in full.observed:
+            np.testing.assert_allclose(again.observed[name], full.observed[name], rtol=1e-6, equal_nan=True)
