@@ -42,8 +42,9 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import lru_cache
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
+import orjson
 from sqlalchemy import exists, select, text, update
 from sqlalchemy.orm import Session
 
@@ -84,9 +85,9 @@ class StreamHeader:
     info: dict[str, Any] = field(default_factory=dict)  # source, software, vin...
 
 
-@dataclass(frozen=True)
-class StreamSampleIn:
-    """One sample: its sequence number, time stamp [Unix s] and canonical columns (SI units), and its line."""
+class StreamSampleIn(NamedTuple):
+    """One sample: its sequence number, time stamp [Unix s] and canonical columns (SI units), and its line (a
+    tuple: a batch makes ten a second per vehicle, and a frozen dataclass costs 4× the time to make)."""
 
     seq: int
     t: float
@@ -104,14 +105,20 @@ def _bad(code: str, detail: str, line: int) -> UnprocessableContent:
     return UnprocessableContent(detail, code=code, location=f"line {line}")
 
 
+#: orjson for the hot path (a sample line decodes in ≈ 1.5 µs against 7 µs with the standard library's decoder,
+#: a row's JSON encodes 10× faster); it refuses NaN and Infinity as strict JSON does
+_DECODE = orjson.loads
+
+
 def _refuse_constant(name: str) -> float:
     raise ValueError(f"{name} is not a finite number")
 
 
-#: one decoder and one encoder (``json.loads`` and ``json.dumps`` with options build theirs on every call: 3× the
-#: cost of decoding a sample line)
-_DECODE = json.JSONDecoder(parse_constant=_refuse_constant).decode
-_ENCODE = json.JSONEncoder(separators=(",", ":")).encode
+_STRICT_DECODE = json.JSONDecoder(parse_constant=_refuse_constant).decode
+
+
+def _ENCODE(obj: Any) -> str:
+    return orjson.dumps(obj).decode()
 
 
 def _is_int(x: object) -> bool:
@@ -153,14 +160,13 @@ def parse_sample(obj: dict[str, Any], line: int) -> StreamSampleIn:
     if len(obj) < 3:
         raise _bad("bad-sample", "a sample needs at least one column besides seq and t", line)
     known = canonical_columns()
-    values: dict[str, float] = {}
-    for key, value in obj.items():
-        if key in ("seq", "t") or key not in known:
-            continue
-        if not _is_number(value):
-            raise _bad("bad-sample", f"{key} must be a finite number", line)
-        values[key] = float(value)
-    return StreamSampleIn(seq=int(seq), t=float(t), values=values, line=line)
+    values = {key: value for key, value in obj.items() if key in known and key not in ("seq", "t")}
+    for key, value in values.items():
+        if type(value) is not float or not math.isfinite(value):  # 1e999 decodes to inf
+            if not _is_number(value):
+                raise _bad("bad-sample", f"{key} must be a finite number", line)
+            values[key] = float(value)
+    return StreamSampleIn(int(seq), float(t), values, line)
 
 
 def parse_batch(body: bytes) -> Batch:
@@ -177,8 +183,11 @@ def parse_batch(body: bytes) -> Batch:
             continue
         try:
             obj = _DECODE(raw)
-        except ValueError as exc:
-            raise _bad("bad-line", f"the line is not JSON: {exc}", number) from exc
+        except orjson.JSONDecodeError:
+            try:  # the standard decoder tells an out-of-range number (1e999: inf, refused below) from not JSON
+                obj = _STRICT_DECODE(raw)
+            except ValueError as exc:
+                raise _bad("bad-line", f"the line is not JSON: {exc}", number) from exc
         if not isinstance(obj, dict):
             raise _bad("bad-line", "the line is not a JSON object", number)
         if "seq" not in obj:
