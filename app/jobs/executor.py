@@ -73,6 +73,9 @@ class InlineExecutor:
         return None
 
 
+_WAKE = -1  # not a job id: put on the queue by shutdown() to wake the threads
+
+
 class LocalExecutor:
     """A pool of worker threads in this process."""
 
@@ -128,6 +131,8 @@ class LocalExecutor:
                 except Exception:  # the database away: poll again, the thread must outlive an outage
                     log.exception("worker could not poll for queued jobs")
                 continue
+            if job_id == _WAKE:
+                continue
             try:
                 run_job(self.factory, job_id, self.settings)
             except Exception:
@@ -143,6 +148,8 @@ class LocalExecutor:
 
     def shutdown(self) -> None:
         self._stop.set()
+        for _ in self._threads:  # wakes a thread waiting on the queue (up to poll_s) at once
+            self._queue.put(_WAKE)
         for thread in self._threads:
             thread.join(timeout=30)
         self._threads.clear()
