@@ -32,7 +32,8 @@ from app.config import Settings, get_settings
 from app.db import make_engine, make_session_factory
 from app.frontend import pages
 from app.jobs import load_handlers, make_executor
-from app.observability import RequestContextMiddleware, install_log_redaction, instrument_jobs
+from app.metrics import instrument_jobs
+from app.observability import RequestContextMiddleware, install_log_redaction
 from app.services.live import LiveSweeper
 from app.services.live_hub import LiveHub
 

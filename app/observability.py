@@ -23,36 +23,18 @@ import logging
 import re
 import time
 import uuid
-from functools import wraps
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import GaugeMetricFamily
 from starlette.datastructures import MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.metrics import REGISTRY, STREAM_SAMPLES, UPLOADS
 
 REQUEST_ID_HEADER = "X-Request-ID"
 _SANE_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 _request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("ecoleaf_request_id", default=None)
 access_log = logging.getLogger("ecoleaf.access")
-
-#: The process's own metrics (one registry per process, as Prometheus scrapes each process).
-REGISTRY = CollectorRegistry(auto_describe=True)
-UPLOADS = Counter(
-    "ecoleaf_uploads",
-    "Trip uploads answered, by outcome (accepted | rejected) and reason (the problem code; 'ok' when accepted).",
-    ["outcome", "reason"],
-    registry=REGISTRY,
-)
-STREAM_SAMPLES = Counter(
-    "ecoleaf_stream_samples_acked", "Stream samples acknowledged (POST /api/v1/stream).", registry=REGISTRY
-)
-JOB_SECONDS = Histogram(
-    "ecoleaf_job_seconds",
-    "Run time of a job handler by kind (score_trip is the scoring time) and status (done | failed).",
-    ["kind", "status"],
-    buckets=(0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 900),
-    registry=REGISTRY,
-)
 
 
 def request_id() -> str | None:
@@ -170,29 +152,6 @@ def _count(path: str, status: int, body: bytes) -> None:
             UPLOADS.labels("rejected", str(reason or status)).inc()
     elif 200 <= status < 300 and isinstance(parsed, dict):
         STREAM_SAMPLES.inc(sum(int(last) - int(first) + 1 for first, last in parsed.get("acked") or ()))
-
-
-def instrument_jobs() -> None:
-    """Time every registered job handler (once per handler, whatever the number of apps)."""
-    from app.jobs import JOB_HANDLERS
-
-    for kind, handler in list(JOB_HANDLERS.items()):
-        if getattr(handler, "_ecoleaf_timed", False):
-            continue
-
-        def timed(*args, _handler=handler, _kind=kind, **kwargs):
-            started = time.perf_counter()
-            status = "failed"
-            try:
-                result = _handler(*args, **kwargs)
-                status = "done"
-                return result
-            finally:
-                JOB_SECONDS.labels(_kind, status).observe(time.perf_counter() - started)
-
-        timed = wraps(handler)(timed)
-        timed._ecoleaf_timed = True
-        JOB_HANDLERS[kind] = timed
 
 
 class _DatabaseCollector:

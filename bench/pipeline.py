@@ -15,7 +15,10 @@ GIL's hand-offs), on PostgreSQL (``--database-url``, else a throwaway durable se
 - **phase 1, scoring**: every trip POSTed (one client, back to back) and scored; trips per minute from the first
   upload to the last trip scored, and the CPU seconds of the API processes (up to the last upload: after it they
   only answer this script's status polls, printed apart), the workers and PostgreSQL per driving hour, as a ratio
-  to the peer's (target: storage and jobs add < 20 %, a ratio < 1.20).
+  to the peer's (target: storage and jobs add < 20 %, a ratio < 1.20); and the same CPU as a ratio to the engine's
+  own calls inside the jobs in the same minutes (each worker's ``ecoleaf_engine_cpu_seconds_total``, served with
+  ``--metrics-port``): this shared machine's speed drifts by ±20 % from minute to minute, so a peer measured
+  before the run can be off by as much; the two engine figures are printed side by side.
 - **phase 2, reads while scoring**: ``--read-trips`` more trips uploaded while two signed-in readers GET the
   overview (API), the trips list (API) and a trip's page in turn (0.1 s apart) until they are scored: p50/p99
   per kind and over all GETs (target p99 < 100 ms).
@@ -56,6 +59,7 @@ from tests.load_client import (
 )
 
 ROADS = ("urban", "rural", "highway")
+ENGINE_CPU = "ecoleaf_engine_cpu_seconds_total"  # the workers' counter of the engine's CPU inside their jobs
 HOUR_S = 3600.0
 
 
@@ -197,11 +201,13 @@ def main() -> int:
                     ]
 
                 api_pids = stack.api_pids()
+                engine0 = stack.worker_counter(ENGINE_CPU)
                 load0, cpu0, began = os.getloadavg()[0], cpu(), time.perf_counter()
                 ids = upload_all(client, tenant.tokens["vehicle"], tenant.driver_id, scored, recorder)
                 uploaded, cpu_uploaded = time.perf_counter() - began, cpu()
                 statuses = wait_scored(client, manager, ids, 3600)
                 parts = [b - a for a, b in zip(cpu0, cpu(), strict=True)]
+                in_jobs = stack.worker_counter(ENGINE_CPU) - engine0
                 # the API processes' CPU after the last upload is this script's status polls (wait_scored asks
                 # for the trips list every 0.5 s), not the service's work: counted up to the last upload only
                 polls = parts[0] - (cpu_uploaded[0] - cpu0[0])
@@ -244,6 +250,11 @@ def main() -> int:
           f"PostgreSQL {parts[2] / hours:.3f}")  # fmt: skip
     print(f"phase 1: {server_cpu:.1f} CPU s ({pg_note}) = {server_cpu / hours:.3f} CPU s per driving hour; ratio to "
           f"the engine alone {ratio:.2f} (target < 1.20: {'met' if ratio < 1.2 else 'MISSED'})")  # fmt: skip
+    in_ratio = server_cpu / in_jobs
+    print(f"phase 1: the engine's calls inside the scoring jobs (the workers' {ENGINE_CPU}, same minutes): "
+          f"{in_jobs / hours:.3f} CPU s per driving hour ({in_jobs / engine_cpu:.2f}x the peer's, measured before "
+          f"the run); all CPU {in_ratio:.2f}x the engine's in the same minutes (target < 1.20: "
+          f"{'met' if in_ratio < 1.2 else 'MISSED'})")  # fmt: skip
     for figures in recorder.figures(elapsed):
         print(f"phase 1: {figures.line()}")
     for figures in reads_recorder.figures(elapsed2):

@@ -37,9 +37,22 @@ MAIN = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(ma
 class Stack:
     url: str
     pids: tuple[int, ...]  # the uvicorn supervisor (its API processes are its children), then the job workers
+    worker_metrics: tuple[
+        str, ...
+    ] = ()  # each job worker's Prometheus endpoint (ecoleaf worker --metrics-port)
 
     def cpu_seconds(self) -> float:
         return sum(tree_cpu_seconds(pid) for pid in self.pids)
+
+    def worker_counter(self, name: str) -> float:
+        """The sum over the job workers of the Prometheus sample ``name`` as the text format writes it (with its
+        labels, if any: ``ecoleaf_job_cpu_seconds_total{kind="score_trip"}``), 0 for a worker without it yet."""
+        total = 0.0
+        for url in self.worker_metrics:
+            for line in httpx.get(url, timeout=10).text.splitlines():
+                if line.startswith(name + " "):
+                    total += float(line.split()[1])
+        return total
 
     def api_pids(self) -> set[int]:
         """The API processes now (uvicorn's supervisor replaces one that misses its health check)."""
@@ -64,10 +77,12 @@ def production_stack(
     workers: list[subprocess.Popen] = []
     try:
         server.start()  # first: the processes' imports (seconds of CPU each) do not compete for the cores
-        for _ in range(job_processes):
-            command = [*MAIN, "worker", "--threads", str(job_threads)]
+        ports = [free_port() for _ in range(job_processes)]
+        for port in ports:
+            command = [*MAIN, "worker", "--threads", str(job_threads), "--metrics-port", str(port)]
             workers.append(subprocess.Popen(command, cwd=ROOT, env=server.env, stdout=log, stderr=log))
-        yield Stack(server.url, (server.proc.pid, *(w.pid for w in workers)))
+        metrics = tuple(f"http://127.0.0.1:{port}/" for port in ports)
+        yield Stack(server.url, (server.proc.pid, *(w.pid for w in workers)), metrics)
     finally:
         server.stop()
         for worker in workers:

@@ -14,7 +14,7 @@ import pytest
 
 APP = Path(__file__).resolve().parents[1] / "app"
 BELOW_API = ("services", "ingest", "models", "jobs", "schemas", "engine")
-ROOT_MODULES = ("errors.py", "config.py", "db.py", "blobstore.py", "serialize.py")
+ROOT_MODULES = ("errors.py", "config.py", "db.py", "blobstore.py", "serialize.py", "metrics.py")
 FORBIDDEN = ("app.api", "app.main", "fastapi", "starlette")
 
 

@@ -108,8 +108,14 @@ def cmd_worker(args: argparse.Namespace) -> int:
         celery_app.worker_main(argv)
         return 0
     from app.jobs import LocalExecutor, load_handlers
+    from app.metrics import instrument_jobs
 
     load_handlers()
+    instrument_jobs()  # the jobs' run and CPU time, served with --metrics-port
+    if args.metrics_port:
+        from app.metrics import serve_worker_metrics
+
+        serve_worker_metrics(args.metrics_port)
     engine = make_engine(settings.sqlalchemy_url)
     executor = LocalExecutor(make_session_factory(engine), args.threads or max(settings.workers, 1))
     stop = threading.Event()
@@ -312,6 +318,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="0-19",
         default=None,
         help="lower the worker's CPU priority by this much (default ECOLEAF_WORKER_NICE, 10; 0: unchanged)",
+    )
+    p.add_argument(
+        "--metrics-port",
+        type=int,
+        default=None,
+        help="serve this worker's Prometheus metrics (its jobs' run and CPU time) on 127.0.0.1:PORT "
+        "(local backend)",
     )
     p.set_defaults(func=cmd_worker)
 

@@ -48,6 +48,7 @@ the runner then marks both the job and the trip ``failed`` with that message (af
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,7 @@ from app.ingest import IngestError, read_trace
 from app.ingest.registry import READERS
 from app.jobs.registry import SCORE_TRIP, register_handler
 from app.jobs.runner import enqueue
+from app.metrics import ENGINE_CPU_SECONDS
 from app.models import AccCalibration, DriverEffects, Job, MinuteScore, Trip, Vehicle
 from app.serialize import json_safe
 from app.services import eco_library as eco_library_service
@@ -314,6 +316,7 @@ def score_stored_trip(
     vcal, vcal_warning = vehicle_calibration_service.scoring_calibration(
         session, trip, trace_df, driver=label, segments=segments, self_calibrate=self_calibrate
     )
+    engine_cpu = time.thread_time()
     try:
         result = pipeline.score_trip(
             trace_df,
@@ -329,6 +332,8 @@ def score_stored_trip(
         )
     except ValueError as exc:
         raise ScoringError(_plain_engine_error(exc, trace_df)) from exc
+    finally:
+        ENGINE_CPU_SECONDS.inc(time.thread_time() - engine_cpu)
 
     warnings = list(result.warnings)
     if vcal_warning is not None:

@@ -138,7 +138,7 @@ def test_metrics_count_uploads_jobs_and_stream(client, tenant) -> None:
 
 def test_job_run_time_is_observed(client, tenant, session_factory, settings) -> None:
     from app.jobs import JOB_HANDLERS
-    from app.observability import JOB_SECONDS
+    from app.metrics import JOB_SECONDS
 
     assert getattr(JOB_HANDLERS["score_trip"], "_ecoleaf_timed", False)
 

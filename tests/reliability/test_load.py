@@ -227,10 +227,15 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
             minutes = {t: client.get(f"/api/v1/trips/{t}/minutes", headers=tenant.auth("manager")).json()
                        for t in trip_ids}  # fmt: skip
         cpu = stack.cpu_seconds() - cpu_before
+        # each worker's --metrics-port: the CPU of the jobs it ran, and of the engine's calls inside them
+        engine_cpu = stack.worker_counter("ecoleaf_engine_cpu_seconds_total")
+        job_cpu = stack.worker_counter('ecoleaf_job_cpu_seconds_total{kind="score_trip"}')
     load_after = os.getloadavg()
+    assert 0 < engine_cpu < job_cpu < cpu, (engine_cpu, job_cpu, cpu)
 
     print(f"\nload: {LOAD_S:g} s on 2 API processes + 2 ecoleaf worker processes, PostgreSQL; load average "
-          f"{load_before[0]:.1f} before, {load_after[0]:.1f} after; server CPU {cpu:.0f} s")  # fmt: skip
+          f"{load_before[0]:.1f} before, {load_after[0]:.1f} after; server CPU {cpu:.0f} s (scoring jobs {job_cpu:.0f} s, "
+          f"the engine's calls in them {engine_cpu:.0f} s)")  # fmt: skip
     for figures in recorder.figures(elapsed):
         print(figures.line())
     total = sum(recorder.statuses().values())

@@ -28,7 +28,7 @@ from app.errors import (
     Unauthorized,
     UnprocessableContent,
 )
-from app.observability import STREAM_SAMPLES
+from app.metrics import STREAM_SAMPLES
 from app.schemas.common import PROBLEM_RESPONSES, Problem
 from app.schemas.stream import StreamAck
 from app.services import stream
