@@ -47,6 +47,13 @@ class Settings(BaseSettings):
     )
     workers: int = Field(1, ge=0, description="In-process job threads of the local executor (0: none).")
     job_backend: Literal["local", "celery"] = Field("local", description="Where jobs run: threads or Celery.")
+    gc_freeze: bool = Field(
+        True,
+        description="At the end of start-up (the API's lifespan, `ecoleaf worker`), collect once and move every "
+        "object made so far to the collector's permanent generation (gc.freeze): a full collection then scans "
+        "only what requests and jobs made since, not the ~300,000 objects of the imported stack (225 ms a time, "
+        "the GET p99's spikes).",
+    )
     worker_nice: int = Field(
         10,
         ge=0,
@@ -188,3 +195,12 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """The process-wide settings, read from the environment once."""
     return Settings()
+
+
+def freeze_start_up_objects() -> None:
+    """``gc.collect()`` then ``gc.freeze()`` (settings ``gc_freeze``): the objects of the imported stack and the
+    start-up leave the cyclic collector's generations, so its full collections stay short in a serving process."""
+    import gc
+
+    gc.collect()
+    gc.freeze()

@@ -28,7 +28,7 @@ from app.api.routes import (
     vehicle_calibrations,
 )
 from app.api.security_headers import SecurityHeadersMiddleware
-from app.config import Settings, get_settings
+from app.config import Settings, freeze_start_up_objects, get_settings
 from app.db import make_engine, make_session_factory
 from app.frontend import pages
 from app.jobs import load_handlers, make_executor
@@ -56,6 +56,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.live_hub = LiveHub(app.state.session_factory, resolved)
         app.state.live_sweeper = LiveSweeper(app.state.session_factory, resolved, app.state.executor.submit)
         app.state.live_sweeper.start()
+        if resolved.gc_freeze:
+            freeze_start_up_objects()
         try:
             yield
         finally:

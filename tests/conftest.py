@@ -169,6 +169,7 @@ def settings(database_url: str, tmp_path: Path) -> Settings:
         workers=0,
         jobs_inline=False,
         rate_limit_per_minute=0,
+        gc_freeze=False,  # an app per test in one process: freezing each one's objects would keep them all
     )
 
 

@@ -117,6 +117,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
         serve_worker_metrics(args.metrics_port)
     engine = make_engine(settings.sqlalchemy_url)
+    if settings.gc_freeze:
+        from app.config import freeze_start_up_objects
+
+        freeze_start_up_objects()
     executor = LocalExecutor(make_session_factory(engine), args.threads or max(settings.workers, 1))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
