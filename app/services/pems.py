@@ -254,7 +254,7 @@ def accept_pems(
 
     pems = _read(data, filename, source_format, max_bytes)
     try:
-        obd = read_stored_trace(storage, trip, upload_options(session, vehicle))
+        obd = read_stored_trace(storage, trip, lambda: upload_options(session, vehicle))
     except ScoringError as exc:
         raise Conflict(str(exc), code="trace-missing") from exc
     if "fuel_rate_lps" not in obd.columns:

@@ -100,7 +100,7 @@ def stored_trip_grader(storage):
     def grade(session: Session, trip: Trip, rows: list[MinuteScore]) -> str | None:
         vehicle = session.get(Vehicle, trip.vehicle_id)
         try:
-            trace = read_stored_trace(storage, trip, upload_options(session, vehicle))
+            trace = read_stored_trace(storage, trip, lambda: upload_options(session, vehicle))
         except ScoringError as exc:
             return str(exc)
         return write_trip_quality(trip, trace, vehicle, stored_minutes(rows))

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -91,12 +92,13 @@ def driver_label(trip: Trip) -> str:
 def read_stored_trace(
     storage: Storage,
     trip: Trip,
-    options: dict[str, object] | None = None,
+    options: dict[str, object] | Callable[[], dict[str, object]] | None = None,
     columns: tuple[str, ...] | list[str] | None = None,
 ) -> pd.DataFrame:
     """The trip's canonical trace: the stored Parquet, else the raw upload parsed again (with ``options``,
-    the upload's: :func:`app.services.trips.upload_options`). With ``columns``, only those of them the stored
-    Parquet has are decoded (:meth:`~app.services.trips.Storage.read_trace`); a raw upload is parsed whole.
+    the upload's: :func:`app.services.trips.upload_options`, or a function returning them, called only when
+    the raw upload is read: the Parquet needs none). With ``columns``, only those of them the stored Parquet
+    has are decoded (:meth:`~app.services.trips.Storage.read_trace`); a raw upload is parsed whole.
 
     Both are checked against their SHA-256 (the trace's ``trips.trace_sha256``, the blob's address): a file whose
     bytes changed raises :class:`app.errors.CorruptFile` naming it and both checksums, so nothing is scored from
@@ -111,6 +113,8 @@ def read_stored_trace(
             "upload exists), so it cannot be scored."
         )
     fmt = trip.source_format if trip.source_format in READERS else None
+    if callable(options):
+        options = options()
     try:
         return read_trace(storage.blobs.read(trip.blob_sha256), trip.filename, fmt, options=options).data
     except IngestError as exc:
@@ -296,7 +300,7 @@ def score_stored_trip(
         profile = vehicle.load_profile(car.profile)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         raise ScoringError(f"Vehicle {car.name!r} has the unknown profile {car.profile!r}: {exc}") from exc
-    trace_df = read_stored_trace(storage, trip, upload_options(session, car))
+    trace_df = read_stored_trace(storage, trip, lambda: upload_options(session, car))
     try:
         active = fuel_model_service.active_fuel_model(session, trip.fleet_id)
     except (TypeError, ValueError) as exc:

@@ -20,10 +20,10 @@ pandas' groupby mean gives.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import pandas as pd
@@ -82,20 +82,12 @@ def write_eco_trajectory(storage: Storage, trip_id: int, eco: EcoTrajectory) -> 
     write_durably(storage.eco_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
 
 
-def read_eco_trajectory(storage: Storage, trip_id: int) -> pd.DataFrame | None:
-    """The stored eco trajectory of trip ``trip_id`` (indexed by ``t_s`` [s]), None when there is none."""
-    path = storage.eco_path(trip_id)
-    if not path.exists():
-        return None
-    return pd.read_parquet(path)
-
-
 def _eco_signals(
     storage: Storage, trip_id: int, columns: Sequence[str]
 ) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
     """The clock ``t_s`` [s] and ``columns`` of the stored eco trajectory as float arrays (NaN where not
-    simulated), None when there is none: :func:`read_eco_trajectory` without pandas, which took twice the
-    time of decoding (pyarrow's datasets, the frame)."""
+    simulated), None when there is none (read with pyarrow: through pandas took twice the time of
+    decoding)."""
     path = storage.eco_path(trip_id)
     if not path.exists():
         return None
@@ -261,13 +253,9 @@ def load_trip_trajectory(
     from app.services.scoring import ScoringError, read_stored_trace  # scoring writes the eco trajectory
 
     vehicle = session.get(Vehicle, trip.vehicle_id)
-    trace = None
-    if storage.trace_path(trip.id).exists():  # the Parquet: the upload's reading options are not needed
-        with contextlib.suppress(FileNotFoundError):  # removed since: the raw upload, as below
-            trace = storage.read_trace(trip, TRACE_COLUMNS)
-    if trace is None:
-        try:
-            trace = read_stored_trace(storage, trip, upload_options(session, vehicle), columns=TRACE_COLUMNS)
-        except ScoringError as exc:
-            raise NotFound(str(exc), code="trace-not-stored") from exc
+    options = partial(upload_options, session, vehicle)  # called only when the raw upload is read again
+    try:
+        trace = read_stored_trace(storage, trip, options, columns=TRACE_COLUMNS)
+    except ScoringError as exc:
+        raise NotFound(str(exc), code="trace-not-stored") from exc
     return trip_trajectory(storage, trip, vehicle, trace, step_s, eco_columns)

@@ -49,7 +49,7 @@ def _scored(session_factory, storage, tenant, data: bytes) -> int:
 
 def test_scoring_stores_the_eco_trajectory_the_engine_simulated(session_factory, storage, tenant, trip_csv):
     trip_id = _scored(session_factory, storage, tenant, trip_csv)
-    stored = trajectories.read_eco_trajectory(storage, trip_id)
+    stored = pd.read_parquet(storage.eco_path(trip_id))
     trace = pd.read_parquet(storage.trace_path(trip_id))
     expected = score_trip(trace, "diesel_mpv").eco  # the same trace, the default model: the same simulation
     assert storage.eco_path(trip_id).name == f"{trip_id}.eco.parquet"
@@ -143,7 +143,7 @@ def test_the_plots_decode_only_their_columns_of_a_checked_trace(session_factory,
         assert list(full.eco) == list(trajectories.ECO_COLUMNS) and list(plotted.eco) == ["speed_mps", "rpm"]
         for name in plotted.eco:
             np.testing.assert_array_equal(plotted.eco[name], full.eco[name])
-        eco = trajectories.read_eco_trajectory(storage, trip_id)  # through pandas, as the API's tests read it
+        eco = pd.read_parquet(storage.eco_path(trip_id))  # through pandas, independently of the page
         expected = _groupby_mean(
             eco.index.to_numpy(dtype=float),
             {c: eco[c].to_numpy(dtype=float) for c in trajectories.ECO_COLUMNS},
