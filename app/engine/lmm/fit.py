@@ -792,14 +792,15 @@ def _assemble(
                 J[:, j] = (par.log_sd(phi + e) - par.log_sd(phi - e)) / 2e-6
             se_lsd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov_phi, J), 0.0))
             lsd = par.log_sd(phi)
-            sd_ci = {
-                t: (
-                    (0.0, math.nan)
-                    if bnd[i]
-                    else (float(np.exp(lsd[i] - z * se_lsd[i])), float(np.exp(lsd[i] + z * se_lsd[i])))
-                )
-                for i, t in enumerate(f.random)
-            }
+            with np.errstate(over="ignore"):  # a barely identified SD: its Wald interval reaches 0 and inf
+                sd_ci = {
+                    t: (
+                        (0.0, math.nan)
+                        if bnd[i]
+                        else (float(np.exp(lsd[i] - z * se_lsd[i])), float(np.exp(lsd[i] + z * se_lsd[i])))
+                    )
+                    for i, t in enumerate(f.random)
+                }
             se_ls = math.sqrt(cov_phi[par.n_theta, par.n_theta])
             sigma_ci = (sigma * math.exp(-z * se_ls), sigma * math.exp(z * se_ls))
             if delta is not None:
