@@ -121,8 +121,8 @@ def trip_page(
     # held for the whole request: the session's identity map keeps only referenced rows, and the report and the
     # trajectory look the vehicle up again (a query each when nothing holds it)
     vehicle = session.get(Vehicle, trip.vehicle_id)
-    report = reports.trip_report(session, trip)
     minutes = trips.list_minutes(session, trip)
+    report = reports.trip_report(session, trip, minutes)
     views = [minute_view(m) for m in minutes]
     trajectory, trajectory_note = None, None
     try:

@@ -200,14 +200,17 @@ class TripReport:
     reasons: tuple[ReasonTotal, ...]
 
 
-def trip_report(session: Session, trip: Trip) -> TripReport:
-    """The summary of ``trip`` (load it with ``trips.get_trip`` for the caller) from its minute rows."""
+def trip_report(session: Session, trip: Trip, minutes: Sequence[MinuteScore] | None = None) -> TripReport:
+    """The summary of ``trip`` (load it with ``trips.get_trip`` for the caller) from its minute rows: ``minutes``
+    when the caller has read them already (``trips.list_minutes``), else read here."""
     vehicle = session.get(Vehicle, trip.vehicle_id)
     profile = vehicle.profile if vehicle is not None else ""
     factor = co2_factor(profile)
-    rows = session.scalars(
-        select(MinuteScore).where(MinuteScore.trip_id == trip.id).order_by(MinuteScore.minute_index)
-    ).all()
+    rows = minutes
+    if rows is None:
+        rows = session.scalars(
+            select(MinuteScore).where(MinuteScore.trip_id == trip.id).order_by(MinuteScore.minute_index)
+        ).all()
     sums = minute_totals(rows)  # the sums the scoring job stores on the trip, over the same rows
     reasons: dict[str, list[float]] = {}
     for r in rows:
