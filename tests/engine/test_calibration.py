@@ -362,7 +362,11 @@ def test_volvo_replay_on_held_out_time_blocks(volvo):
     errors = [b["trip_pct"] for b in cv["blocks"]]
     # measured −12.8, −7.1, +15.1, −4.0 % (−13.2, −2.3, +20.9, −0.9 % before the fitted mass and the held
     # idle intercept): the ±5 % target holds on one of four 6.5 min blocks only (each block one regime
-    # predicted from the others; the speed-only formula cannot see the gear or load the driver chose)
+    # predicted from the others; the speed-only formula cannot see the gear or load the driver chose). The
+    # blocks differ by road, not by driving: steady cruising (> 72 km/h, |dv/dt| < 0.1 m/s²) burned 3.3 to 4.5
+    # l/100 km from one 5-minute stretch to the next at 86–99 km/h (the grade and the wind, presumably: the log
+    # carries neither; the pedal sees the load: model 42 refitted with it has BIC −426 against 675 for the best
+    # speed-only formula, but the simulated car on a flat road has no such pedal)
     assert all(abs(e) < 16.0 for e in errors), errors
     assert sum(abs(e) < 5.0 for e in errors) >= 1, errors
     # per-minute median |error|: target 10 % met, measured 8.8 % (15.4 % before)
