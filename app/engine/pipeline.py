@@ -273,12 +273,20 @@ def preprocess(
 
 
 def driver_random_effects(
-    fuel_model: FuelModel, trace_df: pd.DataFrame, profile, driver: str, driver_stats=None
+    fuel_model: FuelModel,
+    trace_df: pd.DataFrame,
+    profile,
+    driver: str,
+    driver_stats=None,
+    *,
+    fuel_dataset: signals.FuelDataset | None = None,
 ) -> tuple[np.ndarray | None, Any, list[str]]:
     """The driver's random effects for the fuel model, and the driver's updated statistics.
 
     With an ``lmm.LmmFit``: BLUP from ``driver_stats`` + this trip's ``lmm.group_stats`` (step 4); with any
-    other model: zeros (or None when the model has no random terms).
+    other model: zeros (or None when the model has no random terms). ``fuel_dataset``: the trip's
+    ``signals.build_fuel_dataset`` (of ``trace_df`` with the profile's cylinders and fuel density, group
+    ``driver``) when the caller has built it already; else it is built here.
 
     Returns
     -------
@@ -295,12 +303,14 @@ def driver_random_effects(
     warnings: list[str] = []
     stats = driver_stats
     try:
-        dataset = signals.build_fuel_dataset(
-            trace_df,
-            cylinders=int(profile.cylinders),
-            fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
-            driver=driver,
-        )
+        dataset = fuel_dataset
+        if dataset is None:
+            dataset = signals.build_fuel_dataset(
+                trace_df,
+                cylinders=int(profile.cylinders),
+                fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+                driver=driver,
+            )
         if dataset.n_out > 0:
             trip = lmm.group_stats(dataset.data, fuel_model.formula).get(str(driver))
             if trip is not None:
@@ -362,6 +372,7 @@ def score_trip(
     fuel_source: str | None = None,
     segments=None,
     calibration=None,
+    fuel_dataset: signals.FuelDataset | None = None,
     config: ScoreConfig = DEFAULT_CONFIG,
 ) -> TripScore:
     """Score a trip minute by minute against the eco-driver (module docstring).
@@ -396,6 +407,10 @@ def score_trip(
         totals gain ``replay_error_pct`` = 100·(Σ predicted_observed − Σ observed)/Σ observed over the scored
         minutes (the calibrated model on the observed driving, replayed through the calibrated car where
         pedal or RPM is missing).
+    fuel_dataset : signals.FuelDataset, optional
+        The trip's fuel-model dataset when the caller has built it (``signals.build_fuel_dataset`` of
+        ``trace_df`` with the profile's cylinders and fuel density, group ``driver``): the driver's random
+        effects of an LMM fit are then estimated from it instead of building it again (the same result).
     config : ScoreConfig
 
     Returns
@@ -422,7 +437,9 @@ def score_trip(
     model = fuel_models.thesis_default_model() if fuel_model is None else fuel_model
     kin, warnings = preprocess(trace_df, profile, config, segments)
     if random_effects is None:
-        b, stats, w = driver_random_effects(model, trace_df, profile, driver, driver_stats)
+        b, stats, w = driver_random_effects(
+            model, trace_df, profile, driver, driver_stats, fuel_dataset=fuel_dataset
+        )
         warnings += w
     else:
         b, stats = np.asarray(random_effects, dtype=float), driver_stats

@@ -408,7 +408,8 @@ def _quantisation(
 
 def _haversine_m(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
     lat, lon = np.radians(lat_deg), np.radians(lon_deg)
-    a = np.sin(np.diff(lat) / 2) ** 2 + np.cos(lat[1:]) * np.cos(lat[:-1]) * np.sin(np.diff(lon) / 2) ** 2
+    cos_lat = np.cos(lat)
+    a = np.sin(np.diff(lat) / 2) ** 2 + cos_lat[1:] * cos_lat[:-1] * np.sin(np.diff(lon) / 2) ** 2
     return 2.0 * _EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
 
 
@@ -432,6 +433,22 @@ class _Findings:
         self.unchecked.append(text)
 
 
+@dataclass(frozen=True)
+class _Motion:
+    """Where the car moves (speed > ``moving_mps``), as every signal's stuck check reads it."""
+
+    moving: np.ndarray  # the sample moves
+    moving_on: np.ndarray  # the sample and the one before it move
+    moving_s: float  # time between two moving samples [s]
+
+
+def _motion(t: np.ndarray, speed: np.ndarray, rules: QualityRules) -> _Motion:
+    moving = np.isfinite(speed) & (speed > rules.moving_mps)
+    moving_on = moving & np.concatenate([[False], moving[:-1]])
+    moving_s = float(np.sum(np.diff(t)[moving[1:] & moving[:-1]])) if t.size > 1 else 0.0
+    return _Motion(moving, moving_on, moving_s)
+
+
 def _stuck(
     name: str,
     v: np.ndarray,
@@ -441,22 +458,23 @@ def _stuck(
     gps,
     starts: np.ndarray,
     rules: QualityRules,
+    motion: _Motion,
 ) -> tuple[float, float, list[tuple[float, float]]]:
     """Longest stuck stretch [s], share of the moving time in stretches ≥ ``stuck_s``, and those stretches."""
-    moving = np.isfinite(speed) & (speed > rules.moving_mps)
     same = np.zeros(v.size, dtype=bool)
     same[1:] = (v[1:] == v[:-1]) & np.isfinite(v[1:])
     same[starts] = False
     if name == "fuel_rate_lps":
         same &= v != 0.0
     # a run of k "same" flags spans k + 1 samples: the run's first sample is the one before it
-    cand = same & moving & np.concatenate([[False], moving[:-1]])
+    cand = same & motion.moving_on
     a, b = _runs(cand)
     longest, stretches = 0.0, []
     shortest = min(5.0, rules.stuck_s)  # shorter constant stretches are not examined (nor reported)
-    for i0, i1 in zip(a - 1, b, strict=True):
-        dur = float(t[i1 - 1] - t[i0])
-        if dur < shortest or (dur <= longest and dur < rules.stuck_s):
+    durations = t[b - 1] - t[a - 1]
+    examined = np.flatnonzero(durations >= shortest)  # most runs are a few samples: not looped over
+    for i0, i1, dur in zip(a[examined] - 1, b[examined], durations[examined].tolist(), strict=True):
+        if dur <= longest and dur < rules.stuck_s:
             continue
         window = slice(i0, i1)
         if name == "speed_mps":
@@ -478,8 +496,8 @@ def _stuck(
         longest = max(longest, dur)
         if dur >= rules.stuck_s:
             stretches.append((float(t[i0]), float(t[i1 - 1])))
-    moving_s = float(np.sum(np.diff(t)[moving[1:] & moving[:-1]])) if t.size > 1 else 0.0
     stuck_time = sum(e - s for s, e in stretches)
+    moving_s = motion.moving_s
     return longest, (stuck_time / moving_s if moving_s > 0 else 0.0), stretches
 
 
@@ -537,15 +555,25 @@ def assess_quality(
     starts = rows[:, 0]
     rates = dict(source_rate_hz or {})
 
+    columns: dict[str, np.ndarray] = {}
+
     def col(name: str) -> np.ndarray | None:
+        """The column as floats (NaN where not a number), converted once."""
         if name not in data.columns:
             return None
-        return pd.to_numeric(data[name], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+        if name not in columns:
+            values = data[name]
+            if isinstance(values.dtype, np.dtype) and values.dtype.kind == "f":  # floats already: no parsing
+                columns[name] = values.to_numpy(dtype=float)
+            else:
+                columns[name] = pd.to_numeric(values, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+        return columns[name]
 
     speed = col("speed_mps")
     rpm, gps = col("rpm"), col("gps_speed_mps")
     fuel_col = next((c for c in FUEL_COLUMNS if c in data.columns), None)
     found = _Findings()
+    motion = _motion(t, speed, rules)
     signals: dict[str, SignalQuality] = {}
     stuck_spans: dict[str, list[tuple[float, float]]] = {}
     gap_spans: dict[str, list[tuple[float, float]]] = {}
@@ -582,6 +610,7 @@ def assess_quality(
                     gps if name == "speed_mps" else None,
                     starts,
                     rules,
+                    motion,
                 )
             if name in _QUANTISED:
                 same = np.zeros(v.size, dtype=bool)

@@ -7,7 +7,8 @@
   ``ecoleaf worker`` gets no dispatched ids: it would otherwise wait ``poll_s`` between queued jobs), after
   re-queueing the running jobs whose lease expired (their worker died,
   :func:`app.jobs.runner.requeue_expired`; at most every ``poll_s``) and queueing the orphan-blob sweep when it
-  is due (:mod:`app.jobs.sweep`);
+  is due (:mod:`app.jobs.sweep`); after its first job it freezes the garbage collector's objects once more
+  (settings ``gc_freeze``: what that job loaded joins the start-up's in the permanent generation);
 - :class:`CeleryExecutor` sends the job id to the Celery task of :mod:`app.jobs.celery_app`.
 
 All of them call :func:`app.jobs.runner.run_job`, the one implementation of running a job, with the
@@ -26,7 +27,7 @@ from typing import Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import Settings, get_settings
+from app.config import Settings, freeze_start_up_objects, get_settings
 from app.jobs.runner import queued_job_ids, reconcile, requeue_expired, run_job
 from app.jobs.sweep import check_every_s, enqueue_sweep_if_due
 
@@ -100,6 +101,7 @@ class LocalExecutor:
         self._queue: queue.Queue[int] = queue.Queue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._frozen_after_job = False
 
     def start(self) -> None:
         for job_id in reconcile(self.factory, self.lease_s, self.max_attempts):
@@ -138,6 +140,17 @@ class LocalExecutor:
             except Exception:
                 log.exception("worker could not run job %s", job_id)
             just_ran = True
+            self._freeze_after_first_job()
+
+    def _freeze_after_first_job(self) -> None:
+        """Once the first job ran (with ``gc_freeze``): freeze what it loaded too. The engine's kernels, the
+        modules imported on first use and the statement caches (≈ 50,000 objects after a scoring job) would
+        otherwise stay in the collector's oldest generation, and every full collection would scan them again."""
+        if self._frozen_after_job:
+            return
+        self._frozen_after_job = True
+        if (self.settings or get_settings()).gc_freeze:
+            freeze_start_up_objects()
 
     def _schedule_sweep(self) -> None:
         """Queue the orphan-blob sweep when it is due (app/jobs/sweep.py), asking at most every sweep_check_s."""

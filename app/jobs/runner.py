@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import timedelta
 from typing import Self
 
@@ -46,24 +47,54 @@ def enqueue(session: Session, kind: str, trip_id: int | None, dispatch: Dispatch
     return job
 
 
-def _claim(factory: sessionmaker[Session], job_id: int) -> Job | None:
+@dataclass(frozen=True)
+class _Claimed:
+    """The attempt a worker claimed: the job's kind, trip and attempt number."""
+
+    kind: str
+    trip_id: int | None
+    attempt: int
+
+
+def _claim(factory: sessionmaker[Session], job_id: int) -> _Claimed | None:
+    """Claim job ``job_id`` if it is queued and its kind has a handler (one conditional UPDATE ... RETURNING),
+    its trip ``processing``; None when it is not claimable (missing, not queued, no handler)."""
     with unit_of_work(factory) as session:
         now = utcnow()
         claimed = session.execute(
             update(Job)
-            .where(Job.id == job_id, Job.status == "queued")
+            .where(Job.id == job_id, Job.status == "queued", Job.kind.in_(list(JOB_HANDLERS)))
             .values(status="running", attempts=Job.attempts + 1, started_at=now, updated_at=now, error=None)
-        ).rowcount
-        if claimed != 1:
+            .returning(Job.kind, Job.trip_id, Job.attempts)
+        ).one_or_none()
+        if claimed is None:
             return None
-        job = session.get(Job, job_id)
-        if job is not None and job.trip_id is not None:
+        job = _Claimed(*claimed)
+        if job.trip_id is not None:
             session.execute(
                 update(Trip)
                 .where(Trip.id == job.trip_id, Trip.status == "queued")
                 .values(status="processing")
             )
         return job
+
+
+def _unclaimed(factory: sessionmaker[Session], job_id: int) -> str:
+    """Why job ``job_id`` was not claimed: ``missing``, its status, or ``queued`` (no handler for its kind),
+    else ``claimed-elsewhere`` (another worker took it meanwhile)."""
+    with factory() as session:
+        job = session.get(Job, job_id)
+        if job is None:
+            log.warning("job %s does not exist", job_id)
+            return "missing"
+        if job.status != "queued":
+            return job.status
+        if job.kind not in JOB_HANDLERS:
+            log.warning(
+                "job %s of kind %r stays queued: no handler registered for that kind", job_id, job.kind
+            )
+            return "queued"
+    return "claimed-elsewhere"
 
 
 class LeaseLost(Exception):
@@ -110,23 +141,11 @@ def run_job(factory: sessionmaker[Session], job_id: int, settings: Settings | No
     :func:`app.config.get_settings`.
     """
     settings = settings if settings is not None else get_settings()
-    with factory() as session:
-        job = session.get(Job, job_id)
-        if job is None:
-            log.warning("job %s does not exist", job_id)
-            return "missing"
-        if job.status != "queued":
-            return job.status
-        handler = JOB_HANDLERS.get(job.kind)
-        if handler is None:
-            log.warning(
-                "job %s of kind %r stays queued: no handler registered for that kind", job_id, job.kind
-            )
-            return "queued"
-    job = _claim(factory, job_id)
+    job = _claim(factory, job_id)  # the common case in one statement; why not, only when it was not claimed
     if job is None:
-        return "claimed-elsewhere"
-    attempt = job.attempts
+        return _unclaimed(factory, job_id)
+    handler = JOB_HANDLERS[job.kind]
+    attempt = job.attempt
     try:
         with _Lease(factory, job_id, attempt, settings.job_lease_s), unit_of_work(factory) as session:
             subject = job_id if job.kind in JOB_ID_KINDS else job.trip_id

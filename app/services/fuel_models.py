@@ -461,6 +461,15 @@ def _recomputed_total(
     return total
 
 
+def stats_of_total(row: DriverStats | None, formula: str) -> lmm.GroupStats | None:
+    """The statistics a driver's total row holds over ``formula``'s columns (as :func:`save_driver_trip_stats`
+    returns it); None without a row, over other columns, or with nothing in it (n = 0)."""
+    if row is None:
+        return None
+    total = _stored_stats(row.stats, stat_columns(lmm.parse_formula(formula)))
+    return total if total is not None and total.n > 0 else None
+
+
 def driver_stats_excluding(
     session: Session, driver_id: int, fuel_model_id: int, formula: str, exclude_trip_id: int | None = None
 ) -> lmm.GroupStats | None:
@@ -470,12 +479,10 @@ def driver_stats_excluding(
     None when the driver has no statistics (or none over the formula's columns) besides that trip.
     """
     row = _stats_row(session, driver_id, fuel_model_id)
-    if row is None:
-        return None
-    columns = stat_columns(lmm.parse_formula(formula))
-    total = _stored_stats(row.stats, columns)
+    total = stats_of_total(row, formula)
     if total is None:
         return None
+    columns = total.columns
     if exclude_trip_id is not None:
         share_row = _share_row(session, driver_id, fuel_model_id, exclude_trip_id)
         share = None if share_row is None else _stored_stats(share_row.stats, columns)

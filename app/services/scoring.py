@@ -50,6 +50,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from functools import lru_cache
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -146,16 +148,17 @@ def trip_fuel_dataset(trace_df: pd.DataFrame, profile, driver: str) -> signals.F
     )
 
 
-def trip_fuel_stats(trace_df: pd.DataFrame, profile, formula: str, driver: str) -> tuple[Any, str | None]:
-    """This trip's sufficient statistics of the fuel-model dataset (thesis §3.3) over ``formula``'s columns.
+def trip_fuel_stats(
+    dataset: signals.FuelDataset | ValueError, formula: str, driver: str
+) -> tuple[Any, str | None]:
+    """This trip's sufficient statistics of its fuel-model dataset (:func:`trip_fuel_dataset`, thesis §3.3)
+    over ``formula``'s columns; ``dataset`` is the ValueError that building it raised when it could not be.
 
     Returns (``lmm.GroupStats`` or None, warning or None): None when the trace yields no fuel-model rows
     (no fuel signal, no pedal, all rows filtered out).
     """
-    try:
-        dataset = trip_fuel_dataset(trace_df, profile, driver)
-    except ValueError as exc:
-        return None, f"driver statistics not updated: {exc}"
+    if isinstance(dataset, ValueError):
+        return None, f"driver statistics not updated: {dataset}"
     if dataset.n_out == 0:
         return None, "driver statistics not updated: no fuel-model rows left after the filter rules"
     parsed = lmm.parse_formula(formula)
@@ -174,8 +177,13 @@ def _f(x: Any) -> float | None:
 
 
 def _minute_rows(trip_id: int, result: TripScore, model_row, calibration=None) -> list[MinuteScore]:
-    """The minute rows of ``result``; ``calibration`` (a ``vehicle_calibration.ScoringCalibration``) when the
-    trip was scored with one."""
+    """The minute rows of ``result`` as ORM objects (:func:`_minute_values`; the live minutes add to them)."""
+    return [MinuteScore(**values) for values in _minute_values(trip_id, result, model_row, calibration)]
+
+
+def _minute_values(trip_id: int, result: TripScore, model_row, calibration=None) -> list[dict[str, Any]]:
+    """The ``minute_scores`` rows of ``result`` (column → value); ``calibration`` (a
+    ``vehicle_calibration.ScoringCalibration``) when the trip was scored with one."""
     rows = []
     note = None
     if calibration is not None:
@@ -197,26 +205,27 @@ def _minute_rows(trip_id: int, result: TripScore, model_row, calibration=None) -
         if note is not None:
             explanation["calibration"] = note
         rows.append(
-            MinuteScore(
-                trip_id=trip_id,
-                minute_index=int(m.index),
-                t_start_s=float(m.t_start_s),
-                observed_l=_f(m.observed_l),
-                eco_l=_f(m.eco_l),
-                model_ratio=_f(m.model_ratio),
-                ratio=_f(m.ratio),
-                leaf=m.leaf,
-                reason=m.reason,
-                explanation=json_safe(explanation),
-                fuel_source=m.fuel_source,
-                calibration_version=None if calibration is None else calibration.version,
-                provisional=bool(getattr(m, "provisional", False)),
-            )
+            {
+                "trip_id": trip_id,
+                "minute_index": int(m.index),
+                "t_start_s": float(m.t_start_s),
+                "observed_l": _f(m.observed_l),
+                "eco_l": _f(m.eco_l),
+                "model_ratio": _f(m.model_ratio),
+                "ratio": _f(m.ratio),
+                "leaf": m.leaf,
+                "reason": m.reason,
+                "explanation": json_safe(explanation),
+                "fuel_source": m.fuel_source,
+                "calibration_version": None if calibration is None else calibration.version,
+                "provisional": bool(getattr(m, "provisional", False)),
+            }
         )
     return rows
 
 
-def _calibration_rows(trip_id: int, result: TripScore) -> list[AccCalibration]:
+def _calibration_rows(trip_id: int, result: TripScore) -> list[dict[str, Any]]:
+    """The ``acc_calibrations`` rows of ``result`` (column → value)."""
     rows = []
     for m in result.minutes:
         cal = m.calibration
@@ -226,30 +235,40 @@ def _calibration_rows(trip_id: int, result: TripScore) -> list[AccCalibration]:
         if beta is not None and any(b is None for b in beta):
             beta = None
         rows.append(
-            AccCalibration(
-                trip_id=trip_id,
-                minute_index=int(m.index),
-                window_start_s=float(cal.t_start_s),
-                window_s=float(cal.t_end_s - cal.t_start_s),
-                beta=beta,
-                time_gap_s=_f(cal.time_gap_s),
-                standstill_gap_m=_f(cal.standstill_gap_m),
-                rmse_m=_f(cal.rmse_gap_m),
-                refused=cal.refused,
-                flag=None if cal.refused else cal.flag,
-            )
+            {
+                "trip_id": trip_id,
+                "minute_index": int(m.index),
+                "window_start_s": float(cal.t_start_s),
+                "window_s": float(cal.t_end_s - cal.t_start_s),
+                "beta": beta,
+                "time_gap_s": _f(cal.time_gap_s),
+                "standstill_gap_m": _f(cal.standstill_gap_m),
+                "rmse_m": _f(cal.rmse_gap_m),
+                "refused": cal.refused,
+                "flag": None if cal.refused else cal.flag,
+            }
         )
     return rows
 
 
-def _insert_all(session: Session, rows: list) -> None:
-    """Insert new ORM objects of one class as one Core executemany: nothing reads their ids, and the ORM's
-    multi-row INSERT ... RETURNING costs twice the CPU (psycopg parses its long text on every call)."""
-    if not rows:
-        return
-    table = type(rows[0]).__table__
-    names = {column.key for column in table.columns}
-    session.execute(insert(table), [{k: v for k, v in vars(row).items() if k in names} for row in rows])
+def _insert_all(session: Session, model, rows: list[dict[str, Any]]) -> None:
+    """Insert ``rows`` (column → value) of ``model``'s table as one Core executemany: nothing reads their ids,
+    and ORM objects (and the ORM's multi-row INSERT ... RETURNING) cost more CPU than the statement itself."""
+    if rows:
+        session.execute(insert(model.__table__), rows)
+
+
+def _built(dataset: signals.FuelDataset | ValueError | None) -> signals.FuelDataset | None:
+    """The fuel dataset for the engine: None when it was not built or could not be (the engine then tries
+    itself and says why in its warnings)."""
+    return None if isinstance(dataset, ValueError) else dataset
+
+
+@lru_cache(maxsize=32)
+def _vehicle_profile(name: str) -> vehicle.VehicleProfile:
+    """``vehicle.load_profile(name)``, once per process: a profile is package data and immutable (a frozen
+    dataclass), and reading and tabulating it (its torque maps, the tyre table) took 1.2 ms per job."""
+    return vehicle.load_profile(name)
 
 
 def _upsert_effects(session: Session, driver_id: int, fuel_model_id: int, effects: dict[str, Any]) -> None:
@@ -297,7 +316,7 @@ def score_stored_trip(
     if car is None:
         raise ScoringError(f"The vehicle of trip {trip_id} does not exist.")
     try:
-        profile = vehicle.load_profile(car.profile)
+        profile = _vehicle_profile(car.profile)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         raise ScoringError(f"Vehicle {car.name!r} has the unknown profile {car.profile!r}: {exc}") from exc
     trace_df = read_stored_trace(storage, trip, lambda: upload_options(session, car))
@@ -307,7 +326,13 @@ def score_stored_trip(
         raise ScoringError(f"The fleet's active fuel model cannot be used: {exc}") from exc
     label = driver_label(trip)
     prior = None
+    fuel_dataset: signals.FuelDataset | ValueError | None = None
     if trip.driver_id is not None:
+        # built once: the driver's statistics and (an LMM fit) the engine's random effects read it
+        try:
+            fuel_dataset = trip_fuel_dataset(trace_df, profile, label)
+        except ValueError as exc:
+            fuel_dataset = exc
         prior = fuel_model_service.driver_stats_excluding(
             session, trip.driver_id, active.row.id, active.formula, exclude_trip_id=trip.id
         )
@@ -332,6 +357,7 @@ def score_stored_trip(
             fuel_source=trip.fuel_source,
             segments=segments,
             calibration=None if vcal is None else vcal.calibration,
+            fuel_dataset=_built(fuel_dataset),
             config=config or ScoreConfig(),
         )
     except ValueError as exc:
@@ -345,25 +371,27 @@ def score_stored_trip(
     fleet_effects = result.random_effects
     if vcal is not None and trip.driver_id is not None:
         # the calibration's driver intercept scored the trip; the driver's fleet-model effects stay the fleet's
-        fleet_effects, _, _ = pipeline.driver_random_effects(active.model, trace_df, profile, label, prior)
+        fleet_effects, _, _ = pipeline.driver_random_effects(
+            active.model, trace_df, profile, label, prior, fuel_dataset=_built(fuel_dataset)
+        )
     if trip.driver_id is not None:
-        trip_stats, warning = trip_fuel_stats(trace_df, profile, active.formula, label)
+        trip_stats, warning = trip_fuel_stats(fuel_dataset, active.formula, label)
         if warning is not None and not any(w.startswith("driver statistics not updated") for w in warnings):
             warnings.append(warning)
-        fuel_model_service.save_driver_trip_stats(session, trip.driver_id, active.row.id, trip.id, trip_stats)
-        total = fuel_model_service.driver_stats_excluding(
-            session, trip.driver_id, active.row.id, active.formula
+        stats_row = fuel_model_service.save_driver_trip_stats(
+            session, trip.driver_id, active.row.id, trip.id, trip_stats
         )
+        total = fuel_model_service.stats_of_total(stats_row, active.formula)
         effects = fuel_model_service.random_effects_record(active.model, fleet_effects, total, trip.id)
         _upsert_effects(session, trip.driver_id, active.row.id, effects)
 
     session.execute(delete(MinuteScore).where(MinuteScore.trip_id == trip.id))
     session.execute(delete(AccCalibration).where(AccCalibration.trip_id == trip.id))
     session.flush()
-    minute_rows = _minute_rows(trip.id, result, active.row, vcal)
-    _insert_all(session, minute_rows)
-    _insert_all(session, _calibration_rows(trip.id, result))
-    write_trip_totals(trip, minute_rows)
+    minute_rows = _minute_values(trip.id, result, active.row, vcal)
+    _insert_all(session, MinuteScore, minute_rows)
+    _insert_all(session, AccCalibration, _calibration_rows(trip.id, result))
+    write_trip_totals(trip, [SimpleNamespace(**row) for row in minute_rows])
     quality_warning = write_trip_quality(trip, trace_df, car, result.minutes)
     if quality_warning is not None:
         warnings.append(quality_warning)

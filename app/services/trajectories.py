@@ -20,13 +20,15 @@ pandas' groupby mean gives.
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pyarrow.parquet as pq
 from sqlalchemy.orm import Session
 
@@ -36,7 +38,7 @@ from app.engine.eco_driver import EcoTrajectory
 from app.engine.vehicle import load_profile
 from app.errors import NotFound
 from app.models import Trip, Vehicle
-from app.services.trips import Storage, parquet_bytes, upload_options
+from app.services.trips import Storage, upload_options
 
 ECO_COLUMNS = ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear", "gap_m", "fuel_rate_lps")
 """The eco-driver's stored signals (units in their names; ``gear`` the gear number)."""
@@ -71,14 +73,34 @@ MAX_POINTS = 3600
 """The automatic bin width keeps a trajectory at most this many bins long."""
 
 
+@cache
+def _eco_schema() -> pa.Schema:
+    """The eco trajectory's Parquet schema with the pandas metadata of a frame of :data:`ECO_COLUMNS` (float32)
+    indexed by ``t_s`` (float64): what pandas writes for that frame (no row count enters it)."""
+    empty = pd.DataFrame(
+        {name: np.empty(0, dtype=np.float32) for name in ECO_COLUMNS},
+        index=pd.Index(np.empty(0, dtype=float), name="t_s"),
+    )
+    return pa.Schema.from_pandas(empty, preserve_index=True)
+
+
+def eco_trajectory_bytes(eco: EcoTrajectory) -> bytes:
+    """The stored Parquet file of ``eco``: the bytes :func:`app.services.trips.parquet_bytes` writes for the
+    frame of :data:`ECO_COLUMNS` as float32 indexed by ``t_s``, built from the arrays without that frame
+    (the frame's conversion took 60 % of the write)."""
+    columns = [np.asarray(getattr(eco, name), dtype=np.float32) for name in ECO_COLUMNS]
+    columns.append(np.asarray(eco.t_s, dtype=float))  # the index, last as pandas writes it
+    arrays = [pa.array(c, mask=np.isnan(c)) for c in columns]  # NaN (not simulated) as null, as pandas has it
+    buffer = io.BytesIO()
+    table = pa.Table.from_arrays(arrays, schema=_eco_schema())
+    pq.write_table(table, buffer, compression="snappy", use_dictionary=False)  # parquet_bytes' options
+    return buffer.getvalue()
+
+
 def write_eco_trajectory(storage: Storage, trip_id: int, eco: EcoTrajectory) -> None:
     """Store the eco-driver's trajectory of trip ``trip_id`` (durably: temporary file, fsync, rename)."""
-    frame = pd.DataFrame(
-        {name: np.asarray(getattr(eco, name), dtype=np.float32) for name in ECO_COLUMNS},
-        index=pd.Index(np.asarray(eco.t_s, dtype=float), name="t_s"),
-    )
     what = f"trip {trip_id}'s eco-driver trajectory"
-    data = parquet_bytes(frame)
+    data = eco_trajectory_bytes(eco)
     write_durably(storage.eco_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
 
 

@@ -187,6 +187,23 @@ def test_lmm_fit_gives_driver_blup_and_accumulates_stats():
     # a non-LMM model: zero effects, statistics passed through
     plain = score_trip(df, PROFILE, fuel_models.thesis_default_model(), driver_stats=res1.driver_stats)
     assert_allclose(plain.random_effects, 0.0) and plain.driver_stats is res1.driver_stats
+    # the caller's dataset of the trip (the scoring job builds it for the driver's statistics anyway) is the
+    # one the BLUP comes from: the same one gives the same result, another trip's gives that trip's BLUP
+    given = score_trip(df, PROFILE, fit, driver="anna", fuel_dataset=ds)
+    assert_allclose(given.random_effects, res1.random_effects, rtol=1e-12, atol=1e-12)
+    assert given.driver_stats.n == res1.driver_stats.n
+    assert_allclose(given.driver_stats.crossprod, res1.driver_stats.crossprod, rtol=1e-12)
+    other_df, _ = traffic.make_trip("urban", 180.0, rng=np.random.default_rng(10))
+    other = signals.build_fuel_dataset(
+        other_df,
+        cylinders=PROFILE.cylinders,
+        fuel_density_g_per_l=PROFILE.fuel_density_g_per_l,
+        driver="anna",
+    )
+    swapped = score_trip(df, PROFILE, fit, driver="anna", fuel_dataset=other)
+    other_stats = lmm.group_stats(other.data, fit.formula)["anna"]
+    assert swapped.driver_stats.n == other_stats.n != res1.driver_stats.n
+    assert_allclose(swapped.random_effects, lmm.blup(fit, other_stats), rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("follower", [2, 3, 4, 5])

@@ -82,6 +82,61 @@ def test_kind_without_handler_stays_queued(session_factory, trip_id, handlers, c
     assert "no handler registered" in caplog.text and "score_trip" in caplog.text
 
 
+def test_a_job_not_queued_is_not_claimed_and_says_why(session_factory, trip_id, handlers) -> None:
+    calls: list[int] = []
+    handlers["score_trip"] = lambda session, tid, settings: calls.append(tid)
+    assert run_job(session_factory, 987654) == "missing"
+    job_id = _queue(session_factory, "score_trip", trip_id)
+    with unit_of_work(session_factory) as session:  # another worker holds it
+        session.get(Job, job_id).status = "running"
+    assert run_job(session_factory, job_id) == "running"
+    assert calls == [] and _state(session_factory, job_id) == ("running", 0, None, "queued")
+    with unit_of_work(session_factory) as session:
+        session.get(Job, job_id).status = "queued"
+    assert run_job(session_factory, job_id) == "done"
+    assert calls == [trip_id] and _state(session_factory, job_id) == ("done", 1, None, "processing")
+
+
+def test_local_pool_freezes_the_collector_once_after_its_first_job(
+    session_factory, settings, trip_id, handlers, monkeypatch
+) -> None:
+    """What the first job loads (the engine's kernels, lazily imported modules) joins the start-up's objects in
+    the collector's permanent generation (settings ``gc_freeze``): once per executor, after that job."""
+    import app.jobs.executor as executor_module
+
+    freezes: list[str] = []
+    seen: list[int] = []
+    monkeypatch.setattr(executor_module, "freeze_start_up_objects", lambda: freezes.append("freeze"))
+    handlers["score_trip"] = lambda session, tid, s: (
+        seen.append(len(freezes)),
+        _mark_scored(session, tid, s),
+    )
+    for gc_freeze, expected in ((True, ["freeze"]), (False, [])):
+        freezes.clear()
+        seen.clear()
+        jobs = [_queue(session_factory, "score_trip", trip_id) for _ in range(3)]
+        executor = LocalExecutor(
+            session_factory,
+            workers=1,
+            poll_s=0.05,
+            settings=settings.model_copy(update={"gc_freeze": gc_freeze}),
+        )
+        executor.start()
+        try:
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and any(_state(session_factory, j)[0] != "done" for j in jobs):
+                time.sleep(0.05)
+        finally:
+            executor.shutdown()
+        assert [_state(session_factory, j)[0] for j in jobs] == ["done"] * 3
+        assert freezes == expected
+        assert seen == [
+            0,
+            len(expected),
+            len(expected),
+        ]  # the first job ran before the freeze, the others after
+
+
 def test_interrupted_job_reruns_on_restart(session_factory, trip_id, handlers) -> None:
     job_id = _queue(session_factory, "score_trip", trip_id)
     with unit_of_work(session_factory) as session:  # a worker died while running it

@@ -143,3 +143,28 @@ def test_enqueue_rescoring_skips_trips_already_queued(session_factory, storage, 
     with session_factory() as session:
         job = session.get(Job, new[0])
         assert (job.trip_id, job.kind, job.status) == (ids[0], "score_trip", "queued")
+
+
+def test_the_fuel_dataset_is_built_once_per_scoring(
+    session_factory, storage, tenant, trips_csv, fit, monkeypatch
+) -> None:
+    # with a fitted LMM both the driver's statistics and the engine's BLUP read the trip's fuel-model dataset:
+    # the job builds it once and hands it to the engine, and both results are those of that one dataset
+    with unit_of_work(session_factory) as session:
+        fuel_model_service.store_fuel_model(session, tenant.fleet_id, fit)
+    trip_id = _upload(session_factory, storage, tenant, trips_csv[0], "t.csv")
+    built = []
+    original = signals.build_fuel_dataset
+    monkeypatch.setattr(signals, "build_fuel_dataset", lambda *a, **k: built.append(1) or original(*a, **k))
+    with unit_of_work(session_factory) as session:
+        result = score_stored_trip(session, storage, trip_id)
+    assert len(built) == 1
+    s1 = _stats(trips_csv[0])
+    assert_allclose(result.random_effects, lmm.blup(fit, s1), rtol=1e-9, atol=1e-12)
+    with session_factory() as session:
+        row = session.scalars(select(DriverStats)).one()
+        assert row.n == s1.n
+        assert_allclose(lmm.GroupStats.from_dict(row.stats).crossprod, s1.crossprod, rtol=1e-10)
+        eff = session.scalars(select(DriverEffects)).one()
+        assert_allclose(eff.effects["values"], lmm.blup(fit, s1), rtol=1e-9)
+        assert eff.effects["n_obs"] == s1.n

@@ -4,6 +4,7 @@ while the trip exists)."""
 
 from __future__ import annotations
 
+import io
 import os
 import time
 
@@ -174,3 +175,18 @@ def test_the_plots_decode_only_their_columns_of_a_checked_trace(session_factory,
         assert list(again.observed) == list(full.observed)
         for name in full.observed:
             np.testing.assert_allclose(again.observed[name], full.observed[name], rtol=1e-6, equal_nan=True)
+
+
+def test_eco_trajectory_file_is_the_frame_pandas_writes():
+    # the file is built from the arrays without a DataFrame: the same bytes as the frame through parquet_bytes,
+    # so every reader (pandas, the plot's pyarrow reader) sees the float32 columns indexed by t_s
+    trace, _ = make_trip("urban", 90.0, rng=np.random.default_rng(8))
+    eco = score_trip(trace, "diesel_mpv").eco
+    assert np.isnan(eco.gap_m).any() and np.isfinite(eco.speed_mps).any()
+    frame = pd.DataFrame(
+        {name: np.asarray(getattr(eco, name), dtype=np.float32) for name in trajectories.ECO_COLUMNS},
+        index=pd.Index(np.asarray(eco.t_s, dtype=float), name="t_s"),
+    )
+    data = trajectories.eco_trajectory_bytes(eco)
+    assert data == trips.parquet_bytes(frame)
+    pd.testing.assert_frame_equal(pd.read_parquet(io.BytesIO(data)), frame)
