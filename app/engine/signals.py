@@ -292,28 +292,32 @@ def resample_1hz(trace_df: pd.DataFrame, mean_columns: tuple[str, ...] = ("acc_m
         Indexed by the integer seconds ``t_s`` [s].
     """
     t = _time_index(trace_df)
-    numeric = trace_df.apply(pd.to_numeric, errors="coerce").astype(float)
-    numeric.index = pd.Index(t, name="t_s")
     bins = np.ceil(t - _GRID_EPS_S).astype(np.int64)
     first = int(np.ceil(t[0] + 1.0 - _GRID_EPS_S))  # first second whose window (t_k - 1, t_k] is covered
     last = int(np.floor(t[-1] + _GRID_EPS_S))  # last second reached by the trace
     inside = (bins >= first) & (bins <= last)
     if not inside.any():
         raise ValueError(f"trace_df must span at least one whole second, spans {t[-1] - t[0]!r} s")
-    numeric, bins = numeric.loc[inside], bins[inside]
-    grouped = numeric.groupby(bins)
-    means = [c for c in numeric.columns if c in mean_columns]
-    lasts = [c for c in numeric.columns if c not in mean_columns]
-    parts = []
-    if lasts:
-        parts.append(grouped[lasts].last())
-    if means:
-        parts.append(grouped[means].mean())
-    out = pd.concat(parts, axis=1)[list(numeric.columns)]
-    grid = np.arange(first, last + 1, dtype=np.int64)
-    out = out.reindex(grid)
-    out.index = pd.Index(grid.astype(float), name="t_s")
-    return out
+    k, n = bins[inside] - first, last - first + 1  # each sample's row; non-decreasing, as t
+    out = {}
+    for name in trace_df.columns:
+        column = trace_df[name]
+        if isinstance(column.dtype, np.dtype) and column.dtype.kind == "f":
+            v = column.to_numpy(dtype=float)[inside]
+        else:
+            v = pd.to_numeric(column, errors="coerce").to_numpy(dtype=float, na_value=np.nan)[inside]
+        valid = ~np.isnan(v)
+        kv, v = k[valid], v[valid]
+        row = np.full(n, np.nan)
+        if name in mean_columns:
+            count = np.bincount(kv, minlength=n)
+            np.divide(np.bincount(kv, weights=v, minlength=n), count, out=row, where=count > 0)
+        elif kv.size:
+            ends = np.flatnonzero(np.append(kv[1:] != kv[:-1], True))  # each row's last valid sample
+            row[kv[ends]] = v[ends]
+        out[name] = row
+    grid = np.arange(first, last + 1, dtype=float)
+    return pd.DataFrame(out, index=pd.Index(grid, name="t_s"), columns=list(trace_df.columns))
 
 
 def smooth_fm(fm_1hz: pd.Series, window_s: int = 5, centred: bool = True) -> pd.Series:

@@ -238,6 +238,40 @@ def test_resample_keeps_empty_seconds_as_nan():
     assert_allclose(out.loc[8.0, "acc_mps2"], 8.0)  # only the sample at 8.0 lies in (7, 8]
 
 
+def test_resample_matches_a_pandas_groupby_on_irregular_traces_with_missing_samples():
+    # the peer: each sample's second ceil(t), the window's last valid sample (pandas' groupby last skips NaN)
+    # or its mean, the seconds without a sample kept as NaN rows; numbers given as text are parsed (bad -> NaN)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        n = int(rng.integers(20, 2000))
+        t = np.cumsum(rng.uniform(0.02, 0.9, n)) + rng.uniform(0.0, 3.0)
+        t[n // 2 :] += rng.uniform(0.0, 6.0)  # a stretch of empty seconds
+        df = pd.DataFrame(
+            {
+                "speed_mps": rng.normal(10, 3, n),
+                "acc_mps2": rng.normal(0, 1, n),
+                "rpm": rng.normal(1500, 200, n),
+            },
+            index=pd.Index(t, name="t_s"),
+        )
+        for name in df.columns:
+            df.loc[rng.random(n) < 0.3, name] = np.nan
+        df["text"] = df["rpm"].map(lambda x: "n/a" if np.isnan(x) or x > 1700 else f"{x!r}")
+        out = resample_1hz(df)
+        numeric = df.apply(pd.to_numeric, errors="coerce")
+        sec = np.ceil(t - 1e-9).astype(int)
+        inside = (sec >= np.ceil(t[0] + 1 - 1e-9)) & (sec <= np.floor(t[-1] + 1e-9))
+        grouped = numeric[inside].groupby(sec[inside])
+        peer = grouped.last()
+        peer["acc_mps2"] = grouped["acc_mps2"].mean()
+        grid = np.arange(sec[inside].min(), sec[inside].max() + 1)
+        peer = peer.reindex(grid)
+        assert_allclose(out.index, grid)
+        for name in df.columns:
+            assert_allclose(out[name].to_numpy(), peer[name].to_numpy(), rtol=1e-12, equal_nan=True)
+        assert out["text"].notna().sum() > 0 and out["text"].isna().sum() > 0
+
+
 def test_build_rejects_bad_input():
     df = _synthetic_trace()
     with pytest.raises(ValueError, match="gas_pedal_pct"):
