@@ -47,8 +47,16 @@ def _factory() -> sessionmaker[Session]:
 @worker_init.connect
 def _load_handlers_at_start(**_kwargs) -> None:
     """Import the job handlers, and with them the engine, when a worker starts (before its pool forks), so its
-    first job does not wait for those imports."""
+    first job does not wait for those imports; time them (the jobs' metrics, as ``ecoleaf worker``'s local pool
+    does) and, with settings ``gc_freeze``, move what was loaded out of the garbage collector's reach (as the API
+    and the local worker do after start-up: the forked children share it, and no full collection scans it)."""
+    from app.config import freeze_start_up_objects
+    from app.metrics import instrument_jobs
+
     load_handlers()
+    instrument_jobs()
+    if get_settings().gc_freeze:
+        freeze_start_up_objects()
 
 
 @celery_app.task(name="ecoleaf.run_job")

@@ -20,6 +20,7 @@ REDIS_ENV = "ECOLEAF_TEST_REDIS_URL"
 def celery_module(database_url, monkeypatch):
     """app.jobs.celery_app bound to the test database (and, when set, the test Redis broker)."""
     monkeypatch.setenv("ECOLEAF_DATABASE_URL", database_url)
+    monkeypatch.setenv("ECOLEAF_GC_FREEZE", "false")  # a worker started here must not freeze the test process
     if os.environ.get(REDIS_ENV):
         monkeypatch.setenv(
             "ECOLEAF_REDIS_URL", os.environ[REDIS_ENV]
@@ -66,6 +67,25 @@ def test_celery_executor_eager(celery_module, session_factory) -> None:
     finally:
         celery_module.celery_app.conf.task_always_eager = False
     assert _job(session_factory, job_id) == ("done", 1, "scored")
+
+
+def test_celery_worker_start_times_the_jobs_and_freezes_the_collector(celery_module, monkeypatch) -> None:
+    # worker_init, before the pool forks: the handlers imported and timed (the jobs' metrics), and with
+    # gc_freeze the loaded objects frozen, as the API's start-up and the local worker do
+    import app.config
+
+    frozen: list[int] = []
+    monkeypatch.setattr(app.config, "freeze_start_up_objects", lambda: frozen.append(1))
+    JOB_HANDLERS["score_trip"] = _score
+    for gc_freeze, expected in (("false", []), ("true", [1])):
+        monkeypatch.setenv("ECOLEAF_GC_FREEZE", gc_freeze)
+        get_settings.cache_clear()
+        celery_module._load_handlers_at_start()
+        assert frozen == expected
+    handler = JOB_HANDLERS["score_trip"]
+    assert handler is not _score and getattr(handler, "_ecoleaf_timed", False)
+    celery_module._load_handlers_at_start()  # once per handler
+    assert JOB_HANDLERS["score_trip"] is handler
 
 
 @pytest.mark.slow
