@@ -113,14 +113,18 @@ class BlobStore:
         """The blob's path relative to the data folder (``blobs/ab/cdef…``), for messages."""
         return f"{self.root.name}/{sha256[:2]}/{sha256[2:]}"
 
-    def put(self, data: bytes) -> tuple[str, bool]:
+    def put(self, data: bytes, sha256: str | None = None) -> tuple[str, bool]:
         """Store ``data``; returns its SHA-256 and whether a new file was written.
+
+        ``sha256`` is the caller's hex SHA-256 of these very bytes when it has one (not hashed again: 2.4 ms of a
+        one-hour upload's 3.8 MB); it is the blob's address, so it must be the digest of ``data``.
 
         Storing bytes that already exist touches the file (mtime = now), so a sweeper with a grace period
         (``ecoleaf gc-blobs``) never takes a blob that an upload in flight has just reused. A full disk raises
         :class:`InsufficientStorage` and leaves no file.
         """
-        sha256 = hashlib.sha256(data).hexdigest()
+        if sha256 is None:
+            sha256 = hashlib.sha256(data).hexdigest()
         path = self.path(sha256)
         what = f"the upload's raw bytes ({len(data)} bytes)"
         if path.exists():

@@ -115,7 +115,10 @@ def _utf16_as_utf8(data: bytes, filename: str | None) -> bytes:
 
 
 def _is_utf8(data: bytes) -> bool:
-    """Whether ``data`` is valid UTF-8, checked in 1 MiB pieces (no copy of the whole file)."""
+    """Whether ``data`` is valid UTF-8, checked in 1 MiB pieces (no copy of the whole file); plain ASCII, the
+    common case, at once (``bytes.isascii``: 0.2 ms for 3.8 MB, not 0.4 ms)."""
+    if data.isascii():
+        return True
     decoder = codecs.getincrementaldecoder("utf-8")()
     try:
         for start in range(0, len(data), 1 << 20):

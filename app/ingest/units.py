@@ -43,7 +43,7 @@ import math
 import re
 import unicodedata
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 from importlib import resources
 
 import numpy as np
@@ -356,6 +356,7 @@ def _split_suffix(name: str) -> list[tuple[str, str]]:
     ]
 
 
+@lru_cache(maxsize=4096)  # a table asks it of every header, twice (headers repeat from upload to upload)
 def time_header(name: str) -> TimeHeader | None:
     """The time column ``name`` names (``t_s``, ``time_ms``, ``Time [s]``, ``unix_ms``, ``timestamp``), or None."""
     norm = normalise_name(name)

@@ -9,6 +9,7 @@ is queued in the same transaction as the trip.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import math
@@ -20,6 +21,8 @@ from pathlib import Path
 from typing import Literal
 
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -43,10 +46,15 @@ def parquet_bytes(frame: pd.DataFrame) -> bytes:
     The stored traces and eco trajectories are float signals with few repeated values, so pyarrow's default
     dictionary pages only cost time: without them a one-hour 10 Hz trace is written 2.4x faster and is 7 %
     smaller (bench/pipeline.py, BENCHMARKS.md). Any Parquet reader reads the files as before.
+
+    The bytes ``frame.to_parquet(compression="snappy", use_dictionary=False)`` writes, made without its detours:
+    the frame converted in this thread (pandas' call starts a thread pool for it) and written into an Arrow
+    buffer rather than a BytesIO (a one-hour trace: ≈ 10 -> 8.7 ms of CPU, /tmp measurement of issue 14).
     """
-    buffer = io.BytesIO()
-    frame.to_parquet(buffer, compression="snappy", use_dictionary=False)
-    return buffer.getvalue()
+    table = pa.Table.from_pandas(frame, nthreads=1)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="snappy", use_dictionary=False)
+    return sink.getvalue().to_pybytes()
 
 
 @dataclass(frozen=True)
@@ -75,8 +83,6 @@ class Storage:
         name = f"{self.trace_dir.name}/{path.name}"
         data = read_verified(path, trip.trace_sha256, what=f"trace of trip {trip.id}", name=name)
         if columns is not None:
-            import pyarrow.parquet as pq
-
             present = set(pq.read_schema(io.BytesIO(data)).names)
             columns = [c for c in columns if c in present]
         return pd.read_parquet(io.BytesIO(data), columns=columns)
@@ -116,17 +122,24 @@ def vehicle_ingest_options(vehicle: Vehicle) -> dict[str, object]:
     """``read_trace`` options from the vehicle's profile: fuel type, displacement and fuel density, for a fuel
     rate derived from intake air when a file has none (:mod:`app.ingest.fuel`); empty for an unknown profile
     (the trace then says the fuel type is needed)."""
+    return dict(_profile_ingest_options(vehicle.profile))
+
+
+@functools.cache
+def _profile_ingest_options(name: str) -> tuple[tuple[str, object], ...]:
+    """:func:`vehicle_ingest_options` of the profile ``name``, read once per process: the profiles are files of the
+    package, and building one (its tyre table) cost 1.7 ms of every upload."""
     try:
-        profile = load_profile(vehicle.profile)
+        profile = load_profile(name)
     except (ValueError, KeyError, FileNotFoundError):
-        return {}
+        return ()
     if profile.fuel not in FUELS:
-        return {}
-    return {
-        "fuel_type": profile.fuel,
-        "displacement_l": float(profile.displacement_l),
-        "fuel_density_g_per_l": float(profile.fuel_density_g_per_l),
-    }
+        return ()
+    return (
+        ("fuel_type", profile.fuel),
+        ("displacement_l", float(profile.displacement_l)),
+        ("fuel_density_g_per_l", float(profile.fuel_density_g_per_l)),
+    )
 
 
 def upload_options(session: Session, vehicle: Vehicle) -> dict[str, object]:
@@ -219,7 +232,7 @@ def accept_upload(
 
     # registered before the first write: a full disk at the trace still takes the new blob away with the row
     after_rollback(session, undo_files)
-    _, new_blob = storage.blobs.put(data)
+    _, new_blob = storage.blobs.put(data, sha256)
     trip.trace_sha256 = storage.write_trace(trip.id, trace.data)
     enqueue(session, SCORE_TRIP, trip.id, dispatch)
     return UploadResult(trip, created=True)
