@@ -69,7 +69,9 @@ def _free_port() -> int:
 class ThrowawayPostgres:
     """A PostgreSQL server in a temporary folder (``runuser -u postgres`` when run as root)."""
 
-    def __init__(self, port: int | None = None, synchronous_commit: str = "on") -> None:
+    def __init__(
+        self, port: int | None = None, synchronous_commit: str = "on", statements: bool = False
+    ) -> None:
         bins = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
         if not bins:
             raise SystemExit("no PostgreSQL binaries under /usr/lib/postgresql: pass --database-url")
@@ -77,6 +79,7 @@ class ThrowawayPostgres:
         self.dir = Path(tempfile.mkdtemp(prefix="ecoleaf-bench-pg-"))
         self.port = port or _free_port()
         self.synchronous_commit = synchronous_commit
+        self.statements = statements  # pg_stat_statements loaded (--pg-statements)
         self.run_as = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
 
     def _run(self, *args: str) -> None:
@@ -99,6 +102,8 @@ class ThrowawayPostgres:
             f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c max_connections=200 "
             f"-c synchronous_commit={self.synchronous_commit}"
         )
+        if self.statements:
+            options += " -c shared_preload_libraries=pg_stat_statements -c pg_stat_statements.track=all"
         self._run(str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"), "-w", "-o",
                   options, "start")  # fmt: skip
         self._run(
@@ -171,6 +176,75 @@ def count_stored(url: str) -> dict[int, tuple[int, int, int]]:
             return {v: (rows, distinct, top) for v, rows, distinct, top in conn.execute(query)}
     finally:
         engine.dispose()
+
+
+def reset_statements(url: str) -> None:
+    """pg_stat_statements emptied (created first): the figures of the load alone (``--pg-statements``)."""
+    from sqlalchemy import text
+
+    from app.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text("CREATE EXTENSION IF NOT EXISTS pg_stat_statements"))
+            conn.execute(text("SELECT pg_stat_statements_reset()"))
+    finally:
+        engine.dispose()
+
+
+def top_statements(url: str, n: int) -> list[tuple[int, int, float, float, str]]:
+    """The ``n`` statements that took the most execution time since :func:`reset_statements`: (calls, rows,
+    total [ms], shared blocks hit + read per call, the query's first 150 characters)."""
+    from sqlalchemy import text
+
+    from app.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            query = text(
+                "SELECT calls, rows, total_exec_time + total_plan_time, "
+                "(shared_blks_hit + shared_blks_read)::float8 / greatest(calls, 1), "
+                "left(regexp_replace(query, '\\s+', ' ', 'g'), 150) FROM pg_stat_statements "
+                "WHERE query NOT LIKE '%pg_stat_statements%' ORDER BY 3 DESC LIMIT :n"
+            )
+            return [tuple(r) for r in conn.execute(query, {"n": n})]
+    finally:
+        engine.dispose()
+
+
+def autovacuum_runs(url: str) -> dict[str, tuple[int, int]]:
+    """{table: (vacuums, analyzes)} by autovacuum so far, of the tables with any."""
+    from sqlalchemy import text
+
+    from app.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            query = text(
+                "SELECT relname, autovacuum_count, autoanalyze_count FROM pg_stat_user_tables "
+                "WHERE autovacuum_count + autoanalyze_count > 0"
+            )
+            return {name: (v, a) for name, v, a in conn.execute(query)}
+    finally:
+        engine.dispose()
+
+
+def pg_backend_cpu(pg_pid: int) -> dict[str, float]:
+    """CPU seconds of the live PostgreSQL processes by kind (their titles without the client's address)."""
+    out: dict[str, float] = {}
+    for child in Path(f"/proc/{pg_pid}/task/{pg_pid}/children").read_text().split():
+        try:
+            title = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+            fields = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        kind = " ".join(w for w in title.split() if not w.startswith("127.0.0.1")).split(" idle")[0]
+        cpu = sum(int(x) for x in fields[11:13]) / os.sysconf("SC_CLK_TCK")
+        out[kind] = out.get(kind, 0.0) + cpu
+    return out
 
 
 class Vehicle:
@@ -482,30 +556,36 @@ def _wait_listening(port: int, server: subprocess.Popen) -> None:
             time.sleep(0.3)
 
 
-def warm_up(port: int, vehicle: tuple[int, str], procs, quiet_cpu: float = 0.15, limit_s: float = 90.0):
-    """One batch of feeder ``bench-warm-up``, then wait until the servers use less than ``quiet_cpu`` of a core
-    for 2 s in a row (a process's one-time work: imports, compiling the live scorer's kernels): (seconds, CPU
-    seconds) it took, so that the figures are of the steady state."""
-    vid, token = vehicle
-    v = Vehicle(0, vid, token, 10.0, 1.0)
-    v.header = json.dumps({"feeder": WARM_UP_FEEDER, "session": 1, "source": "bench/stream.py"})
-    body, _ = v.batch(time.time())
-    request = (
-        f"POST /api/v1/stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {v.auth}\r\n"
-        f"Content-Type: application/x-ndjson\r\nContent-Encoding: gzip\r\nContent-Length: {len(body)}\r\n\r\n"
-    ).encode() + body
+def warm_up(port: int, fleet: list[tuple[int, str]], procs, quiet_cpu: float = 0.15, limit_s: float = 90.0):
+    """One batch of feeder ``bench-warm-up`` from each of the first 8 vehicles at once (each its own connection,
+    so that every server process likely takes one and opens a trip), then wait until the servers use less than
+    ``quiet_cpu`` of a core for 2 s in a row (a process's one-time work: imports, compiling the live scorer's
+    kernels): (seconds, CPU seconds) it took, so that the figures are of the steady state."""
+    requests = []
+    for vid, token in fleet[:8]:
+        v = Vehicle(0, vid, token, 10.0, 1.0)
+        v.header = json.dumps({"feeder": WARM_UP_FEEDER, "session": 1, "source": "bench/stream.py"})
+        body, _ = v.batch(time.time())
+        head = (
+            f"POST /api/v1/stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: {v.auth}\r\n"
+            f"Content-Type: application/x-ndjson\r\nContent-Encoding: gzip\r\nContent-Length: {len(body)}\r\n\r\n"
+        )
+        requests.append(head.encode() + body)
 
-    async def post() -> int:
+    async def post(request: bytes) -> int:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         try:
             return (await _exchange(reader, writer, request))[0]
         finally:
             writer.close()
 
+    async def post_all() -> list[int]:
+        return await asyncio.gather(*(post(r) for r in requests))
+
     t0, cpu0 = time.time(), sum(tree_cpu_seconds(p.pid) for p in procs)
-    status = asyncio.run(post())
-    if status != 200:
-        raise SystemExit(f"the warm-up batch got HTTP {status}")
+    statuses = asyncio.run(post_all())
+    if set(statuses) != {200}:
+        raise SystemExit(f"the warm-up batches got HTTP {statuses}")
     quiet, last = 0, cpu0
     while quiet < 4 and time.time() - t0 < limit_s:
         time.sleep(0.5)
@@ -516,7 +596,15 @@ def warm_up(port: int, vehicle: tuple[int, str], procs, quiet_cpu: float = 0.15,
 
 
 def run_phase(
-    name: str, cmds: list[list[str]], env: dict, fleet, args, port: int, counter, pg_pid: int | None = None
+    name: str,
+    cmds: list[list[str]],
+    env: dict,
+    fleet,
+    args,
+    port: int,
+    counter,
+    url: str,
+    pg_pid: int | None = None,
 ) -> dict:
     """Start ``cmds`` (the first is the HTTP server on ``port``), drive the fleet into it, stop them, count."""
     procs: list[subprocess.Popen] = []
@@ -526,7 +614,11 @@ def run_phase(
                 subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=None if i == 0 else subprocess.DEVNULL)
             )
         _wait_listening(port, procs[0])
-        stats_warm = warm_up(port, fleet[0], procs)
+        stats_warm = warm_up(port, fleet, procs)
+        if args.pg_statements:
+            reset_statements(url)
+            pg_cpu0 = pg_backend_cpu(pg_pid) if pg_pid else {}
+            vacuums0 = autovacuum_runs(url)
         vehicles = [Vehicle(i, vid, tok, args.rate_hz, args.batch_s) for i, (vid, tok) in enumerate(fleet)]
         load_before = os.getloadavg()
         cpu_procs0 = [tree_cpu_seconds(p.pid) for p in procs]
@@ -538,6 +630,16 @@ def run_phase(
         stats["cpu_procs"] = [tree_cpu_seconds(p.pid) - c0 for p, c0 in zip(procs, cpu_procs0, strict=True)]
         stats["cpu_server"] = sum(stats["cpu_procs"])
         stats["load"] = (load_before[0], os.getloadavg()[0])
+        if args.pg_statements:
+            stats["statements"] = top_statements(url, args.pg_statements)
+            time.sleep(0.6)  # the statistics collector's figures
+            stats["autovacuum"] = [
+                (table, f"{v - vacuums0.get(table, (0, 0))[0]} + {a - vacuums0.get(table, (0, 0))[1]}")
+                for table, (v, a) in autovacuum_runs(url).items()
+                if (v, a) != vacuums0.get(table)
+            ]
+            if pg_pid:
+                stats["pg_backends"] = {k: v - pg_cpu0.get(k, 0.0) for k, v in pg_backend_cpu(pg_pid).items()}
     finally:
         for proc in reversed(procs):
             proc.send_signal(signal.SIGTERM)
@@ -602,6 +704,18 @@ def report(stats: dict, args) -> None:
           f"({stats['cpu_server'] / batches * 1000:.2f} ms per batch){pg}, load generator "
           f"{stats['cpu_client']:.0f} over "
           f"{stats['elapsed_s']:.0f} s")  # fmt: skip
+    backends = stats.get("pg_backends", {})
+    for kind, cpu in sorted(backends.items(), key=lambda kv: -kv[1]):
+        if cpu >= 0.05:
+            print(f"[{stats['name']}] PostgreSQL processes {kind!r}: {cpu:.1f} CPU s")
+    if backends and stats["cpu_pg"] is not None:
+        print(f"[{stats['name']}] PostgreSQL processes that ended (autovacuum workers, closed connections) and the "
+              f"postmaster: {stats['cpu_pg'] - sum(backends.values()):.1f} CPU s")  # fmt: skip
+    for table, runs in stats.get("autovacuum", []):
+        print(f"[{stats['name']}] autovacuum / autoanalyze runs of {table} during the load: {runs}")
+    for calls, rows, total_ms, blocks, query in stats.get("statements", []):
+        print(f"[{stats['name']}] {total_ms / batches:.3f} ms per batch, {calls:,} calls, {rows:,} rows, "
+              f"{total_ms / max(calls, 1):.2f} ms and {blocks:.0f} blocks a call: {query}")  # fmt: skip
 
 
 def main() -> None:
@@ -619,10 +733,16 @@ def main() -> None:
                     help="the throwaway PostgreSQL's synchronous_commit (off: the CI cluster's setting)")  # fmt: skip
     ap.add_argument("--no-live-minutes", action="store_true", help="store only: no minute scored live")
     ap.add_argument("--no-peer", dest="peer", action="store_false", help="ecoleaf only, no bare-INSERT peer")
+    ap.add_argument("--pg-statements", type=int, default=0, metavar="N",
+                    help="load pg_stat_statements and print the N statements that took the most time")  # fmt: skip
     args = ap.parse_args()
     signal.signal(signal.SIGTERM, _interrupt)  # clean up (servers, throwaway PostgreSQL) on SIGTERM too
 
-    pg = None if args.database_url else ThrowawayPostgres(args.pg_port, args.synchronous_commit)
+    pg = (
+        None
+        if args.database_url
+        else ThrowawayPostgres(args.pg_port, args.synchronous_commit, statements=args.pg_statements > 0)
+    )
     try:
         url = args.database_url or pg.start()
     except BaseException:
@@ -644,7 +764,9 @@ def main() -> None:
                    "BENCH_PEER_TOKENS": str(tokens)}  # fmt: skip
             cmd = [*uvicorn, "--app-dir", str(ROOT / "bench"), "--port", str(port), "stream:peer_app"]
             phases.append(
-                run_phase("peer", [cmd], env, fleet, args, port, lambda: count_peer(url), pg and pg.pid())
+                run_phase(
+                    "peer", [cmd], env, fleet, args, port, lambda: count_peer(url), url, pg and pg.pid()
+                )
             )
         port = _free_port()
         env = {
@@ -663,7 +785,9 @@ def main() -> None:
                 [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "worker"]
             )
         phases.append(
-            run_phase("ecoleaf", cmds, env, fleet, args, port, lambda: count_stored(url), pg and pg.pid())
+            run_phase(
+                "ecoleaf", cmds, env, fleet, args, port, lambda: count_stored(url), url, pg and pg.pid()
+            )
         )
     finally:
         if pg is not None:

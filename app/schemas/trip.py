@@ -165,7 +165,8 @@ class TripRead(BaseModel):
     )
     feeder_session: int | None = Field(description="The feeder's recording (session) of a streamed trip.")
     last_sample_at: datetime | None = Field(
-        description="When the server stored the trip's last new sample (UTC); a live trip closes after "
+        description="When the server stored the trip's last new sample (UTC, to 5 s: written again once it "
+        "is 5 s old, or 5 % of the idle timeout when that is shorter); a live trip closes after "
         "ECOLEAF_STREAM_IDLE_TIMEOUT_S without one."
     )
     created_at: datetime = Field(description="When the upload was accepted (UTC).")

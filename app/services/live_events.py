@@ -44,18 +44,34 @@ def channel(fleet_id: int) -> str:
     return f"{CHANNEL_PREFIX}{fleet_id}"
 
 
-def event_message(row: LiveEvent) -> dict[str, Any]:
-    """The event as sent to clients: its id, kind, who and when, and its data."""
+def live_message(
+    event_id: int,
+    kind: str,
+    fleet_id: int,
+    vehicle_id: int,
+    trip_id: int,
+    driver_id: int | None,
+    created_at: datetime,
+    data: dict[str, Any],
+) -> dict[str, Any]:
+    """An event as sent to clients: its id, kind, who and when, and its data."""
     return {
-        "id": row.id,
-        "kind": row.kind,
-        "fleet_id": row.fleet_id,
-        "vehicle_id": row.vehicle_id,
-        "trip_id": row.trip_id,
-        "driver_id": row.driver_id,
-        "created_at": row.created_at.isoformat().replace("+00:00", "Z"),
-        **row.data,
+        "id": event_id,
+        "kind": kind,
+        "fleet_id": fleet_id,
+        "vehicle_id": vehicle_id,
+        "trip_id": trip_id,
+        "driver_id": driver_id,
+        "created_at": created_at.isoformat().replace("+00:00", "Z"),
+        **data,
     }
+
+
+def event_message(row: LiveEvent) -> dict[str, Any]:
+    """The event row ``row`` as sent to clients (:func:`live_message`)."""
+    return live_message(
+        row.id, row.kind, row.fleet_id, row.vehicle_id, row.trip_id, row.driver_id, row.created_at, row.data
+    )
 
 
 def add_event(

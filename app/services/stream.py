@@ -21,11 +21,16 @@ acknowledged sample is a committed one):
    GPS speed > 0) and gives it the batch's new samples; samples while no trip is open and the engine is off
    stay without a trip.
    Opening a trip closes the live trips of older sessions of the same feeder;
-4. updates the trip: ``samples_received``, ``last_sample_at`` (server clock: the idle timeout),
+4. updates the trip: ``samples_received``, ``last_sample_at`` (server clock: the idle timeout; written again
+   once it is :data:`LAST_SAMPLE_AT_RESOLUTION_S` old, so most updates change no indexed column),
    ``last_sample_unix_s`` and ``engine_off_since_unix_s`` (sample clock);
 5. closes the trip when the header says ``"end": true`` or the engine has been off (rpm 0, no speed) for
    ``stream_engine_off_s`` of sample time; else, when a minute of the trip (every 60 s from its first sample)
    has just closed, queues a ``score_live_minutes`` job (:mod:`app.services.live`).
+
+:func:`store_group` (PostgreSQL, the group commit of ``app/api/routes/stream.py``) does the same for the common
+batches of many vehicles in one transaction, a first batch's trip opening included; everything else is left to
+:func:`store_batch`.
 
 A closed trip is no longer live and a ``finish_live_trip`` job turns its samples into a trace and scores it as a
 whole (:mod:`app.services.live`); the sweeper closes trips idle for ``stream_idle_timeout_s``. The state is in the
@@ -53,7 +58,7 @@ from app.errors import Conflict, UnprocessableContent
 from app.jobs.runner import Dispatch, enqueue
 from app.models import Driver, Job, StreamSample, Trip, Vehicle, utcnow
 from app.services.auth import LAST_USED_RESOLUTION
-from app.services.live_events import Publish, add_event
+from app.services.live_events import Publish, add_event, live_message
 
 SCORE_LIVE_MINUTES = "score_live_minutes"
 FINISH_LIVE_TRIP = "finish_live_trip"
@@ -64,6 +69,12 @@ MAX_FEEDER_CHARS = 64
 #: interleave, so their time stamps are not strictly increasing line to line) [s]
 MINUTE_GRACE_S = 0.2
 MINUTE_S = 60.0
+#: a trip's ``last_sample_at`` (server clock, read by the idle timeout's sweeper) is written again only once it is
+#: this old, and at most this share of ``stream_idle_timeout_s``: most batches then change no indexed column of
+#: the trip's row (``ix_trips_live_last_sample_at``), so PostgreSQL updates it in place (HOT), without a new
+#: entry in each of the trips table's indexes (an UPDATE 2–3× cheaper, measured) [s]
+LAST_SAMPLE_AT_RESOLUTION_S = 5.0
+IDLE_TIMEOUT_SHARE = 0.05
 
 
 @lru_cache(maxsize=1)
@@ -221,10 +232,18 @@ class StreamPolicy:
     max_minute_age_s: float = 600.0
     minute_s: float = MINUTE_S
     grace_s: float = MINUTE_GRACE_S
+    #: ``last_sample_at`` is written again only once it is this old [s] (:data:`LAST_SAMPLE_AT_RESOLUTION_S`)
+    last_sample_at_resolution_s: float = 0.0
 
     @classmethod
     def from_settings(cls, settings: Settings) -> StreamPolicy:
-        return cls(engine_off_s=settings.stream_engine_off_s, max_minute_age_s=settings.live_max_minute_age_s)
+        return cls(
+            engine_off_s=settings.stream_engine_off_s,
+            max_minute_age_s=settings.live_max_minute_age_s,
+            last_sample_at_resolution_s=min(
+                LAST_SAMPLE_AT_RESOLUTION_S, settings.stream_idle_timeout_s * IDLE_TIMEOUT_SHARE
+            ),
+        )
 
 
 @dataclass(frozen=True)
@@ -403,6 +422,7 @@ class _LiveState:
     last_sample_unix_s: float | None
     engine_off_since_unix_s: float | None
     driver_id: int | None
+    last_sample_at: datetime | None
 
     @classmethod
     def of(cls, row) -> _LiveState:
@@ -419,6 +439,7 @@ _LIVE_COLUMNS = tuple(
         "last_sample_unix_s",
         "engine_off_since_unix_s",
         "driver_id",
+        "last_sample_at",
     )
 )
 
@@ -601,9 +622,13 @@ def store_batch(
     )
 
 
-def _advance(trip: _LiveState, new: list[StreamSampleIn], now: datetime) -> dict[str, Any]:
+def _advance(
+    trip: _LiveState, new: list[StreamSampleIn], now: datetime, policy: StreamPolicy
+) -> dict[str, Any]:
     """Module docstring, step 4: ``trip`` moved on by its ``new`` samples (``last_sample_unix_s``,
-    ``engine_off_since_unix_s``) and the values its row's UPDATE sets (``samples_received`` as the count to add)."""
+    ``engine_off_since_unix_s``, and ``last_sample_at`` when it is ``policy.last_sample_at_resolution_s`` old) and
+    the values its row's UPDATE sets (``samples_received`` as the count to add; ``last_sample_at`` only when it
+    changes)."""
     before = trip.last_sample_unix_s
     latest = max(s.t for s in new)
     trip.last_sample_unix_s = latest if before is None else max(before, latest)
@@ -614,13 +639,16 @@ def _advance(trip: _LiveState, new: list[StreamSampleIn], now: datetime) -> dict
         elif s.values.get("rpm") == 0.0 and off is None:
             off = s.t
     trip.engine_off_since_unix_s = off
-    return {
+    values = {
         "samples_received": len(new),
-        "last_sample_at": now,
         "last_sample_unix_s": trip.last_sample_unix_s,
         "duration_s": max(0.0, trip.last_sample_unix_s - trip.started_at.timestamp()),
         "engine_off_since_unix_s": off,
     }
+    at = trip.last_sample_at
+    if at is None or (now - at).total_seconds() >= policy.last_sample_at_resolution_s:
+        values["last_sample_at"] = trip.last_sample_at = now
+    return values
 
 
 def _next_step(
@@ -659,7 +687,7 @@ def _update_trip(
     before = trip.last_sample_unix_s
     values: dict[str, Any] = {}
     if new:
-        values = _advance(trip, new, now)
+        values = _advance(trip, new, now, policy)
         values["samples_received"] = _TRIPS.c.samples_received + values["samples_received"]
     if driver_id is not None and trip.driver_id != driver_id:
         values["driver_id"] = trip.driver_id = driver_id
@@ -678,30 +706,85 @@ def _update_trip(
 # The parameters go in binary (``%b``): an array of texts in the text format costs the client ≈ 20 µs an element
 # to quote, in binary ≈ 1 µs.
 
+#: a valid vehicle token of the hash ``k.h``, looked up by its index (``OFFSET 0`` keeps the planner from turning
+#: the lookups into a hash join over a sequential scan of all the tokens, which it chose for small groups: 20 %
+#: more CPU per call with a thousand tokens, and growing with them)
+_TOKEN_OF = (
+    "CROSS JOIN LATERAL (SELECT a.id, a.vehicle_id, a.fleet_id, a.last_used_at FROM api_tokens a "
+    "WHERE a.token_hash = k.h AND a.revoked_at IS NULL AND a.vehicle_id IS NOT NULL OFFSET 0) a "
+)
 #: the items' vehicle tokens and live trips: the trips locked in id order, a trip locked by someone else skipped
 #: (its batch takes the per-batch path and waits there), so the group never waits for a row lock
 _GROUP_LOCK = (
     "SELECT k.i, a.id, a.vehicle_id, a.fleet_id, a.last_used_at, "
-    "t.id, t.started_at, t.last_sample_unix_s, t.engine_off_since_unix_s, t.driver_id "
+    "t.id, t.started_at, t.last_sample_unix_s, t.engine_off_since_unix_s, t.driver_id, t.last_sample_at "
     "FROM unnest(%b::text[], %b::text[], %b::bigint[]) WITH ORDINALITY AS k(h, f, s, i) "
-    "JOIN api_tokens a ON a.token_hash = k.h "
-    "JOIN trips t ON t.vehicle_id = a.vehicle_id AND t.feeder_id = k.f AND t.feeder_session = k.s AND t.live "
-    "WHERE a.revoked_at IS NULL AND a.vehicle_id IS NOT NULL "
+    + _TOKEN_OF
+    + "JOIN trips t ON t.vehicle_id = a.vehicle_id AND t.feeder_id = k.f AND t.feeder_session = k.s AND t.live "
     "ORDER BY t.id FOR NO KEY UPDATE OF t SKIP LOCKED"
 )
-_GROUP_INSERT = (
+#: the vehicles of the items without a live trip, locked as :func:`store_batch` locks them to open one (in id
+#: order, one locked by someone else skipped)
+_GROUP_LOCK_VEHICLES = (
+    "SELECT k.i, a.id, a.vehicle_id, a.fleet_id, a.last_used_at "
+    "FROM unnest(%b::text[]) WITH ORDINALITY AS k(h, i) "
+    + _TOKEN_OF
+    + "JOIN vehicles v ON v.id = a.vehicle_id ORDER BY v.id FOR NO KEY UPDATE OF v SKIP LOCKED"
+)
+#: which of those feeders have a live trip, read once their vehicles are locked (a statement of its own: it sees
+#: a trip that another transaction opened and committed while this one waited for nothing); such a batch takes
+#: the per-batch path (a trip opened meanwhile, or an older session's trip to close)
+_GROUP_LIVE_FEEDERS = (
+    "SELECT DISTINCT t.vehicle_id, t.feeder_id FROM trips t "
+    "JOIN unnest(%b::int[], %b::text[]) AS u(v, f) ON t.vehicle_id = u.v AND t.feeder_id = u.f WHERE t.live"
+)
+#: the trips the group opens, in the state :func:`store_batch` leaves a trip its batch opened
+_GROUP_OPEN = (
+    "INSERT INTO trips (fleet_id, vehicle_id, status, source_format, filename, blob_sha256, size_bytes, "
+    "started_at, duration_s, segments, signals, problems, live, feeder_id, feeder_session, samples_received, "
+    "last_sample_at, last_sample_unix_s, engine_off_since_unix_s, created_at, updated_at) "
+    "SELECT u.fleet, u.v, 'processing', 'stream', u.filename, u.sha, 0, u.started, u.duration, '[]', '{}', '[]', "
+    "true, u.f, u.session, u.n, %s, u.last, u.off, %s, %s "
+    "FROM unnest(%b::int[], %b::int[], %b::text[], %b::text[], %b::timestamptz[], %b::float8[], %b::text[], "
+    "%b::bigint[], %b::int[], %b::float8[], %b::float8[]) "
+    "AS u(fleet, v, filename, sha, started, duration, f, session, n, last, off) "
+    "RETURNING id, vehicle_id, feeder_id"
+)
+#: their ``trip`` events ``opened`` (as :func:`_open_trip`'s)
+_OPENED = {"state": "opened", "status": "processing", "samples_received": 0}
+_GROUP_OPENED_EVENTS = (
+    "INSERT INTO live_events (fleet_id, vehicle_id, trip_id, driver_id, kind, data, created_at) "
+    "SELECT u.fleet, u.v, u.trip, NULL, 'trip', CAST(%s AS JSON), %s "
+    "FROM unnest(%b::int[], %b::int[], %b::int[]) AS u(fleet, v, trip) "
+    "RETURNING id, fleet_id, vehicle_id, trip_id"
+)
+#: one statement: the trips that were live before moved on (``last_sample_at`` set only where it is due,
+#: ``touch``: the other rows keep every indexed column, so the update is HOT), and the samples inserted (a row of
+#: ``s`` per sample, of ``b`` per batch: its ordinal ``k``). A plain INSERT: a number stored before fails it (a
+#: unique violation, the try rolled back), and the try again takes :data:`_GROUP_STORE_RESENDS`, which tells
+#: whose (``ON CONFLICT``'s check of the key before each row costs 13 % more, measured)
+_GROUP_MOVE = (
+    "moved AS (UPDATE trips AS t SET samples_received = t.samples_received + u.n, "
+    "last_sample_at = CASE WHEN u.touch THEN %s ELSE t.last_sample_at END, last_sample_unix_s = u.last, "
+    "duration_s = u.duration, engine_off_since_unix_s = u.off, updated_at = %s "
+    "FROM unnest(%b::int[], %b::int[], %b::float8[], %b::float8[], %b::float8[], %b::bool[]) "
+    "AS u(id, n, last, duration, off, touch) WHERE t.id = u.id)"
+)
+_GROUP_ROWS = (
     "INSERT INTO stream_samples (vehicle_id, feeder_id, seq, session, unix_s, data, trip_id) "
-    "SELECT s.v, s.f, s.seq, s.session, s.unix_s, CAST(s.data AS JSON), s.trip "
-    "FROM unnest(%b::int[], %b::text[], %b::bigint[], %b::bigint[], %b::float8[], %b::text[], %b::int[]) "
-    "AS s(v, f, seq, session, unix_s, data, trip) "
-    "ON CONFLICT (vehicle_id, feeder_id, seq) DO NOTHING RETURNING vehicle_id, feeder_id"
+    "SELECT b.v, b.f, s.seq, b.session, s.unix_s, CAST(s.data AS JSON), b.trip "
+    "FROM unnest(%b::int[], %b::bigint[], %b::float8[], %b::text[]) AS s(k, seq, unix_s, data) "
+    "JOIN unnest(%b::int[], %b::text[], %b::bigint[], %b::int[]) WITH ORDINALITY AS b(v, f, session, trip, k) "
+    "USING (k)"
 )
-_GROUP_UPDATE = (
-    "UPDATE trips AS t SET samples_received = t.samples_received + u.n, last_sample_at = %s, "
-    "last_sample_unix_s = u.last, duration_s = u.duration, engine_off_since_unix_s = u.off, updated_at = %s "
-    "FROM unnest(%b::int[], %b::int[], %b::float8[], %b::float8[], %b::float8[]) AS u(id, n, last, duration, off) "
-    "WHERE t.id = u.id"
+_GROUP_STORE = f"WITH {_GROUP_MOVE} {_GROUP_ROWS}"
+#: the same with ``ON CONFLICT DO NOTHING``, answered with the count stored per (vehicle, feeder)
+_GROUP_STORE_RESENDS = (
+    f"WITH {_GROUP_MOVE}, new AS ({_GROUP_ROWS} ON CONFLICT (vehicle_id, feeder_id, seq) DO NOTHING "
+    "RETURNING vehicle_id, feeder_id) SELECT vehicle_id, feeder_id, count(*) FROM new GROUP BY vehicle_id, feeder_id"
 )
+#: the primary key a number stored before violates
+_SAMPLES_KEY = "pk_stream_samples"
 #: a token's last use, at most once a minute (as app.services.auth), skipped when another transaction has its row
 _GROUP_TOKENS = (
     "UPDATE api_tokens SET last_used_at = %s WHERE id IN "
@@ -717,6 +800,35 @@ _GROUP_JOBS = (
     "RETURNING id"
 )
 
+#: the valid vehicle tokens among hashes (a WebSocket's handshake)
+_VEHICLE_TOKENS = (
+    "SELECT k.i, a.id, a.vehicle_id, a.fleet_id, a.last_used_at FROM unnest(%b::text[]) WITH ORDINALITY AS k(h, i) "
+    + _TOKEN_OF
+)
+
+
+def vehicle_tokens(
+    conn, hashes: Sequence[str], now: datetime | None = None
+) -> list[tuple[int, int, int] | None]:
+    """``(token id, vehicle id, fleet id)`` of each of the token ``hashes`` that is a vehicle's and not revoked,
+    else None, in one transaction of the psycopg connection ``conn`` (committed): the tokens' last use written as
+    :func:`app.services.auth.authenticate_token` writes it (at most once a minute; a row another transaction
+    holds is skipped). The WebSocket handshakes of a fleet reconnecting at once, in one round trip."""
+    now = now or utcnow()
+    out: list[tuple[int, int, int] | None] = [None] * len(hashes)
+    with conn.cursor() as cur:
+        cur.execute(_VEHICLE_TOKENS, (list(hashes),))
+        due = []
+        for k, token_id, vehicle_id, fleet_id, last_used in cur.fetchall():
+            out[k - 1] = (token_id, vehicle_id, fleet_id)
+            if last_used is None or now - last_used > LAST_USED_RESOLUTION:
+                due.append(token_id)
+        if due:
+            cur.execute(_GROUP_TOKENS, (now, due))
+    conn.commit()
+    return out
+
+
 #: an item of :func:`store_group` that the per-batch path (:func:`store_batch`) has to take
 FALLBACK = None
 
@@ -727,6 +839,19 @@ class GroupItem:
 
     token_hash: str
     batch: Batch
+
+
+@dataclass
+class _Taken:
+    """An item :func:`store_group` stores: its (vehicle, feeder), token, fleet and live trip (``trip.id`` None:
+    the group opens it)."""
+
+    key: tuple[int, str]
+    fleet_id: int
+    token_id: int
+    last_used: datetime | None
+    trip: _LiveState
+    values: dict[str, Any] = field(default_factory=dict)
 
 
 def _common(batch: Batch) -> bool:
@@ -741,6 +866,7 @@ def store_group(
     policy: StreamPolicy | None = None,
     admit: Callable[[int, int], Exception | None] | None = None,
     dispatch: Dispatch | None = None,
+    publish: Publish | None = None,
     now: datetime | None = None,
 ) -> list[StoreResult | Exception | None]:
     """The common batches of several vehicles stored in one transaction of the psycopg connection ``conn``,
@@ -748,118 +874,218 @@ def store_group(
 
     Per item: its :class:`StoreResult` (committed), an exception to answer (``admit(index, token_id)``'s: the
     rate limit) or :data:`FALLBACK` — the batch is left to :func:`store_batch` (in a transaction of its own):
-    whatever is not the common case of a live trip taking new samples (no token or a revoked one, no live trip
-    yet, the end of a session, a driver, a number stored before, an engine off for long, the trip's row locked
-    by another transaction). Nothing of a FALLBACK item is stored here, and a stored
-    item did exactly what :func:`store_batch` would have: the same rows, the same trip columns, one commit.
-    Round trips: the tokens and trips (locked), one INSERT of all the samples, one UPDATE of all the trips,
-    (once a minute per token) its last use, (once a minute per trip) the ``score_live_minutes`` jobs, handed to
-    ``dispatch(job_id)`` once committed, the commit. A database error is raised (nothing committed, or the
-    commit's fate unknown: a batch sent again is acknowledged again, not stored twice).
+    whatever is not the common case of a live trip taking new samples or of a first batch opening one (no token
+    or a revoked one, the end of a session, a driver, a number stored before, an engine off for long or off with
+    no trip, the trip's or the vehicle's row locked by another transaction, a live trip of the feeder's older
+    session to close). Nothing of a FALLBACK item is stored here, and a stored item did exactly what
+    :func:`store_batch` would have: the same rows, the same trip columns and ``trip`` event, one commit.
+    Round trips: the tokens and trips (locked); with first batches, their vehicles (locked), their feeders' live
+    trips, one INSERT of the trips and one of their events; one statement that UPDATEs the other trips and
+    INSERTs all the samples, (once a minute per token) its last use, (once a minute per trip) the ``score_live_minutes``
+    jobs, handed to ``dispatch(job_id)`` once committed, the commit; then ``publish(message)`` of each event. A
+    database error is raised (nothing committed, or the commit's fate unknown: a batch sent again is
+    acknowledged again, not stored twice).
     """
     policy = policy or StreamPolicy()
     now = now or utcnow()
     out: list[StoreResult | Exception | None] = [FALLBACK] * len(items)
     todo = [i for i, item in enumerate(items) if _common(item.batch)]
     admitted: set[int] = set()
-    for _attempt in range(3):  # each try that has to be repeated leaves at least one item out
+    from psycopg.errors import UniqueViolation
+
+    resends = False  # a number was stored before: tell whose (_GROUP_STORE_RESENDS)
+    for _attempt in range(4):  # each try to repeat after the first resend leaves at least one item out
         if not todo:
             break
-        todo = _store_group_once(conn, items, todo, policy, admit, admitted, dispatch, now, out)
+        try:
+            todo = _store_group_once(
+                conn, items, todo, policy, admit, admitted, dispatch, publish, now, out, resends
+            )
+        except UniqueViolation as exc:
+            conn.rollback()
+            if resends or exc.diag.constraint_name != _SAMPLES_KEY:
+                raise
+            resends = True
+            todo = [i for i in todo if out[i] is FALLBACK]  # not those refused (admit) already
     return out
 
 
-def _store_group_once(conn, items, todo, policy, admit, admitted, dispatch, now, out) -> list[int]:
-    """One try of :func:`store_group` over the indices ``todo``: committed (returns []), or rolled back because
-    some batch's numbers were stored before (those items left as FALLBACK; returns the others, to try again)."""
-    with conn.cursor() as cur:
-        cur.execute(
-            _GROUP_LOCK,
-            (
-                [items[i].token_hash for i in todo],
-                [items[i].batch.header.feeder for i in todo],
-                [items[i].batch.header.session for i in todo],
-            ),
-        )
-        taken: dict[int, tuple] = {}
-        keys: set[tuple[int, str]] = set()
-        for k, token_id, vehicle_id, _fleet_id, last_used, *live in cur.fetchall():
-            i = todo[k - 1]
-            key = (vehicle_id, items[i].batch.header.feeder)
-            if key in keys or i in taken:  # two batches of one feeder: the other takes the per-batch path
-                continue
+def _lock_group(cur, items: Sequence[GroupItem], todo: list[int]) -> dict[int, _Taken]:
+    """The items of ``todo`` the group can take, locked: those with a live trip, and the first batches whose
+    vehicle's lock was granted and whose feeder has no live trip (one item per (vehicle, feeder))."""
+    cur.execute(
+        _GROUP_LOCK,
+        (
+            [items[i].token_hash for i in todo],
+            [items[i].batch.header.feeder for i in todo],
+            [items[i].batch.header.session for i in todo],
+        ),
+    )
+    taken: dict[int, _Taken] = {}
+    keys: set[tuple[int, str]] = set()
+    for k, token_id, vehicle_id, fleet_id, last_used, *live in cur.fetchall():
+        i = todo[k - 1]
+        key = (vehicle_id, items[i].batch.header.feeder)
+        if key in keys or i in taken:  # two batches of one feeder: the other takes the per-batch path
+            continue
+        keys.add(key)
+        taken[i] = _Taken(key, fleet_id, token_id, last_used, _LiveState(*live))
+    first = [i for i in todo if i not in taken and any(_running(s.values) for s in items[i].batch.samples)]
+    if not first:
+        return taken
+    cur.execute(_GROUP_LOCK_VEHICLES, ([items[i].token_hash for i in first],))
+    opening: dict[int, tuple] = {}
+    for k, token_id, vehicle_id, fleet_id, last_used in sorted(cur.fetchall()):
+        i = first[k - 1]
+        key = (vehicle_id, items[i].batch.header.feeder)
+        if key not in keys:
             keys.add(key)
-            taken[i] = (key, token_id, last_used, _LiveState(*live))
-        rows: tuple[list, ...] = ([], [], [], [], [], [], [])
-        trips: tuple[list, ...] = ([], [], [], [], [])
+            opening[i] = (key, fleet_id, token_id, last_used)
+    if not opening:
+        return taken
+    cur.execute(
+        _GROUP_LIVE_FEEDERS,
+        ([key[0] for key, *_ in opening.values()], [key[1] for key, *_ in opening.values()]),
+    )
+    live_feeders = set(cur.fetchall())
+    for i, (key, fleet_id, token_id, last_used) in opening.items():
+        if key not in live_feeders:
+            t0 = min(s.t for s in items[i].batch.samples)
+            trip = _LiveState(None, datetime.fromtimestamp(t0, UTC), t0, None, None, None)
+            taken[i] = _Taken(key, fleet_id, token_id, last_used, trip)
+    return taken
+
+
+def _open_group_trips(
+    cur, items: Sequence[GroupItem], opened: list[tuple[int, _Taken]], now: datetime
+) -> list[tuple]:
+    """INSERT the trips of the items ``opened`` ((index, take); each take's ``trip.id`` set) and their ``trip``
+    events: the events' (id, fleet, vehicle, trip)."""
+    headers = [items[i].batch.header for i, _ in opened]
+    takes = [t for _, t in opened]
+    cur.execute(
+        _GROUP_OPEN,
+        (
+            now,
+            now,
+            now,
+            [t.fleet_id for t in takes],
+            [t.key[0] for t in takes],
+            [stream_filename(h.feeder, h.session) for h in headers],
+            [_placeholder_sha256(t.key[0], h) for t, h in zip(takes, headers, strict=True)],
+            [t.trip.started_at for t in takes],
+            [t.values["duration_s"] for t in takes],
+            [h.feeder for h in headers],
+            [h.session for h in headers],
+            [t.values["samples_received"] for t in takes],
+            [t.values["last_sample_unix_s"] for t in takes],
+            [t.values["engine_off_since_unix_s"] for t in takes],
+        ),
+    )
+    ids = {(vehicle_id, feeder): trip_id for trip_id, vehicle_id, feeder in cur.fetchall()}
+    for t in takes:
+        t.trip.id = ids[t.key]
+    cur.execute(
+        _GROUP_OPENED_EVENTS,
+        (
+            _ENCODE(_OPENED),
+            now,
+            [t.fleet_id for t in takes],
+            [t.key[0] for t in takes],
+            [t.trip.id for t in takes],
+        ),
+    )
+    return cur.fetchall()
+
+
+def _store_group_once(
+    conn, items, todo, policy, admit, admitted, dispatch, publish, now, out, resends: bool
+) -> list[int]:
+    """One try of :func:`store_group` over the indices ``todo``: committed (returns []), or — ``resends`` — rolled
+    back because some batch's numbers were stored before (those items left as FALLBACK; returns the others, to
+    try again); without ``resends`` such a batch fails the try (UniqueViolation)."""
+    with conn.cursor() as cur:
+        taken = _lock_group(cur, items, todo)
         tokens: list[int] = []
-        minutes: list[int] = []
+        minutes: list[_Taken] = []
         kept: list[int] = []
-        for i, (key, token_id, last_used, trip) in taken.items():
+        for i, take in taken.items():
             batch = items[i].batch
-            before = trip.last_sample_unix_s
-            values = _advance(trip, batch.samples, now)
-            step = _next_step(trip, before, batch.header, policy, now)[0]
+            before = take.trip.last_sample_unix_s
+            take.values = _advance(take.trip, batch.samples, now, policy)
+            step = _next_step(take.trip, before, batch.header, policy, now)[0]
             if step == "close":
                 continue  # the per-batch path closes the trip
             if admit is not None and i not in admitted:
                 admitted.add(i)
-                refused = admit(i, token_id)
+                refused = admit(i, take.token_id)
                 if refused is not None:
                     out[i] = refused
                     continue
             kept.append(i)
             if step == "minutes":
-                minutes.append(trip.id)
-            header = batch.header
-            for s in batch.samples:
-                rows[0].append(key[0])
-                rows[1].append(header.feeder)
-                rows[2].append(s.seq)
-                rows[3].append(header.session)
-                rows[4].append(s.t)
-                rows[5].append(_ENCODE(s.values))
-                rows[6].append(trip.id)
-            for column, value in zip(
-                trips,
-                (
-                    trip.id,
-                    values["samples_received"],
-                    values["last_sample_unix_s"],
-                    values["duration_s"],
-                    values["engine_off_since_unix_s"],
-                ),
-                strict=True,
-            ):
-                column.append(value)
-            if last_used is None or now - last_used > LAST_USED_RESOLUTION:
-                tokens.append(token_id)
+                minutes.append(take)
+            if take.last_used is None or now - take.last_used > LAST_USED_RESOLUTION:
+                tokens.append(take.token_id)
         if not kept:
             conn.rollback()
             return []
-        cur.execute(_GROUP_INSERT, rows)
-        stored: dict[tuple[int, str], int] = {}
-        for key in cur.fetchall():
-            stored[key] = stored.get(key, 0) + 1
-        seen_before = [i for i in kept if stored.get(taken[i][0], 0) != len(items[i].batch.samples)]
-        if seen_before:  # a resend: its numbers need the per-batch path's comparison
-            conn.rollback()
-            return [i for i in kept if i not in seen_before]
-        cur.execute(_GROUP_UPDATE, (now, now, *trips))
+        opened = [(i, taken[i]) for i in kept if taken[i].trip.id is None]
+        events = _open_group_trips(cur, items, opened, now) if opened else []
+        rows: tuple[list, ...] = ([], [], [], [])
+        for k, i in enumerate(kept, start=1):
+            for s in items[i].batch.samples:
+                rows[0].append(k)
+                rows[1].append(s.seq)
+                rows[2].append(s.t)
+                rows[3].append(_ENCODE(s.values))
+        first = {i for i, _ in opened}
+        moved = [taken[i] for i in kept if i not in first]  # the trips opened were inserted as they are
+        headers = [items[i].batch.header for i in kept]
+        cur.execute(
+            _GROUP_STORE_RESENDS if resends else _GROUP_STORE,
+            (
+                now,
+                now,
+                [t.trip.id for t in moved],
+                [t.values["samples_received"] for t in moved],
+                [t.values["last_sample_unix_s"] for t in moved],
+                [t.values["duration_s"] for t in moved],
+                [t.values["engine_off_since_unix_s"] for t in moved],
+                ["last_sample_at" in t.values for t in moved],
+                *rows,
+                [taken[i].key[0] for i in kept],
+                [h.feeder for h in headers],
+                [h.session for h in headers],
+                [taken[i].trip.id for i in kept],
+            ),
+        )
+        if resends:
+            stored = {(vehicle_id, feeder): n for vehicle_id, feeder, n in cur.fetchall()}
+            seen_before = [i for i in kept if stored.get(taken[i].key, 0) != len(items[i].batch.samples)]
+            if seen_before:  # a resend: its numbers need the per-batch path's comparison
+                conn.rollback()
+                return [i for i in kept if i not in seen_before]
         if tokens:
             cur.execute(_GROUP_TOKENS, (now, tokens))
         jobs = []
         if minutes:
-            cur.execute(_GROUP_JOBS, (SCORE_LIVE_MINUTES, now, now, minutes, SCORE_LIVE_MINUTES))
+            trip_ids = [t.trip.id for t in minutes]
+            cur.execute(_GROUP_JOBS, (SCORE_LIVE_MINUTES, now, now, trip_ids, SCORE_LIVE_MINUTES))
             jobs = [job_id for (job_id,) in cur.fetchall()]
     conn.commit()
     if dispatch is not None:
         for job_id in jobs:
             dispatch(job_id)
+    if publish is not None:
+        for event_id, fleet_id, vehicle_id, trip_id in events:
+            publish(live_message(event_id, "trip", fleet_id, vehicle_id, trip_id, None, now, _OPENED))
     for i in kept:
         seqs = [s.seq for s in items[i].batch.samples]  # ascending (parse_batch): one range when unbroken
         acked = [[seqs[0], seqs[-1]]] if seqs[-1] - seqs[0] == len(seqs) - 1 else ranges(seqs)
-        out[i] = StoreResult(acked=acked, stored=len(seqs), already=0, ignored=0, trip_id=taken[i][3].id)
+        out[i] = StoreResult(
+            acked=acked, stored=len(seqs), already=0, ignored=0, trip_id=taken[i].trip.id, opened=i in first
+        )
     return []
 
 

@@ -343,7 +343,7 @@ def test_on_postgresql_the_common_batches_of_posts_and_websockets_go_through_the
     other = {**HEADER, "feeder": "second-feeder"}
     assert post(client, tenant, body(samples(1, 10, t0), HEADER)).json() == {"acked": [[1, 10]]}  # opens
     writer = client.app.state.stream_writer
-    assert writer.stored == 0  # opening the trip is the per-batch path's
+    assert writer.stored == 1  # the first batch opened the trip in the group too
     assert post(client, tenant, body(samples(11, 10, t0), HEADER), gzip_it=True).json() == {
         "acked": [[11, 20]]
     }
@@ -356,7 +356,8 @@ def test_on_postgresql_the_common_batches_of_posts_and_websockets_go_through_the
         assert json.loads(ws.receive_text()) == {"acked": [[25, 34]]}
         ws.send_text(body(samples(35, 10, t0), HEADER).decode())
         assert json.loads(ws.receive_text()) == {"acked": [[35, 44]]}
-    assert writer.stored == 3
+    assert writer.stored == 5
+    assert writer.authenticated == 1  # the WebSocket's handshake
     rows = stored(session_factory)
     assert [(f, s) for f, s, _, _ in rows] == [(HEADER["feeder"], k) for k in range(1, 45)] + [
         ("second-feeder", k) for k in range(1, 6)

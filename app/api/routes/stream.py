@@ -8,6 +8,7 @@ import json
 import logging
 import queue
 import threading
+import time
 from collections import defaultdict
 
 from fastapi import APIRouter, FastAPI, Request, WebSocket
@@ -15,7 +16,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import _bearer_token, get_principal, principal_from_token
+from app.api.deps import _bearer_token, _rate_limited, get_principal, principal_from_token
 from app.api.errors import DATABASE_RETRY_AFTER_S, database_unavailable, problem_response
 from app.api.uploads import inflate_gzip
 from app.db import CONNECT_TIMEOUT_S, unit_of_work
@@ -149,9 +150,9 @@ class StreamWriter:
     together in the next one, by one thread on one psycopg connection of its own
     (:func:`app.services.stream.store_group`: a handful of statements and one commit for the whole group, no
     SQLAlchemy, no thread hand-off per batch). Each batch is answered once that transaction committed, so an
-    acknowledged sample is still a committed one; a batch that is not the common case (no live trip yet, the
-    end of a session, a resend, a minute to score, a bad body or token...) or any database error is left to the
-    per-batch path (:func:`authenticate_and_store`), which answers exactly as before.
+    acknowledged sample is still a committed one (a first batch opens its trip there too); a batch that is not the
+    common case (the end of a session, a resend, an engine off, a bad body or token...) or any database error is
+    left to the per-batch path (:func:`authenticate_and_store`), which answers exactly as before.
 
     The thread and its connection start with the first batch and end after :data:`IDLE_S` without one.
     """
@@ -160,20 +161,35 @@ class StreamWriter:
     MAX_GROUP = 200
     MAX_GROUP_BYTES = 4 << 20
     IDLE_S = 2.0
+    #: how long a group waits for more batches after its first [s]: a statement and a commit cost the same for
+    #: one batch as for a hundred, so at a thousand batches a second a few ms more per group save CPU per batch
+    LINGER_S = 0.005
 
-    def __init__(self, conninfo: str, policy: stream.StreamPolicy, rate_limiter, dispatch) -> None:
+    def __init__(
+        self, conninfo: str, policy: stream.StreamPolicy, rate_limiter, dispatch, publish=None
+    ) -> None:
         self.conninfo = conninfo
         self.policy = policy
         self.rate_limiter = rate_limiter
         self.dispatch = dispatch
+        self.publish = publish
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self.stored = 0  # batches committed by the group commit (tests, diagnostics)
+        self.authenticated = 0  # handshakes whose vehicle token it found
 
     async def store(self, token: str, body: bytes) -> stream.StoreResult | Exception | None:
         """The batch ``body`` of the bearer ``token``: its result once committed, the problem to answer (429),
         or None: take the per-batch path."""
+        return await self._submit(token, body)
+
+    async def authenticate(self, token: str) -> Principal | None:
+        """The vehicle of the bearer ``token`` (a WebSocket's handshake; its last use committed), or None: unknown,
+        revoked, not a vehicle's or no database at hand — the caller's own authentication answers."""
+        return await self._submit(token, None)
+
+    async def _submit(self, token: str, body: bytes | None):
         loop = asyncio.get_running_loop()
         future = loop.create_future()
         with self._lock:
@@ -195,13 +211,14 @@ class StreamWriter:
                             self._thread = None
                             return
                     continue
-                size = len(work[0][1])
+                size = len(work[0][1] or b"")
+                deadline = time.monotonic() + self.LINGER_S
                 while len(work) < self.MAX_GROUP and size < self.MAX_GROUP_BYTES:
                     try:
-                        work.append(self._queue.get_nowait())
+                        work.append(self._queue.get(timeout=max(0.0, deadline - time.monotonic())))
                     except queue.Empty:
                         break
-                    size += len(work[-1][1])
+                    size += len(work[-1][1] or b"")
                 try:
                     outcomes, conn = self._store(work, conn)
                 except Exception:  # a bug here must not strand the batches: the per-batch path takes them
@@ -223,12 +240,16 @@ class StreamWriter:
                 conn.close()
 
     def _store(self, work: list, conn):
-        """(The outcome of each batch of ``work``, the connection to use next)."""
+        """(The outcome of each batch or handshake of ``work``, the connection to use next)."""
         outcomes: list = [stream.FALLBACK] * len(work)
         items: list[stream.GroupItem] = []
         index: list[int] = []
+        handshakes: list[int] = []
         for n, (token, body, _loop, _future) in enumerate(work):
             if not token.startswith(TOKEN_PREFIX):
+                continue
+            if body is None:
+                handshakes.append(n)
                 continue
             try:
                 batch = stream.parse_batch(body)
@@ -237,7 +258,7 @@ class StreamWriter:
             if batch is not None:
                 items.append(stream.GroupItem(hash_token(token), batch))
                 index.append(n)
-        if not items:
+        if not items and not handshakes:
             return outcomes, conn
 
         def admit(_k: int, token_id: int) -> Exception | None:
@@ -253,14 +274,25 @@ class StreamWriter:
                 import psycopg
 
                 conn = psycopg.connect(self.conninfo)
-            results = stream.store_group(conn, items, policy=self.policy, admit=admit, dispatch=self.dispatch)
+            if handshakes:
+                tokens = stream.vehicle_tokens(conn, [hash_token(work[n][0]) for n in handshakes])
+                for n, token in zip(handshakes, tokens, strict=True):
+                    if token is not None:
+                        token_id, vehicle_id, fleet_id = token
+                        outcomes[n] = Principal(
+                            kind="vehicle", fleet_id=fleet_id, token_id=token_id, vehicle_id=vehicle_id
+                        )
+                        self.authenticated += 1
+            results = stream.store_group(
+                conn, items, policy=self.policy, admit=admit, dispatch=self.dispatch, publish=self.publish
+            )
         except Exception as exc:  # noqa: BLE001 - the per-batch path stores (or refuses) these batches as ever
             log.warning(
                 "group commit failed (%s: %s); the batches take the per-batch path", type(exc).__name__, exc
             )
             if conn is not None:
                 conn.close()
-            return outcomes, None
+            return [stream.FALLBACK] * len(work), None
         for n, result in zip(index, results, strict=True):
             outcomes[n] = result
             self.stored += isinstance(result, stream.StoreResult)
@@ -303,6 +335,7 @@ def stream_writer(app: FastAPI) -> StreamWriter | None:
                 stream.StreamPolicy.from_settings(app.state.settings),
                 app.state.rate_limiter,
                 app.state.executor.submit,
+                publisher_for(app.state.settings),
             )
             app.state.stream_writer = writer
     return writer
@@ -318,7 +351,7 @@ async def store_body(request: Request, body: bytes, authenticate=get_principal) 
         if isinstance(outcome, Exception):
             raise outcome
         if outcome is not None:
-            return outcome
+            return _stored(outcome)
     return await run_in_threadpool(authenticate_and_store, request, body, authenticate)
 
 
@@ -391,10 +424,18 @@ async def stream_websocket(websocket: WebSocket) -> None:
     message (401, then the socket is closed with 1008), and a refused batch (409, 413, 422) or an unavailable
     database (503) leaves the socket open for the next one. No per-request routing, middleware or response
     object, and on PostgreSQL the group commit (:func:`store_body`): the cost of a batch is little more than
-    parsing it.
+    parsing it. On PostgreSQL the handshake's token is looked up by the group commit's thread too
+    (:meth:`StreamWriter.authenticate`: a fleet reconnecting at once costs a statement per group, not a
+    transaction and a pooled connection per vehicle); anything but a valid vehicle token is then authenticated
+    as before, which gives the refusal.
     """
+    writer, token = stream_writer(websocket.app), _bearer_token(websocket)
     try:
-        await run_in_threadpool(authenticate_vehicle, websocket, _bearer_only)
+        principal = await writer.authenticate(token) if writer is not None and token is not None else None
+        if principal is None:  # anything but a valid vehicle token (401, 403) or no group commit (SQLite)
+            await run_in_threadpool(authenticate_vehicle, websocket, _bearer_only)
+        else:  # as principal_from_token
+            _rate_limited(websocket, principal.credential, "requests for this token")
     except AppError as exc:
         await websocket.send_denial_response(problem_response(exc.to_problem(WS_PATH), exc.headers))
         return
