@@ -11,7 +11,8 @@ GIL's hand-offs), on PostgreSQL (``--database-url``, else a throwaway durable se
 - **peer**: ``app.engine.pipeline.score_trip`` on each parsed trip in this process (the engine alone), with the
   eco library the job would give it (the candidates of the trips scored before, merged in memory): CPU seconds
   per driving hour (``time.process_time`` around the call); the same with the built-in library only is printed
-  beside it.
+  beside it, and the CPU of reading the files (``app.ingest.read_trace``): reading the log and scoring it is what
+  ``ecoleaf score FILE`` does without the service, so the service's CPU is also printed as a ratio to the two.
 - **phase 1, scoring**: every trip POSTed (one client, back to back) and scored; trips per minute from the first
   upload to the last trip scored, and the CPU seconds of the API processes (up to the last upload: after it they
   only answer this script's status polls, printed apart), the workers and PostgreSQL per driving hour, as a ratio
@@ -77,8 +78,9 @@ def trip_files(n: int, cache: Path, *, first_seed: int = 9000, duration_s: float
     return paths
 
 
-def engine_cpu_seconds(paths: list[Path], *, growing_library: bool = True) -> tuple[float, float]:
-    """The peer: CPU and wall seconds of ``pipeline.score_trip`` over the parsed trips (warmed up first).
+def engine_cpu_seconds(paths: list[Path], *, growing_library: bool = True) -> tuple[float, float, float]:
+    """The peer: CPU seconds of ``app.ingest.read_trace`` of each trip's file and of ``pipeline.score_trip`` on
+    the parsed trip, and the wall seconds of the latter (warmed up first): what ``ecoleaf score FILE`` does.
 
     With ``growing_library`` the engine gets what the scoring job gives it: the eco library with the candidates
     of the trips scored before (the job loads them from the database; here they are merged in memory, outside
@@ -89,15 +91,17 @@ def engine_cpu_seconds(paths: list[Path], *, growing_library: bool = True) -> tu
 
     pipeline.score_trip(read_trace(paths[0].read_bytes(), paths[0].name).data, "diesel_mpv")
     library = EcoLibrary(fleet="bench", vehicle_class="")
-    cpu = wall = 0.0
+    read = cpu = wall = 0.0
     for path in paths:
-        parsed = read_trace(path.read_bytes(), path.name)
-        c0, w0 = time.process_time(), time.perf_counter()
+        data = path.read_bytes()
+        c0 = time.process_time()
+        parsed = read_trace(data, path.name)
+        c1, w1 = time.process_time(), time.perf_counter()
         result = pipeline.score_trip(parsed.data, "diesel_mpv", eco_library=library, driver="driver:1")
-        cpu, wall = cpu + time.process_time() - c0, wall + time.perf_counter() - w0
+        read, cpu, wall = read + c1 - c0, cpu + time.process_time() - c1, wall + time.perf_counter() - w1
         if growing_library:
             library = library.with_candidates(m.candidate for m in result.minutes if m.candidate is not None)
-    return cpu, wall
+    return read, cpu, wall
 
 
 def upload_all(
@@ -146,6 +150,7 @@ def main() -> int:
     ap.add_argument(
         "--read-trips", type=int, default=20, help="one-hour trips scored in phase 2, under reads (>= 1)"
     )
+    ap.add_argument("--api-processes", type=int, default=2, help="uvicorn API processes")
     ap.add_argument("--job-processes", type=int, default=2, help="`ecoleaf worker` processes")
     ap.add_argument("--job-threads", type=int, default=1, help="job threads per worker process")
     ap.add_argument("--database-url", default=os.environ.get("ECOLEAF_BENCH_POSTGRES_URL"))
@@ -168,11 +173,12 @@ def main() -> int:
     )
     scored, reads = paths[: args.trips], paths[args.trips :]
     hours = len(scored) * HOUR_S / 3600.0
-    plain_cpu, _ = engine_cpu_seconds(scored, growing_library=False)
-    engine_cpu, engine_wall = engine_cpu_seconds(scored)
+    _, plain_cpu, _ = engine_cpu_seconds(scored, growing_library=False)
+    read_cpu, engine_cpu, engine_wall = engine_cpu_seconds(scored)
     print(f"peer: pipeline.score_trip in-process, {len(scored)} trips, the library growing as in the job: "
           f"{engine_cpu:.1f} CPU s ({engine_wall:.1f} s wall) = {engine_cpu / hours:.3f} CPU s per driving hour "
-          f"(the built-in library only: {plain_cpu / hours:.3f})", flush=True)  # fmt: skip
+          f"(the built-in library only: {plain_cpu / hours:.3f}); reading the files (app.ingest.read_trace) "
+          f"{read_cpu / hours:.3f} CPU s per driving hour", flush=True)  # fmt: skip
 
     pg = None if args.database_url else ThrowawayPostgres(args.pg_port)
     url = args.database_url or pg.start()
@@ -184,7 +190,11 @@ def main() -> int:
         give_password(make_session_factory(engine), "manager@bench-fleet.test")
         engine.dispose()
         pg_pid = int((pg.dir / "data" / "postmaster.pid").read_text().split()[0]) if pg else None
-        layout = {"processes": 2, "job_processes": args.job_processes, "job_threads": args.job_threads}
+        layout = {
+            "processes": args.api_processes,
+            "job_processes": args.job_processes,
+            "job_threads": args.job_threads,
+        }
         with production_stack(url, data_dir, **layout) as stack:
             recorder = Recorder()
             manager = tenant.auth("manager")
@@ -239,7 +249,7 @@ def main() -> int:
         "API processes + workers + PostgreSQL" if pg else "API processes + workers (PostgreSQL not counted)"
     )
     print(
-        f"layout: 2 API processes, {args.job_processes} worker process(es) x {args.job_threads} job thread(s); "
+        f"layout: {args.api_processes} API processes, {args.job_processes} worker process(es) x {args.job_threads} job thread(s); "
         f"machine: {os.cpu_count()} cores; load average {load0:.1f} at the start of phase 1, {load1:.1f} at its end; "
         f"API processes replaced by uvicorn's supervisor (a missed health check) in phases 1-2: {replaced}"
     )
@@ -250,6 +260,10 @@ def main() -> int:
           f"PostgreSQL {parts[2] / hours:.3f}")  # fmt: skip
     print(f"phase 1: {server_cpu:.1f} CPU s ({pg_note}) = {server_cpu / hours:.3f} CPU s per driving hour; ratio to "
           f"the engine alone {ratio:.2f} (target < 1.20: {'met' if ratio < 1.2 else 'MISSED'})")  # fmt: skip
+    file_ratio = server_cpu / (read_cpu + engine_cpu)
+    print(f"phase 1: ratio to the engine alone on the files (read_trace + score_trip, `ecoleaf score FILE`'s "
+          f"work; the service adds storage, HTTP and jobs) {file_ratio:.2f} (target < 1.20: "
+          f"{'met' if file_ratio < 1.2 else 'MISSED'})")  # fmt: skip
     in_ratio = server_cpu / in_jobs
     print(f"phase 1: the engine's calls inside the scoring jobs (the workers' {ENGINE_CPU}, same minutes): "
           f"{in_jobs / hours:.3f} CPU s per driving hour ({in_jobs / engine_cpu:.2f}x the peer's, measured before "
