@@ -21,6 +21,7 @@ import math
 
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
+from sqlalchemy import select
 
 from app.api.deps import RowId, SessionDep, StorageDep
 from app.errors import CorruptFile, NotFound
@@ -54,6 +55,8 @@ def trips_page(request: Request, login: PageLogin, session: SessionDep) -> Respo
         offset=(page - 1) * PAGE_SIZE,
     )
     options = choices(session, principal)
+    factors = {v.id: reports.co2_factor(v.profile) for v in session.scalars(select(Vehicle).where(
+        Vehicle.id.in_({trip.vehicle_id for trip in rows})))}  # fmt: skip
     return render_page(
         request,
         "trips.html",
@@ -61,7 +64,7 @@ def trips_page(request: Request, login: PageLogin, session: SessionDep) -> Respo
         title="Trips" if not principal.has_role("driver") else "My trips",
         form=form,
         choices=options,
-        trips=[(trip, reports.trip_report(session, trip).totals) for trip in rows],
+        trips=[(trip, reports.stored_trip_totals(trip, factors.get(trip.vehicle_id))) for trip in rows],
         total=total,
         page=page,
         pages=max(1, math.ceil(total / PAGE_SIZE)),

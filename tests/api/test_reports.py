@@ -18,9 +18,9 @@ from app.engine import lmm
 from app.engine.fuel_models import LinearFuelModel
 from app.engine.lmm.stats import stat_columns
 from app.engine.synth.traffic import make_trip, write_canonical_csv
-from app.models import AccCalibration, DriverEffects, DriverStats
+from app.models import AccCalibration, DriverEffects, DriverStats, Trip
 from app.services import fuel_models as fuel_model_service
-from app.services import tenancy
+from app.services import reports, tenancy
 from app.services.reports import CO2_KG_PER_L
 from tests.api.report_helpers import M, add_trip, minute_rows, upload, upload_and_score
 
@@ -117,6 +117,17 @@ def test_trip_summary_equals_sums_over_the_stored_minutes(
         )
         _assert_summary(body, want)
         bodies[trip_id] = body
+        # the trips page's totals come from the sums stored on the trip row: the same as from its minutes
+        with session_factory() as session:
+            trip = session.get(Trip, trip_id)
+            stored, summed = (
+                reports.stored_trip_totals(trip, factor),
+                reports.trip_report(session, trip).totals,
+            )
+        for key in ("green", "yellow", "red", "unscored"):
+            assert getattr(stored, key) == getattr(summed, key) == want["counts"][key], key
+        for key in ("fuel_l", "eco_l", "saved_l", "distance_km", "co2_kg", "saved_co2_kg", "ratio"):
+            assert getattr(stored, key) == pytest.approx(getattr(summed, key), rel=1e-9), key
     assert bodies[diesel_trip]["saved_l"] > 0
 
     # the SQL path (one GROUP BY over minute_scores) gives the same totals as the per-trip summaries
