@@ -273,9 +273,9 @@ def register(subparsers) -> None:
     p.add_argument(
         "--transport",
         choices=("auto", "ws", "http"),
-        default=os.environ.get("ECOLEAF_FEED_TRANSPORT", "http"),
+        default=os.environ.get("ECOLEAF_FEED_TRANSPORT", "auto"),
         help="ws: one WebSocket to /api/v1/stream/ws; auto: the WebSocket, POSTs while the server has none; "
-        "http: a POST per batch (default: $ECOLEAF_FEED_TRANSPORT, else http)",
+        "http: a POST per batch (default: $ECOLEAF_FEED_TRANSPORT, else auto)",
     )
     p.add_argument("--http-timeout-s", type=float, default=15.0, help="HTTP request timeout [s]")
     p.add_argument("--max-backoff-s", type=float, default=60.0, help="longest wait between retries [s]")

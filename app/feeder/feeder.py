@@ -69,7 +69,7 @@ class FeedOptions:
     restart_log: bool = False
     #: ``http`` (a POST per batch), ``ws`` (one WebSocket, a message per batch) or ``auto`` (the WebSocket, POSTs
     #: to a server without it): :class:`app.feeder.client.StreamClient`; ``ECOLEAF_FEED_TRANSPORT`` sets the default
-    stream_transport: str = field(default_factory=lambda: os.environ.get("ECOLEAF_FEED_TRANSPORT", "http"))
+    stream_transport: str = field(default_factory=lambda: os.environ.get("ECOLEAF_FEED_TRANSPORT", "auto"))
     dbc: str | None = None
     dbc_map: dict[str, str] = field(default_factory=dict)
 

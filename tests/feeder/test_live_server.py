@@ -223,6 +223,7 @@ def test_a_replayed_capture_survives_a_10_s_network_cut_and_is_stored_exactly_on
             ["--server", proxy.url, "--token", tenant.tokens["vehicle"], "--log", str(CAPTURE), "--speed",
              "100x", "--batch-s", "0.5"],
             tmp_path / "feeder",
+            ECOLEAF_FEED_TRANSPORT="http",  # POSTs (the default, auto, is the WebSocket: the test below)
         )  # fmt: skip
         try:
             _wait_stored(session_factory, tenant.vehicle_id, 1000, feeder, 120)
