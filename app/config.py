@@ -34,6 +34,11 @@ class Settings(BaseSettings):
     secret_key: str = Field(
         DEFAULT_SECRET_KEY, description="Secret for signing sessions; must be set in production."
     )
+    metrics_token: str | None = Field(
+        None,
+        description="When set, GET /metrics answers only a request with `Authorization: Bearer <this token>` "
+        "(Prometheus' `authorization` scrape setting); unset, it is open like the health checks.",
+    )
     max_upload_bytes: int = Field(200 * MIB, gt=0, description="Largest accepted request body [bytes].")
     max_inflated_bytes: int = Field(
         1024 * MIB, gt=0, description="Largest accepted size of a gzip upload once decompressed [bytes]."

@@ -155,6 +155,23 @@ def test_metrics_count_uploads_jobs_and_stream(client, tenant) -> None:
     assert "ecoleaf_job_seconds_bucket" in after or "# TYPE ecoleaf_job_seconds histogram" in after
 
 
+def test_metrics_token_when_set_is_required_and_never_echoed(settings, tenant, caplog) -> None:
+    secret = "metrics-scraper-7f3a9c"
+    with TestClient(create_app(settings.model_copy(update={"metrics_token": secret}))) as client:
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": f"Basic {secret}"},
+                        tenant.auth("admin")):  # fmt: skip
+            r = client.get("/metrics", headers=headers)
+            assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json", headers
+            assert r.json()["code"] == "unauthorized" and secret not in r.text
+            assert r.headers["www-authenticate"] == "Bearer"
+        r = client.get("/metrics", headers={"Authorization": f"Bearer {secret}"})
+        assert r.status_code == 200 and "ecoleaf_uploads_total" in r.text
+        assert client.get("/healthz").status_code == 200  # the health checks stay open
+    assert secret not in caplog.text
+    with TestClient(create_app(settings)) as client:  # unset: open, as the health checks
+        assert client.get("/metrics").status_code == 200
+
+
 def test_job_run_time_is_observed(client, tenant, session_factory, settings) -> None:
     from app.jobs import JOB_HANDLERS
     from app.metrics import JOB_SECONDS

@@ -7,12 +7,14 @@
   otherwise, so a load balancer keeps traffic away. When the settings use Redis (Celery jobs, live events, the
   rate limit) it is pinged too (0.5 s timeout); Redis away is ``"status": "degraded"`` with 200, not 503:
   uploads are still accepted and their jobs wait in the database until Redis is back.
-- ``GET /metrics``: Prometheus text exposition (app/observability.py). Like the health checks it needs no token:
-  serve it on an internal network only (docs/operations.md).
+- ``GET /metrics``: Prometheus text exposition (app/observability.py). Like the health checks it needs no token
+  unless ``metrics_token`` is set (then ``Authorization: Bearer <it>``, else 401): serve it on an internal network
+  (docs/operations.md).
 """
 
 from __future__ import annotations
 
+import hmac
 import os
 import shutil
 import uuid
@@ -25,7 +27,7 @@ from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
 from app.api.deps import SessionDep, SettingsDep
-from app.errors import AppError
+from app.errors import AppError, Unauthorized
 from app.observability import render_metrics
 
 router = APIRouter(tags=["health"])
@@ -144,6 +146,14 @@ def readyz(request: Request, settings: SettingsDep) -> Response:
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
 def metrics(request: Request) -> Response:
+    expected = request.app.state.settings.metrics_token
+    if expected:  # compared in constant time; the scraper's token is never logged
+        given = request.headers.get("authorization", "")
+        scheme, _, token = given.partition(" ")
+        if scheme.lower() != "bearer" or not hmac.compare_digest(token.strip().encode(), expected.encode()):
+            raise Unauthorized(
+                "GET /metrics needs the metrics token (Authorization: Bearer, ECOLEAF_METRICS_TOKEN)."
+            )
     return Response(
         render_metrics(request.app.state.session_factory),
         media_type="text/plain; version=0.0.4; charset=utf-8",
