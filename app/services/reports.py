@@ -244,21 +244,10 @@ def stored_trip_totals(trip: Trip, factor: float | None) -> Totals:
     """The totals of one trip from the sums stored on its row (:mod:`app.services.trip_totals`, written with its
     minutes; NULL litres, a trip not scored yet, count 0): :func:`trip_report`'s ``totals`` without reading the
     minutes. ``factor``: CO₂ per litre of the vehicle's fuel [kg/l] (:func:`co2_factor`), None when unknown."""
-    fuel_l, eco_l, saved_l, distance_km = (float(getattr(trip, c.key) or 0.0) for c in _LITRES)
-    green, yellow, red, unscored = (int(getattr(trip, c.key) or 0) for c in _COUNTS)
-    return Totals(
-        trips=1,
-        green=green,
-        yellow=yellow,
-        red=red,
-        unscored=unscored,
-        fuel_l=fuel_l,
-        eco_l=eco_l,
-        saved_l=saved_l,
-        distance_km=distance_km,
-        co2_kg=None if factor is None else factor * fuel_l,
-        saved_co2_kg=None if factor is None else factor * saved_l,
-    )
+    summed = [getattr(trip, c.key) or 0 for c in (*_COUNTS, *_LITRES)]
+    fuel_l, saved_l = float(trip.scored_fuel_l or 0.0), float(trip.saved_l or 0.0)
+    co2 = (None, None) if factor is None else (factor * fuel_l, factor * saved_l)
+    return _group_totals(1, summed, *co2)
 
 
 # --- many trips: sums of the stored trip totals in SQL ----------------------------------------------------

@@ -50,7 +50,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from functools import lru_cache
 from types import SimpleNamespace
 from typing import Any
 
@@ -264,13 +263,6 @@ def _built(dataset: signals.FuelDataset | ValueError | None) -> signals.FuelData
     return None if isinstance(dataset, ValueError) else dataset
 
 
-@lru_cache(maxsize=32)
-def _vehicle_profile(name: str) -> vehicle.VehicleProfile:
-    """``vehicle.load_profile(name)``, once per process: a profile is package data and immutable (a frozen
-    dataclass), and reading and tabulating it (its torque maps, the tyre table) took 1.2 ms per job."""
-    return vehicle.load_profile(name)
-
-
 def _upsert_effects(session: Session, driver_id: int, fuel_model_id: int, effects: dict[str, Any]) -> None:
     query = select(DriverEffects).where(
         DriverEffects.driver_id == driver_id, DriverEffects.fuel_model_id == fuel_model_id
@@ -316,7 +308,7 @@ def score_stored_trip(
     if car is None:
         raise ScoringError(f"The vehicle of trip {trip_id} does not exist.")
     try:
-        profile = _vehicle_profile(car.profile)
+        profile = vehicle.load_profile(car.profile)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         raise ScoringError(f"Vehicle {car.name!r} has the unknown profile {car.profile!r}: {exc}") from exc
     trace_df = read_stored_trace(storage, trip, lambda: upload_options(session, car))

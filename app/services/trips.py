@@ -9,7 +9,6 @@ is queued in the same transaction as the trip.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import io
 import math
@@ -122,24 +121,17 @@ def vehicle_ingest_options(vehicle: Vehicle) -> dict[str, object]:
     """``read_trace`` options from the vehicle's profile: fuel type, displacement and fuel density, for a fuel
     rate derived from intake air when a file has none (:mod:`app.ingest.fuel`); empty for an unknown profile
     (the trace then says the fuel type is needed)."""
-    return dict(_profile_ingest_options(vehicle.profile))
-
-
-@functools.cache
-def _profile_ingest_options(name: str) -> tuple[tuple[str, object], ...]:
-    """:func:`vehicle_ingest_options` of the profile ``name``, read once per process: the profiles are files of the
-    package, and building one (its tyre table) cost 1.7 ms of every upload."""
     try:
-        profile = load_profile(name)
+        profile = load_profile(vehicle.profile)
     except (ValueError, KeyError, FileNotFoundError):
-        return ()
+        return {}
     if profile.fuel not in FUELS:
-        return ()
-    return (
-        ("fuel_type", profile.fuel),
-        ("displacement_l", float(profile.displacement_l)),
-        ("fuel_density_g_per_l", float(profile.fuel_density_g_per_l)),
-    )
+        return {}
+    return {
+        "fuel_type": profile.fuel,
+        "displacement_l": float(profile.displacement_l),
+        "fuel_density_g_per_l": float(profile.fuel_density_g_per_l),
+    }
 
 
 def upload_options(session: Session, vehicle: Vehicle) -> dict[str, object]:
