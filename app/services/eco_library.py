@@ -17,10 +17,13 @@ A manager can *retire* an entry (:func:`set_retired`): it keeps its row and prov
 from __future__ import annotations
 
 import math
+import threading
+import weakref
 from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, insert, select
+from sqlalchemy import case, delete, func, insert, select
 from sqlalchemy.orm import Session
 
 from app.engine.eco_library import EcoEntry, EcoLibrary, band_limits_kmh
@@ -52,23 +55,78 @@ def entry_of_row(row) -> EcoEntry:
     )
 
 
+@dataclass(frozen=True)
+class _Loaded:
+    """A library as loaded, with the signature of the rows it was built from: their count, largest and summed id."""
+
+    count: int
+    max_id: int
+    id_sum: int
+    library: EcoLibrary
+
+
+_LOADED: weakref.WeakKeyDictionary[Any, dict[tuple[int, str], _Loaded]] = weakref.WeakKeyDictionary()
+_LOADED_LOCK = threading.Lock()
+
+
 def load_eco_library(
     session: Session, fleet_id: int, vehicle_class: str, *, exclude_trip_id: int | None = None
 ) -> EcoLibrary:
     """The eco library of ``fleet_id`` and ``vehicle_class`` (built-in defaults plus learned entries that are
-    not retired)."""
-    query = select(EcoLibraryEntry.beta, EcoLibraryEntry.params, EcoLibraryEntry.ratio).where(
+    not retired).
+
+    Every scoring job needs it and the rows only grow between jobs, so the library is kept per database engine
+    and read again only from the rows added since: one aggregate (count, largest and summed id of the rows in
+    use) tells whether it is unchanged, grown by new rows (merged in with ``with_candidates``, the same merge
+    as a full load) or otherwise changed (a retirement, a re-score's replaced rows: loaded whole). A trip that
+    has rows of its own (a re-score) gets the library without them, loaded whole, as its first scoring had it.
+    """
+    in_use = (
         EcoLibraryEntry.fleet_id == fleet_id,
         EcoLibraryEntry.vehicle_class == vehicle_class,
         EcoLibraryEntry.retired_at.is_(None),  # a retired entry keeps its provenance but is never chosen
     )
-    if exclude_trip_id is not None:
-        query = query.where(
-            (EcoLibraryEntry.source_trip_id.is_(None)) | (EcoLibraryEntry.source_trip_id != exclude_trip_id)
-        )
-    rows = session.execute(query.order_by(EcoLibraryEntry.id))  # columns, not ORM objects: the library grows
+    own = EcoLibraryEntry.source_trip_id == (-1 if exclude_trip_id is None else exclude_trip_id)
+    count, max_id, id_sum, n_own = session.execute(
+        select(
+            func.count(),
+            func.coalesce(func.max(EcoLibraryEntry.id), 0),
+            func.coalesce(func.sum(EcoLibraryEntry.id), 0),
+            func.coalesce(func.sum(case((own, 1), else_=0)), 0),
+        ).where(*in_use)
+    ).one()
     base = EcoLibrary(fleet=str(fleet_id), vehicle_class=vehicle_class)
-    return base.with_candidates(entry_of_row(r) for r in rows)
+    if n_own:
+        own_or_null = EcoLibraryEntry.source_trip_id.is_(None) | ~own
+        return base.with_candidates(entry_of_row(r) for r in _rows(session, *in_use, own_or_null))
+    engine = session.get_bind()
+    key = (fleet_id, vehicle_class)
+    with _LOADED_LOCK:
+        loaded = _LOADED.setdefault(engine, {}).get(key)
+    if loaded is not None and (loaded.count, loaded.max_id, loaded.id_sum) == (count, max_id, id_sum):
+        return loaded.library
+    if loaded is not None and count > loaded.count:
+        rows = _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id)
+        if loaded.count + len(rows) == count and loaded.id_sum + sum(r.id for r in rows) == id_sum:
+            library = loaded.library.with_candidates(entry_of_row(r) for r in rows)
+            _remember(engine, key, _Loaded(count, max_id, id_sum, library))
+            return library
+    rows = _rows(session, *in_use)
+    library = base.with_candidates(entry_of_row(r) for r in rows)
+    ids = [r.id for r in rows]
+    _remember(engine, key, _Loaded(len(ids), max(ids, default=0), sum(ids), library))
+    return library
+
+
+def _rows(session: Session, *where) -> list:
+    """The library rows matching ``where`` by id (columns, not ORM objects: the library grows)."""
+    query = select(EcoLibraryEntry.id, EcoLibraryEntry.beta, EcoLibraryEntry.params, EcoLibraryEntry.ratio)
+    return list(session.execute(query.where(*where).order_by(EcoLibraryEntry.id)))
+
+
+def _remember(engine, key: tuple[int, str], loaded: _Loaded) -> None:
+    with _LOADED_LOCK:
+        _LOADED.setdefault(engine, {})[key] = loaded
 
 
 def replace_trip_candidates(

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from app.db import unit_of_work
 from app.engine import car_following
 from app.engine.eco_library import DEFAULT_ECO_LIBRARY, EcoEntry, eco_beta_for
-from app.models import EcoLibraryEntry, Trip
+from app.models import EcoLibraryEntry, Trip, utcnow
 from app.services import eco_library as svc
 
 
@@ -120,3 +120,63 @@ def test_candidates_become_the_fleet_library_and_replace_per_trip(
         assert sorted((r.source_trip_id, r.source_minute) for r in rows) == [(t1, 3), (t2, 4), (t3, 0)]
         entry = svc.entry_of_row(next(r for r in rows if r.source_trip_id == t1))
         assert entry == _entry(2.0, 1, 0.7)
+
+
+def test_the_kept_library_equals_a_whole_load_as_rows_arrive_retire_and_are_replaced(
+    session_factory, tenant, monkeypatch
+) -> None:
+    """load_eco_library keeps each library and reads only the rows added since; whatever happened to the rows,
+    it answers what a whole load of them answers."""
+    whole_loads = []
+    rows = svc._rows
+
+    def counted(session, *where):
+        out = rows(session, *where)
+        whole_loads.append(len(where) == 3)  # the rows in use, with no id bound
+        return out
+
+    monkeypatch.setattr(svc, "_rows", counted)
+
+    def whole(session) -> tuple:
+        fresh = svc.EcoLibrary(fleet=str(tenant.fleet_id), vehicle_class="diesel_mpv")
+        in_use = session.scalars(
+            select(EcoLibraryEntry).where(EcoLibraryEntry.retired_at.is_(None)).order_by(EcoLibraryEntry.id)
+        )
+        return fresh.with_candidates(svc.entry_of_row(r) for r in in_use).entries
+
+    def check(session) -> None:
+        got = svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv").entries
+        want = whole(session)
+        assert [(e.source, e.band, e.n_minutes) for e in got] == [
+            (e.source, e.band, e.n_minutes) for e in want
+        ]
+        for g, w in zip(got, want, strict=True):
+            assert_allclose(g.beta, w.beta, rtol=1e-12)
+            assert g.ratio == pytest.approx(w.ratio, rel=1e-12)
+
+    def add(session, trip_id: int, minutes: range, source: str, band: int = 2) -> None:
+        entries = [(m, _entry(2.0 + 0.1 * m, band, 0.7 + 0.02 * m, source)) for m in minutes]
+        svc.replace_trip_candidates(
+            session, fleet_id=tenant.fleet_id, vehicle_class="diesel_mpv", trip_id=trip_id, candidates=entries
+        )
+
+    with unit_of_work(session_factory) as session:
+        t1, t2, t3 = (_trip(session, tenant, c * 64) for c in "def")
+        add(session, t1, range(3), "driver:1")
+    with unit_of_work(session_factory) as session:
+        check(session)
+        assert whole_loads == [True]
+        check(session)  # unchanged: the kept library, no rows read
+        assert whole_loads == [True]
+        add(session, t2, range(4), "driver:2", band=3)
+        add(session, t3, range(2), "driver:1")
+        check(session)  # grown: only the new rows read, merged into the kept entries
+        assert whole_loads == [True, False]
+        entry = session.scalars(select(EcoLibraryEntry).where(EcoLibraryEntry.source_trip_id == t2)).first()
+        entry.retired_at = utcnow()
+        session.flush()
+        check(session)  # a retirement: loaded whole
+        assert whole_loads == [True, False, True]
+        add(session, t1, range(1), "driver:1")  # trip 1 re-scored with fewer candidates
+        check(session)
+        assert whole_loads == [True, False, True, True]
