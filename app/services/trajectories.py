@@ -21,6 +21,7 @@ pandas' groupby mean gives.
 from __future__ import annotations
 
 import io
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,7 +39,9 @@ from app.engine.eco_driver import EcoTrajectory
 from app.engine.vehicle import load_profile
 from app.errors import NotFound
 from app.models import Trip, Vehicle
-from app.services.trips import Storage, upload_options
+from app.services.trips import PARQUET_OPTIONS, Storage, upload_options
+
+log = logging.getLogger(__name__)
 
 ECO_COLUMNS = ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear", "gap_m", "fuel_rate_lps")
 """The eco-driver's stored signals (units in their names; ``gear`` the gear number)."""
@@ -93,7 +96,7 @@ def eco_trajectory_bytes(eco: EcoTrajectory) -> bytes:
     arrays = [pa.array(c, mask=np.isnan(c)) for c in columns]  # NaN (not simulated) as null, as pandas has it
     buffer = io.BytesIO()
     table = pa.Table.from_arrays(arrays, schema=_eco_schema())
-    pq.write_table(table, buffer, compression="snappy", use_dictionary=False)  # parquet_bytes' options
+    pq.write_table(table, buffer, **PARQUET_OPTIONS)
     return buffer.getvalue()
 
 
@@ -104,17 +107,24 @@ def write_eco_trajectory(storage: Storage, trip_id: int, eco: EcoTrajectory) -> 
     write_durably(storage.eco_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
 
 
+class DamagedTrajectory(Exception):
+    """The stored eco trajectory cannot be read as written: a page's CRC-32 or the file's structure is broken."""
+
+
 def _eco_signals(
     storage: Storage, trip_id: int, columns: Sequence[str]
 ) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
     """The clock ``t_s`` [s] and ``columns`` of the stored eco trajectory as float arrays (NaN where not
     simulated), None when there is none (read with pyarrow: through pandas took twice the time of
-    decoding)."""
+    decoding). ``DamagedTrajectory`` when the file is damaged (its pages' checksums are verified)."""
     path = storage.eco_path(trip_id)
     if not path.exists():
         return None
-    with pq.ParquetFile(path) as parquet:
-        table = parquet.read(columns=list(columns), use_pandas_metadata=True)
+    try:
+        with pq.ParquetFile(path, page_checksum_verification=True) as parquet:
+            table = parquet.read(columns=list(columns), use_pandas_metadata=True)
+    except (OSError, pa.ArrowException) as exc:  # a CRC mismatch is an OSError, a broken footer ArrowInvalid
+        raise DamagedTrajectory(f"{storage.trace_dir.name}/{path.name}: {exc}") from exc
     if (table.schema.pandas_metadata or {}).get("index_columns") != ["t_s"]:  # not as written here: by pandas
         frame = table.to_pandas()
         return frame.index.to_numpy(dtype=float), {c: frame[c].to_numpy(dtype=float) for c in columns}
@@ -244,14 +254,21 @@ def trip_trajectory(
         raise ValueError(f"step_s must be a positive number of seconds, got {step_s!r}")
     n_bins = math.floor(duration_s / step_s) + 1
     observed = _binned(t_obs, observed_signals(trace, vehicle.profile), step_s, n_bins)
-    stored = _eco_signals(storage, trip.id, eco_columns)
     eco = note = None
-    if stored is not None:
-        eco = _binned(*stored, step_s, n_bins)
-    elif trip.status == "scored":
-        note = "this trip was scored before the eco-driver's trajectory was stored; re-score it to see it"
+    try:
+        stored = _eco_signals(storage, trip.id, eco_columns)
+    except DamagedTrajectory as exc:  # the observed signals are still shown, and why the eco ones are not
+        log.error(
+            "trip %s: the stored eco-driver trajectory is damaged (%s); re-score the trip", trip.id, exc
+        )
+        note = "the stored eco-driver trajectory is damaged; re-score the trip to rebuild it"
     else:
-        note = f"the trip is {trip.status}: the eco-driver is simulated when it is scored"
+        if stored is not None:
+            eco = _binned(*stored, step_s, n_bins)
+        elif trip.status == "scored":
+            note = "this trip was scored before the eco-driver's trajectory was stored; re-score it to see it"
+        else:
+            note = f"the trip is {trip.status}: the eco-driver is simulated when it is scored"
     t_s = np.arange(n_bins, dtype=float) * step_s
     return Trajectory(trip.id, step_s, t_s, observed, eco, note)
 

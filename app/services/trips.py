@@ -38,21 +38,25 @@ from app.services.auth import Principal
 from app.services.column_mappings import fleet_column_map
 from app.services.trip_totals import minute_totals
 
+PARQUET_OPTIONS = {"compression": "snappy", "use_dictionary": False, "write_page_checksum": True}
+"""How traces and eco trajectories are written (:func:`parquet_bytes`): each page carries its CRC-32, which a
+reader checks with ``page_checksum_verification=True`` (an eco trajectory has no SHA-256 in the database)."""
+
 
 def parquet_bytes(frame: pd.DataFrame) -> bytes:
-    """``frame`` as a Parquet file: snappy pages without dictionary encoding.
+    """``frame`` as a Parquet file: snappy pages without dictionary encoding, each with its CRC-32.
 
     The stored traces and eco trajectories are float signals with few repeated values, so pyarrow's default
     dictionary pages only cost time: without them a one-hour 10 Hz trace is written 2.4x faster and is 7 %
     smaller (bench/pipeline.py, BENCHMARKS.md). Any Parquet reader reads the files as before.
 
-    The bytes ``frame.to_parquet(compression="snappy", use_dictionary=False)`` writes, made without its detours:
+    The bytes ``frame.to_parquet(**PARQUET_OPTIONS)`` writes, made without its detours:
     the frame converted in this thread (pandas' call starts a thread pool for it) and written into an Arrow
     buffer rather than a BytesIO (a one-hour trace: ≈ 10 -> 8.7 ms of CPU, /tmp measurement of issue 14).
     """
     table = pa.Table.from_pandas(frame, nthreads=1)
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink, compression="snappy", use_dictionary=False)
+    pq.write_table(table, sink, **PARQUET_OPTIONS)
     return sink.getvalue().to_pybytes()
 
 

@@ -71,6 +71,26 @@ def test_scoring_stores_the_eco_trajectory_the_engine_simulated(session_factory,
     assert storage.eco_path(trip_id).stat().st_mtime_ns > before
 
 
+def test_a_damaged_eco_trajectory_is_reported_not_plotted(session_factory, storage, tenant, trip_csv, caplog):
+    trip_id = _scored(session_factory, storage, tenant, trip_csv)
+    path = storage.eco_path(trip_id)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= (
+        0x55  # one byte of a data page: snappy still decodes, only the page's CRC-32 differs
+    )
+    path.write_bytes(bytes(data))
+    with session_factory() as session:
+        view = trajectories.load_trip_trajectory(session, storage, session.get(Trip, trip_id))
+    assert view.eco is None and "damaged" in view.eco_note and "re-score" in view.eco_note
+    assert np.nanmax(view.observed["speed_mps"]) > 5.0  # the observed signals are still there
+    assert any("damaged" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
+    with unit_of_work(session_factory) as session:  # re-scoring rebuilds it
+        score_stored_trip(session, storage, trip_id)
+    with session_factory() as session:
+        view = trajectories.load_trip_trajectory(session, storage, session.get(Trip, trip_id))
+    assert view.eco is not None and view.eco_note is None
+
+
 def test_the_eco_trajectory_goes_with_its_trip_and_only_then(session_factory, storage, tenant, trip_csv):
     trip_id = _scored(session_factory, storage, tenant, trip_csv)
     eco = storage.eco_path(trip_id)

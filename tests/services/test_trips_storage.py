@@ -43,7 +43,7 @@ def _frame() -> pd.DataFrame:
 )
 def test_parquet_bytes_are_the_bytes_pandas_writes(frame) -> None:
     buffer = io.BytesIO()
-    frame.to_parquet(buffer, compression="snappy", use_dictionary=False)
+    frame.to_parquet(buffer, **trips.PARQUET_OPTIONS)
     data = trips.parquet_bytes(frame)
     assert data == buffer.getvalue()
     back = pd.read_parquet(io.BytesIO(data))
