@@ -54,10 +54,13 @@ services:
     environment:
       <<: *ecoleaf-env
       ECOLEAF_RATE_LIMIT_BACKEND: redis  # one budget for every api process and replica
+      PROMETHEUS_MULTIPROC_DIR: /metrics  # /metrics sums the api processes' counters (docs/operations.md)
     ports:
       - "8000:8000"
     volumes:
       - data:/data
+    tmpfs:
+      - /metrics  # empty at every start, as prometheus_client's multiprocess mode needs
     depends_on:
       migrate:
         condition: service_completed_successfully

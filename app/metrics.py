@@ -4,10 +4,17 @@ update (no web framework here, so a worker or the CLI imports it without an ASGI
 The API serves them on ``GET /metrics`` with the database's gauges (:mod:`app.observability`); a separate
 ``ecoleaf worker --metrics-port N`` serves its own (:func:`serve_worker_metrics`). Names and meanings:
 docs/operations.md, "Health, logs and metrics".
+
+Several processes behind one port (``uvicorn --workers N``) answer a scrape in turn, each with its own counts;
+with ``PROMETHEUS_MULTIPROC_DIR`` set (prometheus_client's multiprocess mode, read when prometheus_client is
+imported: an empty folder shared by the host's API and worker processes, emptied before they start) every process
+keeps its values in a file there and ``GET /metrics`` answers the sums over all of them
+(:func:`exposition_registry`), whichever process it reaches.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from functools import wraps
 
@@ -45,9 +52,23 @@ ENGINE_CPU_SECONDS = Counter(
 )
 
 
+def exposition_registry() -> CollectorRegistry:
+    """What ``GET /metrics`` answers: :data:`REGISTRY`, or in multiprocess mode (``PROMETHEUS_MULTIPROC_DIR``)
+    a registry of the values of every process that shares the folder, summed (module docstring)."""
+    folder = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+    if not folder:
+        return REGISTRY
+    from prometheus_client import multiprocess
+
+    registry = CollectorRegistry()
+    multiprocess.MultiProcessCollector(registry, path=folder)
+    return registry
+
+
 def serve_worker_metrics(port: int, host: str = "127.0.0.1") -> None:
     """Serve this process's metrics (``ecoleaf worker``: its jobs' run and CPU time) in a daemon thread on
-    ``host:port``, the Prometheus text format at any path; the database's gauges stay on the API's /metrics."""
+    ``host:port``, the Prometheus text format at any path; the database's gauges stay on the API's /metrics.
+    Its own values even in multiprocess mode, where the API's /metrics has them in its sums too."""
     from prometheus_client import start_http_server
 
     start_http_server(port, addr=host, registry=REGISTRY)

@@ -29,7 +29,7 @@ from prometheus_client.core import GaugeMetricFamily
 from starlette.datastructures import MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.metrics import REGISTRY, STREAM_SAMPLES, UPLOADS
+from app.metrics import STREAM_SAMPLES, UPLOADS, exposition_registry
 
 REQUEST_ID_HEADER = "X-Request-ID"
 _SANE_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
@@ -189,7 +189,7 @@ class _DatabaseCollector:
 
 
 def render_metrics(session_factory) -> bytes:
-    """The text exposition of this process's metrics and the database's."""
+    """The text exposition of this process's metrics (of all processes in multiprocess mode) and the database's."""
     database = CollectorRegistry(auto_describe=False)
     database.register(_DatabaseCollector(session_factory))
-    return generate_latest(REGISTRY) + generate_latest(database)
+    return generate_latest(exposition_registry()) + generate_latest(database)

@@ -162,7 +162,9 @@ class ServerProcess:
     """``uvicorn app.main:create_app`` in a child process with the test's database and data folder;
     ``processes`` > 1 is ``uvicorn --workers N`` (N API processes behind one port)."""
 
-    def __init__(self, database_url: str, data_dir, port: int, *, processes: int = 1, **settings) -> None:
+    def __init__(
+        self, database_url: str, data_dir, port: int, *, processes: int = 1, environ=None, **settings
+    ) -> None:
         self.port = port
         self.processes = processes
         self.env = {
@@ -173,6 +175,7 @@ class ServerProcess:
             "ECOLEAF_RATE_LIMIT_PER_MINUTE": "0",
             "ECOLEAF_LIVE_POLL_S": "0.1",
             **{f"ECOLEAF_{k.upper()}": str(v) for k, v in settings.items()},
+            **(environ or {}),  # other variables, as they are
         }
         self.proc: subprocess.Popen | None = None
 

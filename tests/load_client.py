@@ -67,12 +67,15 @@ def production_stack(
     processes: int = 2,
     job_processes: int = 1,
     job_threads: int = 2,
+    environ=None,
     **settings,
 ) -> Iterator[Stack]:
     """``processes`` uvicorn API processes on one port and ``job_processes`` × ``ecoleaf worker --threads
-    job_threads`` on the same database and data folder; ``settings`` as ServerProcess's. The workers' log is
+    job_threads`` on the same database and data folder; ``environ`` and ``settings`` as ServerProcess's. The workers' log is
     ``data_dir``/../worker.log."""
-    server = ServerProcess(database_url, data_dir, free_port(), processes=processes, workers=0, **settings)
+    server = ServerProcess(
+        database_url, data_dir, free_port(), processes=processes, workers=0, environ=environ, **settings
+    )
     log = open(Path(data_dir).parent / "worker.log", "wb")  # noqa: SIM115 - closed below, after the worker
     workers: list[subprocess.Popen] = []
     try:

@@ -86,6 +86,15 @@ def _upload(client, recorder, kind, token, key, data, driver_id, started_at):
     )
 
 
+def _samples(text: str) -> dict[str, float]:
+    """The Prometheus text format's samples by name with labels (as written), their values."""
+    return {
+        name: float(value)
+        for name, _, value in (line.rpartition(" ") for line in text.splitlines() if not line.startswith("#"))
+        if name
+    }
+
+
 def _uploader(url, recorder, uploads, tokens, driver_ids, pace_s):
     with httpx.Client(base_url=url, timeout=60) as client:
         while True:  # every payload, however slow the server: the join in the test bounds the time
@@ -190,8 +199,13 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
     vehicle_tokens = [tenant.tokens["vehicle"], tenant.tokens["other_vehicle"]]
     drivers = [tenant.driver_id, tenant.other_driver_id]
     data_dir = tmp_path / "var"
+    # prometheus_client's multiprocess mode: /metrics answers the sums over every process, whichever answers
+    shared_metrics = {"PROMETHEUS_MULTIPROC_DIR": str(tmp_path / "metrics")}
+    (tmp_path / "metrics").mkdir()
 
-    with production_stack(database_url, data_dir, processes=2, job_processes=2, job_threads=1) as stack:
+    with production_stack(
+        database_url, data_dir, processes=2, job_processes=2, job_threads=1, environ=shared_metrics
+    ) as stack:
         making.join()
         # the workers run below the API's priority (ECOLEAF_WORKER_NICE, default 10): requests go first
         own, deadline = os.getpriority(os.PRIO_PROCESS, 0), time.monotonic() + 60
@@ -230,6 +244,15 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
         # each worker's --metrics-port: the CPU of the jobs it ran, and of the engine's calls inside them
         engine_cpu = stack.worker_counter("ecoleaf_engine_cpu_seconds_total")
         job_cpu = stack.worker_counter('ecoleaf_job_cpu_seconds_total{kind="score_trip"}')
+        # the API's /metrics, whichever of its two processes answers, has every upload and all the workers' CPU
+        accepted = sum(
+            1 for kind, status, _ in recorder.calls if kind.startswith("upload") and status in (200, 202)
+        )
+        scrapes = [_samples(httpx.get(f"{stack.url}/metrics", timeout=30).text) for _ in range(6)]
+    for sample in scrapes:
+        assert sample['ecoleaf_uploads_total{outcome="accepted",reason="ok"}'] == accepted
+        assert sample["ecoleaf_engine_cpu_seconds_total"] == pytest.approx(engine_cpu, rel=1e-6)
+        assert sample['ecoleaf_job_cpu_seconds_total{kind="score_trip"}'] == pytest.approx(job_cpu, rel=1e-6)
     load_after = os.getloadavg()
     assert 0 < engine_cpu < job_cpu < cpu, (engine_cpu, job_cpu, cpu)
 
