@@ -65,13 +65,14 @@ def exposition_registry() -> CollectorRegistry:
     return registry
 
 
-def serve_worker_metrics(port: int, host: str = "127.0.0.1") -> None:
+def serve_worker_metrics(port: int, host: str = "127.0.0.1", *, every_process: bool = False) -> None:
     """Serve this process's metrics (``ecoleaf worker``: its jobs' run and CPU time) in a daemon thread on
     ``host:port``, the Prometheus text format at any path; the database's gauges stay on the API's /metrics.
-    Its own values even in multiprocess mode, where the API's /metrics has them in its sums too."""
+    Its own values even in multiprocess mode (the API's /metrics has them in its sums too), unless
+    ``every_process``: the sums over the folder's processes (a Celery worker's pool children)."""
     from prometheus_client import start_http_server
 
-    start_http_server(port, addr=host, registry=REGISTRY)
+    start_http_server(port, addr=host, registry=exposition_registry() if every_process else REGISTRY)
 
 
 def instrument_jobs() -> None:

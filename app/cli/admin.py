@@ -102,6 +102,19 @@ def cmd_worker(args: argparse.Namespace) -> int:
     if settings.job_backend == "celery":
         from app.jobs.celery_app import celery_app
 
+        if (
+            args.metrics_port
+        ):  # the jobs run in the pool's children: their counters reach here through files only
+            if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+                print(
+                    "error: --metrics-port with the Celery backend needs PROMETHEUS_MULTIPROC_DIR (the jobs run "
+                    "in the pool's child processes; docs/operations.md)",
+                    file=sys.stderr,
+                )
+                return 2
+            from app.metrics import serve_worker_metrics
+
+            serve_worker_metrics(args.metrics_port, every_process=True)
         argv = ["worker", "--loglevel=INFO", f"--concurrency={args.threads or settings.workers or 1}"]
         if celery_app.conf.beat_schedule:  # the scheduled orphan-blob sweep (app/jobs/sweep.py)
             argv += ["--beat", f"--schedule={settings.data_dir / 'celerybeat-schedule'}"]
@@ -328,7 +341,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         help="serve this worker's Prometheus metrics (its jobs' run and CPU time) on 127.0.0.1:PORT "
-        "(local backend)",
+        "(the Celery backend: with PROMETHEUS_MULTIPROC_DIR, the sums over its pool's processes)",
     )
     p.set_defaults(func=cmd_worker)
 

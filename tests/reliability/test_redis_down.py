@@ -112,17 +112,17 @@ def test_redis_down_loses_no_upload_and_the_job_runs_once_redis_is_back(
         redis_url=redis_server.url,
     )
     worker = None
+    metrics_port, metrics_dir = free_port(), settings.data_dir.parent / "metrics"
+    metrics_dir.mkdir()
+    worker_argv = ["worker", "--threads", "1", "--metrics-port", str(metrics_port)]
     try:
         api.start()
-        # a real Celery worker (`ecoleaf worker`), started with Redis up: it rides out the outage
+        # a real Celery worker (`ecoleaf worker`), started with Redis up: it rides out the outage; its
+        # --metrics-port serves its prefork child's job counters (prometheus_client's multiprocess mode)
         worker = subprocess.Popen(
-            [
-                sys.executable,
-                "-c",
-                "import sys; from app.cli import main; sys.exit(main(['worker', '--threads', '1']))",
-            ],
+            [sys.executable, "-c", f"import sys; from app.cli import main; sys.exit(main({worker_argv!r}))"],
             cwd=ROOT,
-            env=api.env,
+            env={**api.env, "PROMETHEUS_MULTIPROC_DIR": str(metrics_dir)},
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -200,6 +200,14 @@ def test_redis_down_loses_no_upload_and_the_job_runs_once_redis_is_back(
                 session.scalars(select(MinuteScore).where(MinuteScore.trip_id == trip_id)).first() is not None
             )
         assert httpx.get(f"{api.url}/readyz", timeout=10).json()["status"] == "ready"
+        metrics = httpx.get(f"http://127.0.0.1:{metrics_port}/", timeout=10).text
+        assert 'ecoleaf_job_seconds_count{kind="score_trip",status="done"} 1.0' in metrics.splitlines(), (
+            metrics
+        )
+        engine_cpu = [
+            line for line in metrics.splitlines() if line.startswith("ecoleaf_engine_cpu_seconds_total ")
+        ]
+        assert len(engine_cpu) == 1 and float(engine_cpu[0].split()[1]) > 0.0, engine_cpu
         print(
             f"Redis away {outage_s:.1f} s; upload meanwhile {upload_s:.2f} s; after Redis came back: claimed by "
             f"the worker in {claimed_s:.1f} s, scored in {scored_s:.1f} s"
