@@ -207,7 +207,7 @@ class StreamClient:
     def _connect(self):
         from websockets.sync.client import connect
 
-        return connect(
+        ws = connect(
             self.ws_url,
             additional_headers={"Authorization": self._headers["Authorization"]},
             user_agent_header=self._headers["User-Agent"],
@@ -215,6 +215,9 @@ class StreamClient:
             open_timeout=self.timeout_s,
             close_timeout=1.0,
         )
+        # entered as the context websockets >= 17.1 wants (else every use warns that direct use is deprecated);
+        # _close_ws closes it
+        return ws.__enter__()
 
     def _classify_message(self, answer: str | bytes) -> Verdict:
         """An answer message: the acknowledgement, or a problem (its ``status``; ``retry_after_s`` as a POST's

@@ -63,6 +63,7 @@ class Load:
         self.answers: list[Answer] = []
         self.stored_uploads: dict[str, str] = {}  # Idempotency-Key -> sha256 of the bytes acknowledged 2xx
         self.acked_seqs: list[int] = []
+        self.ws_acked_seqs: list[int] = []
         self.stop = threading.Event()
         self._lock = threading.Lock()
 
@@ -111,6 +112,64 @@ class Load:
                     self.stored_uploads[key] = hashlib.sha256(data).hexdigest()
                 i += 1
 
+    def ws_stream(self) -> None:
+        """The feeder's default transport: batches over one WebSocket (another vehicle), a problem answer
+        retried as it was; the socket is opened again every 10 batches, and after three refused messages, so
+        that handshakes meet the outage too."""
+        from websockets.exceptions import InvalidStatus, WebSocketException
+        from websockets.sync.client import connect
+
+        url = "ws" + self.url.removeprefix("http") + "/api/v1/stream/ws"
+        auth = {"Authorization": f"Bearer {self.tenant.tokens['other_vehicle']}"}
+        seq, t0, ws, sent_on_socket, refused = 1, 1_780_000_000.0, None, 0, 0
+        while not self.stop.is_set():
+            lines = [
+                json.dumps({"seq": s, "t": t0 + s / 10, "speed_mps": 0.0, "rpm": 0.0})
+                for s in range(seq, seq + BATCH)
+            ]
+            sent = time.monotonic()
+            try:
+                if ws is None:
+                    ws = connect(url, additional_headers=auth, open_timeout=ANSWER_BOUND_S, close_timeout=1)
+                    ws.__enter__()  # as websockets >= 17.1 wants it (as the feeder does); closed below
+                    sent_on_socket = 0
+                ws.send("\n".join(lines) + "\n")
+                body = json.loads(ws.recv(timeout=ANSWER_BOUND_S))
+                status = 200 if "acked" in body else int(body["status"])
+                self._record(Answer("ws", sent, time.monotonic(), status, body, body.get("retry_after_s")))
+            except InvalidStatus as exc:  # the handshake refused: its status and problem, as a POST's
+                body = json.loads(exc.response.body or b"{}")
+                retry = exc.response.headers.get("Retry-After")
+                self._record(
+                    Answer("ws-handshake", sent, time.monotonic(), exc.response.status_code, body, retry)
+                )
+                status, ws = exc.response.status_code, None
+            except (OSError, TimeoutError, WebSocketException) as exc:
+                self._record(Answer("ws", sent, time.monotonic(), 0, {"error": repr(exc)}, None))
+                status, ws = 0, None
+            if status == 200:
+                self.ws_acked_seqs += range(seq, seq + BATCH)
+                seq += BATCH
+                sent_on_socket += 1
+                if sent_on_socket >= 10:
+                    ws.close()
+                    ws = None
+                time.sleep(0.1)
+            elif status in (0, 503):
+                refused = refused + 1 if ws is not None else 0
+                if refused >= 3:  # three messages refused on the open socket: then handshakes meet the outage
+                    ws.close()
+                    ws, refused = None, 0
+                time.sleep(RETRY_S)
+            else:
+                return  # any other answer fails the test below
+        if ws is not None:
+            ws.close()
+
+    def _record(self, answer: Answer) -> None:
+        with self._lock:
+            self.answers.append(answer)
+
     def stream(self) -> None:
         with httpx.Client(headers=self.tenant.auth("vehicle")) as client:
             seq, t0 = 1, 1_780_000_000.0
@@ -141,7 +200,7 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
         )
         with serve(settings) as base:
             load = Load(base, tenant)
-            clients = (load.reads, load.ready, load.uploads, load.stream)
+            clients = (load.reads, load.ready, load.uploads, load.stream, load.ws_stream)
             threads = [threading.Thread(target=client, daemon=True) for client in clients]
             for thread in threads:
                 thread.start()
@@ -154,7 +213,7 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
             )  # the server may answer before pg_ctl start returns: the outage ends here
             cluster.start()
             back = time.monotonic()
-            kinds = ("read", "readyz", "upload", "stream")
+            kinds = ("read", "readyz", "upload", "stream", "ws")
             deadline = back + AFTER_MAX_S
             while time.monotonic() < deadline and not all(
                 sum(a.kind == k and a.sent > back and a.status in (200, 202) for a in load.answers) >= 3
@@ -167,7 +226,16 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
             assert not any(t.is_alive() for t in threads), "a client thread hangs"
         with factory() as session:
             trips = {t.idempotency_key: t.blob_sha256 for t in session.scalars(select(Trip))}
-            seqs = list(session.scalars(select(StreamSample.seq).order_by(StreamSample.seq)))
+            seqs, ws_seqs = (
+                list(
+                    session.scalars(
+                        select(StreamSample.seq)
+                        .where(StreamSample.vehicle_id == v)
+                        .order_by(StreamSample.seq)
+                    )
+                )
+                for v in (tenant.vehicle_id, tenant.other_vehicle_id)
+            )
             orphans = find_orphan_files(session, storage_of(settings), older_than_s=0)
         engine.dispose()
 
@@ -182,10 +250,16 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
     assert max(a.done - a.sent for a in answers) < ANSWER_BOUND_S
     # during the outage: 503 problem+json saying the database is away, every kind of request
     assert outage and all(a.status == 503 for a in outage)
-    assert {a.kind for a in outage} == set(kinds)
+    assert {a.kind for a in outage} == {*kinds, "ws-handshake"}
     for a in unavailable:
         if a.kind == "readyz":
             assert a.body["code"] == "not-ready" and a.body["checks"]["database"].startswith("unreachable")
+        elif a.kind == "ws":  # a message's problem: the socket stays open, retry_after_s for Retry-After
+            assert a.body["code"] == "database-unavailable" and a.body["status"] == 503
+            assert isinstance(a.retry_after, int) and a.retry_after > 0
+        elif a.kind == "ws-handshake":  # a new socket refused as a POST is: 503 problem+json, Retry-After
+            assert a.body["code"] == "database-unavailable" and a.body["status"] == 503
+            assert a.retry_after is not None and int(a.retry_after) > 0
         else:
             assert a.body["type"] == "urn:ecoleaf:problem:database-unavailable" and a.body["status"] == 503
             assert a.retry_after is not None and int(a.retry_after) > 0
@@ -199,11 +273,12 @@ def test_postgresql_stopped_for_10_s_under_load_gives_503s_then_loses_nothing(tm
     assert load.stored_uploads and all(trips.get(key) == sha for key, sha in load.stored_uploads.items())
     assert set(trips) == set(load.stored_uploads)  # and no trip that was never acknowledged
     assert seqs == sorted(set(load.acked_seqs)) == list(range(1, len(seqs) + 1))
+    assert ws_seqs == sorted(set(load.ws_acked_seqs)) == list(range(1, len(ws_seqs) + 1)) and ws_seqs
     assert orphans.files == ()  # an upload that failed to commit left no blob or trace behind
     ok = sum(a.status in (200, 202) for a in answers)
     print(
         f"{len(answers)} requests: {ok} ok, {len(unavailable)} 503, {len(answers) - ok - len(unavailable)} other; "
         f"{len(outage)} during the {OUTAGE_S:.0f} s outage; recovery after PostgreSQL was back [s]: "
         + ", ".join(f"{k} {v:.2f}" for k, v in recovery.items())
-        + f"; {len(trips)} trips, {len(seqs)} stream samples stored once"
+        + f"; {len(trips)} trips, {len(seqs)} + {len(ws_seqs)} stream samples (POST + WebSocket) stored once"
     )

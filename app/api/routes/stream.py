@@ -395,17 +395,25 @@ def _ws_body(message: dict, limit: int) -> bytes:
     return inflate_gzip(raw, limit) if data is not None else raw
 
 
-def _ws_problem(exc: Exception) -> dict:
-    """The problem body a message gets instead of an acknowledgement, with ``retry_after_s`` [s] where a POST's
-    answer would carry ``Retry-After`` (an unexpected error is raised again)."""
+def _ws_error(exc: Exception, what: str) -> AppError:
+    """``exc`` as the refusal a WebSocket answers: itself, or 503 ``database-unavailable`` (with Retry-After)
+    for the database away (logged as an HTTP route's); anything else is raised again."""
     if database_unavailable(exc):
-        exc = ServiceUnavailable(
+        log.warning("database unavailable on %s %s: %s", what, WS_PATH, type(exc).__name__)
+        return ServiceUnavailable(
             "The database is unavailable; send this batch again later as it was.",
             code="database-unavailable",
             headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)},
         )
     if not isinstance(exc, AppError):
         raise exc
+    return exc
+
+
+def _ws_problem(exc: Exception) -> dict:
+    """The problem body a message gets instead of an acknowledgement, with ``retry_after_s`` [s] where a POST's
+    answer would carry ``Retry-After`` (an unexpected error is raised again)."""
+    exc = _ws_error(exc, "a message of")
     problem = exc.to_problem(WS_PATH)
     if "Retry-After" in exc.headers:
         problem["retry_after_s"] = int(exc.headers["Retry-After"])
@@ -419,7 +427,7 @@ async def stream_websocket(websocket: WebSocket) -> None:
     acknowledgement ``{"acked": [[first, last], ...]}`` or a problem (``status``, ``code``, ``detail``...).
 
     The handshake needs a vehicle token (``Authorization: Bearer``), else it is refused with the problem's
-    status (401 / 403 / 429). Every message is stored as a POST is — the token checked again, the batch parsed
+    status (401 / 403 / 429; 503 with Retry-After while the database is away). Every message is stored as a POST is — the token checked again, the batch parsed
     and stored in one transaction committed before its answer — so a revoked token is refused at its next
     message (401, then the socket is closed with 1008), and a refused batch (409, 413, 422) or an unavailable
     database (503) leaves the socket open for the next one. No per-request routing, middleware or response
@@ -436,8 +444,9 @@ async def stream_websocket(websocket: WebSocket) -> None:
             await run_in_threadpool(authenticate_vehicle, websocket, _bearer_only)
         else:  # as principal_from_token
             _rate_limited(websocket, principal.credential, "requests for this token")
-    except AppError as exc:
-        await websocket.send_denial_response(problem_response(exc.to_problem(WS_PATH), exc.headers))
+    except Exception as exc:  # noqa: BLE001 - refused with its problem (503 for the database away); others raise
+        error = _ws_error(exc, "the handshake of")
+        await websocket.send_denial_response(problem_response(error.to_problem(WS_PATH), error.headers))
         return
     await websocket.accept()
     limit = websocket.app.state.settings.stream_max_batch_bytes
