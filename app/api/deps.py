@@ -68,7 +68,7 @@ def get_session(request: Request) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 
 
-def _rate_limited(request: Request, key: object, what: str) -> None:
+def rate_limited(request: Request, key: object, what: str) -> None:
     wait_s = request.app.state.rate_limiter.check(key)
     if wait_s is not None:
         raise TooManyRequests(f"Too many {what}; slow down.", headers={"Retry-After": str(int(wait_s))})
@@ -81,12 +81,12 @@ def client_address(request: Request) -> str:
 
 def _failed_attempt(request: Request) -> None:
     """Count a failed authentication against the client's address: 429 once over the limit."""
-    _rate_limited(
+    rate_limited(
         request, ("failed-auth", client_address(request)), "failed authentication attempts from this address"
     )
 
 
-def _bearer_token(request: Request) -> str | None:
+def bearer_token(request: Request) -> str | None:
     scheme, _, token = request.headers.get("authorization", "").partition(" ")
     return token.strip() if scheme.lower() == "bearer" and token.strip() else None
 
@@ -103,7 +103,7 @@ async def read_form_csrf_token(request: Request) -> str | None:
         request.method not in UNSAFE_METHODS
         or not request.cookies.get(SESSION_COOKIE)
         or CSRF_HEADER in request.headers
-        or _bearer_token(request) is not None
+        or bearer_token(request) is not None
     ):
         return None
     media_type = request.headers.get("content-type", "").partition(";")[0].strip().lower()
@@ -147,7 +147,7 @@ def get_principal(request: Request, session: SessionDep, form_csrf_token: FormCs
 
     Failed attempts are rate-limited per client address; each token or session is rate-limited itself.
     """
-    token = _bearer_token(request)
+    token = bearer_token(request)
     if token is not None:
         principal = authenticate_token(session, token)
         if principal is None:
@@ -162,7 +162,7 @@ def get_principal(request: Request, session: SessionDep, form_csrf_token: FormCs
         _failed_attempt(request)
         raise Unauthorized("A bearer token or a signed-in session is required.")
     kind, _ = principal.credential
-    _rate_limited(request, principal.credential, f"requests for this {kind}")
+    rate_limited(request, principal.credential, f"requests for this {kind}")
     return principal
 
 
@@ -173,12 +173,12 @@ def principal_from_token(request: Request, session: Session, token: str | None) 
     """The owner of the bearer token, else of ``token`` handed over another way (the Traccar bridge's ``?token=``
     for clients that can send only a URL, app/api/routes/traccar.py); no cookie. The failed-attempt and
     per-token limits are get_principal's."""
-    token = _bearer_token(request) or token
+    token = bearer_token(request) or token
     principal = authenticate_token(session, token) if token else None
     if principal is None:
         _failed_attempt(request)
         raise Unauthorized("A valid vehicle token is required (Authorization: Bearer, or ?token=).")
-    _rate_limited(request, principal.credential, "requests for this token")
+    rate_limited(request, principal.credential, "requests for this token")
     return principal
 
 

@@ -53,7 +53,7 @@ class FrameDecoder:
     ``on_problem(text)``: told the first occurrence of each kind of decoding problem."""
 
     def __init__(self, dbc: str | None = None, dbc_map: dict[str, str] | None = None, on_problem=None):
-        from app.ingest.canlog import _dbc_conversion, _load_dbc
+        from app.ingest.canlog import dbc_conversion, load_dbc
 
         self.on_problem = on_problem  # called with the first occurrence of each kind of decoding problem
 
@@ -62,13 +62,13 @@ class FrameDecoder:
         self.problems: dict[str, str] = {}  # first occurrence of each kind of decoding problem
         self._owner: dict[str, int] = {}
         self._is_response: dict[tuple[int, bool], bool] = {}
-        self._db = _load_dbc(dbc)
+        self._db = load_dbc(dbc)
         self._convs: dict[int, dict[str, object]] = {}
         if self._db is not None:
             mapping = dict(dbc_map or {})
             for message in self._db.messages:
                 for sig in message.signals:
-                    conv = _dbc_conversion(sig, mapping)
+                    conv = dbc_conversion(sig, mapping)
                     if conv is not None:
                         self._convs.setdefault(message.frame_id, {})[sig.name] = conv
 

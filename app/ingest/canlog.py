@@ -178,7 +178,7 @@ def frames_from_messages(messages) -> Frames:
     )
 
 
-def _load_dbc(path: str | None):
+def load_dbc(path: str | None):
     if path is None:
         return None
     import cantools
@@ -189,7 +189,7 @@ def _load_dbc(path: str | None):
         raise bad_content("bad-dbc", f"DBC file does not load: {exc}", location=str(path)) from exc
 
 
-def _dbc_conversion(signal, mapping: dict[str, str]) -> Conversion | None:
+def dbc_conversion(signal, mapping: dict[str, str]) -> Conversion | None:
     unit = (signal.unit or "").strip()
     target = mapping.get(signal.name)
     if target is not None:
@@ -209,7 +209,7 @@ def _dbc_samples(db, frames: Frames, mapping: dict[str, str]) -> tuple[dict[str,
     convs: dict[tuple[int, str], Conversion] = {}
     for message in db.messages:
         for sig in message.signals:
-            conv = _dbc_conversion(sig, mapping)
+            conv = dbc_conversion(sig, mapping)
             if conv is not None:
                 convs[(message.frame_id, sig.name)] = conv
     # only messages with a signal that maps onto the trace are decoded (a 100 Hz IMU whose device axes map
@@ -243,7 +243,7 @@ def _dbc_samples(db, frames: Frames, mapping: dict[str, str]) -> tuple[dict[str,
 
 def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> RawSignals:
     """OBD (and DBC) decoding of frame arrays into raw canonical signals."""
-    db = _load_dbc(options.get("dbc"))
+    db = load_dbc(options.get("dbc"))
     decoded = obd.decode(
         frames.t_s, frames.arb_id, frames.is_extended, frames.data, frames.dlc, frames.frame_numbers
     )
@@ -301,7 +301,7 @@ def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> 
 
 
 def _dbc_ids(options: dict) -> frozenset[int]:
-    db = _load_dbc(options.get("dbc"))
+    db = load_dbc(options.get("dbc"))
     return frozenset(m.frame_id for m in db.messages) if db is not None else frozenset()
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from app.engine.pems import EXHAUST_DENSITY_KG_M3, emission_rate_gps
 from app.ingest.errors import bad_content
-from app.ingest.registry import DEFAULT_MAX_BYTES, _inflate, read_trace
+from app.ingest.registry import DEFAULT_MAX_BYTES, inflate_upload, read_trace
 from app.ingest.trace import Trace
 from app.ingest.units import UnitSyntaxError, parse_unit
 
@@ -117,7 +117,7 @@ def read_pems(
         filename = filename or Path(data).name
     else:
         raise ValueError(f"data must be bytes, str or os.PathLike, got {type(data).__name__}")
-    raw = _inflate(raw, int(opts.get("max_bytes", DEFAULT_MAX_BYTES)), filename)
+    raw = inflate_upload(raw, int(opts.get("max_bytes", DEFAULT_MAX_BYTES)), filename)
     inner = filename[:-3] if filename and filename.lower().endswith(".gz") else filename
     fmt = format
     if fmt is None:

@@ -75,7 +75,7 @@ def detect_format(data: bytes, filename: str | None) -> str:
     )
 
 
-def _inflate(data: bytes, max_bytes: int, filename: str | None) -> bytes:
+def inflate_upload(data: bytes, max_bytes: int, filename: str | None) -> bytes:
     if len(data) > max_bytes:
         raise IngestError(
             413, "too-large", f"file is {len(data)} bytes; the limit is {max_bytes}", filename=filename
@@ -228,7 +228,7 @@ def read_trace(
         filename_inner = filename[:-3]
     else:
         filename_inner = filename
-    raw_bytes = _inflate(raw_bytes, max_bytes, filename)
+    raw_bytes = inflate_upload(raw_bytes, max_bytes, filename)
     if not raw_bytes or raw_bytes.isspace():  # no copy of the file, unlike strip()
         raise IngestError(422, "empty-file", f"{filename or 'the upload'} is empty", filename=filename)
     raw_bytes = _utf16_as_utf8(raw_bytes, filename)

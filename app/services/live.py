@@ -53,13 +53,13 @@ from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
 from app.services import vehicle_calibration as vehicle_calibration_service
 from app.services.live_events import Publish, add_event, prune_events, publisher_for
-from app.services.scoring import _minute_rows, driver_label, score_stored_trip
+from app.services.scoring import driver_label, minute_score_rows, score_stored_trip
 from app.services.stream import (
     FINISH_LIVE_TRIP,
     SCORE_LIVE_MINUTES,
     StreamPolicy,
-    _closed_minutes,
     close_live_trip,
+    closed_minutes,
     lock_trip,
     samples_ndjson,
     trip_sample_rows,
@@ -158,7 +158,7 @@ def _score_minute(session: Session, trip: Trip, index: int, ctx: _MinuteContext,
             t_end_s=first + live.minute.t_end_s - t0,
         )
         scored = SimpleNamespace(minutes=(minute,), totals={})
-        [row] = _minute_rows(trip.id, scored, ctx.active.row, ctx.calibration)
+        [row] = minute_score_rows(trip.id, scored, ctx.active.row, ctx.calibration)
         acc = {
             "time_gap_s": _f(live.time_gap_s),
             "standstill_gap_m": _f(live.standstill_gap_m),
@@ -193,7 +193,7 @@ def score_live_minutes_job(session: Session, trip_id: int, settings: Settings) -
         return
     policy = StreamPolicy.from_settings(settings)
     t0 = trip.started_at.timestamp()
-    closed = _closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
+    closed = closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
     have = set(session.scalars(select(MinuteScore.minute_index).where(MinuteScore.trip_id == trip.id)))
     now = time.time()
     todo = [

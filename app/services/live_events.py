@@ -162,7 +162,7 @@ def prune_events(session: Session, older_than_s: float, now: datetime | None = N
 
 
 @lru_cache(maxsize=4)
-def _redis_client(url: str):
+def redis_client(url: str):
     import redis
     from redis.backoff import NoBackoff
     from redis.retry import Retry
@@ -180,7 +180,7 @@ def redis_publisher(url: str) -> Publish:
         import redis
 
         try:
-            _redis_client(url).publish(channel(int(message["fleet_id"])), json.dumps(message))
+            redis_client(url).publish(channel(int(message["fleet_id"])), json.dumps(message))
         except (redis.RedisError, OSError) as exc:
             log.warning(
                 "live event %s not published to Redis (%s: %s)", message["id"], type(exc).__name__, exc

@@ -175,7 +175,7 @@ def _f(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _minute_rows(trip_id: int, result: TripScore, model_row, calibration=None) -> list[MinuteScore]:
+def minute_score_rows(trip_id: int, result: TripScore, model_row, calibration=None) -> list[MinuteScore]:
     """The minute rows of ``result`` as ORM objects (:func:`_minute_values`; the live minutes add to them)."""
     return [MinuteScore(**values) for values in _minute_values(trip_id, result, model_row, calibration)]
 

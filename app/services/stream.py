@@ -381,7 +381,7 @@ def _open_trip(
     return trip
 
 
-def _closed_minutes(started_at: datetime | None, t_unix_s: float | None, policy: StreamPolicy) -> int:
+def closed_minutes(started_at: datetime | None, t_unix_s: float | None, policy: StreamPolicy) -> int:
     """How many minutes of a trip that started at ``started_at`` have closed once a sample at ``t_unix_s`` [Unix
     s] arrived."""
     if t_unix_s is None or started_at is None:
@@ -661,10 +661,10 @@ def _next_step(
         return "close", "the feeder ended the session"
     if off is not None and trip.last_sample_unix_s - off >= policy.engine_off_s:
         return "close", "engine off"
-    closed = _closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
+    closed = closed_minutes(trip.started_at, trip.last_sample_unix_s, policy)
     last_end = trip.started_at.timestamp() + closed * policy.minute_s
     if (
-        closed > _closed_minutes(trip.started_at, before, policy)
+        closed > closed_minutes(trip.started_at, before, policy)
         and now.timestamp() - last_end <= policy.max_minute_age_s
     ):
         return "minutes", None

@@ -85,10 +85,10 @@ def _redis(url: str) -> str:
     """Check of Redis: "ok" when the server at ``url`` answers a PING within 0.5 s, else why not."""
     import redis
 
-    from app.services.live_events import _redis_client
+    from app.services.live_events import redis_client
 
     try:
-        _redis_client(url).ping()
+        redis_client(url).ping()
         return "ok"
     except (redis.RedisError, OSError) as exc:
         return f"unreachable: {type(exc).__name__}"

@@ -16,7 +16,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import _bearer_token, _rate_limited, get_principal, principal_from_token
+from app.api.deps import bearer_token, get_principal, principal_from_token, rate_limited
 from app.api.errors import DATABASE_RETRY_AFTER_S, database_unavailable, problem_response
 from app.api.uploads import inflate_gzip
 from app.db import CONNECT_TIMEOUT_S, unit_of_work
@@ -345,7 +345,7 @@ async def store_body(request: Request, body: bytes, authenticate=get_principal) 
     """A batch's ``body`` stored and committed: by the group commit when it can (:class:`StreamWriter`), else by
     :func:`authenticate_and_store` in a worker thread (``authenticate`` as there)."""
     writer = stream_writer(request.app)
-    token = _bearer_token(request)
+    token = bearer_token(request)
     if writer is not None and token is not None:
         outcome = await writer.store(token, body)
         if isinstance(outcome, Exception):
@@ -437,13 +437,13 @@ async def stream_websocket(websocket: WebSocket) -> None:
     transaction and a pooled connection per vehicle); anything but a valid vehicle token is then authenticated
     as before, which gives the refusal.
     """
-    writer, token = stream_writer(websocket.app), _bearer_token(websocket)
+    writer, token = stream_writer(websocket.app), bearer_token(websocket)
     try:
         principal = await writer.authenticate(token) if writer is not None and token is not None else None
         if principal is None:  # anything but a valid vehicle token (401, 403) or no group commit (SQLite)
             await run_in_threadpool(authenticate_vehicle, websocket, _bearer_only)
         else:  # as principal_from_token
-            _rate_limited(websocket, principal.credential, "requests for this token")
+            rate_limited(websocket, principal.credential, "requests for this token")
     except Exception as exc:  # noqa: BLE001 - refused with its problem (503 for the database away); others raise
         error = _ws_error(exc, "the handshake of")
         await websocket.send_denial_response(problem_response(error.to_problem(WS_PATH), error.headers))
