@@ -337,7 +337,16 @@ def test_security_headers_on_pages_api_static_files_and_errors(client, tenant, m
     }
     for what, r in responses.items():
         assert {name: r.headers.get(name) for name in SECURITY_HEADERS} == SECURITY_HEADERS, what
+        assert "strict-transport-security" not in r.headers, what  # plain HTTP: HSTS would be ignored
     assert "unsafe-inline" not in responses["docs"].headers["content-security-policy"]
     assert "<script>" not in responses["docs"].text  # /docs has no inline script: its start-up is a file
     init = client.get("/static/ecoleaf/swagger-init.js")
     assert "SwaggerUIBundle(" in init.text and init.headers["content-type"].startswith("text/javascript")
+
+
+def test_https_responses_carry_strict_transport_security(settings, tenant):
+    # the scheme as uvicorn gives it behind a trusted TLS proxy (X-Forwarded-Proto: https)
+    with TestClient(create_app(settings), base_url="https://testserver") as client:
+        for r in (client.get("/healthz"), client.get("/api/v1/me"), client.get("/login", headers=HTML)):
+            assert r.headers["strict-transport-security"] == "max-age=31536000", r.url
+            assert r.headers["x-content-type-options"] == "nosniff"
