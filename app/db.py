@@ -63,6 +63,15 @@ def make_engine(url: str) -> Engine:
     return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
 
 
+def psycopg_conninfo(url) -> str:
+    """A psycopg connection string of the SQLAlchemy PostgreSQL URL ``url`` (its query kept: the schema's
+    ``options``), with the engine's connect timeout unless it sets one."""
+    url = make_url(url).set(drivername="postgresql")
+    if "connect_timeout" not in url.query:
+        url = url.update_query_dict({"connect_timeout": str(CONNECT_TIMEOUT_S)})
+    return url.render_as_string(hide_password=False)
+
+
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:
     """Sessions that keep loaded attributes after commit (responses are built from them)."""
     return sessionmaker(bind=engine, expire_on_commit=False, autoflush=False)

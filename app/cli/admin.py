@@ -134,7 +134,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
         from app.config import freeze_start_up_objects
 
         freeze_start_up_objects()
-    executor = LocalExecutor(make_session_factory(engine), args.threads or max(settings.workers, 1))
+    # listen: on PostgreSQL a job another process queues starts at once, not at the next poll
+    executor = LocalExecutor(
+        make_session_factory(engine), args.threads or max(settings.workers, 1), listen=True
+    )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

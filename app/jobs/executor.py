@@ -8,7 +8,11 @@
   re-queueing the running jobs whose lease expired (their worker died,
   :func:`app.jobs.runner.requeue_expired`; at most every ``poll_s``) and queueing the orphan-blob sweep when it
   is due (:mod:`app.jobs.sweep`); after its first job it freezes the garbage collector's objects once more
-  (settings ``gc_freeze``: what that job loaded joins the start-up's in the permanent generation);
+  (settings ``gc_freeze``: what that job loaded joins the start-up's in the permanent generation). With
+  ``listen`` (``ecoleaf worker`` on PostgreSQL) a thread LISTENs on :data:`app.jobs.runner.JOBS_CHANNEL` and
+  wakes a job thread to poll as soon as another process commits a queued job (a live minute's scoring starts
+  at once, not up to ``poll_s`` later); the poll stays the safety net (a notification lost with a dropped
+  connection, leases that expired);
 - :class:`CeleryExecutor` sends the job id to the Celery task of :mod:`app.jobs.celery_app`.
 
 All of them call :func:`app.jobs.runner.run_job`, the one implementation of running a job, with the
@@ -28,7 +32,8 @@ from typing import Protocol
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings, freeze_start_up_objects, get_settings
-from app.jobs.runner import queued_job_ids, reconcile, requeue_expired, run_job
+from app.db import psycopg_conninfo
+from app.jobs.runner import JOBS_CHANNEL, queued_job_ids, reconcile, requeue_expired, run_job
 from app.jobs.sweep import check_every_s, enqueue_sweep_if_due
 
 log = logging.getLogger(__name__)
@@ -75,6 +80,7 @@ class InlineExecutor:
 
 
 _WAKE = -1  # not a job id: put on the queue by shutdown() to wake the threads
+_POLL = -2  # not a job id: a job was announced, poll the database now
 
 
 class LocalExecutor:
@@ -87,6 +93,7 @@ class LocalExecutor:
         *,
         poll_s: float = 2.0,
         settings: Settings | None = None,
+        listen: bool = False,
     ) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
@@ -102,6 +109,10 @@ class LocalExecutor:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._frozen_after_job = False
+        engine = factory.kw.get("bind")
+        self.listen = listen and engine is not None and engine.dialect.name == "postgresql"
+        self.listening = threading.Event()  # set while the LISTEN connection is open (tests, diagnostics)
+        self._poll_pending = threading.Event()
 
     def start(self) -> None:
         for job_id in reconcile(self.factory, self.lease_s, self.max_attempts):
@@ -109,6 +120,10 @@ class LocalExecutor:
         self._next_sweep_check = time.monotonic() + self.sweep_check_s  # not while starting up
         for i in range(self.workers):
             thread = threading.Thread(target=self._loop, name=f"ecoleaf-job-{i}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        if self.listen:
+            thread = threading.Thread(target=self._listen, name="ecoleaf-job-listener", daemon=True)
             thread.start()
             self._threads.append(thread)
 
@@ -122,7 +137,10 @@ class LocalExecutor:
             try:
                 job_id = self._queue.get(timeout=0 if just_ran else self.poll_s)
             except queue.Empty:
+                job_id = _POLL
+            if job_id == _POLL:
                 just_ran = False
+                self._poll_pending.clear()
                 try:
                     if time.monotonic() - asked_at >= self.poll_s:
                         asked_at = time.monotonic()
@@ -141,6 +159,36 @@ class LocalExecutor:
                 log.exception("worker could not run job %s", job_id)
             just_ran = True
             self._freeze_after_first_job()
+
+    def _listen(self) -> None:
+        """LISTEN on :data:`JOBS_CHANNEL` on a connection of its own and wake a job thread to poll at each
+        notification (one pending wake-up at a time); after a failure, connect again ``poll_s`` later."""
+        import psycopg
+
+        conninfo = psycopg_conninfo(self.factory.kw["bind"].url)
+        while not self._stop.is_set():
+            try:
+                with psycopg.connect(conninfo, autocommit=True) as conn:
+                    conn.execute(f"LISTEN {JOBS_CHANNEL}")
+                    self.listening.set()
+                    self._poll_now()  # what was queued while nobody listened
+                    while not self._stop.is_set():
+                        for _ in conn.notifies(timeout=1.0, stop_after=1):  # the stop is seen within 1 s
+                            self._poll_now()
+            except psycopg.Error as exc:
+                log.warning(
+                    "worker: listening for queued jobs failed (%s); polling every %g s meanwhile",
+                    type(exc).__name__,
+                    self.poll_s,
+                )
+                self._stop.wait(self.poll_s)
+            finally:
+                self.listening.clear()
+
+    def _poll_now(self) -> None:
+        if not self._poll_pending.is_set():
+            self._poll_pending.set()
+            self._queue.put(_POLL)
 
     def _freeze_after_first_job(self) -> None:
         """Once the first job ran (with ``gc_freeze``): freeze what it loaded too. The engine's kernels, the

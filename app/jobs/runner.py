@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 from typing import Self
 
-from sqlalchemy import select, update
+from sqlalchemy import select, text, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -36,11 +36,21 @@ log = logging.getLogger(__name__)
 Dispatch = Callable[[int], None]
 
 
+JOBS_CHANNEL = "ecoleaf_jobs"
+"""The PostgreSQL channel a queued job is announced on: ``NOTIFY`` in the transaction that queues it, delivered
+when it commits (never for a rolled-back job); a separate ``ecoleaf worker`` LISTENs and starts it at once
+(:class:`app.jobs.executor.LocalExecutor`) instead of at its next poll."""
+NOTIFY_JOBS = text(f"NOTIFY {JOBS_CHANNEL}")
+
+
 def enqueue(session: Session, kind: str, trip_id: int | None, dispatch: Dispatch | None = None) -> Job:
-    """Add a queued job in the caller's transaction; ``dispatch(job_id)`` is called once it commits."""
+    """Add a queued job in the caller's transaction; ``dispatch(job_id)`` is called once it commits (on
+    PostgreSQL it is also announced on :data:`JOBS_CHANNEL` then)."""
     job = Job(kind=kind, trip_id=trip_id, status="queued", attempts=0)
     session.add(job)
     session.flush()
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(NOTIFY_JOBS)  # one per channel and transaction: PostgreSQL folds repeats
     if dispatch is not None:
         job_id = job.id
         after_commit(session, lambda: dispatch(job_id))

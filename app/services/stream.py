@@ -55,7 +55,7 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.errors import Conflict, UnprocessableContent
-from app.jobs.runner import Dispatch, enqueue
+from app.jobs.runner import JOBS_CHANNEL, Dispatch, enqueue
 from app.models import Driver, Job, StreamSample, Trip, Vehicle, utcnow
 from app.services.auth import LAST_USED_RESOLUTION
 from app.services.live_events import Publish, add_event, live_message
@@ -1073,6 +1073,8 @@ def _store_group_once(
             trip_ids = [t.trip.id for t in minutes]
             cur.execute(_GROUP_JOBS, (SCORE_LIVE_MINUTES, now, now, trip_ids, SCORE_LIVE_MINUTES))
             jobs = [job_id for (job_id,) in cur.fetchall()]
+            if jobs:  # announced at the commit, as enqueue does (a separate worker starts them at once)
+                cur.execute(f"NOTIFY {JOBS_CHANNEL}")
     conn.commit()
     if dispatch is not None:
         for job_id in jobs:

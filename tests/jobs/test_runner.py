@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from app.db import unit_of_work
 from app.jobs import JOB_HANDLERS, InlineExecutor, LocalExecutor, enqueue, reconcile, run_job
@@ -232,6 +232,45 @@ def test_worker_takes_the_next_queued_job_at_once_not_after_its_poll_interval(
         executor.shutdown()
     assert [_state(session_factory, j)[:2] for j in (first, *more)] == [("done", 1)] * 4
     assert elapsed < 20  # one 60 s poll interval between any two of them would exceed it
+
+
+def test_a_listening_worker_starts_a_job_another_process_queues_at_once(
+    session_factory, trip_id, handlers, database_url
+) -> None:
+    """``ecoleaf worker`` on PostgreSQL LISTENs on the jobs channel: a job committed elsewhere (not dispatched to
+    it) starts within a second, not at its next poll (here 60 s); a job whose transaction rolls back is never
+    announced. On SQLite ``listen`` is ignored (the poll only)."""
+    ran: list[float] = []
+
+    def record(session, subject: int, settings) -> None:
+        ran.append(time.monotonic())
+        _mark_scored(session, subject, settings)
+
+    handlers["score_trip"] = record
+    executor = LocalExecutor(session_factory, workers=1, poll_s=60.0, listen=True)
+    if not database_url.startswith("postgresql"):
+        assert not executor.listen
+        return
+    executor.start()
+    try:
+        assert executor.listening.wait(10)
+        time.sleep(
+            0.2
+        )  # the start-up poll (nothing queued) is over: only a notification wakes the thread now
+        with pytest.raises(RuntimeError), unit_of_work(session_factory) as session:
+            enqueue(session, "score_trip", trip_id)
+            raise RuntimeError("rolled back: no job, no notification")
+        queued = time.monotonic()
+        job_id = _queue(session_factory, "score_trip", trip_id)
+        deadline = queued + 10
+        while not ran and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        executor.shutdown()
+    assert ran and ran[0] - queued < 1.0, ran  # a poll would have come 60 s later
+    assert _state(session_factory, job_id)[:2] == ("done", 1)
+    with session_factory() as session:
+        assert session.scalar(select(func.count()).select_from(Job)) == 1  # the rolled-back one never existed
 
 
 def test_upload_runs_registered_handler_inline(settings, tenant, handlers) -> None:

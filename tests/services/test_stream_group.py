@@ -11,9 +11,9 @@ import psycopg
 import pytest
 from sqlalchemy import select, update
 
-from app.api.routes.stream import psycopg_conninfo
-from app.db import unit_of_work
+from app.db import psycopg_conninfo, unit_of_work
 from app.errors import TooManyRequests
+from app.jobs.runner import JOBS_CHANNEL
 from app.models import ApiToken, Job, LiveEvent, StreamSample, Trip
 from app.services import stream
 from app.services.live_events import event_message
@@ -104,16 +104,21 @@ def test_common_batches_of_several_vehicles_are_stored_as_the_per_batch_path_wou
 
 
 def test_a_closed_minute_queues_one_live_minutes_job_dispatched_after_the_commit_and_engine_off_is_left(
-    session_factory, tenant, pg
+    session_factory, tenant, pg, settings
 ):
     t0 = time.time() - 90
     per_batch(session_factory, tenant, "vehicle", batch(1, 10, t0))  # the trip starts at t0 + 0.1
     per_batch(session_factory, tenant, "other_vehicle", batch(1, 10, t0))
     token = hash_token(tenant.tokens["vehicle"])
     dispatched: list[int] = []
+    listener = psycopg.connect(psycopg_conninfo(settings.sqlalchemy_url), autocommit=True)
+    listener.execute(f"LISTEN {JOBS_CHANNEL}")
     # 600 > 60 s after the start: minute 0 closed
     out = stream.store_group(pg, [stream.GroupItem(token, batch(600, 10, t0))], dispatch=dispatched.append)
     assert isinstance(out[0], stream.StoreResult)
+    # announced at the commit to a listening `ecoleaf worker` (it starts the job at once)
+    assert [n.channel for n in listener.notifies(timeout=5.0, stop_after=1)] == [JOBS_CHANNEL]
+    listener.close()
     with session_factory() as session:
         jobs = session.scalars(select(Job).where(Job.kind == stream.SCORE_LIVE_MINUTES)).all()
     assert [(j.id, j.status, j.trip_id) for j in jobs] == [

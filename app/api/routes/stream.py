@@ -12,14 +12,13 @@ import time
 from collections import defaultdict
 
 from fastapi import APIRouter, FastAPI, Request, WebSocket
-from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import bearer_token, get_principal, principal_from_token, rate_limited
 from app.api.errors import DATABASE_RETRY_AFTER_S, database_unavailable, problem_response
 from app.api.uploads import inflate_gzip
-from app.db import CONNECT_TIMEOUT_S, unit_of_work
+from app.db import psycopg_conninfo, unit_of_work
 from app.errors import (
     AppError,
     Forbidden,
@@ -306,15 +305,6 @@ def _settle(answers: list) -> None:
 
 
 _writers_lock = threading.Lock()
-
-
-def psycopg_conninfo(url) -> str:
-    """A psycopg connection string of the SQLAlchemy PostgreSQL URL ``url`` (its query kept: the schema's
-    ``options``), with the engine's connect timeout unless it sets one."""
-    url = make_url(url).set(drivername="postgresql")
-    if "connect_timeout" not in url.query:
-        url = url.update_query_dict({"connect_timeout": str(CONNECT_TIMEOUT_S)})
-    return url.render_as_string(hide_password=False)
 
 
 def stream_writer(app: FastAPI) -> StreamWriter | None:
