@@ -36,6 +36,31 @@ def test_calibrate_acc_json_on_openacc(capsys):
         assert t_gap == pytest.approx(w["time_gap_s"]) and s0 == pytest.approx(w["standstill_gap_m"])
 
 
+def test_calibrate_acc_actuator_lag_json_on_openacc(capsys):
+    # the OpenACC follower 5 (a commercial ACC): the likelihood wants a lag in 6 of its 7 fitted minutes,
+    # 0.2-1.0 s (median 0.25 s), and none in the minute whose fit is not physical anyway
+    argv = [
+        "calibrate-acc",
+        str(OPENACC),
+        "--format",
+        "openacc",
+        "--follower",
+        "5",
+        "--actuator-lag",
+        "--json",
+    ]
+    assert main(argv) == 0
+    body = json.loads(capsys.readouterr().out)
+    windows, lag = body["windows"], body["summary"]["actuator_lag"]
+    assert lag["lags_s"][0] == 0.0 and lag["n_fitted"] == 7 and lag["n_belongs"] >= 5
+    assert 0.1 <= lag["median_lag_s"] <= 1.0
+    for w in windows[:-1]:
+        a = w["actuator_lag"]
+        assert a["belongs"] == (a["delta_bic"] < 0) and a["lag_s"] in lag["lags_s"]
+        assert (a["lag_s"] > 0) == (a["l_ratio"] > 0)  # no lag: the ratio against no lag is 0
+    assert "actuator_lag" in windows[-1] and windows[-1]["actuator_lag"]["delta_bic"] is None  # refused
+
+
 def _synthetic_csv(path: Path) -> None:
     rng = np.random.default_rng(4)
     n = 1800

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -253,10 +255,15 @@ DRIVERS = [
 
 
 @pytest.mark.parametrize(
-    ("free", "stride"),
-    [((True, True, True, True), 1), ((False, True, True, True), 3), ((True, True, True, False), 5)],
+    ("free", "stride", "lag"),
+    [
+        ((True, True, True, True), 1, 0.0),
+        ((False, True, True, True), 3, 0.0),
+        ((True, True, True, False), 5, 0.0),
+        ((True, True, True, True), 1, math.exp(-DT / 0.5)),  # through a 0.5 s actuator lag
+    ],
 )
-def test_learning_jacobian_matches_finite_differences(free, stride):
+def test_learning_jacobian_matches_finite_differences(free, stride, lag):
     """The forward-sensitivity Jacobian of the learning objective (replay residuals, log k_s, priors)."""
     beta = cf.beta_from_physical(1.2, 4.0, 0.15, 0.4)
     t, gap, v_l, v_f, run = _synthetic_follower(beta, n=300, seed=3, noise=False)
@@ -294,6 +301,7 @@ def test_learning_jacobian_matches_finite_differences(free, stride):
             v_f[0],
             0.0,
             DT,
+            lag,
             gap + 0.5,
             v_f,
             1.0,
@@ -493,3 +501,57 @@ def test_acc_command_loop_reproduces_the_simulator():
             x, a_prev, v = x + v * DT + 0.5 * a * DT * DT, a, v + a * DT
         assert x == pytest.approx(run.x_m[k + 1], abs=1e-9)
     assert set(np.unique(run.stage)) > {cf.STAGE_SAMPLER}  # the tutor or the limits acted somewhere
+
+
+# ------------------------------------------------------------------------- a first-order actuator lag
+
+
+def _lagged_follower(beta, tau_s: float, seed: int, n: int = 600):
+    rng = np.random.default_rng(seed)
+    v_l = _synthetic_leader(n, rng)
+    t = np.arange(n) * DT
+    t_gap, s0 = cf.implied_equilibrium(beta)
+    gap0 = s0 + t_gap * v_l[0] + 3.0
+    run = cf.simulate_follower(beta, LIM, t, v_l, v_f0_mps=v_l[0], gap0_m=gap0, dt_s=DT, actuator_lag_s=tau_s)
+    noisy = [
+        run.gap_m + rng.normal(0, 0.2, n),
+        v_l + rng.normal(0, 0.05, n),
+        run.speed_mps + rng.normal(0, 0.05, n),
+    ]
+    return t, *noisy
+
+
+@pytest.mark.parametrize("tau_s", [0.0, 0.3, 0.6])
+def test_the_lag_profile_recovers_a_known_actuator_lag_and_finds_none_where_there_is_none(tau_s):
+    truth = (1.2, 4.0, 0.15, 0.4)
+    for seed in (1, 2):
+        p = cf.actuator_lag_profile(*_lagged_follower(cf.beta_from_physical(*truth), tau_s, seed))
+        assert p.best.actuator_lag_s == tau_s, (seed, p.costs)
+        assert p.belongs == (tau_s > 0.0), (seed, p.delta_bic)
+        if tau_s > 0.0:  # measured: likelihood ratios 174-671, ΔBIC −168 to −666
+            assert p.l_ratio > 50.0 and p.p_value < 1e-10
+        else:
+            assert p.l_ratio == 0.0 and p.p_value == 1.0
+        assert abs(p.best.time_gap_s - truth[0]) < 0.1 and abs(p.best.standstill_gap_m - truth[1]) < 0.8
+
+
+def test_on_openacc_the_likelihood_wants_an_actuator_lag_in_most_minutes():
+    """Issue 10's question on the OpenACC platoon (followers 3 and 5): should the learning mode have a first-order
+    actuator lag? The profile likelihood says yes in 13 of 14 fitted minutes (ΔBIC −3 to −449). Follower 5's
+    lags are 0.2-1.0 s; follower 3's mostly the grid's largest, 2 s, with a better replay (gap RMSE 0.1-0.2 m
+    against 0.3 m): a lag that long is the law's misfit, not an actuator, which is why the lag stays a research
+    option (``calibrate-acc --actuator-lag``) and is not the scoring's default."""
+    verdicts = {}
+    for follower in (3, 5):
+        t, gap, v_l, v_f = _openacc_follower(follower)
+        fitted = [p for p in cf.actuator_lag_trace(t, gap, v_l, v_f) if np.isfinite(p.delta_bic)]
+        verdicts[follower] = [(p.belongs, p.best.actuator_lag_s) for p in fitted]
+        if follower == 3:  # the replay's gap: median RMSE 0.32 m without a lag, 0.20 m with it
+            without, with_lag = (
+                np.median([getattr(p, f).rmse_gap_m for p in fitted]) for f in ("no_lag", "best")
+            )
+            assert with_lag < 0.8 * without, (with_lag, without)
+    share = np.mean([b for v in verdicts.values() for b, _ in v])
+    assert share >= 0.8, verdicts
+    assert 0.1 <= np.median([lag for b, lag in verdicts[5] if b]) <= 1.0, verdicts
+    assert np.median([lag for b, lag in verdicts[3] if b]) >= 1.5, verdicts

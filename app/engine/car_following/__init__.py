@@ -21,7 +21,8 @@ Modules (each one's docstring has the equations it implements):
 * ``objective`` — the learning-mode residuals and their exact Jacobian (numba kernels) and the packing of the
   optimiser vector.
 * ``learning`` — learning mode: the closed-loop trajectory fit per window (:func:`calibrate_window`,
-  :class:`AccCalibration`) and over a trace (:func:`calibrate_trace`); :data:`DEFAULT_HUMAN_BETA`.
+  :class:`AccCalibration`) and over a trace (:func:`calibrate_trace`); :data:`DEFAULT_HUMAN_BETA`; whether a
+  first-order actuator lag belongs in a window's fit, by its profile likelihood (:func:`actuator_lag_profile`).
 * ``live`` — the recursive live estimator :class:`RecursiveAccEstimator`.
 * ``summary`` — a driver's spread of T or s0 across windows: median with a distribution-free confidence
   interval and quartiles (:func:`parameter_spread`).
@@ -63,7 +64,11 @@ from app.engine.car_following.law import (
 )
 from app.engine.car_following.learning import (
     DEFAULT_HUMAN_BETA,
+    LAG_GRID_S,
     AccCalibration,
+    LagProfile,
+    actuator_lag_profile,
+    actuator_lag_trace,
     calibrate_trace,
     calibrate_window,
 )
@@ -72,6 +77,7 @@ from app.engine.car_following.summary import ParameterSpread, parameter_spread
 
 __all__ = [
     "DEFAULT_HUMAN_BETA",
+    "LAG_GRID_S",
     "L_A_MAX",
     "L_A_MIN",
     "L_B_LEAD",
@@ -92,10 +98,13 @@ __all__ = [
     "AccCalibration",
     "AccLimits",
     "FollowerRun",
+    "LagProfile",
     "LawStability",
     "ParameterSpread",
     "RecursiveAccEstimator",
     "acc_command",
+    "actuator_lag_profile",
+    "actuator_lag_trace",
     "beta_from_gains",
     "beta_from_physical",
     "calibrate_trace",

@@ -12,6 +12,7 @@ to replay a measurement, the follower's odometry plus the measured gap (:func:`l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,10 +34,13 @@ def _point_mass_step(x_m, v_mps, a_mps2, dt_s):
 
 @njit(cache=True)
 def _simulate(
-    gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_out, v_out, a_out, stage_out, jac_s, jac_v
+    gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, lag_keep, free, x_out, v_out, a_out, stage_out, jac_s, jac_v
 ):
     """Closed loop against a given leader; fills the outputs and, for the `free` gain indices, the
-    sensitivities ∂gap/∂γ and ∂v_F/∂γ (forward sensitivity equations, exact for the piecewise-smooth loop)."""
+    sensitivities ∂gap/∂γ and ∂v_F/∂γ (forward sensitivity equations, exact for the piecewise-smooth loop).
+
+    ``lag_keep`` = exp(−Δt/τ) of a first-order actuator lag τ (0: none): the applied acceleration follows the
+    command as a_k = keep·a_{k−1} + (1 − keep)·a*_k (zero-order hold), its sensitivities likewise."""
     n = x_l.shape[0]
     nf = free.shape[0]
     sx = np.zeros(nf)
@@ -67,6 +71,10 @@ def _simulate(
                 else:
                     direct = s
             da[j] = direct - da_ds * sx[j] + da_dv * sv[j] + da_dap * sa[j]
+        if lag_keep > 0.0:  # the actuator: a first-order lag behind the command
+            a = lag_keep * a_prev + (1.0 - lag_keep) * a
+            for j in range(nf):
+                da[j] = lag_keep * sa[j] + (1.0 - lag_keep) * da[j]
         x_new, v_new, a_app, stopped = _point_mass_step(x, v, a, dt_s)
         if not stopped:
             for j in range(nf):
@@ -94,6 +102,14 @@ def _simulate(
             jac_v[k + 1, j] = sv[j]
     a_out[n - 1] = a_prev
     stage_out[n - 1] = stage_out[n - 2] if n > 1 else 0
+
+
+def lag_keep(actuator_lag_s: float, dt_s: float) -> float:
+    """exp(−Δt/τ) of an actuator lag τ [s] at step Δt [s] (0 for τ = 0: no lag); ValueError unless τ ≥ 0."""
+    tau = float(actuator_lag_s)
+    if not (math.isfinite(tau) and tau >= 0.0):
+        raise ValueError(f"actuator_lag_s must be finite and >= 0, got {actuator_lag_s!r}")
+    return math.exp(-dt_s / tau) if tau > 0.0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -161,6 +177,7 @@ def simulate_follower(
     x_l_m=None,
     a_f0_mps2: float = 0.0,
     dt_s: float = 0.1,
+    actuator_lag_s: float = 0.0,
 ) -> FollowerRun:
     """Run the point-mass follower in closed loop against a leader (the kinematic model of learning mode).
 
@@ -176,6 +193,8 @@ def simulate_follower(
         gap0_m.
     a_f0_mps2 : follower acceleration before t_s[0] [m/s²] (jerk limit of the first step).
     dt_s : step [s].
+    actuator_lag_s : time constant τ of a first-order lag between the command and the applied acceleration
+        [s] (0: none, the point mass takes the command at once).
     """
     dt_s = _check_dt(dt_s)
     t = np.asarray(t_s, dtype=float)
@@ -210,6 +229,7 @@ def simulate_follower(
         float(v_f0_mps),
         float(a_f0_mps2),
         dt_s,
+        lag_keep(actuator_lag_s, dt_s),
         free,
         x,
         v,

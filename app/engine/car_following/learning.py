@@ -21,6 +21,13 @@ start value and the recursive live estimator :class:`RecursiveAccEstimator`.
 
 The gains γ are those of the sampler, ``a* = γ0 + γ1·v_L + γ2·v_F + γ3·s`` (``law``).
 
+Actuator lag (issue 10). The thesis's point mass takes the command at once; ``actuator_lag_s`` = τ puts a
+first-order lag between them, ``a_k = e^(−Δt/τ)·a_(k−1) + (1 − e^(−Δt/τ))·a*_k``, carried through the forward
+sensitivities. :func:`actuator_lag_profile` fits a window at each τ of :data:`LAG_GRID_S` and asks the profile
+likelihood whether a lag belongs (ΔBIC). On the OpenACC platoon it does in 13 of 14 minutes (tests): 0.2–1.0 s
+for follower 5, mostly the grid's 2 s for follower 3, a misfit of the law rather than an actuator, so scoring
+keeps τ = 0 and the lag is a research option (``ecoleaf calibrate-acc --actuator-lag``).
+
 Trust. A fitted window carries ``flag`` (None = trusted; refused = not fitted at all): the first of
 
 1. ``not identified: the optimiser did not converge``;
@@ -51,7 +58,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.optimize import leastsq
 
-from app.engine.car_following.follower import _leader_kinematics, leader_position_from_gap
+from app.engine.car_following.follower import _leader_kinematics, lag_keep, leader_position_from_gap
 from app.engine.car_following.law import (
     STAGE_NAMES,
     STAGE_SAMPLER,
@@ -119,6 +126,9 @@ class AccCalibration:
     time_gap_sd_s: float = float("nan")
     standstill_sd_m: float = float("nan")
     gap_correlation: float = float("nan")
+    actuator_lag_s: float = 0.0
+    data_cost: float = float("nan")
+    n_residuals: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready view (NaN → None)."""
@@ -292,6 +302,7 @@ def calibrate_window(
     ftol: float = 1e-3,
     xtol: float = 1e-3,
     max_nfev: int = 100,
+    actuator_lag_s: float = 0.0,
 ) -> AccCalibration:
     """Learning mode on one window: fit β so the closed-loop replay reproduces the observed gap and speed.
 
@@ -332,6 +343,8 @@ def calibrate_window(
         of the optimiser's cost [-].
     ftol, xtol : relative tolerances of the optimiser on the cost and on the (scaled) parameters [-].
     max_nfev : optimiser budget [-].
+    actuator_lag_s : first-order lag τ [s] between the law's command and the replayed car's acceleration (0:
+        none, as the thesis); :func:`actuator_lag_profile` asks the likelihood whether one belongs.
     """
     setup = _fit_setup(
         dt_s=dt_s,
@@ -351,6 +364,7 @@ def calibrate_window(
         ftol=ftol,
         xtol=xtol,
         max_nfev=max_nfev,
+        actuator_lag_s=actuator_lag_s,
     )
     t = np.asarray(t_s, dtype=float)
     if t.ndim != 1:
@@ -382,6 +396,8 @@ class _FitSetup(NamedTuple):
     ftol: float
     xtol: float
     max_nfev: int
+    actuator_lag_s: float = 0.0
+    lag_keep: float = 0.0
 
 
 def _fit_setup(
@@ -403,6 +419,7 @@ def _fit_setup(
     ftol: float = 1e-3,
     xtol: float = 1e-3,
     max_nfev: int = 100,
+    actuator_lag_s: float = 0.0,
 ) -> _FitSetup:
     """Check the options of :func:`calibrate_window` (same names, units and defaults) once."""
     dt_s = _check_dt(dt_s)
@@ -452,6 +469,8 @@ def _fit_setup(
         ftol=ftol,
         xtol=xtol,
         max_nfev=max_nfev,
+        actuator_lag_s=float(actuator_lag_s),
+        lag_keep=lag_keep(actuator_lag_s, dt_s),
     )
 
 
@@ -556,6 +575,7 @@ def _calibrate_clean(
             v_f0,
             a_f0,
             dt_s,
+            setup.lag_keep,
             gap,
             v_f,
             w_s,
@@ -667,7 +687,67 @@ def _calibrate_clean(
         time_gap_sd_s=identification.time_gap_sd_s,
         standstill_sd_m=identification.standstill_sd_m,
         gap_correlation=identification.correlation,
+        actuator_lag_s=setup.actuator_lag_s,
+        data_cost=float(np.sum(res_buf[:m] ** 2)),
+        n_residuals=m,
     )
+
+
+LAG_GRID_S = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.5, 2.0)
+"""Actuator lags τ [s] :func:`actuator_lag_profile` tries (a commercial ACC's actuation: a few tenths of a second)."""
+
+
+@dataclass(frozen=True)
+class LagProfile:
+    """Whether a first-order actuator lag belongs in a window's learning-mode fit (:func:`actuator_lag_profile`).
+
+    lags_s : the lags tried [s]; costs : the data part of the objective at each (NaN where not fitted);
+    no_lag, best : the fits at τ = 0 and at the lag of least cost; l_ratio : the likelihood-ratio statistic of
+    τ̂ against τ = 0; p_value : its tail probability (τ = 0 lies on the boundary: ½·χ²₁); delta_bic : BIC(τ̂) −
+    BIC(0), one parameter more; belongs : delta_bic < 0.
+    """
+
+    lags_s: tuple[float, ...]
+    costs: tuple[float, ...]
+    no_lag: AccCalibration
+    best: AccCalibration
+    l_ratio: float
+    p_value: float
+    delta_bic: float
+    belongs: bool
+
+
+def actuator_lag_profile(t_s, gap_m, v_l_mps, v_f_mps, *, lags_s=LAG_GRID_S, **options) -> LagProfile:
+    """The learning-mode fit of one window (:func:`calibrate_window`, ``options``) at each actuator lag of
+    ``lags_s`` (0 among them), and the likelihood's verdict on the lag.
+
+    The replay residuals (gap and speed at the residual stride, m rows, the priors left out) are taken as
+    Gaussian with one free scale, so ``ℓ(τ) = −m/2·(log(2π·cost(τ)/m) + 1)`` maximised over β at each τ is the
+    profile likelihood of τ: ``l_ratio = m·log(cost(0)/cost(τ̂))``, ``ΔBIC = −l_ratio + log m``. The residuals of
+    a trajectory are autocorrelated even at 2 Hz, so the test is optimistic (it says "belongs" too readily);
+    the lag's estimate itself is not affected.
+    """
+    lags = tuple(float(x) for x in lags_s)
+    if 0.0 not in lags:
+        raise ValueError(f"lags_s must include 0 (no lag), got {lags_s!r}")
+    fits = [calibrate_window(t_s, gap_m, v_l_mps, v_f_mps, actuator_lag_s=lag, **options) for lag in lags]
+    costs = tuple(
+        f.data_cost if f.refused is None and f.converged and f.n_residuals > 0 else math.nan for f in fits
+    )
+    no_lag = fits[lags.index(0.0)]
+    if not math.isfinite(costs[lags.index(0.0)]):
+        return LagProfile(lags, costs, no_lag, no_lag, math.nan, math.nan, math.nan, False)
+    k = int(np.nanargmin(costs))
+    best, m = fits[k], no_lag.n_residuals
+    l_ratio = max(m * math.log(costs[lags.index(0.0)] / costs[k]), 0.0)
+    p_value = 0.5 * float(_chi2_1_sf(l_ratio)) if l_ratio > 0.0 else 1.0
+    delta_bic = -l_ratio + math.log(m)
+    return LagProfile(lags, costs, no_lag, best, l_ratio, p_value, delta_bic, bool(delta_bic < 0.0))
+
+
+def _chi2_1_sf(x: float) -> float:
+    """Tail probability of χ² with one degree of freedom."""
+    return math.erfc(math.sqrt(max(x, 0.0) / 2.0))
 
 
 def calibrate_trace(
@@ -715,18 +795,34 @@ def calibrate_trace(
             raise ValueError(f"{name} must be shaped like t_s {t.shape}, got {arr.shape}")
     out: list[AccCalibration] = []
     warm = None
+    for sl in _windows(t, window_s, step_s, dt_s):
+        cal = calibrate_window(t[sl], gap[sl], v_l[sl], v_f[sl], dt_s=dt_s, beta_warm=warm, **options)
+        if cal.refused is None and cal.converged:
+            warm = cal.beta
+        out.append(cal)
+    return out
+
+
+def _windows(t: np.ndarray, window_s: float, step_s: float, dt_s: float):
+    """The slices of ``t`` in the windows [t0 + k·step, t0 + k·step + window) that hold a sample."""
     half = 0.5 * dt_s
     n_windows = math.floor((t[-1] - t[0] + half) / step_s) + 1
     for k in range(n_windows):
         start = t[0] + k * step_s
         lo = int(np.searchsorted(t, start - half))
         hi = int(np.searchsorted(t, start + window_s - half))
-        if hi - lo < 1:
-            continue
-        cal = calibrate_window(
-            t[lo:hi], gap[lo:hi], v_l[lo:hi], v_f[lo:hi], dt_s=dt_s, beta_warm=warm, **options
-        )
-        if cal.refused is None and cal.converged:
-            warm = cal.beta
-        out.append(cal)
-    return out
+        if hi > lo:
+            yield slice(lo, hi)
+
+
+def actuator_lag_trace(t_s, gap_m, v_l_mps, v_f_mps, *, window_s: float = 60.0, step_s: float | None = None,
+                       dt_s: float | None = None, **options) -> list[LagProfile]:  # fmt: skip
+    """:func:`actuator_lag_profile` of each window of :func:`calibrate_trace` (same windows and options)."""
+    t = np.asarray(t_s, dtype=float)
+    step_s = window_s if step_s is None else step_s
+    dt_s = float(np.median(np.diff(t))) if dt_s is None else _check_dt(dt_s)
+    arrays = [np.asarray(a, dtype=float) for a in (gap_m, v_l_mps, v_f_mps)]
+    return [
+        actuator_lag_profile(t[sl], *(a[sl] for a in arrays), dt_s=dt_s, **options)
+        for sl in _windows(t, window_s, step_s, dt_s)
+    ]

@@ -77,6 +77,7 @@ def _objective(
     v_f0,
     a_f0,
     dt_s,
+    lag_keep,
     gap,
     v_f,
     w_s,
@@ -98,7 +99,9 @@ def _objective(
     (m = (n−1)//stride); then one row per active prior, ``priors = (on, mean, sd) for s0, then for T``.
     """
     gains = _unpack(x, fixed, free, scale, log3)
-    _simulate(gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, free, x_sim, v_sim, a_sim, stage, jac_s, jac_v)
+    _simulate(
+        gains, lim, x_l, v_l, a_l, v_f0, a_f0, dt_s, lag_keep, free, x_sim, v_sim, a_sim, stage, jac_s, jac_v
+    )
     n = x_l.shape[0]
     m = (n - 1) // stride
     nf = free.shape[0]
