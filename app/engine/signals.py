@@ -495,7 +495,9 @@ def build_fuel_dataset(
     )
 
 
-def design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg=None) -> pd.DataFrame:
+def design_frame(
+    speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg=None, grade_rad=None
+) -> pd.DataFrame:
     """Per-sample regressors with the thesis's names, for simulated or observed driving.
 
     Parameters
@@ -510,11 +512,14 @@ def design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg
         Engine speed [1/min] → column ``RPM``.
     intake_air_mg : array_like, optional
         Intake air per cylinder per cycle [mg] → column ``IntakeAir``.
+    grade_rad : array_like, optional
+        Road grade [rad] → column ``grade_rad`` (the power-based models' m·g·sin θ).
 
     Returns
     -------
     pandas.DataFrame
-        Columns ``v2`` [(m/s)²/100], ``acc``, ``GasPedal``, ``speed_kmh`` and ``RPM``/``IntakeAir`` when given.
+        Columns ``v2`` [(m/s)²/100], ``acc``, ``GasPedal``, ``speed_kmh`` and ``RPM``/``IntakeAir``/``grade_rad``
+        when given.
     """
     arrays = {
         "speed_mps": speed_mps,
@@ -522,6 +527,7 @@ def design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg
         "gas_pedal_pct": gas_pedal_pct,
         "rpm_rpm": rpm_rpm,
         "intake_air_mg": intake_air_mg,
+        "grade_rad": grade_rad,
     }
     values = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in arrays.items() if v is not None}
     n = len(values["speed_mps"])
@@ -541,4 +547,6 @@ def design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm=None, intake_air_mg
         frame["RPM"] = values["rpm_rpm"]
     if "intake_air_mg" in values:
         frame["IntakeAir"] = values["intake_air_mg"]
+    if "grade_rad" in values:
+        frame["grade_rad"] = values["grade_rad"]
     return frame

@@ -211,6 +211,31 @@ def test_mismatched_car_scores_right_only_after_calibration(calibrated_car):
     assert "provisional" not in raw.minutes[0].to_dict()
 
 
+def _graded(trip: pd.DataFrame, truth, offset: float) -> pd.DataFrame:
+    """``trip`` on a hilly road: grade ``offset`` + 3 % · sin(2π t / 200 s) logged, and the fuel the truth burns
+    there (its power with the grade force m·g·sin θ·v)."""
+    t = np.asarray(trip.index, dtype=float)
+    grade = offset + 0.03 * np.sin(2 * np.pi * t / 200.0)
+    q = truth.rate_mlps(trip["speed_mps"].to_numpy(), trip["acc_mps2"].to_numpy(), grade_rad=grade)
+    return trip.assign(grade_rad=grade, fuel_rate_lps=np.maximum(q, 0.0) / 1000.0)
+
+
+def test_a_logged_grade_is_in_the_replay_as_in_the_fit(calibrated_car):
+    """A trace with a grade column: the calibration fits the power with the grade force, and the replay (and the
+    eco car) must predict with it too; predicted on a flat road, a held-out trip climbing 2 % on average was
+    under-predicted by a third (measured −38.7 % diesel, −28.7 % petrol before the fix)."""
+    name, car, truth, _ = calibrated_car
+    trips = [
+        _graded(traffic.make_trip(road, 600.0, profile=car, fuel_model=truth, rng=np.random.default_rng(seed))[0],
+                truth, offset)
+        for road, seed, offset in (("rural", 21, 0.0), ("highway", 22, -0.01), ("rural", 23, 0.02))
+    ]  # fmt: skip
+    c = cal.calibrate_vehicle(trips[:2], fuel_type=name)
+    r = cal.replay_error(c, trips[2])
+    # measured −0.1 % (diesel) and +0.7 % (petrol), per-minute medians 0.4 and 0.6 %
+    assert abs(r["trip_pct"]) < 3.0 and r["minute_median_abs_pct"] < 5.0, r
+
+
 def test_eco_driver_with_the_drivers_own_acc_parameters_scores_one(calibrated_car):
     _, car, truth, c = calibrated_car
     beta = el.eco_beta_for(1.4, 2.5, k_gap_per_s2=0.15, k_speed_per_s=0.4)

@@ -657,6 +657,7 @@ def replay_error(
             b,
             cylinders=int(profile.cylinders),
             fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+            grade_rad=kin.grade_rad[sl],
         )
     pred[np.asarray(kin.rpm, dtype=float) < ENGINE_RUNNING_MIN_RPM] = 0.0  # engine off (NaN rpm: unknown)
     obs = np.asarray(kin.fuel_rate_lps, dtype=float)

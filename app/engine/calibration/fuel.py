@@ -113,9 +113,12 @@ class CalibratedFuelModel:
     def fixed_effects(self) -> dict[str, float]:
         return dict(zip(self.terms, self.beta, strict=True))
 
-    def rate_mlps(self, speed_mps, acc_mps2, pedal_pct=None, rpm=None, b0_mlps: float = 0.0) -> np.ndarray:
-        """Predicted fuel rate [ml/s] of a driving trace (not clipped)."""
-        f = features_10hz(self.power, speed_mps, acc_mps2, pedal_pct, rpm)
+    def rate_mlps(
+        self, speed_mps, acc_mps2, pedal_pct=None, rpm=None, b0_mlps: float = 0.0, grade_rad=None
+    ) -> np.ndarray:
+        """Predicted fuel rate [ml/s] of a driving trace (not clipped), on a road of ``grade_rad`` [rad] (flat
+        when omitted), as its statistics were taken (``features_10hz`` with the trace's grade)."""
+        f = features_10hz(self.power, speed_mps, acc_mps2, pedal_pct, rpm, grade_rad)
         return design(f, self.terms) @ np.asarray(self.beta, dtype=float) + b0_mlps
 
     def predict(self, data: pd.DataFrame, random_effects: np.ndarray | None = None) -> np.ndarray:
@@ -124,12 +127,14 @@ class CalibratedFuelModel:
         if random_effects is not None and len(self.random_terms):
             b0 = float(np.asarray(random_effects, dtype=float).reshape(-1)[0])
         rpm = data["RPM"].to_numpy(dtype=float) if "RPM" in data.columns else None
+        grade = data["grade_rad"].to_numpy(dtype=float) if "grade_rad" in data.columns else None
         q = self.rate_mlps(
             data["speed_kmh"].to_numpy(dtype=float) / 3.6,
             data["acc"].to_numpy(dtype=float),
             data["GasPedal"].to_numpy(dtype=float),
             rpm,
             b0,
+            grade,
         )
         return np.maximum(q, 0.0) / 1000.0
 

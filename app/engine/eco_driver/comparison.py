@@ -328,6 +328,7 @@ def _vehicle_factor(kin, profile, params, fuel_model, b, sim_idx, pred_obs, conf
         b,
         cylinders=int(profile.cylinders),
         fuel_density_g_per_l=float(profile.fuel_density_g_per_l),
+        grade_rad=kin.grade_rad[idx],
     )
     num = float(np.sum(pred_obs[idx]))
     den = float(np.sum(q))
@@ -513,6 +514,7 @@ def score_minutes(
             b_eco,
             cylinders=cyl,
             fuel_density_g_per_l=rho,
+            grade_rad=kin.grade_rad[idx],
         )
 
     if sim_idx:
@@ -526,6 +528,7 @@ def score_minutes(
             b_eco,
             cylinders=cyl,
             fuel_density_g_per_l=rho,
+            grade_rad=kin.grade_rad[idx],  # the grade its simulation drove on (the same time steps)
         )
 
     factor = _vehicle_factor(kin, profile, params, fuel_model, b_eco, sim_idx, pred_obs, config)

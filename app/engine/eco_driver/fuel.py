@@ -55,6 +55,7 @@ def predict_fuel_rate_lps(
     *,
     cylinders: int,
     fuel_density_g_per_l: float,
+    grade_rad=None,
 ) -> np.ndarray:
     """Fuel rate [l/s] the model predicts for a driving trace (FM clipped at 0, then eq. 34; a model with
     ``response = "fc_lps"`` predicts the rate itself, clipped at 0).
@@ -71,13 +72,15 @@ def predict_fuel_rate_lps(
         Number of cylinders [-].
     fuel_density_g_per_l : float
         Fuel density [g/l].
+    grade_rad : array_like, optional
+        Road grade [rad] the trace was driven on (a power-based model's grade force; 0 when omitted).
     """
     response = getattr(fuel_model, "response", "FM")
     if response not in ("FM", "fc_lps"):
         raise ValueError(
             f"fuel_model.response must be 'FM' [mg/injection] or 'fc_lps' [l/s], got {response!r}"
         )
-    frame = signals.design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm)
+    frame = signals.design_frame(speed_mps, acc_mps2, gas_pedal_pct, rpm_rpm, grade_rad=grade_rad)
     if response == "fc_lps":  # a model of the fuel rate itself (a vehicle calibration): clipped at 0
         return np.maximum(np.asarray(fuel_model.predict(frame, random_effects), dtype=float), 0.0)
     fm = np.asarray(fuel_model.predict(frame, random_effects), dtype=float)
