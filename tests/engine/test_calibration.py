@@ -391,7 +391,11 @@ def test_volvo_replay_on_held_out_time_blocks(volvo):
     # blocks differ by road, not by driving: steady cruising (> 72 km/h, |dv/dt| < 0.1 m/s²) burned 3.3 to 4.5
     # l/100 km from one 5-minute stretch to the next at 86–99 km/h (the grade and the wind, presumably: the log
     # carries neither; the pedal sees the load: model 42 refitted with it has BIC −426 against 675 for the best
-    # speed-only formula, but the simulated car on a flat road has no such pedal)
+    # speed-only formula, but the simulated car on a flat road has no such pedal). Tried (2026-12-18, not kept): the
+    # road's load inferred from the pedal, pedal·T_max(N)·ω scaled to the flat-road power on the training blocks,
+    # as a logged grade (which the fit and the replay now both use): blocks +0.5, −8.5, +6.8, −7.9 % (per-minute
+    # 8.4 %), closer but still one block of four within ±5 %, and a grade made of the driver's own pedal would
+    # also load the eco-driver where the driver pulled
     assert all(abs(e) < 16.0 for e in errors), errors
     assert sum(abs(e) < 5.0 for e in errors) >= 1, errors
     # per-minute median |error|: target 10 % met, measured 8.8 % (15.4 % before)
