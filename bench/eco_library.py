@@ -21,6 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sqlalchemy import select
+
 from app.db import make_engine, make_session_factory, migrate, unit_of_work
 from app.engine import car_following
 from app.engine.eco_library import EcoEntry, EcoLibrary, eco_beta_for
@@ -67,9 +69,9 @@ def main() -> int:
             for n in range(trips):
                 _add_trip(session, fleet_id, vehicle_id, n, args.per_trip)
 
-        def load(session_factory, fleet_id=fleet_id) -> EcoLibrary:
+        def load(session_factory, fleet_id=fleet_id, exclude=None) -> EcoLibrary:
             with session_factory() as session:
-                return svc.load_eco_library(session, fleet_id, "diesel_mpv")
+                return svc.load_eco_library(session, fleet_id, "diesel_mpv", exclude_trip_id=exclude)
 
         load(factory)  # the library kept for this process's engine, as after the previous job
         t_whole, t_kept = [], []
@@ -96,6 +98,31 @@ def main() -> int:
         w, k = min(t_whole), min(t_kept)
         print(f"{trips} trips ({rows} rows): whole load (peer) {1000 * w:.1f} ms CPU, kept + one trip's "
               f"{args.per_trip} new rows {1000 * k:.2f} ms CPU; ratio {k / w:.3f}")  # fmt: skip
+        # a re-score: the library without the trip's own rows, then its rows replaced (the next job's load)
+        t_whole, t_kept = [], []
+        for r in range(args.repeat):
+            with factory() as session:
+                trip_id = session.scalar(select(Trip.id).where(Trip.filename == f"{r}.csv"))
+            fresh = make_session_factory(make_engine(url))
+            with fresh() as session:
+                session.connection()
+            t0 = time.process_time()
+            load(factory, exclude=trip_id)
+            with unit_of_work(factory) as session:  # the re-score's new rows for the trip
+                svc.replace_trip_candidates(session, fleet_id=fleet_id, vehicle_class="diesel_mpv", trip_id=trip_id,
+                                            candidates=[(m, _entry(m + 7)) for m in range(args.per_trip)])  # fmt: skip
+            t1 = time.process_time()
+            load(factory)
+            t2 = time.process_time()
+            load(fresh, exclude=trip_id)  # the peer: nothing kept
+            t3 = time.process_time()
+            fresh.kw["bind"].dispose()
+            t_kept.append((t1 - t0) + (t2 - t1))
+            t_whole.append(t3 - t2)
+        w, k = min(t_whole), min(t_kept)
+        print(f"{trips} trips: a re-score's library (without its own rows) and the next job's after its rows were "
+              f"replaced: kept {1000 * k:.2f} ms CPU (the replacement's own statements included), whole load (peer) "
+              f"{1000 * w:.1f} ms; ratio {k / w:.3f}")  # fmt: skip
     return 0
 
 

@@ -57,6 +57,19 @@ ECO_DT_S = 0.1
 """Control step the eco β are expressed for [s] (10 Hz, the thesis's sensor rate)."""
 
 
+def _accepted(c: EcoEntry) -> bool:
+    """Whether ``with_candidates`` merges candidate ``c``: a learned minute that beat the eco-driver (ratio <
+    1.0), with a plausible time gap and stand-still gap and a trusted law (``car_following.law_flag`` None)."""
+    return (
+        math.isfinite(c.ratio)
+        and c.ratio < 1.0
+        and c.learned
+        and PLAUSIBLE_TIME_GAP_S[0] <= c.time_gap_s <= PLAUSIBLE_TIME_GAP_S[1]
+        and PLAUSIBLE_STANDSTILL_GAP_M[0] <= c.standstill_gap_m <= PLAUSIBLE_STANDSTILL_GAP_M[1]
+        and _law_trusted(tuple(map(float, c.beta)))
+    )
+
+
 @lru_cache(maxsize=65536)
 def _law_trusted(beta: tuple[float, ...]) -> bool:
     """Whether the law of ``beta`` (at ``ECO_DT_S``) is trusted (``car_following.law_flag`` None). Memoised: a
@@ -296,13 +309,7 @@ class EcoLibrary:
         """
         merged: dict[tuple[str, int], EcoEntry] = {(e.source, e.band): e for e in self.entries}
         for c in candidates:
-            if not (math.isfinite(c.ratio) and c.ratio < 1.0 and c.learned):
-                continue
-            if not (PLAUSIBLE_TIME_GAP_S[0] <= c.time_gap_s <= PLAUSIBLE_TIME_GAP_S[1]):
-                continue
-            if not (PLAUSIBLE_STANDSTILL_GAP_M[0] <= c.standstill_gap_m <= PLAUSIBLE_STANDSTILL_GAP_M[1]):
-                continue
-            if not _law_trusted(tuple(map(float, c.beta))):
+            if not _accepted(c):
                 continue
             n_c = max(c.n_minutes, 1)
             key = (c.source, c.band)
@@ -320,6 +327,33 @@ class EcoLibrary:
                 standstill_gap_m=max(standstill_gap_m, 0.0),
                 source=c.source,
                 ratio=(old.ratio * old.n_minutes + c.ratio * n_c) / n,
+                n_minutes=n,
+            )
+        return replace(self, entries=tuple(merged.values()))
+
+    def without_candidates(self, candidates: Iterable[EcoEntry]) -> EcoLibrary:
+        """A new library with ``candidates`` taken out again: the inverse of :meth:`with_candidates` for
+        candidates it merged (the same rule decides which), up to rounding: an entry's minute-weighted means
+        lose their minutes, and an entry left with none is dropped."""
+        merged: dict[tuple[str, int], EcoEntry] = {(e.source, e.band): e for e in self.entries}
+        for c in candidates:
+            old = merged.get((c.source, c.band))
+            if old is None or not _accepted(c):
+                continue
+            n_c = max(c.n_minutes, 1)
+            n = old.n_minutes - n_c
+            if n <= 0:
+                del merged[(c.source, c.band)]
+                continue
+            beta = (np.array(old.beta) * old.n_minutes - np.array(c.beta) * n_c) / n
+            time_gap_s, standstill_gap_m = car_following.implied_equilibrium(beta)
+            merged[(c.source, c.band)] = EcoEntry(
+                beta=tuple(beta),
+                band=c.band,
+                time_gap_s=time_gap_s,
+                standstill_gap_m=max(standstill_gap_m, 0.0),
+                source=c.source,
+                ratio=(old.ratio * old.n_minutes - c.ratio * n_c) / n,
                 n_minutes=n,
             )
         return replace(self, entries=tuple(merged.values()))

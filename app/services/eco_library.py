@@ -57,16 +57,19 @@ def entry_of_row(row) -> EcoEntry:
 
 @dataclass(frozen=True)
 class _Loaded:
-    """A library as loaded, with the signature of the rows it was built from: their count, largest and summed id."""
+    """A library as loaded, with the signature of the rows it was built from (their count, largest and summed id)
+    and each row's entry by id (to take a row out again when it is retired or replaced)."""
 
     count: int
     max_id: int
     id_sum: int
     library: EcoLibrary
+    entries: dict[int, EcoEntry]
 
 
 _LOADED: weakref.WeakKeyDictionary[Any, dict[tuple[int, str], _Loaded]] = weakref.WeakKeyDictionary()
 _LOADED_LOCK = threading.Lock()
+_MAX_ADDED_BY_ID = 500  # more rows added below the kept largest id (restored entries) than this: a whole load
 
 
 def load_eco_library(
@@ -75,11 +78,12 @@ def load_eco_library(
     """The eco library of ``fleet_id`` and ``vehicle_class`` (built-in defaults plus learned entries that are
     not retired).
 
-    Every scoring job needs it and the rows only grow between jobs, so the library is kept per database engine
-    and read again only from the rows added since: one aggregate (count, largest and summed id of the rows in
-    use) tells whether it is unchanged, grown by new rows (merged in with ``with_candidates``, the same merge
-    as a full load) or otherwise changed (a retirement, a re-score's replaced rows: loaded whole). A trip that
-    has rows of its own (a re-score) gets the library without them, loaded whole, as its first scoring had it.
+    Every scoring job needs it and the rows change little between jobs, so the library is kept per database
+    engine and brought up to date from what changed: one aggregate (count, largest and summed id of the rows in
+    use) tells whether it is unchanged; else the ids in use tell which rows came (merged in with
+    ``with_candidates``, the same merge as a whole load) and which went (retired, or replaced by a re-score:
+    taken out with ``without_candidates``). A trip that has rows of its own (a re-score) gets the library
+    without them: its first scoring did not see them either.
     """
     in_use = (
         EcoLibraryEntry.fleet_id == fleet_id,
@@ -95,27 +99,42 @@ def load_eco_library(
             func.coalesce(func.sum(case((own, 1), else_=0)), 0),
         ).where(*in_use)
     ).one()
-    base = EcoLibrary(fleet=str(fleet_id), vehicle_class=vehicle_class)
-    if n_own:
-        own_or_null = EcoLibraryEntry.source_trip_id.is_(None) | ~own
-        return base.with_candidates(entry_of_row(r) for r in _rows(session, *in_use, own_or_null))
+    loaded = _kept(session, fleet_id, vehicle_class, in_use, (count, max_id, id_sum))
+    if n_own:  # a re-score: the trip's own rows taken out again
+        ids = session.scalars(select(EcoLibraryEntry.id).where(*in_use, own))
+        return loaded.library.without_candidates(loaded.entries[i] for i in ids if i in loaded.entries)
+    return loaded.library
+
+
+def _kept(session: Session, fleet_id: int, vehicle_class: str, in_use: tuple, signature: tuple) -> _Loaded:
+    """The library of every row in use, kept for this engine and brought up to date (``signature``: the rows'
+    count, largest and summed id now)."""
     engine = session.get_bind()
     key = (fleet_id, vehicle_class)
     with _LOADED_LOCK:
         loaded = _LOADED.setdefault(engine, {}).get(key)
-    if loaded is not None and (loaded.count, loaded.max_id, loaded.id_sum) == (count, max_id, id_sum):
-        return loaded.library
-    if loaded is not None and count > loaded.count:
-        rows = _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id)
-        if loaded.count + len(rows) == count and loaded.id_sum + sum(r.id for r in rows) == id_sum:
-            library = loaded.library.with_candidates(entry_of_row(r) for r in rows)
-            _remember(engine, key, _Loaded(count, max_id, id_sum, library))
-            return library
+    if loaded is not None and (loaded.count, loaded.max_id, loaded.id_sum) == tuple(signature):
+        return loaded
+    if loaded is not None:
+        now = set(session.scalars(select(EcoLibraryEntry.id).where(*in_use)))
+        gone = [i for i in loaded.entries if i not in now]
+        below = [i for i in now if i <= loaded.max_id and i not in loaded.entries]  # restored entries
+        if len(below) <= _MAX_ADDED_BY_ID:
+            new_rows = _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id)
+            if below:
+                new_rows += _rows(session, *in_use, EcoLibraryEntry.id.in_(below))
+            entries = {i: e for i, e in loaded.entries.items() if i in now}
+            added = {
+                r.id: entry_of_row(r) for r in new_rows
+            }  # in use when read (also if committed after `now`)
+            entries.update(added)
+            library = loaded.library.without_candidates(loaded.entries[i] for i in gone)
+            library = library.with_candidates(added.values())
+            return _remember(engine, key, library, entries)
     rows = _rows(session, *in_use)
-    library = base.with_candidates(entry_of_row(r) for r in rows)
-    ids = [r.id for r in rows]
-    _remember(engine, key, _Loaded(len(ids), max(ids, default=0), sum(ids), library))
-    return library
+    entries = {r.id: entry_of_row(r) for r in rows}
+    base = EcoLibrary(fleet=str(fleet_id), vehicle_class=vehicle_class)
+    return _remember(engine, key, base.with_candidates(entries.values()), entries)
 
 
 def _rows(session: Session, *where) -> list:
@@ -124,9 +143,12 @@ def _rows(session: Session, *where) -> list:
     return list(session.execute(query.where(*where).order_by(EcoLibraryEntry.id)))
 
 
-def _remember(engine, key: tuple[int, str], loaded: _Loaded) -> None:
+def _remember(engine, key: tuple[int, str], library: EcoLibrary, entries: dict[int, EcoEntry]) -> _Loaded:
+    ids = entries.keys()
+    loaded = _Loaded(len(ids), max(ids, default=0), sum(ids), library, entries)
     with _LOADED_LOCK:
         _LOADED.setdefault(engine, {})[key] = loaded
+    return loaded
 
 
 def replace_trip_candidates(

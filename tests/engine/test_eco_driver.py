@@ -113,6 +113,26 @@ def test_with_candidates_merges_by_source_and_band_and_filters():
         out.min_support = 1
 
 
+def test_without_candidates_takes_merged_minutes_out_again():
+    a = [_learned(1, 0.9, 1, 1.5), _learned(1, 0.8, 1, 2.5), _learned(2, 0.7, 2, 2.0)]
+    b = [
+        _learned(1, 0.6, 1, 2.0),
+        _learned(2, 0.95, 2, 1.2),
+        _learned(1, 1.0, 1, 1.5, "x"),
+    ]  # the last: refused
+    both = el.DEFAULT_ECO_LIBRARY.with_candidates(a + b)
+    back = both.without_candidates(b)
+    want = el.DEFAULT_ECO_LIBRARY.with_candidates(a)
+    assert [(e.source, e.band, e.n_minutes) for e in back.entries] == [
+        (e.source, e.band, e.n_minutes) for e in want.entries
+    ]
+    for got, exp in zip(back.entries, want.entries, strict=True):
+        assert_allclose(got.beta, exp.beta, rtol=1e-12)
+        assert_allclose((got.ratio, got.time_gap_s), (exp.ratio, exp.time_gap_s), rtol=1e-12)
+    assert both.without_candidates(a + b).entries == ()  # every minute out: no entry left
+    assert want.without_candidates(b[-1:]) == want  # a refused candidate was never in
+
+
 def test_library_round_trip_and_validation():
     lib = el.DEFAULT_ECO_LIBRARY.with_candidates([_learned(3, 0.9, 4, 2.0)])
     back = el.EcoLibrary.from_dict(lib.to_dict())

@@ -122,11 +122,15 @@ def test_candidates_become_the_fleet_library_and_replace_per_trip(
         assert entry == _entry(2.0, 1, 0.7)
 
 
+def _key(entry: EcoEntry) -> tuple[str, int]:
+    return entry.source, entry.band
+
+
 def test_the_kept_library_equals_a_whole_load_as_rows_arrive_retire_and_are_replaced(
     session_factory, tenant, monkeypatch
 ) -> None:
-    """load_eco_library keeps each library and reads only the rows added since; whatever happened to the rows,
-    it answers what a whole load of them answers."""
+    """load_eco_library keeps each library and reads only the rows that came since, taking out those that went;
+    whatever happened to the rows, it answers what a whole load of them answers."""
     whole_loads = []
     rows = svc._rows
 
@@ -144,9 +148,9 @@ def test_the_kept_library_equals_a_whole_load_as_rows_arrive_retire_and_are_repl
         )
         return fresh.with_candidates(svc.entry_of_row(r) for r in in_use).entries
 
-    def check(session) -> None:
-        got = svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv").entries
-        want = whole(session)
+    def check(session) -> None:  # the same entries (their order only breaks exact ties in select)
+        got = sorted(svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv").entries, key=_key)
+        want = sorted(whole(session), key=_key)
         assert [(e.source, e.band, e.n_minutes) for e in got] == [
             (e.source, e.band, e.n_minutes) for e in want
         ]
@@ -175,8 +179,26 @@ def test_the_kept_library_equals_a_whole_load_as_rows_arrive_retire_and_are_repl
         entry = session.scalars(select(EcoLibraryEntry).where(EcoLibraryEntry.source_trip_id == t2)).first()
         entry.retired_at = utcnow()
         session.flush()
-        check(session)  # a retirement: loaded whole
-        assert whole_loads == [True, False, True]
-        add(session, t1, range(1), "driver:1")  # trip 1 re-scored with fewer candidates
+        check(session)  # a retirement: the row taken out of the kept library
+        entry.retired_at = None
+        session.flush()
+        check(session)  # restored: merged in again
+        add(session, t1, range(1), "driver:1")  # trip 1 re-scored with fewer candidates: rows gone and new
         check(session)
-        assert whole_loads == [True, False, True, True]
+        assert sum(whole_loads) == 1  # the first load only
+        # a re-score of trip 2 is scored without its own rows, as a whole load of the others gives it
+        fresh = svc.EcoLibrary(fleet=str(tenant.fleet_id), vehicle_class="diesel_mpv")
+        others = session.scalars(
+            select(EcoLibraryEntry)
+            .where(EcoLibraryEntry.retired_at.is_(None), EcoLibraryEntry.source_trip_id != t2)
+            .order_by(EcoLibraryEntry.id)
+        )
+        want = fresh.with_candidates(svc.entry_of_row(r) for r in others).entries
+        got = svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv", exclude_trip_id=t2).entries
+        assert sorted((e.source, e.band, e.n_minutes) for e in got) == sorted(
+            (e.source, e.band, e.n_minutes) for e in want
+        )
+        by_key = {(e.source, e.band): e for e in want}
+        for g in got:
+            assert_allclose(g.beta, by_key[(g.source, g.band)].beta, rtol=1e-12)
+        assert sum(whole_loads) == 1
