@@ -109,13 +109,21 @@ def load_eco_library(
 def _kept(session: Session, fleet_id: int, vehicle_class: str, in_use: tuple, signature: tuple) -> _Loaded:
     """The library of every row in use, kept for this engine and brought up to date (``signature``: the rows'
     count, largest and summed id now)."""
+    count, max_id, id_sum = signature
     engine = session.get_bind()
     key = (fleet_id, vehicle_class)
     with _LOADED_LOCK:
         loaded = _LOADED.setdefault(engine, {}).get(key)
-    if loaded is not None and (loaded.count, loaded.max_id, loaded.id_sum) == tuple(signature):
+    if loaded is not None and (loaded.count, loaded.max_id, loaded.id_sum) == (count, max_id, id_sum):
         return loaded
-    if loaded is not None:
+    if loaded is not None and count > loaded.count:  # the common case: rows only came (newer ids)
+        rows = _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id)
+        if loaded.count + len(rows) == count and loaded.id_sum + sum(r.id for r in rows) == id_sum:
+            added = {r.id: entry_of_row(r) for r in rows}
+            return _remember(
+                engine, key, loaded.library.with_candidates(added.values()), {**loaded.entries, **added}
+            )
+    if loaded is not None:  # rows went too (retired, replaced): the ids in use say which
         now = set(session.scalars(select(EcoLibraryEntry.id).where(*in_use)))
         gone = [i for i in loaded.entries if i not in now]
         below = [i for i in now if i <= loaded.max_id and i not in loaded.entries]  # restored entries
