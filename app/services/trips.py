@@ -10,7 +10,6 @@ is queued in the same transaction as the trip.
 from __future__ import annotations
 
 import hashlib
-import io
 import math
 import time
 from collections.abc import Sequence
@@ -85,10 +84,12 @@ class Storage:
         path = self.trace_path(trip.id)
         name = f"{self.trace_dir.name}/{path.name}"
         data = read_verified(path, trip.trace_sha256, what=f"trace of trip {trip.id}", name=name)
+        # the frame pandas.read_parquet gives, from the file's reader (its dataset layer took a third longer)
+        parquet = pq.ParquetFile(pa.BufferReader(data))
         if columns is not None:
-            present = set(pq.read_schema(io.BytesIO(data)).names)
+            present = set(parquet.schema_arrow.names)
             columns = [c for c in columns if c in present]
-        return pd.read_parquet(io.BytesIO(data), columns=columns)
+        return parquet.read(columns=columns, use_pandas_metadata=True).to_pandas()
 
     def eco_path(self, trip_id: int) -> Path:
         """The eco-driver's simulated trajectory the scoring job stores beside the trace

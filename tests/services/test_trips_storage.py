@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -14,6 +15,7 @@ from app.blobstore import BlobStore
 from app.ingest import read_trace
 from app.models import Vehicle
 from app.services import trips
+from tests.samples import SAMPLES
 
 
 def _frame() -> pd.DataFrame:
@@ -49,6 +51,27 @@ def test_parquet_bytes_are_the_bytes_pandas_writes(frame) -> None:
     back = pd.read_parquet(io.BytesIO(data))
     pd.testing.assert_frame_equal(back, frame)
     assert list(back.dtypes.astype(str)) == list(frame.dtypes.astype(str))
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        _frame(),
+        read_trace(SAMPLES / "carscanner-volvo-v40/2019-03-22 07-20-09.csv").data,
+        read_trace(
+            SAMPLES / "openacc-zalazone/dynamic_part8.csv", format="openacc", options={"follower": 3}
+        ).data,
+    ],
+    ids=["synthetic", "car-scanner", "openacc"],
+)
+@pytest.mark.parametrize("columns", [None, ["rpm", "speed_mps", "no_such_column"]])
+def test_a_stored_trace_reads_back_as_pandas_reads_the_file(frame, columns, tmp_path) -> None:
+    storage = trips.Storage(blobs=BlobStore(tmp_path / "blobs"), trace_dir=tmp_path / "traces")
+    storage.trace_dir.mkdir(parents=True)
+    trip = SimpleNamespace(id=7, trace_sha256=storage.write_trace(7, frame))
+    got = storage.read_trace(trip, columns=columns)
+    present = None if columns is None else [c for c in columns if c in frame.columns]
+    pd.testing.assert_frame_equal(got, pd.read_parquet(storage.trace_path(7), columns=present))
 
 
 def test_put_with_the_callers_digest_stores_at_that_address(tmp_path) -> None:
