@@ -116,28 +116,25 @@ def _kept(session: Session, fleet_id: int, vehicle_class: str, in_use: tuple, si
         loaded = _LOADED.setdefault(engine, {}).get(key)
     if loaded is not None and (loaded.count, loaded.max_id, loaded.id_sum) == (count, max_id, id_sum):
         return loaded
-    if loaded is not None and count > loaded.count:  # the common case: rows only came (newer ids)
-        rows = _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id)
-        if loaded.count + len(rows) == count and loaded.id_sum + sum(r.id for r in rows) == id_sum:
-            added = {r.id: entry_of_row(r) for r in rows}
-            return _remember(
-                engine, key, loaded.library.with_candidates(added.values()), {**loaded.entries, **added}
-            )
-    if loaded is not None:  # rows went too (retired, replaced): the ids in use say which
+    if loaded is not None:
+        new_rows = (
+            _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id) if max_id > loaded.max_id else []
+        )
+        added = {r.id: entry_of_row(r) for r in new_rows}  # in use when read
+        if loaded.count + len(added) == count and loaded.id_sum + sum(added) == id_sum:  # rows only came
+            library = loaded.library.with_candidates(added.values())
+            return _remember(engine, key, library, {**loaded.entries, **added})
+        # rows went too (retired, replaced by a re-score): the ids in use say which
         now = set(session.scalars(select(EcoLibraryEntry.id).where(*in_use)))
-        gone = [i for i in loaded.entries if i not in now]
         below = [i for i in now if i <= loaded.max_id and i not in loaded.entries]  # restored entries
         if len(below) <= _MAX_ADDED_BY_ID:
-            new_rows = _rows(session, *in_use, EcoLibraryEntry.id > loaded.max_id)
             if below:
-                new_rows += _rows(session, *in_use, EcoLibraryEntry.id.in_(below))
-            entries = {i: e for i, e in loaded.entries.items() if i in now}
-            added = {
-                r.id: entry_of_row(r) for r in new_rows
-            }  # in use when read (also if committed after `now`)
-            entries.update(added)
-            library = loaded.library.without_candidates(loaded.entries[i] for i in gone)
-            library = library.with_candidates(added.values())
+                added.update(
+                    (r.id, entry_of_row(r)) for r in _rows(session, *in_use, EcoLibraryEntry.id.in_(below))
+                )
+            gone = [e for i, e in loaded.entries.items() if i not in now]
+            library = loaded.library.without_candidates(gone).with_candidates(added.values())
+            entries = {i: e for i, e in loaded.entries.items() if i in now} | added
             return _remember(engine, key, library, entries)
     rows = _rows(session, *in_use)
     entries = {r.id: entry_of_row(r) for r in rows}

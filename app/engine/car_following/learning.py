@@ -776,6 +776,20 @@ def calibrate_trace(
     options : passed to :func:`calibrate_window`; each window also tries the previous converged window's β as
         a start.
     """
+    t, gap, v_l, v_f, step_s, dt_s = _trace_windows(t_s, gap_m, v_l_mps, v_f_mps, window_s, step_s, dt_s)
+    out: list[AccCalibration] = []
+    warm = None
+    for sl in _windows(t, window_s, step_s, dt_s):
+        cal = calibrate_window(t[sl], gap[sl], v_l[sl], v_f[sl], dt_s=dt_s, beta_warm=warm, **options)
+        if cal.refused is None and cal.converged:
+            warm = cal.beta
+        out.append(cal)
+    return out
+
+
+def _trace_windows(t_s, gap_m, v_l_mps, v_f_mps, window_s, step_s, dt_s):
+    """The checked arrays and steps of a trace split into windows (:func:`calibrate_trace`'s rules):
+    (t, gap, v_l, v_f, step_s, dt_s)."""
     t = np.asarray(t_s, dtype=float)
     if t.ndim != 1 or t.size < 2:
         raise ValueError(f"t_s must be a 1-D array of at least 2 samples, got shape {t.shape}")
@@ -793,14 +807,7 @@ def calibrate_trace(
     for name, arr in (("gap_m", gap), ("v_l_mps", v_l), ("v_f_mps", v_f)):
         if arr.shape != t.shape:
             raise ValueError(f"{name} must be shaped like t_s {t.shape}, got {arr.shape}")
-    out: list[AccCalibration] = []
-    warm = None
-    for sl in _windows(t, window_s, step_s, dt_s):
-        cal = calibrate_window(t[sl], gap[sl], v_l[sl], v_f[sl], dt_s=dt_s, beta_warm=warm, **options)
-        if cal.refused is None and cal.converged:
-            warm = cal.beta
-        out.append(cal)
-    return out
+    return t, gap, v_l, v_f, step_s, dt_s
 
 
 def _windows(t: np.ndarray, window_s: float, step_s: float, dt_s: float):
@@ -818,11 +825,8 @@ def _windows(t: np.ndarray, window_s: float, step_s: float, dt_s: float):
 def actuator_lag_trace(t_s, gap_m, v_l_mps, v_f_mps, *, window_s: float = 60.0, step_s: float | None = None,
                        dt_s: float | None = None, **options) -> list[LagProfile]:  # fmt: skip
     """:func:`actuator_lag_profile` of each window of :func:`calibrate_trace` (same windows and options)."""
-    t = np.asarray(t_s, dtype=float)
-    step_s = window_s if step_s is None else step_s
-    dt_s = float(np.median(np.diff(t))) if dt_s is None else _check_dt(dt_s)
-    arrays = [np.asarray(a, dtype=float) for a in (gap_m, v_l_mps, v_f_mps)]
+    t, gap, v_l, v_f, step_s, dt_s = _trace_windows(t_s, gap_m, v_l_mps, v_f_mps, window_s, step_s, dt_s)
     return [
-        actuator_lag_profile(t[sl], *(a[sl] for a in arrays), dt_s=dt_s, **options)
+        actuator_lag_profile(t[sl], gap[sl], v_l[sl], v_f[sl], dt_s=dt_s, **options)
         for sl in _windows(t, window_s, step_s, dt_s)
     ]
