@@ -459,8 +459,9 @@ def test_the_fleet_ranking_exports_as_xlsx_from_the_page(fleet, live_server, tmp
         finally:
             b.close()
     b.assert_clean()
-    sheet = load_workbook(path, read_only=True).active
-    header, *rows = [list(r) for r in sheet.iter_rows(values_only=True)]
+    book = load_workbook(path, read_only=True)  # read-only keeps the file open until close()
+    header, *rows = [list(r) for r in book.active.iter_rows(values_only=True)]
+    book.close()
     assert download.suggested_filename == "ecoleaf-drivers.xlsx"
     assert header[:4] == ["rank", "driver_id", "driver", "trips"]
     assert [(r[0], r[1], r[2]) for r in rows] == [
