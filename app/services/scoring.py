@@ -404,7 +404,8 @@ def score_stored_trip(
     session.flush()
     if settings is not None:
         vehicle_calibration_service.enqueue_if_due(session, trip, settings)
-    write_eco_trajectory(storage, trip.id, result.eco)  # the dashboard's eco overlay, beside the trace
+    # the dashboard's eco overlay beside the trace, and the trip page's binned view of both
+    write_eco_trajectory(storage, trip, car.profile, trace_df, result.eco)
     return result
 
 

@@ -16,11 +16,20 @@ long trip stays a few thousand points. Observed columns (SI units, as in the tra
 scored before the trajectory was stored (re-score it). Only the trace's columns these need are decoded
 (:data:`TRACE_COLUMNS`), and the bins are sums and counts of the samples (``numpy.bincount``), the values
 pandas' groupby mean gives.
+
+The trip page plots the trajectory at its default bin width, so the scoring job stores that too, binned,
+``<data_dir>/traces/<trip_id>.view.parquet`` (:func:`write_trip_view`: the observed and the eco columns above,
+float64, tagged with the trace's SHA-256 and the bin width), and :func:`load_trip_trajectory` answers a request at
+the default width from it: a page view then reads a 3,600-row file instead of decoding and checking the whole
+trace and the 0.1 s eco trajectory (a third of a one-hour trip page's CPU). The view is derived data, replaced and
+removed with the eco trajectory; one that is damaged (its pages' CRC-32), from another format or another trace is
+not used: the trajectory is computed from the files, as for any other bin width.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import logging
 import math
 from collections.abc import Sequence
@@ -100,11 +109,97 @@ def eco_trajectory_bytes(eco: EcoTrajectory) -> bytes:
     return buffer.getvalue()
 
 
-def write_eco_trajectory(storage: Storage, trip_id: int, eco: EcoTrajectory) -> None:
-    """Store the eco-driver's trajectory of trip ``trip_id`` (durably: temporary file, fsync, rename)."""
-    what = f"trip {trip_id}'s eco-driver trajectory"
+def _eco_arrays(eco: EcoTrajectory) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The clock and :data:`ECO_COLUMNS` of ``eco`` as the stored file gives them back (float32 values)."""
+    columns = {name: np.asarray(getattr(eco, name), dtype=np.float32).astype(float) for name in ECO_COLUMNS}
+    return np.asarray(eco.t_s, dtype=float), columns
+
+
+def write_eco_trajectory(
+    storage: Storage, trip: Trip, profile_name: str, trace: pd.DataFrame, eco: EcoTrajectory
+) -> None:
+    """Store the eco-driver's trajectory of ``trip`` (durably: temporary file, fsync, rename), and the trip
+    page's view of it beside ``trace`` (the trip's canonical trace, as scored; ``profile_name`` its vehicle's
+    profile): :func:`write_trip_view`."""
+    what = f"trip {trip.id}'s eco-driver trajectory"
     data = eco_trajectory_bytes(eco)
-    write_durably(storage.eco_path(trip_id), lambda fh: fh.write(data), what=what, store="trace store")
+    write_durably(storage.eco_path(trip.id), lambda fh: fh.write(data), what=what, store="trace store")
+    write_trip_view(storage, trip, profile_name, trace, _eco_arrays(eco))
+
+
+VIEW_FORMAT = 1
+"""The stored view's layout (:func:`view_bytes`); a view of another is not read."""
+
+_VIEW_KEY = b"ecoleaf.view"
+
+
+def view_bytes(view: Trajectory, trace_sha256: str | None) -> bytes:
+    """The stored view of ``view`` (a :class:`Trajectory`): ``t_s`` and a float64 column per signal, named
+    ``observed.<name>`` and ``eco.<name>``, with the format, the trip, the bin width and the SHA-256 of the
+    trace it was binned from in the schema's metadata (``ecoleaf.view``, JSON)."""
+    columns = {"t_s": view.t_s} | {f"observed.{k}": v for k, v in view.observed.items()}
+    columns |= {f"eco.{k}": v for k, v in (view.eco or {}).items()}
+    tag = {
+        "format": VIEW_FORMAT,
+        "trip_id": view.trip_id,
+        "step_s": view.step_s,
+        "trace_sha256": trace_sha256,
+    }
+    table = pa.table({k: np.asarray(v, dtype=float) for k, v in columns.items()})
+    table = table.replace_schema_metadata({_VIEW_KEY: json.dumps(tag).encode()})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, **PARQUET_OPTIONS)
+    return sink.getvalue().to_pybytes()
+
+
+def write_trip_view(
+    storage: Storage,
+    trip: Trip,
+    profile_name: str,
+    trace: pd.DataFrame,
+    eco: tuple[np.ndarray, dict[str, np.ndarray]] | None,
+) -> None:
+    """Store the trip page's trajectory of ``trip``: ``trace`` and ``eco`` (its clock and columns) binned at
+    :func:`auto_step_s` (module docstring; durably)."""
+    view = _binned_trajectory(trip, trace, profile_name, None, eco, _no_eco_note(trip))
+    data = view_bytes(view, trip.trace_sha256)
+    what = f"trip {trip.id}'s trajectory view"
+    write_durably(storage.view_path(trip.id), lambda fh: fh.write(data), what=what, store="trace store")
+
+
+def _stored_view(storage: Storage, trip: Trip, eco_columns: Sequence[str]) -> Trajectory | None:
+    """The stored view of ``trip`` with ``eco_columns`` (module docstring), None when there is none or it
+    cannot be used (another format or trace, a damaged file: logged)."""
+    path = storage.view_path(trip.id)
+    try:
+        with pq.ParquetFile(path, page_checksum_verification=True) as parquet:
+            tag = json.loads((parquet.schema_arrow.metadata or {}).get(_VIEW_KEY, b"{}"))
+            if (tag.get("format"), tag.get("trip_id"), tag.get("trace_sha256")) != (
+                VIEW_FORMAT,
+                trip.id,
+                trip.trace_sha256,
+            ):
+                return None
+            names = parquet.schema_arrow.names
+            wanted = [n for n in names if n == "t_s" or n.startswith("observed.")]
+            eco_names = [f"eco.{c}" for c in eco_columns]
+            has_eco = any(n.startswith("eco.") for n in names)
+            if has_eco and not set(eco_names) <= set(names):
+                return None
+            table = parquet.read(columns=wanted + (eco_names if has_eco else []))
+    except FileNotFoundError:
+        return None
+    except (OSError, pa.ArrowException, ValueError) as exc:  # CRC mismatch, broken footer or tag
+        log.warning(
+            "trip %s: the stored trajectory view is damaged (%s); computed from the files", trip.id, exc
+        )
+        return None
+    values = {name: table.column(name).to_numpy() for name in table.column_names}
+    t_s = values.pop("t_s")
+    observed = {n.removeprefix("observed."): v for n, v in values.items() if n.startswith("observed.")}
+    eco = {c: values[f"eco.{c}"] for c in eco_columns} if has_eco else None
+    note = None if has_eco else _no_eco_note(trip)
+    return Trajectory(trip.id, float(tag["step_s"]), t_s, observed, eco, note)
 
 
 class DamagedTrajectory(Exception):
@@ -230,6 +325,34 @@ def _binned(t_s: np.ndarray, columns: dict[str, np.ndarray], step_s: float, n_bi
     return out
 
 
+def _no_eco_note(trip: Trip) -> str:
+    if trip.status == "scored":
+        return "this trip was scored before the eco-driver's trajectory was stored; re-score it to see it"
+    return f"the trip is {trip.status}: the eco-driver is simulated when it is scored"
+
+
+def _binned_trajectory(
+    trip: Trip,
+    trace: pd.DataFrame,
+    profile_name: str,
+    step_s: float | None,
+    eco: tuple[np.ndarray, dict[str, np.ndarray]] | None,
+    eco_note: str | None,
+) -> Trajectory:
+    """``trace``'s observed signals and ``eco`` (a clock and its columns, or None: ``eco_note`` says why)
+    binned at ``step_s`` (default :func:`auto_step_s` of the trace's duration)."""
+    t_obs = trace.index.to_numpy(dtype=float)
+    duration_s = float(t_obs[-1]) if t_obs.size else 0.0
+    step_s = auto_step_s(duration_s) if step_s is None else float(step_s)
+    if not (math.isfinite(step_s) and step_s > 0):
+        raise ValueError(f"step_s must be a positive number of seconds, got {step_s!r}")
+    n_bins = math.floor(duration_s / step_s) + 1
+    observed = _binned(t_obs, observed_signals(trace, profile_name), step_s, n_bins)
+    binned_eco = None if eco is None else _binned(*eco, step_s, n_bins)
+    t_s = np.arange(n_bins, dtype=float) * step_s
+    return Trajectory(trip.id, step_s, t_s, observed, binned_eco, None if eco is not None else eco_note)
+
+
 def trip_trajectory(
     storage: Storage,
     trip: Trip,
@@ -247,30 +370,18 @@ def trip_trajectory(
     eco_columns : sequence of str, optional
         The eco signals wanted (of :data:`ECO_COLUMNS`; default all): only these are read and binned.
     """
-    t_obs = trace.index.to_numpy(dtype=float)
-    duration_s = float(t_obs[-1]) if t_obs.size else 0.0
-    step_s = auto_step_s(duration_s) if step_s is None else float(step_s)
-    if not (math.isfinite(step_s) and step_s > 0):
-        raise ValueError(f"step_s must be a positive number of seconds, got {step_s!r}")
-    n_bins = math.floor(duration_s / step_s) + 1
-    observed = _binned(t_obs, observed_signals(trace, vehicle.profile), step_s, n_bins)
     eco = note = None
     try:
-        stored = _eco_signals(storage, trip.id, eco_columns)
+        eco = _eco_signals(storage, trip.id, eco_columns)
     except DamagedTrajectory as exc:  # the observed signals are still shown, and why the eco ones are not
         log.error(
             "trip %s: the stored eco-driver trajectory is damaged (%s); re-score the trip", trip.id, exc
         )
         note = "the stored eco-driver trajectory is damaged; re-score the trip to rebuild it"
     else:
-        if stored is not None:
-            eco = _binned(*stored, step_s, n_bins)
-        elif trip.status == "scored":
-            note = "this trip was scored before the eco-driver's trajectory was stored; re-score it to see it"
-        else:
-            note = f"the trip is {trip.status}: the eco-driver is simulated when it is scored"
-    t_s = np.arange(n_bins, dtype=float) * step_s
-    return Trajectory(trip.id, step_s, t_s, observed, eco, note)
+        if eco is None:
+            note = _no_eco_note(trip)
+    return _binned_trajectory(trip, trace, vehicle.profile, step_s, eco, note)
 
 
 def load_trip_trajectory(
@@ -282,7 +393,7 @@ def load_trip_trajectory(
 ) -> Trajectory:
     """:func:`trip_trajectory` of a stored trip (load it with ``trips.get_trip`` for the caller): its canonical
     trace as the scoring job reads it (the Parquet file, only the columns of :data:`TRACE_COLUMNS`, else the
-    raw upload parsed again).
+    raw upload parsed again). At the default bin width, the stored view when it can be used (module docstring).
 
     Raises
     ------
@@ -291,6 +402,8 @@ def load_trip_trajectory(
     """
     from app.services.scoring import ScoringError, read_stored_trace  # scoring writes the eco trajectory
 
+    if step_s is None and (view := _stored_view(storage, trip, eco_columns)) is not None:
+        return view
     vehicle = session.get(Vehicle, trip.vehicle_id)
     options = partial(upload_options, session, vehicle)  # called only when the raw upload is read again
     try:

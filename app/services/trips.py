@@ -96,6 +96,15 @@ class Storage:
         (:mod:`app.services.trajectories`); removed with the trip."""
         return self.trace_dir / f"{trip_id}.eco.parquet"
 
+    def view_path(self, trip_id: int) -> Path:
+        """The trip page's binned trajectory the scoring job stores with the eco trajectory
+        (:func:`app.services.trajectories.write_trip_view`); removed with the trip."""
+        return self.trace_dir / f"{trip_id}.view.parquet"
+
+    def trip_files(self, trip_id: int) -> tuple[Path, Path, Path]:
+        """The files of the trace store that belong to trip ``trip_id``: trace, eco trajectory and view."""
+        return self.trace_path(trip_id), self.eco_path(trip_id), self.view_path(trip_id)
+
 
 @dataclass(frozen=True)
 class UploadResult:
@@ -299,7 +308,7 @@ def delete_trip(session: Session, storage: Storage, principal: Principal, trip_i
     from app.services.fuel_models import remove_trip_stats
 
     trip = get_trip(session, principal, trip_id)
-    sha256, trace_path, eco_path = trip.blob_sha256, storage.trace_path(trip.id), storage.eco_path(trip.id)
+    sha256, files = trip.blob_sha256, storage.trip_files(trip.id)
     blobs = {
         sha256,
         *session.scalars(select(PemsValidation.pems_sha256).where(PemsValidation.trip_id == trip.id)),
@@ -311,8 +320,8 @@ def delete_trip(session: Session, storage: Storage, principal: Principal, trip_i
     unused = [sha for sha in sorted(blobs - {None}) if not blob_referenced(session, sha)]
 
     def remove_files() -> None:
-        trace_path.unlink(missing_ok=True)
-        eco_path.unlink(missing_ok=True)
+        for path in files:
+            path.unlink(missing_ok=True)
         for sha in unused:
             storage.blobs.delete(sha)
 
@@ -353,9 +362,9 @@ def _blob_sha256(path: Path, root: Path) -> str | None:
 
 
 def _trace_trip_id(path: Path) -> int | None:
-    """The trip id of a trace file ``<trip_id>.parquet`` or of its eco trajectory ``<trip_id>.eco.parquet``,
-    None for any other name."""
-    stem = path.name.removesuffix(".parquet").removesuffix(".eco")
+    """The trip id of a trace file ``<trip_id>.parquet``, of its eco trajectory ``<trip_id>.eco.parquet`` or of
+    its view ``<trip_id>.view.parquet`` (:meth:`Storage.trip_files`), None for any other name."""
+    stem = path.name.removesuffix(".parquet").removesuffix(".eco").removesuffix(".view")
     return int(stem) if path.suffix == ".parquet" and stem.isdigit() and stem.isascii() else None
 
 
@@ -375,7 +384,7 @@ def find_orphan_files(
 
     A blob is an orphan when no trip of any fleet has its SHA-256 and no PEMS validation its export's
     (blobs are content-addressed and shared across fleets); a trace ``<trip_id>.parquet`` (and the eco
-    trajectory ``<trip_id>.eco.parquet``) when no trip has that id; a ``.tmp-*`` file in either store is
+    trajectory and view beside it) when no trip has that id; a ``.tmp-*`` file in either store is
     what a crash inside a durable write leaves. Files younger than the grace period are never listed, so
     uploads in flight (blob written, trip not yet committed) are safe. Files named otherwise are not the
     stores' and are left alone.

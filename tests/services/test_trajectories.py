@@ -79,8 +79,8 @@ def test_a_damaged_eco_trajectory_is_reported_not_plotted(session_factory, stora
         0x55  # one byte of a data page: snappy still decodes, only the page's CRC-32 differs
     )
     path.write_bytes(bytes(data))
-    with session_factory() as session:
-        view = trajectories.load_trip_trajectory(session, storage, session.get(Trip, trip_id))
+    with session_factory() as session:  # a bin width of its own: computed from the files, not the stored view
+        view = trajectories.load_trip_trajectory(session, storage, session.get(Trip, trip_id), step_s=1.0)
     assert view.eco is None and "damaged" in view.eco_note and "re-score" in view.eco_note
     assert np.nanmax(view.observed["speed_mps"]) > 5.0  # the observed signals are still there
     assert any("damaged" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
@@ -95,19 +95,23 @@ def test_the_eco_trajectory_goes_with_its_trip_and_only_then(session_factory, st
     trip_id = _scored(session_factory, storage, tenant, trip_csv)
     eco = storage.eco_path(trip_id)
     old = time.time() - 2 * HOUR_S
-    for path in (eco, storage.trace_path(trip_id)):
+    own = storage.trip_files(trip_id)
+    for path in own:
         os.utime(path, (old, old))
-    stray = storage.trace_dir / "9999.eco.parquet"  # the eco file of a trip that no longer exists
-    stray.write_bytes(b"x")
-    os.utime(stray, (old, old))
+    strays = [storage.trace_dir / f"9999.{kind}parquet" for kind in ("eco.", "view.")]  # of a trip now gone
+    for stray in strays:
+        stray.write_bytes(b"x")
+        os.utime(stray, (old, old))
     with session_factory() as session:
         found = trips.find_orphan_files(session, storage, HOUR_S)
-    assert [(f.path, f.kind) for f in found.files] == [(stray, "trace")]  # the scored trip's own are kept
+    assert [(f.path, f.kind) for f in found.files] == [
+        (s, "trace") for s in strays
+    ]  # the trip's own are kept
 
     admin = Principal(kind="user", fleet_id=tenant.fleet_id, token_id=None, role="admin")
     with unit_of_work(session_factory) as session:
         trips.delete_trip(session, storage, admin, trip_id)
-    assert not eco.exists() and not storage.trace_path(trip_id).exists()
+    assert eco in own and not any(path.exists() for path in own)
 
 
 def _groupby_mean(t_s: np.ndarray, columns: dict, step_s: float, n_bins: int) -> dict:
@@ -187,14 +191,73 @@ def test_the_plots_decode_only_their_columns_of_a_checked_trace(session_factory,
         path.write_bytes(bytes(data))
         with pytest.raises(CorruptFile):
             storage.read_trace(trip, ["speed_mps"])
-        with pytest.raises(CorruptFile):
-            trajectories.load_trip_trajectory(session, storage, trip)
+        with pytest.raises(CorruptFile):  # a bin width of its own reads the trace
+            trajectories.load_trip_trajectory(session, storage, trip, step_s=full.step_s)
 
         path.unlink()  # no trace any more: the raw upload is read again, with the vehicle's options
-        again = trajectories.load_trip_trajectory(session, storage, trip)
+        again = trajectories.load_trip_trajectory(session, storage, trip, step_s=full.step_s)
         assert list(again.observed) == list(full.observed)
         for name in full.observed:
             np.testing.assert_allclose(again.observed[name], full.observed[name], rtol=1e-6, equal_nan=True)
+
+
+def test_the_trip_pages_view_is_the_trajectory_computed_from_the_files(
+    session_factory, storage, tenant, trip_csv
+):
+    trip_id = _scored(session_factory, storage, tenant, trip_csv)
+    path = storage.view_path(trip_id)
+    assert path.name == f"{trip_id}.view.parquet" and path.exists()
+    with session_factory() as session:
+        trip = session.get(Trip, trip_id)
+        stored = trajectories.load_trip_trajectory(session, storage, trip)
+        step_s = trajectories.auto_step_s(float(storage.read_trace(trip).index[-1]))
+        computed = trajectories.load_trip_trajectory(session, storage, trip, step_s=step_s)
+        assert stored.step_s == computed.step_s == step_s and stored.eco_note is computed.eco_note is None
+        np.testing.assert_array_equal(stored.t_s, computed.t_s)
+        assert list(stored.observed) == list(computed.observed) and list(stored.eco) == list(computed.eco)
+        for name in computed.observed:  # binned in the job from the trace in memory: the same numbers
+            np.testing.assert_allclose(
+                stored.observed[name], computed.observed[name], rtol=1e-12, equal_nan=True
+            )
+        for name in computed.eco:  # and from the eco-driver's arrays as rounded into the stored float32 file
+            np.testing.assert_allclose(stored.eco[name], computed.eco[name], rtol=1e-12, equal_nan=True)
+        some = trajectories.load_trip_trajectory(session, storage, trip, eco_columns=("rpm",))
+        assert list(some.eco) == ["rpm"]
+        np.testing.assert_array_equal(some.eco["rpm"], stored.eco["rpm"])
+
+        storage.trace_path(
+            trip_id
+        ).unlink()  # the page no longer needs the trace (nor the raw upload's parse)
+        storage.blobs.delete(trip.blob_sha256)
+        assert (
+            trajectories.load_trip_trajectory(session, storage, trip).observed.keys()
+            == stored.observed.keys()
+        )
+        with pytest.raises(trips.NotFound):  # any other bin width does
+            trajectories.load_trip_trajectory(session, storage, trip, step_s=2.0)
+
+        trip.trace_sha256 = "0" * 64  # a view binned from another trace is not used
+        with pytest.raises(trips.NotFound):
+            trajectories.load_trip_trajectory(session, storage, trip)
+
+
+def test_a_damaged_view_is_not_used(session_factory, storage, tenant, trip_csv, caplog):
+    trip_id = _scored(session_factory, storage, tenant, trip_csv)
+    path = storage.view_path(trip_id)
+    good = path.read_bytes()
+    for damage in (lambda b: b[: len(b) // 2], lambda b: b[:200] + bytes([b[200] ^ 0x55]) + b[201:]):
+        path.write_bytes(damage(good))  # cut short (no footer), or one byte of the first data page changed
+        caplog.clear()
+        with session_factory() as session:
+            trip = session.get(Trip, trip_id)
+            got = trajectories.load_trip_trajectory(session, storage, trip)
+            path.write_bytes(good)
+            expected = trajectories.load_trip_trajectory(session, storage, trip)
+        assert any("view is damaged" in r.getMessage() for r in caplog.records)
+        for name in expected.observed:  # computed from the files instead
+            np.testing.assert_allclose(
+                got.observed[name], expected.observed[name], rtol=1e-12, equal_nan=True
+            )
 
 
 def test_eco_trajectory_file_is_the_frame_pandas_writes():
