@@ -7,10 +7,13 @@ lifespan), never at import time. Services only ``flush()``; the caller owning th
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
+import orjson
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
@@ -48,19 +51,32 @@ def _sqlite_savepoint(connection, _name) -> None:
         dbapi_connection.execute("BEGIN")
 
 
+def json_loads(text: str | bytes) -> Any:
+    """A JSON column's value: orjson's parse (a trip list's JSON columns took a quarter of its CPU through the
+    standard library's), or the standard library's for what only it reads: the NaN and Infinity that
+    ``json.dumps`` writes. (orjson gives an integer past 64 bits as a float; the columns hold none.)"""
+    try:
+        return orjson.loads(text)
+    except orjson.JSONDecodeError:
+        return json.loads(text)
+
+
 def make_engine(url: str) -> Engine:
-    """Create an engine for ``url``; for a SQLite file, create its folder and enable WAL."""
+    """Create an engine for ``url``; for a SQLite file, create its folder and enable WAL. JSON columns are
+    read with :func:`json_loads` (written as SQLAlchemy does, with ``json.dumps``)."""
     parsed = make_url(url)
     if parsed.get_backend_name() == "sqlite":
         if parsed.database and parsed.database != ":memory:":
             Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 10})
+        engine = create_engine(
+            url, connect_args={"check_same_thread": False, "timeout": 10}, json_deserializer=json_loads
+        )
         event.listen(engine, "connect", _sqlite_pragmas)
         event.listen(engine, "savepoint", _sqlite_savepoint)
         return engine
     # pre-ping: a connection the server dropped (a restart, an outage) is replaced at checkout, not handed out
     connect_args = {} if "connect_timeout" in parsed.query else {"connect_timeout": CONNECT_TIMEOUT_S}
-    return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
+    return create_engine(url, pool_pre_ping=True, connect_args=connect_args, json_deserializer=json_loads)
 
 
 def psycopg_conninfo(url) -> str:

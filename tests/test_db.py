@@ -44,3 +44,44 @@ def test_a_savepoint_that_opens_the_transaction_is_rolled_back_with_it(database_
             assert check.scalar(select(func.count()).select_from(Fleet)) == 0
     finally:
         engine.dispose()
+
+
+def test_json_columns_read_back_what_was_written(database_url, monkeypatch) -> None:
+    """JSON columns are parsed with orjson; the NaN and Infinity ``json.dumps`` writes (on SQLite), which only
+    the standard library reads, still come back; both databases go through the same parser."""
+    import math
+
+    import app.db
+    from app.db import json_loads
+    from app.models import Fleet, Trip, Vehicle
+
+    assert json_loads('{"a": [1, 2.5, null, "é"]}') == {"a": [1, 2.5, None, "é"]}
+    assert json_loads(b"[1e-310, 0.1]") == [1e-310, 0.1]
+    assert math.isnan(json_loads("[NaN]")[0]) and json_loads("[Infinity]") == [math.inf]
+    assert json_loads("[9223372036854775807, -9223372036854775808]") == [2**63 - 1, -(2**63)]  # exact ints
+
+    calls = []
+    monkeypatch.setattr(app.db, "json_loads", lambda text: calls.append(text) or json_loads(text))
+    engine = make_engine(database_url)
+    try:
+        session = make_session_factory(engine)()
+        fleet = Fleet(name="json fleet")
+        session.add(fleet)
+        session.flush()
+        car = Vehicle(fleet_id=fleet.id, name="json car", profile="diesel_mpv")
+        session.add(car)
+        session.flush()
+        problems = ["speed: 3 gaps", "rpm in ‰ – repaired", "x" * 1000]
+        trip = Trip(
+            fleet_id=fleet.id, vehicle_id=car.id, source_format="csv", filename="j.csv",
+            blob_sha256="0" * 64, size_bytes=1, duration_s=1.0, problems=problems,
+        )  # fmt: skip
+        session.add(trip)
+        session.flush()
+        session.expire_all()  # read back from the database, in the same transaction
+        assert session.get(Trip, trip.id).problems == problems
+        assert any("rpm in" in (c if isinstance(c, str) else c.decode()) for c in calls)
+        session.rollback()
+        session.close()
+    finally:
+        engine.dispose()
