@@ -93,7 +93,8 @@ def install_log_redaction() -> None:
 
 
 class RequestContextMiddleware:
-    """Request id in and out, one access line per request, the upload and stream counters."""
+    """Request id in and out, one access line per request, the upload and stream counters, and a
+    ``Server-Timing: app;dur=<ms>`` header: the time from the request's arrival to its response's start."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -113,7 +114,10 @@ class RequestContextMiddleware:
         async def send_wrapped(message: Message) -> None:
             if message["type"] == "http.response.start":
                 state["status"] = message["status"]
-                MutableHeaders(scope=message)[REQUEST_ID_HEADER] = rid
+                headers = MutableHeaders(scope=message)
+                headers[REQUEST_ID_HEADER] = rid
+                # the server's own share of the latency a client sees (the time until the response starts)
+                headers.append("Server-Timing", f"app;dur={1000 * (time.perf_counter() - started):.1f}")
             elif message["type"] == "http.response.body" and watch and len(state["body"]) < 65536:
                 state["body"] += message.get("body", b"")
             await send(message)

@@ -22,7 +22,8 @@ GIL's hand-offs), on PostgreSQL (``--database-url``, else a throwaway durable se
   before the run can be off by as much; the two engine figures are printed side by side.
 - **phase 2, reads while scoring**: ``--read-trips`` more trips uploaded while two signed-in readers GET the
   overview (API), the trips list (API) and a trip's page in turn (0.1 s apart) until they are scored: p50/p99
-  per kind and over all GETs (target p99 < 100 ms).
+  per kind and over all GETs (target p99 < 100 ms), and the same GETs' time in the server (its Server-Timing
+  header: arrival to the response's start), which tells the server's work from queueing and transfer.
 
 Warm-up trips (five minutes; two per job thread, so that every API process and every worker has scored one,
 numba's compiled kernels loaded) are scored before anything is measured.
@@ -122,7 +123,23 @@ def upload_all(
     return ids
 
 
-def reader(url: str, token: str, email: str, trip_ids: list[int], recorder: Recorder, stop: threading.Event):
+def server_ms(response: httpx.Response | None) -> float | None:
+    """The server's time to the response's start [ms], from its ``Server-Timing: app;dur=`` header."""
+    timing = response.headers.get("server-timing", "") if response is not None else ""
+    return float(timing.split("dur=", 1)[1].split(",")[0]) if "app;dur=" in timing else None
+
+
+def reader(
+    url: str,
+    token: str,
+    email: str,
+    trip_ids: list[int],
+    recorder: Recorder,
+    stop: threading.Event,
+    in_server: list[float],
+):
+    """Read the overview, the trips list and a trip page in turn until ``stop``; each recorded request's
+    server time (Server-Timing) goes to ``in_server``."""
     from tests.signin import BROWSER_ACCEPT, sign_in
 
     api = {"Authorization": f"Bearer {token}"}
@@ -134,12 +151,15 @@ def reader(url: str, token: str, email: str, trip_ids: list[int], recorder: Reco
             into = (
                 warm if k < 2 else recorder
             )  # two unrecorded rounds first: each process's first page render
-            into.timed("overview", partial(client.get, "/api/v1/fleet/overview", headers=api))
-            into.timed("trips-list", partial(client.get, "/api/v1/trips", params={"limit": 50}, headers=api))
             trip_id = trip_ids[k % len(trip_ids)]
-            into.timed(
-                "trip-page", partial(client.get, f"/trips/{trip_id}", headers={"Accept": BROWSER_ACCEPT})
-            )
+            for kind, send in (
+                ("overview", partial(client.get, "/api/v1/fleet/overview", headers=api)),
+                ("trips-list", partial(client.get, "/api/v1/trips", params={"limit": 50}, headers=api)),
+                ("trip-page", partial(client.get, f"/trips/{trip_id}", headers={"Accept": BROWSER_ACCEPT})),
+            ):
+                ms = server_ms(into.timed(kind, send))
+                if into is recorder and ms is not None:
+                    in_server.append(ms)
             k += 1
             stop.wait(0.1)
 
@@ -225,10 +245,11 @@ def main() -> int:
                 elapsed, server_cpu, load1 = time.perf_counter() - began, sum(parts), os.getloadavg()[0]
                 failed = sorted(t for t, s in statuses.items() if s != "scored")
 
-                reads_recorder, stop = Recorder(), threading.Event()
+                reads_recorder, stop, in_server = Recorder(), threading.Event(), []
                 readers = [threading.Thread(target=reader, args=(stack.url, tenant.tokens["manager"],
                                                                  "manager@bench-fleet.test", sorted(ids),
-                                                                 reads_recorder, stop)) for _ in range(2)]  # fmt: skip
+                                                                 reads_recorder, stop, in_server))
+                           for _ in range(2)]  # fmt: skip
                 for thread in readers:
                     thread.start()
                 began2 = time.perf_counter()
@@ -279,6 +300,11 @@ def main() -> int:
         errors = sum(1 for _, status, _ in reads_recorder.calls if status != 200)
         print(f"phase 2: all {len(all_ms)} GETs p50 {percentile(all_ms, 0.5):.1f} ms, p99 {p99:.1f} ms (target < 100 ms: "
               f"{'met' if p99 < 100 else 'MISSED'}); not 200: {errors}")  # fmt: skip
+    if (
+        in_server
+    ):  # what of it the server spent (to the response's start), the rest queueing, transfer, client
+        print(f"phase 2: the same GETs in the server (Server-Timing): p50 {percentile(in_server, 0.5):.1f} ms, "
+              f"p99 {percentile(in_server, 0.99):.1f} ms")  # fmt: skip
     return 1 if failed else 0
 
 

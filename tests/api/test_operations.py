@@ -114,6 +114,9 @@ def test_request_id_in_and_out_and_in_the_access_log(client, tenant, caplog) -> 
     first = next(line for line in lines if line["request_id"] == "abc-123.x")
     assert first["method"] == "GET" and first["path"] == "/api/v1/me" and first["status"] == 200
     assert first["duration_ms"] >= 0
+    # the app's time to the response's start, as a browser's developer tools show it: no more than the whole
+    timing = re.fullmatch(r"app;dur=(\d+\.\d)", r.headers["server-timing"])
+    assert timing and 0 <= float(timing[1]) <= first["duration_ms"] + 0.1
     assert any(line["request_id"] == generated for line in lines)
     assert all(rec.request_id is None for rec in caplog.records if rec.name != "ecoleaf.access")
 
