@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Float, ForeignKey, Index, String, Text
+from sqlalchemy import JSON, Float, ForeignKey, Index, String, Text, text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.models.base import Base, CreatedMixin, UtcDateTime
@@ -31,7 +31,20 @@ class AccCalibration(CreatedMixin, Base):
 
 class EcoLibraryEntry(CreatedMixin, Base):
     __tablename__ = "eco_library_entries"
-    __table_args__ = (Index("ix_eco_library_entries_lookup", "fleet_id", "vehicle_class", "speed_band"),)
+    __table_args__ = (
+        Index("ix_eco_library_entries_lookup", "fleet_id", "vehicle_class", "speed_band"),
+        # the rows in use, with what a scoring job's check of its kept library reads (migration 0012)
+        Index(
+            "ix_eco_library_entries_in_use",
+            "fleet_id",
+            "vehicle_class",
+            "id",
+            "source_trip_id",
+            "retired_at",  # NULL in every row, but the statements name it: SQLite covers only what it holds
+            sqlite_where=text("retired_at IS NULL"),
+            postgresql_where=text("retired_at IS NULL"),
+        ),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     fleet_id: Mapped[int] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"))

@@ -202,3 +202,57 @@ def test_the_kept_library_equals_a_whole_load_as_rows_arrive_retire_and_are_repl
         for g in got:
             assert_allclose(g.beta, by_key[(g.source, g.band)].beta, rtol=1e-12)
         assert sum(whole_loads) == 1
+
+
+def test_a_jobs_check_of_its_kept_library_reads_an_index_only(session_factory, tenant) -> None:
+    """The aggregate (and the ids in use) a scoring job reads to bring its kept library up to date come from
+    ``ix_eco_library_entries_in_use`` alone (migration 0012): SQLite's covering index, PostgreSQL's index-only
+    scan; not every row of the fleet's library."""
+    from sqlalchemy import event, text
+
+    with unit_of_work(session_factory) as session:
+        trips = [_trip(session, tenant, f"{k:064x}") for k in range(3)]
+        for k, trip_id in enumerate(trips):
+            svc.replace_trip_candidates(
+                session,
+                fleet_id=tenant.fleet_id,
+                vehicle_class="diesel_mpv",
+                trip_id=trip_id,
+                candidates=[(m, _entry(1.5 + 0.1 * m, m % 4, 0.8)) for m in range(4 * k, 4 * k + 4)],
+            )
+    statements = []
+    engine = session_factory.kw["bind"]
+
+    def seen(conn, cursor, statement, parameters, context, executemany):
+        if "eco_library_entries" in statement and "beta" not in statement:  # not the rows' own read
+            statements.append((statement, parameters))
+
+    with session_factory() as session:
+        svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv")  # kept from here on
+    with unit_of_work(session_factory) as session:  # one trip's rows replaced: the ids in use are read too
+        svc.replace_trip_candidates(
+            session,
+            fleet_id=tenant.fleet_id,
+            vehicle_class="diesel_mpv",
+            trip_id=trips[0],
+            candidates=[(0, _entry(2.5, 1, 0.7))],
+        )
+    event.listen(engine, "before_cursor_execute", seen)
+    try:
+        with session_factory() as session:
+            svc.load_eco_library(session, tenant.fleet_id, "diesel_mpv", exclude_trip_id=trips[1])
+    finally:
+        event.remove(engine, "before_cursor_execute", seen)
+    assert len(statements) >= 3, statements  # the aggregate, the ids in use, the re-scored trip's own ids
+    with engine.connect() as conn:
+        raw = conn.connection.driver_connection
+        for statement, parameters in statements:
+            if engine.dialect.name == "sqlite":
+                plan = " ".join(
+                    str(row[-1]) for row in raw.execute(f"EXPLAIN QUERY PLAN {statement}", parameters)
+                )
+                assert "USING COVERING INDEX ix_eco_library_entries_in_use" in plan, (statement, plan)
+            else:  # a test's few rows are read faster without any index: as a large table's would be
+                conn.execute(text("SET enable_seqscan = off"))
+                plan = " ".join(row[0] for row in raw.execute(f"EXPLAIN {statement}", parameters))
+                assert "Index Only Scan using ix_eco_library_entries_in_use" in plan, (statement, plan)
