@@ -79,6 +79,43 @@ class InlineExecutor:
         return None
 
 
+class _Outage:
+    """The log of one thing that keeps failing while the database is away (a worker's poll, its LISTEN): the
+    first failure a warning (with its traceback when ``trace``), then one a minute while it lasts instead of one
+    every poll, and a line when it works again (a 10 s outage used to log 5 tracebacks per job thread)."""
+
+    REPEAT_S = 60.0
+
+    def __init__(self, what: str, *, trace: bool) -> None:
+        self.what, self.trace = what, trace
+        self._since: float | None = None  # monotonic time of the outage's first failure
+        self._told = 0.0
+        self._lock = threading.Lock()
+
+    def failed(self, exc: BaseException, meanwhile: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            first = self._since is None
+            if first:
+                self._since = now
+            elif now - self._told < self.REPEAT_S:
+                return
+            self._told, since = now, self._since
+        if first:
+            log.warning("worker: %s failed (%s); %s", self.what, type(exc).__name__, meanwhile,
+                        exc_info=exc if self.trace else None)  # fmt: skip
+        else:
+            log.warning(
+                "worker: %s still failing after %.0f s (%s)", self.what, now - since, type(exc).__name__
+            )
+
+    def worked(self) -> None:
+        with self._lock:
+            since, self._since = self._since, None
+        if since is not None:
+            log.warning("worker: %s works again after %.0f s", self.what, time.monotonic() - since)
+
+
 _WAKE = -1  # not a job id: put on the queue by shutdown() to wake the threads
 _POLL = -2  # not a job id: a job was announced, poll the database now
 
@@ -113,6 +150,8 @@ class LocalExecutor:
         self.listen = listen and engine is not None and engine.dialect.name == "postgresql"
         self.listening = threading.Event()  # set while the LISTEN connection is open (tests, diagnostics)
         self._poll_pending = threading.Event()
+        self._poll_outage = _Outage("polling for queued jobs", trace=True)  # shared by the job threads
+        self._listen_outage = _Outage("listening for queued jobs", trace=False)
 
     def start(self) -> None:
         for job_id in reconcile(self.factory, self.lease_s, self.max_attempts):
@@ -148,8 +187,10 @@ class LocalExecutor:
                     for queued in queued_job_ids(self.factory, limit=self.workers):
                         self._queue.put(queued)
                     self._schedule_sweep()
-                except Exception:  # the database away: poll again, the thread must outlive an outage
-                    log.exception("worker could not poll for queued jobs")
+                except Exception as exc:  # noqa: BLE001 - the database away (logged by _Outage): the thread outlives it
+                    self._poll_outage.failed(exc, f"polling again every {self.poll_s:g} s")
+                else:
+                    self._poll_outage.worked()
                 continue
             if job_id == _WAKE:
                 continue
@@ -171,16 +212,13 @@ class LocalExecutor:
                 with psycopg.connect(conninfo, autocommit=True) as conn:
                     conn.execute(f"LISTEN {JOBS_CHANNEL}")
                     self.listening.set()
+                    self._listen_outage.worked()
                     self._poll_now()  # what was queued while nobody listened
                     while not self._stop.is_set():
                         for _ in conn.notifies(timeout=1.0, stop_after=1):  # the stop is seen within 1 s
                             self._poll_now()
             except psycopg.Error as exc:
-                log.warning(
-                    "worker: listening for queued jobs failed (%s); polling every %g s meanwhile",
-                    type(exc).__name__,
-                    self.poll_s,
-                )
+                self._listen_outage.failed(exc, f"polling every {self.poll_s:g} s meanwhile")
                 self._stop.wait(self.poll_s)
             finally:
                 self.listening.clear()

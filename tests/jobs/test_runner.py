@@ -203,6 +203,46 @@ def test_local_pool_runs_dispatched_and_polled_jobs(session_factory, trip_id, ha
     assert [_state(session_factory, j)[:2] for j in (queued_before, polled)] == [("done", 1), ("done", 1)]
 
 
+def test_a_worker_logs_a_database_outage_once_not_at_every_poll(
+    session_factory, trip_id, handlers, monkeypatch, caplog
+) -> None:
+    """Polling every 20 ms through a 0.6 s outage: one warning with its traceback, one "still failing" line
+    per REPEAT_S (here 0.25 s), one when it works again; then the queued job runs."""
+    import logging
+
+    from sqlalchemy.exc import OperationalError
+
+    from app.jobs import executor as executor_module
+
+    handlers["score_trip"] = _mark_scored
+    real = executor_module.queued_job_ids
+    away_until = time.monotonic() + 0.6
+
+    def queued(factory, limit):
+        if time.monotonic() < away_until:
+            raise OperationalError("SELECT 1", {}, Exception("connection refused"))
+        return real(factory, limit=limit)
+
+    monkeypatch.setattr(executor_module, "queued_job_ids", queued)
+    monkeypatch.setattr(executor_module._Outage, "REPEAT_S", 0.25)
+    caplog.set_level(logging.WARNING, logger=executor_module.log.name)
+    executor = LocalExecutor(session_factory, workers=2, poll_s=0.02)
+    executor.start()
+    try:
+        job = _queue(session_factory, "score_trip", trip_id)  # not dispatched: only a poll finds it
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and _state(session_factory, job)[0] != "done":
+            time.sleep(0.05)
+    finally:
+        executor.shutdown()
+    assert _state(session_factory, job)[:2] == ("done", 1)
+    lines = [r for r in caplog.records if "polling for queued jobs" in r.getMessage()]
+    first, *still, back = lines
+    assert "failed (OperationalError)" in first.getMessage() and first.exc_info is not None
+    assert 1 <= len(still) <= 3 and all("still failing after" in r.getMessage() for r in still), lines
+    assert "works again after" in back.getMessage()
+
+
 def test_worker_takes_the_next_queued_job_at_once_not_after_its_poll_interval(
     session_factory, trip_id, handlers
 ) -> None:
