@@ -99,6 +99,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     nice = settings.worker_nice if args.nice is None else args.nice
     if nice > 0:  # before Celery forks its pool: the children inherit it
         os.nice(nice)
+    if os.environ.get("EXPERIMENT_SCHED_IDLE"):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     if settings.job_backend == "celery":
         from app.jobs.celery_app import celery_app
 

@@ -190,8 +190,11 @@ def _stored_view(storage: Storage, trip: Trip, eco_columns: Sequence[str]) -> Tr
     except FileNotFoundError:
         return None
     except (OSError, pa.ArrowException, ValueError) as exc:  # CRC mismatch, broken footer or tag
-        log.warning(
-            "trip %s: the stored trajectory view is damaged (%s); computed from the files", trip.id, exc
+        log.error(
+            "trip %s: the stored trajectory view is damaged (%s); computed from the files (re-score the trip to "
+            "rebuild it)",
+            trip.id,
+            exc,
         )
         return None
     values = {name: table.column(name).to_numpy() for name in table.column_names}

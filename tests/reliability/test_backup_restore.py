@@ -117,7 +117,9 @@ def test_backup_while_serving_then_restore_into_a_fresh_instance(backend, new_da
     manifest = json.loads(done.stdout)
     assert manifest["database"] == backend
     assert manifest["files"]["blobs"]["files"] == 3
-    assert manifest["files"]["traces"]["files"] == 9  # a trace, an eco-driver trajectory and its view per trip
+    assert (
+        manifest["files"]["traces"]["files"] == 9
+    )  # a trace, an eco-driver trajectory and its view per trip
     assert sum(m["minutes"]["totals"]["green"] + m["minutes"]["totals"]["yellow"] + m["minutes"]["totals"]["red"]
                for k, m in before.items() if k != "export") >= 5  # fmt: skip
 

@@ -5,6 +5,7 @@ while the trip exists)."""
 from __future__ import annotations
 
 import io
+import logging
 import os
 import time
 
@@ -242,6 +243,7 @@ def test_the_trip_pages_view_is_the_trajectory_computed_from_the_files(
 
 
 def test_a_damaged_view_is_not_used(session_factory, storage, tenant, trip_csv, caplog):
+    caplog.set_level(logging.ERROR, logger=trajectories.log.name)  # an earlier test may have raised it
     trip_id = _scored(session_factory, storage, tenant, trip_csv)
     path = storage.view_path(trip_id)
     good = path.read_bytes()
@@ -253,7 +255,7 @@ def test_a_damaged_view_is_not_used(session_factory, storage, tenant, trip_csv, 
             got = trajectories.load_trip_trajectory(session, storage, trip)
             path.write_bytes(good)
             expected = trajectories.load_trip_trajectory(session, storage, trip)
-        assert any("view is damaged" in r.getMessage() for r in caplog.records)
+        assert any("view is damaged" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
         for name in expected.observed:  # computed from the files instead
             np.testing.assert_allclose(
                 got.observed[name], expected.observed[name], rtol=1e-12, equal_nan=True
