@@ -66,6 +66,13 @@ class Settings(BaseSettings):
         description="How much `ecoleaf worker` lowers its CPU priority (os.nice) when it starts: scoring is "
         "background work, the API's requests on the same host go first (0: unchanged).",
     )
+    worker_sched_idle: bool = Field(
+        True,
+        description="`ecoleaf worker` runs under Linux's SCHED_IDLE policy (where the OS has it): its jobs take "
+        "the CPU only when nothing of normal priority on the host wants it, so a request is never slowed by a "
+        "scoring job on its core (bench/pipeline.py: GET p99 while both cores score 88-90 ms against 120-126 ms "
+        "niced). A host whose normal work saturates every core leaves the jobs waiting; false: only the nice.",
+    )
     jobs_inline: bool = Field(
         False, description="Run each job synchronously when it is enqueued (tests, single-shot scripts)."
     )

@@ -94,13 +94,30 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def lower_worker_priority(nice: int, sched_idle: bool) -> str:
+    """Lower this process's CPU priority for background jobs (before any thread or child starts: they inherit
+    it): ``nice``, and Linux's SCHED_IDLE policy with ``sched_idle`` where the OS has it. Returns what was done,
+    in words (the worker's start-up line)."""
+    done = []
+    if nice > 0:
+        os.nice(nice)
+        done.append(f"nice +{nice}")
+    if sched_idle:
+        if hasattr(os, "SCHED_IDLE"):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            done.append("SCHED_IDLE")
+        else:
+            done.append("SCHED_IDLE not available here")
+    return ", ".join(done) or "normal priority"
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     settings = get_settings()
     nice = settings.worker_nice if args.nice is None else args.nice
-    if nice > 0:  # before Celery forks its pool: the children inherit it
-        os.nice(nice)
-    if os.environ.get("EXPERIMENT_SCHED_IDLE"):
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    sched_idle = settings.worker_sched_idle if args.sched_idle is None else args.sched_idle
+    priority = lower_worker_priority(
+        nice, sched_idle
+    )  # before Celery forks its pool: the children inherit it
     if settings.job_backend == "celery":
         from app.jobs.celery_app import celery_app
 
@@ -117,6 +134,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
             from app.metrics import serve_worker_metrics
 
             serve_worker_metrics(args.metrics_port, every_process=True)
+        print(f"ecoleaf worker: Celery pool at {priority}", flush=True)
         argv = ["worker", "--loglevel=INFO", f"--concurrency={args.threads or settings.workers or 1}"]
         if celery_app.conf.beat_schedule:  # the scheduled orphan-blob sweep (app/jobs/sweep.py)
             argv += ["--beat", f"--schedule={settings.data_dir / 'celerybeat-schedule'}"]
@@ -144,7 +162,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     executor.start()
-    print(f"ecoleaf worker: {executor.workers} thread(s) on {_redacted(settings.sqlalchemy_url)}", flush=True)
+    url = _redacted(settings.sqlalchemy_url)
+    print(f"ecoleaf worker: {executor.workers} thread(s) on {url} at {priority}", flush=True)
     stop.wait()
     executor.shutdown()
     engine.dispose()
@@ -340,6 +359,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="0-19",
         default=None,
         help="lower the worker's CPU priority by this much (default ECOLEAF_WORKER_NICE, 10; 0: unchanged)",
+    )
+    p.add_argument(
+        "--sched-idle",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run under Linux's SCHED_IDLE policy: the CPU only when nothing else wants it (default "
+        "ECOLEAF_WORKER_SCHED_IDLE, true)",
     )
     p.add_argument(
         "--metrics-port",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import socket
 
 import pytest
@@ -223,11 +224,15 @@ def test_worker_process_runs_queued_jobs_and_stops_on_sigterm(cli_env, capsys) -
             time.sleep(0.2)
             with factory() as session:
                 status = session.get(Job, job_id).status
+        # background priority by default: niced by ECOLEAF_WORKER_NICE and under SCHED_IDLE, threads included
+        policy = {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{worker.pid}/task")}
+        nice = os.getpriority(os.PRIO_PROCESS, worker.pid)
     finally:
         worker.send_signal(signal.SIGTERM)
         output, _ = worker.communicate(timeout=60)
     assert worker.returncode == 0, output
-    assert "ecoleaf worker: 1 thread(s)" in output
+    assert "ecoleaf worker: 1 thread(s)" in output and "at nice +10, SCHED_IDLE" in output
+    assert policy == {os.SCHED_IDLE} and nice == min(os.getpriority(os.PRIO_PROCESS, 0) + 10, 19)
     with factory() as session:
         job = session.get(Job, job_id)
         assert (job.status, job.attempts) == ("failed", 1)
@@ -238,3 +243,24 @@ def test_worker_process_runs_queued_jobs_and_stops_on_sigterm(cli_env, capsys) -
         )
         failed = session.get(Trip, trip.id)
         assert (failed.status, failed.error) == ("failed", job.error)
+
+
+@pytest.mark.parametrize(
+    ("nice", "sched_idle", "words", "policy"),
+    [(0, False, "normal priority", "SCHED_OTHER"), (3, False, "nice +3", "SCHED_OTHER"), (0, True, "SCHED_IDLE", "SCHED_IDLE")],
+)  # fmt: skip
+def test_a_workers_priority_is_lowered_as_asked(nice, sched_idle, words, policy) -> None:
+    """In a process of its own (a priority once lowered stays so): the niceness added, the policy set."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os; from app.cli.admin import lower_worker_priority as lower; "
+        f"before = os.nice(0); said = lower({nice}, {sched_idle}); "
+        "print(said, os.nice(0) - before, os.sched_getscheduler(0), sep='|')"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    said, added, got = done.stdout.strip().split("|")
+    assert said == words and int(added) == nice and int(got) == getattr(os, policy)
