@@ -128,7 +128,9 @@ def write_eco_trajectory(
 
 
 VIEW_FORMAT = 1
-"""The stored view's layout (:func:`view_bytes`); a view of another is not read."""
+"""The stored view's layout (:func:`view_bytes`); a view of another is not read. Raise it with any change of
+what a view holds or how it is binned (:data:`MAX_POINTS`, :func:`observed_signals`): the stored ones are then
+computed again from the files until their trips are re-scored."""
 
 _VIEW_KEY = b"ecoleaf.view"
 
@@ -138,7 +140,7 @@ def view_bytes(view: Trajectory, trace_sha256: str | None) -> bytes:
     ``observed.<name>`` and ``eco.<name>``, with the format, the trip, the bin width and the SHA-256 of the
     trace it was binned from in the schema's metadata (``ecoleaf.view``, JSON)."""
     columns = {"t_s": view.t_s} | {f"observed.{k}": v for k, v in view.observed.items()}
-    columns |= {f"eco.{k}": v for k, v in (view.eco or {}).items()}
+    columns |= {f"eco.{k}": v for k, v in view.eco.items()}
     tag = {
         "format": VIEW_FORMAT,
         "trip_id": view.trip_id,
@@ -157,11 +159,11 @@ def write_trip_view(
     trip: Trip,
     profile_name: str,
     trace: pd.DataFrame,
-    eco: tuple[np.ndarray, dict[str, np.ndarray]] | None,
+    eco: tuple[np.ndarray, dict[str, np.ndarray]],
 ) -> None:
     """Store the trip page's trajectory of ``trip``: ``trace`` and ``eco`` (its clock and columns) binned at
     :func:`auto_step_s` (module docstring; durably)."""
-    view = _binned_trajectory(trip, trace, profile_name, None, eco, _no_eco_note(trip))
+    view = _binned_trajectory(trip, trace, profile_name, None, eco, None)
     data = view_bytes(view, trip.trace_sha256)
     what = f"trip {trip.id}'s trajectory view"
     write_durably(storage.view_path(trip.id), lambda fh: fh.write(data), what=what, store="trace store")
@@ -181,12 +183,11 @@ def _stored_view(storage: Storage, trip: Trip, eco_columns: Sequence[str]) -> Tr
             ):
                 return None
             names = parquet.schema_arrow.names
-            wanted = [n for n in names if n == "t_s" or n.startswith("observed.")]
             eco_names = [f"eco.{c}" for c in eco_columns]
-            has_eco = any(n.startswith("eco.") for n in names)
-            if has_eco and not set(eco_names) <= set(names):
+            if not set(eco_names) <= set(names):
                 return None
-            table = parquet.read(columns=wanted + (eco_names if has_eco else []))
+            wanted = [n for n in names if n == "t_s" or n.startswith("observed.")]
+            table = parquet.read(columns=wanted + eco_names)
     except FileNotFoundError:
         return None
     except (OSError, pa.ArrowException, ValueError) as exc:  # CRC mismatch, broken footer or tag
@@ -200,9 +201,8 @@ def _stored_view(storage: Storage, trip: Trip, eco_columns: Sequence[str]) -> Tr
     values = {name: table.column(name).to_numpy() for name in table.column_names}
     t_s = values.pop("t_s")
     observed = {n.removeprefix("observed."): v for n, v in values.items() if n.startswith("observed.")}
-    eco = {c: values[f"eco.{c}"] for c in eco_columns} if has_eco else None
-    note = None if has_eco else _no_eco_note(trip)
-    return Trajectory(trip.id, float(tag["step_s"]), t_s, observed, eco, note)
+    eco = {c: values[f"eco.{c}"] for c in eco_columns}
+    return Trajectory(trip.id, float(tag["step_s"]), t_s, observed, eco, None)
 
 
 class DamagedTrajectory(Exception):
