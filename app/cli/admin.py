@@ -115,9 +115,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     settings = get_settings()
     nice = settings.worker_nice if args.nice is None else args.nice
     sched_idle = settings.worker_sched_idle if args.sched_idle is None else args.sched_idle
-    priority = lower_worker_priority(
-        nice, sched_idle
-    )  # before Celery forks its pool: the children inherit it
+    # before Celery forks its pool (and before any thread starts): the children and threads inherit it
+    priority = lower_worker_priority(nice, sched_idle)
     if settings.job_backend == "celery":
         from app.jobs.celery_app import celery_app
 
