@@ -59,6 +59,10 @@ def parquet_bytes(frame: pd.DataFrame) -> bytes:
     return sink.getvalue().to_pybytes()
 
 
+TRIP_FILE_KINDS = ("", ".eco", ".view")
+"""The trace store's files of a trip, ``<trip_id><kind>.parquet``: its trace, eco trajectory and view."""
+
+
 @dataclass(frozen=True)
 class Storage:
     """Where raw uploads and canonical traces live."""
@@ -67,7 +71,7 @@ class Storage:
     trace_dir: Path
 
     def trace_path(self, trip_id: int) -> Path:
-        return self.trace_dir / f"{trip_id}.parquet"
+        return self.trip_files(trip_id)[0]
 
     def write_trace(self, trip_id: int, frame: pd.DataFrame) -> str:
         """Store ``frame`` as trip ``trip_id``'s canonical trace (Parquet, durably); returns the file's SHA-256,
@@ -94,16 +98,18 @@ class Storage:
     def eco_path(self, trip_id: int) -> Path:
         """The eco-driver's simulated trajectory the scoring job stores beside the trace
         (:mod:`app.services.trajectories`); removed with the trip."""
-        return self.trace_dir / f"{trip_id}.eco.parquet"
+        return self.trip_files(trip_id)[1]
 
     def view_path(self, trip_id: int) -> Path:
         """The trip page's binned trajectory the scoring job stores with the eco trajectory
         (:func:`app.services.trajectories.write_trip_view`); removed with the trip."""
-        return self.trace_dir / f"{trip_id}.view.parquet"
+        return self.trip_files(trip_id)[2]
 
     def trip_files(self, trip_id: int) -> tuple[Path, Path, Path]:
-        """The files of the trace store that belong to trip ``trip_id``: trace, eco trajectory and view."""
-        return self.trace_path(trip_id), self.eco_path(trip_id), self.view_path(trip_id)
+        """The files of the trace store that belong to trip ``trip_id``: trace, eco trajectory and view
+        (:data:`TRIP_FILE_KINDS`)."""
+        trace, eco, view = (self.trace_dir / f"{trip_id}{kind}.parquet" for kind in TRIP_FILE_KINDS)
+        return trace, eco, view
 
 
 @dataclass(frozen=True)
@@ -364,8 +370,10 @@ def _blob_sha256(path: Path, root: Path) -> str | None:
 def _trace_trip_id(path: Path) -> int | None:
     """The trip id of a trace file ``<trip_id>.parquet``, of its eco trajectory ``<trip_id>.eco.parquet`` or of
     its view ``<trip_id>.view.parquet`` (:meth:`Storage.trip_files`), None for any other name."""
-    stem = path.name.removesuffix(".parquet").removesuffix(".eco").removesuffix(".view")
-    return int(stem) if path.suffix == ".parquet" and stem.isdigit() and stem.isascii() else None
+    trip_id, dot, kind = path.name.removesuffix(".parquet").partition(".")
+    if path.suffix != ".parquet" or dot + kind not in TRIP_FILE_KINDS:
+        return None
+    return int(trip_id) if trip_id.isdigit() and trip_id.isascii() else None
 
 
 def _referenced(session: Session, column, values: list) -> set:

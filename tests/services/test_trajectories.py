@@ -100,7 +100,10 @@ def test_the_eco_trajectory_goes_with_its_trip_and_only_then(session_factory, st
     for path in own:
         os.utime(path, (old, old))
     strays = [storage.trace_dir / f"9999.{kind}parquet" for kind in ("eco.", "view.")]  # of a trip now gone
-    for stray in strays:
+    foreign = (
+        storage.trace_dir / "9999.eco.view.parquet"
+    )  # not named as the store names its files: left alone
+    for stray in (*strays, foreign):
         stray.write_bytes(b"x")
         os.utime(stray, (old, old))
     with session_factory() as session:
