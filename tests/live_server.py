@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -178,6 +179,7 @@ class ServerProcess:
             **(environ or {}),  # other variables, as they are
         }
         self.proc: subprocess.Popen | None = None
+        self.log = None  # the server's stderr (a temporary file) while it runs
 
     @property
     def url(self) -> str:
@@ -187,12 +189,13 @@ class ServerProcess:
         cmd = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1",
                "--port", str(self.port), "--log-level", "warning", "--timeout-graceful-shutdown", "1",
                "--workers", str(self.processes)]  # fmt: skip
-        self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-        )
+        # the server's log goes to a file, not a pipe: nobody reads a pipe while the server runs, and a server
+        # that logged 64 KB into one (a traceback per failing request) would block in its next log call
+        self.log = tempfile.TemporaryFile()  # noqa: SIM115 - closed by kill() and stop()
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=self.log)
         deadline = time.monotonic() + 90
         while True:
-            assert self.proc.poll() is None, self.proc.stderr.read().decode()[-3000:]
+            assert self.proc.poll() is None, self.log_tail()
             try:
                 if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
                     return self
@@ -201,11 +204,17 @@ class ServerProcess:
             assert time.monotonic() < deadline, "the server did not answer within 90 s"
             time.sleep(0.2)
 
+    def log_tail(self, size: int = 3000) -> str:
+        """The last ``size`` bytes of the server's log (its stderr), as text."""
+        self.log.seek(0, os.SEEK_END)
+        self.log.seek(max(0, self.log.tell() - size))
+        return self.log.read().decode(errors="replace")
+
     def kill(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait(10)
-            self.proc.stderr.close()
+        self._close_log()
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -215,4 +224,9 @@ class ServerProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(10)
-            self.proc.stderr.close()
+        self._close_log()
+
+    def _close_log(self) -> None:
+        if self.log is not None:
+            self.log.close()
+            self.log = None
