@@ -1,7 +1,8 @@
-"""What the dashboard's pages share: rendering with plotly's assets, the filter form, number formatting.
+"""What the dashboard's pages share: rendering with plotly's assets and the filter form.
 
 - :func:`render_page` is :func:`app.frontend.shell.render` plus what ``templates/charts.html`` needs to draw
-  figures (plotly's stylesheets, see app/frontend/plotly_assets.py) and the formatting helpers below.
+  figures (plotly's stylesheets, see app/frontend/plotly_assets.py) and ``fuel_source_words``; the number
+  formatting is the templates' filters (app/frontend/formatting.py).
 - :class:`FilterForm` is the GET form of the fleet, trips and driver pages: ``from`` and ``to`` as calendar dates
   (UTC; ``to`` included, so the reports' exclusive end is the day after), ``vehicle_id`` and ``driver_id``. A
   value that does not parse is ignored and named in ``errors``, never a failed page. ``api_query`` gives the
@@ -10,7 +11,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from datetime import UTC, date, datetime, time, timedelta
 from typing import Any
@@ -20,7 +20,7 @@ from fastapi import Request
 from fastapi.responses import HTMLResponse
 from sqlalchemy.orm import Session
 
-from app.engine.eco_driver import leaf_for
+from app.frontend.formatting import FUEL_SOURCE_WORDS
 from app.frontend.plotly_assets import plotly_styles
 from app.frontend.shell import render
 from app.models import Driver, Vehicle
@@ -29,76 +29,18 @@ from app.services.auth import Principal
 from app.services.reports import TripFilter
 from app.services.sessions import BrowserLogin
 
-FUEL_SOURCE_WORDS = {
-    "obd_rate": "the car's fuel-rate signal (OBD PID 0x5E)",
-    "injection": "fuel metered per injection",
-    "maf": "the mass air flow of a petrol engine",
-    "speed_density": "an estimate from manifold pressure, RPM and displacement (speed density)",
-    "none": "no fuel signal",
-}
-
-
-def num(value: Any, digits: int = 2, unit: str = "") -> str:
-    """``value`` with ``digits`` decimals (and `` unit``), or an en dash for None/NaN."""
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "–"
-    text = f"{float(value):,.{digits}f}"
-    return f"{text} {unit}" if unit else text
-
-
-def pct(share: float | None, digits: int = 0) -> str:
-    """A share [0–1] as a percentage, or an en dash."""
-    return "–" if share is None else f"{100.0 * share:.{digits}f} %"
-
-
-def when(value: datetime | date | None, with_time: bool = True) -> str:
-    """A UTC date-time as ``2026-12-03 07:14`` (a date as ``2026-12-03``), or an en dash."""
-    if value is None:
-        return "–"
-    if isinstance(value, datetime):
-        value = value.astimezone(UTC) if value.tzinfo else value
-        return value.strftime("%Y-%m-%d %H:%M") if with_time else value.strftime("%Y-%m-%d")
-    return value.isoformat()
-
-
-def clock(seconds: float | None) -> str:
-    """Trip time as ``mm:ss`` (``h:mm:ss`` past an hour)."""
-    if seconds is None or not math.isfinite(seconds):
-        return "–"
-    whole = round(seconds)
-    hours, rest = divmod(whole, 3600)
-    minutes, secs = divmod(rest, 60)
-    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes:02d}:{secs:02d}"
-
-
-def period_leaf(totals: Any) -> str:
-    """The leaf of a trip, a day or any period (a reports ``Totals``): that of its fuel ratio Σ observed / Σ eco
-    litres, read with the minutes' thresholds (``app.engine.eco_driver.leaf_for``); unscored without a scored
-    minute."""
-    return "unscored" if totals.ratio is None else leaf_for(totals.ratio)
-
-
-HELPERS = {
-    "num": num,
-    "pct": pct,
-    "when": when,
-    "clock": clock,
-    "period_leaf": period_leaf,
-    "fuel_source_words": FUEL_SOURCE_WORDS,
-}
-
 
 def render_page(
     request: Request, template: str, login: BrowserLogin, *, status_code: int = 200, **context: Any
 ) -> HTMLResponse:
-    """Render a dashboard page in the shell, with plotly's stylesheets and the formatting helpers."""
+    """Render a dashboard page in the shell, with plotly's stylesheets and the fuel sources' words."""
     return render(
         request,
         template,
         login,
         status_code=status_code,
         plotly_styles=plotly_styles(),
-        **HELPERS,
+        fuel_source_words=FUEL_SOURCE_WORDS,
         **context,
     )
 

@@ -19,7 +19,8 @@ from fastapi.responses import Response
 
 from app.api.deps import RowId, SessionDep
 from app.frontend import figures
-from app.frontend.dashboard import FilterForm, choices, period_leaf, render_page
+from app.frontend.dashboard import FilterForm, choices, render_page
+from app.frontend.formatting import period_leaf
 from app.frontend.shell import PageLogin
 from app.services import reports, tenancy
 

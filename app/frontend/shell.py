@@ -21,7 +21,8 @@ A page is a route with ``PageLogin`` (or ``PagePrincipal``) and a template exten
   gets the services' NotFound).
 - :func:`render` gives every template ``static`` (the assets' URL), ``app_title``, ``version``, ``login``,
   ``nav`` (the role's :class:`NavItem` list, the current one ``active``), ``csrf_token`` and whatever the page
-  passes (``title`` names the page in the header and the browser tab).
+  passes (``title`` names the page in the header and the browser tab); every template has the filters of
+  app/frontend/formatting.py (``num``, ``pct``, ``when``, ``clock``, ``period_leaf``).
 - A form that posts carries ``<input type="hidden" name="csrf_token" value="{{ csrf_token }}">``; a script
   sends the header ``X-CSRF-Token`` with the content of ``<meta name="csrf-token">`` (see app/api/deps.py).
 - Include the page's router in :func:`app.frontend.pages.install`.
@@ -43,6 +44,7 @@ from sqlalchemy.orm import Session
 from app.api.deps import SESSION_COOKIE, FormCsrfToken, SessionDep, get_session_login
 from app.config import Settings
 from app.errors import Unauthorized
+from app.frontend.formatting import FILTERS
 from app.services import sessions
 from app.services.auth import Principal
 from app.services.sessions import BrowserLogin, SessionPolicy
@@ -74,7 +76,10 @@ class NavItem:
 
 @cache
 def templates() -> Jinja2Templates:
-    return Jinja2Templates(directory=HERE / "templates")
+    """The dashboard's templates, with the formatting filters (app/frontend/formatting.py)."""
+    found = Jinja2Templates(directory=HERE / "templates")
+    found.env.filters.update(FILTERS)
+    return found
 
 
 def wants_html(request: Request) -> bool:
