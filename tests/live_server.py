@@ -227,6 +227,17 @@ class ServerProcess:
         self._close_log()
 
     def _close_log(self) -> None:
+        """Hand the server's stderr to the run's log (grepped for secrets at the end), then drop it."""
         if self.log is not None:
+            self.log.seek(0)
+            child_output(f"server :{self.port}", self.log.read())
             self.log.close()
             self.log = None
+
+
+def child_output(name: str, data: bytes) -> None:
+    """A child process's stderr into the test run's log (tests/log_capture.py), when pytest runs with it: bench/
+    scripts use these helpers without it (and without importing it, which wraps app functions)."""
+    capture = sys.modules.get("tests.log_capture")
+    if capture is not None:
+        capture.add_child_output(name, data)

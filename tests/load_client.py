@@ -27,7 +27,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.live_server import ServerProcess, free_port
+from tests.live_server import ServerProcess, child_output, free_port
 from tests.samples import ROOT
 
 MAIN = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
@@ -97,6 +97,7 @@ def production_stack(
                 worker.kill()
                 worker.wait(10)
         log.close()
+        child_output("workers", (Path(data_dir).parent / "worker.log").read_bytes())
 
 
 def synthetic_trace(road: str, seed: int, duration_s: float, level: float = 0.35):

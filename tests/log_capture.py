@@ -8,7 +8,12 @@ Loaded by pytest's ``-p tests.log_capture`` (pyproject's addopts), before any co
   record with its exception. The records of the tests' own HTTP clients (``httpx``, ``httpcore``) are left out:
   they log the URLs the test sends, ``?token=`` included, and are not the server's. SQLAlchemy's statement
   echo stays off (``sqlalchemy.engine`` at WARNING), as in production. The file is ``--run-log PATH``, else a
-  fresh temporary file; its path is printed at the end. Child processes' stderr is not in it.
+  fresh temporary file; its path is printed at the end.
+- **Child processes.** What a server or worker child wrote to its stderr (uvicorn's lines, the app's warnings and
+  tracebacks through Python's last-resort handler) is added to the file when the test harness stops the child
+  (:func:`add_child_output`, called by tests/live_server.py's ``ServerProcess`` and tests/load_client.py's
+  workers), one line per line, prefixed ``child <name>:``. The secrets a child issues itself (its session
+  cookies) are not known to this process, so there only API tokens and the passwords the tests set are found.
 - **Secrets known to the check.** Every API token (``ecl_`` + 43 url-safe characters: any such string is a
   leak, issued or not), every session cookie and CSRF token issued by ``new_session_secret``, and every password
   of 10 or more characters that ``hash_password``/``verify_password``/``rehash_password`` saw (the tests' and the
@@ -135,6 +140,12 @@ class RunLog(logging.Handler):
         """Only flush: ``logging.config.dictConfig`` (uvicorn's start) closes every handler there is."""
         self.flush()
 
+    def add_lines(self, name: str, text: str) -> None:
+        """``text`` (a child's output) as lines ``child <name>: ...``."""
+        with self.lock:
+            for line in text.splitlines():
+                self._file.write(f"child {name}: {line}\n")
+
     def finish(self) -> None:
         """Close the file, at the end of the session."""
         with self.lock:
@@ -154,6 +165,13 @@ def _call_handlers_and_log(self: logging.Logger, record: logging.LogRecord) -> N
 def run_log() -> RunLog | None:
     """The run's log (None when this plugin is not capturing)."""
     return _sink
+
+
+def add_child_output(name: str, data: bytes) -> None:
+    """What child process ``name`` wrote (its stderr), into the run's log for the secret grep; nothing when this
+    plugin is not capturing (bench/ scripts start the same children outside pytest)."""
+    if _sink is not None and data:
+        _sink.add_lines(name, data.decode("utf-8", errors="replace"))
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -11,10 +11,13 @@ import logging
 import logging.config
 import textwrap
 
+import pytest
+
 from app.frontend import login
 from app.observability import install_log_redaction
 from app.services import security, sessions, tenancy
 from tests import log_capture
+from tests.live_server import ServerProcess, free_port
 from tests.log_capture import Secrets, find_leaks
 from tests.samples import ROOT
 
@@ -113,3 +116,25 @@ def test_a_session_that_logs_a_token_fails(pytester, monkeypatch) -> None:
     assert not any(
         log_capture.TOKEN.search(line) for line in result.outlines
     )  # the report does not repeat it
+
+
+def test_a_server_childs_stderr_reaches_the_run_log(tmp_path) -> None:
+    """A uvicorn child of tests/live_server.py writes its stderr to a file, not an undrained pipe (a server that
+    logged 64 KB into a pipe would block); on stop its lines join the run's log, so the grep sees them. Here a
+    server refused at start (production with the default secret): its traceback is in the start's assertion and
+    in the run log."""
+    sink = log_capture.run_log()
+    assert sink is not None
+    server = ServerProcess(f"sqlite:///{tmp_path}/e.db", tmp_path / "var", free_port(), env="production")
+    with pytest.raises(AssertionError, match="ECOLEAF_SECRET_KEY must be set to a non-default value"):
+        server.start()
+    assert server.log is not None  # kept until the harness stops the child
+    server.stop()
+    assert server.log is None
+    sink.flush()
+    lines = [
+        line
+        for line in sink.path.read_text().splitlines()
+        if line.startswith(f"child server :{server.port}: ")
+    ]
+    assert any("ECOLEAF_SECRET_KEY must be set to a non-default value" in line for line in lines), lines[-5:]
