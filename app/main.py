@@ -6,6 +6,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api import openapi
 from app.api.errors import install_error_handlers
@@ -36,6 +37,32 @@ from app.metrics import instrument_jobs
 from app.observability import RequestContextMiddleware, install_log_redaction
 from app.services.live import LiveSweeper
 from app.services.live_hub import LiveHub
+
+REFREEZE_AFTER = (100, 1000)
+"""With settings ``gc_freeze``: after this many HTTP requests of the process, freeze again (``gc.collect()``, then
+``gc.freeze()``) what serving them loaded: templates compiled on first use, statement and plotly caches, modules a
+route imports lazily. Left in the collector's oldest generation (≈ 70,000 objects after a few hundred dashboard
+requests), they made every full collection a 16–24 ms pause of the process; frozen, 1–4 ms (/tmp measurement
+of issue 14, BENCHMARKS.md ninth session). Each freeze is one full collection, after its request's response."""
+
+
+class RefreezeAfterWarmUp:
+    """Counts the process's HTTP requests and freezes at the counts of :data:`REFREEZE_AFTER` (module docstring
+    of that constant), when the app's settings have ``gc_freeze``."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+        self.served = 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await self.app(scope, receive, send)
+        if scope["type"] != "http":
+            return
+        self.served += 1
+        if self.served in REFREEZE_AFTER:
+            settings = getattr(scope["app"].state, "settings", None)  # set by the lifespan
+            if settings is not None and settings.gc_freeze:
+                freeze_start_up_objects()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -79,7 +106,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     openapi.install(app)  # errors documented as problem+json
     app.add_middleware(SecurityHeadersMiddleware)
-    app.add_middleware(RequestContextMiddleware)  # outermost: X-Request-ID, access log, upload counters
+    app.add_middleware(RequestContextMiddleware)  # X-Request-ID, access log, upload counters
+    app.add_middleware(RefreezeAfterWarmUp)  # outermost: its freeze is after the response and the access line
     install_log_redaction()
     for module in (health, fleets, trips, pems, column_mappings, reports, trajectories, library, exports):
         app.include_router(module.router)

@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import text
 
+from app import main
 from app.db import make_engine
 from app.main import create_app
 from app.observability import RedactTokens
@@ -58,6 +59,38 @@ def test_a_serving_process_freezes_its_start_up_objects(settings) -> None:
             full_s = time.perf_counter() - t0
         assert frozen > 100_000  # the imported stack: numpy, pandas, SQLAlchemy, FastAPI, the app
         print(f"frozen {frozen:,} objects; a full collection then took {1000 * full_s:.1f} ms")
+    finally:
+        gc.unfreeze()
+
+
+def test_a_serving_process_freezes_again_after_its_warm_up(settings, monkeypatch) -> None:
+    """gc_freeze: at the request counts of REFREEZE_AFTER the process freezes what serving loaded since start-up
+    (here at 3 and 5 requests; 20,000 lists made before each stand for the templates, caches and modules the
+    first requests load), and at no other count; without gc_freeze never."""
+    monkeypatch.setattr(main, "REFREEZE_AFTER", (3, 5))
+    gc.unfreeze()
+    try:
+        with TestClient(create_app(settings.model_copy(update={"gc_freeze": True}))) as served:
+            counts, kept = [], []
+            for k in range(6):
+                if k in (2, 4):
+                    kept.append(
+                        [[i] for i in range(20_000)]
+                    )  # made while serving, alive after it (lists: tracked)
+                assert served.get("/healthz").status_code == 200
+                counts.append(gc.get_freeze_count())
+        # a frozen object freed since (its last reference gone) leaves the count: between freezes it only falls
+        assert counts[1] <= counts[0], counts  # the start-up's freeze only
+        assert counts[2] - counts[1] >= 20_000, counts  # the third request froze what was loaded before it
+        assert counts[3] <= counts[2], counts
+        assert counts[4] - counts[3] >= 20_000, counts  # and the fifth
+        assert counts[5] <= counts[4], counts
+        assert [len(k) for k in kept] == [20_000, 20_000]
+        gc.unfreeze()
+        with TestClient(create_app(settings.model_copy(update={"gc_freeze": False}))) as plain:
+            for _ in range(6):
+                assert plain.get("/healthz").status_code == 200
+            assert gc.get_freeze_count() == 0
     finally:
         gc.unfreeze()
 
