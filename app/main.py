@@ -38,12 +38,15 @@ from app.observability import RequestContextMiddleware, install_log_redaction
 from app.services.live import LiveSweeper
 from app.services.live_hub import LiveHub
 
-REFREEZE_AFTER = (100, 1000)
+REFREEZE_AFTER = (50, 100, 200, 400, 800, 1600)
 """With settings ``gc_freeze``: after this many HTTP requests of the process, freeze again (``gc.collect()``, then
 ``gc.freeze()``) what serving them loaded: templates compiled on first use, statement and plotly caches, modules a
 route imports lazily. Left in the collector's oldest generation (≈ 70,000 objects after a few hundred dashboard
 requests), they made every full collection a 16–24 ms pause of the process; frozen, 1–4 ms (/tmp measurement
-of issue 14, BENCHMARKS.md ninth session). Each freeze is one full collection, after its request's response."""
+of issue 14, BENCHMARKS.md ninth session). Doubling, so that pages first served later are caught too; each freeze
+is one full collection of what is not frozen yet (the first ≈ 20 ms, the later ones a few), after its request's
+response. What an in-flight request holds at a freeze and drops later as cyclic garbage is never collected:
+bounded by the six freezes."""
 
 
 class RefreezeAfterWarmUp:
