@@ -2,9 +2,9 @@
 
 ``{{ m.observed_l|num(4) }}``, ``{{ t.green_share|pct }}``, ``{{ trip.started_at|when }}``,
 ``{{ m.t_start_s|clock }}``, ``{{ trip.totals|period_leaf }}``: filters, not functions in the context, because
-Jinja calls a filter directly and a context function through ``Context.call`` (a one-hour trip page makes
-≈ 1,500 of these calls: ≈ 14 % of its CPU went to that dispatch). Each returns text with an en dash for a
-missing value; Python code may call them as functions too.
+Jinja calls a filter directly and a context function through ``Context.call``, which was 14 % of a one-hour
+trip page's CPU (py-spy), most of it these ≈ 1,500 calls. Each returns text with an en dash for a missing value;
+Python code may call them as functions too.
 """
 
 from __future__ import annotations
