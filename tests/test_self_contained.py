@@ -1,6 +1,6 @@
 """The repository stands alone: nothing reads a folder beside the checkout, and the demo's real logs are inside it.
 
-A clone on a new machine has no ``../shared``; code or tests that reach for it crash there (or skip) while passing
+A clone on a new machine has no material folder beside it; code or tests that reach for one crash there (or skip) while passing
 on a developer's machine. The real public logs live in ``data/samples`` with their licences.
 """
 
@@ -16,8 +16,8 @@ from tests.samples import ROOT, SAMPLES
 _SHARED = "sha" + "red"
 OUTSIDE = re.compile(
     rf"\.\./{_SHARED}\b|/work/{_SHARED}\b"  # a literal path
-    rf"|[\"']{_SHARED}[\"']\s*/"  # "shared" / "data" (pathlib)
-    rf"|/\s*[\"']{_SHARED}[\"']"  # parents[n] / "shared"
+    rf"|[\"']{_SHARED}[\"']\s*/"  # the folder's name / "data" (pathlib)
+    rf"|/\s*[\"']{_SHARED}[\"']"  # parents[n] / the folder's name
     rf"|parents\[\d\]\.parent\b"  # the checkout's parent folder
 )
 SCANNED = ("app", "tests", "bench", "migrations")
@@ -45,13 +45,13 @@ def test_nothing_reads_a_folder_beside_the_checkout():
 
 
 def test_the_pattern_catches_the_ways_code_reached_outside():
-    for line in (
-        'ROOT.parent / "shared" / "data"',
-        'Path(__file__).resolve().parents[3] / "shared" / "data"',
-        "S=../shared/data/obd-can-capture",
+    for line in (  # {s}: the folder's name, filled in below (so no line here names it)
+        'ROOT.parent / "{s}" / "data"',
+        'Path(__file__).resolve().parents[3] / "{s}" / "data"',
+        "S=../{s}/data/obd-can-capture",
         "Path(__file__).resolve().parents[2].parent",
     ):
-        assert OUTSIDE.search(line.replace("shared", _SHARED)), line
+        assert OUTSIDE.search(line.format(s=_SHARED)), line
     assert not OUTSIDE.search('ROOT / "data" / "samples"')
 
 
