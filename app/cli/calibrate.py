@@ -1,10 +1,13 @@
-"""``ecoleaf calibrate-vehicle DATA [DATA ...] [--fuel diesel|petrol] [--mass-kg KG] [--out FILE] [--json]``.
+"""``ecoleaf calibrate-vehicle DATA [DATA ...] [--fuel diesel|petrol] [--displacement-l L] [--dbc FILE] [--mass-kg KG]
+[--out FILE] [--json]``.
 
 Calibrates one vehicle from its own trips (``app.engine.calibration``): the fuel model on the signals it
 logs (candidates chosen by BIC, reported against model 42), its longitudinal parameters (each with its
 source), status ``calibrated``/``provisional``. ``replay_error`` is measured on data not used to fit:
 with several files each trip is replayed by a calibration of the others (leave one trip out); with one
-file, each of 4 time blocks by a calibration of the other three. ``--out`` writes the calibration JSON that
+file, each of 4 time blocks by a calibration of the other three. ``--displacement-l`` lets a petrol log without a
+fuel rate get one from its manifold pressure; ``--dbc`` decodes a CAN log's logger or manufacturer signals (a
+GNSS altitude or pitch: the road grade, which the fit and the replay both use). ``--out`` writes the calibration JSON that
 ``ecoleaf score --vehicle-calibration`` reads. The JSON output has ``status``, ``version``, ``fuel_type``,
 ``base_profile``, ``signals``, ``fuel_model`` {name, formula, fixed_effects, aic, bic, aic_vs_m42,
 aic_vs_fleet_m42, candidates, lrt}, ``dynamics`` {parameter: {value, source, unit, note}},
@@ -91,10 +94,12 @@ def summary(c, replay: dict | None) -> dict:
 def run(args: argparse.Namespace) -> int:
     from app.engine import calibration as cal
 
-    options = {} if args.fuel is None else {"fuel_type": args.fuel}
+    options: dict[str, object] = {} if args.fuel is None else {"fuel_type": args.fuel}
+    if args.displacement_l is not None:
+        options["displacement_l"] = args.displacement_l
     traces, sources, segments = [], [], []
     for path in args.data:
-        trace = load_trace("calibrate-vehicle", path, json_output=args.json, options=options)
+        trace = load_trace("calibrate-vehicle", path, json_output=args.json, dbc=args.dbc, options=options)
         if trace is None:
             return 2
         traces.append(trace.data)
@@ -148,6 +153,14 @@ def register(subparsers) -> None:
     p.add_argument(
         "--fuel", choices=sorted(FUELS), default=None, help="the vehicle's fuel (default: inferred)"
     )
+    p.add_argument(
+        "--displacement-l",
+        dest="displacement_l",
+        type=float,
+        default=None,
+        help="engine displacement [l]: a petrol log's fuel rate from its manifold pressure",
+    )
+    p.add_argument("--dbc", default=None, help="DBC file for a CAN log's manufacturer or logger signals")
     p.add_argument("--mass-kg", dest="mass_kg", type=float, default=None, help="known mass [kg]")
     p.add_argument("--out", default=None, help="write the calibration JSON here")
     p.add_argument("--json", action="store_true", help="print JSON")

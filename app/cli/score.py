@@ -1,11 +1,12 @@
 """``ecoleaf score DATA [--vehicle PROFILE] [--fuel petrol|diesel] [--displacement-l L] [--fuel-model FILE] [--format F]
-[--vehicle-calibration FILE | --self-calibrate] [--json]``: offline scoring.
+[--dbc FILE] [--vehicle-calibration FILE | --self-calibrate] [--json]``: offline scoring.
 
 DATA is any format ``app.ingest`` reads. ``--fuel-model`` is the JSON of a fitted model as printed by
 ``ecoleaf fit-model --json`` (``formula``, ``fixed_effects``, ``random_sd`` and optionally ``random_cor``
 and ``sigma``); without it the thesis default model (42) is used. ``--fuel`` and ``--displacement-l`` (default:
 the vehicle profile's) let a file without a fuel rate get one from its intake air (petrol: MAF or manifold
-pressure). The JSON output has ``fuel_source`` (where the observed fuel comes from), ``minutes``
+pressure). ``--dbc`` decodes a CAN log's manufacturer or logger signals (a GNSS altitude or pitch gives the
+road grade both drivers drive on, ``app.ingest.grade``). The JSON output has ``fuel_source`` (where the observed fuel comes from), ``minutes``
 [{index, t_start_s, observed_l, eco_l, ratio, leaf, reason, fuel_source}], ``totals`` {observed_l, eco_l,
 distance_km, segments, green, yellow, red, unscored} and ``segments`` [{t_start_s, t_end_s, distance_km, fuel_l}]
 (the stretches of continuous recording ingest found; minutes restart at each, and ``distance_km`` is their sum).
@@ -109,7 +110,9 @@ def run(args: argparse.Namespace) -> int:
         options["fuel_density_g_per_l"] = float(profile.fuel_density_g_per_l)
     if args.follower is not None:
         options["follower"] = args.follower
-    trace = load_trace("score", args.data, json_output=args.json, format=args.format, options=options)
+    trace = load_trace(
+        "score", args.data, json_output=args.json, format=args.format, dbc=args.dbc, options=options
+    )
     if trace is None:
         return 2
     segments = [(s.t_start_s, s.t_end_s) for s in trace.meta.segments] or None
@@ -216,6 +219,7 @@ def register(subparsers) -> None:
         help="without --vehicle-calibration: calibrate the vehicle on this trip itself (minutes provisional)",
     )
     p.add_argument("--format", default=None, choices=sorted(READERS), help="skip format detection")
+    p.add_argument("--dbc", default=None, help="DBC file for a CAN log's manufacturer or logger signals")
     p.add_argument("--follower", type=int, default=None, help="OpenACC: position of the follower (2..n)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run)

@@ -44,6 +44,7 @@ import pandas as pd
 from app.engine.segments import DEFAULT_MAX_GAP_S, max_gap_of, segments_and_gap_of
 from app.ingest.errors import bad_content
 from app.ingest.fuel import derive_fuel_rate
+from app.ingest.grade import HALF_WINDOW_M, grade_from_altitude
 from app.ingest.units import CORE_SIGNALS, FLAG_COLUMNS
 
 DEFAULT_GRID_HZ = 10.0
@@ -62,6 +63,7 @@ LIMITS: dict[str, tuple[float, float, str]] = {
     "fuel_level_pct": (0.0, 100.0, "fuel-level-out-of-range"),
     "coolant_c": (-40.0, 215.0, "coolant-out-of-range"),
     "grade_rad": (-0.5, 0.5, "grade-out-of-range"),
+    "altitude_m": (-500.0, 9000.0, "altitude-out-of-range"),
 }
 #: Out-of-range fraction of a signal's samples above which the signal is left out rather than thinned.
 MOSTLY_OUT_OF_RANGE = 0.5
@@ -116,6 +118,8 @@ class TraceMeta:
     segments: tuple[Segment, ...] = ()
     #: where the fuel figure comes from, one of ``app.ingest.fuel.FUEL_SOURCES``
     fuel_source: str = "none"
+    #: where the road grade comes from, one of ``app.ingest.grade.GRADE_SOURCES``
+    grade_source: str = "none"
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready form (datetime as ISO 8601)."""
@@ -492,6 +496,23 @@ def canonicalise(
 
     t_rel = np.round(t_abs - t_abs[0], 6)
     data = pd.DataFrame({n: _column(n, v) for n, v in columns.items()}, index=pd.Index(t_rel, name="t_s"))
+    grade_source = "logged" if "grade_rad" in data.columns else "none"
+    if grade_source == "none" and "altitude_m" in data.columns:
+        grade = grade_from_altitude(t_rel, data["speed_mps"].to_numpy(), data["altitude_m"].to_numpy(), rows)
+        known = np.isfinite(grade)
+        if known.any():
+            data["grade_rad"] = grade
+            stats["grade_rad"] = _stats(t_abs[known], grade[known])
+            grade_source = "altitude"
+            problems.append(
+                f"no road grade logged: grade_rad derived from altitude_m (its slope over ±{HALF_WINDOW_M:.0f} m "
+                f"of distance), known on {known.mean():.0%} of the rows (flat elsewhere)"
+            )
+        else:
+            problems.append(
+                f"altitude_m gives no road grade (no stretch of {HALF_WINDOW_M:.0f} m with an altitude): "
+                "the trip is driven as flat"
+            )
 
     present = set(data.columns)
     missing = []
@@ -560,5 +581,6 @@ def canonicalise(
         extra=dict(raw.extra),
         segments=segments,
         fuel_source=fuel.source,
+        grade_source=grade_source,
     )
     return Trace(data=data, meta=meta)

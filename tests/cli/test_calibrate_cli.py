@@ -47,3 +47,28 @@ def test_bad_calibration_file_is_refused(tmp_path, capsys):
     bad.write_text("{}")
     assert main(["score", SHORT, "--vehicle-calibration", str(bad)]) == 2
     assert "vehicle calibration lacks" in capsys.readouterr().err
+
+
+def test_a_can_logs_gnss_grade_through_dbc_meets_the_replay_target(tmp_path, capsys):
+    """The issue's replay target through the commands a user runs: the CAN capture's two drives (petrol, fuel by
+    speed density), each replayed by a calibration of the other, with the logger's GNSS/IMU frames decoded by
+    ``--dbc`` (the road grade) and without (flat). Measured −1.4 / +1.2 % per trip and 3.3 % per minute with the
+    DBC; −8.1 / +9.2 % and 17.0 % without."""
+    captures = sorted(str(p) for p in (SAMPLES / "obd-can-capture").glob("*.log"))
+    dbc = str(SAMPLES / "obd-can-capture" / "canedge_gnss_imu.dbc")
+    base = ["calibrate-vehicle", *captures, "--fuel", "petrol", "--displacement-l", "1.4", "--json"]
+    assert main([*base, "--dbc", dbc, "--out", str(tmp_path / "can.json")]) == 0
+    graded = json.loads(capsys.readouterr().out)
+    assert graded["signals"] == ["grade", "pedal", "rpm", "speed"]
+    assert all(abs(e) < 5.0 for e in graded["replay_error"]["per_trip_pct"]), graded["replay_error"]
+    assert graded["replay_error"]["minute_median_abs_pct"] < 10.0
+    assert main(base) == 0
+    flat = json.loads(capsys.readouterr().out)
+    assert "grade" not in flat["signals"]
+    assert max(abs(e) for e in flat["replay_error"]["per_trip_pct"]) > 5.0, flat["replay_error"]
+
+    # scoring a drive with that calibration and the same DBC: the eco-driver drives the same hills
+    assert main(["score", captures[1], "--fuel", "petrol", "--displacement-l", "1.4", "--dbc", dbc,
+                 "--vehicle-calibration", str(tmp_path / "can.json"), "--json"]) == 0  # fmt: skip
+    scored = json.loads(capsys.readouterr().out)
+    assert abs(scored["totals"]["replay_error_pct"]) < 5.0, scored["totals"]

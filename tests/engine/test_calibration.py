@@ -14,6 +14,7 @@ from app.engine import eco_library as el
 from app.engine.pipeline import score_trip
 from app.engine.synth import traffic
 from app.ingest import read_trace
+from app.ingest.grade import grade_from_altitude
 from tests.samples import SAMPLES
 
 VOLVO_LONG = SAMPLES / "carscanner-volvo-v40/2019-03-06 07-14-35.csv"
@@ -402,28 +403,74 @@ def test_volvo_replay_on_held_out_time_blocks(volvo):
     assert cv["minute_median_abs_pct"] < 10.0, cv["minute_median_abs_pct"]
 
 
+CAN_OPTIONS = {"fuel_type": "petrol", "displacement_l": 1.4}
+CANEDGE_DBC = SAMPLES / "obd-can-capture" / "canedge_gnss_imu.dbc"
+
+
 @pytest.fixture(scope="module")
 def can():
-    return tuple(read_trace(p, options={"fuel_type": "petrol", "displacement_l": 1.4}) for p in CAN)
+    return tuple(read_trace(p, options=CAN_OPTIONS) for p in CAN)
 
 
-def test_can_capture_replay_of_the_speed_density_estimate(can):
+@pytest.fixture(scope="module")
+def can_with_grade():
+    """The CAN capture read with its logger's GNSS frames: the pitch is the logged grade (``pitch``); the same
+    drive with the grade ecoleaf derives from the GNSS altitude instead (``altitude``)."""
+    logged = tuple(read_trace(p, dbc=CANEDGE_DBC, options=CAN_OPTIONS) for p in CAN)
+    derived = []
+    for x in logged:
+        d = x.data.drop(columns=["grade_rad"])
+        t = np.asarray(d.index, dtype=float)
+        d["grade_rad"] = grade_from_altitude(
+            t, d["speed_mps"].to_numpy(), d["altitude_m"].to_numpy(), _rows(x)
+        )
+        derived.append(d)
+    return {"pitch": tuple(x.data for x in logged), "altitude": tuple(derived)}
+
+
+def _rows(trace):
+    """A trace's recording segments as inclusive row ranges."""
+    t = np.asarray(trace.data.index, dtype=float)
+    return [
+        (int(np.searchsorted(t, s.t_start_s)), int(np.searchsorted(t, s.t_end_s, side="right")) - 1)
+        for s in trace.meta.segments
+    ]
+
+
+def test_can_capture_replay_of_the_speed_density_estimate_on_a_flat_road(can):
     a, b = can
     c = cal.calibrate_vehicle([a.data], fuel_sources=[a.meta.fuel_source])
     assert c.fuel_type == "petrol" and c.base_profile == "petrol_compact"
     assert "pedal" in c.stats.signals  # the throttle stands in for the pedal
+    assert "grade" not in c.stats.signals
     r = cal.replay_error(c, b.data)
     # the observed fuel is itself a speed-density estimate (assumed VE): figures are estimate vs estimate;
-    # measured +9.2 % over the trip, per-minute median 17.0 % (+8.7 %, 17.3 % before): targets missed
-    assert abs(r["trip_pct"]) < 10.0, r
-    assert r["minute_median_abs_pct"] < 20.0, r
+    # measured +9.2 % over the trip, per-minute median 17.0 %: without the road's grade the targets are missed
+    # (the test with the grade below is what fixes it)
+    assert 5.0 < r["trip_pct"] < 13.0, r
+    assert r["minute_median_abs_pct"] > 12.0, r
+
+
+@pytest.mark.parametrize("source", ["pitch", "altitude"])
+def test_can_capture_replay_with_the_road_grade_meets_the_targets(can, can_with_grade, source):
+    """Each drive replayed by the calibration of the other, the road's grade in the fit and in the replay.
+    Measured (trip %, per-minute median |error| %): a → b +1.2 / 2.7 and b → a −1.4 / 5.1 with the logger's
+    pitch; +3.4 / 3.1 and −2.6 / 4.3 with the grade from the GNSS altitude; +9.2 / 17.0 and −8.1 / 19.6 flat."""
+    x, y = can_with_grade[source]
+    fuel = can[0].meta.fuel_source
+    for train, test in ((x, y), (y, x)):
+        c = cal.calibrate_vehicle([train], fuel_sources=[fuel])
+        assert "grade" in c.stats.signals
+        r = cal.replay_error(c, test)
+        assert abs(r["trip_pct"]) < 5.0, r  # the issue's target, per trip, on a trip not used to calibrate
+        assert r["minute_median_abs_pct"] < 10.0, r  # target with rpm and pedal (the throttle)
 
 
 def test_a_mass_factor_at_its_bound_is_not_used():
     # the CAN capture's second drive without its second quarter (7.5 min of speed-density fuel): the
     # likelihood's maximum lies at the bound 0.4 (LRT p ≈ 5e-7); the replay of the held-out quarter was −17 %
     # with it and is −1.2 % at the reference mass
-    b = read_trace(CAN[1], options={"fuel_type": "petrol", "displacement_l": 1.4}).data
+    b = read_trace(CAN[1], options=CAN_OPTIONS).data
     t = np.asarray(b.index, dtype=float)
     edges = np.linspace(t[0], t[-1] + 1e-9, 5)
     inside = (t >= edges[1]) & (t < edges[2])

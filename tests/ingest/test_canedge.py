@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from app.ingest import read_trace
+from app.ingest.grade import grade_from_altitude
 from tests.samples import SAMPLES
 
 CAPTURES = sorted((SAMPLES / "obd-can-capture").glob("*.log"))
@@ -84,6 +85,42 @@ def test_imu_axes_decode_to_one_gravity():
         means.append(float(np.median(trace.data["acc_mps2"].dropna())))
     assert math.hypot(*means) == pytest.approx(9.81, rel=0.03)
     assert means[0] > 9.3 and abs(means[1]) < 1.0 and abs(means[2]) < 1.5
+
+
+@pytest.mark.parametrize("path", CAPTURES, ids=lambda p: p.name[-12:])
+def test_gnss_altitude_and_pitch_give_one_road_grade(path):
+    """GnssAltitude (0x4: bits 1..18 in 0.1 m from -6000 m) and GnssAttitude (0x5: pitch bits 22..33 in 0.1° from
+    -90°), both 1 Hz. The pitch is mapped onto grade_rad (the logged grade wins); the grade ecoleaf derives from
+    the altitude alone (app.ingest.grade) must describe the same road, and the pitch must climb what the altitude
+    climbs: independent sensors of the logger (barometer-free GNSS height, the IMU fusion's attitude)."""
+    trace = _with_dbc(path)
+    meta = trace.meta
+    altitude = [0.1 * _bits(b, 1, 18) - 6000.0 for _, b in _frames(path, "004")]
+    pitch = [0.1 * _bits(b, 22, 12) - 90.0 for _, b in _frames(path, "005")]
+    assert meta.signals["altitude_m"]["n"] == len(altitude) > 500
+    assert meta.signals["altitude_m"]["max"] == pytest.approx(max(altitude), abs=1e-9)
+    assert 80.0 < min(altitude) < max(altitude) < 150.0  # Aarhus: the coast up to its hills
+    assert meta.grade_source == "logged"
+    assert math.degrees(meta.signals["grade_rad"]["max"]) == pytest.approx(max(pitch), abs=1e-9)
+    data = trace.data
+    n = len(data)
+    t = np.asarray(data.index, dtype=float)
+    derived = grade_from_altitude(
+        t, data["speed_mps"].to_numpy(), data["altitude_m"].to_numpy(), [(0, n - 1)]
+    )
+    logged = data["grade_rad"].to_numpy()
+    both = np.isfinite(derived) & np.isfinite(logged)
+    assert both.mean() > 0.95
+    # measured: correlation 0.83 and 0.85, RMS difference 0.009 and 0.013 rad (about 1 % of grade)
+    assert np.corrcoef(derived[both], logged[both])[0, 1] > 0.7
+    assert np.sqrt(np.mean((derived[both] - logged[both]) ** 2)) < 0.016
+    # the climb the pitch integrates, ∫ v·sin θ dt, against the altitude's own change, 60-second steps
+    v = np.nan_to_num(data["speed_mps"].to_numpy())
+    dt = np.diff(t, prepend=t[0])
+    climb = np.cumsum(v * np.sin(np.nan_to_num(logged)) * dt)
+    h = data["altitude_m"].interpolate(limit_direction="both").to_numpy()
+    step = np.flatnonzero(np.diff(np.floor(t / 60.0)))
+    assert np.corrcoef(np.diff(climb[step]), np.diff(h[step]))[0, 1] > 0.9  # measured 0.99 and 0.96
 
 
 def test_dbc_decodes_a_frame_packed_by_hand(tmp_path):

@@ -76,10 +76,11 @@ def with_pedal(trace_df: pd.DataFrame) -> pd.DataFrame:
 class VehicleStats:
     """Additive statistics of a vehicle's trips (``a + b``; JSON with ``to_dict``/``from_dict``).
 
-    fuel: {driver: lmm.GroupStats over ``fuel.STAT_COLUMNS``}; signals: what every trip logged
-    (``speed``, ``rpm``, ``pedal``); gear_counts, idle_rpm_counts, idle_fuel_counts: histogram counts over
-    ``dynamics.GEAR_EDGES`` (ln rpm per m/s), ``IDLE_RPM_EDGES`` [rpm], ``IDLE_FUEL_EDGES`` [ml/s];
-    coast_cross (3, 3) Σ[1, v², −a]ᵀ[1, v², −a] and coast_n of coasting samples; n_trips; fuel_sources.
+    fuel: {driver: lmm.GroupStats over ``fuel.STAT_COLUMNS``}; signals: what every trip logged (``speed``,
+    ``rpm``, ``pedal``, and ``grade`` for a road grade logged or derived from altitude); gear_counts,
+    idle_rpm_counts, idle_fuel_counts: histogram counts over ``dynamics.GEAR_EDGES`` (ln rpm per m/s),
+    ``IDLE_RPM_EDGES`` [rpm], ``IDLE_FUEL_EDGES`` [ml/s]; coast_cross (3, 3) Σ[1, v², −a]ᵀ[1, v², −a] and coast_n
+    of coasting samples; n_trips; fuel_sources.
     """
 
     fuel: Mapping[str, lmm.GroupStats]
@@ -207,6 +208,8 @@ def trip_statistics(
         signals.add("rpm")
     if _present(pedal, valid):
         signals.add(PEDAL_SIGNAL)
+    if np.any(kin.grade_rad[valid] != 0.0):  # a road grade logged or derived (flat: 0 where unknown)
+        signals.add("grade")
     f = features_10hz(
         power,
         v,

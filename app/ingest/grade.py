@@ -1,0 +1,90 @@
+"""Road grade from altitude, for a trace that logs an altitude but no grade.
+
+Every trace says where its road grade comes from (``TraceMeta.grade_source``, one of :data:`GRADE_SOURCES`):
+``logged`` a grade signal was read (a grade or slope column, a DBC signal mapped onto ``grade_rad`` such as a
+GNSS/IMU logger's vehicle pitch), ``altitude`` derived here from ``altitude_m``, ``none`` no grade (the
+engine then drives on a flat road).
+
+The grade is the slope of altitude against the distance driven (``dh/ds``, ``θ = atan(dh/ds)``), fitted by
+least squares to the altitude samples within ±:data:`HALF_WINDOW_M` of distance around each sample, inside one
+recording segment (never across a pause). Distance, not time: at a standstill the car's altitude does not
+change, so a window in time would divide the receiver's vertical noise by nothing. The window is long because
+consumer GNSS altitude carries metre-level error: a 2 m error (the CANedge logger's own reported altitude
+accuracy) over the 400 m baseline is a 1 % grade error, over 100 m it would be 4 % — the size of a real
+hill. Where the window does not span :data:`HALF_WINDOW_M` of distance (a segment shorter than that, a
+standstill at a segment's edge) or the fit is not a road's (:data:`MAX_GRADE_RAD`), the grade is unknown
+(NaN, driven as flat).
+
+Why it matters (tests/engine/test_calibration.py, the CAN capture): the grade is the largest term of the road
+load that a log without it leaves out. Over 12 km the capture's drives climb and fall 57 m; a 1 % grade is
+147 N on a 1500 kg car, the size of its whole rolling resistance. The calibrated car replaying the observed
+speed predicts the other drive's fuel at +9.2 % on a flat road, +3.3 % with the grade from the GNSS
+altitude and +1.2 % with the logger's own pitch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Where a trace's road grade comes from (``TraceMeta.grade_source``).
+GRADE_SOURCES = ("logged", "altitude", "none")
+#: Half the distance window of the altitude slope [m] (module docstring).
+HALF_WINDOW_M = 200.0
+#: Steeper than this [rad] (≈ 30 %) is not a road: a jump of the receiver's altitude; the grade there is NaN.
+MAX_GRADE_RAD = 0.3
+
+
+def grade_from_altitude(
+    t_s: np.ndarray,
+    speed_mps: np.ndarray,
+    altitude_m: np.ndarray,
+    rows: list[tuple[int, int]],
+    half_window_m: float = HALF_WINDOW_M,
+) -> np.ndarray:
+    """Road grade [rad] on the trace's own rows from its altitude and speed.
+
+    Parameters
+    ----------
+    t_s, speed_mps, altitude_m : numpy.ndarray
+        The trace's time [s], speed [m/s] and altitude [m] (NaN where not known), one value per row.
+    rows : list of (first, last)
+        The recording segments as inclusive row ranges: the distance restarts in each, no window crosses one.
+    half_window_m : float
+        Half the distance window of the fit [m].
+
+    Returns
+    -------
+    numpy.ndarray
+        ``atan`` of the least-squares slope of altitude over distance within ±``half_window_m`` of each row
+        with an altitude; NaN where the altitude is unknown, the window spans less than ``half_window_m`` or
+        the slope is steeper than :data:`MAX_GRADE_RAD`.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    v = np.nan_to_num(np.asarray(speed_mps, dtype=np.float64), nan=0.0)
+    h = np.asarray(altitude_m, dtype=np.float64)
+    out = np.full(t.shape, np.nan)
+    for first, last in rows:
+        sl = slice(first, last + 1)
+        ts, vs, hs = t[sl], v[sl], h[sl]
+        ok = np.isfinite(hs)
+        if ok.sum() < 3:
+            continue
+        s = np.concatenate(([0.0], np.cumsum(np.diff(ts) * 0.5 * (vs[1:] + vs[:-1]))))[ok]  # non-decreasing
+        y = hs[ok]
+        s0 = s - s[0]
+        # window sums from running sums (s and y centred on their segment's start and mean for precision)
+        yc = y - y.mean()
+        c = [np.concatenate(([0.0], np.cumsum(x))) for x in (np.ones_like(s0), s0, s0 * s0, yc, s0 * yc)]
+        lo = np.searchsorted(s0, s0 - half_window_m, side="left")
+        hi = np.searchsorted(s0, s0 + half_window_m, side="right")
+        n, sx, sxx, sy, sxy = (ci[hi] - ci[lo] for ci in c)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            var_x = sxx - sx * sx / n
+            slope = (sxy - sx * sy / n) / var_x
+        span = s0[hi - 1] - s0[lo]
+        grade = np.arctan(slope)
+        good = (n >= 3) & (span >= half_window_m) & (var_x > 0) & (np.abs(grade) <= MAX_GRADE_RAD)
+        seg = np.full(ts.shape, np.nan)
+        seg[np.flatnonzero(ok)[good]] = grade[good]
+        out[sl] = seg
+    return out
