@@ -15,6 +15,8 @@ Traccar                     canonical                   conversion
 ``latitude``, ``longitude`` ``lat_deg``, ``lon_deg``    degrees; only for a valid fix (``valid``, not
                                                         ``outdated``, not 0/0)
 ``speed``                   ``gps_speed_mps``           knots × 0.514444 (valid fix only)
+``altitude``                ``altitude_m``              metres (valid fix only; 0 is Traccar's "none": left
+                                                        out): the road grade (``app.ingest.grade``)
 ``attributes.obdSpeed``     ``speed_mps``               km/h ÷ 3.6 (Traccar ≥ 5; older releases documented
                                                         knots: ``obd_speed_unit=knots``)
 ``attributes.rpm``          ``rpm``                     1/min
@@ -31,7 +33,7 @@ event ``ignitionOff``       (ends the live trip)
 ==========================  ==========================  ==============================================
 
 Not mapped: ``fuelUsed`` (a litre counter; ecoleaf has no counter column, use ``fuelConsumption``),
-``driverUniqueId`` (ecoleaf's drivers carry no such identifier), ``course``, ``altitude``, ``accuracy`` and the rest.
+``driverUniqueId`` (ecoleaf's drivers carry no such identifier), ``course``, ``accuracy`` and the rest.
 The sample's time is ``deviceTime``, else ``fixTime``, else ``serverTime`` (OsmAnd: ``timestamp``, seconds or
 milliseconds since 1970 or ISO 8601, else the time of the request).
 """
@@ -136,7 +138,11 @@ def attribute_values(attributes: Mapping[str, Any], obd_speed_unit: str = "kmh")
 
 
 def _fix_values(
-    valid: bool, lat: float | None, lon: float | None, speed_knots: float | None
+    valid: bool,
+    lat: float | None,
+    lon: float | None,
+    speed_knots: float | None,
+    altitude_m: float | None = None,
 ) -> dict[str, float]:
     if not valid:
         return {}
@@ -145,6 +151,8 @@ def _fix_values(
         values["lat_deg"], values["lon_deg"] = lat, lon
     if speed_knots is not None:
         values["gps_speed_mps"] = max(speed_knots, 0.0) * KNOT_MPS
+    if altitude_m is not None and altitude_m != 0.0:  # Traccar's Position defaults it to 0: unknown
+        values["altitude_m"] = altitude_m
     return values
 
 
@@ -196,6 +204,7 @@ def forwarded_batch(body: Any, obd_speed_unit: str = "kmh") -> Batch:
         _number(position.get("latitude")),
         _number(position.get("longitude")),
         _number(position.get("speed")),
+        _number(position.get("altitude")),
     )
     values.update(attribute_values(attributes, obd_speed_unit))
     return _batch(feeder, t, values, end)
@@ -217,7 +226,7 @@ def osmand_batch(params: Mapping[str, str], now_s: float | None = None) -> Batch
         if len(parts) == 2:
             lat, lon = _number(parts[0]), _number(parts[1])
     valid = _flag(params.get("valid")) is not False
-    values = _fix_values(valid, lat, lon, _number(params.get("speed")))
+    values = _fix_values(valid, lat, lon, _number(params.get("speed")), _number(params.get("altitude")))
     attributes = {k: v for k, v in params.items() if k not in OSMAND_FIELDS}
     values.update(attribute_values(attributes, unit))
     end = _flag(attributes.get("ignition")) is False
@@ -242,6 +251,7 @@ def osmand_json_batch(body: Any) -> Batch:
         _number(coords.get("latitude")),
         _number(coords.get("longitude")),
         None if speed is None or speed < 0 else speed / KNOT_MPS,  # m/s here; negative: unknown
+        _number(coords.get("altitude")),
     )
     extras = location.get("extras") if isinstance(location.get("extras"), dict) else {}
     values.update(attribute_values(extras))

@@ -62,7 +62,14 @@ def test_traccar_position_forwarding_gives_a_scored_trip(inline_client, tenant, 
         "fuel_rate_lps",
         "lat_deg",
         "odometer_km",
+        "altitude_m",
     } <= set(got["signals"])
+    # the fixture's drive is level (altitude 31 m throughout): its grade, from the altitude, is 0
+    assert (
+        got["signals"]["grade_rad"]["min"]
+        == got["signals"]["grade_rad"]["max"]
+        == pytest.approx(0, abs=1e-12)
+    )
     assert got["fuel_source"] == "obd_rate"
     assert got["duration_s"] == pytest.approx(215.0, abs=1.0)
     first = items[0]["position"]
@@ -124,7 +131,7 @@ def test_traccar_attributes_map_onto_the_canonical_columns_in_si_units():
         "device": {"uniqueId": "X1"},
         "position": {
             "deviceTime": "2026-03-06T07:14:35.000+00:00", "valid": True, "latitude": 40.5, "longitude": 14.25,
-            "speed": 10.0, "attributes": {"obdSpeed": 36.0, "rpm": 1800, "throttle": 22.5, "fuelConsumption": 3.6,
+            "speed": 10.0, "altitude": 31.5, "attributes": {"obdSpeed": 36.0, "rpm": 1800, "throttle": 22.5, "fuelConsumption": 3.6,
             "engineLoad": 40, "coolantTemp": 88, "fuel": 41.5, "power": 13.8, "odometer": 1500.0,
             "obdOdometer": 1234.0, "fuelUsed": 12.0, "driverUniqueId": "A"},
         },
@@ -132,14 +139,17 @@ def test_traccar_attributes_map_onto_the_canonical_columns_in_si_units():
     [sample] = traccar.forwarded_batch(body).samples
     assert sample.seq == 1772781275000 and sample.t == 1772781275.0
     assert sample.values == pytest.approx(
-        {"lat_deg": 40.5, "lon_deg": 14.25, "gps_speed_mps": 10.0 * 1852 / 3600, "speed_mps": 10.0, "rpm": 1800.0,
+        {"lat_deg": 40.5, "lon_deg": 14.25, "gps_speed_mps": 10.0 * 1852 / 3600, "altitude_m": 31.5,
+         "speed_mps": 10.0, "rpm": 1800.0,
          "throttle_pct": 22.5, "fuel_rate_lps": 0.001, "engine_load_pct": 40.0, "coolant_c": 88.0,
          "fuel_level_l": 41.5, "battery_v": 13.8, "odometer_km": 1.234}
     )  # fmt: skip
     knots = traccar.forwarded_batch(body, obd_speed_unit="knots").samples[0].values["speed_mps"]
     assert knots == pytest.approx(36.0 * 1852 / 3600)
     stale = {**body, "position": {**body["position"], "valid": False}}
-    assert "lat_deg" not in traccar.forwarded_batch(stale).samples[0].values
+    assert {"lat_deg", "altitude_m"}.isdisjoint(traccar.forwarded_batch(stale).samples[0].values)
+    unknown = {**body, "position": {**body["position"], "altitude": 0.0}}  # Traccar's default: no altitude
+    assert "altitude_m" not in traccar.forwarded_batch(unknown).samples[0].values
     [osm] = traccar.osmand_batch(
         {"id": "9", "timestamp": "1772781275123", "location": "40.5,14.25", "speed": "2"}
     ).samples
