@@ -27,6 +27,7 @@ from app.api.routes import (
     trajectories,
     trips,
     vehicle_calibrations,
+    vehicle_dbc,
 )
 from app.api.security_headers import SecurityHeadersMiddleware
 from app.config import Settings, freeze_start_up_objects, get_settings
@@ -116,6 +117,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(module.router)
     app.include_router(fuel_models.router)
     app.include_router(vehicle_calibrations.router)  # a vehicle's calibration versions and jobs
+    app.include_router(vehicle_dbc.router)  # a vehicle's DBC for its CAN uploads
     for module in (stream, live, traccar):  # streaming, live leaves (SSE), the Traccar bridge
         app.include_router(module.router)
     docs.install(app)

@@ -27,7 +27,9 @@ def _tables(url: str) -> set[str]:
 def test_upgrade_downgrade_upgrade_without_drift(backend, tmp_path, request) -> None:
     url = empty_database_url(backend, tmp_path, request)
     expected = set(Base.metadata.tables)
-    assert len(expected) == 22  # 0007: vehicle_calibrations, vehicle_trip_calibration_stats, …_jobs
+    assert (
+        len(expected) == 23
+    )  # 0007: vehicle_calibrations, vehicle_trip_calibration_stats, …_jobs; 0013: vehicle_dbcs
 
     migrate(url)
     assert _tables(url) == expected

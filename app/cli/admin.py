@@ -503,7 +503,7 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
     import uvicorn
 
     from app.main import create_app
-    from app.services.demo import demo_files, seed_demo_fleet
+    from app.services.demo import demo_dbcs, demo_files, seed_demo_fleet
 
     began = time.monotonic()
     settings = get_settings()
@@ -525,6 +525,21 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
     base = f"http://{host}:{port}"
     uploads = []
     with httpx.Client(base_url=base, timeout=300) as client:
+        admin = {"Authorization": f"Bearer {demo.admin_token}"}
+        dbcs = []
+        for index, filename, text in demo_dbcs():  # before the uploads: their CAN logs are read with it
+            r = client.put(
+                f"/api/v1/vehicles/{demo.vehicle_ids[index]}/dbc",
+                json={"filename": filename, "dbc": text},
+                headers=admin,
+            )
+            if r.status_code not in (200, 201):
+                print(f"error: the demo DBC {filename} was refused: {r.text}", file=sys.stderr)
+                return 1
+            columns = sorted({m["column"] for m in r.json()["mapped"]})
+            dbcs.append({"vehicle_id": demo.vehicle_ids[index], "filename": filename, "columns": columns})
+            if not as_json:
+                print(f"  {filename} for vehicle {demo.vehicle_ids[index]}: {', '.join(columns)}", flush=True)
         for item in demo_files(settings.data_dir / "demo", synthetic=synthetic):
             token = demo.vehicle_tokens[item.vehicle_index]
             fields = {"driver_id": str(demo.driver_ids[item.driver_index % len(demo.driver_ids)])}
@@ -555,6 +570,7 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
         "login": {"url": f"{base}/login", "email": demo.admin_email, "password": demo.admin_password},
         "admin_token": demo.admin_token,
         "vehicle_tokens": dict(zip(map(str, demo.vehicle_ids), demo.vehicle_tokens, strict=True)),
+        "dbcs": dbcs,
         "uploads": uploads,
         "trips": statuses,
         "drivers": len(demo.driver_ids),

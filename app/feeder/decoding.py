@@ -62,7 +62,7 @@ class FrameDecoder:
         self.problems: dict[str, str] = {}  # first occurrence of each kind of decoding problem
         self._owner: dict[str, int] = {}
         self._is_response: dict[tuple[int, bool], bool] = {}
-        self._db = load_dbc(dbc)
+        self._db = load_dbc({"dbc": dbc})
         self._convs: dict[int, dict[str, object]] = {}
         if self._db is not None:
             mapping = dict(dbc_map or {})

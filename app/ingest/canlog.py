@@ -2,7 +2,9 @@
 
 Every format becomes the same frame arrays (time, identifier, 29-bit flag, eight data bytes, DLC)
 and goes through the one OBD-II decoder (:mod:`app.ingest.obd`) and, when a DBC file is given,
-through cantools for manufacturer signals. candump text is parsed vectorised with pyarrow (one
+through cantools for manufacturer signals (``options["dbc"]`` a DBC file's path, or ``options["dbc_text"]`` its
+content, as the service stores a vehicle's DBC; ``options["dbc_map"]`` maps a signal onto a canonical column by
+name). candump text is parsed vectorised with pyarrow (one
 regular-expression check, one split per line, hex decoding in bulk); the binary and vendor formats
 are read with python-can's own readers. Time stamps of at least 1e9 s are taken as Unix time and
 give ``started_at``.
@@ -15,6 +17,7 @@ import re
 import struct
 import zlib
 from datetime import UTC, datetime
+from functools import lru_cache
 
 import numpy as np
 import pyarrow as pa
@@ -178,7 +181,16 @@ def frames_from_messages(messages) -> Frames:
     )
 
 
-def load_dbc(path: str | None):
+def load_dbc(options: dict):
+    """The cantools database of ``options["dbc"]`` (a path) or ``options["dbc_text"]`` (DBC text), else None.
+
+    A DBC that does not load is a 422 ``bad-dbc`` naming the file and cantools' reason.
+    """
+    path, text = options.get("dbc"), options.get("dbc_text")
+    if path is not None and text is not None:
+        raise ValueError("options['dbc'] (a path) and options['dbc_text'] (its content) exclude each other")
+    if text is not None:
+        return parse_dbc_text(text)
     if path is None:
         return None
     import cantools
@@ -187,6 +199,18 @@ def load_dbc(path: str | None):
         return cantools.database.load_file(path, strict=False)
     except Exception as exc:  # cantools raises parser-specific errors
         raise bad_content("bad-dbc", f"DBC file does not load: {exc}", location=str(path)) from exc
+
+
+@lru_cache(maxsize=16)
+def parse_dbc_text(text: str):
+    """A DBC's content as a cantools database (kept for the next upload of the same vehicle: a large OEM file
+    takes a noticeable part of a second to parse); 422 ``bad-dbc`` when it does not parse."""
+    import cantools
+
+    try:
+        return cantools.database.load_string(text, database_format="dbc", strict=False)
+    except Exception as exc:  # cantools raises parser-specific errors
+        raise bad_content("bad-dbc", f"DBC does not load: {exc}", location="dbc") from exc
 
 
 def dbc_conversion(signal, mapping: dict[str, str]) -> Conversion | None:
@@ -243,7 +267,7 @@ def _dbc_samples(db, frames: Frames, mapping: dict[str, str]) -> tuple[dict[str,
 
 def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> RawSignals:
     """OBD (and DBC) decoding of frame arrays into raw canonical signals."""
-    db = load_dbc(options.get("dbc"))
+    db = load_dbc(options)
     decoded = obd.decode(
         frames.t_s, frames.arb_id, frames.is_extended, frames.data, frames.dlc, frames.frame_numbers
     )
@@ -301,7 +325,7 @@ def to_signals(frames: Frames, source_format: str, name: str, options: dict) -> 
 
 
 def _dbc_ids(options: dict) -> frozenset[int]:
-    db = load_dbc(options.get("dbc"))
+    db = load_dbc(options)
     return frozenset(m.frame_id for m in db.messages) if db is not None else frozenset()
 
 

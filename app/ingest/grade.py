@@ -32,6 +32,27 @@ GRADE_SOURCES = ("logged", "altitude", "none")
 HALF_WINDOW_M = 200.0
 #: Steeper than this [rad] (≈ 30 %) is not a road: a jump of the receiver's altitude; the grade there is NaN.
 MAX_GRADE_RAD = 0.3
+#: The fit is evaluated about this often [s] and interpolated in time between (a GNSS altitude is ~1 Hz).
+EVAL_STEP_S = 1.0
+
+
+def _every(t: np.ndarray, step_s: float) -> np.ndarray:
+    """Mask of the first sample of each ``step_s`` interval of the sorted times ``t``."""
+    bins = np.floor((t - t[0]) / step_s)
+    return np.concatenate(([True], bins[1:] != bins[:-1]))
+
+
+def _interp_known(t: np.ndarray, t_at: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` at ``t_at`` linearly interpolated onto ``t``, NaN wherever a neighbour is NaN (an unknown grade
+    is never bridged)."""
+    out = np.interp(t, t_at, np.nan_to_num(values))
+    unknown = ~np.isfinite(values)
+    if unknown.any():
+        k = np.clip(np.searchsorted(t_at, t, side="right"), 1, t_at.size - 1)
+        exact = t_at[k - 1] == t
+        bad = np.where(exact, unknown[k - 1], unknown[k - 1] | unknown[k])
+        out[bad] = np.nan
+    return out
 
 
 def grade_from_altitude(
@@ -69,22 +90,24 @@ def grade_from_altitude(
         ok = np.isfinite(hs)
         if ok.sum() < 3:
             continue
-        s = np.concatenate(([0.0], np.cumsum(np.diff(ts) * 0.5 * (vs[1:] + vs[:-1]))))[ok]  # non-decreasing
-        y = hs[ok]
-        s0 = s - s[0]
-        # window sums from running sums (s and y centred on their segment's start and mean for precision)
-        yc = y - y.mean()
+        s_all = np.concatenate(([0.0], np.cumsum(np.diff(ts) * 0.5 * (vs[1:] + vs[:-1]))))  # non-decreasing
+        s0, y = s_all[ok], hs[ok]
+        yc = y - y.mean()  # s from the segment's start, y about its mean: the running sums stay precise
         c = [np.concatenate(([0.0], np.cumsum(x))) for x in (np.ones_like(s0), s0, s0 * s0, yc, s0 * yc)]
-        lo = np.searchsorted(s0, s0 - half_window_m, side="left")
-        hi = np.searchsorted(s0, s0 + half_window_m, side="right")
+        # the fit is evaluated at about EVAL_STEP_S and interpolated between (a 10 Hz grid's altitude is a
+        # 1 Hz receiver's, interpolated: the same fit ten times)
+        at = np.unique(np.concatenate((np.flatnonzero(_every(ts[ok], EVAL_STEP_S)), [s0.size - 1])))
+        lo = np.searchsorted(s0, s0[at] - half_window_m, side="left")
+        hi = np.searchsorted(s0, s0[at] + half_window_m, side="right")
         n, sx, sxx, sy, sxy = (ci[hi] - ci[lo] for ci in c)
         with np.errstate(invalid="ignore", divide="ignore"):
             var_x = sxx - sx * sx / n
-            slope = (sxy - sx * sy / n) / var_x
+            grade = np.arctan((sxy - sx * sy / n) / var_x)
         span = s0[hi - 1] - s0[lo]
-        grade = np.arctan(slope)
         good = (n >= 3) & (span >= half_window_m) & (var_x > 0) & (np.abs(grade) <= MAX_GRADE_RAD)
         seg = np.full(ts.shape, np.nan)
-        seg[np.flatnonzero(ok)[good]] = grade[good]
+        known = np.full(at.size, np.nan)
+        known[good] = grade[good]
+        seg[ok] = _interp_known(ts[ok], ts[ok][at], known)
         out[sl] = seg
     return out

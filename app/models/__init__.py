@@ -6,7 +6,17 @@ from app.models.fuel_model import DriverEffects, DriverStats, DriverTripStats, F
 from app.models.job import JOB_STATUSES, Job
 from app.models.pems import PemsValidation
 from app.models.stream import LIVE_EVENT_KINDS, LiveEvent, StreamSample
-from app.models.tenancy import ROLES, ApiToken, ColumnMapping, Driver, Fleet, User, UserSession, Vehicle
+from app.models.tenancy import (
+    ROLES,
+    ApiToken,
+    ColumnMapping,
+    Driver,
+    Fleet,
+    User,
+    UserSession,
+    Vehicle,
+    VehicleDbc,
+)
 from app.models.trip import LEAVES, TRIP_STATUSES, MinuteScore, Trip
 from app.models.vehicle_calibration import (
     CALIBRATION_STATUSES,
@@ -45,6 +55,7 @@ __all__ = [
     "Vehicle",
     "VehicleCalibrationJob",
     "VehicleCalibrationVersion",
+    "VehicleDbc",
     "VehicleTripCalibrationStats",
     "utcnow",
 ]

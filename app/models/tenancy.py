@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
-from sqlalchemy import CheckConstraint, ForeignKey, Index, String, UniqueConstraint
+from sqlalchemy import JSON, CheckConstraint, ForeignKey, Index, String, Text, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from app.models.base import Base, CreatedMixin, UtcDateTime
+from app.models.base import Base, CreatedMixin, TimestampMixin, UtcDateTime
 
 ROLES = ("admin", "manager", "viewer", "driver")
 
@@ -50,6 +51,20 @@ class Vehicle(CreatedMixin, Base):
     name: Mapped[str] = mapped_column(String(200))
     profile: Mapped[str] = mapped_column(String(100), default="diesel_mpv")
     vehicle_class: Mapped[str] = mapped_column(String(100), default="diesel_mpv")
+
+
+class VehicleDbc(TimestampMixin, Base):
+    """A vehicle's DBC file: its CAN uploads are decoded with it (app/services/vehicle_dbc.py). ``content`` is the
+    file's text, ``sha256`` its hash (UTF-8), ``dbc_map`` signal name -> canonical column for signals whose names
+    do not map by themselves."""
+
+    __tablename__ = "vehicle_dbcs"
+
+    vehicle_id: Mapped[int] = mapped_column(ForeignKey("vehicles.id", ondelete="CASCADE"), primary_key=True)
+    filename: Mapped[str] = mapped_column(String(255))
+    sha256: Mapped[str] = mapped_column(String(64))
+    content: Mapped[str] = mapped_column(Text)
+    dbc_map: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
 
 
 class User(CreatedMixin, Base):

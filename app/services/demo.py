@@ -300,6 +300,18 @@ def synthetic_files(cache_dir: Path, *, today: date | None = None) -> list[DemoF
     return files
 
 
+#: (vehicle index, DBC under the sample data): the CANedge logger's GNSS frames give the petrol car's road grade
+DEMO_DBCS = ((1, "obd-can-capture/canedge_gnss_imu.dbc"),)
+
+
+def demo_dbcs(data_dir: Path | None = None) -> list[tuple[int, str, str]]:
+    """(vehicle index, file name, DBC text) of each demo vehicle's DBC found under :func:`sample_data_dir`."""
+    root = data_dir or sample_data_dir()
+    return [
+        (k, (root / rel).name, (root / rel).read_text()) for k, rel in DEMO_DBCS if (root / rel).is_file()
+    ]
+
+
 def demo_files(cache_dir: Path, *, data_dir: Path | None = None, synthetic: bool = True) -> list[DemoFile]:
     """The real sample logs (:func:`sample_data_dir`) plus, optionally, the synthetic trips.
 

@@ -33,6 +33,7 @@ from app.ingest import FUELS, IngestError, Trace, read_trace
 from app.jobs.registry import SCORE_TRIP
 from app.jobs.runner import Dispatch, enqueue
 from app.models import Driver, MinuteScore, PemsValidation, Trip, Vehicle
+from app.services import vehicle_dbc
 from app.services.auth import Principal
 from app.services.column_mappings import fleet_column_map
 from app.services.trip_totals import minute_totals
@@ -155,9 +156,10 @@ def vehicle_ingest_options(vehicle: Vehicle) -> dict[str, object]:
 
 
 def upload_options(session: Session, vehicle: Vehicle) -> dict[str, object]:
-    """Everything an upload of ``vehicle`` is read with: :func:`vehicle_ingest_options` and its fleet's column
-    mappings (:mod:`app.services.column_mappings`, as ``column_map``)."""
-    options = vehicle_ingest_options(vehicle)
+    """Everything an upload of ``vehicle`` is read with: :func:`vehicle_ingest_options`, its fleet's column
+    mappings (:mod:`app.services.column_mappings`, as ``column_map``) and its DBC (:mod:`app.services.vehicle_dbc`,
+    as ``dbc_text`` and ``dbc_map``)."""
+    options = {**vehicle_ingest_options(vehicle), **vehicle_dbc.ingest_options(session, vehicle)}
     column_map = fleet_column_map(session, vehicle.fleet_id)
     if column_map:
         options["column_map"] = column_map

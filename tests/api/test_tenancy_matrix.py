@@ -31,7 +31,7 @@ from starlette.routing import Mount
 from app.db import unit_of_work
 from app.engine import car_following
 from app.engine.eco_library import EcoEntry, eco_beta_for
-from app.models import ColumnMapping, EcoLibraryEntry, FuelModelVersion, PemsValidation, Vehicle
+from app.models import ColumnMapping, EcoLibraryEntry, FuelModelVersion, PemsValidation, Vehicle, VehicleDbc
 from app.models import Fleet as FleetRow
 from app.services import eco_library as eco_library_service
 from app.services import tenancy
@@ -145,6 +145,9 @@ ROUTES: dict[tuple[str, str], Spec] = {
     ),
     ("POST", "/api/v1/vehicles/{vehicle_id}/calibration"): api("denied", "denied", "denied", "ok", "ok"),
     ("GET", "/api/v1/vehicles/{vehicle_id}/calibrations"): api(*OK5),
+    ("PUT", "/api/v1/vehicles/{vehicle_id}/dbc"): api("denied", "denied", "denied", "invalid", "invalid"),
+    ("GET", "/api/v1/vehicles/{vehicle_id}/dbc"): api(*OK5),
+    ("DELETE", "/api/v1/vehicles/{vehicle_id}/dbc"): api("denied", "denied", "denied", "ok", "ok"),
     ("POST", "/api/v1/stream"): api("ok", "denied", "denied", "denied", "denied"),  # an empty batch
     # its refusals and revocation: tests/api/test_stream.py (a vehicle's own messages only, as the POST)
     ("WEBSOCKET", "/api/v1/stream/ws"): api(*(("skip",) * 5), streaming=True),
@@ -304,7 +307,14 @@ def populate(client, session_factory, tenant, *, day: datetime, ratio: float, ta
             method=f"{tag}-method",
             params={"kind": "pending"},
         )
-        session.add_all([pems, mapping, version])
+        dbc = VehicleDbc(
+            vehicle_id=tenant.vehicle_id,
+            filename=f"{tag}-radar.dbc",
+            sha256="0" * 64,
+            content='VERSION ""\n\nBS_:\n\nBU_: R\n\nBO_ 100 Radar: 8 R\n SG_ radar_gap : 0|16@1+ (0.01,0) [0|600] "m" R\n',
+            dbc_map={},
+        )
+        session.add_all([pems, mapping, version, dbc])
         eco_library_service.replace_trip_candidates(
             session,
             fleet_id=tenant.fleet_id,

@@ -19,6 +19,7 @@ from app.services.auth import authenticate_token
 from app.services.security import verify_password
 from tests.api.helpers import canonical_csv
 from tests.conftest import add_bare_trip
+from tests.samples import SAMPLES
 
 
 def run(capsys, *argv: str, stdin: str | None = None, monkeypatch=None) -> tuple[int, dict]:
@@ -168,6 +169,8 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
     (data / "carscanner-volvo-v40" / "drive.csv").write_bytes(canonical_csv())
     (data / "obd-can-capture").mkdir()
     (data / "obd-can-capture" / "bad.log").write_bytes(b"(1600000000.000000) can0 123#01\n")
+    dbc = SAMPLES / "obd-can-capture" / "canedge_gnss_imu.dbc"
+    (data / "obd-can-capture" / dbc.name).write_bytes(dbc.read_bytes())
     monkeypatch.setenv("ECOLEAF_DEMO_DATA", str(data))
     argv = ("demo", "--no-serve", "--no-synthetic", "--json")
 
@@ -175,6 +178,14 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
     assert code == 1  # a rejected demo file is reported, not hidden
     assert [(u["file"], u["status_code"]) for u in first["uploads"]] == [("bad.log", 422), ("drive.csv", 202)]
     assert first["uploads"][0]["code"] == "no-obd-responses"
+    # the petrol vehicle's CAN logs are read with the logger's DBC, saved before the uploads
+    assert first["dbcs"] == [
+        {
+            "vehicle_id": first["dbcs"][0]["vehicle_id"],
+            "filename": "canedge_gnss_imu.dbc",
+            "columns": ["altitude_m", "gps_speed_mps", "grade_rad", "lat_deg", "lon_deg"],
+        }
+    ]
     code, second = run(capsys, *argv, "--port", str(_free_port()))
     assert [u["status_code"] for u in second["uploads"]] == [422, 200]
     assert second["uploads"][1]["id"] == first["uploads"][1]["id"]
