@@ -8,6 +8,8 @@ manifold pressure every second, plus unrelated bus traffic), then times, best of
   target: at most 1.5x the bare time.
 * CAN: ``read_trace`` (read + OBD decode + 10 Hz time grid) vs a bare python-can loop
   ``for msg in can.LogReader(path): pass``; target: at least 0.7x the bare frames/s.
+* Grade: the CSV with a GNSS-like altitude column (the road grade derived from it, ``app.ingest.grade``) vs the
+  same CSV with a logged grade column instead; target: at most 1.1x (the derivation adds < 10 % to a read).
 
 Timings are the best of interleaved runs (CSV: 3 x ``--repeat``, CAN: ``--repeat``), so a load
 spike from other processes on the machine hits both sides alike.
@@ -35,6 +37,7 @@ N_ROWS = 36_000
 DT_S = 0.1
 CSV_TARGET = 1.5
 CAN_TARGET = 0.7
+GRADE_TARGET = 1.1
 
 
 def synth_drive(rng: np.random.Generator) -> pd.DataFrame:
@@ -132,6 +135,20 @@ def main(argv: list[str] | None = None) -> int:
 
         bare_can_s, ours_can_s = best_of_interleaved([bare_can, lambda: read_trace(log_path)], args.repeat)
 
+        # a hilly road (±20 m over 2 km) as a 0.1 m altitude, and as the grade a logger would give instead
+        s_m = np.cumsum(df["speed_kmh"].to_numpy() / 3.6) * DT_S
+        alt_path, grade_path = Path(tmp) / "altitude.csv", Path(tmp) / "grade.csv"
+        df.assign(altitude_m=np.round(100 + 20 * np.sin(2 * np.pi * s_m / 2000), 1)).to_csv(
+            alt_path, index=False
+        )
+        grade_pct = 100 * 20 * 2 * np.pi / 2000 * np.cos(2 * np.pi * s_m / 2000)
+        df.assign(slope_pct=np.round(grade_pct, 3)).to_csv(grade_path, index=False)
+        assert read_trace(alt_path).meta.grade_source == "altitude"
+        assert read_trace(grade_path).meta.grade_source == "logged"
+        logged_s, derived_s = best_of_interleaved(
+            [lambda: read_trace(grade_path), lambda: read_trace(alt_path)], 3 * args.repeat
+        )
+
     csv_ratio = ours_csv / bare_csv
     can_ratio = (n_frames / ours_can_s) / (n_frames / bare_can_s)
     print(f"csv rows: {N_ROWS}, columns: {df.shape[1]}, file {csv_path.name}")
@@ -151,6 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"can throughput ratio ours/bare: {can_ratio:.2f}x (target >= {CAN_TARGET}x) {'MET' if can_ratio >= CAN_TARGET else 'MISSED'}"
+    )
+    grade_ratio = derived_s / logged_s
+    print(f"grade logged (slope_pct column): {logged_s * 1e3:8.1f} ms")
+    print(f"grade derived from altitude_m:   {derived_s * 1e3:8.1f} ms")
+    print(
+        f"grade time ratio derived/logged: {grade_ratio:.2f}x (target <= {GRADE_TARGET}x) "
+        f"{'MET' if grade_ratio <= GRADE_TARGET else 'MISSED'}"
     )
     return 0
 

@@ -5,7 +5,9 @@ it shares), its fuel type and CO₂ factor and its totals over the filter form's
 /api/v1/fleet/overview``'s ``vehicles``), and the data quality of its trips (``GET
 /api/v1/vehicles/{id}/quality``: trips per grade A–D with their share of the vehicle's trips, and the most common
 findings). Admins, managers and viewers also see each vehicle's PEMS verdict (``GET /api/v1/vehicles/{id}/pems``)
-with a link to its validation page ``/vehicles/{id}/validation`` (app/frontend/routes_validation.py).
+with a link to its validation page ``/vehicles/{id}/validation`` (app/frontend/routes_validation.py), and
+everyone what its CAN uploads are decoded with (``GET /api/v1/vehicles/{id}/dbc``: the DBC's name and the columns
+it gives, else OBD-II only).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.quality_view import GRADE_WORDS, grade_shares
 from app.frontend.shell import PageLogin
-from app.services import pems, quality, reports, tenancy
+from app.services import pems, quality, reports, tenancy, vehicle_dbc
 
 router = APIRouter(include_in_schema=False)
 
@@ -56,4 +58,5 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         grade_words=GRADE_WORDS,
         slot_words=figures.slot_words,
         pems_by_vehicle={v.id: pems.vehicle_pems(session, principal, v) for v in vehicles} if staff else {},
+        dbcs=vehicle_dbc.decoded_columns(session, [v.id for v in vehicles]),
     )

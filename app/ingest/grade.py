@@ -6,8 +6,9 @@ GNSS/IMU logger's vehicle pitch), ``altitude`` derived here from ``altitude_m``,
 engine then drives on a flat road).
 
 The grade is the slope of altitude against the distance driven (``dh/ds``, ``θ = atan(dh/ds)``), fitted by
-least squares to the altitude samples within ±:data:`HALF_WINDOW_M` of distance around each sample, inside one
-recording segment (never across a pause). Distance, not time: at a standstill the car's altitude does not
+least squares to the altitude samples within ±:data:`HALF_WINDOW_M` of distance around each sample (one sample
+per :data:`EVAL_STEP_S` read and fitted, the grade interpolated in time between), inside one recording segment
+(never across a pause). Distance, not time: at a standstill the car's altitude does not
 change, so a window in time would divide the receiver's vertical noise by nothing. The window is long because
 consumer GNSS altitude carries metre-level error: a 2 m error (the CANedge logger's own reported altitude
 accuracy) over the 400 m baseline is a 1 % grade error, over 100 m it would be 4 % — the size of a real
@@ -32,26 +33,25 @@ GRADE_SOURCES = ("logged", "altitude", "none")
 HALF_WINDOW_M = 200.0
 #: Steeper than this [rad] (≈ 30 %) is not a road: a jump of the receiver's altitude; the grade there is NaN.
 MAX_GRADE_RAD = 0.3
-#: The fit is evaluated about this often [s] and interpolated in time between (a GNSS altitude is ~1 Hz).
+#: The fit reads and is evaluated at one sample per this interval [s], interpolated in time between (a GNSS
+#: altitude is a 1 Hz signal).
 EVAL_STEP_S = 1.0
 
 
 def _every(t: np.ndarray, step_s: float) -> np.ndarray:
-    """Mask of the first sample of each ``step_s`` interval of the sorted times ``t``."""
-    bins = np.floor((t - t[0]) / step_s)
-    return np.concatenate(([True], bins[1:] != bins[:-1]))
+    """Indices of the first sample at or after each multiple of ``step_s`` from ``t[0]`` (``t`` sorted), and the
+    last sample."""
+    marks = t[0] + step_s * np.arange(int((t[-1] - t[0]) // step_s) + 1)
+    return np.unique(np.append(np.searchsorted(t, marks, side="left"), t.size - 1))
 
 
 def _interp_known(t: np.ndarray, t_at: np.ndarray, values: np.ndarray) -> np.ndarray:
     """``values`` at ``t_at`` linearly interpolated onto ``t``, NaN wherever a neighbour is NaN (an unknown grade
     is never bridged)."""
-    out = np.interp(t, t_at, np.nan_to_num(values))
     unknown = ~np.isfinite(values)
+    out = np.interp(t, t_at, np.where(unknown, 0.0, values))
     if unknown.any():
-        k = np.clip(np.searchsorted(t_at, t, side="right"), 1, t_at.size - 1)
-        exact = t_at[k - 1] == t
-        bad = np.where(exact, unknown[k - 1], unknown[k - 1] | unknown[k])
-        out[bad] = np.nan
+        out[np.interp(t, t_at, unknown.astype(np.float64)) > 0.0] = np.nan
     return out
 
 
@@ -91,14 +91,15 @@ def grade_from_altitude(
         if ok.sum() < 3:
             continue
         s_all = np.concatenate(([0.0], np.cumsum(np.diff(ts) * 0.5 * (vs[1:] + vs[:-1]))))  # non-decreasing
-        s0, y = s_all[ok], hs[ok]
+        # the fit reads and is evaluated at one sample per EVAL_STEP_S, then interpolated in time between: a
+        # 10 Hz grid's altitude is a 1 Hz receiver's interpolated, the same fit ten times over
+        rows_ok = np.flatnonzero(ok)
+        pick = rows_ok[_every(ts[rows_ok], EVAL_STEP_S)]
+        s0, y = s_all[pick], hs[pick]
         yc = y - y.mean()  # s from the segment's start, y about its mean: the running sums stay precise
         c = [np.concatenate(([0.0], np.cumsum(x))) for x in (np.ones_like(s0), s0, s0 * s0, yc, s0 * yc)]
-        # the fit is evaluated at about EVAL_STEP_S and interpolated between (a 10 Hz grid's altitude is a
-        # 1 Hz receiver's, interpolated: the same fit ten times)
-        at = np.unique(np.concatenate((np.flatnonzero(_every(ts[ok], EVAL_STEP_S)), [s0.size - 1])))
-        lo = np.searchsorted(s0, s0[at] - half_window_m, side="left")
-        hi = np.searchsorted(s0, s0[at] + half_window_m, side="right")
+        lo = np.searchsorted(s0, s0 - half_window_m, side="left")
+        hi = np.searchsorted(s0, s0 + half_window_m, side="right")
         n, sx, sxx, sy, sxy = (ci[hi] - ci[lo] for ci in c)
         with np.errstate(invalid="ignore", divide="ignore"):
             var_x = sxx - sx * sx / n
@@ -106,8 +107,7 @@ def grade_from_altitude(
         span = s0[hi - 1] - s0[lo]
         good = (n >= 3) & (span >= half_window_m) & (var_x > 0) & (np.abs(grade) <= MAX_GRADE_RAD)
         seg = np.full(ts.shape, np.nan)
-        known = np.full(at.size, np.nan)
-        known[good] = grade[good]
-        seg[ok] = _interp_known(ts[ok], ts[ok][at], known)
+        known = np.where(good, grade, np.nan)
+        seg[rows_ok] = _interp_known(ts[rows_ok], ts[pick], known)
         out[sl] = seg
     return out

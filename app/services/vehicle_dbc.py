@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.errors import NotFound, UnprocessableContent
@@ -136,6 +137,19 @@ def get_dbc(session: Session, principal: Principal, vehicle_id: int) -> VehicleD
 def delete_dbc(session: Session, principal: Principal, vehicle_id: int) -> None:
     session.delete(get_dbc(session, principal, vehicle_id))
     session.flush()
+
+
+def decoded_columns(session: Session, vehicle_ids: list[int]) -> dict[int, tuple[str, list[str]]]:
+    """{vehicle id: (its DBC's file name, the canonical columns the DBC gives)} of those vehicles that have one
+    (the dashboard's vehicle cards)."""
+    if not vehicle_ids:
+        return {}
+    rows = session.scalars(select(VehicleDbc).where(VehicleDbc.vehicle_id.in_(vehicle_ids))).all()
+    out = {}
+    for row in rows:
+        mapped, _ = mapped_signals(row.content, dict(row.dbc_map or {}))
+        out[row.vehicle_id] = (row.filename, sorted({m["column"] for m in mapped}))
+    return out
 
 
 def ingest_options(session: Session, vehicle: Vehicle) -> dict[str, object]:

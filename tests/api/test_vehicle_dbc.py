@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
+import re
+
 from tests.samples import SAMPLES
+from tests.signin import BROWSER_ACCEPT, give_password, sign_in
 
 CAPTURES = sorted((SAMPLES / "obd-can-capture").glob("*.log"))
 CANEDGE_DBC = (SAMPLES / "obd-can-capture" / "canedge_gnss_imu.dbc").read_text()
@@ -104,3 +107,15 @@ def test_only_admins_and_managers_save_and_other_fleets_see_nothing(client, tena
     r = client.put(url, json={"filename": "x.dbc", "dbc": CANEDGE_DBC}, headers=other_tenant.auth("admin"))
     assert r.status_code == 404
     assert client.get(url, headers=tenant.auth("driver")).status_code == 200
+
+
+def test_the_vehicles_page_says_what_each_cars_can_uploads_are_decoded_with(client, tenant, session_factory):
+    give_password(session_factory, "viewer@alpha-fleet.test")
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    assert _put(client, tenant, CANEDGE_DBC, filename="canedge_gnss_imu.dbc").status_code == 201
+    page = client.get("/vehicles", headers={"Accept": BROWSER_ACCEPT}).text
+    cards = dict(re.findall(r'data-vehicle-id="(\d+)".*?data-field="dbc">(.*?)</dd>', page, flags=re.DOTALL))
+    assert cards[str(tenant.vehicle_id)].strip() == (
+        "DBC <code>canedge_gnss_imu.dbc</code>: altitude_m, gps_speed_mps, grade_rad, lat_deg, lon_deg"
+    )
+    assert cards[str(tenant.other_vehicle_id)].strip() == "OBD-II only (no DBC)"
