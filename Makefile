@@ -74,7 +74,7 @@ test: install
 	  export ECOLEAF_TEST_POSTGRES_URL=postgresql+psycopg://postgres@127.0.0.1:$(PG_PORT)/ecoleaf_test; \
 	fi; \
 	echo "PostgreSQL tests: $${ECOLEAF_TEST_POSTGRES_URL:-skipped (no server)}"; \
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m tests.run_shards $(PYTEST_ARGS)
 
 bench: install
 	@set -e; for script in bench/*.py; do echo "== $$script"; $(BIN)/python $$script; done
@@ -85,7 +85,7 @@ pg-start:
 	if [ ! -f $(PG_DIR)/data/PG_VERSION ]; then \
 	  $(PG_RUN) $(PG_BIN)/initdb -D $(PG_DIR)/data -U postgres --auth=trust -E UTF8 >/dev/null; fi; \
 	$(PG_RUN) $(PG_BIN)/pg_ctl -D $(PG_DIR)/data -l $(PG_DIR)/log -w \
-	  -o "-p $(PG_PORT) -k $(PG_DIR) -c listen_addresses=127.0.0.1 -c fsync=off" start >/dev/null; \
+	  -o "-p $(PG_PORT) -k $(PG_DIR) -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=300" start >/dev/null; \
 	$(PG_RUN) $(PG_BIN)/createdb -h 127.0.0.1 -p $(PG_PORT) -U postgres ecoleaf_test 2>/dev/null || true
 
 pg-stop:
