@@ -6,8 +6,11 @@ Each shard is an ordinary, complete pytest session — its own run log and secre
 own session databases (SQLite files, PostgreSQL schemas of their own), its own summary — so nothing about a test
 changes with the split; only what runs beside it.
 
-- :data:`SHARDS`: the first shard is the folders of mostly waiting tests (the feeder, the browser); the second is
-  everything else (a new test folder lands there by itself). Every test that uses the shared Redis server
+- :data:`SHARDS`: the first shard is the folders of mostly waiting tests (the feeder, the browser) and the
+  dashboard pages; the second is everything else (a new test folder lands there by itself). On a fresh clone in CI
+  (2026-12-18 11:09 UTC, a slow hour of this 2-core machine) the feeder and browser took 836 s and the rest 1130 s,
+  1139 s in all, the whole `.ci/run` 23 min; one session of the suite had reached 41 % in 22 minutes in the hour
+  before (1326 s for all of it that morning). The pages (≈ 100 s) have since moved over to even the shards out. Every test that uses the shared Redis server
   (``ECOLEAF_TEST_REDIS_URL``: tests/api, tests/jobs) is in the second shard, so no two sessions share its queues
   or channels; the fault tests that stop a server run their own (tests/reliability/pg_cluster.py, a private
   ``redis-server``).
@@ -27,7 +30,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FIRST = ("tests/feeder", "tests/browser")
+FIRST = ("tests/feeder", "tests/browser", "tests/frontend")
 #: (name, pytest arguments) of each shard
 SHARDS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("a", FIRST),

@@ -455,7 +455,7 @@ def test_can_capture_replay_of_the_speed_density_estimate_on_a_flat_road(can):
 def test_can_capture_replay_with_the_road_grade_meets_the_targets(can, can_with_grade, source):
     """Each drive replayed by the calibration of the other, the road's grade in the fit and in the replay.
     Measured (trip %, per-minute median |error| %): a → b +1.2 / 2.7 and b → a −1.4 / 5.1 with the logger's
-    pitch; +3.4 / 3.1 and −2.6 / 4.3 with the grade from the GNSS altitude; +9.2 / 17.0 and −8.1 / 19.6 flat."""
+    pitch; +3.4 / 3.2 and −2.6 / 4.4 with the grade from the GNSS altitude; +9.2 / 17.0 and −8.1 / 19.6 flat."""
     x, y = can_with_grade[source]
     fuel = can[0].meta.fuel_source
     for train, test in ((x, y), (y, x)):
