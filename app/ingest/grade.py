@@ -42,17 +42,8 @@ def _every(t: np.ndarray, step_s: float) -> np.ndarray:
     """Indices of the first sample at or after each multiple of ``step_s`` from ``t[0]`` (``t`` sorted), and the
     last sample."""
     marks = t[0] + step_s * np.arange(int((t[-1] - t[0]) // step_s) + 1)
-    return np.unique(np.append(np.searchsorted(t, marks, side="left"), t.size - 1))
-
-
-def _interp_known(t: np.ndarray, t_at: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``values`` at ``t_at`` linearly interpolated onto ``t``, NaN wherever a neighbour is NaN (an unknown grade
-    is never bridged)."""
-    unknown = ~np.isfinite(values)
-    out = np.interp(t, t_at, np.where(unknown, 0.0, values))
-    if unknown.any():
-        out[np.interp(t, t_at, unknown.astype(np.float64)) > 0.0] = np.nan
-    return out
+    idx = np.append(np.searchsorted(t, marks, side="left"), t.size - 1)
+    return idx[np.concatenate(([True], idx[1:] != idx[:-1]))]  # sorted already: drop the repeats
 
 
 def grade_from_altitude(
@@ -85,29 +76,40 @@ def grade_from_altitude(
     h = np.asarray(altitude_m, dtype=np.float64)
     out = np.full(t.shape, np.nan)
     for first, last in rows:
-        sl = slice(first, last + 1)
-        ts, vs, hs = t[sl], v[sl], h[sl]
+        ts, vs, hs = t[first : last + 1], v[first : last + 1], h[first : last + 1]
         ok = np.isfinite(hs)
-        if ok.sum() < 3:
+        n_ok = int(np.count_nonzero(ok))
+        if n_ok < 3:
             continue
-        s_all = np.concatenate(([0.0], np.cumsum(np.diff(ts) * 0.5 * (vs[1:] + vs[:-1]))))  # non-decreasing
+        s_all = np.empty(ts.size)  # the distance driven [m] from the segment's start: non-decreasing
+        s_all[0] = 0.0
+        np.cumsum(np.diff(ts) * (vs[1:] + vs[:-1]) * 0.5, out=s_all[1:])
         # the fit reads and is evaluated at one sample per EVAL_STEP_S, then interpolated in time between: a
         # 10 Hz grid's altitude is a 1 Hz receiver's interpolated, the same fit ten times over
-        rows_ok = np.flatnonzero(ok)
-        pick = rows_ok[_every(ts[rows_ok], EVAL_STEP_S)]
+        rows_ok = None if n_ok == ts.size else np.flatnonzero(ok)
+        t_ok = ts if rows_ok is None else ts[rows_ok]
+        pick = _every(t_ok, EVAL_STEP_S)
+        if rows_ok is not None:
+            pick = rows_ok[pick]
         s0, y = s_all[pick], hs[pick]
-        yc = y - y.mean()  # s from the segment's start, y about its mean: the running sums stay precise
+        yc = y - y.mean()  # y about its mean (and s from the segment's start): the running sums stay precise
         c = [np.concatenate(([0.0], np.cumsum(x))) for x in (np.ones_like(s0), s0, s0 * s0, yc, s0 * yc)]
-        lo = np.searchsorted(s0, s0 - half_window_m, side="left")
-        hi = np.searchsorted(s0, s0 + half_window_m, side="right")
+        # the window to the millimetre: a distance summed from speeds lands a hair either side of its edge
+        reach = half_window_m + 1e-3
+        lo = np.searchsorted(s0, s0 - reach, side="left")
+        hi = np.searchsorted(s0, s0 + reach, side="right")
         n, sx, sxx, sy, sxy = (ci[hi] - ci[lo] for ci in c)
         with np.errstate(invalid="ignore", divide="ignore"):
             var_x = sxx - sx * sx / n
             grade = np.arctan((sxy - sx * sy / n) / var_x)
         span = s0[hi - 1] - s0[lo]
-        good = (n >= 3) & (span >= half_window_m) & (var_x > 0) & (np.abs(grade) <= MAX_GRADE_RAD)
-        seg = np.full(ts.shape, np.nan)
+        good = (n >= 3) & (span >= half_window_m - 1e-3) & (var_x > 0) & (np.abs(grade) <= MAX_GRADE_RAD)
         known = np.where(good, grade, np.nan)
-        seg[rows_ok] = _interp_known(ts[rows_ok], ts[pick], known)
-        out[sl] = seg
+        # between two evaluated samples; NaN on either side gives NaN (np.interp's arithmetic: an unknown grade is
+        # never bridged), a row on an evaluated sample takes its value (tests/ingest/test_grade.py)
+        graded = np.interp(t_ok, ts[pick], known)
+        if rows_ok is None:
+            out[first : last + 1] = graded
+        else:
+            out[first + rows_ok] = graded
     return out

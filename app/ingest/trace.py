@@ -495,13 +495,13 @@ def canonicalise(
     grid_desc["segment_gap_s"] = segment_gap_s
 
     t_rel = np.round(t_abs - t_abs[0], 6)
-    data = pd.DataFrame({n: _column(n, v) for n, v in columns.items()}, index=pd.Index(t_rel, name="t_s"))
-    grade_source = "logged" if "grade_rad" in data.columns else "none"
-    if grade_source == "none" and "altitude_m" in data.columns:
-        grade = grade_from_altitude(t_rel, data["speed_mps"].to_numpy(), data["altitude_m"].to_numpy(), rows)
+    grade_source = "logged" if "grade_rad" in columns else "none"
+    if grade_source == "none" and "altitude_m" in columns:
+        speed = np.asarray(columns["speed_mps"], dtype=np.float64)
+        grade = grade_from_altitude(t_rel, speed, np.asarray(columns["altitude_m"], dtype=np.float64), rows)
         known = np.isfinite(grade)
         if known.any():
-            data["grade_rad"] = grade
+            columns = {**columns, "grade_rad": grade}
             stats["grade_rad"] = _stats(t_abs[known], grade[known])
             grade_source = "altitude"
             problems.append(
@@ -513,6 +513,7 @@ def canonicalise(
                 f"altitude_m gives no road grade (no stretch of {HALF_WINDOW_M:.0f} m with an altitude): "
                 "the trip is driven as flat"
             )
+    data = pd.DataFrame({n: _column(n, v) for n, v in columns.items()}, index=pd.Index(t_rel, name="t_s"))
 
     present = set(data.columns)
     missing = []

@@ -120,3 +120,21 @@ def test_a_constant_grade_is_exact_whatever_the_window(half):
     # unknown only where the window, cut by the segment's ends, spans less than ``half`` of distance
     assert known[1:-1].all()
     assert np.allclose(g[known], np.arctan(0.04), atol=1e-9)
+
+
+def test_an_unknown_grade_is_never_bridged():
+    # flat for 300 m, then 60 s without an altitude (a tunnel), then flat 30 m higher: the rows inside the gap have
+    # no grade, and neither do the rows whose window would reach into it from either side
+    t = np.arange(0.0, 180.0, 0.1)
+    v = np.full(t.size, 10.0)
+    h = np.where(t < 60, 100.0, 130.0)
+    h[(t >= 60) & (t < 120)] = np.nan
+    g = grade_from_altitude(t, v, h, [(0, t.size - 1)])
+    assert np.isnan(g[(t >= 60) & (t < 120)]).all()
+    known = np.isfinite(g)
+    # known a window away from the gap's edges (the trace's last second too has less than 200 m behind it
+    # among the fitted once-a-second samples: unknown, as at any segment's edge)
+    assert known[t < 30].all() and known[(t > 150) & (t < 179)].all()
+    assert (
+        np.abs(g[known]).max() < 0.03
+    )  # the 30 m step is fitted only where a window spans it (flagged steep)
