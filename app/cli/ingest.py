@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
         "distance_km": meta.distance_km,
         "fuel_l": meta.fuel_l,
         "fuel_source": meta.fuel_source,
+        "grade_source": meta.grade_source,
         "started_at": meta.started_at.isoformat() if meta.started_at else None,
         "sample_rate_hz": meta.sample_rate_hz,
         "rows": len(trace.data),

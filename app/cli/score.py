@@ -5,7 +5,8 @@ DATA is any format ``app.ingest`` reads. ``--fuel-model`` is the JSON of a fitte
 ``ecoleaf fit-model --json`` (``formula``, ``fixed_effects``, ``random_sd`` and optionally ``random_cor``
 and ``sigma``); without it the thesis default model (42) is used. ``--fuel`` and ``--displacement-l`` (default:
 the vehicle profile's) let a file without a fuel rate get one from its intake air (petrol: MAF or manifold
-pressure). ``--dbc`` decodes a CAN log's manufacturer or logger signals (a GNSS altitude or pitch gives the
+pressure). The JSON's ``grade_source`` says where the road grade comes from (``logged``, ``altitude``, ``none``).
+``--dbc`` decodes a CAN log's manufacturer or logger signals (a GNSS altitude or pitch gives the
 road grade both drivers drive on, ``app.ingest.grade``). The JSON output has ``fuel_source`` (where the observed fuel comes from), ``minutes``
 [{index, t_start_s, observed_l, eco_l, ratio, leaf, reason, fuel_source}], ``totals`` {observed_l, eco_l,
 distance_km, segments, green, yellow, red, unscored} and ``segments`` [{t_start_s, t_end_s, distance_km, fuel_l}]
@@ -136,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
         print_json(
             {
                 "fuel_source": trace.meta.fuel_source,
+                "grade_source": trace.meta.grade_source,
                 "minutes": minutes,
                 "totals": totals,
                 "segments": [s.to_dict() for s in trace.meta.segments],

@@ -20,7 +20,7 @@ from fastapi import Request
 from fastapi.responses import HTMLResponse
 from sqlalchemy.orm import Session
 
-from app.frontend.formatting import FUEL_SOURCE_WORDS
+from app.frontend.formatting import FUEL_SOURCE_WORDS, GRADE_SOURCE_WORDS
 from app.frontend.plotly_assets import plotly_styles
 from app.frontend.shell import render
 from app.models import Driver, Vehicle
@@ -33,7 +33,7 @@ from app.services.sessions import BrowserLogin
 def render_page(
     request: Request, template: str, login: BrowserLogin, *, status_code: int = 200, **context: Any
 ) -> HTMLResponse:
-    """Render a dashboard page in the shell, with plotly's stylesheets and the fuel sources' words."""
+    """Render a dashboard page in the shell, with plotly's stylesheets and the fuel and grade sources' words."""
     return render(
         request,
         template,
@@ -41,6 +41,7 @@ def render_page(
         status_code=status_code,
         plotly_styles=plotly_styles(),
         fuel_source_words=FUEL_SOURCE_WORDS,
+        grade_source_words=GRADE_SOURCE_WORDS,
         **context,
     )
 

@@ -22,6 +22,11 @@ FUEL_SOURCE_WORDS = {
     "speed_density": "an estimate from manifold pressure, RPM and displacement (speed density)",
     "none": "no fuel signal",
 }
+GRADE_SOURCE_WORDS = {
+    "logged": "logged with the trip",
+    "altitude": "derived from the GNSS altitude (its slope over ±200 m)",
+    "none": "none logged: driven as flat",
+}
 
 
 def num(value: Any, digits: int = 2, unit: str = "") -> str:

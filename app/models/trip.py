@@ -88,6 +88,9 @@ class Trip(TimestampMixin, Base):
     segments: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list, server_default=text("'[]'"))
     #: where the fuel figure comes from: obd_rate | injection | maf | speed_density | none (ingest.FUEL_SOURCES)
     fuel_source: Mapped[str | None] = mapped_column(String(20))
+    #: where the road grade comes from: logged | altitude | none (ingest.grade.GRADE_SOURCES); None: stored before
+    #: migration 0013
+    grade_source: Mapped[str | None] = mapped_column(String(20))
     error: Mapped[str | None] = mapped_column(Text)
     # totals of the scored minutes, written with them by the scoring job (fleet reads aggregate these rows)
     minutes_green: Mapped[int] = mapped_column(default=0, server_default="0")

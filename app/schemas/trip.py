@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 TripStatus = Literal["queued", "processing", "scored", "failed", "rejected"]
 FuelSource = Literal["obd_rate", "injection", "maf", "speed_density", "none"]
+GradeSource = Literal["logged", "altitude", "none"]
 
 
 class SegmentRead(BaseModel):
@@ -136,6 +137,12 @@ class TripRead(BaseModel):
         description="Where fuel_l comes from: obd_rate (a fuel-rate signal, OBD PID 0x5E), injection (fuel "
         "metering per injection), maf (mass air flow of a petrol engine), speed_density (estimated from "
         "manifold pressure, RPM and displacement), none; null for trips stored before it was recorded."
+    )
+    grade_source: GradeSource | None = Field(
+        default=None,
+        description="Where the road grade both the driver's replay and the eco-driver drive on comes from: logged "
+        "(a grade column, or a DBC signal such as a GNSS/IMU logger's pitch), altitude (the slope of a GNSS "
+        "altitude over ±200 m of distance), none (driven as flat); null for trips stored before it was recorded.",
     )
     signals: dict[str, SignalStats] = Field(description="Canonical signals found, with source statistics.")
     problems: list[str] = Field(

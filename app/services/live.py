@@ -281,6 +281,7 @@ def finish_live_trip_job(session: Session, trip_id: int, settings: Settings) -> 
     trip.distance_km = meta.distance_km
     trip.fuel_l = meta.fuel_l
     trip.fuel_source = meta.fuel_source
+    trip.grade_source = meta.grade_source
     trip.segments = [seg.to_dict() for seg in meta.segments]
     trip.signals = meta.signals
     trip.problems = list(meta.problems)

@@ -221,6 +221,7 @@ def accept_upload(
         distance_km=meta.distance_km,
         fuel_l=meta.fuel_l,
         fuel_source=meta.fuel_source,
+        grade_source=meta.grade_source,
         segments=[seg.to_dict() for seg in meta.segments],
         signals=meta.signals,
         problems=list(meta.problems),

@@ -1,9 +1,12 @@
-"""``vehicle_dbcs``: a vehicle's DBC file, with which its CAN uploads are decoded.
+"""``vehicle_dbcs``: a vehicle's DBC file, with which its CAN uploads are decoded; ``trips.grade_source``.
 
 One row per vehicle at most (``vehicle_id`` is the key): the file's name, its text, the SHA-256 of that text and
 ``dbc_map`` (signal name -> canonical column for signals whose names do not map by themselves). Uploads of the
 vehicle read a CAN log's manufacturer or logger signals through it (a radar gap, a GNSS altitude for the road
 grade); trips stored before it was saved are unchanged.
+
+``trips.grade_source``: where the trip's road grade comes from (``logged``, ``altitude`` derived from a GNSS
+altitude, ``none``: driven as flat); NULL for trips stored before this revision.
 
 Revision ID: 0013
 Revises: 0012
@@ -22,6 +25,7 @@ depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
+    op.add_column("trips", sa.Column("grade_source", sa.String(length=20), nullable=True))
     op.create_table(
         "vehicle_dbcs",
         sa.Column("vehicle_id", sa.Integer(), nullable=False),
@@ -43,3 +47,5 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     op.drop_table("vehicle_dbcs")
+    with op.batch_alter_table("trips") as batch:
+        batch.drop_column("grade_source")

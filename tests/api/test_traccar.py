@@ -65,6 +65,7 @@ def test_traccar_position_forwarding_gives_a_scored_trip(inline_client, tenant, 
         "altitude_m",
     } <= set(got["signals"])
     # the fixture's drive is level (altitude 31 m throughout): its grade, from the altitude, is 0
+    assert got["grade_source"] == "altitude"
     assert (
         got["signals"]["grade_rad"]["min"]
         == got["signals"]["grade_rad"]["max"]

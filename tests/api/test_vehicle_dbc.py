@@ -34,6 +34,7 @@ def _upload(client, tenant, name: str, data: bytes) -> dict:
 def test_a_saved_dbc_decodes_the_vehicles_can_uploads_until_it_is_deleted(client, tenant) -> None:
     without = _upload(client, tenant, "before.log", CAPTURES[0].read_bytes())
     assert "grade_rad" not in without["signals"] and "altitude_m" not in without["signals"]
+    assert without["grade_source"] == "none"
 
     r = _put(client, tenant, CANEDGE_DBC, filename="canedge_gnss_imu.dbc")
     assert r.status_code == 201, r.text
@@ -56,6 +57,7 @@ def test_a_saved_dbc_decodes_the_vehicles_can_uploads_until_it_is_deleted(client
     assert {"grade_rad", "altitude_m", "gps_speed_mps", "lat_deg"} <= set(trip["signals"])
     assert trip["signals"]["altitude_m"]["n"] > 500 and 80.0 < trip["signals"]["altitude_m"]["min"] < 100.0
     assert trip["signals"]["grade_rad"]["max"] > 0.03  # the pitch: the capture climbs up to 3.7°
+    assert trip["grade_source"] == "logged"  # the pitch is a logged grade: the altitude is not needed
 
     # replaced (200) with a map for an IMU axis; the earlier trips keep what they were read with
     again = _put(client, tenant, CANEDGE_DBC, who="admin", dbc_map={"AccelerationY": "acc_mps2"})
@@ -119,3 +121,6 @@ def test_the_vehicles_page_says_what_each_cars_can_uploads_are_decoded_with(clie
         "DBC <code>canedge_gnss_imu.dbc</code>: altitude_m, gps_speed_mps, grade_rad, lat_deg, lon_deg"
     )
     assert cards[str(tenant.other_vehicle_id)].strip() == "OBD-II only (no DBC)"
+    trip = _upload(client, tenant, "graded.log", CAPTURES[1].read_bytes())
+    page = client.get(f"/trips/{trip['id']}", headers={"Accept": BROWSER_ACCEPT}).text
+    assert '<dd id="grade-source">logged with the trip</dd>' in page

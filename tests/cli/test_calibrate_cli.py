@@ -71,4 +71,5 @@ def test_a_can_logs_gnss_grade_through_dbc_meets_the_replay_target(tmp_path, cap
     assert main(["score", captures[1], "--fuel", "petrol", "--displacement-l", "1.4", "--dbc", dbc,
                  "--vehicle-calibration", str(tmp_path / "can.json"), "--json"]) == 0  # fmt: skip
     scored = json.loads(capsys.readouterr().out)
+    assert scored["grade_source"] == "logged"
     assert abs(scored["totals"]["replay_error_pct"]) < 5.0, scored["totals"]
