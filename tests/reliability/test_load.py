@@ -249,10 +249,22 @@ def test_mixed_load_on_two_api_processes_loses_nothing(database_url, session_fac
             1 for kind, status, _ in recorder.calls if kind.startswith("upload") and status in (200, 202)
         )
         scrapes = [_samples(httpx.get(f"{stack.url}/metrics", timeout=30).text) for _ in range(6)]
+        # a job may still end between the reads (a streamed trip closed by its idle timeout after the load): the
+        # API's figure lies between the workers' own before and after its scrapes
+        engine_after = stack.worker_counter("ecoleaf_engine_cpu_seconds_total")
+        job_after = stack.worker_counter('ecoleaf_job_cpu_seconds_total{kind="score_trip"}')
     for sample in scrapes:
         assert sample['ecoleaf_uploads_total{outcome="accepted",reason="ok"}'] == accepted
-        assert sample["ecoleaf_engine_cpu_seconds_total"] == pytest.approx(engine_cpu, rel=1e-6)
-        assert sample['ecoleaf_job_cpu_seconds_total{kind="score_trip"}'] == pytest.approx(job_cpu, rel=1e-6)
+        for name, before, after in (
+            ("ecoleaf_engine_cpu_seconds_total", engine_cpu, engine_after),
+            ('ecoleaf_job_cpu_seconds_total{kind="score_trip"}', job_cpu, job_after),
+        ):
+            assert before * (1 - 1e-6) <= sample[name] <= after * (1 + 1e-6), (
+                name,
+                before,
+                sample[name],
+                after,
+            )
     load_after = os.getloadavg()
     assert 0 < engine_cpu < job_cpu < cpu, (engine_cpu, job_cpu, cpu)
 
