@@ -7,8 +7,8 @@ source), status ``calibrated``/``provisional``. ``replay_error`` is measured on 
 with several files each trip is replayed by a calibration of the others (leave one trip out); with one
 file, each of 4 time blocks by a calibration of the other three. ``--displacement-l`` lets a petrol log without a
 fuel rate get one from its manifold pressure; ``--dbc`` decodes a CAN log's logger or manufacturer signals (a
-GNSS altitude or pitch: the road grade, which the fit and the replay both use). ``--out`` writes the calibration JSON that
-``ecoleaf score --vehicle-calibration`` reads. The JSON output has ``status``, ``version``, ``fuel_type``,
+GNSS altitude or pitch: the road grade, which the fit and the replay both use). ``--out`` writes the calibration
+JSON that ``ecoleaf score --vehicle-calibration`` reads. The JSON output has ``status``, ``version``, ``fuel_type``,
 ``base_profile``, ``signals``, ``fuel_model`` {name, formula, fixed_effects, aic, bic, aic_vs_m42,
 aic_vs_fleet_m42, candidates, lrt}, ``dynamics`` {parameter: {value, source, unit, note}},
 ``replay_error`` {trip_pct, minute_median_abs_pct, held_out}, ``n_minutes`` and ``warnings``.

@@ -5,9 +5,9 @@ DATA is any format ``app.ingest`` reads. ``--fuel-model`` is the JSON of a fitte
 ``ecoleaf fit-model --json`` (``formula``, ``fixed_effects``, ``random_sd`` and optionally ``random_cor``
 and ``sigma``); without it the thesis default model (42) is used. ``--fuel`` and ``--displacement-l`` (default:
 the vehicle profile's) let a file without a fuel rate get one from its intake air (petrol: MAF or manifold
-pressure). The JSON's ``grade_source`` says where the road grade comes from (``logged``, ``altitude``, ``none``).
-``--dbc`` decodes a CAN log's manufacturer or logger signals (a GNSS altitude or pitch gives the
-road grade both drivers drive on, ``app.ingest.grade``). The JSON output has ``fuel_source`` (where the observed fuel comes from), ``minutes``
+pressure). ``--dbc`` decodes a CAN log's manufacturer or logger signals (a GNSS altitude or pitch gives the road
+grade both drivers drive on, ``app.ingest.grade``). The JSON output has ``fuel_source`` (where the observed fuel
+comes from), ``grade_source`` (where the road grade comes from: ``logged``, ``altitude``, ``none``), ``minutes``
 [{index, t_start_s, observed_l, eco_l, ratio, leaf, reason, fuel_source}], ``totals`` {observed_l, eco_l,
 distance_km, segments, green, yellow, red, unscored} and ``segments`` [{t_start_s, t_end_s, distance_km, fuel_l}]
 (the stretches of continuous recording ingest found; minutes restart at each, and ``distance_km`` is their sum).

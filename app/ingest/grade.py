@@ -25,6 +25,9 @@ altitude and +1.2 % with the logger's own pitch.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass
+
 import numpy as np
 
 #: Where a trace's road grade comes from (``TraceMeta.grade_source``).
@@ -113,3 +116,42 @@ def grade_from_altitude(
         else:
             out[first + rows_ok] = graded
     return out
+
+
+@dataclass(frozen=True)
+class GradeDerivation:
+    """What :func:`derive_grade` found: the source, the derived ``grade_rad`` on the trace's rows (None unless
+    derived) and a note for the trace's problems (None without one)."""
+
+    source: str
+    values: np.ndarray | None = None
+    problem: str | None = None
+
+
+def derive_grade(
+    columns: Mapping[str, np.ndarray], t_s: np.ndarray, rows: list[tuple[int, int]]
+) -> GradeDerivation:
+    """The trace's grade source, and ``grade_rad`` from ``altitude_m`` when the trace logs no grade.
+
+    ``columns`` are the trace's canonical columns on its rows (``speed_mps`` among them), ``t_s`` their times [s]
+    and ``rows`` the recording segments as inclusive row ranges.
+    """
+    if "grade_rad" in columns:
+        return GradeDerivation("logged")
+    if "altitude_m" not in columns:
+        return GradeDerivation("none")
+    speed = np.asarray(columns["speed_mps"], dtype=np.float64)
+    grade = grade_from_altitude(t_s, speed, np.asarray(columns["altitude_m"], dtype=np.float64), rows)
+    known = np.isfinite(grade)
+    if not known.any():
+        return GradeDerivation(
+            "none",
+            problem=f"altitude_m gives no road grade (no stretch of {HALF_WINDOW_M:.0f} m with an altitude): "
+            "the trip is driven as flat",
+        )
+    return GradeDerivation(
+        "altitude",
+        grade,
+        f"no road grade logged: grade_rad derived from altitude_m (its slope over ±{HALF_WINDOW_M:.0f} m of "
+        f"distance), known on {known.mean():.0%} of the rows (flat elsewhere)",
+    )

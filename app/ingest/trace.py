@@ -44,7 +44,7 @@ import pandas as pd
 from app.engine.segments import DEFAULT_MAX_GAP_S, max_gap_of, segments_and_gap_of
 from app.ingest.errors import bad_content
 from app.ingest.fuel import derive_fuel_rate
-from app.ingest.grade import HALF_WINDOW_M, grade_from_altitude
+from app.ingest.grade import derive_grade
 from app.ingest.units import CORE_SIGNALS, FLAG_COLUMNS
 
 DEFAULT_GRID_HZ = 10.0
@@ -495,24 +495,13 @@ def canonicalise(
     grid_desc["segment_gap_s"] = segment_gap_s
 
     t_rel = np.round(t_abs - t_abs[0], 6)
-    grade_source = "logged" if "grade_rad" in columns else "none"
-    if grade_source == "none" and "altitude_m" in columns:
-        speed = np.asarray(columns["speed_mps"], dtype=np.float64)
-        grade = grade_from_altitude(t_rel, speed, np.asarray(columns["altitude_m"], dtype=np.float64), rows)
-        known = np.isfinite(grade)
-        if known.any():
-            columns = {**columns, "grade_rad": grade}
-            stats["grade_rad"] = _stats(t_abs[known], grade[known])
-            grade_source = "altitude"
-            problems.append(
-                f"no road grade logged: grade_rad derived from altitude_m (its slope over ±{HALF_WINDOW_M:.0f} m "
-                f"of distance), known on {known.mean():.0%} of the rows (flat elsewhere)"
-            )
-        else:
-            problems.append(
-                f"altitude_m gives no road grade (no stretch of {HALF_WINDOW_M:.0f} m with an altitude): "
-                "the trip is driven as flat"
-            )
+    grade = derive_grade(columns, t_rel, rows)
+    if grade.problem is not None:
+        problems.append(grade.problem)
+    if grade.values is not None:
+        columns = {**columns, "grade_rad": grade.values}
+        known = np.isfinite(grade.values)
+        stats["grade_rad"] = _stats(t_abs[known], grade.values[known])
     data = pd.DataFrame({n: _column(n, v) for n, v in columns.items()}, index=pd.Index(t_rel, name="t_s"))
 
     present = set(data.columns)
@@ -582,6 +571,6 @@ def canonicalise(
         extra=dict(raw.extra),
         segments=segments,
         fuel_source=fuel.source,
-        grade_source=grade_source,
+        grade_source=grade.source,
     )
     return Trace(data=data, meta=meta)

@@ -111,7 +111,7 @@ class _MinuteContext:
         self.library = eco_library_service.load_eco_library(
             session, trip.fleet_id, self.car.vehicle_class, exclude_trip_id=trip.id
         )
-        self.options = upload_options(session, self.car)
+        self.options = upload_options(session, self.car, dbc=False)  # the stream's samples are NDJSON
         self.label = driver_label(trip)
         self.calibration, warning = vehicle_calibration_service.scoring_calibration(
             session, trip, None, driver=self.label, segments=None, self_calibrate=False
@@ -249,7 +249,7 @@ def finish_live_trip_job(session: Session, trip_id: int, settings: Settings) -> 
         _fail(session, trip, "failed", "The stream gave no sample with a canonical column.", publish)
         return
     try:
-        trace = read_trace(data, trip.filename, "ndjson", options=upload_options(session, car))
+        trace = read_trace(data, trip.filename, "ndjson", options=upload_options(session, car, dbc=False))
     except IngestError as exc:
         _fail(session, trip, "failed", f"The streamed samples do not make a trace: {exc.detail}", publish)
         return

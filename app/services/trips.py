@@ -155,11 +155,14 @@ def vehicle_ingest_options(vehicle: Vehicle) -> dict[str, object]:
     }
 
 
-def upload_options(session: Session, vehicle: Vehicle) -> dict[str, object]:
+def upload_options(session: Session, vehicle: Vehicle, *, dbc: bool = True) -> dict[str, object]:
     """Everything an upload of ``vehicle`` is read with: :func:`vehicle_ingest_options`, its fleet's column
-    mappings (:mod:`app.services.column_mappings`, as ``column_map``) and its DBC (:mod:`app.services.vehicle_dbc`,
-    as ``dbc_text`` and ``dbc_map``)."""
-    options = {**vehicle_ingest_options(vehicle), **vehicle_dbc.ingest_options(session, vehicle)}
+    mappings (:mod:`app.services.column_mappings`, as ``column_map``) and, unless ``dbc`` is False (a stream's
+    NDJSON, which no DBC decodes: its DBC, up to megabytes, is not read every live minute), its DBC
+    (:mod:`app.services.vehicle_dbc`, as ``dbc_text`` and ``dbc_map``)."""
+    options = vehicle_ingest_options(vehicle)
+    if dbc:
+        options.update(vehicle_dbc.ingest_options(session, vehicle))
     column_map = fleet_column_map(session, vehicle.fleet_id)
     if column_map:
         options["column_map"] = column_map

@@ -25,12 +25,12 @@ from sqlalchemy.orm import Session
 from app.errors import NotFound, UnprocessableContent
 from app.ingest import IngestError
 from app.ingest.canlog import dbc_conversion, parse_dbc_text
-from app.ingest.units import column_table
 from app.models import Vehicle, VehicleDbc
 from app.services.auth import Principal
 from app.services.tenancy import get_vehicle
 
-#: Largest DBC accepted [characters] (OEM powertrain files run to a few MB; the file is kept in the database).
+#: Largest DBC accepted [characters] (OEM powertrain files run to a few MB; the file is kept in the database):
+#: the request model's limit (app/schemas/vehicle_dbc.py), a 422 validation-error beyond it.
 MAX_DBC_CHARS = 4 * 1024 * 1024
 
 
@@ -41,18 +41,11 @@ def mapped_signals(content: str, dbc_map: dict[str, str]) -> tuple[list[dict[str
         db = parse_dbc_text(content)
     except IngestError as exc:
         raise UnprocessableContent(exc.detail, code="bad-dbc", location="dbc") from exc
-    columns = column_table()
     names = {sig.name for message in db.messages for sig in message.signals}
-    for name, target in dbc_map.items():
+    for name in dbc_map:
         if name not in names:
             raise UnprocessableContent(
                 f"dbc_map names the signal {name!r}, which the DBC does not define.",
-                code="bad-dbc-map",
-                location=f"dbc_map.{name}",
-            )
-        if target not in columns:
-            raise UnprocessableContent(
-                f"dbc_map maps {name!r} onto {target!r}, which is not a canonical column (docs/nomenclature.md).",
                 code="bad-dbc-map",
                 location=f"dbc_map.{name}",
             )
@@ -61,6 +54,13 @@ def mapped_signals(content: str, dbc_map: dict[str, str]) -> tuple[list[dict[str
         for sig in message.signals:
             try:
                 conv = dbc_conversion(sig, dbc_map)
+            except ValueError as exc:  # dbc_map's target is not a canonical column
+                raise UnprocessableContent(
+                    f"dbc_map maps {sig.name!r} onto {dbc_map[sig.name]!r}, which is not a canonical column "
+                    "(docs/nomenclature.md).",
+                    code="bad-dbc-map",
+                    location=f"dbc_map.{sig.name}",
+                ) from exc
             except IngestError as exc:  # a known quantity with a unit the table does not know
                 raise UnprocessableContent(
                     f"signal {sig.name} of frame 0x{message.frame_id:X} ({message.name}): {exc.detail}",
@@ -106,12 +106,6 @@ def put_dbc(
 ) -> tuple[VehicleDbc, bool]:
     """Save (or replace) the vehicle's DBC after checking it; returns (row, created)."""
     vehicle = get_vehicle(session, principal, vehicle_id)
-    if len(content) > MAX_DBC_CHARS:
-        raise UnprocessableContent(
-            f"The DBC has {len(content)} characters; at most {MAX_DBC_CHARS} are accepted.",
-            code="dbc-too-large",
-            location="dbc",
-        )
     mapped_signals(content, dbc_map)  # refuses what an upload could not use
     row = session.get(VehicleDbc, vehicle.id)
     created = row is None
