@@ -114,14 +114,15 @@ class Load:
 
     def ws_stream(self) -> None:
         """The feeder's default transport: batches over one WebSocket (another vehicle), a problem answer
-        retried as it was; the socket is opened again every 10 batches, and after three refused messages, so
-        that handshakes meet the outage too."""
+        retried as it was. The socket opened before the outage stays open into it, so that messages meet the
+        outage; after three refused messages it is opened again, so that handshakes meet it too. (Reopening it
+        on a schedule as well let the outage begin between two sockets, and then no message met it.)"""
         from websockets.exceptions import InvalidStatus, WebSocketException
         from websockets.sync.client import connect
 
         url = "ws" + self.url.removeprefix("http") + "/api/v1/stream/ws"
         auth = {"Authorization": f"Bearer {self.tenant.tokens['other_vehicle']}"}
-        seq, t0, ws, sent_on_socket, refused = 1, 1_780_000_000.0, None, 0, 0
+        seq, t0, ws, refused = 1, 1_780_000_000.0, None, 0
         while not self.stop.is_set():
             lines = [
                 json.dumps({"seq": s, "t": t0 + s / 10, "speed_mps": 0.0, "rpm": 0.0})
@@ -132,7 +133,6 @@ class Load:
                 if ws is None:
                     ws = connect(url, additional_headers=auth, open_timeout=ANSWER_BOUND_S, close_timeout=1)
                     ws.__enter__()  # as websockets >= 17.1 wants it (as the feeder does); closed below
-                    sent_on_socket = 0
                 ws.send("\n".join(lines) + "\n")
                 body = json.loads(ws.recv(timeout=ANSWER_BOUND_S))
                 status = 200 if "acked" in body else int(body["status"])
@@ -150,10 +150,6 @@ class Load:
             if status == 200:
                 self.ws_acked_seqs += range(seq, seq + BATCH)
                 seq += BATCH
-                sent_on_socket += 1
-                if sent_on_socket >= 10:
-                    ws.close()
-                    ws = None
                 time.sleep(0.1)
             elif status in (0, 503):
                 refused = refused + 1 if ws is not None else 0
