@@ -417,6 +417,70 @@ def test_candidates_only_below_one():
     assert len(res.candidates) == sum(m.ratio < 1.0 for m in scored)
 
 
+def _hill(x_m):
+    """A 4 % hill between 600 and 1400 m (ramps of 100 m at both ends), flat elsewhere [rad]."""
+    return 0.04 * np.clip(np.minimum(x_m - 600.0, 1400.0 - x_m) / 100.0, 0.0, 1.0)
+
+
+def _cruise(n, v_mps, **road):
+    return ed.simulate_closed_loop(
+        PROFILE,
+        el.DEFAULT_ECO_BETA,
+        np.full(n, np.nan),  # no leader: free-flow cruise
+        np.zeros(n),
+        np.zeros(n),
+        np.full(n, v_mps),
+        x0_m=0.0,
+        v0_mps=v_mps,
+        limits_arr=el.ECO_LIMITS.as_array(),
+        **road,
+    )
+
+
+def test_the_eco_car_drives_the_hill_where_it_is_not_where_the_driver_was_at_that_second():
+    """The driver took the hill at 25 m/s; the eco car, cruising at 15 m/s, reaches it later and stays on it
+    longer. Given the driver's positions, each step's grade is the road's at the eco car's own position."""
+    n = 1500  # 150 s
+    x_obs = 25.0 * np.arange(n) * DT
+    grade_obs = _hill(x_obs)  # what the driver's log holds per step
+    run = _cruise(n, 15.0, grade_rad=grade_obs, road_x_m=x_obs)
+    assert_allclose(run.grade_rad, _hill(run.x_m), atol=1e-12)  # linear between points: exact on the ramps
+    on_hill = run.x_m[run.grade_rad > 0.039]
+    assert on_hill.min() > 697.0 and on_hill.max() < 1303.0  # 0.039 rad from 697.5 m to 1302.5 m
+    climbing = (run.x_m > 750.0) & (run.x_m < 1250.0)
+    assert climbing.sum() > 300  # ≈ 33 s on the plateau at 15 m/s (the driver: 20 s)
+    assert_allclose(run.speed_mps[climbing], 15.0, atol=0.3)  # the cruise holds its speed up the hill ...
+    flat = (run.x_m > 100.0) & (run.x_m < 500.0)
+    assert run.throttle_pct[climbing].mean() > 1.5 * run.throttle_pct[flat].mean()  # ... on more throttle
+    by_step = _cruise(n, 15.0, grade_rad=grade_obs)  # the grade of the time step, as before
+    assert by_step.x_m[np.argmax(by_step.grade_rad > 0.0)] < 400.0  # a hill 200 m too early
+
+
+def test_a_road_profile_with_a_stop_and_one_beyond_its_end():
+    """The driver stood still on the hill (repeated positions), and the eco car drives past the last logged
+    position: the grade holds its end value there."""
+    x_obs = np.concatenate([np.linspace(0.0, 900.0, 361), np.full(50, 900.0), np.linspace(900.0, 1100.0, 81)])
+    grade_obs = _hill(x_obs)
+    run = _cruise(900, 15.0, grade_rad=grade_obs, road_x_m=x_obs)  # 1350 m
+    inside = run.x_m <= 1100.0
+    assert_allclose(run.grade_rad[inside], _hill(run.x_m[inside]), atol=1e-12)
+    assert_allclose(run.grade_rad[~inside], grade_obs[-1]) and (~inside).sum() > 100
+
+
+@pytest.mark.parametrize(
+    ("x_m", "grade"),
+    [
+        (np.array([0.0, 10.0, 5.0]), np.zeros(3)),  # goes back
+        (np.array([0.0, np.nan, 5.0]), np.zeros(3)),
+        (np.array([0.0, 10.0]), np.zeros(3)),  # not the grade's shape
+        (np.array([]), np.array([])),
+    ],
+)
+def test_a_road_profile_must_be_finite_forward_and_match_its_grade(x_m, grade):
+    with pytest.raises(ValueError, match="road_x_m"):
+        _cruise(10, 15.0, grade_rad=grade, road_x_m=x_m)
+
+
 # ---------------------------------------------------------------------------------------------- no collision
 
 

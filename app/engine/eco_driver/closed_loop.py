@@ -25,7 +25,8 @@ class SimRun:
     """Closed-loop simulation output, one row per control step (state at the start of the step).
 
     Attributes: x_m [m], speed_mps [m/s], acc_mps2 [m/s²], rpm [1/min], throttle_pct [%], brake_pct [%],
-    gear [-], gap_m [m] (NaN without leader), a_cmd_mps2 [m/s²] (the ACC command of the step).
+    gear [-], gap_m [m] (NaN without leader), a_cmd_mps2 [m/s²] (the ACC command of the step), grade_rad
+    [rad] (the road grade the step was driven on).
     """
 
     x_m: np.ndarray
@@ -37,6 +38,7 @@ class SimRun:
     gear: np.ndarray
     gap_m: np.ndarray
     a_cmd_mps2: np.ndarray
+    grade_rad: np.ndarray
 
 
 def _steps(values, n: int) -> np.ndarray:
@@ -62,14 +64,36 @@ def _zero_nan_scalar(value: float) -> float:
 
 
 def _sim_run(out: np.ndarray) -> SimRun:
-    """The rows of a kernel's (n, 9) output as a SimRun (one transposed copy, one contiguous row per signal)."""
+    """The rows of a kernel's (n, 10) output as a SimRun (one transposed copy, one contiguous row per signal)."""
     cols = np.ascontiguousarray(out.T)
     return SimRun(*cols)
 
 
 @njit(cache=True)
-def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out):
+def _grade_at(road_x, road_grade, x, j):
+    """The road grade at position ``x`` from the profile (``road_x`` non-decreasing, ``road_grade``), linear
+    between its points and its end values beyond them, and the index to start the next lookup from (a car
+    only moves forward, so the search goes on from the last point passed)."""
+    n = road_x.shape[0]
+    if x <= road_x[0]:
+        return road_grade[0], 0
+    while j < n - 1 and road_x[j + 1] < x:
+        j += 1
+    if j >= n - 1:
+        return road_grade[n - 1], n - 1
+    span = road_x[j + 1] - road_x[j]
+    w = (x - road_x[j]) / span if span > 0.0 else 1.0
+    return road_grade[j] + w * (road_grade[j + 1] - road_grade[j]), j
+
+
+@njit(cache=True)
+def _closed_loop(
+    state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, grade, road_x, dt_control_s, dt_s, out
+):
     """Eco ACC → vehicle closed loop over len(x_l) control steps; writes rows of ``out`` (see SimRun).
+
+    The road grade is ``grade[k]`` per step when ``road_x`` is empty; else ``grade`` is a road profile over
+    the positions ``road_x`` and each step drives the grade at the simulated car's own position.
 
     A leader that (re)appears at or behind the simulated car (the observed car was further back, e.g. a
     cut-in between the two) is not ahead of the eco car: it is ignored (free-flow cruise, gap NaN) until it
@@ -77,8 +101,14 @@ def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, gra
     """
     a_prev = state[vehicle.S_A_MPS2]
     tracked = False
+    by_position = road_x.shape[0] > 0
+    j = 0
     for k in range(x_l.shape[0]):
         x = state[vehicle.S_X_M]
+        if by_position:
+            theta, j = _grade_at(road_x, grade, x, j)
+        else:
+            theta = grade[k]
         v = state[vehicle.S_V_MPS]
         out[k, 0] = x
         out[k, 1] = v
@@ -99,7 +129,8 @@ def _closed_loop(state, vparams, beta, limits, x_l, v_l, a_l, leader, v_set, gra
             out[k, 7] = np.nan
             a_cmd = car_following.cruise_command(v_set[k], limits, v, a_prev, dt_control_s)
         out[k, 8] = a_cmd
-        vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s, False)
+        out[k, 9] = theta
+        vehicle.step_control(state, vparams, a_cmd, theta, dt_control_s, dt_s, False)
         a_prev = a_cmd
 
 
@@ -115,6 +146,7 @@ def simulate_closed_loop(
     v0_mps: float,
     a0_mps2: float = 0.0,
     grade_rad=None,
+    road_x_m=None,
     limits_arr=None,
     dt_control_s: float = 0.1,
     dt_s: float = 0.001,
@@ -137,7 +169,11 @@ def simulate_closed_loop(
     x0_m, v0_mps, a0_mps2 : float
         Initial position [m], speed [m/s] and acceleration [m/s²] of the simulated car.
     grade_rad : array_like, optional
-        Road grade per step [rad] (0 when omitted).
+        Road grade [rad] (0 when omitted): per control step, or, with ``road_x_m``, at those positions.
+    road_x_m : array_like, optional
+        Positions [m] (non-decreasing, the frame of ``x0_m`` and ``x_leader_m``) where ``grade_rad`` was
+        measured, e.g. the observed car's: the simulated car then drives the grade at its own position (linear
+        between the points, the end values beyond them) rather than the grade of the time step.
     limits_arr : numpy.ndarray, optional
         ``AccLimits.as_array()`` (default limits when omitted).
     dt_control_s, dt_s : float
@@ -158,7 +194,16 @@ def simulate_closed_loop(
     n = x_l.shape[0]
     v_lead = _steps(v_leader_mps, n)
     a_lead = _steps(a_leader_mps2, n)
-    grade = np.zeros(n) if grade_rad is None else _zero_nan(grade_rad, n)
+    if road_x_m is None:
+        grade = np.zeros(n) if grade_rad is None else _zero_nan(grade_rad, n)
+        road_x = np.empty(0)
+    else:
+        road_x = np.ascontiguousarray(road_x_m, dtype=np.float64)
+        if grade_rad is None or np.shape(grade_rad) != road_x.shape or road_x.size == 0:
+            raise ValueError("road_x_m needs grade_rad of the same (non-empty) shape")
+        if not np.isfinite(road_x).all() or np.any(np.diff(road_x) < 0.0):
+            raise ValueError("road_x_m must be finite and non-decreasing")
+        grade = _zero_nan(grade_rad)
     b = np.ascontiguousarray(beta, dtype=np.float64)
     if b.shape != (4,):
         raise ValueError(f"beta must have 4 elements, got shape {b.shape}")
@@ -192,8 +237,10 @@ def simulate_closed_loop(
         state[vehicle.S_CLUTCH_LOCKED] = 1.0
     if math.isfinite(throttle0_pct):
         state[vehicle.S_THROTTLE_PCT] = min(max(throttle0_pct, 0.0), 100.0)
-    out = np.empty((n, 9))
-    _closed_loop(state, params, b, limits, x_l, v_l, a_l, leader, v_set, grade, dt_control_s, dt_s, out)
+    out = np.empty((n, 10))
+    _closed_loop(
+        state, params, b, limits, x_l, v_l, a_l, leader, v_set, grade, road_x, dt_control_s, dt_s, out
+    )
     return _sim_run(out)
 
 
@@ -212,6 +259,7 @@ def _replay_loop(state, vparams, v_ref, a_ref, grade, k_track, dt_control_s, dt_
         out[k, 7] = np.nan
         a_cmd = a_ref[k] + k_track * (v_ref[k] - v)
         out[k, 8] = a_cmd
+        out[k, 9] = grade[k]
         vehicle.step_control(state, vparams, a_cmd, grade[k], dt_control_s, dt_s, False)
 
 
@@ -256,7 +304,7 @@ def replay_observed(
     if params is None:
         params = profile.kernel_params()
     state = vehicle.init_state(params, float(max(v_ref[0], 0.0)), float(a_ref[0]))
-    out = np.empty((n, 9))
+    out = np.empty((n, 10))
     _replay_loop(state, params, v_ref, a_ref, grade, float(k_track_per_s), dt_control_s, dt_s, out)
     return _sim_run(out)
 

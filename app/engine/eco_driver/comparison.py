@@ -409,6 +409,14 @@ def score_minutes(
         k: np.full(n, np.nan)
         for k in ("x_m", "speed_mps", "acc_mps2", "rpm", "throttle_pct", "gear", "gap_m", "fuel_rate_lps")
     }
+    eco_grade = np.zeros(n)  # the grade the eco car drove on, at its own position
+    # The road under each minute: its segment's grade over the observed car's position, so that the eco car
+    # drives the hill where it is, not where the driver was at that second (flat roads: the step's zero).
+    segments = kin.segment_slices()
+    seg_of_start = (
+        np.searchsorted(np.asarray(kin.segment_starts), [sl.start for sl in slots], side="right") - 1
+    )
+    hilly = [bool(np.any(kin.grade_rad[seg] != 0.0)) for seg in segments]
     idle_fuel_lps = float(
         predict_fuel_rate_lps(
             fuel_model,
@@ -454,6 +462,7 @@ def score_minutes(
         entry = library.select(max(regime_mps, 0.0) * 3.6)
         plan["entry"] = entry
         first = sl.start
+        road = segments[seg_of_start[m]]
         run = simulate_closed_loop(
             profile,
             entry.beta_array(),
@@ -464,7 +473,8 @@ def score_minutes(
             x0_m=float(kin.x_m[first]),
             v0_mps=max(_first_finite(kin.speed_mps[sl]), 0.0),
             a0_mps2=_zero_nan_scalar(_first_finite(kin.acc_mps2[sl])),
-            grade_rad=kin.grade_rad[sl],
+            grade_rad=kin.grade_rad[road] if hilly[seg_of_start[m]] else kin.grade_rad[sl],
+            road_x_m=kin.x_m[road] if hilly[seg_of_start[m]] else None,
             limits_arr=limits,
             dt_control_s=dt,
             dt_s=sub_dt,
@@ -479,6 +489,7 @@ def score_minutes(
         eco_cols["throttle_pct"][sl] = run.throttle_pct
         eco_cols["gear"][sl] = run.gear
         eco_cols["gap_m"][sl] = run.gap_m
+        eco_grade[sl] = run.grade_rad
         sim_idx.append(np.arange(sl.start, sl.stop))
 
     # The model's prediction of the observed driving, for the whole trip in one call; a simulated minute
@@ -528,7 +539,7 @@ def score_minutes(
             b_eco,
             cylinders=cyl,
             fuel_density_g_per_l=rho,
-            grade_rad=kin.grade_rad[idx],  # the grade its simulation drove on (the same time steps)
+            grade_rad=eco_grade[idx],  # the grade its simulation drove on, at its own position
         )
 
     factor = _vehicle_factor(kin, profile, params, fuel_model, b_eco, sim_idx, pred_obs, config)
