@@ -133,17 +133,54 @@ def migrate(url: str, revision: str = "head") -> None:
 
 
 def _once_on(session: Session, happens: str, cancelled_by: str, callback) -> None:
-    """Call ``callback()`` once if the transaction ends with ``happens``; ending the other way cancels it."""
+    """Call ``callback()`` once if the transaction current now ends with ``happens``; ending the other way
+    cancels it.
 
-    def fire(*_args) -> None:
+    Only the outermost commit is a commit: SQLAlchemy's ``after_commit`` also fires when a savepoint
+    (``begin_nested``) is released, which would dispatch a job, publish an event or delete files before the rows
+    they go with are committed. A savepoint opened later and rolled back ends neither way: the work done before
+    it stands (``after_soft_rollback`` fires for savepoints too; before this check, a failed savepoint inside a
+    job deleted the files an earlier write had registered for clean-up, though the job then committed the rows
+    naming them). A callback registered inside a savepoint ends with that savepoint's rollback, or with the
+    outer commit.
+    """
+    owner = session.get_nested_transaction() or session.get_transaction()
+    done = False
+
+    def ends_owner(previous) -> bool:
+        """Whether the transaction that rolled back is the one current at registration or one enclosing it."""
+        if owner is None:  # registered before the transaction began: the one that began is a root
+            return previous.parent is None
+        t = owner
+        while t is not None:
+            if t is previous:
+                return True
+            t = t.parent
+        return False
+
+    def ours(previous) -> bool:
+        """Whether this event ends the transaction: a rollback of it (or around it), the outermost commit."""
+        if previous is None:  # after_commit
+            return not session.in_nested_transaction()
+        return ends_owner(previous)
+
+    def fire(_session, previous=None) -> None:
+        nonlocal done
+        if done or not ours(previous):
+            return
+        done = True
         event.remove(session, cancelled_by, cancel)
         callback()
 
-    def cancel(*_args) -> None:
+    def cancel(_session, previous=None) -> None:
+        nonlocal done
+        if done or not ours(previous):
+            return
+        done = True
         event.remove(session, happens, fire)
 
-    event.listen(session, happens, fire, once=True)
-    event.listen(session, cancelled_by, cancel, once=True)
+    event.listen(session, happens, fire)
+    event.listen(session, cancelled_by, cancel)
 
 
 def after_commit(session: Session, callback) -> None:

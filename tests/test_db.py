@@ -85,3 +85,36 @@ def test_json_columns_read_back_what_was_written(database_url, monkeypatch) -> N
         session.close()
     finally:
         engine.dispose()
+
+
+def test_a_savepoint_rolled_back_inside_the_transaction_neither_fires_nor_cancels_its_hooks() -> None:
+    """The clean-up of a file written before a savepoint is not run when only the savepoint fails (the
+    transaction then commits the row naming that file), and the job dispatch registered before it still runs;
+    hooks registered inside the failed savepoint end with it."""
+    engine = make_engine("sqlite://")
+    session = make_session_factory(engine)()
+    calls: list[str] = []
+    session.begin()
+    after_rollback(session, lambda: calls.append("undo-file"))
+    after_commit(session, lambda: calls.append("dispatch"))
+    try:
+        with session.begin_nested():
+            after_rollback(session, lambda: calls.append("undo-inner"))
+            after_commit(session, lambda: calls.append("dispatch-inner"))
+            raise RuntimeError("a unique constraint, a scoring failure")
+    except RuntimeError:
+        pass
+    with session.begin_nested():  # a savepoint that succeeds: its hooks wait for the outer end
+        after_commit(session, lambda: calls.append("dispatch-kept"))
+    assert calls == ["undo-inner"]
+    session.commit()
+    assert calls == ["undo-inner", "dispatch", "dispatch-kept"]
+    session.begin()
+    after_rollback(session, lambda: calls.append("undo-outer"))
+    with session.begin_nested(), session.begin_nested():
+        after_rollback(session, lambda: calls.append("undo-deep"))
+    session.rollback()  # the whole transaction: hooks of every level fire, once
+    session.close()
+    engine.dispose()
+    assert calls[:3] == ["undo-inner", "dispatch", "dispatch-kept"]
+    assert sorted(calls[3:]) == ["undo-deep", "undo-outer"]

@@ -137,6 +137,47 @@ def test_a_live_trip_is_scored_minute_by_minute_closed_on_idle_and_rescored_like
     assert other["started_at"] == trip.started_at.isoformat().replace("+00:00", "Z")
 
 
+def test_a_closed_trip_whose_scoring_fails_keeps_its_samples_blob_and_trace_for_a_re_score(
+    live_settings, tenant, session_factory, synthetic, monkeypatch
+):
+    """The whole-trip scoring runs in a savepoint after the samples became the trip's blob and trace: its
+    failure fails the trip, and the files stay (they were deleted with the savepoint's rollback, leaving a
+    failed trip that named a blob no longer stored)."""
+    from app.services import live
+
+    def broken(session, storage, trip_id, *args, **kwargs):
+        session.execute(select(Trip).where(Trip.id == trip_id)).scalar_one().status = "scored"
+        raise RuntimeError("the engine broke")
+
+    lines = sample_lines(synthetic.iloc[:700], time.time() - 100.0)
+    headers = {**tenant.auth("vehicle"), "Content-Type": "application/x-ndjson"}
+    with TestClient(create_app(live_settings)) as client:
+        stream_in_batches(client, headers, lines, {"feeder": "cab-2", "session": 1}, per_batch=100)
+        monkeypatch.setattr(live, "score_stored_trip", broken)
+        later = utcnow() + timedelta(seconds=live_settings.stream_idle_timeout_s + 1)
+        [trip_id] = close_idle_trips(
+            session_factory, live_settings, client.app.state.executor.submit, now=later
+        )
+        with session_factory() as session:
+            trip = session.get(Trip, trip_id)
+            assert (trip.live, trip.status) == (False, "failed") and "the engine broke" in trip.error
+            blob = live_settings.blob_dir / trip.blob_sha256[:2] / trip.blob_sha256[2:]
+            assert blob.exists() and trip.size_bytes == blob.stat().st_size
+            assert (live_settings.trace_dir / f"{trip.id}.parquet").exists()
+            assert session.scalar(select(func.count()).where(StreamSample.trip_id == trip_id)) == len(lines)
+        monkeypatch.undo()
+        from app.blobstore import BlobStore
+        from app.services.scoring import score_stored_trip
+        from app.services.trips import Storage
+
+        storage = Storage(blobs=BlobStore(live_settings.blob_dir), trace_dir=live_settings.trace_dir)
+        with unit_of_work(session_factory) as session:
+            score_stored_trip(session, storage, trip_id)
+        with session_factory() as session:
+            assert session.get(Trip, trip_id).status == "scored"
+            assert session.scalar(select(func.count()).where(MinuteScore.trip_id == trip_id)) == 2
+
+
 def test_minutes_older_than_the_live_horizon_wait_for_the_whole_trip(
     live_settings, tenant, session_factory, synthetic
 ):
