@@ -22,6 +22,8 @@ JobHandler = Callable[[Session, int, Settings], None]
 SCORE_TRIP = "score_trip"
 #: a vehicle's calibration from its trips (app/services/vehicle_calibration.py; by job id)
 CALIBRATE_VEHICLE = "calibrate_vehicle"
+#: a stored trip's raw upload read again with its vehicle's current options, then scored (app/services/reread.py)
+REREAD_TRIP = "reread_trip"
 #: the orphan-blob sweep on a schedule (app/jobs/sweep.py, app/services/blob_sweep.py; by job id)
 GC_BLOBS = "gc_blobs"
 
@@ -55,6 +57,7 @@ def load_handlers() -> None:
         "app.services.live",
         "app.services.vehicle_calibration",
         "app.services.blob_sweep",
+        "app.services.reread",
     ):
         try:
             importlib.import_module(module)

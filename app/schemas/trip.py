@@ -237,3 +237,15 @@ class MinuteList(BaseModel):
         description="The trip's minutes in time order (empty until it is scored)."
     )
     totals: TripTotals = Field(description="Sums and leaf counts over the minutes.")
+
+
+class RereadAccepted(BaseModel):
+    """Trips queued to be read again from their raw uploads with the vehicle's current settings (its DBC, the
+    fleet's column mappings, its profile's fuel type), then scored; follow each at GET /api/v1/trips/{id}."""
+
+    vehicle_id: int = Field(description="The vehicle of the trips.")
+    trip_ids: list[int] = Field(description="The trips queued, oldest first.")
+    job_ids: list[int] = Field(description="Their reread_trip jobs, in the same order.")
+    skipped: int = Field(
+        description="The vehicle's trips not queued: still streaming, or with a job queued or running."
+    )

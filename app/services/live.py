@@ -65,7 +65,7 @@ from app.services.stream import (
     trip_sample_rows,
 )
 from app.services.trip_totals import write_trip_totals
-from app.services.trips import Storage, upload_options
+from app.services.trips import Storage, apply_trace_meta, upload_options
 
 log = logging.getLogger(__name__)
 
@@ -277,14 +277,7 @@ def finish_live_trip_job(session: Session, trip_id: int, settings: Settings) -> 
     trip.blob_sha256 = sha256
     trip.size_bytes = len(data)
     trip.started_at = meta.started_at or trip.started_at
-    trip.duration_s = float(meta.duration_s)
-    trip.distance_km = meta.distance_km
-    trip.fuel_l = meta.fuel_l
-    trip.fuel_source = meta.fuel_source
-    trip.grade_source = meta.grade_source
-    trip.segments = [seg.to_dict() for seg in meta.segments]
-    trip.signals = meta.signals
-    trip.problems = list(meta.problems)
+    apply_trace_meta(trip, meta)
     trip.status = "processing"
     trip.error = None
     session.flush()

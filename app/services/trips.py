@@ -169,6 +169,20 @@ def upload_options(session: Session, vehicle: Vehicle, *, dbc: bool = True) -> d
     return options
 
 
+def apply_trace_meta(trip: Trip, meta) -> None:
+    """The trip's columns that come from reading its trace (a ``TraceMeta``): duration, distance, fuel and where
+    it came from, the grade's source, segments, signals and the reader's problems. The start is the caller's:
+    an upload's own ``started_at`` wins over the file's."""
+    trip.duration_s = float(meta.duration_s)
+    trip.distance_km = meta.distance_km
+    trip.fuel_l = meta.fuel_l
+    trip.fuel_source = meta.fuel_source
+    trip.grade_source = meta.grade_source
+    trip.segments = [seg.to_dict() for seg in meta.segments]
+    trip.signals = meta.signals
+    trip.problems = list(meta.problems)
+
+
 def _parse(
     data: bytes, filename: str, source_format: str | None, max_bytes: int | None, options: dict[str, object]
 ) -> Trace:
@@ -220,15 +234,8 @@ def accept_upload(
         size_bytes=len(data),
         idempotency_key=idempotency_key,
         started_at=started_at or meta.started_at,
-        duration_s=float(meta.duration_s),
-        distance_km=meta.distance_km,
-        fuel_l=meta.fuel_l,
-        fuel_source=meta.fuel_source,
-        grade_source=meta.grade_source,
-        segments=[seg.to_dict() for seg in meta.segments],
-        signals=meta.signals,
-        problems=list(meta.problems),
     )
+    apply_trace_meta(trip, meta)
     try:
         with session.begin_nested():
             session.add(trip)

@@ -4,7 +4,7 @@ An OBD-II log needs no DBC (the service decodes service 01 itself), but a CAN lo
 and relative speed, the pedal on the powertrain bus, a logger's GNSS altitude and pitch (the road grade) — are
 only signals with the car's or the logger's DBC. A manager saves it per vehicle; every later upload of that
 vehicle is read with it (``read_trace(options={"dbc_text": ..., "dbc_map": ...})``, :func:`ingest_options`);
-trips already stored keep what they were read with (upload them again to re-read them).
+trips already stored keep what they were read with until they are read again (:mod:`app.services.reread`).
 
 The file is checked when it is saved, so an upload never meets a DBC it cannot use: it must parse (cantools,
 non-strict: overlapping signals are allowed, as real OEM files have them), every signal that maps onto a

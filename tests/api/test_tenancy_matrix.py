@@ -115,6 +115,8 @@ ROUTES: dict[tuple[str, str], Spec] = {
     ("GET", "/api/v1/trips/{trip_id}"): api(*OK5),
     ("GET", "/api/v1/trips/{trip_id}/minutes"): api(*OK5),
     ("DELETE", "/api/v1/trips/{trip_id}"): api("denied", "denied", "denied", "denied", "ok"),
+    # the manager's request queued the trip's re-read: the admin's then finds it busy
+    ("POST", "/api/v1/trips/{trip_id}/reread"): api("denied", "denied", "denied", "ok", "conflict"),
     ("POST", "/api/v1/trips/{trip_id}/pems"): api("denied", "denied", "denied", "invalid", "invalid"),
     ("GET", "/api/v1/trips/{trip_id}/pems"): api(*OK5),
     ("GET", "/api/v1/pems/{validation_id}"): api(*OK5),
@@ -148,6 +150,7 @@ ROUTES: dict[tuple[str, str], Spec] = {
     ("PUT", "/api/v1/vehicles/{vehicle_id}/dbc"): api("denied", "denied", "denied", "invalid", "invalid"),
     ("GET", "/api/v1/vehicles/{vehicle_id}/dbc"): api(*OK5),
     ("DELETE", "/api/v1/vehicles/{vehicle_id}/dbc"): api("denied", "denied", "denied", "ok", "ok"),
+    ("POST", "/api/v1/vehicles/{vehicle_id}/reread"): api("denied", "denied", "denied", "ok", "ok"),
     ("POST", "/api/v1/stream"): api("ok", "denied", "denied", "denied", "denied"),  # an empty batch
     # its refusals and revocation: tests/api/test_stream.py (a vehicle's own messages only, as the POST)
     ("WEBSOCKET", "/api/v1/stream/ws"): api(*(("skip",) * 5), streaming=True),

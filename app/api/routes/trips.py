@@ -12,6 +12,7 @@ from app.api.deps import (
     AdminPrincipal,
     CurrentPrincipal,
     ExecutorDep,
+    ManagerPrincipal,
     RowId,
     SessionDep,
     SettingsDep,
@@ -22,8 +23,16 @@ from app.api.filters import DriverIdQuery, VehicleIdQuery
 from app.api.uploads import UploadDep
 from app.errors import Forbidden, UnprocessableContent
 from app.schemas.common import PROBLEM_RESPONSES, Problem
-from app.schemas.trip import MinuteList, MinuteRead, TripCreated, TripList, TripRead, TripTotals
-from app.services import tenancy, trips
+from app.schemas.trip import (
+    MinuteList,
+    MinuteRead,
+    RereadAccepted,
+    TripCreated,
+    TripList,
+    TripRead,
+    TripTotals,
+)
+from app.services import reread, tenancy, trips
 from app.services.auth import Principal
 
 router = APIRouter(prefix="/api/v1/trips", tags=["trips"])
@@ -242,6 +251,30 @@ def list_minutes(trip: TripDep, session: SessionDep) -> MinuteList:
     return MinuteList(
         items=[MinuteRead.model_validate(r) for r in trips.list_minutes(session, trip)], totals=totals
     )
+
+
+@router.post(
+    "/{trip_id}/reread",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=RereadAccepted,
+    responses={
+        **PROBLEM_RESPONSES,
+        403: {"model": Problem, "description": "Only admins and managers have trips read again."},
+        409: {
+            "model": Problem,
+            "description": "The trip is still streaming (`trip-live`) or has a job queued or running (`trip-busy`).",
+        },
+    },
+    summary="Read a trip again",
+)
+def reread_trip(
+    trip_id: RowId, session: SessionDep, principal: ManagerPrincipal, executor: ExecutorDep
+) -> RereadAccepted:
+    """Queue a reread_trip job: the trip's raw upload is read again with what its vehicle's uploads are read
+    with now (its DBC, the fleet's column mappings, its profile's fuel type) and scored again. If the file cannot
+    be read with them, the trip keeps its trace and says why in `problems` (`reread: ...`)."""
+    trip, job = reread.request_trip_reread(session, principal, trip_id, dispatch=executor.submit)
+    return RereadAccepted(vehicle_id=trip.vehicle_id, trip_ids=[trip.id], job_ids=[job.id], skipped=0)
 
 
 @router.delete(
