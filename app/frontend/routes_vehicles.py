@@ -7,7 +7,8 @@ it shares), its fuel type and CO₂ factor and its totals over the filter form's
 findings). Admins, managers and viewers also see each vehicle's PEMS verdict (``GET /api/v1/vehicles/{id}/pems``)
 with a link to its validation page ``/vehicles/{id}/validation`` (app/frontend/routes_validation.py), and
 everyone what its CAN uploads are decoded with (``GET /api/v1/vehicles/{id}/dbc``: the DBC's name and the columns
-it gives, else OBD-II only).
+it gives, else OBD-II only). Admins and managers get a "Read its trips again" button per vehicle (``POST
+/vehicles/{id}/reread``, as ``POST /api/v1/vehicles/{id}/reread``), which leads to the vehicle's trips.
 """
 
 from __future__ import annotations
@@ -15,14 +16,15 @@ from __future__ import annotations
 from dataclasses import replace
 
 from fastapi import APIRouter, Request
-from fastapi.responses import Response
+from fastapi.responses import RedirectResponse, Response
 
-from app.api.deps import SessionDep
+from app.api.deps import ExecutorDep, RowId, SessionDep
+from app.errors import Forbidden
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.quality_view import GRADE_WORDS, grade_shares
 from app.frontend.shell import PageLogin
-from app.services import pems, quality, reports, tenancy, vehicle_dbc
+from app.services import pems, quality, reports, reread, tenancy, vehicle_dbc
 
 router = APIRouter(include_in_schema=False)
 
@@ -59,4 +61,17 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         slot_words=figures.slot_words,
         pems_by_vehicle={v.id: pems.vehicle_pems(session, principal, v) for v in vehicles} if staff else {},
         dbcs=vehicle_dbc.decoded_columns(session, [v.id for v in vehicles]),
+        can_reread=principal.has_role("admin", "manager"),
     )
+
+
+@router.post("/vehicles/{vehicle_id}/reread")
+def reread_vehicle(
+    vehicle_id: RowId, login: PageLogin, session: SessionDep, executor: ExecutorDep
+) -> Response:
+    """Queue the vehicle's trips to be read again with its current DBC and mappings; then its trips' list, where
+    their status shows the work going on."""
+    if not login.principal.has_role("admin", "manager"):
+        raise Forbidden("Only admins and managers have a vehicle's trips read again.")
+    car, *_ = reread.request_vehicle_reread(session, login.principal, vehicle_id, dispatch=executor.submit)
+    return RedirectResponse(f"/trips?vehicle_id={car.id}", status_code=303)

@@ -124,3 +124,35 @@ def test_the_vehicles_page_says_what_each_cars_can_uploads_are_decoded_with(clie
     trip = _upload(client, tenant, "graded.log", CAPTURES[1].read_bytes())
     page = client.get(f"/trips/{trip['id']}", headers={"Accept": BROWSER_ACCEPT}).text
     assert '<dd id="grade-source">logged with the trip</dd>' in page
+
+
+def test_a_manager_has_a_vehicles_trips_read_again_from_its_page(client, tenant, session_factory) -> None:
+    from sqlalchemy import select, update
+
+    from app.models import Job
+
+    trip = _upload(client, tenant, "first.log", _first_lines(CAPTURES[0], 30_000))
+    with session_factory() as session:  # its scoring job has run (no worker here): the trip is not busy
+        session.execute(update(Job).where(Job.trip_id == trip["id"]).values(status="done"))
+        session.commit()
+    assert _put(client, tenant, CANEDGE_DBC).status_code == 201
+    give_password(session_factory, "viewer@alpha-fleet.test")
+    give_password(session_factory, "manager@alpha-fleet.test")
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    assert (
+        f'action="/vehicles/{tenant.vehicle_id}/reread"' not in client.get("/vehicles").text
+    )  # not a viewer's
+    client.cookies.clear()
+    assert sign_in(client, "manager@alpha-fleet.test").status_code == 303
+    page = client.get("/vehicles", headers={"Accept": BROWSER_ACCEPT}).text
+    assert f'action="/vehicles/{tenant.vehicle_id}/reread"' in page
+    token = re.search(r'name="csrf_token" value="([^"]+)"', page).group(1)
+    refused = client.post(f"/vehicles/{tenant.vehicle_id}/reread", data={}, follow_redirects=False)
+    assert refused.status_code == 403  # no CSRF token
+    r = client.post(
+        f"/vehicles/{tenant.vehicle_id}/reread", data={"csrf_token": token}, follow_redirects=False
+    )
+    assert r.status_code == 303 and r.headers["location"] == f"/trips?vehicle_id={tenant.vehicle_id}"
+    with session_factory() as session:
+        kinds = session.scalars(select(Job.kind).where(Job.trip_id == trip["id"]).order_by(Job.id)).all()
+    assert kinds == ["score_trip", "reread_trip"]  # the upload's, then the re-read (run by a worker)
