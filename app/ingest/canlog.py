@@ -18,6 +18,7 @@ import struct
 import zlib
 from datetime import UTC, datetime
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -195,18 +196,41 @@ def load_dbc(options: dict):
         return None
     import cantools
 
+    _check_dbc_size(Path(path).read_text(encoding="cp1252", errors="replace"), str(path))
     try:
         return cantools.database.load_file(path, strict=False)
     except Exception as exc:  # cantools raises parser-specific errors
         raise bad_content("bad-dbc", f"DBC file does not load: {exc}", location=str(path)) from exc
 
 
-@lru_cache(maxsize=16)
+#: Most frames (``BO_``) and signals (``SG_``) a DBC may define. cantools parses about a millisecond per frame, in
+#: the request or job that meets the file, and keeps what it parsed in memory: 4 Mi characters of 20,000 small frames
+#: took 22 s and 425 MB. An 11-bit bus has 2048 identifiers; the largest OEM and J1939 files define a few thousand.
+MAX_DBC_MESSAGES, MAX_DBC_SIGNALS = 4096, 65536
+_DBC_MESSAGE = re.compile(r"^[ \t]*BO_[ \t]", re.MULTILINE)
+_DBC_SIGNAL = re.compile(r"^[ \t]*SG_[ \t]", re.MULTILINE)
+
+
+def _check_dbc_size(text: str, location: str) -> None:
+    """422 ``bad-dbc`` before parsing a file with more frames or signals than MAX_DBC_MESSAGES/SIGNALS."""
+    messages, signals = len(_DBC_MESSAGE.findall(text)), len(_DBC_SIGNAL.findall(text))
+    if messages > MAX_DBC_MESSAGES or signals > MAX_DBC_SIGNALS:
+        raise bad_content(
+            "bad-dbc",
+            f"This DBC defines {messages} frames and {signals} signals; at most {MAX_DBC_MESSAGES} frames and "
+            f"{MAX_DBC_SIGNALS} signals are read (keep the frames of this vehicle's bus)",
+            location=location,
+        )
+
+
+@lru_cache(maxsize=8)
 def parse_dbc_text(text: str):
     """A DBC's content as a cantools database (kept for the next upload of the same vehicle: a large OEM file
-    takes a noticeable part of a second to parse); 422 ``bad-dbc`` when it does not parse."""
+    takes a noticeable part of a second to parse); 422 ``bad-dbc`` when it does not parse or defines more than
+    ``MAX_DBC_MESSAGES`` frames or ``MAX_DBC_SIGNALS`` signals."""
     import cantools
 
+    _check_dbc_size(text, "dbc")
     try:
         return cantools.database.load_string(text, database_format="dbc", strict=False)
     except Exception as exc:  # cantools raises parser-specific errors

@@ -14,6 +14,12 @@ TINY_DBC = (
     'VERSION ""\n\nBS_:\n\nBU_: X\n\nBO_ 100 Radar: 8 X\n SG_ {name} : 0|16@1+ (0.01,0) [0|600] "{unit}" X\n'
 )
 
+#: one frame more than a DBC may define (app.ingest.canlog.MAX_DBC_MESSAGES): refused before cantools parses it
+#: (≈ 1 ms per frame, kept in memory), 140 KB
+MANY_FRAMES = 'VERSION ""\n\nBS_:\n\nBU_: X\n\n' + "".join(
+    f'BO_ {2147483648 + i} F{i}: 8 X\n SG_ S{i} : 0|16@1+ (0.01,0) [0|600] "m" X\n\n' for i in range(4097)
+)
+
 
 def _put(client, tenant, dbc: str, who: str = "manager", dbc_map=None, filename: str = "car.dbc"):
     body = {"filename": filename, "dbc": dbc, "dbc_map": dbc_map or {}}
@@ -85,6 +91,7 @@ def test_a_dbc_the_uploads_could_not_use_is_refused_and_nothing_is_saved(client,
         (TINY_DBC.format(name="radar_gap", unit="furlong"), {}, "bad-dbc-unit", "furlong", "dbc.Radar.radar_gap"),
         (TINY_DBC.format(name="Dist", unit="m"), {"Range": "leader_gap_m"}, "bad-dbc-map", "'Range'", "dbc_map.Range"),
         (TINY_DBC.format(name="Dist", unit="m"), {"Dist": "gap_metres"}, "bad-dbc-map", "'gap_metres'", "dbc_map.Dist"),
+        (MANY_FRAMES, {}, "bad-dbc", "defines 4097 frames and 4097 signals; at most 4096 frames", "dbc"),
     ):  # fmt: skip
         r = _put(client, tenant, dbc, dbc_map=dbc_map)
         assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
