@@ -8,8 +8,8 @@ back). ``POST /api/v1/trips/{id}/reread`` and ``POST /api/v1/vehicles/{id}/rerea
 job per trip; the job, in one transaction:
 
 1. reads the trip's raw upload (its checksum checked) with the vehicle's current options;
-2. when the reader refuses the file with them, keeps the trip as it was and says so in its ``problems``
-   (``reread: ...``), without failing it;
+2. when the reader refuses the file with them, or the raw upload is missing or corrupt (``ecoleaf verify-blobs``
+   lists it too), keeps the trip as it was and says so in its ``problems`` (``reread: ...``), without failing it;
 3. else replaces the canonical trace (the old file put back if the transaction rolls back) and the columns that
    come from the reading (:func:`app.services.trips.apply_trace_meta`), and scores the trip again in a savepoint:
    a scoring failure fails the trip as an upload's would, and its new trace stays for a re-score.
@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from app.blobstore import BlobStore, write_durably
 from app.config import Settings
 from app.db import after_rollback
-from app.errors import Conflict
+from app.errors import Conflict, CorruptFile
 from app.ingest import READERS, IngestError, read_trace
 from app.jobs.registry import REREAD_TRIP, register_handler
 from app.jobs.runner import Dispatch, enqueue
@@ -86,12 +86,21 @@ def reread_stored_trip(
     session: Session, storage: Storage, trip: Trip, settings: Settings | None = None
 ) -> str:
     """Read ``trip``'s raw upload again and score it (module docstring); returns ``rescored``, ``refused`` (the
-    reader refused the file with the current options: the trip is unchanged but for the problem saying so) or
-    ``failed`` (read, but the scoring failed: the trip is failed with the reason, its new trace kept)."""
+    raw upload is missing or corrupt, or the reader refused it with the current options: the trip is unchanged
+    but for the problem saying so) or ``failed`` (read, but the scoring failed: the trip is failed with the
+    reason, its new trace kept)."""
     car = session.get(Vehicle, trip.vehicle_id)
     fmt = trip.source_format if trip.source_format in READERS else None
-    data = storage.blobs.read(trip.blob_sha256)  # CorruptFile: the job fails with the file named
     kept = [p for p in (trip.problems or []) if not str(p).startswith(PROBLEM_PREFIX)]
+    try:
+        data = storage.blobs.read(trip.blob_sha256)
+    except (CorruptFile, FileNotFoundError) as exc:  # the trip's own trace may be fine: it is kept
+        log.error("trip %s cannot be read again: %s", trip.id, exc)
+        missing = f"is missing ({storage.blobs.name(trip.blob_sha256)})"
+        why = exc.detail if isinstance(exc, CorruptFile) else f"The stored raw upload {missing}."
+        trip.problems = [*kept, f"{PROBLEM_PREFIX}{why} The trip keeps the trace it was read with."]
+        session.flush()
+        return "refused"
     try:
         trace = read_trace(data, trip.filename, fmt, options=upload_options(session, car))
     except IngestError as exc:

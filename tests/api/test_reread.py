@@ -151,3 +151,23 @@ def test_a_streaming_or_busy_trip_is_not_read_again(client, tenant, session_fact
     assert (busy.status_code, busy.json()["code"]) == (409, "trip-busy")
     r = client.post(f"/api/v1/vehicles/{tenant.vehicle_id}/reread", headers=tenant.auth("manager"))
     assert r.status_code == 202 and (r.json()["trip_ids"], r.json()["skipped"]) == ([ids[2]], 2)
+
+
+def test_a_corrupt_raw_upload_is_said_and_the_trip_kept(client, tenant, settings, session_factory) -> None:
+    up = client.post(
+        "/api/v1/trips?filename=drive.csv", content=canonical_csv(800), headers=tenant.auth("vehicle")
+    )
+    assert up.status_code == 202, up.text
+    trip_id = up.json()["id"]
+    before = client.get(f"/api/v1/trips/{trip_id}", headers=tenant.auth("manager")).json()
+    blob = settings.blob_dir / before["blob_sha256"][:2] / before["blob_sha256"][2:]
+    data = bytearray(blob.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit flipped
+    blob.chmod(0o644)
+    blob.write_bytes(bytes(data))
+    r = client.post(f"/api/v1/trips/{trip_id}/reread", headers=tenant.auth("manager"))
+    assert r.status_code == 202, r.text
+    after = client.get(f"/api/v1/trips/{trip_id}", headers=tenant.auth("manager")).json()
+    [note] = [p for p in after["problems"] if p.startswith("reread: ")]
+    assert "corrupt" in note and before["blob_sha256"] in note and "keeps the trace" in note, note
+    assert (after["status"], after["error"], after["signals"]) == ("scored", None, before["signals"])
