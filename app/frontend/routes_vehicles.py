@@ -7,7 +7,8 @@ it shares), its fuel type and CO₂ factor and its totals over the filter form's
 findings). Admins, managers and viewers also see each vehicle's PEMS verdict (``GET /api/v1/vehicles/{id}/pems``)
 with a link to its validation page ``/vehicles/{id}/validation`` (app/frontend/routes_validation.py), and
 everyone what its CAN uploads are decoded with (``GET /api/v1/vehicles/{id}/dbc``: the DBC's name and the columns
-it gives, else OBD-II only). Admins and managers get a "Read its trips again" button per vehicle (``POST
+it gives, else OBD-II only). Admins and managers save a DBC file per vehicle from its card (static/dbc-upload.js: ``PUT
+/api/v1/vehicles/{id}/dbc``, keeping the vehicle's ``dbc_map``) and get a "Read its trips again" button (``POST
 /vehicles/{id}/reread``, as ``POST /api/v1/vehicles/{id}/reread``), which leads to the vehicle's trips.
 """
 
@@ -61,7 +62,7 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         slot_words=figures.slot_words,
         pems_by_vehicle={v.id: pems.vehicle_pems(session, principal, v) for v in vehicles} if staff else {},
         dbcs=vehicle_dbc.decoded_columns(session, [v.id for v in vehicles]),
-        can_reread=principal.has_role("admin", "manager"),
+        can_manage=principal.has_role("admin", "manager"),
     )
 
 

@@ -133,16 +133,18 @@ def delete_dbc(session: Session, principal: Principal, vehicle_id: int) -> None:
     session.flush()
 
 
-def decoded_columns(session: Session, vehicle_ids: list[int]) -> dict[int, tuple[str, list[str]]]:
-    """{vehicle id: (its DBC's file name, the canonical columns the DBC gives)} of those vehicles that have one
-    (the dashboard's vehicle cards)."""
+def decoded_columns(
+    session: Session, vehicle_ids: list[int]
+) -> dict[int, tuple[str, list[str], dict[str, str]]]:
+    """{vehicle id: (its DBC's file name, the canonical columns the DBC gives, its ``dbc_map``)} of those vehicles
+    that have one (the dashboard's vehicle cards)."""
     if not vehicle_ids:
         return {}
     rows = session.scalars(select(VehicleDbc).where(VehicleDbc.vehicle_id.in_(vehicle_ids))).all()
     out = {}
     for row in rows:
         mapped, _ = mapped_signals(row.content, dict(row.dbc_map or {}))
-        out[row.vehicle_id] = (row.filename, sorted({m["column"] for m in mapped}))
+        out[row.vehicle_id] = (row.filename, sorted({m["column"] for m in mapped}), dict(row.dbc_map or {}))
     return out
 
 
