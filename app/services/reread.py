@@ -143,7 +143,8 @@ def reread_stored_trip(
 @register_handler(REREAD_TRIP)
 def reread_trip_job(session: Session, trip_id: int, settings: Settings) -> None:
     """Job handler of ``reread_trip``: a trip deleted or gone live since the request is left alone."""
-    trip = session.get(Trip, trip_id)
+    # locked for the job's transaction, as the scoring does: two re-reads of one trip run one after the other
+    trip = session.scalars(select(Trip).where(Trip.id == trip_id).with_for_update()).first()
     if trip is None or trip.live or not trip.blob_sha256:
         return
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)

@@ -301,7 +301,10 @@ def score_stored_trip(
     ScoringError
         The trip does not exist, its trace is gone, or the trace cannot be scored (reason in plain words).
     """
-    trip = session.get(Trip, trip_id)
+    # One scoring of a trip at a time: a second job of the same trip (a re-read, a re-score queued in the same
+    # moment) waits here for this one's commit instead of inserting its minutes beside this one's (PostgreSQL's
+    # row lock; SQLite runs one writer at a time anyway).
+    trip = session.scalars(select(Trip).where(Trip.id == trip_id).with_for_update()).first()
     if trip is None:
         raise ScoringError(f"Trip {trip_id} does not exist.")
     car = session.get(Vehicle, trip.vehicle_id)

@@ -168,3 +168,56 @@ def test_the_fuel_dataset_is_built_once_per_scoring(
         eff = session.scalars(select(DriverEffects)).one()
         assert_allclose(eff.effects["values"], lmm.blup(fit, s1), rtol=1e-9)
         assert eff.effects["n_obs"] == s1.n
+
+
+def test_two_scorings_of_one_trip_at_once_store_its_minutes_once(
+    session_factory, settings, tenant, database_url, monkeypatch
+) -> None:
+    """A re-read and a re-score of one trip queued in the same moment, run by two workers: the second waits for the
+    first's commit (the trip's row lock) instead of inserting its minutes beside the first's and failing the trip
+    on their unique key. Both reach the minutes' insert together unless one waits (a barrier there, 5 s)."""
+    import threading
+
+    from app.services import scoring
+    from tests.api.helpers import canonical_csv
+
+    if database_url.startswith("sqlite"):
+        pytest.skip("PostgreSQL's row lock: SQLite runs one writer at a time")
+    storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    with unit_of_work(session_factory) as session:
+        car = session.get(Vehicle, tenant.vehicle_id)
+        trip_id = accept_upload(
+            session, storage, vehicle=car, data=canonical_csv(1300), filename="t.csv"
+        ).trip.id
+    with unit_of_work(session_factory) as session:  # once alone: the kernels and caches warm, minutes to replace
+        score_stored_trip(session, storage, trip_id)
+    barrier, real = threading.Barrier(2, timeout=5.0), scoring._minute_values
+
+    def meet(*args, **kwargs):
+        try:
+            barrier.wait()
+        except threading.BrokenBarrierError:  # the other one waits for this one's lock: go on alone
+            pass
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(scoring, "_minute_values", meet)
+    errors: list[Exception] = []
+
+    def score() -> None:
+        try:
+            with unit_of_work(session_factory) as session:
+                score_stored_trip(session, storage, trip_id)
+        except Exception as exc:  # noqa: BLE001 - asserted on below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=score) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=120)
+    assert errors == []
+    with session_factory() as session:
+        indexes = session.scalars(
+            select(MinuteScore.minute_index).where(MinuteScore.trip_id == trip_id)
+        ).all()
+        assert sorted(indexes) == [0, 1, 2] and session.get(Trip, trip_id).status == "scored"
