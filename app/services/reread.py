@@ -96,8 +96,10 @@ def reread_stored_trip(
         data = storage.blobs.read(trip.blob_sha256)
     except (CorruptFile, FileNotFoundError) as exc:  # the trip's own trace may be fine: it is kept
         log.error("trip %s cannot be read again: %s", trip.id, exc)
-        missing = f"is missing ({storage.blobs.name(trip.blob_sha256)})"
-        why = exc.detail if isinstance(exc, CorruptFile) else f"The stored raw upload {missing}."
+        if isinstance(exc, CorruptFile):
+            why = exc.detail
+        else:
+            why = f"The stored raw upload is missing ({storage.blobs.name(trip.blob_sha256)})."
         trip.problems = [*kept, f"{PROBLEM_PREFIX}{why} The trip keeps the trace it was read with."]
         session.flush()
         return "refused"
