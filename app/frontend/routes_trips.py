@@ -20,17 +20,17 @@ import json
 import math
 
 from fastapi import APIRouter, Request
-from fastapi.responses import Response
+from fastapi.responses import RedirectResponse, Response
 from sqlalchemy import select
 
-from app.api.deps import RowId, SessionDep, StorageDep
-from app.errors import CorruptFile, NotFound
+from app.api.deps import ExecutorDep, RowId, SessionDep, StorageDep
+from app.errors import Conflict, CorruptFile, Forbidden, NotFound
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.quality_view import trip_quality
 from app.frontend.shell import PageLogin
 from app.models import Driver, Vehicle
-from app.services import pems, reports, trajectories, trips
+from app.services import pems, reports, reread, trajectories, trips
 
 router = APIRouter(include_in_schema=False)
 
@@ -170,4 +170,33 @@ def trip_page(
         can_upload_pems=can_upload,
         pems_fuels=pems.FUEL_CHOICES,
         pems_default_fuel=pems.default_fuel(vehicle) if vehicle and can_upload else None,
+        can_reread=can_upload and not trip.live,
+        reread_said=REREAD_WORDS.get(request.query_params.get("reread", "")),
     )
+
+
+#: What the trip page says after its "Read again" form (``?reread=``): (alert class, words).
+REREAD_WORDS = {
+    "queued": (
+        "alert-ok",
+        "Queued: the trip is read again with its vehicle's current settings, then scored.",
+    ),
+    "trip-busy": (
+        "alert-error",
+        "Not queued: a job of this trip is queued or running; try again when it is done.",
+    ),
+    "trip-live": ("alert-error", "Not queued: the trip is still streaming; it is read once it is closed."),
+}
+
+
+@router.post("/trips/{trip_id}/reread")
+def reread_trip(trip_id: RowId, login: PageLogin, session: SessionDep, executor: ExecutorDep) -> Response:
+    """The trip page's "Read again" (admins and managers): ``POST /api/v1/trips/{id}/reread``, then the trip page
+    saying whether it was queued."""
+    if not login.principal.has_role("admin", "manager"):
+        raise Forbidden("Only admins and managers have trips read again.")
+    try:
+        trip, _ = reread.request_trip_reread(session, login.principal, trip_id, dispatch=executor.submit)
+    except Conflict as exc:
+        return RedirectResponse(f"/trips/{trip_id}?reread={exc.code}", status_code=303)
+    return RedirectResponse(f"/trips/{trip.id}?reread=queued", status_code=303)

@@ -171,3 +171,36 @@ def test_a_corrupt_raw_upload_is_said_and_the_trip_kept(client, tenant, settings
     [note] = [p for p in after["problems"] if p.startswith("reread: ")]
     assert "corrupt" in note and before["blob_sha256"] in note and "keeps the trace" in note, note
     assert (after["status"], after["error"], after["signals"]) == ("scored", None, before["signals"])
+
+
+def test_the_trip_page_reads_a_trip_again_and_says_so(client, tenant, session_factory) -> None:
+    import re
+
+    from tests.signin import BROWSER_ACCEPT, give_password, sign_in
+
+    up = client.post(
+        "/api/v1/trips?filename=d.csv", content=canonical_csv(700), headers=tenant.auth("vehicle")
+    )
+    trip_id = up.json()["id"]
+    give_password(session_factory, "viewer@alpha-fleet.test")
+    give_password(session_factory, "manager@alpha-fleet.test")
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    assert f'action="/trips/{trip_id}/reread"' not in client.get(f"/trips/{trip_id}").text  # not a viewer's
+    client.cookies.clear()
+    assert sign_in(client, "manager@alpha-fleet.test").status_code == 303
+    page = client.get(f"/trips/{trip_id}", headers={"Accept": BROWSER_ACCEPT}).text
+    assert f'action="/trips/{trip_id}/reread"' in page and 'id="reread-said"' not in page
+    token = re.search(r'name="csrf_token" value="([^"]+)"', page).group(1)
+    assert (
+        client.post(f"/trips/{trip_id}/reread", data={}, follow_redirects=False).status_code == 403
+    )  # no CSRF
+    r = client.post(f"/trips/{trip_id}/reread", data={"csrf_token": token}, follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"] == f"/trips/{trip_id}?reread=queued"
+    said = client.get(r.headers["location"], headers={"Accept": BROWSER_ACCEPT}).text
+    assert 'id="reread-said">Queued: the trip is read again' in said
+    with session_factory() as session:  # run inline here: nothing waits, so block it with a running job
+        session.add(Job(kind="score_trip", trip_id=trip_id, status="running"))
+        session.commit()
+    busy = client.post(f"/trips/{trip_id}/reread", data={"csrf_token": token}, follow_redirects=False)
+    assert busy.headers["location"] == f"/trips/{trip_id}?reread=trip-busy"
+    assert "Not queued: a job of this trip is queued or running" in client.get(busy.headers["location"]).text

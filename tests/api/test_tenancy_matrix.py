@@ -164,6 +164,8 @@ ROUTES: dict[tuple[str, str], Spec] = {
     ("GET", "/drivers/{driver_id}"): page("login", "ok", "ok", "ok", "ok"),
     ("GET", "/trips"): page("login", "ok", "ok", "ok", "ok"),
     ("GET", "/trips/{trip_id}"): page("login", "ok", "ok", "ok", "ok"),
+    # the admin's, after the manager's queued one: the trip page saying the trip is busy
+    ("POST", "/trips/{trip_id}/reread"): page("login", "denied", "denied", "redirect", "redirect"),
     ("GET", "/eco-library"): page("login", "ok", "ok", "ok", "ok"),
     ("POST", "/eco-library/{entry_id}/retire"): page("login", "denied", "denied", "redirect", "redirect"),
     ("POST", "/eco-library/{entry_id}/restore"): page("login", "denied", "denied", "redirect", "redirect"),

@@ -189,7 +189,9 @@ def test_two_scorings_of_one_trip_at_once_store_its_minutes_once(
         trip_id = accept_upload(
             session, storage, vehicle=car, data=canonical_csv(1300), filename="t.csv"
         ).trip.id
-    with unit_of_work(session_factory) as session:  # once alone: the kernels and caches warm, minutes to replace
+    with unit_of_work(
+        session_factory
+    ) as session:  # once alone: the kernels and caches warm, minutes to replace
         score_stored_trip(session, storage, trip_id)
     barrier, real = threading.Barrier(2, timeout=5.0), scoring._minute_values
 
