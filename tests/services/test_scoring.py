@@ -170,8 +170,11 @@ def test_the_fuel_dataset_is_built_once_per_scoring(
         assert eff.effects["n_obs"] == s1.n
 
 
+@pytest.mark.parametrize(
+    "migrated_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)  # PostgreSQL's row lock; SQLite runs one writer at a time (a deployment on it runs one worker)
 def test_two_scorings_of_one_trip_at_once_store_its_minutes_once(
-    session_factory, settings, tenant, database_url, monkeypatch
+    session_factory, settings, tenant, monkeypatch
 ) -> None:
     """A re-read and a re-score of one trip queued in the same moment, run by two workers: the second waits for the
     first's commit (the trip's row lock) instead of inserting its minutes beside the first's and failing the trip
@@ -181,8 +184,6 @@ def test_two_scorings_of_one_trip_at_once_store_its_minutes_once(
     from app.services import scoring
     from tests.api.helpers import canonical_csv
 
-    if database_url.startswith("sqlite"):
-        pytest.skip("PostgreSQL's row lock: SQLite runs one writer at a time")
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
     with unit_of_work(session_factory) as session:
         car = session.get(Vehicle, tenant.vehicle_id)
