@@ -194,13 +194,11 @@ def load_dbc(options: dict):
         return parse_dbc_text(text)
     if path is None:
         return None
-    import cantools
-
-    _check_dbc_size(Path(path).read_text(encoding="cp1252", errors="replace"), str(path))
     try:
-        return cantools.database.load_file(path, strict=False)
-    except Exception as exc:  # cantools raises parser-specific errors
-        raise bad_content("bad-dbc", f"DBC file does not load: {exc}", location=str(path)) from exc
+        text = Path(path).read_text(encoding="cp1252")  # cantools' own encoding of a .dbc file
+    except (OSError, UnicodeDecodeError) as exc:
+        raise bad_content("bad-dbc", f"DBC does not load: {exc}", location=str(path)) from exc
+    return _parse_dbc(text, str(path))
 
 
 #: Most frames (``BO_``) and signals (``SG_``) a DBC may define. cantools parses about a millisecond per frame, in
@@ -211,8 +209,11 @@ _DBC_MESSAGE = re.compile(r"^[ \t]*BO_[ \t]", re.MULTILINE)
 _DBC_SIGNAL = re.compile(r"^[ \t]*SG_[ \t]", re.MULTILINE)
 
 
-def _check_dbc_size(text: str, location: str) -> None:
-    """422 ``bad-dbc`` before parsing a file with more frames or signals than MAX_DBC_MESSAGES/SIGNALS."""
+def _parse_dbc(text: str, location: str):
+    """A DBC's text as a cantools database; 422 ``bad-dbc`` at ``location`` when it defines more than
+    ``MAX_DBC_MESSAGES`` frames or ``MAX_DBC_SIGNALS`` signals (counted before cantools runs) or does not parse."""
+    import cantools
+
     messages, signals = len(_DBC_MESSAGE.findall(text)), len(_DBC_SIGNAL.findall(text))
     if messages > MAX_DBC_MESSAGES or signals > MAX_DBC_SIGNALS:
         raise bad_content(
@@ -221,20 +222,17 @@ def _check_dbc_size(text: str, location: str) -> None:
             f"{MAX_DBC_SIGNALS} signals are read (keep the frames of this vehicle's bus)",
             location=location,
         )
+    try:
+        return cantools.database.load_string(text, database_format="dbc", strict=False)
+    except Exception as exc:  # cantools raises parser-specific errors
+        raise bad_content("bad-dbc", f"DBC does not load: {exc}", location=location) from exc
 
 
 @lru_cache(maxsize=8)
 def parse_dbc_text(text: str):
-    """A DBC's content as a cantools database (kept for the next upload of the same vehicle: a large OEM file
-    takes a noticeable part of a second to parse); 422 ``bad-dbc`` when it does not parse or defines more than
-    ``MAX_DBC_MESSAGES`` frames or ``MAX_DBC_SIGNALS`` signals."""
-    import cantools
-
-    _check_dbc_size(text, "dbc")
-    try:
-        return cantools.database.load_string(text, database_format="dbc", strict=False)
-    except Exception as exc:  # cantools raises parser-specific errors
-        raise bad_content("bad-dbc", f"DBC does not load: {exc}", location="dbc") from exc
+    """:func:`_parse_dbc` of a DBC's content, kept for the next upload of the same vehicle (a large OEM file takes
+    a noticeable part of a second to parse)."""
+    return _parse_dbc(text, "dbc")
 
 
 def dbc_conversion(signal, mapping: dict[str, str]) -> Conversion | None:
