@@ -38,14 +38,13 @@ from app.engine.lmm.formula import INTERCEPT
 from app.errors import AppError, Forbidden
 from app.frontend import figures
 from app.frontend.dashboard import choices, render_page
-from app.frontend.shell import STAFF, PageLogin
+from app.frontend.shell import MANAGERS, STAFF, PageLogin
 from app.services import fuel_model_fits, reports, trips
 from app.services.fuel_model_fits import FitRequest, VersionView
 from app.services.sessions import BrowserLogin
 
 router = APIRouter(include_in_schema=False)
 
-MANAGERS = ("admin", "manager")
 #: the thesis models the fit form offers (app.engine.lmm.MODELS), the default first
 MODEL_CHOICES = (
     ("42", "42: v2, acc, GasPedal (default)"),

@@ -18,14 +18,13 @@ from fastapi.responses import RedirectResponse, Response
 from app.api.deps import RowId, SessionDep
 from app.errors import Forbidden
 from app.frontend.dashboard import render_page
-from app.frontend.shell import PageLogin, safe_next
+from app.frontend.shell import MANAGERS, PageLogin, safe_next
 from app.services import eco_library, reports
 
 router = APIRouter(include_in_schema=False)
 
 SPEED_BANDS = ("0-30", "30-60", "60-90", "90+")
 PAGE_SIZE = 100
-MANAGERS = ("admin", "manager")
 
 
 @router.get("/eco-library")

@@ -28,7 +28,7 @@ from app.errors import Conflict, CorruptFile, Forbidden, NotFound
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.quality_view import trip_quality
-from app.frontend.shell import PageLogin
+from app.frontend.shell import MANAGERS, PageLogin
 from app.models import Driver, Vehicle
 from app.services import pems, reports, reread, trajectories, trips
 
@@ -148,7 +148,7 @@ def trip_page(
     driver = session.get(Driver, trip.driver_id) if trip.driver_id is not None else None
     strip = [{k: v[k] for k in ("index", "t_start_s", "t_end_s", "leaf")} for v in views]
     staff = principal.has_role("admin", "manager", "viewer")  # who may read PEMS validations (their pages)
-    can_upload = principal.has_role("admin", "manager")  # the form, with the profile's fuel preselected
+    can_upload = principal.has_role(*MANAGERS)  # the form, with the profile's fuel preselected
     return render_page(
         request,
         "trip.html",
@@ -193,7 +193,7 @@ REREAD_WORDS = {
 def reread_trip(trip_id: RowId, login: PageLogin, session: SessionDep, executor: ExecutorDep) -> Response:
     """The trip page's "Read again" (admins and managers): ``POST /api/v1/trips/{id}/reread``, then the trip page
     saying whether it was queued."""
-    if not login.principal.has_role("admin", "manager"):
+    if not login.principal.has_role(*MANAGERS):
         raise Forbidden("Only admins and managers have trips read again.")
     try:
         trip, _ = reread.request_trip_reread(session, login.principal, trip_id, dispatch=executor.submit)

@@ -16,7 +16,7 @@ from fastapi.responses import Response
 from app.api.deps import SessionDep
 from app.errors import Forbidden
 from app.frontend.dashboard import choices, render_page
-from app.frontend.shell import PageLogin
+from app.frontend.shell import MANAGERS, PageLogin
 from app.ingest.registry import READERS
 
 router = APIRouter(include_in_schema=False)
@@ -25,7 +25,7 @@ router = APIRouter(include_in_schema=False)
 @router.get("/uploads")
 def uploads_page(request: Request, login: PageLogin, session: SessionDep) -> Response:
     principal = login.principal
-    if not principal.has_role("admin", "manager"):
+    if not principal.has_role(*MANAGERS):
         raise Forbidden("Only admins and managers upload trips from the browser.")
     extensions = sorted({ext for spec in READERS.values() for ext in spec.extensions})
     return render_page(

@@ -24,7 +24,7 @@ from app.errors import Forbidden
 from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.quality_view import GRADE_WORDS, grade_shares
-from app.frontend.shell import PageLogin
+from app.frontend.shell import MANAGERS, PageLogin
 from app.services import pems, quality, reports, reread, tenancy, vehicle_dbc
 
 router = APIRouter(include_in_schema=False)
@@ -62,7 +62,7 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         slot_words=figures.slot_words,
         pems_by_vehicle={v.id: pems.vehicle_pems(session, principal, v) for v in vehicles} if staff else {},
         dbcs=vehicle_dbc.decoded_columns(session, [v.id for v in vehicles]),
-        can_manage=principal.has_role("admin", "manager"),
+        can_manage=principal.has_role(*MANAGERS),
     )
 
 
@@ -72,7 +72,7 @@ def reread_vehicle(
 ) -> Response:
     """Queue the vehicle's trips to be read again with its current DBC and mappings; then its trips' list, where
     their status shows the work going on."""
-    if not login.principal.has_role("admin", "manager"):
+    if not login.principal.has_role(*MANAGERS):
         raise Forbidden("Only admins and managers have a vehicle's trips read again.")
     car, *_ = reread.request_vehicle_reread(session, login.principal, vehicle_id, dispatch=executor.submit)
     return RedirectResponse(f"/trips?vehicle_id={car.id}", status_code=303)

@@ -53,6 +53,8 @@ HERE = Path(__file__).resolve().parent
 STATIC = "/static/ecoleaf"
 
 STAFF = ("admin", "manager", "viewer")
+#: The roles that change things from the pages (retire entries, fit models, upload, save a DBC, read trips again).
+MANAGERS = ("admin", "manager")
 #: The navigation: (label, path, roles that see it). ``{driver_id}`` is the signed-in driver's own record.
 #: A driver sees only their own pages; uploading is for the roles the API lets upload.
 NAVIGATION: tuple[tuple[str, str, tuple[str, ...]], ...] = (
@@ -62,7 +64,7 @@ NAVIGATION: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("My trips", "/trips", ("driver",)),
     ("Fuel models", "/fuel-models", STAFF),
     ("Eco library", "/eco-library", STAFF),
-    ("Uploads", "/uploads", ("admin", "manager")),
+    ("Uploads", "/uploads", MANAGERS),
     ("Vehicles", "/vehicles", STAFF),
 )
 
