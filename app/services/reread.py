@@ -91,27 +91,22 @@ def reread_stored_trip(
     reason, its new trace kept)."""
     car = session.get(Vehicle, trip.vehicle_id)
     fmt = trip.source_format if trip.source_format in READERS else None
-    kept = [p for p in (trip.problems or []) if not str(p).startswith(PROBLEM_PREFIX)]
+    why = None
     try:
-        data = storage.blobs.read(trip.blob_sha256)
-    except (CorruptFile, FileNotFoundError) as exc:  # the trip's own trace may be fine: it is kept
-        log.error("trip %s cannot be read again: %s", trip.id, exc)
-        if isinstance(exc, CorruptFile):
-            why = exc.detail
-        else:
-            why = f"The stored raw upload is missing ({storage.blobs.name(trip.blob_sha256)})."
-        trip.problems = [*kept, f"{PROBLEM_PREFIX}{why} The trip keeps the trace it was read with."]
-        session.flush()
-        return "refused"
-    try:
-        trace = read_trace(data, trip.filename, fmt, options=upload_options(session, car))
+        trace = read_trace(
+            storage.blobs.read(trip.blob_sha256), trip.filename, fmt, options=upload_options(session, car)
+        )
+    except CorruptFile as exc:  # the trip's own trace may be fine: it is kept (verify-blobs lists the blob)
+        why = exc.detail
+    except FileNotFoundError:
+        why = f"The stored raw upload is missing ({storage.blobs.name(trip.blob_sha256)})."
     except IngestError as exc:
         where = f" (at {exc.location})" if exc.location else ""
-        note = (
-            f"{PROBLEM_PREFIX}the raw upload could not be read with the vehicle's current settings{where}: "
-            f"{exc.detail} The trip keeps the trace it was read with."
-        )
-        trip.problems = [*kept, note]
+        why = f"the raw upload could not be read with the vehicle's current settings{where}: {exc.detail}"
+    if why is not None:
+        log.warning("trip %s was not read again: %s", trip.id, why)
+        kept = [p for p in (trip.problems or []) if not str(p).startswith(PROBLEM_PREFIX)]
+        trip.problems = [*kept, f"{PROBLEM_PREFIX}{why} The trip keeps the trace it was read with."]
         session.flush()
         return "refused"
 
