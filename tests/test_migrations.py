@@ -55,6 +55,32 @@ def test_check_detects_drift(backend, tmp_path, request) -> None:
         command.check(alembic_config(url))
 
 
+def _fleet_with_trips(conn, now: datetime, trip_ids, status: str = "scored") -> None:
+    """Fleet 1, its vehicle 1 and trips ``trip_ids`` of it (each with its own blob address), with the columns
+    every revision since 0001 has: the fixture of the migration tests that move rows of trips."""
+    t = {n: Table(n, MetaData(), autoload_with=conn) for n in ("fleets", "vehicles", "trips")}
+    conn.execute(t["fleets"].insert().values(id=1, name="F", created_at=now))
+    conn.execute(
+        t["vehicles"]
+        .insert()
+        .values(id=1, fleet_id=1, name="V", profile="diesel_mpv", vehicle_class="diesel_mpv", created_at=now)
+    )
+    trip = {
+        "fleet_id": 1,
+        "vehicle_id": 1,
+        "status": status,
+        "source_format": "csv",
+        "filename": "t.csv",
+        "size_bytes": 1,
+        "duration_s": 60.0,
+        "signals": {},
+        "problems": [],
+        "created_at": now,
+        "updated_at": now,
+    }
+    conn.execute(t["trips"].insert(), [{**trip, "id": i, "blob_sha256": f"{i:064x}"} for i in trip_ids])
+
+
 def _share(crossprod: list[list[float]], n: int, sum_log_w: float) -> dict:
     return {"crossprod": crossprod, "n": n, "sum_log_w": sum_log_w}
 
@@ -81,22 +107,10 @@ def test_trip_map_moves_to_driver_trip_stats_and_back(backend, tmp_path, request
     engine = make_engine(url)
     try:
         with engine.begin() as conn:
-            conn.execute(t["fleets"].insert().values(id=1, name="F", created_at=now))
+            _fleet_with_trips(conn, now, (7, 12, 30))  # the trips table without the columns 0003 adds
             conn.execute(
                 t["drivers"].insert(),
                 [{"id": i, "fleet_id": 1, "name": f"D{i}", "created_at": now} for i in (1, 2)],
-            )
-            conn.execute(
-                t["vehicles"]
-                .insert()
-                .values(
-                    id=1,
-                    fleet_id=1,
-                    name="V",
-                    profile="diesel_mpv",
-                    vehicle_class="diesel_mpv",
-                    created_at=now,
-                )
             )
             conn.execute(
                 t["fuel_models"]
@@ -111,23 +125,6 @@ def test_trip_map_moves_to_driver_trip_stats_and_back(backend, tmp_path, request
                     active=False,
                     created_at=now,
                 )
-            )
-            trip = {
-                "fleet_id": 1,
-                "vehicle_id": 1,
-                "status": "scored",
-                "source_format": "csv",
-                "filename": "t.csv",
-                "size_bytes": 1,
-                "duration_s": 60.0,
-                "signals": {},
-                "problems": [],
-                "created_at": now,
-                "updated_at": now,
-            }
-            trips_0001 = Table("trips", MetaData(), autoload_with=conn)  # without the columns 0003 adds
-            conn.execute(
-                trips_0001.insert(), [{**trip, "id": i, "blob_sha256": f"{i:064x}"} for i in (7, 12, 30)]
             )
             conn.execute(
                 t["driver_stats"].insert(),
@@ -373,38 +370,8 @@ def test_0008_gives_trips_scored_before_it_their_worst_minute(backend, tmp_path,
     engine = make_engine(url)
     try:
         with engine.begin() as conn:
-            t = {
-                n: Table(n, MetaData(), autoload_with=conn)
-                for n in ("fleets", "vehicles", "trips", "minute_scores")
-            }
-            conn.execute(t["fleets"].insert().values(id=1, name="F", created_at=now))
-            conn.execute(
-                t["vehicles"]
-                .insert()
-                .values(
-                    id=1,
-                    fleet_id=1,
-                    name="V",
-                    profile="diesel_mpv",
-                    vehicle_class="diesel_mpv",
-                    created_at=now,
-                )
-            )
-            trip = {
-                "fleet_id": 1,
-                "vehicle_id": 1,
-                "status": "scored",
-                "source_format": "csv",
-                "filename": "t.csv",
-                "size_bytes": 1,
-                "duration_s": 60.0,
-                "signals": {},
-                "problems": [],
-                "created_at": now,
-                "updated_at": now,
-            }
-            conn.execute(t["trips"].insert().values(id=5, blob_sha256="0" * 64, **trip))
-            conn.execute(t["trips"].insert().values(id=6, blob_sha256="1" * 64, **trip))
+            _fleet_with_trips(conn, now, (5, 6))
+            t = {"minute_scores": Table("minute_scores", MetaData(), autoload_with=conn)}
             minutes = [  # (trip, index, leaf, observed, eco)
                 (5, 0, "yellow", 0.30, 0.25),
                 (5, 1, "red", 0.50, 0.20),
@@ -456,42 +423,8 @@ def test_0010_flags_the_stored_windows_whose_law_is_not_to_be_trusted(backend, t
     engine = make_engine(url)
     try:
         with engine.begin() as conn:
-            t = {
-                n: Table(n, MetaData(), autoload_with=conn)
-                for n in ("fleets", "vehicles", "trips", "acc_calibrations")
-            }
-            conn.execute(t["fleets"].insert().values(id=1, name="F", created_at=now))
-            conn.execute(
-                t["vehicles"]
-                .insert()
-                .values(
-                    id=1,
-                    fleet_id=1,
-                    name="V",
-                    profile="diesel_mpv",
-                    vehicle_class="diesel_mpv",
-                    created_at=now,
-                )
-            )
-            conn.execute(
-                t["trips"]
-                .insert()
-                .values(
-                    id=5,
-                    fleet_id=1,
-                    vehicle_id=1,
-                    status="scored",
-                    source_format="csv",
-                    filename="t.csv",
-                    size_bytes=1,
-                    duration_s=60.0,
-                    signals={},
-                    problems=[],
-                    blob_sha256="0" * 64,
-                    created_at=now,
-                    updated_at=now,
-                )
-            )
+            _fleet_with_trips(conn, now, (5,))
+            t = {"acc_calibrations": Table("acc_calibrations", MetaData(), autoload_with=conn)}
             for i, (beta, refused) in windows.items():
                 conn.execute(
                     t["acc_calibrations"]
@@ -518,5 +451,79 @@ def test_0010_flags_the_stored_windows_whose_law_is_not_to_be_trusted(backend, t
         assert "flag" not in {c["name"] for c in inspect(engine).get_columns("acc_calibrations")}
         with engine.connect() as conn:
             assert conn.exec_driver_sql("SELECT count(*) FROM acc_calibrations").scalar() == 7
+    finally:
+        engine.dispose()
+
+
+def test_0014_keeps_one_scoring_job_per_trip_and_then_refuses_a_second(backend, tmp_path, request) -> None:
+    """0014: of a trip's twin queued scoring jobs (``score_trip`` or ``reread_trip``) the oldest is kept, the
+    others are ``done`` with the reason. Running jobs, other kinds, finished jobs and other trips are left alone;
+    after it the index refuses a second queued scoring of a trip."""
+    url = empty_database_url(backend, tmp_path, request)
+    command.upgrade(alembic_config(url), "0013")
+    now = datetime(2026, 12, 1, tzinfo=UTC)
+    jobs = {  # id: (kind, trip, status)
+        1: ("score_trip", 5, "queued"),  # kept: the oldest queued
+        2: ("reread_trip", 5, "running"),  # running: one may be queued beside it
+        3: ("score_trip", 5, "queued"),
+        4: ("score_live_minutes", 5, "queued"),  # another kind
+        5: ("score_trip", 5, "done"),
+        6: ("reread_trip", 6, "queued"),  # kept: the oldest
+        7: ("score_trip", 6, "queued"),
+        8: ("score_trip", 7, "failed"),
+    }
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            _fleet_with_trips(conn, now, (5, 6, 7), status="queued")
+            t = {"jobs": Table("jobs", MetaData(), autoload_with=conn)}
+            for i, (kind, trip, status) in jobs.items():
+                conn.execute(
+                    t["jobs"].insert(),
+                    [
+                        {
+                            "id": i,
+                            "kind": kind,
+                            "trip_id": trip,
+                            "status": status,
+                            "attempts": 0,
+                            "created_at": now,
+                            "updated_at": now,
+                        }
+                    ],
+                )
+        command.upgrade(alembic_config(url), "0014")
+        with engine.connect() as conn:
+            got = {
+                r[0]: (r[1], r[2]) for r in conn.exec_driver_sql("SELECT id, status, error FROM jobs").all()
+            }
+        twins = {3: 1, 7: 6}
+        for i, (kind, trip, status) in jobs.items():
+            if i in twins:
+                assert got[i] == (
+                    "done",
+                    f"superseded by job {twins[i]}, queued for the same trip (one queued scoring of a trip)",
+                ), i
+            else:
+                assert got[i] == (status, None), i
+        second = {
+            "id": 100,
+            "kind": "score_trip",
+            "trip_id": 6,
+            "status": "queued",
+            "attempts": 0,
+            "created_at": now,
+            "updated_at": now,
+        }
+        with (
+            pytest.raises(
+                IntegrityError, match="ix_jobs_one_scoring_per_trip|UNIQUE constraint failed: jobs.trip_id"
+            ),
+            engine.begin() as conn,
+        ):
+            conn.execute(t["jobs"].insert(), [second])
+        command.downgrade(alembic_config(url), "0013")
+        with engine.begin() as conn:  # the twin is allowed again
+            conn.execute(t["jobs"].insert(), [second])
     finally:
         engine.dispose()

@@ -23,13 +23,13 @@ from datetime import timedelta
 from typing import Self
 
 from sqlalchemy import select, text, update
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings, get_settings
 from app.db import after_commit, unit_of_work
 from app.jobs.registry import JOB_HANDLERS, JOB_ID_KINDS
-from app.models import Job, Trip, utcnow
+from app.models import SCORING_KINDS, Job, Trip, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,32 @@ def enqueue(session: Session, kind: str, trip_id: int | None, dispatch: Dispatch
         job_id = job.id
         after_commit(session, lambda: dispatch(job_id))
     return job
+
+
+def enqueue_scoring(
+    session: Session, kind: str, trip_id: int, dispatch: Dispatch | None = None
+) -> Job | None:
+    """:func:`enqueue` a job of one of :data:`app.models.SCORING_KINDS` for ``trip_id``, or None when the trip
+    already has one queued: then nothing is added (that one scores the trip with what is current when it runs).
+
+    A trip has at most one such job queued (the partial unique index ``ix_jobs_one_scoring_per_trip``): of two
+    requests that queue one at the same moment, the second's insert fails (on PostgreSQL it waits for the first's
+    commit), and that is answered here as "already queued", so a check for a busy trip followed by this call
+    cannot queue two scorings of one trip. A scoring that is *running* does not count: the one queued here scores
+    the trip again after it (``score_stored_trip`` takes the trip's row lock), with what changed meanwhile.
+    """
+    if kind not in SCORING_KINDS:
+        raise ValueError(f"enqueue_scoring: {kind!r} is not a scoring kind {SCORING_KINDS}")
+    try:
+        with session.begin_nested():
+            return enqueue(session, kind, trip_id, dispatch)
+    except IntegrityError:
+        queued = select(Job.id).where(
+            Job.trip_id == trip_id, Job.kind.in_(SCORING_KINDS), Job.status == "queued"
+        )
+        if session.scalar(queued.limit(1)) is None:
+            raise  # not the index (a trip deleted meanwhile: its foreign key)
+        return None
 
 
 @dataclass(frozen=True)
@@ -193,7 +219,8 @@ def requeue_expired(factory: sessionmaker[Session], lease_s: float, max_attempts
 
     A job that has already been started ``max_attempts`` times (default ``job_max_attempts``) is failed instead,
     with its trip: a job whose every attempt takes its worker down (out of memory, a crash in native code)
-    would otherwise be re-queued, and kill a worker, forever.
+    would otherwise be re-queued, and kill a worker, forever. An interrupted scoring of a trip that has another
+    scoring queued (:func:`enqueue_scoring`) is finished as ``done``, superseded: the queued one scores the trip.
     """
     limit = max_attempts if max_attempts is not None else get_settings().job_max_attempts
     with unit_of_work(factory) as session:
@@ -214,6 +241,22 @@ def requeue_expired(factory: sessionmaker[Session], lease_s: float, max_attempts
                         update(Trip).where(Trip.id == trip_id).values(status="failed", error=message)
                     )
                 log.error("job %s failed: %s", job_id, message)
+        queued_scoring = select(Job.trip_id).where(
+            Job.status == "queued", Job.kind.in_(SCORING_KINDS), Job.trip_id.is_not(None)
+        )
+        session.execute(  # a trip has one scoring queued at most (ix_jobs_one_scoring_per_trip)
+            update(Job)
+            .where(
+                *expired, Job.attempts < limit, Job.kind.in_(SCORING_KINDS), Job.trip_id.in_(queued_scoring)
+            )
+            .values(
+                status="done",
+                finished_at=now,
+                updated_at=now,
+                error="WorkerLost, superseded: the trip has another scoring queued, which scores it",
+            )
+            .execution_options(synchronize_session=False)
+        )
         requeued = session.execute(
             update(Job).where(*expired, Job.attempts < limit).values(status="queued", updated_at=now)
         ).rowcount

@@ -3,7 +3,7 @@
 from app.models.acc import AccCalibration, EcoLibraryEntry
 from app.models.base import Base, UtcDateTime, utcnow
 from app.models.fuel_model import DriverEffects, DriverStats, DriverTripStats, FuelModelVersion
-from app.models.job import JOB_STATUSES, Job
+from app.models.job import JOB_STATUSES, SCORING_KINDS, Job
 from app.models.pems import PemsValidation
 from app.models.stream import LIVE_EVENT_KINDS, LiveEvent, StreamSample
 from app.models.tenancy import (
@@ -31,6 +31,7 @@ __all__ = [
     "LEAVES",
     "LIVE_EVENT_KINDS",
     "ROLES",
+    "SCORING_KINDS",
     "TRIP_STATUSES",
     "AccCalibration",
     "ApiToken",

@@ -31,7 +31,7 @@ from app.db import after_rollback
 from app.errors import Conflict, CorruptFile
 from app.ingest import READERS, IngestError, read_trace
 from app.jobs.registry import REREAD_TRIP, register_handler
-from app.jobs.runner import Dispatch, enqueue
+from app.jobs.runner import Dispatch, enqueue_scoring
 from app.models import Job, Trip, Vehicle
 from app.services.auth import Principal
 from app.services.scoring import score_stored_trip
@@ -60,11 +60,12 @@ def request_trip_reread(
     trip = get_trip(session, principal, trip_id)
     if trip.live:
         raise Conflict(f"Trip {trip.id} is still streaming: it is read once it is closed.", code="trip-live")
-    if _busy(session, [trip.id]):
+    job = None if _busy(session, [trip.id]) else enqueue_scoring(session, REREAD_TRIP, trip.id, dispatch)
+    if job is None:
         raise Conflict(
             f"Trip {trip.id} has a job queued or running; try again when it is done.", code="trip-busy"
         )
-    return trip, enqueue(session, REREAD_TRIP, trip.id, dispatch)
+    return trip, job
 
 
 def request_vehicle_reread(
@@ -78,8 +79,13 @@ def request_vehicle_reread(
         select(Trip.id, Trip.live).where(Trip.vehicle_id == car.id).order_by(Trip.id)
     ).all()
     busy = _busy(session, [i for i, live in rows if not live])
-    ids = [i for i, live in rows if not live and i not in busy]
-    return car, ids, [enqueue(session, REREAD_TRIP, i, dispatch).id for i in ids], len(rows) - len(ids)
+    queued = [
+        (i, job)
+        for i, live in rows
+        if not live and i not in busy
+        if (job := enqueue_scoring(session, REREAD_TRIP, i, dispatch)) is not None
+    ]
+    return car, [i for i, _ in queued], [job.id for _, job in queued], len(rows) - len(queued)
 
 
 def reread_stored_trip(

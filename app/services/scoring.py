@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import delete, insert, select
+from sqlalchemy import and_, delete, insert, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -66,9 +66,9 @@ from app.engine.eco_driver import ScoreConfig, TripScore
 from app.ingest import IngestError, read_trace
 from app.ingest.registry import READERS
 from app.jobs.registry import SCORE_TRIP, register_handler
-from app.jobs.runner import enqueue
+from app.jobs.runner import enqueue_scoring
 from app.metrics import ENGINE_CPU_SECONDS
-from app.models import AccCalibration, DriverEffects, Job, MinuteScore, Trip, Vehicle
+from app.models import SCORING_KINDS, AccCalibration, DriverEffects, Job, MinuteScore, Trip, Vehicle
 from app.serialize import json_safe
 from app.services import eco_library as eco_library_service
 from app.services import fuel_models as fuel_model_service
@@ -422,17 +422,27 @@ def score_trip_job(session: Session, trip_id: int, settings: Settings) -> None:
 def enqueue_rescoring(
     session: Session, fleet_id: int, *, trip_ids: list[int] | None = None, dispatch=None
 ) -> list[int]:
-    """Queue a ``score_trip`` job for the fleet's trips (all, or ``trip_ids``) that have none queued or running.
+    """Queue a ``score_trip`` job for the fleet's stored trips (all, or ``trip_ids``) that have no scoring queued.
 
-    Use after a new fuel model is activated or the eco library has grown; ``dispatch(job_id)`` (an
-    executor's ``submit``) runs once the caller commits. Returns the new job ids.
+    Use after a new fuel model is activated, the eco library has grown or a calibration is new: a trip whose
+    scoring is *running* gets one more, which scores it after that one with what is now current (the running one
+    may have read the model before it changed). Trips with another job queued or running (a live trip's, a
+    calibration's) are left out. ``dispatch(job_id)`` (an executor's ``submit``) runs once the caller commits.
+    Returns the new job ids.
     """
-    busy = select(Job.trip_id).where(Job.status.in_(("queued", "running")), Job.trip_id.is_not(None))
+    busy = select(Job.trip_id).where(
+        Job.trip_id.is_not(None),
+        or_(Job.status == "queued", and_(Job.status == "running", Job.kind.not_in(SCORING_KINDS))),
+    )
+    being_scored = select(Job.trip_id).where(Job.status == "running", Job.kind.in_(SCORING_KINDS))
     query = select(Trip.id).where(
-        Trip.fleet_id == fleet_id, Trip.status.in_(("scored", "failed")), Trip.id.not_in(busy)
+        Trip.fleet_id == fleet_id,
+        Trip.live.is_(False),
+        or_(Trip.status.in_(("scored", "failed")), Trip.id.in_(being_scored)),
+        Trip.id.not_in(busy),
     )
     if trip_ids is not None:
         query = query.where(Trip.id.in_(trip_ids))
-    return [
-        enqueue(session, SCORE_TRIP, tid, dispatch).id for tid in session.scalars(query.order_by(Trip.id))
-    ]
+    trips = session.scalars(query.order_by(Trip.id)).all()
+    jobs = [enqueue_scoring(session, SCORE_TRIP, tid, dispatch) for tid in trips]
+    return [job.id for job in jobs if job is not None]

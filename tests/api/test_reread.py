@@ -153,6 +153,34 @@ def test_a_streaming_or_busy_trip_is_not_read_again(client, tenant, session_fact
     assert r.status_code == 202 and (r.json()["trip_ids"], r.json()["skipped"]) == ([ids[2]], 2)
 
 
+def test_a_trip_queued_between_the_busy_check_and_the_enqueue_is_still_busy(
+    client, tenant, session_factory, monkeypatch
+) -> None:
+    """The race the busy check alone left open: another request queues a scoring of the trip after this one
+    found it idle. The trip call answers 409 ``trip-busy`` and the vehicle call skips the trip; neither queues a
+    second scoring (the one-scoring-per-trip index)."""
+    from app.services import reread
+
+    r = client.post(
+        "/api/v1/trips?filename=t.csv", content=canonical_csv(700, seed=4), headers=tenant.auth("vehicle")
+    )
+    assert r.status_code == 202, r.text
+    trip_id = r.json()["id"]
+    with session_factory() as session:
+        session.add(Job(kind="score_trip", trip_id=trip_id, status="queued"))
+        session.commit()
+    monkeypatch.setattr(reread, "_busy", lambda session, trip_ids: set())  # the check saw it idle
+    busy = client.post(f"/api/v1/trips/{trip_id}/reread", headers=tenant.auth("manager"))
+    assert (busy.status_code, busy.json()["code"]) == (409, "trip-busy"), busy.text
+    r = client.post(f"/api/v1/vehicles/{tenant.vehicle_id}/reread", headers=tenant.auth("manager"))
+    assert r.status_code == 202 and (r.json()["trip_ids"], r.json()["skipped"]) == ([], 1), r.text
+    with session_factory() as session:
+        jobs = session.execute(
+            select(Job.kind, Job.status).where(Job.trip_id == trip_id).order_by(Job.id)
+        ).all()
+    assert [tuple(j) for j in jobs] == [("score_trip", "done"), ("score_trip", "queued")]
+
+
 def test_a_corrupt_raw_upload_is_said_and_the_trip_kept(client, tenant, settings, session_factory) -> None:
     up = client.post(
         "/api/v1/trips?filename=drive.csv", content=canonical_csv(800), headers=tenant.auth("vehicle")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -9,8 +10,9 @@ from sqlalchemy import func, select
 
 from app.db import unit_of_work
 from app.jobs import JOB_HANDLERS, InlineExecutor, LocalExecutor, enqueue, reconcile, run_job
-from app.jobs.runner import requeue_expired
-from app.models import Job, Trip
+from app.jobs.registry import REREAD_TRIP, SCORE_TRIP
+from app.jobs.runner import enqueue_scoring, requeue_expired
+from app.models import SCORING_KINDS, Job, Trip
 from tests.conftest import add_bare_trip
 
 
@@ -107,14 +109,16 @@ def test_local_pool_freezes_the_collector_once_after_its_first_job(
     freezes: list[str] = []
     seen: list[int] = []
     monkeypatch.setattr(executor_module, "freeze_start_up_objects", lambda: freezes.append("freeze"))
-    handlers["score_trip"] = lambda session, tid, s: (
+    handlers["probe"] = lambda session, tid, s: (
         seen.append(len(freezes)),
         _mark_scored(session, tid, s),
     )
     for gc_freeze, expected in ((True, ["freeze"]), (False, [])):
         freezes.clear()
         seen.clear()
-        jobs = [_queue(session_factory, "score_trip", trip_id) for _ in range(3)]
+        jobs = [
+            _queue(session_factory, "probe", trip_id) for _ in range(3)
+        ]  # three jobs of one trip: not scorings
         executor = LocalExecutor(
             session_factory,
             workers=1,
@@ -187,12 +191,12 @@ def test_dispatch_after_commit_only(session_factory, trip_id, handlers) -> None:
 
 
 def test_local_pool_runs_dispatched_and_polled_jobs(session_factory, trip_id, handlers) -> None:
-    handlers["score_trip"] = _mark_scored
-    queued_before = _queue(session_factory, "score_trip", trip_id)  # picked up by start-up reconciliation
+    handlers["probe"] = _mark_scored  # two jobs of one trip: not scorings (one at a time)
+    queued_before = _queue(session_factory, "probe", trip_id)  # picked up by start-up reconciliation
     executor = LocalExecutor(session_factory, workers=2, poll_s=0.05)
     executor.start()
     try:
-        polled = _queue(session_factory, "score_trip", trip_id)  # nobody dispatches it: the poll finds it
+        polled = _queue(session_factory, "probe", trip_id)  # nobody dispatches it: the poll finds it
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             if all(_state(session_factory, j)[0] == "done" for j in (queued_before, polled)):
@@ -253,11 +257,11 @@ def test_worker_takes_the_next_queued_job_at_once_not_after_its_poll_interval(
 
     def first_then_queue_more(session, subject: int, settings) -> None:
         if not more:  # while the first job runs, "another process" queues three more (not dispatched here)
-            more.extend(_queue(session_factory, "score_trip", trip_id) for _ in range(3))
+            more.extend(_queue(session_factory, "probe", trip_id) for _ in range(3))
         _mark_scored(session, subject, settings)
 
-    handlers["score_trip"] = first_then_queue_more
-    first = _queue(session_factory, "score_trip", trip_id)  # taken by the start-up reconciliation
+    handlers["probe"] = first_then_queue_more  # four jobs of one trip: not scorings (one at a time)
+    first = _queue(session_factory, "probe", trip_id)  # taken by the start-up reconciliation
     executor = LocalExecutor(session_factory, workers=1, poll_s=60.0)
     began = time.monotonic()
     executor.start()
@@ -338,3 +342,87 @@ def test_upload_runs_registered_handler_inline(settings, tenant, handlers) -> No
     assert seen == [r.json()["id"]]
     assert data_dirs == [settings.data_dir]  # the app's settings, not the process environment's
     assert trip["status"] == "scored"
+
+
+def _jobs_of(session_factory, trip_id: int) -> list[tuple[str, str]]:
+    with session_factory() as session:
+        rows = session.execute(select(Job.kind, Job.status).where(Job.trip_id == trip_id).order_by(Job.id))
+        return [tuple(r) for r in rows]
+
+
+def test_a_trip_has_one_scoring_queued_at_a_time(session_factory, trip_id, handlers) -> None:
+    """``enqueue_scoring`` adds a scoring job only when the trip has none queued (the partial unique index): a
+    second one, of either kind, is None and adds nothing; a job of another kind is not counted. While one runs,
+    one more may be queued (it scores the trip again after it); an interrupted one whose trip has one queued is
+    superseded instead of queued again."""
+    assert set(SCORING_KINDS) == {SCORE_TRIP, REREAD_TRIP}
+    with unit_of_work(session_factory) as session:
+        first = enqueue_scoring(session, SCORE_TRIP, trip_id)
+        assert first is not None
+        assert enqueue_scoring(session, SCORE_TRIP, trip_id) is None
+        assert enqueue_scoring(session, REREAD_TRIP, trip_id) is None
+        enqueue(session, "score_live_minutes", trip_id)  # not a scoring of the whole trip
+        first_id = first.id
+    assert _jobs_of(session_factory, trip_id) == [("score_trip", "queued"), ("score_live_minutes", "queued")]
+    with pytest.raises(ValueError, match="not a scoring kind"), unit_of_work(session_factory) as session:
+        enqueue_scoring(session, "score_live_minutes", trip_id)
+
+    with unit_of_work(session_factory) as session:  # the first runs: one more may wait behind it, not two
+        session.get(Job, first_id).status = "running"
+    with unit_of_work(session_factory) as session:
+        successor = enqueue_scoring(session, REREAD_TRIP, trip_id)
+        assert successor is not None and enqueue_scoring(session, SCORE_TRIP, trip_id) is None
+        successor_id = successor.id
+    # the first's worker dies: with the successor queued it is superseded, not queued a second time
+    assert requeue_expired(session_factory, lease_s=0) == 0
+    with session_factory() as session:
+        job = session.get(Job, first_id)
+        assert job.status == "done" and job.error.startswith("WorkerLost, superseded"), job.error
+    handlers["reread_trip"] = _mark_scored
+    assert run_job(session_factory, successor_id) == "done"
+    with unit_of_work(session_factory) as session:
+        again = enqueue_scoring(session, SCORE_TRIP, trip_id)
+        assert again is not None
+        session.flush()
+        again.status = "running"
+    # alone, an interrupted scoring goes back to the queue as before
+    assert requeue_expired(session_factory, lease_s=0) == 1
+    assert [st for k, st in _jobs_of(session_factory, trip_id) if k == "score_trip"] == ["done", "queued"]
+
+
+def test_a_scoring_for_a_trip_that_is_gone_is_its_foreign_keys_error_not_already_queued(
+    session_factory,
+) -> None:
+    from sqlalchemy.exc import IntegrityError
+
+    with pytest.raises(IntegrityError, match="(?i)foreign key"), unit_of_work(session_factory) as session:
+        enqueue_scoring(session, SCORE_TRIP, 987_654)
+
+
+@pytest.mark.parametrize(
+    "migrated_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)
+def test_two_requests_at_once_queue_one_scoring(session_factory, trip_id) -> None:
+    """Two transactions queue a scoring of one trip at the same moment (both have checked that it had none):
+    on PostgreSQL the second's insert waits for the first's commit, then finds the index taken and adds
+    nothing."""
+    first = session_factory()
+    assert enqueue_scoring(first, REREAD_TRIP, trip_id) is not None  # not committed yet
+    second: list = []
+    worker = threading.Thread(
+        target=lambda: second.append(_enqueue_and_commit(session_factory, trip_id)), daemon=True
+    )
+    worker.start()
+    worker.join(0.5)
+    assert worker.is_alive()  # waiting on the first transaction's index entry
+    first.commit()
+    first.close()
+    worker.join(10)
+    assert second == [None]
+    assert _jobs_of(session_factory, trip_id) == [("reread_trip", "queued")]
+
+
+def _enqueue_and_commit(session_factory, trip_id: int):
+    with unit_of_work(session_factory) as session:
+        job = enqueue_scoring(session, SCORE_TRIP, trip_id)
+        return None if job is None else job.id

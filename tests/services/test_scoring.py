@@ -145,6 +145,37 @@ def test_enqueue_rescoring_skips_trips_already_queued(session_factory, storage, 
         assert (job.trip_id, job.kind, job.status) == (ids[0], "score_trip", "queued")
 
 
+def test_a_rescoring_request_reaches_a_trip_being_scored_but_not_a_live_or_busy_one(
+    session_factory, storage, tenant, trips_csv
+) -> None:
+    """A fuel model activated while a trip's scoring runs (that job read the model before it changed): the trip
+    gets one more scoring, queued behind the running one. Left out: a trip with a scoring queued (it reads the
+    new model when it runs), a live trip, a trip with another kind of job running (a live trip's finish)."""
+    # four trips: the two drives, and each again with a blank line more (other bytes, the same trace)
+    csvs = [trips_csv[0], trips_csv[1], trips_csv[0] + b"\n", trips_csv[1] + b"\n"]
+    ids = [_upload(session_factory, storage, tenant, data, f"b{i}.csv") for i, data in enumerate(csvs)]
+    assert len(set(ids)) == 4
+    with unit_of_work(session_factory) as session:
+        session.execute(update(Job).where(Job.trip_id.in_(ids[:3])).values(status="done"))
+        running = session.scalars(select(Job).where(Job.trip_id == ids[0])).one()
+        running.status = "running"  # ids[0]: being scored
+        session.get(Trip, ids[0]).status = "processing"
+        session.get(Trip, ids[1]).status, session.get(Trip, ids[1]).live = "processing", True  # streaming
+        session.get(Trip, ids[2]).status = "processing"
+        session.add(Job(kind="finish_live_trip", trip_id=ids[2], status="running"))  # closing
+        # ids[3]: its upload's scoring still queued
+    with unit_of_work(session_factory) as session:
+        new = enqueue_rescoring(session, tenant.fleet_id)
+    with session_factory() as session:
+        queued = session.execute(
+            select(Job.trip_id, Job.kind).where(Job.status == "queued").order_by(Job.trip_id)
+        ).all()
+        assert [tuple(q) for q in queued] == [(ids[0], "score_trip"), (ids[3], "score_trip")]
+        assert session.get(Job, new[0]).trip_id == ids[0] and len(new) == 1
+    with unit_of_work(session_factory) as session:
+        assert enqueue_rescoring(session, tenant.fleet_id) == []  # ids[0] has its successor queued now
+
+
 def test_the_fuel_dataset_is_built_once_per_scoring(
     session_factory, storage, tenant, trips_csv, fit, monkeypatch
 ) -> None:
