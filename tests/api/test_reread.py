@@ -225,7 +225,7 @@ def test_the_trip_page_reads_a_trip_again_and_says_so(client, tenant, session_fa
     r = client.post(f"/trips/{trip_id}/reread", data={"csrf_token": token}, follow_redirects=False)
     assert r.status_code == 303 and r.headers["location"] == f"/trips/{trip_id}?reread=queued"
     said = client.get(r.headers["location"], headers={"Accept": BROWSER_ACCEPT}).text
-    assert 'id="reread-said">Queued: the trip is read again' in said
+    assert 'id="reread-said" data-said-param="reread">Queued: the trip is read again' in said
     with session_factory() as session:  # run inline here: nothing waits, so block it with a running job
         session.add(Job(kind="score_trip", trip_id=trip_id, status="running"))
         session.commit()

@@ -198,6 +198,16 @@ class Browser:
         assert status == 200, (path, body)
         return body
 
+    def said_once(self, param: str, selector: str) -> tuple[str, int]:
+        """After a form's redirect to a page with ``?param=…`` (its outcome in words, ``selector``): wait until
+        said.js has taken the parameter out of the address, then reload; returns that address and how many
+        ``selector`` elements the reloaded page has (0: the outcome is not said again)."""
+        self.page.wait_for_function(f"!window.location.search.includes('{param}=')")
+        address = self.page.url
+        self.page.reload()
+        self.page.wait_for_load_state()
+        return address, self.page.locator(selector).count()
+
     def collect(self) -> None:
         """Keep this document's CSP violation events (they live in the page's window)."""
         self.violations += self.page.evaluate("window.__cspViolations || []")

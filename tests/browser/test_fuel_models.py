@@ -96,6 +96,8 @@ def test_a_manager_fits_reads_and_activates_a_fuel_model(fit_fleet, live_server,
             page.locator(f'#versions tr[data-version-id="{version_id}"] button').click()
             page.wait_for_load_state()
             activated = page.locator("#activated").inner_text()
+            # the words are shown once: said.js takes ?activated= out of the address, so a reload is silent
+            activated_url, activated_after_reload = b.said_once("activated", "#activated")
             listed = b.api("/api/v1/fuel-models")
             b.open("/fuel-models")
             heading = page.locator("h1").inner_text()
@@ -137,6 +139,7 @@ def test_a_manager_fits_reads_and_activates_a_fuel_model(fit_fleet, live_server,
     # activated with re-scoring: the API agrees, the fleet page shows this version's report
     assert f"Version {detail['version']} is now the active fuel model" in activated
     assert "queued for re-scoring" in activated
+    assert activated_url == f"{live_server}/fuel-models/{version_id}" and activated_after_reload == 0
     active = [v for v in listed["items"] if v["active"]]
     assert [v["id"] for v in active] == [version_id]
     assert heading.startswith(f"Fuel model version {detail['version']}") and "active" in heading.lower()

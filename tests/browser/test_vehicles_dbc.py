@@ -66,3 +66,56 @@ def test_a_manager_saves_a_dbc_and_has_the_trips_read_again_on_the_vehicles_page
     assert "Where: dbc.Radar.radar_gap" in refusal
     assert kept == saved  # nothing of the refused file was stored
     assert landed == f"{live_server}/trips?vehicle_id={tenant.vehicle_id}"
+
+
+def test_the_trip_pages_read_again_says_what_it_did_once(
+    tenant, session_factory, settings, live_server
+) -> None:
+    """The trip page's "Read again" (a form, then the page with ``?reread=queued``) says it queued the re-read;
+    said.js then takes the parameter out of the address, so a reload does not say it again; a second click,
+    while the first is still queued, says the trip is busy."""
+    from playwright.sync_api import sync_playwright
+
+    from app.blobstore import BlobStore
+    from app.db import unit_of_work
+    from app.jobs import load_handlers
+    from app.jobs.runner import queued_job_ids, run_job
+    from app.models import Driver, Vehicle
+    from app.services import trips
+    from tests.api.helpers import canonical_csv
+
+    storage = trips.Storage(BlobStore(settings.blob_dir), settings.trace_dir)
+    with unit_of_work(session_factory) as session:
+        trip_id = trips.accept_upload(
+            session,
+            storage,
+            vehicle=session.get(Vehicle, tenant.vehicle_id),
+            data=canonical_csv(900, seed=9),
+            filename="drive.csv",
+            driver=session.get(Driver, tenant.driver_id),
+        ).trip.id
+    load_handlers()
+    for job_id in queued_job_ids(session_factory):
+        assert run_job(session_factory, job_id, settings) == "done"
+    give_password(session_factory, MANAGER)
+    with sync_playwright() as p:
+        b = Browser(p, live_server, DESKTOP)
+        try:
+            b.sign_in(MANAGER)
+            page = b.page
+            b.open(f"/trips/{trip_id}", figures=False)
+            before = page.locator("#reread-said").count()
+            with page.expect_navigation(url=f"{live_server}/trips/{trip_id}?reread=queued"):
+                page.get_by_role("button", name="Read again").click()
+            said = page.locator("#reread-said").inner_text()
+            address, after_reload = b.said_once("reread", "#reread-said")
+            with page.expect_navigation(url=f"{live_server}/trips/{trip_id}?reread=trip-busy"):
+                page.get_by_role("button", name="Read again").click()
+            busy = page.locator("#reread-said").inner_text()
+        finally:
+            b.close()
+    b.assert_clean()
+    assert before == 0
+    assert said.startswith("Queued: the trip is read again"), said
+    assert address == f"{live_server}/trips/{trip_id}" and after_reload == 0
+    assert busy.startswith("Not queued: a job of this trip is queued or running"), busy
