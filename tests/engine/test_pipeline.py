@@ -1,6 +1,7 @@
 """score_trip end to end: preprocessing, driver effects, calibration, eco simulation, leaves (issue 4)."""
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -272,6 +273,32 @@ def test_free_flow_minutes_use_the_eco_cruise_and_the_band_of_own_speed():
         assert m.eco_entry is el.DEFAULT_ECO_LIBRARY.defaults[el.band_of(m.mean_speed_kmh)]
         assert_allclose(m.eco_distance_m, m.distance_m, rtol=0.05)
     assert np.nanmean(np.abs(res.eco.speed_mps - truth.speed_mps)) < 1.0
+
+
+@pytest.mark.parametrize("road", ["urban", "rural", "highway"])
+def test_without_a_radar_the_eco_cruise_tells_the_styles_apart_and_beats_every_driver_but_the_eco_one(road):
+    """Most real logs have no radar (the Car Scanner and CAN captures here): every minute is free flow, and the
+    eco-driver cruises at the driver's own speed smoothed over 10 s with its eco limits. Ten-minute trips of the
+    demo's styles (0 = the eco-driver's own ACC and limits, 0.35 ordinary, 0.6, 1 harsh, fuel random slopes
+    growing with the level), radar columns dropped: the trip ratio grows with the style, and an eco-driver that
+    burns more than the driver is the exception it must be (the thesis keeps such minutes as library entries):
+    none of the non-eco drivers' minutes is below 1. The eco style itself is the eco-driver: its ratio is 1 up to
+    the smoothing. Measured (seed 3) urban 1.125 / 1.366 / 1.513 / 1.749, rural 1.038 / 1.110 / 1.189 / 1.302,
+    highway 1.006 / 1.088 / 1.147 / 1.243; the non-eco minutes' smallest ratio 1.04 (highway, 0.35)."""
+    from app.services.demo import style_options
+
+    trip_ratios = []
+    for level in (0.0, 0.35, 0.6, 1.0):
+        df, _ = traffic.make_trip(road, 600.0, rng=np.random.default_rng(3), **style_options(level))
+        res = score_trip(df.drop(columns=["leader_gap_m", "leader_rel_speed_mps"]), PROFILE, None)
+        scored = [m for m in res.minutes if m.leaf != "unscored"]
+        assert len(scored) == 10 and np.isnan(res.eco.gap_m).all()
+        trip_ratios.append(sum(m.observed_l for m in scored) / sum(m.eco_l for m in scored))
+        if level > 0.0:
+            assert min(m.ratio for m in scored) > 1.0, (level, [round(m.ratio, 3) for m in scored])
+    assert 0.97 < trip_ratios[0] < 1.15, trip_ratios
+    assert all(a < b for a, b in itertools.pairwise(trip_ratios)), trip_ratios
+    assert trip_ratios[-1] > 1.2, trip_ratios
 
 
 def test_input_validation():
