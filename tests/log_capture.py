@@ -12,8 +12,9 @@ Loaded by pytest's ``-p tests.log_capture`` (pyproject's addopts), before any co
 - **Child processes.** What a server or worker child wrote to its stderr (uvicorn's lines, the app's warnings and
   tracebacks through Python's last-resort handler) is added to the file when the test harness stops the child
   (:func:`add_child_output`, called by tests/live_server.py's ``ServerProcess`` and tests/load_client.py's
-  workers), one line per line, prefixed ``child <name>:``. The secrets a child issues itself (its session
-  cookies) are not known to this process, so there only API tokens and the passwords the tests set are found.
+  workers), one line per line, prefixed ``child <name>:``. The session secrets a child issues itself are out of
+  this process's reach; those a test's client signs in with (tests/signin.py: the login form's token and cookie,
+  the session cookie, the session's CSRF token) are handed to the check, with API tokens and passwords.
 - **Secrets known to the check.** Every API token (``ecl_`` + 43 url-safe characters: any such string is a
   leak, issued or not), every session cookie and CSRF token issued by ``new_session_secret``, and every password
   of 10 or more characters that ``hash_password``/``verify_password``/``rehash_password`` saw (the tests' and the

@@ -3,12 +3,17 @@
 give_password(session_factory, "manager@alpha-fleet.test")    # tenant users have no password
 r = sign_in(client, "manager@alpha-fleet.test")              # 303, the ecoleaf_session cookie set
 csrf = session_csrf(client)                                   # for unsafe cookie requests: X-CSRF-Token
+
+Every session secret these functions see (the login form's token and cookie, the session cookie, the session's
+CSRF token) is handed to the run's secret grep (tests/log_capture.py), also when a child process issued it (a
+server of tests/live_server.py or tests/load_client.py, whose ``new_session_secret`` the grep cannot wrap).
 """
 
 from __future__ import annotations
 
 import functools
 import re
+import sys
 
 from app.db import unit_of_work
 from app.services import tenancy
@@ -19,6 +24,17 @@ BROWSER_ACCEPT = "text/html,application/xhtml+xml,application/xml;q=0.9,*/*;q=0.
 
 _FORM_TOKEN = re.compile(r'action="/login">\s*<input type="hidden" name="csrf_token" value="([^"]+)">')
 _META_TOKEN = re.compile(r'<meta name="csrf-token" content="([^"]+)">')
+#: the cookies whose values are session secrets (app/api/deps.py, app/frontend/login.py)
+_SECRET_COOKIES = ("ecoleaf_session", "ecoleaf_login_csrf")
+
+
+def _remember(client, *secrets: str) -> None:
+    """Give ``secrets`` and the client's secret cookies to the run's secret grep, when it runs (under pytest)."""
+    capture = sys.modules.get("tests.log_capture")
+    if capture is None:  # a benchmark signing in, outside pytest
+        return
+    cookies = [client.cookies.get(name) for name in _SECRET_COOKIES]
+    capture.SECRETS.session_secrets.update(v for v in (*secrets, *cookies) if v)
 
 
 @functools.lru_cache(maxsize=16)
@@ -40,6 +56,7 @@ def login_form_token(client) -> str:
     assert page.status_code == 200, page.text
     found = _FORM_TOKEN.search(page.text)
     assert found, "no sign-in form on /login (is the client signed in already?)"
+    _remember(client, found.group(1))
     return found.group(1)
 
 
@@ -48,7 +65,9 @@ def sign_in(client, email: str, password: str = PASSWORD, *, next_path: str | No
     data = {"email": email, "password": password, "csrf_token": login_form_token(client)}
     if next_path is not None:
         data["next"] = next_path
-    return client.post("/login", data=data, headers={"Accept": BROWSER_ACCEPT}, follow_redirects=False)
+    response = client.post("/login", data=data, headers={"Accept": BROWSER_ACCEPT}, follow_redirects=False)
+    _remember(client)
+    return response
 
 
 def session_csrf(client) -> str:
@@ -56,4 +75,5 @@ def session_csrf(client) -> str:
     page = client.get("/login", headers={"Accept": BROWSER_ACCEPT})
     found = _META_TOKEN.search(page.text)
     assert found, "not signed in: /login shows no csrf-token meta"
+    _remember(client, found.group(1))
     return found.group(1)

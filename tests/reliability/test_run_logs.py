@@ -138,3 +138,37 @@ def test_a_server_childs_stderr_reaches_the_run_log(tmp_path) -> None:
         if line.startswith(f"child server :{server.port}: ")
     ]
     assert any("ECOLEAF_SECRET_KEY must be set to a non-default value" in line for line in lines), lines[-5:]
+
+
+def test_the_session_secrets_a_child_server_issues_are_known_to_the_grep(tmp_path) -> None:
+    """A child server's ``new_session_secret`` runs in its own process, out of the grep's reach; what a test's
+    client signs in with there (tests/signin.py: the login form's token and cookie, the session cookie, the
+    session's CSRF token) is handed to the grep, so a child that logged one of them fails the run."""
+    import httpx
+
+    from app.db import make_engine, make_session_factory, migrate, unit_of_work
+    from tests.signin import give_password, session_csrf, sign_in
+
+    url = f"sqlite:///{tmp_path}/c.db"
+    migrate(url)
+    engine = make_engine(url)
+    with unit_of_work(make_session_factory(engine)) as session:
+        fleet = tenancy.create_fleet(session, "F")
+        tenancy.create_user(session, fleet, "m@child.test", "manager", password=None)
+    give_password(make_session_factory(engine), "m@child.test")
+    engine.dispose()
+    server = ServerProcess(url, tmp_path / "var", free_port()).start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=30) as client:
+            assert sign_in(client, "m@child.test").status_code == 303
+            cookie, csrf = client.cookies.get("ecoleaf_session"), session_csrf(client)
+    finally:
+        server.stop()
+    assert cookie and csrf and len(cookie) == len(csrf) == 43
+    assert {cookie, csrf} <= log_capture.SECRETS.session_secrets
+    log = tmp_path / "child.log"
+    log.write_text(f"child server :{server.port}: INFO app.leaky session {cookie} csrf={csrf}\n")
+    assert [leak.kind for leak in find_leaks(log, log_capture.SECRETS)] == [
+        "session secret",
+        "session secret",
+    ]
