@@ -15,7 +15,8 @@ changes with the split; only what runs beside it.
   or channels; the fault tests that stop a server run their own (tests/reliability/pg_cluster.py, a private
   ``redis-server``).
 - The exit status is the first non-zero shard status (so a failure, a leak found by the secret grep, an error
-  in collection all fail the run), else 0.
+  in collection all fail the run), else 0. A test that hangs fails by itself after pyproject's default
+  pytest-timeout (600 s), named and with every thread's stack, and its shard goes on.
 - ``python -m tests.run_shards ARGS...`` with arguments runs one ordinary session with them instead (``make test
   PYTEST_ARGS="tests/ingest -x"``).
 """

@@ -42,3 +42,12 @@ def test_shards_run_side_by_side_and_a_failing_one_fails_the_run(tmp_path):
 def test_the_shards_cover_the_suite_once():
     first, second = run_shards.SHARDS
     assert second[1][0] == "tests" and {f"--ignore={p}" for p in first[1]} == set(second[1][1:])
+
+
+def test_a_hung_test_fails_on_its_own_rather_than_silencing_its_shard(request) -> None:
+    """pyproject's default pytest-timeout (600 s, the slowest test passing in about 80 s) applies to every test
+    without a mark of its own, this one included: a test that hangs fails with its stacks, named, and its shard
+    goes on."""
+    assert request.config.getini("timeout") == "600"
+    assert request.node.get_closest_marker("timeout") is None
+    assert request.config.pluginmanager.hasplugin("timeout")
