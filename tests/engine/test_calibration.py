@@ -500,12 +500,20 @@ def test_real_logs_eco_driver_burning_more_than_the_driver_is_the_exception_afte
         assert c.profile().mass_kg == vehicle.load_profile(c.base_profile).mass_kg
         for x in logs if name == "can" else logs[:1]:  # the Volvo's second drive has 2 scored minutes
             kw = {"fuel_source": x.meta.fuel_source}
+            calibrated = score_trip(x.data, calibration=c, **kw)
             out.setdefault(name, []).append(
                 (
-                    _share_below_one(score_trip(x.data, calibration=c, **kw)),
+                    _share_below_one(calibrated),
                     _share_below_one(score_trip(x.data, c.base_profile, None, **kw)),
                 )
             )
+            # Where observed/eco < 1, the model itself does not put the eco-driver above the driver: the model's
+            # ratio (its prediction on the observed driving over its eco prediction, free of the OBD fuel's
+            # per-minute difference from the model) is at least 0.985 on every minute. Measured: Volvo 0.990–1.383
+            # (20 % of minutes below 1, by at most 1 %), CAN capture 0.999–1.129 and 1.003–1.094, against
+            # observed/eco 0.74–1.95 and 0.68–1.44: the dips below 1 are the replay's per-minute error.
+            model_ratios = [m.model_ratio for m in calibrated.minutes if m.leaf != "unscored"]
+            assert min(model_ratios) >= 0.985, (name, min(model_ratios))
     ((v_cal, v_prof),) = out["volvo"]
     # Volvo V40 (diesel, 25 minutes): measured with the calibration 32 % of minutes < 1, trip 1.072; with
     # diesel_mpv and model 42 36 %, trip 1.054 (this car is near the profile's: both are honest)
