@@ -308,6 +308,19 @@ class LawStability:
         }
 
 
+def _quadratic_roots(b: float, c: float) -> tuple[complex, complex]:
+    """The two roots of x² + b·x + c: a conjugate pair (positive imaginary part first) when b² < 4c, else the
+    larger real root first (the smaller from the product c = x₁·x₂ when that avoids cancelling, b² ≫ 4c)."""
+    disc = b * b - 4.0 * c
+    if disc < 0.0:
+        re, im = -0.5 * b, 0.5 * math.sqrt(-disc)
+        return complex(re, im), complex(re, -im)
+    # the root of the larger magnitude, without cancelling
+    big = -0.5 * (b + math.copysign(math.sqrt(disc), b))
+    small = c / big if big != 0.0 else 0.0
+    return (complex(big), complex(small)) if big >= small else (complex(small), complex(big))
+
+
 def law_stability(beta, dt_s: float = 0.1) -> LawStability:
     """Poles, damping ratio and string stability of the linear law of β at step dt_s (module docstring).
 
@@ -320,10 +333,13 @@ def law_stability(beta, dt_s: float = 0.1) -> LawStability:
     gains = _gains_of(_as_vector4("beta", beta), dt_s)
     k_s, k_v, c = float(gains[3]), float(gains[1]), float(-gains[2])
     time_gap, standstill = implied_equilibrium(beta)
-    poles = np.roots([1.0, c, k_s]).astype(complex)
-    a_mat = np.array([[1.0 - 0.5 * k_s * dt_s**2, -dt_s + 0.5 * c * dt_s**2], [k_s * dt_s, 1.0 - c * dt_s]])
-    poles_z = np.linalg.eigvals(a_mat).astype(complex)
-    stable = bool(np.max(np.abs(poles_z)) < 1.0)
+    # the roots of λ² + c·λ + k_s and the eigenvalues of A (z² − tr A·z + det A), closed form: numpy's roots and
+    # eigvals took 0.2 ms a call, and the scoring asks for every calibrated window of a trip
+    poles = _quadratic_roots(c, k_s)
+    trace = 2.0 - c * dt_s - 0.5 * k_s * dt_s**2
+    det = 1.0 - c * dt_s + 0.5 * k_s * dt_s**2
+    poles_z = _quadratic_roots(-trace, det)
+    stable = max(abs(poles_z[0]), abs(poles_z[1])) < 1.0
     zeta = c / (2.0 * math.sqrt(k_s)) if k_s > 0.0 else float("nan")
     margin = k_s * time_gap**2 + 2.0 * k_v * time_gap - 2.0 if k_s != 0.0 else float("nan")
     return LawStability(
@@ -332,8 +348,8 @@ def law_stability(beta, dt_s: float = 0.1) -> LawStability:
         damping_per_s=c,
         time_gap_s=time_gap,
         standstill_gap_m=standstill,
-        poles_per_s=(complex(poles[0]), complex(poles[1])),
-        poles_discrete=(complex(poles_z[0]), complex(poles_z[1])),
+        poles_per_s=poles,
+        poles_discrete=poles_z,
         stable=stable,
         damping_ratio=zeta,
         oscillating=bool(stable and zeta < ZETA_OSCILLATING),
