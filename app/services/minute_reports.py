@@ -108,26 +108,45 @@ def worst_minutes(
     )
     excess = MinuteScore.observed_l - MinuteScore.eco_l
     order = (excess.desc(), MinuteScore.ratio.desc(), MinuteScore.trip_id, MinuteScore.minute_index)
+    # First the ids of the worst minutes, each ranked within its trip by a window function, in a statement whose
+    # only FROM is that ranking; then their rows by id. Joined to the minute rows in one statement, the ranking
+    # could become the inner side of a nested loop and be scanned again for every minute: on PostgreSQL with
+    # stale statistics the fleet page of a test fleet (107 trips, 11,000 minutes) then took 778 s instead of
+    # 25 ms (forcing that join order: 6.3 s; a CI run, 2026-12-18).
+    ranked = filtered_trips(
+        select(
+            MinuteScore.id,
+            excess.label("excess"),
+            MinuteScore.ratio,
+            MinuteScore.trip_id,
+            MinuteScore.minute_index,
+        )
+        .join(Trip, Trip.id == MinuteScore.trip_id)
+        .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, MinuteScore.trip_id.in_(candidates)),
+        principal,
+        where,
+    )
+    if per_trip is not None:
+        ranked = ranked.add_columns(
+            func.row_number().over(partition_by=MinuteScore.trip_id, order_by=order).label("place")
+        )
+    ranked = ranked.subquery()
+    worst = select(ranked.c.id)
+    if per_trip is not None:
+        worst = worst.where(ranked.c.place <= per_trip)
+    worst = worst.order_by(
+        ranked.c.excess.desc(), ranked.c.ratio.desc(), ranked.c.trip_id, ranked.c.minute_index
+    ).limit(limit)
+    ids = list(session.scalars(worst))
     query = (
         select(MinuteScore, Trip.started_at, Trip.driver_id, Driver.name, Trip.vehicle_id, Vehicle.name)
         .join(Trip, Trip.id == MinuteScore.trip_id)
         .join(Vehicle, Vehicle.id == Trip.vehicle_id)
         .outerjoin(Driver, Driver.id == Trip.driver_id)
-        .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, MinuteScore.trip_id.in_(candidates))
+        .where(MinuteScore.id.in_(ids))
+        .order_by(*order)
     )
-    query = filtered_trips(query, principal, where)
-    if per_trip is not None:
-        place = func.row_number().over(partition_by=MinuteScore.trip_id, order_by=order).label("place")
-        ranked = filtered_trips(
-            select(MinuteScore.id, place)
-            .join(Trip, Trip.id == MinuteScore.trip_id)
-            .where(MinuteScore.leaf.in_(SCORED_LEAVES), excess > 0, MinuteScore.trip_id.in_(candidates)),
-            principal,
-            where,
-        ).subquery()
-        query = query.join(ranked, ranked.c.id == MinuteScore.id).where(ranked.c.place <= per_trip)
-    query = query.order_by(*order)
-    rows = session.execute(query.limit(limit)).all()
+    rows = session.execute(query).all() if ids else []
     minutes = []
     for minute, started_at, driver_id, driver_name, vehicle_id, vehicle_name in rows:
         explanation = minute.explanation or {}

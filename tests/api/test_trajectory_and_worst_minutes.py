@@ -227,3 +227,60 @@ def test_worst_minutes_equal_ranking_every_minute_of_the_window(
     query = f"?limit={limit}" + (f"&per_trip={per_trip}" if per_trip else "")
     body = client.get(f"/api/v1/fleet/worst-minutes{query}", headers=tenant.auth("manager")).json()
     assert [(m["trip_id"], m["minute_index"]) for m in body["items"]] == expected[:limit]
+
+
+@pytest.mark.parametrize(
+    "migrated_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)
+def test_the_worst_minutes_ranking_runs_once_whatever_join_order_the_planner_takes(session_factory, tenant):
+    """The per-trip ranking (a window function) is the only FROM of its statement, so no join order can make it
+    the inner side of a nested loop scanned again for each minute: here PostgreSQL is made to join in the
+    written order, by nested loops without materialising (what stale statistics made it choose in a CI run,
+    where the fleet page then took 778 s), and every WindowAgg node of the statements still runs once."""
+    import json
+
+    from sqlalchemy import event, text
+
+    from app.services.auth import Principal
+    from app.services.minute_reports import worst_minutes
+    from app.services.reports import TripFilter
+
+    for k in range(30):  # 30 trips of 40 minutes, each with a different worst minute
+        add_trip(
+            session_factory,
+            tenant,
+            vehicle_id=tenant.vehicle_id,
+            driver_id=tenant.driver_id,
+            started_at=DAY + timedelta(hours=k),
+            minutes=[M("yellow", 0.12 + 0.001 * ((k * 7 + i) % 40), 0.1) for i in range(40)],
+        )
+    forced = ("join_collapse_limit = 1", "from_collapse_limit = 1", "enable_hashjoin = off",
+              "enable_mergejoin = off", "enable_material = off")  # fmt: skip
+    engine = session_factory.kw["bind"]
+    statements: list[tuple[str, object]] = []
+
+    def capture(conn, cursor, statement, parameters, context, executemany):
+        if "row_number()" in statement.lower():
+            statements.append((statement, parameters))
+
+    event.listen(engine, "before_cursor_execute", capture)
+    try:
+        with session_factory() as session:
+            for setting in forced:
+                session.execute(text(f"SET LOCAL {setting}"))
+            principal = Principal(kind="user", fleet_id=tenant.fleet_id, token_id=None, role="manager")
+            found = worst_minutes(session, principal, TripFilter(), limit=10, per_trip=2)
+            cursor = session.connection().connection.dbapi_connection.cursor()
+            plans = []
+            for statement, parameters in statements:
+                cursor.execute("EXPLAIN (ANALYZE, FORMAT JSON) " + statement, parameters)
+                plans.append(cursor.fetchone()[0][0]["Plan"])
+    finally:
+        event.remove(engine, "before_cursor_execute", capture)
+
+    def windows(node):
+        here = [node["Actual Loops"]] if node["Node Type"] == "WindowAgg" else []
+        return here + [loops for child in node.get("Plans", ()) for loops in windows(child)]
+
+    assert len(found.minutes) == 10 and len(plans) == 1
+    assert windows(plans[0]) == [1], json.dumps(plans[0])[:2000]
