@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AliasPath, BaseModel, ConfigDict, Field
 
 TripStatus = Literal["queued", "processing", "scored", "failed", "rejected"]
 FuelSource = Literal["obd_rate", "injection", "maf", "speed_density", "none"]
@@ -111,7 +111,9 @@ class TripQualityRead(BaseModel):
     warnings: list[str] = Field(description="Warnings of the assessment.")
 
 
-class TripRead(BaseModel):
+class _TripFields(BaseModel):
+    """What a trip says of itself, in the list and alone (:class:`TripListItem`, :class:`TripRead`)."""
+
     model_config = ConfigDict(from_attributes=True)
 
     id: int = Field(description="Trip id.")
@@ -154,10 +156,6 @@ class TripRead(BaseModel):
         "before scoring, when the trace could not be graded, or for a trip scored before grades were stored "
         "and not backfilled."
     )
-    quality: TripQualityRead | None = Field(
-        description="The data-quality report behind quality_grade: reasons, findings, per-signal figures, "
-        "checks, unscored minutes."
-    )
     live: bool = Field(
         description="A streamed trip still receiving samples: its minutes are scored as they close (live, with "
         "the causal filter) and replaced by the whole-trip score once it closes (idle timeout, engine off, or "
@@ -180,8 +178,32 @@ class TripRead(BaseModel):
     updated_at: datetime = Field(description="Last status change (UTC).")
 
 
+class TripRead(_TripFields):
+    """One trip, whole: with its data-quality report."""
+
+    quality: TripQualityRead | None = Field(
+        description="The data-quality report behind quality_grade: reasons, findings, per-signal figures, "
+        "checks, unscored minutes."
+    )
+
+
+class TripListItem(_TripFields):
+    """A trip in a list: the quality report's reasons instead of the whole report (``GET /api/v1/trips/{id}``
+    has it: about 3 KB a trip, most of a page's size and of its serialisation)."""
+
+    quality_reasons: list[str] = Field(
+        default_factory=list,
+        validation_alias=AliasPath("quality", "reasons"),
+        description="Why quality_grade is not A, most severe first (quality.reasons of GET /api/v1/trips/{id}); "
+        "empty for an A or a trip not graded.",
+    )
+
+
 class TripList(BaseModel):
-    items: list[TripRead] = Field(description="One page of trips, newest first.")
+    items: list[TripListItem] = Field(
+        description="One page of trips, newest first; each trip's data-quality report is in GET "
+        "/api/v1/trips/{id} (here its grade and reasons)."
+    )
     total: int = Field(description="Number of trips matching the filters.")
 
 

@@ -64,6 +64,17 @@ def test_trip_shows_the_grade_the_engine_gives_with_its_reasons(client, session_
     }
     listed = client.get("/api/v1/trips", headers=tenant.auth("viewer")).json()["items"]
     assert {t["id"]: t["quality_grade"] for t in listed} == {queued: "A", trip_id: "B"}
+    # the list gives the grade's reasons, not the whole report (GET /api/v1/trips/{id} has it); else the same trip
+    assert {t["id"]: t["quality_reasons"] for t in listed} == {
+        queued: [],
+        trip_id: degraded["quality"]["reasons"],
+    }
+    for item in listed:
+        alone = client.get(f"/api/v1/trips/{item['id']}", headers=tenant.auth("viewer")).json()
+        assert "quality" not in item and item.keys() - {"quality_reasons"} == alone.keys() - {"quality"}
+        assert {k: item[k] for k in alone.keys() - {"quality"}} == {
+            k: alone[k] for k in alone.keys() - {"quality"}
+        }
 
 
 def _degraded_csv(trace) -> bytes:

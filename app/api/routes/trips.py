@@ -29,6 +29,7 @@ from app.schemas.trip import (
     RereadAccepted,
     TripCreated,
     TripList,
+    TripListItem,
     TripRead,
     TripTotals,
 )
@@ -221,7 +222,7 @@ def list_trips(
         limit=limit,
         offset=offset,
     )
-    return TripList(items=[TripRead.model_validate(r) for r in rows], total=total)
+    return TripList(items=[TripListItem.model_validate(r) for r in rows], total=total)
 
 
 @router.get("/{trip_id}", response_model=TripRead, responses=PROBLEM_RESPONSES, summary="Get one trip")
