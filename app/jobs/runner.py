@@ -226,9 +226,9 @@ def requeue_expired(factory: sessionmaker[Session], lease_s: float, max_attempts
     with unit_of_work(factory) as session:
         now = utcnow()
         expired = (Job.status == "running", Job.updated_at <= now - timedelta(seconds=lease_s))
-        poisoned = session.execute(
-            select(Job.id, Job.trip_id, Job.attempts).where(*expired, Job.attempts >= limit)
-        ).all()
+        # one statement when no lease expired (every idle poll of every worker asks)
+        found = session.execute(select(Job.id, Job.trip_id, Job.attempts).where(*expired)).all()
+        poisoned = [row for row in found if row.attempts >= limit]
         for job_id, trip_id, attempts in poisoned:
             message = (
                 f"WorkerLost: the worker running this job stopped (killed, out of memory or crashed) on each of "
@@ -241,6 +241,8 @@ def requeue_expired(factory: sessionmaker[Session], lease_s: float, max_attempts
                         update(Trip).where(Trip.id == trip_id).values(status="failed", error=message)
                     )
                 log.error("job %s failed: %s", job_id, message)
+        if len(poisoned) == len(found):
+            return 0
         queued_scoring = select(Job.trip_id).where(
             Job.status == "queued", Job.kind.in_(SCORING_KINDS), Job.trip_id.is_not(None)
         )
