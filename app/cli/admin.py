@@ -494,6 +494,84 @@ def _wait_until_scored(
         time.sleep(0.5)
 
 
+def _jobs_pending(url: str) -> int:
+    """Jobs queued or running in the demo's database."""
+    from sqlalchemy import func, select
+
+    from app.models import Job
+
+    engine = make_engine(url)
+    try:
+        with make_session_factory(engine)() as session:
+            return session.scalar(select(func.count()).where(Job.status.in_(("queued", "running")))) or 0
+    finally:
+        engine.dispose()
+
+
+def _calibrate_real_cars(
+    client,
+    admin_token: str,
+    vehicle_ids: list[int],
+    url: str,
+    *,
+    as_json: bool,
+    wait: bool,
+    timeout_s: float = 600.0,
+) -> list[dict]:
+    """Calibrate each real demo car from its own logs and score its trips again with the calibration (``POST
+    /api/v1/vehicles/{id}/calibration?rescore=true``), unless it has an active calibration already (a re-run); waits
+    (``wait``) until the calibration jobs and the re-scoring are done. One summary per car: the version's status,
+    fuel model and held-out replay error, or why it was not made."""
+    import time
+
+    headers = {"Authorization": f"Bearer {admin_token}"}
+    requested = {}
+    for vid in vehicle_ids:
+        detail = client.get(f"/api/v1/vehicles/{vid}", headers=headers).json()
+        if detail.get("calibration") is None:
+            r = client.post(
+                f"/api/v1/vehicles/{vid}/calibration", params={"rescore": "true"}, headers=headers
+            )
+            if r.status_code == 202:
+                requested[vid] = r.json()["job_id"]
+            elif not as_json:
+                print(f"  vehicle {vid}: no calibration ({r.json().get('detail')})", flush=True)
+    deadline = time.monotonic() + timeout_s
+    while wait and requested and _jobs_pending(url) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    out = []
+    for vid in vehicle_ids:
+        listing = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=headers).json()
+        job = next((j for j in listing["jobs"] if j["job_id"] == requested.get(vid)), None)
+        active = next((c for c in listing["items"] if c["active"]), None)
+        summary = {"vehicle_id": vid, "job": job, "calibration": None}
+        if active is not None:
+            replay = active.get("replay_error") or {}
+            summary["calibration"] = {
+                k: active[k] for k in ("version", "status", "fuel_type", "base_profile", "n_minutes")
+            } | {
+                "fuel_model": active["fuel_model"]["name"],
+                "replay_per_trip_pct": [r["trip_pct"] for r in replay.get("per_trip_pct") or ()],
+            }
+        out.append(summary)
+        if as_json:
+            continue
+        if active is not None:
+            c = summary["calibration"]
+            replay = ", ".join(f"{e:+.1f} %" for e in c["replay_per_trip_pct"] if e is not None)
+            print(
+                f"  vehicle {vid} calibrated from its logs: version {c['version']}, {c['status']}, "
+                f"{c['fuel_type']} on {c['base_profile']}, fuel model {c['fuel_model']}, "
+                f"{c['n_minutes']:.0f} min" + (f", held-out replay per trip {replay}" if replay else ""),
+                flush=True,
+            )
+        elif job is not None:
+            print(
+                f"  vehicle {vid}: calibration {job['status']} {job.get('error') or ''}".rstrip(), flush=True
+            )
+    return out
+
+
 def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: bool = True) -> int:
     """Migrate, seed the demo fleet, start uvicorn, upload the demo files over HTTP, wait until they are scored,
     then keep serving."""
@@ -503,7 +581,7 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
     import uvicorn
 
     from app.main import create_app
-    from app.services.demo import demo_dbcs, demo_files, seed_demo_fleet
+    from app.services.demo import REAL_VEHICLES, demo_dbcs, demo_files, seed_demo_fleet
 
     began = time.monotonic()
     settings = get_settings()
@@ -512,6 +590,12 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
     with unit_of_work(make_session_factory(engine)) as session:
         demo = seed_demo_fleet(session)
     engine.dispose()
+    if demo.stale_real_trips and not as_json:
+        print(
+            f"  note: {demo.stale_real_trips} trips of the real logs from an earlier demo stay on the synthetic "
+            "vehicles (the real cars are vehicles of their own now); remove ./var for a fresh demo",
+            flush=True,
+        )
 
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, name="ecoleaf-demo-server", daemon=True)
@@ -564,6 +648,15 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
         # a worker of this process scores them (or Celery's); with ECOLEAF_WORKERS=0 a separate `ecoleaf worker` does
         scoring_here = settings.jobs_inline or settings.job_backend == "celery" or settings.workers > 0
         statuses = _wait_until_scored(client, demo.admin_token, as_json=as_json, wait=scoring_here)
+        # the real cars are not the profiles: each gets its own calibration, and its trips are scored with it
+        calibrations = _calibrate_real_cars(
+            client,
+            demo.admin_token,
+            [demo.vehicle_ids[k] for k in REAL_VEHICLES],
+            settings.sqlalchemy_url,
+            as_json=as_json,
+            wait=scoring_here,
+        )
     summary = {
         "url": base,
         "docs": f"{base}/docs",
@@ -572,6 +665,7 @@ def run_demo(*, host: str, port: int, serve: bool, as_json: bool, synthetic: boo
         "vehicle_tokens": dict(zip(map(str, demo.vehicle_ids), demo.vehicle_tokens, strict=True)),
         "dbcs": dbcs,
         "uploads": uploads,
+        "calibrations": calibrations,
         "trips": statuses,
         "drivers": len(demo.driver_ids),
         "duration_s": round(time.monotonic() - began, 1),

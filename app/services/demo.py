@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from datetime import UTC, date, datetime, time, timedelta
 from pathlib import Path
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.models import Driver, Fleet, User, Vehicle
+from app.models import Driver, Fleet, Trip, User, Vehicle
 from app.services import sessions, tenancy
 from app.services.security import hash_password
 
@@ -26,7 +26,16 @@ log = logging.getLogger(__name__)
 
 DEMO_FLEET = "Demo Fleet"
 DEMO_ADMIN = "admin@demo.ecoleaf"
-DEMO_VEHICLES = (("Multipla 1.9 JTD", "diesel_mpv"), ("Compact 1.4", "petrol_compact"))
+DEMO_VEHICLES = (
+    ("Multipla 1.9 JTD", "diesel_mpv"),
+    ("Compact 1.4", "petrol_compact"),
+    ("Volvo V40 D2", "diesel_mpv"),
+    ("CANedge car 1.4 turbo", "petrol_compact"),
+)
+"""(name, profile) of the demo's vehicles: the synthetic drivers' diesel MPV (0) and petrol compact (1), and the two
+real cars whose public logs ship in ``data/samples`` (2: the Car Scanner drives, 3: the CANedge captures), each on
+its nearest profile and calibrated from its own logs by the demo (:data:`REAL_VEHICLES`)."""
+REAL_VEHICLES = (2, 3)
 
 
 @dataclass(frozen=True)
@@ -56,7 +65,10 @@ DEMO_ROSTER = (
     DemoDriver("Federica De Luca", "harsh", 1.0, 0),
     DemoDriver("Andrea Costa", "harsh", 0.9, 1),
 )
-DEMO_DRIVERS = tuple(d.name for d in DEMO_ROSTER)
+#: the drivers of the real logs (not synthetic: no style), one per real car, after the logs' sources
+REAL_DRIVERS = (("Volvo V40 commuter", 2), ("CANedge test driver", 3))
+DEMO_DRIVERS = tuple(d.name for d in DEMO_ROSTER) + tuple(name for name, _ in REAL_DRIVERS)
+"""Every demo driver's name: :data:`DEMO_ROSTER`'s, then :data:`REAL_DRIVERS`' (a driver index is into this)."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +80,9 @@ class DemoFleet:
     admin_password: str
     admin_token: str
     vehicle_tokens: list[str]
+    stale_real_trips: int = 0
+    """Trips of the real logs that an earlier demo (before the real cars were vehicles of their own) put on the
+    synthetic vehicles: kept (nothing uploaded is deleted), and said when the demo starts."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +129,15 @@ def seed_demo_fleet(session: Session) -> DemoFleet:
         tenancy.revoke_tokens(session, vehicle=vehicle)
         vehicle_tokens.append(tenancy.create_token(session, vehicle=vehicle).plaintext)
     session.flush()
+    stale = session.scalar(
+        select(func.count())
+        .select_from(Trip)
+        .where(
+            Trip.vehicle_id.in_([v.id for k, v in enumerate(vehicles) if k not in REAL_VEHICLES]),
+            Trip.idempotency_key.like("demo-%"),
+            Trip.idempotency_key.not_like("demo-demo-%"),  # the synthetic files' names begin with "demo-"
+        )
+    )
     return DemoFleet(
         fleet_id=fleet.id,
         vehicle_ids=[v.id for v in vehicles],
@@ -122,6 +146,7 @@ def seed_demo_fleet(session: Session) -> DemoFleet:
         admin_password=password,
         admin_token=admin_token,
         vehicle_tokens=vehicle_tokens,
+        stale_real_trips=stale or 0,
     )
 
 
@@ -300,8 +325,8 @@ def synthetic_files(cache_dir: Path, *, today: date | None = None) -> list[DemoF
     return files
 
 
-#: (vehicle index, DBC under the sample data): the CANedge logger's GNSS frames give the petrol car's road grade
-DEMO_DBCS = ((1, "obd-can-capture/canedge_gnss_imu.dbc"),)
+#: (vehicle index, DBC under the sample data): the CANedge logger's GNSS frames give its car's road grade
+DEMO_DBCS = ((3, "obd-can-capture/canedge_gnss_imu.dbc"),)
 
 
 def demo_dbcs(data_dir: Path | None = None) -> list[tuple[int, str, str]]:
@@ -315,21 +340,20 @@ def demo_dbcs(data_dir: Path | None = None) -> list[tuple[int, str, str]]:
 def demo_files(cache_dir: Path, *, data_dir: Path | None = None, synthetic: bool = True) -> list[DemoFile]:
     """The real sample logs (:func:`sample_data_dir`) plus, optionally, the synthetic trips.
 
-    The CANedge captures are a turbocharged petrol car's (their manifold pressure falls to 23 kPa on a closed
-    throttle: data/samples/obd-can-capture/README.md) and go to the petrol vehicle, whose profile lets their
-    fuel be estimated from manifold pressure; the Car Scanner drives are a diesel Volvo D2's, with a fuel rate.
+    Each real car is a vehicle of its own, driven by its own driver (:data:`REAL_DRIVERS`): the CANedge captures
+    are a turbocharged petrol car's (their manifold pressure falls to 23 kPa on a closed throttle:
+    data/samples/obd-can-capture/README.md), on the petrol profile, whose displacement lets their fuel be estimated
+    from manifold pressure; the Car Scanner drives are a diesel Volvo D2's, with a fuel rate, on the diesel one.
     """
     root = data_dir or sample_data_dir()
     midnight = datetime.combine(demo_anchor(cache_dir), time(0, 0), tzinfo=UTC)
+    driver_of = {v: len(DEMO_ROSTER) + k for k, (_, v) in enumerate(REAL_DRIVERS)}
     files: list[DemoFile] = []
-    for pattern, vehicle_index in (("obd-can-capture/*.log", 1), ("carscanner-volvo-v40/*.csv", 0)):
-        drivers = [
-            k for k, d in enumerate(DEMO_ROSTER) if d.vehicle_index == vehicle_index and d.style == "normal"
-        ]
+    for pattern, vehicle_index in (("obd-can-capture/*.log", 3), ("carscanner-volvo-v40/*.csv", 2)):
         for i, path in enumerate(sorted(root.glob(pattern))):
-            started_at = midnight - timedelta(days=1 + 3 * i, hours=24 - 7.5 - 2 * vehicle_index)
+            started_at = midnight - timedelta(days=1 + 3 * i, hours=24 - 7.5 - 2 * (vehicle_index - 2))
             files.append(
-                DemoFile(path.name, path.read_bytes(), vehicle_index, drivers[i % len(drivers)], started_at)
+                DemoFile(path.name, path.read_bytes(), vehicle_index, driver_of[vehicle_index], started_at)
             )
     if not files:
         log.warning("no real demo data under %s", root)

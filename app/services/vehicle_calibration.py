@@ -447,6 +447,27 @@ def list_versions(session: Session, principal: Principal, vehicle_id: int) -> li
     )
 
 
+def calibration_states(session: Session, vehicle_ids: list[int]) -> dict[int, tuple[dict | None, bool]]:
+    """Per vehicle id (the caller's, already checked): (the :func:`summary` of its active version or None, whether
+    a calibration job of it is queued or running). Two statements for any number of vehicles (the vehicles page)."""
+    if not vehicle_ids:
+        return {}
+    rows = session.scalars(
+        select(VehicleCalibrationVersion).where(
+            VehicleCalibrationVersion.vehicle_id.in_(vehicle_ids), VehicleCalibrationVersion.active.is_(True)
+        )
+    )
+    active = {row.vehicle_id: summary(row) for row in rows}
+    busy = set(
+        session.scalars(
+            select(VehicleCalibrationJob.vehicle_id)
+            .join(Job, Job.id == VehicleCalibrationJob.job_id)
+            .where(VehicleCalibrationJob.vehicle_id.in_(vehicle_ids), Job.status.in_(("queued", "running")))
+        )
+    )
+    return {vid: (active.get(vid), vid in busy) for vid in vehicle_ids}
+
+
 def summary(row: VehicleCalibrationVersion) -> dict[str, Any]:
     """A version's summary (the keys of ``ecoleaf calibrate-vehicle --json``, from the stored document)."""
     doc = row.document

@@ -172,6 +172,7 @@ ROUTES: dict[tuple[str, str], Spec] = {
     ("GET", "/uploads"): page("login", "denied", "denied", "ok", "ok"),
     ("GET", "/vehicles"): page("login", "ok", "ok", "ok", "ok"),
     ("POST", "/vehicles/{vehicle_id}/reread"): page("login", "denied", "denied", "redirect", "redirect"),
+    ("POST", "/vehicles/{vehicle_id}/calibration"): page("login", "denied", "denied", "redirect", "redirect"),
     ("GET", "/live/{vehicle_id}"): page("login", "ok", "ok", "ok", "ok"),
     ("GET", "/fuel-models"): page("login", "denied", "ok", "ok", "ok"),
     ("GET", "/fuel-models/{version_id}"): page("login", "denied", "ok", "ok", "ok"),

@@ -160,3 +160,84 @@ def test_tenancy_roles_and_errors(client, tenant, other_tenant, scored_trips) ->
         422,
         "validation-error",
     )
+
+
+def _card(page: str, vehicle_id: int) -> str:
+    """The vehicles page's card of one vehicle (its ``<li>``)."""
+    start = page.index(f'id="vehicle-{vehicle_id}"')
+    return page[start : page.index("</li>", start)]
+
+
+def test_the_vehicles_page_shows_the_calibration_and_its_button_recalibrates(
+    client, session_factory, settings, tenant, scored_trips
+) -> None:
+    from tests.signin import BROWSER_ACCEPT, give_password, session_csrf, sign_in
+
+    html = {"Accept": BROWSER_ACCEPT}
+    vid = tenant.vehicle_id
+    for who in ("manager", "viewer"):
+        give_password(session_factory, f"{who}@alpha-fleet.test")
+    assert sign_in(client, "manager@alpha-fleet.test").status_code == 303
+    card = _card(client.get("/vehicles", headers=html).text, vid)
+    assert "none: scored with its profile <code>diesel_mpv</code>" in card
+    assert f'action="/vehicles/{vid}/calibration"' in card and "Calibrate from its trips" in card
+
+    # the form needs the session's CSRF token; with it, one calibration job with rescore, and back to the card
+    refused = client.post(f"/vehicles/{vid}/calibration", headers=html)
+    assert refused.status_code == 403 and refused.json()["code"] == "csrf-failed"
+    done = client.post(
+        f"/vehicles/{vid}/calibration",
+        data={"csrf_token": session_csrf(client)},
+        headers=html,
+        follow_redirects=False,
+    )
+    assert (
+        done.status_code == 303 and done.headers["location"] == f"/vehicles?calibrating={vid}#vehicle-{vid}"
+    )
+    listed = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()
+    [job] = listed["jobs"]
+    assert job["status"] == "queued" and job["rescore"] is True and job["reason"] == "request"
+    waiting = _card(client.get(done.headers["location"], headers=html).text, vid)
+    assert (
+        "is being calibrated from its scored trips" in waiting and 'data-said-param="calibrating"' in waiting
+    )
+    assert "being calibrated from its scored trips&hellip;" in waiting  # no version yet, one being made
+
+    assert run_job(session_factory, job["job_id"], settings) == "done"
+    summary = client.get(f"/api/v1/vehicles/{vid}", headers=tenant.auth("viewer")).json()["calibration"]
+    card = _card(client.get("/vehicles", headers=html).text, vid)
+    # the API's version, in words: status, minutes against the 60 a calibrated version needs, trips, profile
+    assert "provisional</span> version 1" in card
+    assert f"{summary['n_minutes']:.0f} min from 2 trips (60 make a calibrated version" in card
+    assert summary["n_trips"] == 2
+    assert (
+        f"<code>{summary['fuel_model']['name']}</code>: <code>{summary['fuel_model']['formula']}</code>"
+        in card
+    )
+    m42 = summary["fuel_model"]["aic_vs_fleet_m42"]
+    assert f"AIC {abs(m42):.0f} {'below' if m42 < 0 else 'above'} the thesis's model 42" in card
+    # the held-out replay per trip, each against the ±5 % target, linked to the trip
+    per_trip = summary["replay_error"]["per_trip_pct"]
+    assert {r["trip_id"] for r in per_trip} == set(scored_trips)
+    for r in per_trip:
+        mark = "✓" if abs(r["trip_pct"]) <= 5.0 else "✕"
+        assert (
+            f'{mark}</span> <a href="/trips/{r["trip_id"]}">trip {r["trip_id"]}</a> {r["trip_pct"]:+.1f} %'
+            in card
+        )
+    idle = summary["dynamics"]["idle_rpm"]
+    assert (
+        f'<td>idle speed</td><td title="{idle["note"]}">{idle["value"]:,.0f} rpm</td><td>{idle["source"]}</td>'
+        in card
+    )
+    assert "Calibrate again" in card
+
+    # a viewer reads the calibration but gets no button
+    client.cookies.clear()
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    card = _card(client.get("/vehicles", headers=html).text, vid)
+    assert "provisional</span> version 1" in card and "/calibration" not in card
+    refused = client.post(
+        f"/vehicles/{vid}/calibration", data={"csrf_token": session_csrf(client)}, headers=html
+    )
+    assert refused.status_code == 403

@@ -13,7 +13,7 @@ from sqlalchemy import select
 from app.cli import main
 from app.config import get_settings
 from app.db import make_engine, make_session_factory
-from app.models import ApiToken, Trip, User
+from app.models import ApiToken, MinuteScore, Trip, User, Vehicle
 from app.services import sessions
 from app.services.auth import authenticate_token
 from app.services.security import verify_password
@@ -186,6 +186,8 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
             "columns": ["altitude_m", "gps_speed_mps", "grade_rad", "lat_deg", "lon_deg"],
         }
     ]
+    # no worker scored the drive (ECOLEAF_WORKERS=0): neither real car has a trip to calibrate from
+    assert [(c["job"], c["calibration"]) for c in first["calibrations"]] == [(None, None), (None, None)]
     code, second = run(capsys, *argv, "--port", str(_free_port()))
     assert [u["status_code"] for u in second["uploads"]] == [422, 200]
     assert second["uploads"][1]["id"] == first["uploads"][1]["id"]
@@ -201,6 +203,48 @@ def test_demo_uploads_through_the_api_and_is_idempotent(cli_env, capsys, monkeyp
         assert signed_in is not None and signed_in.login.principal.role == "admin"
         assert authenticate_token(session, first["admin_token"]) is None  # rotated
         assert authenticate_token(session, second["admin_token"]).role == "admin"
+
+
+@pytest.mark.slow
+def test_demo_calibrates_each_real_car_from_its_own_logs_and_scores_them_with_it(
+    cli_env, capsys, monkeypatch
+) -> None:
+    data = cli_env / "samples"
+    volvo = SAMPLES / "carscanner-volvo-v40" / "2019-03-22 07-20-09.csv"  # the 2-minute drive
+    (data / "carscanner-volvo-v40").mkdir(parents=True)
+    (data / "carscanner-volvo-v40" / volvo.name).write_bytes(volvo.read_bytes())
+    monkeypatch.setenv("ECOLEAF_DEMO_DATA", str(data))
+    monkeypatch.setenv("ECOLEAF_WORKERS", "1")
+    get_settings.cache_clear()
+    argv = ("demo", "--no-serve", "--no-synthetic", "--json")
+
+    code, first = run(capsys, *argv, "--port", str(_free_port()))
+    assert code == 0 and first["trips"] == {"scored": 1}, first
+    volvo_car, can_car = first["calibrations"]
+    # the Volvo's own calibration, made from its one drive: 2 minutes, so provisional, on the diesel profile
+    assert volvo_car["job"]["status"] == "done" and volvo_car["job"]["rescore"] is True
+    c = volvo_car["calibration"]
+    assert (c["version"], c["status"], c["fuel_type"], c["base_profile"]) == (
+        1,
+        "provisional",
+        "diesel",
+        "diesel_mpv",
+    )
+    assert 1.5 < c["n_minutes"] < 2.5
+    assert (can_car["job"], can_car["calibration"]) == (None, None)  # no CAN capture in this data
+    trip_id = first["uploads"][0]["id"]
+    with _session() as session:
+        trip = session.get(Trip, trip_id)
+        car = session.get(Vehicle, trip.vehicle_id)
+        assert (car.id, car.name, car.profile) == (volvo_car["vehicle_id"], "Volvo V40 D2", "diesel_mpv")
+        minutes = session.scalars(select(MinuteScore).where(MinuteScore.trip_id == trip_id)).all()
+        # re-scored with it: every minute carries the version (the first scoring had none)
+        assert minutes and {(m.calibration_version, m.provisional) for m in minutes} == {(1, True)}
+
+    # a re-run keeps the calibration: no second version, no job
+    code, second = run(capsys, *argv, "--port", str(_free_port()))
+    assert code == 0 and second["calibrations"][0]["job"] is None
+    assert second["calibrations"][0]["calibration"]["version"] == 1
 
 
 @pytest.mark.slow

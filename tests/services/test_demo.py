@@ -14,6 +14,8 @@ from app.services.demo import (
     DEMO_DRIVERS,
     DEMO_ROSTER,
     DEMO_VEHICLES,
+    REAL_DRIVERS,
+    REAL_VEHICLES,
     SYNTHETIC_TRIPS,
     _synthetic_trace,
     demo_files,
@@ -44,7 +46,8 @@ def test_synthetic_demo_files_are_made_once_and_reused(tmp_path):
 
 def test_the_demo_fleet_has_drivers_of_every_style_on_every_road_and_both_vehicles(tmp_path):
     styles = Counter(d.style for d in DEMO_ROSTER)
-    assert len(DEMO_ROSTER) >= 12 and len(DEMO_DRIVERS) == len(set(DEMO_DRIVERS)) == len(DEMO_ROSTER)
+    assert len(DEMO_ROSTER) >= 12
+    assert len(DEMO_DRIVERS) == len(set(DEMO_DRIVERS)) == len(DEMO_ROSTER) + len(REAL_DRIVERS)
     assert set(styles) == {"eco", "normal", "harsh"} and min(styles.values()) >= 3
     assert {d.vehicle_index for d in DEMO_ROSTER} == {0, 1}
     per_driver = Counter(t.driver_index for t in SYNTHETIC_TRIPS)
@@ -59,15 +62,26 @@ def test_the_demo_fleet_has_drivers_of_every_style_on_every_road_and_both_vehicl
     assert harsh["limits"].a_max_mps2 == 3.5 and half["limits"].a_max_mps2 == 2.5
 
 
-def test_real_demo_logs_go_to_the_vehicle_of_their_fuel(tmp_path):
-    # the CANedge captures are a petrol car's (throttled intake, data/samples/obd-can-capture/README.md): on the
-    # petrol demo vehicle they get a speed-density fuel estimate; the Volvo D2 drives (diesel, with a fuel
-    # rate) go to the diesel one
+def test_real_demo_logs_are_their_own_cars_on_the_profile_of_their_fuel(tmp_path):
+    # each real car is a vehicle of its own, driven by its own driver (neither is a synthetic one): the CANedge
+    # captures are a petrol car's (throttled intake, data/samples/obd-can-capture/README.md), on the petrol
+    # profile they get a speed-density fuel estimate; the Volvo D2 drives (diesel, with a fuel rate) are on
+    # the diesel one
     files = demo_files(tmp_path, synthetic=False)
     fuel = {f.filename: load_profile(DEMO_VEHICLES[f.vehicle_index][1]).fuel for f in files}
-    for f in files:  # driven by a normal driver of that vehicle, dated into the demo's weeks
-        assert DEMO_ROSTER[f.driver_index].vehicle_index == f.vehicle_index
-        assert DEMO_ROSTER[f.driver_index].style == "normal" and f.started_at is not None
+    cars = {f.filename: DEMO_VEHICLES[f.vehicle_index][0] for f in files}
+    assert cars == {
+        "2019-03-06 07-14-35.csv": "Volvo V40 D2",
+        "2019-03-22 07-20-09.csv": "Volvo V40 D2",
+        "3BA199E2_00000164_00000002-60FE415D.log": "CANedge car 1.4 turbo",
+        "3BA199E2_00000164_00000003-60FE43B2.log": "CANedge car 1.4 turbo",
+    }
+    assert {f.vehicle_index for f in files} == set(REAL_VEHICLES)
+    assert not {d.vehicle_index for d in DEMO_ROSTER} & set(REAL_VEHICLES)
+    for f in files:  # driven by the real driver of that car, dated into the demo's weeks
+        assert f.driver_index >= len(DEMO_ROSTER)
+        assert REAL_DRIVERS[f.driver_index - len(DEMO_ROSTER)][1] == f.vehicle_index
+        assert f.started_at is not None
     assert fuel == {
         "2019-03-06 07-14-35.csv": "diesel",
         "2019-03-22 07-20-09.csv": "diesel",
