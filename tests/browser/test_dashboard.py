@@ -276,6 +276,13 @@ def test_every_page_shows_the_apis_numbers(fleet, live_server, tmp_path):
                 )
                 for r in page.locator("#ranking tbody tr").all()
             ]
+            # the ranking's seven columns fit its panel, on this desktop and on a narrower window (where it had
+            # to be scrolled sideways beside the leaf mix: it goes above it there)
+            inner_overflow = "t => t.parentElement.scrollWidth - t.parentElement.clientWidth"
+            assert page.locator("#ranking").evaluate(inner_overflow) <= 0
+            page.set_viewport_size({"width": 1000, "height": 800})
+            assert page.locator("#ranking").evaluate(inner_overflow) <= 0
+            page.set_viewport_size(DESKTOP)
             kpi_saved = page.locator("#kpi-saved-l").inner_text()
             kpi_co2 = page.locator("#kpi-saved-co2").inner_text()
             worst_links = page.locator("#worst-minutes .worst-link").evaluate_all(
