@@ -1,6 +1,7 @@
 // A page that says what its form has just done (the trip page's "Read again": ?reread=…; the fuel-model page's
-// "Activate": ?activated=…) takes that parameter out of its address once the words are shown
-// (data-said-param on the message), so that reloading the page, or coming back to it, does not say it again.
+// "Activate": ?activated=…; the vehicles page's "Calibrate": ?calibrating=…) takes that parameter out of its
+// address once the words are shown (data-said-param on the message), so that reloading the page, or coming back
+// to it, does not say it again.
 "use strict";
 (function () {
   const said = document.querySelector("[data-said-param]");
