@@ -38,6 +38,7 @@ class Parameter:
 @dataclass(frozen=True)
 class CalibrationView:
     version: int
+    job_id: int | None
     created_at: Any
     status: str
     provisional: bool
@@ -99,6 +100,7 @@ def calibration_view(summary: dict | None) -> CalibrationView | None:
     fuel = summary.get("fuel_model") or {}
     return CalibrationView(
         version=summary["version"],
+        job_id=summary.get("job_id"),
         created_at=summary.get("created_at"),
         status=summary["status"],
         provisional=summary["status"] != "calibrated",

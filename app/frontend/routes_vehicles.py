@@ -69,7 +69,7 @@ def vehicles_page(request: Request, login: PageLogin, session: SessionDep) -> Re
         slot_words=figures.slot_words,
         pems_by_vehicle={v.id: pems.vehicle_pems(session, principal, v) for v in vehicles} if staff else {},
         dbcs=vehicle_dbc.decoded_columns(session, [v.id for v in vehicles]),
-        calibrations={vid: (calibration_view(active), busy) for vid, (active, busy) in states.items()},
+        calibrations={vid: (calibration_view(active), job) for vid, (active, job) in states.items()},
         calibrating=int(calibrating) if calibrating.isdecimal() else None,
         can_manage=principal.has_role(*MANAGERS),
     )

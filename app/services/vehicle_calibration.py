@@ -447,9 +447,9 @@ def list_versions(session: Session, principal: Principal, vehicle_id: int) -> li
     )
 
 
-def calibration_states(session: Session, vehicle_ids: list[int]) -> dict[int, tuple[dict | None, bool]]:
-    """Per vehicle id (the caller's, already checked): (the :func:`summary` of its active version or None, whether
-    a calibration job of it is queued or running). Two statements for any number of vehicles (the vehicles page)."""
+def calibration_states(session: Session, vehicle_ids: list[int]) -> dict[int, tuple[dict | None, Job | None]]:
+    """Per vehicle id (the caller's, already checked): (the :func:`summary` of its active version or None, its
+    newest calibration job or None). Two statements for any number of vehicles (the vehicles page)."""
     if not vehicle_ids:
         return {}
     rows = session.scalars(
@@ -458,14 +458,14 @@ def calibration_states(session: Session, vehicle_ids: list[int]) -> dict[int, tu
         )
     )
     active = {row.vehicle_id: summary(row) for row in rows}
-    busy = set(
-        session.scalars(
-            select(VehicleCalibrationJob.vehicle_id)
-            .join(Job, Job.id == VehicleCalibrationJob.job_id)
-            .where(VehicleCalibrationJob.vehicle_id.in_(vehicle_ids), Job.status.in_(("queued", "running")))
-        )
+    newest = (
+        select(VehicleCalibrationJob.vehicle_id, func.max(VehicleCalibrationJob.job_id).label("job_id"))
+        .where(VehicleCalibrationJob.vehicle_id.in_(vehicle_ids))
+        .group_by(VehicleCalibrationJob.vehicle_id)
+        .subquery()
     )
-    return {vid: (active.get(vid), vid in busy) for vid in vehicle_ids}
+    jobs = dict(session.execute(select(newest.c.vehicle_id, Job).join(Job, Job.id == newest.c.job_id)).all())
+    return {vid: (active.get(vid), jobs.get(vid)) for vid in vehicle_ids}
 
 
 def summary(row: VehicleCalibrationVersion) -> dict[str, Any]:

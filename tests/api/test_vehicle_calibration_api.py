@@ -241,3 +241,42 @@ def test_the_vehicles_page_shows_the_calibration_and_its_button_recalibrates(
         f"/vehicles/{vid}/calibration", data={"csrf_token": session_csrf(client)}, headers=html
     )
     assert refused.status_code == 403
+
+
+def test_a_calibration_that_fails_says_why_on_the_vehicles_card(
+    client, session_factory, settings, tenant
+) -> None:
+    """A car whose trips carry no fuel signal cannot be calibrated: the job fails in words and the card says so
+    (the API's job error), instead of looking as if nothing had been asked."""
+    from tests.api.helpers import canonical_csv
+    from tests.signin import BROWSER_ACCEPT, give_password, session_csrf, sign_in
+
+    storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    vid = tenant.other_vehicle_id
+    with unit_of_work(session_factory) as session:
+        car = session.get(Vehicle, vid)
+        trip_id = accept_upload(
+            session, storage, vehicle=car, data=canonical_csv(300, seed=3), filename="nofuel.csv"
+        ).trip.id
+    with unit_of_work(session_factory) as session:
+        score_stored_trip(session, storage, trip_id, settings=settings)
+    html = {"Accept": BROWSER_ACCEPT}
+    give_password(session_factory, "manager@alpha-fleet.test")
+    assert sign_in(client, "manager@alpha-fleet.test").status_code == 303
+    done = client.post(
+        f"/vehicles/{vid}/calibration",
+        data={"csrf_token": session_csrf(client)},
+        headers=html,
+        follow_redirects=False,
+    )
+    assert done.status_code == 303
+    [job] = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()["jobs"]
+    assert run_job(session_factory, job["job_id"], settings) == "failed"
+    [job] = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()["jobs"]
+    card = _card(client.get("/vehicles", headers=html).text, vid)
+    assert job["status"] == "failed" and job["error"].startswith("CalibrationError: None of the 1 newest")
+    assert "none: scored with its profile <code>petrol_compact</code>" in card
+    reason = job["error"].removeprefix("CalibrationError: ")
+    assert 'data-field="calibration-failed"' in card and "failed: " + reason.replace("(", "(") in card
+    # the other vehicle's card says nothing of it
+    assert "calibration-failed" not in _card(client.get("/vehicles", headers=html).text, tenant.vehicle_id)
