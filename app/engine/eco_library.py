@@ -33,7 +33,8 @@ when no leader was seen), bands [0,30), [30,60), [60,90), [90,∞) km/h. Then:
 2. else the same rule over the learned entries of the neighbouring bands (one band below and above);
 3. else the built-in default entry of the band (``DEFAULT_ECO_LIBRARY``).
 
-Learned entries come from minutes that beat the eco-driver (ratio < 1.0, thesis §4.2): ``with_candidates``
+Learned entries come from minutes that beat the eco-driver (ratio < 1.0, thesis §4.2) at a time gap an ACC
+may keep (``MIN_ECO_TIME_GAP_S``, 0.8 s, up to 5 s; and a trusted law): ``with_candidates``
 merges the candidates of one source (driver) and band into one entry (β averaged with the number of minutes
 as weight, ratio averaged likewise), so support counts minutes of the same behaviour.
 """
@@ -57,17 +58,31 @@ ECO_DT_S = 0.1
 """Control step the eco β are expressed for [s] (10 Hz, the thesis's sensor rate)."""
 
 
+def refusal(c: EcoEntry) -> str | None:
+    """Why ``with_candidates`` does not merge candidate ``c``, in words; None when it does: a learned minute that
+    beat the eco-driver (ratio < 1.0), with a time gap an ACC may keep (``MIN_ECO_TIME_GAP_S`` up to the plausible
+    5 s), a plausible stand-still gap and a trusted law (``car_following.law_flag`` None)."""
+    if not c.learned:
+        return "a built-in default, not learned"
+    if not (math.isfinite(c.ratio) and c.ratio < 1.0):
+        return f"its ratio {c.ratio:.3f} did not beat the eco-driver"
+    low, high = max(PLAUSIBLE_TIME_GAP_S[0], MIN_ECO_TIME_GAP_S), PLAUSIBLE_TIME_GAP_S[1]
+    if not c.time_gap_s >= low:
+        return f"its time gap {c.time_gap_s:.2f} s is below the {low:g} s an ACC may keep"
+    if not c.time_gap_s <= high:
+        return f"its time gap {c.time_gap_s:.2f} s is above the plausible {high:g} s"
+    if not PLAUSIBLE_STANDSTILL_GAP_M[0] <= c.standstill_gap_m <= PLAUSIBLE_STANDSTILL_GAP_M[1]:
+        return (
+            f"its stand-still gap {c.standstill_gap_m:.1f} m is outside the plausible "
+            f"{PLAUSIBLE_STANDSTILL_GAP_M[0]:g}-{PLAUSIBLE_STANDSTILL_GAP_M[1]:g} m"
+        )
+    if not _law_trusted(tuple(map(float, c.beta))):
+        return "its law is not trusted (not physical, unstable or oscillating)"
+    return None
+
+
 def _accepted(c: EcoEntry) -> bool:
-    """Whether ``with_candidates`` merges candidate ``c``: a learned minute that beat the eco-driver (ratio <
-    1.0), with a plausible time gap and stand-still gap and a trusted law (``car_following.law_flag`` None)."""
-    return (
-        math.isfinite(c.ratio)
-        and c.ratio < 1.0
-        and c.learned
-        and PLAUSIBLE_TIME_GAP_S[0] <= c.time_gap_s <= PLAUSIBLE_TIME_GAP_S[1]
-        and PLAUSIBLE_STANDSTILL_GAP_M[0] <= c.standstill_gap_m <= PLAUSIBLE_STANDSTILL_GAP_M[1]
-        and _law_trusted(tuple(map(float, c.beta)))
-    )
+    return refusal(c) is None
 
 
 @lru_cache(maxsize=65536)
@@ -84,6 +99,12 @@ MIN_SUPPORT_MINUTES = 3
 """Default number of eco minutes a learned entry needs before it is used."""
 
 PLAUSIBLE_TIME_GAP_S = (0.5, 5.0)
+MIN_ECO_TIME_GAP_S = 0.8
+"""The shortest time gap a learned entry may have [s]: the shortest an ACC may offer (ISO 15622's lower bound
+of its selectable time gaps). Fuel alone does not keep tailgating out of the library: behind the same leader on a
+rural road or a highway, a follower at 0.7 s (the harsh demo style) burns 1.5-6 % less than the eco-driver by a
+calibrated power-based fuel model (tests/engine/test_eco_library.py), so its minutes beat the eco-driver and
+would become the band's eco entry; the eco-driver must also be one an ACC could be."""
 PLAUSIBLE_STANDSTILL_GAP_M = (0.0, 25.0)
 
 

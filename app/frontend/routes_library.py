@@ -54,6 +54,7 @@ def library_page(request: Request, login: PageLogin, session: SessionDep) -> Res
         login,
         title="Eco library",
         entries=rows,
+        unusable={entry.id: eco_library.unusable_because(entry) for entry, *_ in rows},
         total=total,
         page=page,
         pages=max(1, math.ceil(total / PAGE_SIZE)),

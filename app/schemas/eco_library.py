@@ -32,6 +32,13 @@ class EcoLibraryEntryRead(BaseModel):
     created_at: datetime = Field(description="When the entry was learned (UTC).")
     retired: bool = Field(description="True when retired: kept for provenance but never chosen when scoring.")
     retired_at: datetime | None = Field(description="When it was retired (UTC); null while in use.")
+    usable: bool = Field(
+        description="Whether scoring may choose it: not retired, and within the library's rules (a time gap from "
+        "0.8 s, the shortest an ACC may keep, to 5 s; a stand-still gap of 0-25 m; a trusted law)."
+    )
+    unusable_because: str | None = Field(
+        description="Why scoring never chooses it although it is not retired, in words; null otherwise."
+    )
 
 
 class EcoLibraryList(BaseModel):

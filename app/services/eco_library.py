@@ -26,7 +26,7 @@ from typing import Any
 from sqlalchemy import case, delete, func, insert, select
 from sqlalchemy.orm import Session
 
-from app.engine.eco_library import EcoEntry, EcoLibrary, band_limits_kmh
+from app.engine.eco_library import EcoEntry, EcoLibrary, band_limits_kmh, refusal
 from app.errors import NotFound
 from app.models import EcoLibraryEntry, MinuteScore, Trip, utcnow
 from app.services.auth import Principal
@@ -53,6 +53,16 @@ def entry_of_row(row) -> EcoEntry:
         ratio=float(row.ratio),
         n_minutes=1,
     )
+
+
+def unusable_because(row) -> str | None:
+    """Why scoring never merges stored candidate ``row`` into the library (``eco_library.refusal``), in words;
+    None when it does (retired or not: retiring is said apart)."""
+    try:
+        entry = entry_of_row(row)
+    except (KeyError, TypeError, ValueError) as exc:
+        return f"its stored parameters cannot be read ({exc})"
+    return refusal(entry)
 
 
 @dataclass(frozen=True)

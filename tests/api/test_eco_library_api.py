@@ -146,3 +146,51 @@ def test_library_visibility(client, session_factory, settings, tenant, other_ten
         "/api/v1/eco-library", params={"limit": 2, "offset": 2}, headers=tenant.auth("admin")
     ).json()
     assert page["total"] == 3 and [e["source_minute"] for e in page["items"]] == [2]
+
+
+def test_an_entry_scoring_never_chooses_is_listed_as_not_used_and_why(
+    client, session_factory, tenant
+) -> None:
+    """A stored minute whose time gap no ACC may keep (0.7 s < ISO 15622's 0.8 s) is listed, not usable, with
+    the reason; a plausible one is usable; a retired one is not usable and says so by ``retired`` alone."""
+    from tests.signin import BROWSER_ACCEPT, give_password, sign_in
+
+    close = eco_beta_for(0.7, 2.0, k_gap_per_s2=0.8, k_speed_per_s=0.1)
+    t_close, s_close = car_following.implied_equilibrium(close)
+    tailgater = EcoEntry(
+        beta=tuple(close), band=2, time_gap_s=t_close, standstill_gap_m=s_close, source="driver:x", ratio=0.9
+    )
+    trip_id = add_trip(
+        session_factory,
+        tenant,
+        vehicle_id=tenant.vehicle_id,
+        driver_id=tenant.driver_id,
+        started_at=datetime(2026, 3, 1, 9, tzinfo=UTC),
+        minutes=[M("green", 0.08, 0.1)] * 3,
+    )
+    with unit_of_work(session_factory) as session:
+        eco_library_service.replace_trip_candidates(
+            session,
+            fleet_id=tenant.fleet_id,
+            vehicle_class="diesel_mpv",
+            trip_id=trip_id,
+            candidates=[(0, tailgater), (1, _entry("driver:y")), (2, _entry("driver:z"))],
+        )
+    items = client.get("/api/v1/eco-library", headers=tenant.auth("viewer")).json()["items"]
+    by_minute = {e["source_minute"]: e for e in items}
+    assert by_minute[0]["time_gap_s"] == pytest.approx(0.7, abs=0.01)
+    assert by_minute[0]["usable"] is False
+    assert by_minute[0]["unusable_because"] == "its time gap 0.70 s is below the 0.8 s an ACC may keep"
+    assert (by_minute[1]["usable"], by_minute[1]["unusable_because"]) == (True, None)
+    retired = client.post(f"/api/v1/eco-library/{by_minute[2]['id']}/retire", headers=tenant.auth("manager"))
+    assert retired.status_code == 200
+    assert (retired.json()["usable"], retired.json()["unusable_because"]) == (False, None)
+    # the page says the same: "not used" and why, instead of "in use"
+    give_password(session_factory, "viewer@alpha-fleet.test")
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    page = client.get("/eco-library", headers={"Accept": BROWSER_ACCEPT}).text
+    row = page[page.index(f'data-entry-id="{by_minute[0]["id"]}"') :]
+    row = row[: row.index("</tr>")]
+    assert "not used</span>" in row and "its time gap 0.70 s is below the 0.8 s an ACC may keep" in row
+    good = page[page.index(f'data-entry-id="{by_minute[1]["id"]}"') :]
+    assert "in use</span>" in good[: good.index("</tr>")]

@@ -96,6 +96,7 @@ def test_with_candidates_merges_by_source_and_band_and_filters():
             c2,
             _learned(1, 1.0, 1, 1.5, "x"),  # ratio not < 1
             _learned(1, 0.5, 1, 8.0, "y"),  # implausible time gap
+            _learned(1, 0.5, 1, 0.7, "z"),  # a time gap no ACC may keep (below ISO 15622's 0.8 s)
             dataclasses.replace(c1, source="default"),
         ]
     )  # not learned

@@ -26,6 +26,7 @@ def _read(
     entry: EcoLibraryEntry, driver_id=None, trip_started_at=None, minute_t_start_s=None
 ) -> EcoLibraryEntryRead:
     params = entry.params or {}
+    why = eco_library.unusable_because(entry)
     return EcoLibraryEntryRead(
         id=entry.id,
         vehicle_class=entry.vehicle_class,
@@ -43,6 +44,8 @@ def _read(
         created_at=entry.created_at,
         retired=entry.retired_at is not None,
         retired_at=entry.retired_at,
+        usable=entry.retired_at is None and why is None,
+        unusable_because=None if entry.retired_at is not None else why,
     )
 
 
