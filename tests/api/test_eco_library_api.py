@@ -35,17 +35,15 @@ def _entry(source: str, band: int = 2, ratio: float = 0.8) -> EcoEntry:
     )
 
 
-def _learned_source_trip(session_factory, tenant) -> tuple[int, str]:
-    """Bob's trip with three minutes that beat the eco-driver in the 60-90 km/h band (the support a learned
-    entry needs), stored as library candidates."""
-    source = f"driver:{tenant.other_driver_id}"
+def _trip_with_candidates(session_factory, tenant, driver_id: int, entries: list[EcoEntry]) -> int:
+    """A hand-made trip of the driver whose minutes 0, 1, … are stored as the library candidates ``entries``."""
     trip_id = add_trip(
         session_factory,
         tenant,
         vehicle_id=tenant.vehicle_id,
-        driver_id=tenant.other_driver_id,
+        driver_id=driver_id,
         started_at=datetime(2026, 3, 1, 9, tzinfo=UTC),
-        minutes=[M("green", 0.08, 0.1)] * 3,
+        minutes=[M("green", 0.08, 0.1)] * len(entries),
     )
     with unit_of_work(session_factory) as session:
         eco_library_service.replace_trip_candidates(
@@ -53,9 +51,17 @@ def _learned_source_trip(session_factory, tenant) -> tuple[int, str]:
             fleet_id=tenant.fleet_id,
             vehicle_class="diesel_mpv",
             trip_id=trip_id,
-            candidates=[(i, _entry(source, ratio=0.78 + 0.01 * i)) for i in range(3)],
+            candidates=list(enumerate(entries)),
         )
-    return trip_id, source
+    return trip_id
+
+
+def _learned_source_trip(session_factory, tenant) -> tuple[int, str]:
+    """Bob's trip with three minutes that beat the eco-driver in the 60-90 km/h band (the support a learned
+    entry needs), stored as library candidates."""
+    source = f"driver:{tenant.other_driver_id}"
+    entries = [_entry(source, ratio=0.78 + 0.01 * i) for i in range(3)]
+    return _trip_with_candidates(session_factory, tenant, tenant.other_driver_id, entries), source
 
 
 def _eco_sources(session_factory, trip_id: int) -> list[str | None]:
@@ -160,22 +166,9 @@ def test_an_entry_scoring_never_chooses_is_listed_as_not_used_and_why(
     tailgater = EcoEntry(
         beta=tuple(close), band=2, time_gap_s=t_close, standstill_gap_m=s_close, source="driver:x", ratio=0.9
     )
-    trip_id = add_trip(
-        session_factory,
-        tenant,
-        vehicle_id=tenant.vehicle_id,
-        driver_id=tenant.driver_id,
-        started_at=datetime(2026, 3, 1, 9, tzinfo=UTC),
-        minutes=[M("green", 0.08, 0.1)] * 3,
+    _trip_with_candidates(
+        session_factory, tenant, tenant.driver_id, [tailgater, _entry("driver:y"), _entry("driver:z")]
     )
-    with unit_of_work(session_factory) as session:
-        eco_library_service.replace_trip_candidates(
-            session,
-            fleet_id=tenant.fleet_id,
-            vehicle_class="diesel_mpv",
-            trip_id=trip_id,
-            candidates=[(0, tailgater), (1, _entry("driver:y")), (2, _entry("driver:z"))],
-        )
     items = client.get("/api/v1/eco-library", headers=tenant.auth("viewer")).json()["items"]
     by_minute = {e["source_minute"]: e for e in items}
     assert by_minute[0]["time_gap_s"] == pytest.approx(0.7, abs=0.01)

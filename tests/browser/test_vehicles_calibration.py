@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tests.browser.conftest import needs_chromium
+from tests.browser.stored import run_queued, scored_trip
 from tests.browser.test_dashboard import DESKTOP, MANAGER, Browser
 from tests.signin import give_password
 
@@ -20,28 +21,12 @@ def test_a_manager_calibrates_a_vehicle_from_its_card(
 ) -> None:
     from playwright.sync_api import sync_playwright
 
-    from app.blobstore import BlobStore
-    from app.db import unit_of_work
     from app.engine.synth import traffic
-    from app.jobs import load_handlers
-    from app.jobs.runner import queued_job_ids, run_job
-    from app.models import Driver, Vehicle
-    from app.services import trips
+    from app.models import Vehicle
 
     drive, _ = traffic.make_trip("rural", 240.0, rng=np.random.default_rng(41))
-    storage = trips.Storage(BlobStore(settings.blob_dir), settings.trace_dir)
-    with unit_of_work(session_factory) as session:
-        trip_id = trips.accept_upload(
-            session,
-            storage,
-            vehicle=session.get(Vehicle, tenant.vehicle_id),
-            data=traffic.write_canonical_csv(drive, tmp_path / "drive.csv").read_bytes(),
-            filename="drive.csv",
-            driver=session.get(Driver, tenant.driver_id),
-        ).trip.id
-    load_handlers()
-    for job_id in queued_job_ids(session_factory):
-        assert run_job(session_factory, job_id, settings) == "done"
+    data = traffic.write_canonical_csv(drive, tmp_path / "drive.csv").read_bytes()
+    trip_id = scored_trip(session_factory, settings, tenant, data)
     give_password(session_factory, MANAGER)
     vid = tenant.vehicle_id
     with session_factory() as session:
@@ -60,10 +45,8 @@ def test_a_manager_calibrates_a_vehicle_from_its_card(
             address, after_reload = b.said_once("calibrating", '[data-said-param="calibrating"]')
             waiting = card.locator('[data-field="calibration"]').inner_text()
             # the live server of these tests runs no jobs: the queued calibration, then the re-scoring, run here
-            for job_id in queued_job_ids(session_factory):
-                assert run_job(session_factory, job_id, settings) == "done"
-            for job_id in queued_job_ids(session_factory):  # the re-scoring the calibration queued
-                assert run_job(session_factory, job_id, settings) == "done"
+            run_queued(session_factory, settings)
+            run_queued(session_factory, settings)  # the re-scoring the calibration queued
             page.reload()
             page.wait_for_load_state()
             status = card.locator(".status-chip").inner_text()

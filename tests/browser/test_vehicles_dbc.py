@@ -8,6 +8,7 @@ from __future__ import annotations
 import pytest
 
 from tests.browser.conftest import needs_chromium
+from tests.browser.stored import scored_trip
 from tests.browser.test_dashboard import DESKTOP, MANAGER, Browser
 from tests.samples import SAMPLES
 from tests.signin import give_password
@@ -76,27 +77,9 @@ def test_the_trip_pages_read_again_says_what_it_did_once(
     while the first is still queued, says the trip is busy."""
     from playwright.sync_api import sync_playwright
 
-    from app.blobstore import BlobStore
-    from app.db import unit_of_work
-    from app.jobs import load_handlers
-    from app.jobs.runner import queued_job_ids, run_job
-    from app.models import Driver, Vehicle
-    from app.services import trips
     from tests.api.helpers import canonical_csv
 
-    storage = trips.Storage(BlobStore(settings.blob_dir), settings.trace_dir)
-    with unit_of_work(session_factory) as session:
-        trip_id = trips.accept_upload(
-            session,
-            storage,
-            vehicle=session.get(Vehicle, tenant.vehicle_id),
-            data=canonical_csv(900, seed=9),
-            filename="drive.csv",
-            driver=session.get(Driver, tenant.driver_id),
-        ).trip.id
-    load_handlers()
-    for job_id in queued_job_ids(session_factory):
-        assert run_job(session_factory, job_id, settings) == "done"
+    trip_id = scored_trip(session_factory, settings, tenant, canonical_csv(900, seed=9))
     give_password(session_factory, MANAGER)
     with sync_playwright() as p:
         b = Browser(p, live_server, DESKTOP)
