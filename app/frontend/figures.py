@@ -292,12 +292,22 @@ def _has(values: np.ndarray | None) -> bool:
     return values is not None and bool(np.isfinite(values).any())
 
 
-def trip_signals(element_id: str, trajectory: Any, *, label: str) -> Figure | None:
+#: the eco car's signals that are its simulated engine's, not the driver's pedal and gear (``eco_engine``)
+ECO_ENGINE_SIGNALS = frozenset({"throttle_pct", "rpm"})
+
+
+def trip_signals(element_id: str, trajectory: Any, *, label: str, eco_engine: bool = True) -> Figure | None:
     """Linked plots (one shared time axis [min]) of the driver's speed, the car ahead's speed, gap, pedal, RPM
     and fuel rate with the eco-driver's simulated ones overlaid; rows without any data are left out (a trip
     without radar has no gap row). ``trajectory`` is :class:`app.services.trajectories.Trajectory`. The pedal
-    row shows the throttle when the trace has no accelerator pedal. None when no row has data."""
+    row shows the throttle when the trace has no accelerator pedal. None when no row has data.
+
+    ``eco_engine`` False leaves out the eco car's throttle and RPM (``ECO_ENGINE_SIGNALS``): with a vehicle
+    calibration the eco car burns by its speed alone, and its throttle (its controller's, on the profile's torque
+    map) and engine speed (the profile's shift schedule) say nothing of how the driver's pedal and gear compare."""
     observed, eco = trajectory.observed, trajectory.eco or {}
+    if not eco_engine:
+        eco = {k: v for k, v in eco.items() if k not in ECO_ENGINE_SIGNALS}
     sources = {"observed": observed, "eco": eco}
     pedal_title = "Pedal [%]"
     if "gas_pedal_pct" not in observed and "throttle_pct" in observed:

@@ -135,12 +135,15 @@ def trip_page(
     except (NotFound, CorruptFile) as exc:  # no trace, or a corrupt one: the page says so instead of plots
         trajectory_note = exc.detail
     signals = track = None
+    # scored with a vehicle calibration (the vehicle's or the trip's own): the eco car burns by its speed alone
+    calibrated = any((m.explanation or {}).get("calibration") for m in minutes)
     if trajectory is not None:
         signals = figures.trip_signals(
             "trip-signals",
             trajectory,
             label="Speed, speed of the car ahead, gap, pedal, engine speed and fuel rate over the trip, the "
             "driver's beside the eco-driver's.",
+            eco_engine=not calibrated,
         )
         track = figures.gps_track(
             "gps-track", trajectory, minutes, label="The trip's GPS track, coloured by each minute's leaf."
@@ -161,6 +164,7 @@ def trip_page(
         trajectory=trajectory,
         trajectory_note=trajectory_note,
         signals=signals,
+        eco_engine_hidden=calibrated and trajectory is not None and bool(trajectory.eco),
         track=track,
         vehicle=vehicle,
         driver=driver,

@@ -280,3 +280,56 @@ def test_a_calibration_that_fails_says_why_on_the_vehicles_card(
     assert 'data-field="calibration-failed"' in card and "failed: " + reason.replace("(", "(") in card
     # the other vehicle's card says nothing of it
     assert "calibration-failed" not in _card(client.get("/vehicles", headers=html).text, tenant.vehicle_id)
+
+
+def _eco_rows(page: str) -> set[str]:
+    """The rows (y-axis titles) of the trip page's signal plot in which the eco-driver is drawn."""
+    import json
+    import re
+
+    spec = json.loads(
+        re.search(
+            r'<script type="application/json" id="trip-signals-data">(.*?)</script>', page, re.DOTALL
+        ).group(1)
+    )
+    layout = spec["layout"]
+    titles = {k.replace("yaxis", "y"): v["title"]["text"] for k, v in layout.items() if k.startswith("yaxis")}
+    return {titles[t["yaxis"]] for t in spec["data"] if t["name"] == "eco-driver"}
+
+
+def test_the_trip_page_leaves_out_the_eco_cars_engine_once_a_calibration_scored_it(
+    client, session_factory, settings, tenant, scored_trips
+) -> None:
+    from tests.signin import BROWSER_ACCEPT, give_password, sign_in
+
+    html = {"Accept": BROWSER_ACCEPT}
+    give_password(session_factory, "viewer@alpha-fleet.test")
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    trip_id = scored_trips[0]
+    storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
+    with unit_of_work(session_factory) as session:  # as a vehicle without a calibration is scored by default
+        score_stored_trip(session, storage, trip_id, settings=settings, self_calibrate=False)
+    before = client.get(f"/trips/{trip_id}", headers=html).text
+    # the profile's car: its throttle is model 42's GasPedal and its engine speed the fuel's, drawn beside the driver's
+    assert _eco_rows(before) == {
+        "Speed [km/h]",
+        "Pedal [%]",
+        "RPM [1/min]",
+        "Fuel rate [l/h]",
+        "Gap ahead [m]",
+    }
+    assert 'data-field="eco-engine-hidden"' not in before
+
+    vid = tenant.vehicle_id
+    job = client.post(
+        f"/api/v1/vehicles/{vid}/calibration?rescore=true", headers=tenant.auth("manager")
+    ).json()
+    assert run_job(session_factory, job["job_id"], settings) == "done"
+    with session_factory() as session:
+        queued = session.scalars(select(Job.id).where(Job.kind == SCORE_TRIP, Job.status == "queued")).all()
+    for j in queued:
+        assert run_job(session_factory, j, settings) == "done"
+    after = client.get(f"/trips/{trip_id}", headers=html).text
+    # the calibrated car burns by its speed alone: its throttle and gears are not the driver's to compare with
+    assert _eco_rows(after) == {"Speed [km/h]", "Fuel rate [l/h]", "Gap ahead [m]"}
+    assert 'data-field="eco-engine-hidden"' in after
