@@ -72,13 +72,30 @@ class QualityView:
     warnings: list[str]
 
 
+#: units the page shows a signal's min, max and resolution in instead of its SI one: (suffix, unit, factor)
+_SHOWN_IN = (("_lps", "l/h", 3600.0),)
+_SCALED_FIGURES = ("min", "max", "resolution")
+
+
+def _shown(name: str, figures: dict[str, Any]) -> SignalRow:
+    """A signal's row with its values in the unit a reader knows (a fuel rate in l/h: in l/s its max reads 0.00)."""
+    for suffix, unit, factor in _SHOWN_IN:
+        if name.endswith(suffix):
+            scaled = {
+                k: v * factor if k in _SCALED_FIGURES and isinstance(v, int | float) else v
+                for k, v in figures.items()
+            }
+            return SignalRow(name, unit, scaled)
+    return SignalRow(name, signal_unit(name), dict(figures))
+
+
 def trip_quality(grade: str | None, report: dict[str, Any] | None) -> QualityView | None:
     """The view of ``trips.quality_grade`` and ``trips.quality``; None for an ungraded trip."""
     if grade is None:
         return None
     report = report or {}
     signals = [
-        SignalRow(name, signal_unit(name), dict(figures))
+        _shown(name, figures)
         for name, figures in sorted((report.get("signals") or {}).items())
         if isinstance(figures, dict)
     ]

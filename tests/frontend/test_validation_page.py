@@ -396,6 +396,13 @@ def test_the_trip_page_gives_the_grade_with_its_reasons(client, tenant, settings
         [coverage] = [c for c in rows[name].children if isinstance(c, Node) and c.attrs.get("data-col")]
         assert coverage.text() == pct(figures["coverage"], 1)
     assert "speed_mps [m/s]" in rows["speed_mps"].text()
+    # a fuel rate's min, max and resolution in l/h (in l/s a car's largest fuel rate reads 0.00)
+    fuel = quality["signals"]["fuel_rate_lps"]
+    assert "fuel_rate_lps [l/h]" in rows["fuel_rate_lps"].text() and fuel["max"] < 0.01
+    assert (
+        num(fuel["max"] * 3600.0, 2) in rows["fuel_rate_lps"].text()
+        and num(fuel["max"] * 3600.0, 2) != "0.00"
+    )
 
     # the vehicles page: the share of trips per grade, from the API's counts
     summary = _api(client, f"/api/v1/vehicles/{tenant.vehicle_id}/quality")
