@@ -104,7 +104,11 @@ MIN_ECO_TIME_GAP_S = 0.8
 of its selectable time gaps). Fuel alone does not keep tailgating out of the library: behind the same leader on a
 rural road or a highway, a follower at 0.7 s (the harsh demo style) burns 1.5-6 % less than the eco-driver by a
 calibrated power-based fuel model (tests/engine/test_eco_library.py), so its minutes beat the eco-driver and
-would become the band's eco entry; the eco-driver must also be one an ACC could be."""
+would become the band's eco entry; the eco-driver must also be one an ACC could be. (Why it wins: each minute
+starts the eco car at the follower's observed state, thesis §4.1, so at its 0.7 s gap, and the eco-driver spends
+the minute dropping back to its own gap and accelerating again. Started at its own gap behind the same leader
+instead, measured on the same drives, it burns 3-4 % less than the 0.7 s follower, and the demo's model-42
+leaves barely move.)"""
 PLAUSIBLE_STANDSTILL_GAP_M = (0.0, 25.0)
 
 
