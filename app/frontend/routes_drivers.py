@@ -3,9 +3,10 @@
 Shows, over the trips of the date range (and vehicle) of the filter form, what ``GET /api/v1/drivers/{id}/profile``
 gives: the totals, the leaf trend per ISO week (stacked minutes per leaf, green share as a line), the driver's
 fuel-model random effects in words, the calibrated ACC time gap and stand-still gap per trip over time, and
-their trips; and a leaf calendar: each day of the range that has trips, with the leaf of its fuel ratio (the
-day's Σ observed / Σ eco litres read with the minutes' thresholds, ``app.engine.eco_driver.leaf_for``) from
-``GET /api/v1/fleet/overview?driver_id=``'s ``days``. A driver user may open only their own page: another
+their trips (with the cars whose own calibration scored them, ``vehicle_calibration.calibrations_used``: not
+the fleet's model the random effects come from); and a leaf calendar: each day of the range that has trips, with
+the leaf of its fuel ratio (the day's Σ observed / Σ eco litres read with the minutes' thresholds,
+``app.engine.eco_driver.leaf_for``) from ``GET /api/v1/fleet/overview?driver_id=``'s ``days``. A driver user may open only their own page: another
 driver's id is 404, as in the API.
 """
 
@@ -22,7 +23,7 @@ from app.frontend import figures
 from app.frontend.dashboard import FilterForm, choices, render_page
 from app.frontend.formatting import period_leaf
 from app.frontend.shell import PageLogin
-from app.services import reports, tenancy
+from app.services import reports, tenancy, vehicle_calibration
 
 router = APIRouter(include_in_schema=False)
 
@@ -86,6 +87,13 @@ def driver_page(driver_id: RowId, request: Request, login: PageLogin, session: S
             label="The driver's ACC time gap and stand-still gap per trip: median and quartiles.",
         )
     options = choices(session, principal)
+    # the cars whose own calibration scored this driver's listed trips (not the fleet's model shown above it)
+    calibrated = [
+        (options.vehicles.get(vid, f"vehicle {vid}"), version, provisional)
+        for vid, version, provisional in vehicle_calibration.calibrations_used(
+            session, [t.trip_id for t in profile.trips]
+        )
+    ]
     return render_page(
         request,
         "driver.html",
@@ -99,4 +107,5 @@ def driver_page(driver_id: RowId, request: Request, login: PageLogin, session: S
         trend=trend,
         gaps=gaps,
         vehicles=options.vehicles,
+        calibrated=calibrated,
     )

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import func, select, update
+from sqlalchemy import case, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.blobstore import BlobStore
@@ -54,6 +54,7 @@ from app.jobs.registry import CALIBRATE_VEHICLE, register_handler
 from app.jobs.runner import Dispatch, enqueue
 from app.models import (
     Job,
+    MinuteScore,
     Trip,
     Vehicle,
     VehicleCalibrationJob,
@@ -466,6 +467,28 @@ def calibration_states(session: Session, vehicle_ids: list[int]) -> dict[int, tu
     )
     jobs = dict(session.execute(select(newest.c.vehicle_id, Job).join(Job, Job.id == newest.c.job_id)).all())
     return {vid: (active.get(vid), jobs.get(vid)) for vid in vehicle_ids}
+
+
+def calibrations_used(session: Session, trip_ids: list[int]) -> list[tuple[int, int | None, bool]]:
+    """(vehicle id, version or None for a trip's own calibration, provisional) of the calibrations that scored
+    the minutes of ``trip_ids`` (the caller's, already checked), by vehicle and version; one statement."""
+    if not trip_ids:
+        return []
+    rows = session.execute(
+        select(
+            Trip.vehicle_id,
+            MinuteScore.calibration_version,
+            func.max(case((MinuteScore.provisional, 1), else_=0)),
+        )
+        .join(Trip, Trip.id == MinuteScore.trip_id)
+        .where(
+            MinuteScore.trip_id.in_(trip_ids),
+            or_(MinuteScore.calibration_version.is_not(None), MinuteScore.provisional.is_(True)),
+        )
+        .group_by(Trip.vehicle_id, MinuteScore.calibration_version)
+        .order_by(Trip.vehicle_id, MinuteScore.calibration_version)
+    ).all()
+    return [(int(vid), version, bool(provisional)) for vid, version, provisional in rows]
 
 
 def summary(row: VehicleCalibrationVersion) -> dict[str, Any]:

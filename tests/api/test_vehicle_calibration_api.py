@@ -333,3 +333,31 @@ def test_the_trip_page_leaves_out_the_eco_cars_engine_once_a_calibration_scored_
     # the calibrated car burns by its speed alone: its throttle and gears are not the driver's to compare with
     assert _eco_rows(after) == {"Speed [km/h]", "Fuel rate [l/h]", "Gap ahead [m]"}
     assert 'data-field="eco-engine-hidden"' in after
+
+
+def test_the_driver_page_says_which_cars_calibration_scored_the_trips(
+    client, session_factory, settings, tenant, scored_trips
+) -> None:
+    from tests.signin import BROWSER_ACCEPT, give_password, sign_in
+
+    html = {"Accept": BROWSER_ACCEPT}
+    give_password(session_factory, "viewer@alpha-fleet.test")
+    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    with session_factory() as session:
+        van = session.get(Vehicle, tenant.vehicle_id).name
+    note = 'data-field="scored-with-calibration"'
+    page = client.get(f"/drivers/{tenant.driver_id}", headers=html).text
+    # scored_trips calibrated themselves (the settings' self_calibrate): each trip's own, provisional
+    assert note in page and f"{van} (each trip's own calibration, provisional)" in page
+    job = client.post(
+        f"/api/v1/vehicles/{tenant.vehicle_id}/calibration?rescore=true", headers=tenant.auth("manager")
+    ).json()
+    assert run_job(session_factory, job["job_id"], settings) == "done"
+    with session_factory() as session:
+        queued = session.scalars(select(Job.id).where(Job.kind == SCORE_TRIP, Job.status == "queued")).all()
+    for j in queued:
+        assert run_job(session_factory, j, settings) == "done"
+    page = client.get(f"/drivers/{tenant.driver_id}", headers=html).text
+    assert f"{van} (version 1, provisional)." in page and "each trip's own" not in page
+    # the other driver has no trip: no such note
+    assert note not in client.get(f"/drivers/{tenant.other_driver_id}", headers=html).text
