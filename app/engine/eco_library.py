@@ -101,14 +101,13 @@ MIN_SUPPORT_MINUTES = 3
 PLAUSIBLE_TIME_GAP_S = (0.5, 5.0)
 MIN_ECO_TIME_GAP_S = 0.8
 """The shortest time gap a learned entry may have [s]: the shortest an ACC may offer (ISO 15622's lower bound
-of its selectable time gaps). Fuel alone does not keep tailgating out of the library: behind the same leader on a
-rural road or a highway, a follower at 0.7 s (the harsh demo style) burns 1.5-6 % less than the eco-driver by a
-calibrated power-based fuel model (tests/engine/test_eco_library.py), so its minutes beat the eco-driver and
-would become the band's eco entry; the eco-driver must also be one an ACC could be. (Why it wins: each minute
-starts the eco car at the follower's observed state, thesis §4.1, so at its 0.7 s gap, and the eco-driver spends
-the minute dropping back to its own gap and accelerating again. Started at its own gap behind the same leader
-instead, measured on the same drives, it burns 3-4 % less than the 0.7 s follower, and the demo's model-42
-leaves barely move.)"""
+of its selectable time gaps). Fuel alone does not keep tailgating out of the library: with the thesis's start of
+each minute at the follower's observed state (``ScoreConfig(eco_start="observed")``), behind the same leader on a
+rural road or a highway a 0.7 s follower burns 1.5-6 % less than the eco-driver by a calibrated power-based fuel
+model, because the eco-driver spends every minute dropping back to its own gap and accelerating again; its minutes
+then beat the eco-driver and would become the band's eco entry (tests/engine/test_eco_library.py). The default
+start at the eco-driver's own gap removes that transient (the 0.7 s follower then costs 3-4 % more), and minutes
+below 1 by the replay's noise remain: the eco-driver must also be one an ACC could be."""
 PLAUSIBLE_STANDSTILL_GAP_M = (0.0, 25.0)
 
 

@@ -2,8 +2,13 @@
 
 For each minute m of a trip on the uniform control grid t_k = t_0 + k·Δt (Δt = 0.1 s):
 
-1. *Initial state* = the observed follower at the minute's first sample: position x_F, speed v_F,
-   acceleration a_F (``vehicle.init_state``; the gearbox picks the gear for that speed).
+1. *Initial state* = the observed follower's speed v_F and acceleration a_F at the minute's first sample
+   (``vehicle.init_state``; the gearbox picks the gear for that speed), refreshed every minute as in the thesis,
+   at the eco-driver's own equilibrium gap s0 + T·v_F behind the leader seen at that sample
+   (``ScoreConfig.eco_start = "own_gap"``), else (no leader, or ``"observed"``: the thesis's exact refresh) at the
+   follower's position x_F. Started at the driver's gap, the eco-driver would spend each minute opening or
+   closing it, and that transient, charged to it every minute, let a 0.7 s tailgater beat it by a power-based
+   fuel model (tests/engine/test_eco_library.py).
 2. *Leader* = the observed leader: v_L = v_F + Δv (radar relative speed), x_L = x_F + s (radar gap), with
    x_F = ∫ v_F dt. The simulated gap is s_sim = x_L − x_sim.
 3. *Closed loop* at each 10 Hz step k (one numba kernel, :func:`closed_loop._closed_loop`): the eco ACC command

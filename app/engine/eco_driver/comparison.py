@@ -267,6 +267,20 @@ class TripScore:
         }
 
 
+def _start_position(kin: Any, x_leader: np.ndarray, sl: slice, entry: EcoEntry, config: ScoreConfig) -> float:
+    """Where minute ``sl``'s eco car starts [m] (``ScoreConfig.eco_start``): at its own equilibrium gap
+    s0 + T·v behind the leader seen at the minute's first sample (v the follower's first observed speed), else
+    at the follower's observed position."""
+    x_obs = float(kin.x_m[sl.start])
+    lead = float(x_leader[sl.start])
+    if config.eco_start == "observed" or not math.isfinite(lead):
+        return x_obs
+    v = max(_first_finite(kin.speed_mps[sl]), 0.0)
+    if not math.isfinite(v):
+        return x_obs
+    return lead - (float(entry.standstill_gap_m) + float(entry.time_gap_s) * v)
+
+
 def _cruise_speed(speed_mps: np.ndarray, window_n: int, cap_mps: float) -> np.ndarray:
     """Observed speed smoothed by a centred moving average of ``window_n`` samples, capped at ``cap_mps``."""
     v = pd.Series(speed_mps).interpolate(limit_direction="both").to_numpy(dtype=float)
@@ -470,7 +484,7 @@ def score_minutes(
             kin.v_leader_mps[sl],
             kin.a_leader_mps2[sl],
             v_set[sl],
-            x0_m=float(kin.x_m[first]),
+            x0_m=_start_position(kin, x_leader, sl, entry, config),
             v0_mps=max(_first_finite(kin.speed_mps[sl]), 0.0),
             a0_mps2=_zero_nan_scalar(_first_finite(kin.acc_mps2[sl])),
             grade_rad=kin.grade_rad[road] if hilly[seg_of_start[m]] else kin.grade_rad[sl],

@@ -38,6 +38,10 @@ REASON_NO_FUEL = "no fuel signal"
 REASON_RECORDING_GAP = "recording gap"
 
 
+ECO_STARTS = ("own_gap", "observed")
+"""Where a minute's eco car may start behind the leader (``ScoreConfig.eco_start``)."""
+
+
 @dataclass(frozen=True)
 class ScoreConfig:
     """Thresholds and settings of the per-minute comparison.
@@ -82,6 +86,14 @@ class ScoreConfig:
     vehicle_tolerance : float
         The eco litres are rescaled when the profile's replay needs more than this relative difference of
         predicted fuel than the observed engine signals [-].
+    eco_start : str
+        Where a minute's eco car starts when a leader is seen at the minute's first sample: ``"own_gap"`` (the
+        default) at its own equilibrium gap s0 + T·v behind that leader, with the follower's observed speed and
+        acceleration; ``"observed"`` at the follower's observed position too (the thesis's refresh of the observed
+        initial conditions, §4.1). Without a leader both start at the observed position. With ``"observed"`` the
+        eco-driver spends every minute opening or closing its gap from the driver's, and that transient is
+        charged to it: behind the same leader a 0.7 s tailgater then burns less than the eco-driver by a car's
+        power-based fuel model (tests/engine/test_eco_library.py).
     """
 
     minute_s: float = 60.0
@@ -103,6 +115,7 @@ class ScoreConfig:
     calibrate: bool = True
     vehicle_check_minutes: int = 6
     vehicle_tolerance: float = 0.10
+    eco_start: str = "own_gap"
 
     def __post_init__(self) -> None:
         for name in (
@@ -120,6 +133,8 @@ class ScoreConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if self.eco_start not in ECO_STARTS:
+            raise ValueError(f"eco_start must be one of {ECO_STARTS}, got {self.eco_start!r}")
         if self.red_above < self.green_below:
             raise ValueError(f"red_above ({self.red_above!r}) must be >= green_below ({self.green_below!r})")
         if not 0.0 < self.min_valid_fraction <= 1.0:
