@@ -32,6 +32,7 @@ COMMAND_MODULES: dict[str, str] = {
     "session": "admin",
     "gc-blobs": "admin",
     "verify-blobs": "admin",
+    "rescore": "admin",
     "backfill-trip-totals": "backfill",
     "backup": "backup",
     "restore": "backup",

@@ -6,7 +6,7 @@
 --email E --role R [--driver-id ID] --password-stdin`` · ``ecoleaf token create (--vehicle ID | --user
 EMAIL)`` · ``ecoleaf token revoke (--vehicle ID | --user EMAIL)`` · ``ecoleaf session revoke --user
 EMAIL`` · ``ecoleaf gc-blobs [--older-than-s S] [--delete]`` · ``ecoleaf verify-blobs`` (exit 1 when a stored file is
-missing or corrupt). Each takes ``--json`` and then prints one JSON object on stdout (a problem+json object and
+missing or corrupt) · ``ecoleaf rescore [--fleet NAME]`` (after an upgrade: every stored trip scored again). Each takes ``--json`` and then prints one JSON object on stdout (a problem+json object and
 exit code 1 on failure).
 """
 
@@ -305,6 +305,40 @@ def cmd_verify_blobs(args: argparse.Namespace, session) -> int:
     return 1 if found.bad else 0
 
 
+def cmd_rescore(args: argparse.Namespace) -> int:
+    """Queue every stored trip (of ``--fleet``, else of every fleet) for scoring again with what is current now:
+    the engine of this version, the active fuel models, vehicle calibrations and eco libraries. A worker (the
+    server's pool, ``ecoleaf worker`` or Celery) scores them; trips already queued, live or busy are left out."""
+    from sqlalchemy import select
+
+    from app.models import Fleet
+    from app.services.scoring import enqueue_rescoring
+
+    settings = get_settings()
+    engine = make_engine(settings.sqlalchemy_url)
+    factory = make_session_factory(engine)
+    dispatch = None
+    if settings.job_backend == "celery":  # published once committed; a refused publish waits for a restart
+        from app.jobs.executor import CeleryExecutor
+
+        dispatch = CeleryExecutor(factory).submit
+    try:
+        with unit_of_work(factory) as session:
+            if args.fleet:
+                fleets = [tenancy.fleet_by_name(session, args.fleet)]
+            else:
+                fleets = list(session.scalars(select(Fleet).order_by(Fleet.id)))
+            queued = {f.name: len(enqueue_rescoring(session, f.id, dispatch=dispatch)) for f in fleets}
+    except AppError as error:
+        return _fail(args, error)
+    finally:
+        engine.dispose()
+    total = sum(queued.values())
+    lines = [f"  {name}: {n} trip(s)" for name, n in queued.items()]
+    lines.append(f"{total} trip(s) queued for scoring again; a worker scores them")
+    return _emit(args, {"queued": queued, "trips": total}, "\n".join(lines))
+
+
 def _grace_s(text: str) -> float:
     try:
         value = float(text)
@@ -457,6 +491,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--delete", action="store_true", help="remove the orphans instead of only listing them")
     _json_flag(p)
     p.set_defaults(func=cmd_gc_blobs)
+
+    p = subparsers.add_parser(
+        "rescore",
+        help="queue every stored trip (or a fleet's) for scoring again with the current engine and models",
+    )
+    p.add_argument("--fleet", default=None, metavar="NAME", help="only this fleet's trips")
+    _json_flag(p)
+    p.set_defaults(func=cmd_rescore)
 
     p = subparsers.add_parser(
         "verify-blobs",

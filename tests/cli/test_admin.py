@@ -13,7 +13,7 @@ from sqlalchemy import select
 from app.cli import main
 from app.config import get_settings
 from app.db import make_engine, make_session_factory
-from app.models import ApiToken, MinuteScore, Trip, User, Vehicle
+from app.models import ApiToken, Fleet, MinuteScore, Trip, User, Vehicle
 from app.services import sessions
 from app.services.auth import authenticate_token
 from app.services.security import verify_password
@@ -160,6 +160,56 @@ def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def test_rescore_queues_every_stored_trip_once(cli_env, capsys) -> None:
+    """`ecoleaf rescore` (after an upgrade) queues a score_trip job per scored or failed trip, of one fleet or all;
+    a trip already queued is not queued twice; an unknown fleet is a problem."""
+    from app.models import Job
+
+    assert main(["migrate"]) == 0
+    with _session() as session:
+        trip = add_bare_trip(session)
+        trip.status = "scored"
+        other = Fleet(name="Other")
+        session.add(other)
+        session.flush()
+        car = Vehicle(fleet_id=other.id, name="W", profile="diesel_mpv", vehicle_class="diesel_mpv")
+        session.add(car)
+        session.flush()
+        failed = Trip(
+            fleet_id=other.id,
+            vehicle_id=car.id,
+            source_format="csv",
+            filename="f.csv",
+            blob_sha256="1" * 64,
+            size_bytes=1,
+            duration_s=60.0,
+            status="failed",
+        )
+        queued_already = Trip(
+            fleet_id=other.id,
+            vehicle_id=car.id,
+            source_format="csv",
+            filename="q.csv",
+            blob_sha256="2" * 64,
+            size_bytes=1,
+            duration_s=60.0,
+            status="queued",
+        )
+        session.add_all([failed, queued_already])
+        session.commit()
+        ids = {"F": trip.id, "failed": failed.id}
+    code, one = run(capsys, "rescore", "--fleet", "F", "--json")
+    assert code == 0 and one == {"queued": {"F": 1}, "trips": 1}
+    code, every = run(capsys, "rescore", "--json")
+    assert code == 0 and every == {"queued": {"F": 0, "Other": 1}, "trips": 1}  # F's is queued already
+    with _session() as session:
+        jobs = session.scalars(select(Job).where(Job.kind == "score_trip")).all()
+        assert sorted(j.trip_id for j in jobs) == sorted(ids.values())
+        assert {j.status for j in jobs} == {"queued"}
+    code, problem = run(capsys, "rescore", "--fleet", "Nobody", "--json")
+    assert code == 1 and problem["code"] == "fleet-not-found"
 
 
 @pytest.mark.slow
