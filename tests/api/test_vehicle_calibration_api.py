@@ -282,6 +282,18 @@ def test_a_calibration_that_fails_says_why_on_the_vehicles_card(
     assert "calibration-failed" not in _card(client.get("/vehicles", headers=html).text, tenant.vehicle_id)
 
 
+def _calibrate_and_rescore(client, session_factory, settings, tenant) -> None:
+    """The tenant van calibrated through the API with ``rescore=true``, the calibration and its re-scoring run."""
+    job = client.post(
+        f"/api/v1/vehicles/{tenant.vehicle_id}/calibration?rescore=true", headers=tenant.auth("manager")
+    ).json()
+    assert run_job(session_factory, job["job_id"], settings) == "done"
+    with session_factory() as session:
+        queued = session.scalars(select(Job.id).where(Job.kind == SCORE_TRIP, Job.status == "queued")).all()
+    for j in queued:
+        assert run_job(session_factory, j, settings) == "done"
+
+
 def _eco_rows(page: str) -> set[str]:
     """The rows (y-axis titles) of the trip page's signal plot in which the eco-driver is drawn."""
     import json
@@ -320,15 +332,7 @@ def test_the_trip_page_leaves_out_the_eco_cars_engine_once_a_calibration_scored_
     }
     assert 'data-field="eco-engine-hidden"' not in before
 
-    vid = tenant.vehicle_id
-    job = client.post(
-        f"/api/v1/vehicles/{vid}/calibration?rescore=true", headers=tenant.auth("manager")
-    ).json()
-    assert run_job(session_factory, job["job_id"], settings) == "done"
-    with session_factory() as session:
-        queued = session.scalars(select(Job.id).where(Job.kind == SCORE_TRIP, Job.status == "queued")).all()
-    for j in queued:
-        assert run_job(session_factory, j, settings) == "done"
+    _calibrate_and_rescore(client, session_factory, settings, tenant)
     after = client.get(f"/trips/{trip_id}", headers=html).text
     # the calibrated car burns by its speed alone: its throttle and gears are not the driver's to compare with
     assert _eco_rows(after) == {"Speed [km/h]", "Fuel rate [l/h]", "Gap ahead [m]"}
@@ -349,14 +353,7 @@ def test_the_driver_page_says_which_cars_calibration_scored_the_trips(
     page = client.get(f"/drivers/{tenant.driver_id}", headers=html).text
     # scored_trips calibrated themselves (the settings' self_calibrate): each trip's own, provisional
     assert note in page and f"{van} (each trip's own calibration, provisional)" in page
-    job = client.post(
-        f"/api/v1/vehicles/{tenant.vehicle_id}/calibration?rescore=true", headers=tenant.auth("manager")
-    ).json()
-    assert run_job(session_factory, job["job_id"], settings) == "done"
-    with session_factory() as session:
-        queued = session.scalars(select(Job.id).where(Job.kind == SCORE_TRIP, Job.status == "queued")).all()
-    for j in queued:
-        assert run_job(session_factory, j, settings) == "done"
+    _calibrate_and_rescore(client, session_factory, settings, tenant)
     page = client.get(f"/drivers/{tenant.driver_id}", headers=html).text
     assert f"{van} (version 1, provisional)." in page and "each trip's own" not in page
     # the other driver has no trip: no such note

@@ -169,7 +169,7 @@ def test_rescore_queues_every_stored_trip_once(cli_env, capsys) -> None:
 
     assert main(["migrate"]) == 0
     with _session() as session:
-        trip = add_bare_trip(session)
+        trip = add_bare_trip(session)  # fleet "F"
         trip.status = "scored"
         other = Fleet(name="Other")
         session.add(other)
@@ -177,25 +177,18 @@ def test_rescore_queues_every_stored_trip_once(cli_env, capsys) -> None:
         car = Vehicle(fleet_id=other.id, name="W", profile="diesel_mpv", vehicle_class="diesel_mpv")
         session.add(car)
         session.flush()
-        failed = Trip(
-            fleet_id=other.id,
-            vehicle_id=car.id,
-            source_format="csv",
-            filename="f.csv",
-            blob_sha256="1" * 64,
-            size_bytes=1,
-            duration_s=60.0,
-            status="failed",
-        )
-        queued_already = Trip(
-            fleet_id=other.id,
-            vehicle_id=car.id,
-            source_format="csv",
-            filename="q.csv",
-            blob_sha256="2" * 64,
-            size_bytes=1,
-            duration_s=60.0,
-            status="queued",
+        failed, queued_already = (
+            Trip(
+                fleet_id=other.id,
+                vehicle_id=car.id,
+                source_format="csv",
+                filename=f"{status}.csv",
+                blob_sha256=str(k) * 64,
+                size_bytes=1,
+                duration_s=60.0,
+                status=status,
+            )
+            for k, status in enumerate(("failed", "queued"), start=1)
         )
         session.add_all([failed, queued_already])
         session.commit()
