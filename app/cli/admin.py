@@ -6,8 +6,8 @@
 --email E --role R [--driver-id ID] --password-stdin`` · ``ecoleaf token create (--vehicle ID | --user
 EMAIL)`` · ``ecoleaf token revoke (--vehicle ID | --user EMAIL)`` · ``ecoleaf session revoke --user
 EMAIL`` · ``ecoleaf gc-blobs [--older-than-s S] [--delete]`` · ``ecoleaf verify-blobs`` (exit 1 when a stored file is
-missing or corrupt) · ``ecoleaf rescore [--fleet NAME]`` (after an upgrade: every stored trip scored again). Each takes ``--json`` and then prints one JSON object on stdout (a problem+json object and
-exit code 1 on failure).
+missing or corrupt) · ``ecoleaf rescore [--fleet NAME]`` (after an upgrade: every stored trip scored again). Each
+takes ``--json`` and then prints one JSON object on stdout (a problem+json object and exit code 1 on failure).
 """
 
 from __future__ import annotations
@@ -536,18 +536,14 @@ def _wait_until_scored(
         time.sleep(0.5)
 
 
-def _jobs_pending(url: str) -> int:
+def _jobs_pending(factory) -> int:
     """Jobs queued or running in the demo's database."""
     from sqlalchemy import func, select
 
     from app.models import Job
 
-    engine = make_engine(url)
-    try:
-        with make_session_factory(engine)() as session:
-            return session.scalar(select(func.count()).where(Job.status.in_(("queued", "running")))) or 0
-    finally:
-        engine.dispose()
+    with factory() as session:
+        return session.scalar(select(func.count()).where(Job.status.in_(("queued", "running")))) or 0
 
 
 def _calibrate_real_cars(
@@ -578,9 +574,15 @@ def _calibrate_real_cars(
                 requested[vid] = r.json()["job_id"]
             elif not as_json:
                 print(f"  vehicle {vid}: no calibration ({r.json().get('detail')})", flush=True)
-    deadline = time.monotonic() + timeout_s
-    while wait and requested and _jobs_pending(url) and time.monotonic() < deadline:
-        time.sleep(0.5)
+    if wait and requested:
+        engine = make_engine(url)
+        try:
+            factory = make_session_factory(engine)
+            deadline = time.monotonic() + timeout_s
+            while _jobs_pending(factory) and time.monotonic() < deadline:
+                time.sleep(0.5)
+        finally:
+            engine.dispose()
     out = []
     for vid in vehicle_ids:
         listing = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=headers).json()

@@ -66,7 +66,7 @@ def refusal(c: EcoEntry) -> str | None:
         return "a built-in default, not learned"
     if not (math.isfinite(c.ratio) and c.ratio < 1.0):
         return f"its ratio {c.ratio:.3f} did not beat the eco-driver"
-    low, high = max(PLAUSIBLE_TIME_GAP_S[0], MIN_ECO_TIME_GAP_S), PLAUSIBLE_TIME_GAP_S[1]
+    low, high = MIN_ECO_TIME_GAP_S, MAX_ECO_TIME_GAP_S
     if not c.time_gap_s >= low:
         return f"its time gap {c.time_gap_s:.2f} s is below the {low:g} s an ACC may keep"
     if not c.time_gap_s <= high:
@@ -79,10 +79,6 @@ def refusal(c: EcoEntry) -> str | None:
     if not _law_trusted(tuple(map(float, c.beta))):
         return "its law is not trusted (not physical, unstable or oscillating)"
     return None
-
-
-def _accepted(c: EcoEntry) -> bool:
-    return refusal(c) is None
 
 
 @lru_cache(maxsize=65536)
@@ -98,7 +94,6 @@ ECO_LIMITS = car_following.AccLimits(a_min_mps2=-3.0, a_max_mps2=1.5, jerk_max_m
 MIN_SUPPORT_MINUTES = 3
 """Default number of eco minutes a learned entry needs before it is used."""
 
-PLAUSIBLE_TIME_GAP_S = (0.5, 5.0)
 MIN_ECO_TIME_GAP_S = 0.8
 """The shortest time gap a learned entry may have [s]: the shortest an ACC may offer (ISO 15622's lower bound
 of its selectable time gaps). Fuel alone does not keep tailgating out of the library: with the thesis's start of
@@ -108,6 +103,8 @@ model, because the eco-driver spends every minute dropping back to its own gap a
 then beat the eco-driver and would become the band's eco entry (tests/engine/test_eco_library.py). The default
 start at the eco-driver's own gap removes that transient (the 0.7 s follower then costs 3-4 % more), and minutes
 below 1 by the replay's noise remain: the eco-driver must also be one an ACC could be."""
+MAX_ECO_TIME_GAP_S = 5.0
+"""The longest plausible time gap of a learned entry [s]."""
 PLAUSIBLE_STANDSTILL_GAP_M = (0.0, 25.0)
 
 
@@ -333,7 +330,7 @@ class EcoLibrary:
         """
         merged: dict[tuple[str, int], EcoEntry] = {(e.source, e.band): e for e in self.entries}
         for c in candidates:
-            if not _accepted(c):
+            if refusal(c) is not None:
                 continue
             n_c = max(c.n_minutes, 1)
             key = (c.source, c.band)
@@ -362,7 +359,7 @@ class EcoLibrary:
         merged: dict[tuple[str, int], EcoEntry] = {(e.source, e.band): e for e in self.entries}
         for c in candidates:
             old = merged.get((c.source, c.band))
-            if old is None or not _accepted(c):
+            if old is None or refusal(c) is not None:
                 continue
             n_c = max(c.n_minutes, 1)
             n = old.n_minutes - n_c

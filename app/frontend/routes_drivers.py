@@ -6,8 +6,8 @@ fuel-model random effects in words, the calibrated ACC time gap and stand-still 
 their trips (with the cars whose own calibration scored them, ``vehicle_calibration.calibrations_used``: not
 the fleet's model the random effects come from); and a leaf calendar: each day of the range that has trips, with
 the leaf of its fuel ratio (the day's Σ observed / Σ eco litres read with the minutes' thresholds,
-``app.engine.eco_driver.leaf_for``) from ``GET /api/v1/fleet/overview?driver_id=``'s ``days``. A driver user may open only their own page: another
-driver's id is 404, as in the API.
+``app.engine.eco_driver.leaf_for``) from ``GET /api/v1/fleet/overview?driver_id=``'s ``days``. A driver user may
+open only their own page: another driver's id is 404, as in the API.
 """
 
 from __future__ import annotations

@@ -135,8 +135,9 @@ def trip_page(
     except (NotFound, CorruptFile) as exc:  # no trace, or a corrupt one: the page says so instead of plots
         trajectory_note = exc.detail
     signals = track = None
-    # scored with a vehicle calibration (the vehicle's or the trip's own): the eco car burns by its speed alone
-    calibrated = any((m.explanation or {}).get("calibration") for m in minutes)
+    # scored with a vehicle calibration (a version of the vehicle's, or the trip's own, provisional): the eco car
+    # burns by its speed alone (vehicle_calibration.calibrations_used asks the same of the minutes)
+    calibrated = any(m.calibration_version is not None or m.provisional for m in minutes)
     if trajectory is not None:
         signals = figures.trip_signals(
             "trip-signals",

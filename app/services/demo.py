@@ -33,9 +33,32 @@ DEMO_VEHICLES = (
     ("CANedge car 1.4 turbo", "petrol_compact"),
 )
 """(name, profile) of the demo's vehicles: the synthetic drivers' diesel MPV (0) and petrol compact (1), and the two
-real cars whose public logs ship in ``data/samples`` (2: the Car Scanner drives, 3: the CANedge captures), each on
-its nearest profile and calibrated from its own logs by the demo (:data:`REAL_VEHICLES`)."""
-REAL_VEHICLES = (2, 3)
+real cars whose public logs ship in ``data/samples`` (:data:`REAL_CARS`), each on its nearest profile and
+calibrated from its own logs by the demo."""
+
+
+@dataclass(frozen=True)
+class RealCar:
+    """A real car of the demo: its vehicle (index into :data:`DEMO_VEHICLES`), its driver's name, its logs (a glob
+    under :func:`sample_data_dir`), the hour of the day [h, UTC] its drives start, and the DBC (under the sample
+    data) its CAN logs are read with."""
+
+    vehicle_index: int
+    driver: str
+    logs: str
+    hour: float
+    dbc: str | None = None
+
+
+#: the real cars, in the order their logs are uploaded: the CANedge captures are a turbocharged petrol car's (their
+#: manifold pressure falls to 23 kPa on a closed throttle: data/samples/obd-can-capture/README.md), on the petrol
+#: profile, whose displacement lets their fuel be estimated from manifold pressure, read with the logger's DBC
+#: (its GNSS frames give the road's grade); the Car Scanner drives are a diesel Volvo D2's, with a fuel rate
+REAL_CARS = (
+    RealCar(3, "CANedge test driver", "obd-can-capture/*.log", 9.5, "obd-can-capture/canedge_gnss_imu.dbc"),
+    RealCar(2, "Volvo V40 commuter", "carscanner-volvo-v40/*.csv", 7.5),
+)
+REAL_VEHICLES = tuple(sorted(c.vehicle_index for c in REAL_CARS))
 
 
 @dataclass(frozen=True)
@@ -65,10 +88,8 @@ DEMO_ROSTER = (
     DemoDriver("Federica De Luca", "harsh", 1.0, 0),
     DemoDriver("Andrea Costa", "harsh", 0.9, 1),
 )
-#: the drivers of the real logs (not synthetic: no style), one per real car, after the logs' sources
-REAL_DRIVERS = (("Volvo V40 commuter", 2), ("CANedge test driver", 3))
-DEMO_DRIVERS = tuple(d.name for d in DEMO_ROSTER) + tuple(name for name, _ in REAL_DRIVERS)
-"""Every demo driver's name: :data:`DEMO_ROSTER`'s, then :data:`REAL_DRIVERS`' (a driver index is into this)."""
+DEMO_DRIVERS = tuple(d.name for d in DEMO_ROSTER) + tuple(c.driver for c in REAL_CARS)
+"""Every demo driver's name: :data:`DEMO_ROSTER`'s, then the real cars' (a driver index is into this)."""
 
 
 @dataclass(frozen=True)
@@ -325,36 +346,27 @@ def synthetic_files(cache_dir: Path, *, today: date | None = None) -> list[DemoF
     return files
 
 
-#: (vehicle index, DBC under the sample data): the CANedge logger's GNSS frames give its car's road grade
-DEMO_DBCS = ((3, "obd-can-capture/canedge_gnss_imu.dbc"),)
-
-
 def demo_dbcs(data_dir: Path | None = None) -> list[tuple[int, str, str]]:
-    """(vehicle index, file name, DBC text) of each demo vehicle's DBC found under :func:`sample_data_dir`."""
+    """(vehicle index, file name, DBC text) of each real car's DBC found under :func:`sample_data_dir`."""
     root = data_dir or sample_data_dir()
     return [
-        (k, (root / rel).name, (root / rel).read_text()) for k, rel in DEMO_DBCS if (root / rel).is_file()
+        (c.vehicle_index, (root / c.dbc).name, (root / c.dbc).read_text())
+        for c in REAL_CARS
+        if c.dbc is not None and (root / c.dbc).is_file()
     ]
 
 
 def demo_files(cache_dir: Path, *, data_dir: Path | None = None, synthetic: bool = True) -> list[DemoFile]:
-    """The real sample logs (:func:`sample_data_dir`) plus, optionally, the synthetic trips.
-
-    Each real car is a vehicle of its own, driven by its own driver (:data:`REAL_DRIVERS`): the CANedge captures
-    are a turbocharged petrol car's (their manifold pressure falls to 23 kPa on a closed throttle:
-    data/samples/obd-can-capture/README.md), on the petrol profile, whose displacement lets their fuel be estimated
-    from manifold pressure; the Car Scanner drives are a diesel Volvo D2's, with a fuel rate, on the diesel one.
-    """
+    """The real sample logs (:func:`sample_data_dir`) of :data:`REAL_CARS`, each car a vehicle of its own driven by
+    its own driver, plus, optionally, the synthetic trips."""
     root = data_dir or sample_data_dir()
     midnight = datetime.combine(demo_anchor(cache_dir), time(0, 0), tzinfo=UTC)
-    driver_of = {v: len(DEMO_ROSTER) + k for k, (_, v) in enumerate(REAL_DRIVERS)}
     files: list[DemoFile] = []
-    for pattern, vehicle_index in (("obd-can-capture/*.log", 3), ("carscanner-volvo-v40/*.csv", 2)):
-        for i, path in enumerate(sorted(root.glob(pattern))):
-            started_at = midnight - timedelta(days=1 + 3 * i, hours=24 - 7.5 - 2 * (vehicle_index - 2))
-            files.append(
-                DemoFile(path.name, path.read_bytes(), vehicle_index, driver_of[vehicle_index], started_at)
-            )
+    for k, car in enumerate(REAL_CARS):
+        driver_index = len(DEMO_ROSTER) + k
+        for i, path in enumerate(sorted(root.glob(car.logs))):
+            started_at = midnight - timedelta(days=1 + 3 * i, hours=24 - car.hour)
+            files.append(DemoFile(path.name, path.read_bytes(), car.vehicle_index, driver_index, started_at))
     if not files:
         log.warning("no real demo data under %s", root)
     if synthetic:

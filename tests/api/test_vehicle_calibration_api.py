@@ -16,6 +16,7 @@ from app.jobs.runner import run_job
 from app.models import Driver, Job, MinuteScore, Vehicle, VehicleCalibrationVersion
 from app.services.scoring import score_stored_trip
 from app.services.trips import Storage, accept_upload
+from tests.signin import BROWSER_ACCEPT, give_password, session_csrf, sign_in
 
 PROBLEM = "application/problem+json"
 
@@ -162,6 +163,16 @@ def test_tenancy_roles_and_errors(client, tenant, other_tenant, scored_trips) ->
     )
 
 
+HTML = {"Accept": BROWSER_ACCEPT}
+
+
+def _signed_in(client, session_factory, who: str) -> None:
+    """``client`` signed in to the dashboard as the tenant's ``who`` (viewer, manager, ...), a password given."""
+    client.cookies.clear()
+    give_password(session_factory, f"{who}@alpha-fleet.test")
+    assert sign_in(client, f"{who}@alpha-fleet.test").status_code == 303
+
+
 def _card(page: str, vehicle_id: int) -> str:
     """The vehicles page's card of one vehicle (its ``<li>``)."""
     start = page.index(f'id="vehicle-{vehicle_id}"')
@@ -171,24 +182,19 @@ def _card(page: str, vehicle_id: int) -> str:
 def test_the_vehicles_page_shows_the_calibration_and_its_button_recalibrates(
     client, session_factory, settings, tenant, scored_trips
 ) -> None:
-    from tests.signin import BROWSER_ACCEPT, give_password, session_csrf, sign_in
-
-    html = {"Accept": BROWSER_ACCEPT}
     vid = tenant.vehicle_id
-    for who in ("manager", "viewer"):
-        give_password(session_factory, f"{who}@alpha-fleet.test")
-    assert sign_in(client, "manager@alpha-fleet.test").status_code == 303
-    card = _card(client.get("/vehicles", headers=html).text, vid)
+    _signed_in(client, session_factory, "manager")
+    card = _card(client.get("/vehicles", headers=HTML).text, vid)
     assert "none: scored with its profile <code>diesel_mpv</code>" in card
     assert f'action="/vehicles/{vid}/calibration"' in card and "Calibrate from its trips" in card
 
     # the form needs the session's CSRF token; with it, one calibration job with rescore, and back to the card
-    refused = client.post(f"/vehicles/{vid}/calibration", headers=html)
+    refused = client.post(f"/vehicles/{vid}/calibration", headers=HTML)
     assert refused.status_code == 403 and refused.json()["code"] == "csrf-failed"
     done = client.post(
         f"/vehicles/{vid}/calibration",
         data={"csrf_token": session_csrf(client)},
-        headers=html,
+        headers=HTML,
         follow_redirects=False,
     )
     assert (
@@ -197,7 +203,7 @@ def test_the_vehicles_page_shows_the_calibration_and_its_button_recalibrates(
     listed = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()
     [job] = listed["jobs"]
     assert job["status"] == "queued" and job["rescore"] is True and job["reason"] == "request"
-    waiting = _card(client.get(done.headers["location"], headers=html).text, vid)
+    waiting = _card(client.get(done.headers["location"], headers=HTML).text, vid)
     assert (
         "is being calibrated from its scored trips" in waiting and 'data-said-param="calibrating"' in waiting
     )
@@ -205,7 +211,7 @@ def test_the_vehicles_page_shows_the_calibration_and_its_button_recalibrates(
 
     assert run_job(session_factory, job["job_id"], settings) == "done"
     summary = client.get(f"/api/v1/vehicles/{vid}", headers=tenant.auth("viewer")).json()["calibration"]
-    card = _card(client.get("/vehicles", headers=html).text, vid)
+    card = _card(client.get("/vehicles", headers=HTML).text, vid)
     # the API's version, in words: status, minutes against the 60 a calibrated version needs, trips, profile
     assert "provisional</span> version 1" in card
     assert f"{summary['n_minutes']:.0f} min from 2 trips (60 make a calibrated version" in card
@@ -233,12 +239,11 @@ def test_the_vehicles_page_shows_the_calibration_and_its_button_recalibrates(
     assert "Calibrate again" in card
 
     # a viewer reads the calibration but gets no button
-    client.cookies.clear()
-    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
-    card = _card(client.get("/vehicles", headers=html).text, vid)
+    _signed_in(client, session_factory, "viewer")
+    card = _card(client.get("/vehicles", headers=HTML).text, vid)
     assert "provisional</span> version 1" in card and "/calibration" not in card
     refused = client.post(
-        f"/vehicles/{vid}/calibration", data={"csrf_token": session_csrf(client)}, headers=html
+        f"/vehicles/{vid}/calibration", data={"csrf_token": session_csrf(client)}, headers=HTML
     )
     assert refused.status_code == 403
 
@@ -249,7 +254,6 @@ def test_a_calibration_that_fails_says_why_on_the_vehicles_card(
     """A car whose trips carry no fuel signal cannot be calibrated: the job fails in words and the card says so
     (the API's job error), instead of looking as if nothing had been asked."""
     from tests.api.helpers import canonical_csv
-    from tests.signin import BROWSER_ACCEPT, give_password, session_csrf, sign_in
 
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
     vid = tenant.other_vehicle_id
@@ -260,26 +264,24 @@ def test_a_calibration_that_fails_says_why_on_the_vehicles_card(
         ).trip.id
     with unit_of_work(session_factory) as session:
         score_stored_trip(session, storage, trip_id, settings=settings)
-    html = {"Accept": BROWSER_ACCEPT}
-    give_password(session_factory, "manager@alpha-fleet.test")
-    assert sign_in(client, "manager@alpha-fleet.test").status_code == 303
+    _signed_in(client, session_factory, "manager")
     done = client.post(
         f"/vehicles/{vid}/calibration",
         data={"csrf_token": session_csrf(client)},
-        headers=html,
+        headers=HTML,
         follow_redirects=False,
     )
     assert done.status_code == 303
     [job] = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()["jobs"]
     assert run_job(session_factory, job["job_id"], settings) == "failed"
     [job] = client.get(f"/api/v1/vehicles/{vid}/calibrations", headers=tenant.auth("viewer")).json()["jobs"]
-    card = _card(client.get("/vehicles", headers=html).text, vid)
+    card = _card(client.get("/vehicles", headers=HTML).text, vid)
     assert job["status"] == "failed" and job["error"].startswith("CalibrationError: None of the 1 newest")
     assert "none: scored with its profile <code>petrol_compact</code>" in card
     reason = job["error"].removeprefix("CalibrationError: ")
     assert 'data-field="calibration-failed"' in card and "failed: " + reason.replace("(", "(") in card
     # the other vehicle's card says nothing of it
-    assert "calibration-failed" not in _card(client.get("/vehicles", headers=html).text, tenant.vehicle_id)
+    assert "calibration-failed" not in _card(client.get("/vehicles", headers=HTML).text, tenant.vehicle_id)
 
 
 def _calibrate_and_rescore(client, session_factory, settings, tenant) -> None:
@@ -312,16 +314,12 @@ def _eco_rows(page: str) -> set[str]:
 def test_the_trip_page_leaves_out_the_eco_cars_engine_once_a_calibration_scored_it(
     client, session_factory, settings, tenant, scored_trips
 ) -> None:
-    from tests.signin import BROWSER_ACCEPT, give_password, sign_in
-
-    html = {"Accept": BROWSER_ACCEPT}
-    give_password(session_factory, "viewer@alpha-fleet.test")
-    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    _signed_in(client, session_factory, "viewer")
     trip_id = scored_trips[0]
     storage = Storage(blobs=BlobStore(settings.blob_dir), trace_dir=settings.trace_dir)
     with unit_of_work(session_factory) as session:  # as a vehicle without a calibration is scored by default
         score_stored_trip(session, storage, trip_id, settings=settings, self_calibrate=False)
-    before = client.get(f"/trips/{trip_id}", headers=html).text
+    before = client.get(f"/trips/{trip_id}", headers=HTML).text
     # the profile's car: its throttle is model 42's GasPedal and its engine speed the fuel's, drawn beside the driver's
     assert _eco_rows(before) == {
         "Speed [km/h]",
@@ -333,7 +331,7 @@ def test_the_trip_page_leaves_out_the_eco_cars_engine_once_a_calibration_scored_
     assert 'data-field="eco-engine-hidden"' not in before
 
     _calibrate_and_rescore(client, session_factory, settings, tenant)
-    after = client.get(f"/trips/{trip_id}", headers=html).text
+    after = client.get(f"/trips/{trip_id}", headers=HTML).text
     # the calibrated car burns by its speed alone: its throttle and gears are not the driver's to compare with
     assert _eco_rows(after) == {"Speed [km/h]", "Fuel rate [l/h]", "Gap ahead [m]"}
     assert 'data-field="eco-engine-hidden"' in after
@@ -342,19 +340,15 @@ def test_the_trip_page_leaves_out_the_eco_cars_engine_once_a_calibration_scored_
 def test_the_driver_page_says_which_cars_calibration_scored_the_trips(
     client, session_factory, settings, tenant, scored_trips
 ) -> None:
-    from tests.signin import BROWSER_ACCEPT, give_password, sign_in
-
-    html = {"Accept": BROWSER_ACCEPT}
-    give_password(session_factory, "viewer@alpha-fleet.test")
-    assert sign_in(client, "viewer@alpha-fleet.test").status_code == 303
+    _signed_in(client, session_factory, "viewer")
     with session_factory() as session:
         van = session.get(Vehicle, tenant.vehicle_id).name
     note = 'data-field="scored-with-calibration"'
-    page = client.get(f"/drivers/{tenant.driver_id}", headers=html).text
+    page = client.get(f"/drivers/{tenant.driver_id}", headers=HTML).text
     # scored_trips calibrated themselves (the settings' self_calibrate): each trip's own, provisional
     assert note in page and f"{van} (each trip's own calibration, provisional)" in page
     _calibrate_and_rescore(client, session_factory, settings, tenant)
-    page = client.get(f"/drivers/{tenant.driver_id}", headers=html).text
+    page = client.get(f"/drivers/{tenant.driver_id}", headers=HTML).text
     assert f"{van} (version 1, provisional)." in page and "each trip's own" not in page
     # the other driver has no trip: no such note
-    assert note not in client.get(f"/drivers/{tenant.other_driver_id}", headers=html).text
+    assert note not in client.get(f"/drivers/{tenant.other_driver_id}", headers=HTML).text

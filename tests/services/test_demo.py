@@ -14,7 +14,7 @@ from app.services.demo import (
     DEMO_DRIVERS,
     DEMO_ROSTER,
     DEMO_VEHICLES,
-    REAL_DRIVERS,
+    REAL_CARS,
     REAL_VEHICLES,
     SYNTHETIC_TRIPS,
     _synthetic_trace,
@@ -47,7 +47,7 @@ def test_synthetic_demo_files_are_made_once_and_reused(tmp_path):
 def test_the_demo_fleet_has_drivers_of_every_style_on_every_road_and_both_vehicles(tmp_path):
     styles = Counter(d.style for d in DEMO_ROSTER)
     assert len(DEMO_ROSTER) >= 12
-    assert len(DEMO_DRIVERS) == len(set(DEMO_DRIVERS)) == len(DEMO_ROSTER) + len(REAL_DRIVERS)
+    assert len(DEMO_DRIVERS) == len(set(DEMO_DRIVERS)) == len(DEMO_ROSTER) + len(REAL_CARS)
     assert set(styles) == {"eco", "normal", "harsh"} and min(styles.values()) >= 3
     assert {d.vehicle_index for d in DEMO_ROSTER} == {0, 1}
     per_driver = Counter(t.driver_index for t in SYNTHETIC_TRIPS)
@@ -80,7 +80,7 @@ def test_real_demo_logs_are_their_own_cars_on_the_profile_of_their_fuel(tmp_path
     assert not {d.vehicle_index for d in DEMO_ROSTER} & set(REAL_VEHICLES)
     for f in files:  # driven by the real driver of that car, dated into the demo's weeks
         assert f.driver_index >= len(DEMO_ROSTER)
-        assert REAL_DRIVERS[f.driver_index - len(DEMO_ROSTER)][1] == f.vehicle_index
+        assert REAL_CARS[f.driver_index - len(DEMO_ROSTER)].vehicle_index == f.vehicle_index
         assert f.started_at is not None
     assert fuel == {
         "2019-03-06 07-14-35.csv": "diesel",

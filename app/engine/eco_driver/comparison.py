@@ -267,18 +267,15 @@ class TripScore:
         }
 
 
-def _start_position(kin: Any, x_leader: np.ndarray, sl: slice, entry: EcoEntry, config: ScoreConfig) -> float:
-    """Where minute ``sl``'s eco car starts [m] (``ScoreConfig.eco_start``): at its own equilibrium gap
-    s0 + T·v behind the leader seen at the minute's first sample (v the follower's first observed speed), else
-    at the follower's observed position."""
-    x_obs = float(kin.x_m[sl.start])
-    lead = float(x_leader[sl.start])
-    if config.eco_start == "observed" or not math.isfinite(lead):
-        return x_obs
-    v = max(_first_finite(kin.speed_mps[sl]), 0.0)
-    if not math.isfinite(v):
-        return x_obs
-    return lead - (float(entry.standstill_gap_m) + float(entry.time_gap_s) * v)
+def _start_position(
+    x_obs_m: float, x_leader_m: float, v0_mps: float, entry: EcoEntry, eco_start: str
+) -> float:
+    """Where a minute's eco car starts [m] (``ScoreConfig.eco_start``): at its own equilibrium gap s0 + T·v0
+    behind the leader seen at the minute's first sample (``x_leader_m``; v0 its starting speed), else at the
+    follower's observed position ``x_obs_m``."""
+    if eco_start == "observed" or not (math.isfinite(x_leader_m) and math.isfinite(v0_mps)):
+        return x_obs_m
+    return x_leader_m - (float(entry.standstill_gap_m) + float(entry.time_gap_s) * v0_mps)
 
 
 def _cruise_speed(speed_mps: np.ndarray, window_n: int, cap_mps: float) -> np.ndarray:
@@ -477,6 +474,7 @@ def score_minutes(
         plan["entry"] = entry
         first = sl.start
         road = segments[seg_of_start[m]]
+        v0 = max(_first_finite(kin.speed_mps[sl]), 0.0)
         run = simulate_closed_loop(
             profile,
             entry.beta_array(),
@@ -484,8 +482,8 @@ def score_minutes(
             kin.v_leader_mps[sl],
             kin.a_leader_mps2[sl],
             v_set[sl],
-            x0_m=_start_position(kin, x_leader, sl, entry, config),
-            v0_mps=max(_first_finite(kin.speed_mps[sl]), 0.0),
+            x0_m=_start_position(float(kin.x_m[first]), float(x_leader[first]), v0, entry, config.eco_start),
+            v0_mps=v0,
             a0_mps2=_zero_nan_scalar(_first_finite(kin.acc_mps2[sl])),
             grade_rad=kin.grade_rad[road] if hilly[seg_of_start[m]] else kin.grade_rad[sl],
             road_x_m=kin.x_m[road] if hilly[seg_of_start[m]] else None,
